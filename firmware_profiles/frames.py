@@ -1,0 +1,268 @@
+"""Every frame convention and conversion of the project, in one tested module.
+
+Conventions (the same as PX4 and MAVLink):
+
+* World frame **NED** (north, east, down), origin at the home point on the ground; ``z`` grows downwards,
+  so an altitude of 1 m is ``pos_ned_m[2] == -1.0``.
+* Body frame **FRD** (forward, right, down).  Positive roll lifts the left side (right wing down), positive
+  pitch lifts the nose, positive yaw turns the nose to the right, i.e. clockwise seen from above.
+* Attitude quaternion ``q_frd2ned = [w, x, y, z]`` (Hamilton, scalar first) rotates a vector from FRD to
+  NED: ``v_ned = R_frd2ned(q) @ v_frd``.  Euler angles are ZYX (yaw, then pitch, then roll), in radians.
+* The papers (and ROS/Foxglove) use **ENU**/**FLU**; ``ned_to_enu``/``frd_to_flu`` and the quaternion
+  conversions here are the only place where these flips happen.
+
+All functions take and return ``float64`` numpy arrays and are compiled with numba (``njit``), so the
+physics and autopilot kernels can call them in their inner loops; they are equally callable from Python.
+"""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+from numba import njit
+
+GRAVITY_M_S2 = 9.80665
+"""Standard gravity (PX4's CONSTANTS_ONE_G)."""
+
+__all__ = [
+    "GRAVITY_M_S2",
+    "R_enu2ned",
+    "R_flu2frd",
+    "R_frd2ned",
+    "dcm_to_quat",
+    "enu_to_ned",
+    "euler_to_quat",
+    "flu_to_frd",
+    "frd_to_flu",
+    "ned_to_enu",
+    "q_flu2enu_to_q_frd2ned",
+    "q_frd2ned_to_q_flu2enu",
+    "quat_conj",
+    "quat_error_frd",
+    "quat_mul",
+    "quat_normalize",
+    "quat_rotate",
+    "quat_to_dcm",
+    "quat_to_euler",
+    "rotate_frd2ned",
+    "rotate_ned2frd",
+    "wrap_pi",
+    "yaw_from_quat",
+]
+
+# Constant permutation matrices (self-inverse).
+R_enu2ned = np.array([[0.0, 1.0, 0.0], [1.0, 0.0, 0.0], [0.0, 0.0, -1.0]])
+R_flu2frd = np.array([[1.0, 0.0, 0.0], [0.0, -1.0, 0.0], [0.0, 0.0, -1.0]])
+
+
+@njit(cache=True)
+def wrap_pi(angle_rad: float) -> float:
+    """Wrap an angle to [-pi, pi)."""
+    a = math.fmod(angle_rad + math.pi, 2.0 * math.pi)
+    if a < 0.0:
+        a += 2.0 * math.pi
+    return a - math.pi
+
+
+@njit(cache=True)
+def quat_normalize(q: np.ndarray) -> np.ndarray:
+    n = math.sqrt(q[0] * q[0] + q[1] * q[1] + q[2] * q[2] + q[3] * q[3])
+    out = np.empty(4)
+    if n == 0.0:
+        out[0] = 1.0
+        out[1] = 0.0
+        out[2] = 0.0
+        out[3] = 0.0
+        return out
+    s = 1.0 if q[0] >= 0.0 else -1.0  # canonical form with w >= 0
+    for i in range(4):
+        out[i] = s * q[i] / n
+    return out
+
+
+@njit(cache=True)
+def quat_mul(a: np.ndarray, b: np.ndarray) -> np.ndarray:
+    """Hamilton product a * b (apply b first, then a, when used as rotations)."""
+    out = np.empty(4)
+    out[0] = a[0] * b[0] - a[1] * b[1] - a[2] * b[2] - a[3] * b[3]
+    out[1] = a[0] * b[1] + a[1] * b[0] + a[2] * b[3] - a[3] * b[2]
+    out[2] = a[0] * b[2] - a[1] * b[3] + a[2] * b[0] + a[3] * b[1]
+    out[3] = a[0] * b[3] + a[1] * b[2] - a[2] * b[1] + a[3] * b[0]
+    return out
+
+
+@njit(cache=True)
+def quat_conj(q: np.ndarray) -> np.ndarray:
+    out = np.empty(4)
+    out[0] = q[0]
+    out[1] = -q[1]
+    out[2] = -q[2]
+    out[3] = -q[3]
+    return out
+
+
+@njit(cache=True)
+def quat_to_dcm(q: np.ndarray) -> np.ndarray:
+    """Rotation matrix of a unit quaternion [w, x, y, z] (any frame pair)."""
+    w, x, y, z = q[0], q[1], q[2], q[3]
+    R = np.empty((3, 3))
+    R[0, 0] = 1.0 - 2.0 * (y * y + z * z)
+    R[0, 1] = 2.0 * (x * y - w * z)
+    R[0, 2] = 2.0 * (x * z + w * y)
+    R[1, 0] = 2.0 * (x * y + w * z)
+    R[1, 1] = 1.0 - 2.0 * (x * x + z * z)
+    R[1, 2] = 2.0 * (y * z - w * x)
+    R[2, 0] = 2.0 * (x * z - w * y)
+    R[2, 1] = 2.0 * (y * z + w * x)
+    R[2, 2] = 1.0 - 2.0 * (x * x + y * y)
+    return R
+
+
+@njit(cache=True)
+def R_frd2ned(q_frd2ned: np.ndarray) -> np.ndarray:
+    """Rotation matrix from FRD to NED: v_ned = R_frd2ned(q) @ v_frd."""
+    return quat_to_dcm(q_frd2ned)
+
+
+@njit(cache=True)
+def dcm_to_quat(R: np.ndarray) -> np.ndarray:
+    """Unit quaternion [w, x, y, z] (w >= 0) of a rotation matrix (Shepperd's method)."""
+    q = np.empty(4)
+    tr = R[0, 0] + R[1, 1] + R[2, 2]
+    if tr > 0.0:
+        s = math.sqrt(tr + 1.0) * 2.0
+        q[0] = 0.25 * s
+        q[1] = (R[2, 1] - R[1, 2]) / s
+        q[2] = (R[0, 2] - R[2, 0]) / s
+        q[3] = (R[1, 0] - R[0, 1]) / s
+    elif R[0, 0] > R[1, 1] and R[0, 0] > R[2, 2]:
+        s = math.sqrt(1.0 + R[0, 0] - R[1, 1] - R[2, 2]) * 2.0
+        q[0] = (R[2, 1] - R[1, 2]) / s
+        q[1] = 0.25 * s
+        q[2] = (R[0, 1] + R[1, 0]) / s
+        q[3] = (R[0, 2] + R[2, 0]) / s
+    elif R[1, 1] > R[2, 2]:
+        s = math.sqrt(1.0 + R[1, 1] - R[0, 0] - R[2, 2]) * 2.0
+        q[0] = (R[0, 2] - R[2, 0]) / s
+        q[1] = (R[0, 1] + R[1, 0]) / s
+        q[2] = 0.25 * s
+        q[3] = (R[1, 2] + R[2, 1]) / s
+    else:
+        s = math.sqrt(1.0 + R[2, 2] - R[0, 0] - R[1, 1]) * 2.0
+        q[0] = (R[1, 0] - R[0, 1]) / s
+        q[1] = (R[0, 2] + R[2, 0]) / s
+        q[2] = (R[1, 2] + R[2, 1]) / s
+        q[3] = 0.25 * s
+    return quat_normalize(q)
+
+
+@njit(cache=True)
+def quat_rotate(q: np.ndarray, v: np.ndarray) -> np.ndarray:
+    """Rotate vector v by unit quaternion q (v' = q v q*)."""
+    return R_frd2ned(q) @ v
+
+
+@njit(cache=True)
+def rotate_frd2ned(q_frd2ned: np.ndarray, v_frd: np.ndarray) -> np.ndarray:
+    return R_frd2ned(q_frd2ned) @ v_frd
+
+
+@njit(cache=True)
+def rotate_ned2frd(q_frd2ned: np.ndarray, v_ned: np.ndarray) -> np.ndarray:
+    return R_frd2ned(q_frd2ned).T @ v_ned
+
+
+@njit(cache=True)
+def euler_to_quat(roll_rad: float, pitch_rad: float, yaw_rad: float) -> np.ndarray:
+    """q_frd2ned from ZYX Euler angles (yaw about down, then pitch, then roll)."""
+    cr, sr = math.cos(0.5 * roll_rad), math.sin(0.5 * roll_rad)
+    cp, sp = math.cos(0.5 * pitch_rad), math.sin(0.5 * pitch_rad)
+    cy, sy = math.cos(0.5 * yaw_rad), math.sin(0.5 * yaw_rad)
+    q = np.empty(4)
+    q[0] = cr * cp * cy + sr * sp * sy
+    q[1] = sr * cp * cy - cr * sp * sy
+    q[2] = cr * sp * cy + sr * cp * sy
+    q[3] = cr * cp * sy - sr * sp * cy
+    return quat_normalize(q)
+
+
+@njit(cache=True)
+def quat_to_euler(q_frd2ned: np.ndarray) -> np.ndarray:
+    """[roll, pitch, yaw] in radians (ZYX) of q_frd2ned; pitch clamped to +-pi/2 at gimbal lock."""
+    w, x, y, z = q_frd2ned[0], q_frd2ned[1], q_frd2ned[2], q_frd2ned[3]
+    out = np.empty(3)
+    out[0] = math.atan2(2.0 * (w * x + y * z), 1.0 - 2.0 * (x * x + y * y))
+    s = 2.0 * (w * y - z * x)
+    s = min(1.0, max(-1.0, s))
+    out[1] = math.asin(s)
+    out[2] = math.atan2(2.0 * (w * z + x * y), 1.0 - 2.0 * (y * y + z * z))
+    return out
+
+
+@njit(cache=True)
+def yaw_from_quat(q_frd2ned: np.ndarray) -> float:
+    w, x, y, z = q_frd2ned[0], q_frd2ned[1], q_frd2ned[2], q_frd2ned[3]
+    return math.atan2(2.0 * (w * z + x * y), 1.0 - 2.0 * (y * y + z * z))
+
+
+@njit(cache=True)
+def quat_error_frd(q_frd2ned: np.ndarray, q_sp_frd2ned: np.ndarray) -> np.ndarray:
+    """Attitude error as a rotation vector in FRD (radians): the rotation taking the current
+    attitude to the setpoint, expressed in the current body frame (shortest way)."""
+    qe = quat_mul(quat_conj(q_frd2ned), q_sp_frd2ned)
+    if qe[0] < 0.0:
+        qe = -qe
+    n = math.sqrt(qe[1] * qe[1] + qe[2] * qe[2] + qe[3] * qe[3])
+    out = np.zeros(3)
+    if n < 1e-12:
+        return out
+    ang = 2.0 * math.atan2(n, qe[0])
+    for i in range(3):
+        out[i] = qe[i + 1] / n * ang
+    return out
+
+
+@njit(cache=True)
+def ned_to_enu(v_ned: np.ndarray) -> np.ndarray:
+    out = np.empty(3)
+    out[0] = v_ned[1]
+    out[1] = v_ned[0]
+    out[2] = -v_ned[2]
+    return out
+
+
+@njit(cache=True)
+def enu_to_ned(v_enu: np.ndarray) -> np.ndarray:
+    out = np.empty(3)
+    out[0] = v_enu[1]
+    out[1] = v_enu[0]
+    out[2] = -v_enu[2]
+    return out
+
+
+@njit(cache=True)
+def frd_to_flu(v_frd: np.ndarray) -> np.ndarray:
+    out = np.empty(3)
+    out[0] = v_frd[0]
+    out[1] = -v_frd[1]
+    out[2] = -v_frd[2]
+    return out
+
+
+@njit(cache=True)
+def flu_to_frd(v_flu: np.ndarray) -> np.ndarray:
+    return frd_to_flu(v_flu)
+
+
+@njit(cache=True)
+def q_frd2ned_to_q_flu2enu(q_frd2ned: np.ndarray) -> np.ndarray:
+    """Same physical attitude, expressed as FLU -> ENU (ROS / Foxglove convention)."""
+    R = R_enu2ned.T @ R_frd2ned(q_frd2ned) @ R_flu2frd
+    return dcm_to_quat(R)
+
+
+@njit(cache=True)
+def q_flu2enu_to_q_frd2ned(q_flu2enu: np.ndarray) -> np.ndarray:
+    R = R_enu2ned @ quat_to_dcm(q_flu2enu) @ R_flu2frd.T
+    return dcm_to_quat(R)
