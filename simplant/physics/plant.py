@@ -1,0 +1,243 @@
+"""PlantSim: the Python API around the compiled rigid-body kernel (pure: no I/O, no wall clock)."""
+
+from __future__ import annotations
+
+from typing import TYPE_CHECKING
+
+import numpy as np
+
+from . import rigid_body as rb
+from .disturbances import Disturbance, Uncertainty, make_disturbance
+
+if TYPE_CHECKING:
+    from firmware_profiles.schema import Profile
+
+__all__ = ["PlantSim"]
+
+
+def _physics_dt_us(profile: Profile) -> int:
+    rate = float(profile.sim.physics_rate_hz)
+    if not rate > 0.0:
+        raise ValueError(f"{profile.name}: sim.physics_rate_hz must be > 0, got {rate}")
+    dt_us = round(1e6 / rate)
+    if abs(dt_us - 1e6 / rate) > 1e-9 or dt_us < 1:
+        raise ValueError(f"{profile.name}: sim.physics_rate_hz={rate} must divide 1 s into whole microseconds")
+    return dt_us
+
+
+class PlantSim:
+    """One simulated vehicle stepped at the profile's physics rate.
+
+    Starts at rest on the ground at the origin (level, facing north), motors stopped, ``t_us = 0``.
+    The true plant is ``profile`` with mass/inertia scaled by ``uncertainty``; ``disturbance`` is a
+    :class:`~simplant.physics.disturbances.Disturbance`, a registry spec string (``"paper_wind:seed=3"``)
+    or None.  ``seed`` seeds stochastic disturbances built from a spec without their own ``seed``.
+    """
+
+    def __init__(
+        self,
+        profile: Profile,
+        disturbance: Disturbance | str | None = None,
+        uncertainty: Uncertainty | None = None,
+        seed: int = 0,
+    ) -> None:
+        self.profile = profile
+        self.uncertainty = uncertainty
+        self.params = rb.pack_params(profile, uncertainty)
+        self.n_rotors = profile.geometry.n_rotors
+        self.dt_us = _physics_dt_us(profile)
+        self.dt_s = self.dt_us * 1e-6
+        self.mass_kg = float(self.params[rb.P_MASS])
+        self.inertia_kg_m2 = self.params[rb.P_J : rb.P_J + 9].reshape(3, 3).copy()
+        if isinstance(disturbance, str):
+            disturbance = make_disturbance(
+                disturbance, mass_kg=self.mass_kg, inertia_kg_m2=self.inertia_kg_m2, default_seed=seed
+            )
+        self.disturbance: Disturbance | None = disturbance
+        self._x = rb.initial_state(self.n_rotors)
+        self._u = np.zeros(self.n_rotors)
+        self._hook_force_ned_n = np.zeros(3)
+        self._hook_torque_frd_nm = np.zeros(3)
+        self._last_force_ned_n = np.zeros(3)
+        self._last_wind_ned_m_s = np.zeros(3)
+        self._last_torque_frd_nm = np.zeros(3)
+        self._landed = True
+        self._steps = 0
+        self._buf_k = 0
+        self._zeros_k = np.zeros((0, 3))
+
+    # ----------------------------------------------------------------------------------------- time/state
+    @property
+    def t_us(self) -> int:
+        """Simulation time, exact integer microseconds since start."""
+        return self._steps * self.dt_us
+
+    @property
+    def t_s(self) -> float:
+        return self.t_us * 1e-6
+
+    @property
+    def state(self) -> np.ndarray:
+        """Read-only view of the full state vector (layout :data:`rigid_body.STATE`)."""
+        v = self._x.view()
+        v.flags.writeable = False
+        return v
+
+    def set_state(
+        self,
+        pos_ned_m=None,
+        vel_ned_m_s=None,
+        q_frd2ned=None,
+        rates_frd_rad_s=None,
+        rotor_speed_rad_s=None,
+    ) -> None:
+        """Overwrite parts of the true state (test set-ups, e.g. start airborne at hover)."""
+        for sl, v in (
+            (slice(0, 3), pos_ned_m),
+            (slice(3, 6), vel_ned_m_s),
+            (slice(6, 10), q_frd2ned),
+            (slice(10, 13), rates_frd_rad_s),
+            (slice(13, None), rotor_speed_rad_s),
+        ):
+            if v is not None:
+                a = np.asarray(v, dtype=float)
+                if a.shape != self._x[sl].shape or not np.all(np.isfinite(a)):
+                    raise ValueError(f"state part must be finite with shape {self._x[sl].shape}, got {a!r}")
+                self._x[sl] = a
+        qn = np.linalg.norm(self._x[6:10])
+        if not qn > 0.0:
+            raise ValueError("q_frd2ned must be non-zero")
+        self._x[6:10] /= qn
+        self._x[13:] = np.maximum(self._x[13:], 0.0)
+        self._landed = self._x[2] >= 0.0 and bool(rb.ground_contact(self._x, self.params))
+
+    @property
+    def pos_ned_m(self) -> np.ndarray:
+        return self._x[0:3].copy()
+
+    @property
+    def vel_ned_m_s(self) -> np.ndarray:
+        return self._x[3:6].copy()
+
+    @property
+    def q_frd2ned(self) -> np.ndarray:
+        return self._x[6:10].copy()
+
+    @property
+    def rates_frd_rad_s(self) -> np.ndarray:
+        return self._x[10:13].copy()
+
+    @property
+    def rotor_speed_rad_s(self) -> np.ndarray:
+        return self._x[13:].copy()
+
+    @property
+    def landed(self) -> bool:
+        """Resting on the ground (thrust not above weight) after the last step."""
+        return self._landed
+
+    # ----------------------------------------------------------------------------------------- inputs
+    @property
+    def motor_commands(self) -> np.ndarray:
+        return self._u.copy()
+
+    def set_motor_commands(self, u) -> None:
+        """Normalized motor commands (n,), clipped to [0, 1]; NaN is rejected."""
+        a = np.asarray(u, dtype=float)
+        if a.shape != (self.n_rotors,):
+            raise ValueError(f"expected {self.n_rotors} motor commands, got shape {a.shape}")
+        if not np.all(np.isfinite(a)):
+            raise ValueError(f"motor commands must be finite, got {a}")
+        np.clip(a, 0.0, 1.0, out=self._u)
+
+    def set_external_wrench(self, force_ned_n=(0.0, 0.0, 0.0), torque_frd_nm=(0.0, 0.0, 0.0)) -> None:
+        """External force (NED, N) and torque (FRD, N m) held until changed; adds to the disturbance."""
+        f = np.asarray(force_ned_n, dtype=float)
+        t = np.asarray(torque_frd_nm, dtype=float)
+        if f.shape != (3,) or t.shape != (3,) or not (np.all(np.isfinite(f)) and np.all(np.isfinite(t))):
+            raise ValueError("external wrench must be two finite 3-vectors")
+        self._hook_force_ned_n[:] = f
+        self._hook_torque_frd_nm[:] = t
+
+    # ----------------------------------------------------------------------------------------- stepping
+    def _inputs(self, k: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        if self.disturbance is None:
+            f = np.empty((k, 3))
+            f[:] = self._hook_force_ned_n
+            t = np.empty((k, 3))
+            t[:] = self._hook_torque_frd_nm
+            if self._buf_k != k:
+                self._zeros_k = np.zeros((k, 3))
+                self._buf_k = k
+            return f, t, self._zeros_k
+        f, t, w = self.disturbance.sample(self.t_s, self.dt_s, k, self._x)
+        f = np.ascontiguousarray(f, dtype=float) + self._hook_force_ned_n
+        t = np.ascontiguousarray(t, dtype=float) + self._hook_torque_frd_nm
+        w = np.ascontiguousarray(w, dtype=float)
+        if f.shape != (k, 3) or t.shape != (k, 3) or w.shape != (k, 3):
+            raise ValueError(f"disturbance {self.disturbance.name!r} returned wrong shapes")
+        return f, t, w
+
+    def step(self, n: int = 1) -> None:
+        """Advance ``n`` fixed physics steps (motor commands and wrench held)."""
+        if n < 0:
+            raise ValueError(f"n must be >= 0, got {n}")
+        if n == 0:
+            return
+        f, t, w = self._inputs(n)
+        self._landed = bool(rb.advance(self._x, self._u, self.params, f, t, w, self.dt_s, n))
+        self._last_force_ned_n = f[-1]
+        self._last_torque_frd_nm = t[-1]
+        self._last_wind_ned_m_s = w[-1]
+        self._steps += n
+
+    # ----------------------------------------------------------------------------------------- outputs
+    @property
+    def specific_force_frd_m_s2(self) -> np.ndarray:
+        """What an ideal accelerometer reads now (FRD, m/s^2), with the last step's external force."""
+        out = np.empty(3)
+        rb.specific_force_frd(
+            self._x, self.params, self._last_force_ned_n, self._last_wind_ned_m_s, self._landed, out
+        )
+        return out
+
+    @property
+    def rotor_thrust_n(self) -> np.ndarray:
+        """Per-rotor thrust (N) at the current rotor speeds."""
+        out = np.empty(self.n_rotors)
+        rb.rotor_thrusts(self._x, self.params, out)
+        return out
+
+    @property
+    def last_external_force_ned_n(self) -> np.ndarray:
+        """Total external force (disturbance + hook) applied during the last step (truth)."""
+        return np.array(self._last_force_ned_n)
+
+    @property
+    def last_external_torque_frd_nm(self) -> np.ndarray:
+        return np.array(self._last_torque_frd_nm)
+
+    @property
+    def last_wind_ned_m_s(self) -> np.ndarray:
+        return np.array(self._last_wind_ned_m_s)
+
+    def hover_command(self) -> float:
+        """The equal per-rotor command that balances the *true* weight with vertical rotor axes."""
+        per_rotor = self.mass_kg * self.params[rb.P_G] / self.n_rotors
+        return float(rb.command_for_thrust(per_rotor, self.params))
+
+    def truth(self) -> dict[str, np.ndarray | int | bool]:
+        """Exact state for debugging/logging."""
+        return {
+            "t_us": self.t_us,
+            "pos_ned_m": self.pos_ned_m,
+            "vel_ned_m_s": self.vel_ned_m_s,
+            "q_frd2ned": self.q_frd2ned,
+            "rates_frd_rad_s": self.rates_frd_rad_s,
+            "rotor_speed_rad_s": self.rotor_speed_rad_s,
+            "rotor_thrust_n": self.rotor_thrust_n,
+            "landed": self._landed,
+            "ext_force_ned_n": self.last_external_force_ned_n,
+            "ext_torque_frd_nm": self.last_external_torque_frd_nm,
+            "wind_ned_m_s": self.last_wind_ned_m_s,
+        }
