@@ -1,0 +1,68 @@
+"""The estimator plug-in contract (pure: no I/O, no clock; times are the vehicle's ``t_us``).
+
+The service feeds every estimator the same inputs as they arrive from the link -- they may come late,
+out of order or not at all -- and asks for the state at the control instant:
+
+* ``on_pose(t_us, pos_ned_m, q_frd2ned, vel_ned_m_s=None, rates_frd_rad_s=None)``: the vehicle's
+  mocap-like position/attitude (ODOMETRY or LOCAL_POSITION_NED + ATTITUDE_QUATERNION).  ``vel`` and
+  ``rates`` are the vehicle's own estimates when it sends them.
+* ``on_imu(t_us, accel_frd_m_s2, gyro_frd_rad_s)``: raw IMU (HIGHRES_IMU), specific force in FRD.
+* ``on_command(t_us, acc_cmd_ned_m_s2, ang_acc_cmd_frd_rad_s2)``: the control input the controller just
+  applied, as accelerations (the ESO's ``u_v`` and ``u_omega``); either may be None.
+* ``estimate(t_us) -> VehicleState``: the estimate predicted to ``t_us``.
+* ``health() -> EstimatorHealth``.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Mapping
+from dataclasses import dataclass
+from typing import Any, Protocol, runtime_checkable
+
+import numpy as np
+
+from flightsvc.control.base import VehicleState
+
+
+@dataclass(frozen=True)
+class EstimatorHealth:
+    ok: bool
+    """False while the estimate runs on prediction only (position measurements missing/stale)."""
+    pose_age_us: int
+    """Vehicle time since the last position measurement that was fused."""
+    n_pose: int
+    n_imu: int
+    n_late: int
+    """Measurements that arrived older than the filter's time and were fused by rewind-and-replay."""
+    n_rejected: int
+    """Measurements dropped (non-finite, too old, or outliers)."""
+    text: str = ""
+
+
+@runtime_checkable
+class Estimator(Protocol):
+    name: str
+
+    def reset(self) -> None: ...
+
+    def on_pose(self, t_us: int, pos_ned_m: np.ndarray, q_frd2ned: np.ndarray,
+                vel_ned_m_s: np.ndarray | None = None, rates_frd_rad_s: np.ndarray | None = None) -> None: ...
+
+    def on_imu(self, t_us: int, accel_frd_m_s2: np.ndarray, gyro_frd_rad_s: np.ndarray) -> None: ...
+
+    def on_command(self, t_us: int, acc_cmd_ned_m_s2: np.ndarray | None,
+                   ang_acc_cmd_frd_rad_s2: np.ndarray | None) -> None: ...
+
+    def estimate(self, t_us: int) -> VehicleState | None:
+        """None until the first pose has arrived."""
+        ...
+
+    def health(self) -> EstimatorHealth: ...
+
+    def internals(self) -> Mapping[str, Any]: ...
+
+    def config(self) -> Mapping[str, Any]: ...
+
+
+def finite(*arrays: Any) -> bool:
+    return all(a is None or bool(np.all(np.isfinite(np.asarray(a, dtype=float)))) for a in arrays)

@@ -1,0 +1,335 @@
+"""``kalman``: mocap position + attitude fused with the IMU (filterpy ``KalmanFilter``).
+
+Model (NED, SI units):
+
+* Translation: a linear Kalman filter on ``x = [pos_ned_m, vel_ned_m_s]`` driven by the accelerometer:
+  ``a_ned = R_frd2ned(q) (f_frd - b_a) + g e_down`` is the known input, white accelerometer noise is the
+  process noise (``Q = sigma_a^2 G G^T`` with ``G = [dt^2/2 I; dt I]``).  Without IMU samples the filter
+  falls back to a constant-velocity model with a larger process noise (``no_imu_accel_sigma_m_s2``).
+* Position update from the mocap-like pose, ``R = sigma_p^2 I``, with a chi-square gate (3 dof, 99.9 %)
+  against outliers.
+* Attitude: the gyro propagates the quaternion; each mocap attitude pulls it back with a complementary
+  gain (``attitude_gain`` per update).  A full multiplicative EKF would couple attitude and velocity error;
+  at the mocap rates used here (30-100 Hz) the complementary form is within noise and far cheaper.
+* Late, out-of-order measurements: inputs of the last ``history_us`` are kept with filter snapshots; a
+  measurement older than the filter time rewinds to the snapshot before it and replays the inputs after it
+  (fixed-lag rewind-and-replay).  Older than the history: rejected and counted.
+* Missing measurements: prediction only; the covariance grows and ``health().ok`` turns False once the
+  last fused position is older than ``stale_after_us``.
+
+Velocity source (``velocity=``): ``filter`` (the KF velocity) or ``finite_difference`` as in the Crazyflie
+MPC paper: the slope of a least-squares line through the last ``fd_window`` mocap positions, with the KF
+velocity used whenever the difference is an outlier (beyond ``fd_gate_sigma`` of the combined spread).
+With the ESO paper's 1 cm position noise the finite difference is much noisier than the filter; it is a
+choice so that both can be measured (``bench/estimators.py``).
+"""
+
+from __future__ import annotations
+
+import bisect
+from collections.abc import Mapping
+from dataclasses import dataclass
+from typing import Any
+
+import numpy as np
+from filterpy.kalman import KalmanFilter
+
+from firmware_profiles.frames import GRAVITY_M_S2, R_frd2ned, quat_mul, quat_normalize
+from flightsvc.control.base import VehicleState
+
+from .base import EstimatorHealth, finite
+
+_CHI2_3DOF_999 = 16.266
+
+
+@dataclass(frozen=True)
+class KalmanConfig:
+    pos_noise_m: float = 0.010
+    accel_noise_m_s2: float = 0.35
+    """Accelerometer white noise plus unmodelled acceleration (1 sigma)."""
+    no_imu_accel_sigma_m_s2: float = 3.0
+    attitude_gain: float = 0.15
+    gate_chi2: float = _CHI2_3DOF_999
+    history_us: int = 500_000
+    stale_after_us: int = 200_000
+    velocity: str = "filter"
+    fd_window: int = 5
+    fd_gate_sigma: float = 4.0
+
+    def __post_init__(self) -> None:
+        if self.velocity not in ("filter", "finite_difference"):
+            raise ValueError(f"kalman: velocity must be 'filter' or 'finite_difference', not {self.velocity!r}")
+        for name in ("pos_noise_m", "accel_noise_m_s2", "no_imu_accel_sigma_m_s2", "gate_chi2"):
+            v = getattr(self, name)
+            if not (np.isfinite(v) and v > 0):
+                raise ValueError(f"kalman: {name} must be a positive number, got {v!r}")
+        if not 0.0 < self.attitude_gain <= 1.0:
+            raise ValueError(f"kalman: attitude_gain must be in (0, 1], got {self.attitude_gain!r}")
+        if self.fd_window < 2:
+            raise ValueError("kalman: fd_window must be >= 2")
+
+
+def _small_rotation(rotvec: np.ndarray) -> np.ndarray:
+    ang = float(np.linalg.norm(rotvec))
+    if ang < 1e-12:
+        return np.array([1.0, 0.5 * rotvec[0], 0.5 * rotvec[1], 0.5 * rotvec[2]])
+    ax = rotvec / ang
+    s = np.sin(0.5 * ang)
+    return np.array([np.cos(0.5 * ang), ax[0] * s, ax[1] * s, ax[2] * s])
+
+
+def _slerp_toward(q: np.ndarray, q_target: np.ndarray, k: float) -> np.ndarray:
+    if float(np.dot(q, q_target)) < 0.0:
+        q_target = -q_target
+    return quat_normalize((1.0 - k) * q + k * q_target)  # nlerp: fine for the small steps used here
+
+
+class KalmanEstimator:
+    name = "kalman"
+
+    def __init__(self, config: KalmanConfig | None = None, **overrides: Any) -> None:
+        base = config or KalmanConfig()
+        if overrides:
+            unknown = set(overrides) - set(KalmanConfig.__dataclass_fields__)
+            if unknown:
+                raise ValueError(f"kalman: unknown parameter(s) {sorted(unknown)}; "
+                                 f"known: {sorted(KalmanConfig.__dataclass_fields__)}")
+            base = KalmanConfig(**{**base.__dict__, **overrides})
+        self.cfg = base
+        self.reset()
+
+    # --- lifecycle -------------------------------------------------------------------------------------
+    def reset(self) -> None:
+        self.kf = KalmanFilter(dim_x=6, dim_z=3)
+        self.kf.H = np.hstack([np.eye(3), np.zeros((3, 3))])
+        self.kf.R = np.eye(3) * self.cfg.pos_noise_m**2
+        self.kf.P = np.diag([1.0, 1.0, 1.0, 1.0, 1.0, 1.0])
+        self._q = np.array([1.0, 0.0, 0.0, 0.0])
+        self._t_us: int | None = None  # filter time
+        self._initialized = False
+        self._last_accel_ned = np.zeros(3)
+        self._last_gyro = np.zeros(3)
+        self._have_imu = False
+        self._events: list[tuple[int, int, str, tuple]] = []  # (t_us, seq, kind, data), time-ordered
+        self._snapshots: list[tuple[int, int, tuple]] = []  # (t_us, seq, state) after applying event seq
+        self._seq = 0
+        self._fd_buf: list[tuple[int, np.ndarray]] = []
+        self._last_pose_t_us: int | None = None
+        self._now_us = 0
+        self._n_pose = self._n_imu = self._n_late = self._n_rej = 0
+        self._fd_fallbacks = 0
+        self._v_out = np.zeros(3)
+        self._rates_ext: np.ndarray | None = None
+
+    # --- inputs ----------------------------------------------------------------------------------------
+    def on_pose(self, t_us: int, pos_ned_m: np.ndarray, q_frd2ned: np.ndarray,
+                vel_ned_m_s: np.ndarray | None = None, rates_frd_rad_s: np.ndarray | None = None) -> None:
+        if not finite(pos_ned_m, q_frd2ned):
+            self._n_rej += 1
+            return
+        if rates_frd_rad_s is not None and finite(rates_frd_rad_s):
+            self._rates_ext = np.asarray(rates_frd_rad_s, float).copy()
+        self._input(int(t_us), "pose", (np.asarray(pos_ned_m, float).copy(),
+                                        quat_normalize(np.asarray(q_frd2ned, float))))
+
+    def on_imu(self, t_us: int, accel_frd_m_s2: np.ndarray, gyro_frd_rad_s: np.ndarray) -> None:
+        if not finite(accel_frd_m_s2, gyro_frd_rad_s):
+            self._n_rej += 1
+            return
+        self._input(int(t_us), "imu", (np.asarray(accel_frd_m_s2, float).copy(),
+                                       np.asarray(gyro_frd_rad_s, float).copy()))
+
+    def on_command(self, t_us: int, acc_cmd_ned_m_s2: np.ndarray | None,
+                   ang_acc_cmd_frd_rad_s2: np.ndarray | None) -> None:
+        return None
+
+    # --- core ------------------------------------------------------------------------------------------
+    def _input(self, t_us: int, kind: str, data: tuple) -> None:
+        self._now_us = max(self._now_us, t_us)
+        if not self._initialized:
+            if kind != "pose":
+                return  # nothing to propagate yet
+            self._initialize(t_us, data)
+            return
+        assert self._t_us is not None
+        horizon = self._t_us - self.cfg.history_us
+        if t_us < horizon:
+            self._n_rej += 1
+            return
+        self._seq += 1
+        ev = (t_us, self._seq, kind, data)
+        if t_us >= self._t_us:
+            self._events.append(ev)
+            self._apply(ev)
+            self._snapshot(t_us)
+        else:
+            self._n_late += 1
+            idx = bisect.bisect_right([(e[0], e[1]) for e in self._events], (t_us, self._seq))
+            self._events.insert(idx, ev)
+            # restore the newest snapshot strictly before the late event, then replay
+            snap_idx = bisect.bisect_left([s[0] for s in self._snapshots], t_us) - 1
+            if snap_idx < 0:
+                self._n_rej += 1
+                self._events.pop(idx)
+                return
+            s_t, s_seq, s_state = self._snapshots[snap_idx]
+            self._restore(s_t, s_state)
+            del self._snapshots[snap_idx + 1:]
+            for e in self._events:
+                if (e[0], e[1]) > (s_t, s_seq) and e[0] >= s_t:
+                    self._apply(e)
+                    self._snapshot(e[0], e[1])
+        self._prune()
+
+    def _initialize(self, t_us: int, data: tuple) -> None:
+        pos, q = data
+        self.kf.x = np.concatenate([pos, np.zeros(3)]).reshape(6, 1)
+        self.kf.P = np.diag([self.cfg.pos_noise_m**2] * 3 + [0.5**2] * 3)
+        self._q = q.copy()
+        self._t_us = t_us
+        self._initialized = True
+        self._last_pose_t_us = t_us
+        self._n_pose += 1
+        self._fd_buf = [(t_us, pos.copy())]
+        self._seq += 1
+        self._events = [(t_us, self._seq, "pose", data)]
+        self._snapshots = []
+        self._snapshot(t_us)
+
+    def _snapshot(self, t_us: int, seq: int | None = None) -> None:
+        state = (self.kf.x.copy(), self.kf.P.copy(), self._q.copy(), self._last_accel_ned.copy(),
+                 self._last_gyro.copy(), self._have_imu, self._last_pose_t_us)
+        self._snapshots.append((t_us, self._seq if seq is None else seq, state))
+
+    def _restore(self, t_us: int, state: tuple) -> None:
+        x, P, q, acc, gyro, have_imu, last_pose = state
+        self.kf.x = x.copy()
+        self.kf.P = P.copy()
+        self._q = q.copy()
+        self._last_accel_ned = acc.copy()
+        self._last_gyro = gyro.copy()
+        self._have_imu = have_imu
+        self._last_pose_t_us = last_pose
+        self._t_us = t_us
+
+    def _prune(self) -> None:
+        assert self._t_us is not None
+        horizon = self._t_us - self.cfg.history_us
+        # keep at least one snapshot at or before the horizon
+        k = bisect.bisect_right([s[0] for s in self._snapshots], horizon) - 1
+        if k > 0:
+            cut_t, cut_seq, _ = self._snapshots[k]
+            del self._snapshots[:k]
+            self._events = [e for e in self._events if (e[0], e[1]) > (cut_t, cut_seq)]
+
+    def _predict_to(self, t_us: int) -> None:
+        assert self._t_us is not None
+        dt = (t_us - self._t_us) * 1e-6
+        if dt <= 0.0:
+            return
+        F, G = self._FG(dt)
+        if self._have_imu:
+            a = self._last_accel_ned
+            sigma = self.cfg.accel_noise_m_s2
+            # attitude propagation with the last gyro sample
+            self._q = quat_normalize(quat_mul(self._q, _small_rotation(self._last_gyro * dt)))
+        else:
+            a = np.zeros(3)
+            sigma = self.cfg.no_imu_accel_sigma_m_s2
+        Q = sigma**2 * (G @ G.T)
+        self.kf.predict(u=a.reshape(3, 1), B=G, F=F, Q=Q)
+        self._t_us = t_us
+
+    @staticmethod
+    def _FG(dt: float) -> tuple[np.ndarray, np.ndarray]:
+        F = np.eye(6)
+        F[0, 3] = F[1, 4] = F[2, 5] = dt
+        G = np.vstack([0.5 * dt * dt * np.eye(3), dt * np.eye(3)])
+        return F, G
+
+    def _apply(self, ev: tuple) -> None:
+        t_us, _seq, kind, data = ev
+        self._predict_to(t_us)
+        if kind == "imu":
+            f_frd, gyro = data
+            self._last_gyro = gyro
+            self._last_accel_ned = R_frd2ned(self._q) @ f_frd + np.array([0.0, 0.0, GRAVITY_M_S2])
+            self._have_imu = True
+            self._n_imu += 1
+        else:
+            pos, q = data
+            self.kf.R = np.eye(3) * self.cfg.pos_noise_m**2
+            y = pos.reshape(3, 1) - self.kf.H @ self.kf.x
+            S = self.kf.H @ self.kf.P @ self.kf.H.T + self.kf.R
+            d2 = (y.T @ np.linalg.solve(S, y)).item()
+            if d2 > self.cfg.gate_chi2 and self._pose_recent(t_us):
+                self._n_rej += 1
+            else:
+                self.kf.update(pos.reshape(3, 1))
+                self._last_pose_t_us = t_us
+                self._n_pose += 1
+            self._q = _slerp_toward(self._q, q, self.cfg.attitude_gain)
+            self._fd_update(t_us, pos)
+
+    def _pose_recent(self, t_us: int) -> bool:
+        # after a long gap the filter is uncertain anyway; do not gate out the measurement that re-anchors it
+        return self._last_pose_t_us is not None and t_us - self._last_pose_t_us < self.cfg.stale_after_us
+
+    def _fd_update(self, t_us: int, pos: np.ndarray) -> None:
+        self._fd_buf.append((t_us, pos.copy()))
+        if len(self._fd_buf) > self.cfg.fd_window:
+            del self._fd_buf[: len(self._fd_buf) - self.cfg.fd_window]
+
+    def _fd_velocity(self, v_kf: np.ndarray) -> np.ndarray:
+        if len(self._fd_buf) < 2:
+            return v_kf
+        t = np.array([b[0] for b in self._fd_buf], float) * 1e-6
+        P = np.array([b[1] for b in self._fd_buf])
+        tc = t - t.mean()
+        denom = float(tc @ tc)
+        if denom <= 0.0:
+            return v_kf
+        v_fd = (tc @ (P - P.mean(axis=0))) / denom
+        sigma_fd = self.cfg.pos_noise_m / np.sqrt(denom)
+        sigma_kf = np.sqrt(np.maximum(np.diag(self.kf.P)[3:], 0.0))
+        gate = self.cfg.fd_gate_sigma * np.sqrt(sigma_fd**2 + sigma_kf**2)
+        if np.any(np.abs(v_fd - v_kf) > gate):
+            self._fd_fallbacks += 1
+            return v_kf
+        return v_fd
+
+    # --- outputs ---------------------------------------------------------------------------------------
+    def estimate(self, t_us: int) -> VehicleState | None:
+        if not self._initialized:
+            return None
+        assert self._t_us is not None
+        self._now_us = max(self._now_us, int(t_us))
+        x = self.kf.x[:, 0]
+        dt = max(0.0, (int(t_us) - self._t_us) * 1e-6)
+        a = self._last_accel_ned if self._have_imu else np.zeros(3)
+        pos = x[:3] + x[3:] * dt + 0.5 * a * dt * dt
+        v_kf = x[3:] + a * dt
+        vel = v_kf if self.cfg.velocity == "filter" else self._fd_velocity(v_kf)
+        q = quat_normalize(quat_mul(self._q, _small_rotation(self._last_gyro * dt))) if self._have_imu else self._q
+        rates = self._last_gyro if self._have_imu else (self._rates_ext if self._rates_ext is not None
+                                                        else np.zeros(3))
+        self._v_out = vel
+        return VehicleState(int(t_us), pos, vel, q, rates.copy(), acc_ned_m_s2=a.copy())
+
+    def health(self) -> EstimatorHealth:
+        if not self._initialized or self._last_pose_t_us is None:
+            return EstimatorHealth(False, 0, self._n_pose, self._n_imu, self._n_late, self._n_rej, "no pose yet")
+        age = max(0, self._now_us - self._last_pose_t_us)
+        ok = age <= self.cfg.stale_after_us
+        return EstimatorHealth(ok, age, self._n_pose, self._n_imu, self._n_late, self._n_rej,
+                               "" if ok else f"prediction only for {age / 1e3:.0f} ms")
+
+    def internals(self) -> Mapping[str, Any]:
+        P = np.diag(self.kf.P)
+        h = self.health()
+        return {"pos_sigma_m": np.sqrt(P[:3]).tolist(), "vel_sigma_m_s": np.sqrt(P[3:]).tolist(),
+                "healthy": h.ok, "pose_age_us": h.pose_age_us, "n_late": h.n_late, "n_rejected": h.n_rejected,
+                "fd_fallbacks": self._fd_fallbacks}
+
+    def config(self) -> Mapping[str, Any]:
+        return {"name": self.name, **self.cfg.__dict__}

@@ -1,0 +1,75 @@
+"""``vehicle``: use the vehicle's own estimate from telemetry as it is (the behaviour before issue 5)."""
+
+from __future__ import annotations
+
+from collections.abc import Mapping
+from typing import Any
+
+import numpy as np
+
+from flightsvc.control.base import VehicleState
+
+from .base import EstimatorHealth, finite
+
+
+class VehicleEstimator:
+    """Pass-through of the newest pose (older arrivals are ignored, as they carry no new information)."""
+
+    name = "vehicle"
+
+    def __init__(self, stale_after_us: int = 200_000) -> None:
+        self.stale_after_us = int(stale_after_us)
+        self.reset()
+
+    def reset(self) -> None:
+        self._state: VehicleState | None = None
+        self._n_pose = 0
+        self._n_imu = 0
+        self._n_late = 0
+        self._n_rej = 0
+        self._last_t_us = -1
+        self._now_us = 0
+
+    def on_pose(self, t_us: int, pos_ned_m: np.ndarray, q_frd2ned: np.ndarray,
+                vel_ned_m_s: np.ndarray | None = None, rates_frd_rad_s: np.ndarray | None = None) -> None:
+        if not finite(pos_ned_m, q_frd2ned, vel_ned_m_s, rates_frd_rad_s):
+            self._n_rej += 1
+            return
+        self._now_us = max(self._now_us, int(t_us))
+        if t_us < self._last_t_us:
+            self._n_late += 1
+            return
+        prev = self._state
+        vel = np.asarray(vel_ned_m_s, float) if vel_ned_m_s is not None else (
+            prev.vel_ned_m_s if prev is not None else np.zeros(3))
+        rates = np.asarray(rates_frd_rad_s, float) if rates_frd_rad_s is not None else (
+            prev.rates_frd_rad_s if prev is not None else np.zeros(3))
+        self._state = VehicleState(int(t_us), np.asarray(pos_ned_m, float).copy(), vel.copy(),
+                                   np.asarray(q_frd2ned, float).copy(), rates.copy())
+        self._last_t_us = int(t_us)
+        self._n_pose += 1
+
+    def on_imu(self, t_us: int, accel_frd_m_s2: np.ndarray, gyro_frd_rad_s: np.ndarray) -> None:
+        self._now_us = max(self._now_us, int(t_us))
+        self._n_imu += 1
+
+    def on_command(self, t_us: int, acc_cmd_ned_m_s2: np.ndarray | None,
+                   ang_acc_cmd_frd_rad_s2: np.ndarray | None) -> None:
+        return None
+
+    def estimate(self, t_us: int) -> VehicleState | None:
+        self._now_us = max(self._now_us, int(t_us))
+        return self._state
+
+    def health(self) -> EstimatorHealth:
+        if self._state is None:
+            return EstimatorHealth(False, 0, 0, self._n_imu, self._n_late, self._n_rej, "no pose yet")
+        age = max(0, self._now_us - self._state.t_us)
+        return EstimatorHealth(age <= self.stale_after_us, age, self._n_pose, self._n_imu, self._n_late,
+                               self._n_rej)
+
+    def internals(self) -> Mapping[str, Any]:
+        return {}
+
+    def config(self) -> Mapping[str, Any]:
+        return {"name": self.name, "stale_after_us": self.stale_after_us}
