@@ -56,6 +56,13 @@ class Geometry:
     def n_rotors(self) -> int:
         return len(self.rotors)
 
+    @property
+    def effectiveness(self) -> np.ndarray:
+        """(4, n) allocation matrix of this geometry (see :func:`firmware_profiles.allocation.effectiveness_matrix`)."""
+        from .allocation import effectiveness_matrix
+
+        return effectiveness_matrix(self)
+
 
 @dataclass(frozen=True)
 class VehicleInfo:
@@ -174,7 +181,15 @@ class ParamValue:
 
 @dataclass(frozen=True)
 class CrazyflieGains:
-    """The Crazyflie firmware's attitude (outer) and rate (inner) PID, 500 Hz (controller_pid)."""
+    """The Crazyflie firmware's attitude (outer) and rate (inner) PID, 500 Hz (controller_pid).
+
+    Units are the firmware's: the attitude PID takes Euler angle errors in **degrees** and outputs a rate
+    setpoint in **deg/s** (kp in (deg/s)/deg, ki in (deg/s)/(deg s), kd in (deg/s)/(deg/s)); the rate PID
+    takes rate errors in deg/s and outputs int16 **command units** (saturated to +-32767) that
+    power_distribution mixes into the uint16 motor commands (legacy quad X mixer: roll and pitch halved,
+    ``m1 = thrust - r/2 + p/2 + yaw`` ..., M1 front-right).  Integration limits in the same units as the
+    integral term (deg s for the attitude loop, deg for the rate loop).
+    """
 
     rate_hz: float
     roll_kp: float
@@ -195,6 +210,12 @@ class CrazyflieGains:
     yawrate_kp: float
     yawrate_ki: float
     yawrate_kd: float
+    roll_i_limit: float = 20.0
+    pitch_i_limit: float = 20.0
+    yaw_i_limit: float = 360.0
+    rollrate_i_limit: float = 33.3
+    pitchrate_i_limit: float = 33.3
+    yawrate_i_limit: float = 166.7
 
 
 @dataclass(frozen=True)
