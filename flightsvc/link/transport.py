@@ -1,0 +1,226 @@
+"""asyncio transports: a UDP endpoint (listen or send) and a serial port, carrying MAVLink messages.
+
+A :class:`Link` decodes what arrives (per datagram on UDP, as a stream on serial) and hands every message
+to one receiver callback, synchronously in the event loop (no queue hop: the lockstep runner answers a
+frame from inside that callback).  ``send`` never blocks.
+"""
+
+from __future__ import annotations
+
+import asyncio
+import contextlib
+import errno
+import os
+import socket
+from collections.abc import Callable
+from typing import Any
+
+from flightsvc.errors import LinkError
+from flightsvc.link.codec import MavCodec, MAVLinkMessage, StreamDecoder
+from flightsvc.link.url import LinkSpec, parse_url
+
+Receiver = Callable[[MAVLinkMessage], None]
+
+
+class Link:
+    """Base: a MAVLink link with one receiver."""
+
+    spec: LinkSpec
+
+    def __init__(self, spec: LinkSpec, codec: MavCodec | None = None) -> None:
+        self.spec = spec
+        self.codec = codec or MavCodec()
+        self._receiver: Receiver | None = None
+        self.closed = True
+
+    def set_receiver(self, receiver: Receiver | None) -> None:
+        self._receiver = receiver
+
+    def _deliver(self, msgs: list[MAVLinkMessage]) -> None:
+        r = self._receiver
+        if r is None:
+            return
+        for m in msgs:
+            r(m)
+
+    async def open(self) -> None:
+        raise NotImplementedError
+
+    def send(self, msg: MAVLinkMessage) -> None:
+        self.send_bytes(self.codec.encode(msg))
+
+    def send_bytes(self, data: bytes) -> None:
+        raise NotImplementedError
+
+    async def close(self) -> None:
+        raise NotImplementedError
+
+    @property
+    def local_address(self) -> tuple[str, int] | None:
+        return None
+
+
+class _UdpProtocol(asyncio.DatagramProtocol):
+    def __init__(self, link: UdpLink) -> None:
+        self.link = link
+
+    def datagram_received(self, data: bytes, addr: tuple[str, int]) -> None:
+        self.link._on_datagram(data, addr)
+
+    def error_received(self, exc: Exception) -> None:  # ICMP port unreachable etc.: not fatal on UDP
+        self.link.tx_errors += 1
+
+
+class UdpLink(Link):
+    """``udpin``: bind and answer the last peer that sent to us; ``udpout``: send to a fixed peer."""
+
+    def __init__(self, spec: LinkSpec, codec: MavCodec | None = None) -> None:
+        super().__init__(spec, codec)
+        self._transport: asyncio.DatagramTransport | None = None
+        self.peer: tuple[str, int] | None = None
+        self.tx_errors = 0
+        self.rx_datagrams = 0
+
+    async def open(self) -> None:
+        loop = asyncio.get_running_loop()
+        sock = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+        try:
+            sock.setsockopt(socket.SOL_SOCKET, socket.SO_RCVBUF, 1 << 20)
+            if self.spec.kind == "udpin":
+                host = self.spec.host
+                sock.bind((host, self.spec.port))
+            else:
+                sock.bind(("0.0.0.0" if self.spec.host not in ("127.0.0.1", "localhost") else "127.0.0.1", 0))
+                self.peer = (socket.gethostbyname(self.spec.host), self.spec.port)
+        except OSError as e:
+            sock.close()
+            if e.errno == errno.EADDRINUSE:
+                raise LinkError(f"UDP port {self.spec.port} on {self.spec.host} is already in use "
+                                f"(another ground station or service listening?)") from None
+            raise LinkError(f"cannot open {self.spec.url}: {e.strerror or e}") from None
+        except socket.gaierror as e:
+            sock.close()
+            raise LinkError(f"cannot resolve host {self.spec.host!r}: {e}") from None
+        sock.setblocking(False)
+        self._transport, _ = await loop.create_datagram_endpoint(lambda: _UdpProtocol(self), sock=sock)
+        self.closed = False
+
+    def _on_datagram(self, data: bytes, addr: tuple[str, int]) -> None:
+        self.rx_datagrams += 1
+        if self.spec.kind == "udpin":
+            self.peer = addr
+        elif addr != self.peer:
+            return
+        msgs = self.codec.decode_datagram(data)
+        if msgs:
+            self._deliver(msgs)
+
+    def send_bytes(self, data: bytes) -> None:
+        if self._transport is None or self.peer is None:
+            return  # nobody to talk to yet (listening and no vehicle has sent anything)
+        self._transport.sendto(data, self.peer)
+
+    @property
+    def local_address(self) -> tuple[str, int] | None:
+        if self._transport is None:
+            return None
+        return self._transport.get_extra_info("sockname")
+
+    async def close(self) -> None:
+        if self._transport is not None:
+            self._transport.close()
+            self._transport = None
+        self.closed = True
+
+
+class SerialLink(Link):
+    """A serial port (or pseudo-terminal) opened raw and non-blocking, read via the loop's reader."""
+
+    def __init__(self, spec: LinkSpec, codec: MavCodec | None = None) -> None:
+        super().__init__(spec, codec)
+        self._serial: Any = None
+        self._fd = -1
+        self._stream = StreamDecoder(self.codec)
+        self._loop: asyncio.AbstractEventLoop | None = None
+        self._pending = bytearray()
+
+    async def open(self) -> None:
+        try:
+            import serial  # pyserial
+        except ImportError:  # pragma: no cover
+            raise LinkError("serial links need pyserial (pip install pyserial)") from None
+        try:
+            self._serial = serial.Serial(self.spec.device, self.spec.baud, timeout=0, write_timeout=0,
+                                         exclusive=True)
+        except (serial.SerialException, OSError, ValueError) as e:
+            raise LinkError(f"cannot open serial port {self.spec.device}: {e}") from None
+        self._fd = self._serial.fileno()
+        self._loop = asyncio.get_running_loop()
+        self._loop.add_reader(self._fd, self._on_readable)
+        self.closed = False
+
+    def _on_readable(self) -> None:
+        try:
+            data = os.read(self._fd, 4096)
+        except BlockingIOError:
+            return
+        except OSError:
+            data = b""
+        if not data:
+            return
+        msgs = self._stream.feed(data)
+        if msgs:
+            self._deliver(msgs)
+
+    def send_bytes(self, data: bytes) -> None:
+        if self._fd < 0:
+            return
+        self._pending += data
+        self._flush()
+
+    def _flush(self) -> None:
+        while self._pending:
+            try:
+                n = os.write(self._fd, self._pending)
+            except BlockingIOError:
+                n = 0
+            except OSError:
+                self._pending.clear()
+                return
+            if n <= 0:
+                if self._loop is not None:
+                    self._loop.add_writer(self._fd, self._on_writable)
+                return
+            del self._pending[:n]
+
+    def _on_writable(self) -> None:
+        if self._loop is not None:
+            self._loop.remove_writer(self._fd)
+        self._flush()
+
+    async def close(self) -> None:
+        if self._fd >= 0 and self._loop is not None:
+            with contextlib.suppress(Exception):
+                self._loop.remove_reader(self._fd)
+                self._loop.remove_writer(self._fd)
+        if self._serial is not None:
+            with contextlib.suppress(Exception):
+                self._serial.close()
+        self._serial = None
+        self._fd = -1
+        self.closed = True
+
+
+def make_link(url_or_spec: str | LinkSpec, codec: MavCodec | None = None) -> Link:
+    spec = parse_url(url_or_spec) if isinstance(url_or_spec, str) else url_or_spec
+    if spec.kind == "serial":
+        return SerialLink(spec, codec)
+    return UdpLink(spec, codec)
+
+
+async def open_link(url_or_spec: str | LinkSpec, receiver: Receiver | None = None,
+                    codec: MavCodec | None = None) -> Link:
+    link = make_link(url_or_spec, codec)
+    link.set_receiver(receiver)
+    await link.open()
+    return link

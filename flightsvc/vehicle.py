@@ -1,0 +1,728 @@
+"""VehicleSession: one MAVLink vehicle over one link (asyncio).
+
+* Discovery by heartbeat (the first autopilot heartbeat fixes ``target_system`` / ``target_component``),
+  heartbeat-loss detection on ``time.monotonic()``.
+* A telemetry cache: the newest message of every type with its vehicle time (``t_us``, when the message
+  carries a boot-time stamp) and the monotonic time it arrived.
+* Typed async requests -- :meth:`arm`, :meth:`disarm`, :meth:`set_mode`, :meth:`takeoff`, :meth:`land`,
+  :meth:`get_param`, :meth:`set_param` -- that match COMMAND_ACK by command id, retry, time out, and raise
+  :class:`~flightsvc.errors.CommandDenied` (carrying the MAV_RESULT) or
+  :class:`~flightsvc.errors.CommandTimeout`.
+* Telemetry as async generators (:meth:`messages`, :meth:`positions`), cleaned up in ``finally``.
+* Lockstep (``clock="lockstep"``, simplant's deterministic clock, docs/architecture.md): the vehicle sends
+  ``SYSTEM_TIME`` as the end-of-frame marker of ``t_k`` and waits for a grant.  The session keeps time
+  *paused* unless something waits on it: a frame handler (the control runner, which grants with its
+  setpoint) or a pending condition (an ack, a vehicle-time sleep, takeoff/landing), which grants with
+  ``SYSTEM_TIME``.  Conditions are evaluated synchronously as messages arrive, so which frame a command
+  lands in never depends on the event loop's timing: a lockstep run repeats bit-identically.
+
+Lifecycle is explicit: ``async with VehicleSession(url) as v: ...``; the constructor does no I/O.
+
+PX4 specifics handled here (measured on PX4 v1.17 SITL): DO_SET_MODE gets two COMMAND_ACKs (ACCEPTED from the
+MAVLink receiver at once, then the commander's verdict) -- the second one or the heartbeat's custom_mode
+decide; arming is refused for ~2 s after boot (``arm`` retries within a bounded time); after landing and
+auto-disarm the heartbeat keeps the last user mode, so landing is detected from EXTENDED_SYS_STATE's
+landed_state and the armed flag, never from the mode.
+"""
+
+from __future__ import annotations
+
+import asyncio
+import contextlib
+import math
+import struct
+import time
+from collections import deque
+from collections.abc import AsyncIterator, Callable, Iterable
+from dataclasses import dataclass
+from typing import Any
+
+import numpy as np
+
+from flightsvc.errors import (
+    CommandDenied,
+    CommandTimeout,
+    ConnectionTimeout,
+    FlightError,
+    HeartbeatLost,
+    ParamError,
+)
+from flightsvc.link import Link, LinkSpec, MAVLinkMessage, make_link, mavlink
+
+# PX4 custom modes (px4_custom_mode.h): main mode << 16 | sub mode << 24
+PX4_MAIN_MANUAL = 1
+PX4_MAIN_ALTCTL = 2
+PX4_MAIN_POSCTL = 3
+PX4_MAIN_AUTO = 4
+PX4_MAIN_ACRO = 5
+PX4_MAIN_OFFBOARD = 6
+PX4_MAIN_STABILIZED = 7
+PX4_AUTO_READY = 1
+PX4_AUTO_TAKEOFF = 2
+PX4_AUTO_LOITER = 3
+PX4_AUTO_MISSION = 4
+PX4_AUTO_RTL = 5
+PX4_AUTO_LAND = 6
+
+_MAIN_NAMES = {1: "MANUAL", 2: "ALTCTL", 3: "POSCTL", 4: "AUTO", 5: "ACRO", 6: "OFFBOARD", 7: "STABILIZED",
+               8: "RATTITUDE"}
+_AUTO_NAMES = {1: "READY", 2: "TAKEOFF", 3: "LOITER", 4: "MISSION", 5: "RTL", 6: "LAND", 7: "RTGS",
+               8: "FOLLOW_TARGET", 9: "PRECLAND"}
+
+LANDED_UNDEFINED = mavlink.MAV_LANDED_STATE_UNDEFINED
+LANDED_ON_GROUND = mavlink.MAV_LANDED_STATE_ON_GROUND
+LANDED_IN_AIR = mavlink.MAV_LANDED_STATE_IN_AIR
+
+ACCEPTED = mavlink.MAV_RESULT_ACCEPTED
+IN_PROGRESS = mavlink.MAV_RESULT_IN_PROGRESS
+
+
+def px4_custom_mode(main_mode: int, sub_mode: int = 0) -> int:
+    return (int(main_mode) << 16) | (int(sub_mode) << 24)
+
+
+def px4_mode_parts(custom_mode: int) -> tuple[int, int]:
+    return (custom_mode >> 16) & 0xFF, (custom_mode >> 24) & 0xFF
+
+
+def px4_mode_name(custom_mode: int | None) -> str:
+    if custom_mode is None:
+        return "UNKNOWN"
+    main, sub = px4_mode_parts(custom_mode)
+    name = _MAIN_NAMES.get(main, f"MAIN{main}")
+    if main == PX4_MAIN_AUTO:
+        name += "_" + _AUTO_NAMES.get(sub, f"SUB{sub}")
+    return name
+
+
+def _same_mode(custom_mode: int, main_mode: int, sub_mode: int) -> bool:
+    main, sub = px4_mode_parts(custom_mode)
+    return main == main_mode and (main_mode != PX4_MAIN_AUTO or sub == sub_mode)
+
+
+@dataclass(frozen=True)
+class Sample:
+    """A cached telemetry message with its times."""
+
+    msg: MAVLinkMessage
+    t_us: int | None
+    """Vehicle time (microseconds since boot) of the message, if it carries one."""
+    rx_monotonic_s: float
+    """``time.monotonic()`` when it arrived."""
+
+
+@dataclass(frozen=True)
+class Position:
+    """Pose from ODOMETRY / LOCAL_POSITION_NED (+ ATTITUDE_QUATERNION)."""
+
+    t_us: int
+    pos_ned_m: np.ndarray
+    vel_ned_m_s: np.ndarray
+    q_frd2ned: np.ndarray | None
+    rates_frd_rad_s: np.ndarray | None
+
+
+def message_time_us(msg: MAVLinkMessage) -> int | None:
+    """Boot-time stamp of a message in microseconds, if it has one."""
+    ms = getattr(msg, "time_boot_ms", None)
+    if ms is not None:
+        return int(ms) * 1000
+    us = getattr(msg, "time_usec", None)
+    if us is not None and 0 < us < 10**15:  # larger: a UNIX time, not time since boot
+        return int(us)
+    return None
+
+
+def odometry_to_position(msg: MAVLinkMessage) -> Position | None:
+    """ODOMETRY (frame LOCAL_NED / child BODY_FRD as PX4 sends it) -> NED pose and velocity."""
+    from firmware_profiles.frames import rotate_frd2ned
+
+    q = np.array(msg.q, dtype=float)
+    pos = np.array((msg.x, msg.y, msg.z), dtype=float)
+    vel = np.array((msg.vx, msg.vy, msg.vz), dtype=float)
+    rates = np.array((msg.rollspeed, msg.pitchspeed, msg.yawspeed), dtype=float)
+    if not np.all(np.isfinite(pos)):
+        return None
+    q_ok = bool(np.all(np.isfinite(q))) and abs(float(q @ q) - 1.0) < 0.1
+    if msg.child_frame_id == mavlink.MAV_FRAME_BODY_FRD and q_ok and np.all(np.isfinite(vel)):
+        # PX4 sends the twist in the child frame (body FRD)
+        vel = rotate_frd2ned(q, vel)
+    return Position(message_time_us(msg) or 0, pos, vel, q if q_ok else None,
+                    rates if np.all(np.isfinite(rates)) else None)
+
+
+class _Condition:
+    __slots__ = ("check", "future")
+
+    def __init__(self, check: Callable[[MAVLinkMessage | None], bool], future: asyncio.Future[Any]) -> None:
+        self.check = check
+        self.future = future
+
+
+FrameHandler = Callable[[int], None]
+MessageTap = Callable[[MAVLinkMessage, "int | None"], None]
+
+
+class VehicleSession:
+    """One vehicle over one MAVLink link.  ``async with VehicleSession("udp://:14540") as v: ...``"""
+
+    def __init__(self, url: str | LinkSpec | Link, *, clock: str = "realtime",
+                 connect_timeout_s: float = 10.0, heartbeat_timeout_s: float = 3.0,
+                 target_system: int | None = None, src_system: int = 255, src_component: int = 190) -> None:
+        if clock not in ("realtime", "lockstep"):
+            from flightsvc.errors import ConfigError
+
+            raise ConfigError(f"clock must be 'realtime' or 'lockstep', got {clock!r}")
+        self._url = url
+        self.clock = clock
+        self.connect_timeout_s = float(connect_timeout_s)
+        self.heartbeat_timeout_s = float(heartbeat_timeout_s)
+        self._want_system = target_system
+        self._src = (src_system, src_component)
+        self.link: Link | None = None
+        self.target_system: int | None = None
+        self.target_component: int | None = None
+        self.autopilot: int | None = None
+        self.vehicle_type: int | None = None
+        self.autopilot_version: MAVLinkMessage | None = None
+        self.is_simplant = False
+        self.param_bytewise = True
+        # state from telemetry
+        self.armed = False
+        self.custom_mode: int | None = None
+        self.system_status: int | None = None
+        self.landed_state = LANDED_UNDEFINED
+        self.last_heartbeat_s: float | None = None
+        self.heartbeat_lost = False
+        self.vehicle_t_us = 0
+        self._vehicle_t_rx_s = 0.0
+        self.cache: dict[str, Sample] = {}
+        self.statustext: deque[tuple[int, int, str]] = deque(maxlen=200)
+        # lockstep
+        self._pending_marker: int | None = None
+        self._last_granted: int = -1
+        self.frame_handler: FrameHandler | None = None
+        self.frames = 0
+        # waiting
+        self._conditions: list[_Condition] = []
+        self._subscribers: list[asyncio.Queue[Sample]] = []
+        self._taps: list[MessageTap] = []
+        self._tasks: list[asyncio.Task[None]] = []
+        self._loop: asyncio.AbstractEventLoop | None = None
+        self._params: dict[str, tuple[float, int]] = {}
+        self._closed = False
+
+    # ------------------------------------------------------------------ lifecycle
+    async def __aenter__(self) -> VehicleSession:
+        await self.open()
+        return self
+
+    async def __aexit__(self, *exc: object) -> None:
+        await self.close()
+
+    async def open(self) -> None:
+        """Open the link and wait for the vehicle's heartbeat (``connect_timeout_s``)."""
+        from flightsvc.link import MavCodec
+
+        self._loop = asyncio.get_running_loop()
+        if isinstance(self._url, Link):
+            self.link = self._url
+            self.link.set_receiver(self._on_message)
+            if self.link.closed:
+                await self.link.open()
+        else:
+            self.link = make_link(self._url, MavCodec(*self._src))
+            self.link.set_receiver(self._on_message)
+            await self.link.open()
+        try:
+            await self.wait_for(lambda m: self.target_system is not None, self.connect_timeout_s,
+                                what="", grant=False)
+        except FlightError:
+            where = self.link.spec.url
+            await self.link.close()
+            raise ConnectionTimeout(f"no vehicle answered on {where} within {self.connect_timeout_s:.0f} s "
+                                    "(no MAVLink heartbeat)") from None
+        self._tasks.append(asyncio.create_task(self._heartbeat_task(), name="gcs-heartbeat"))
+        if self.clock == "lockstep" and self._pending_marker is None:
+            # we may have missed the end-of-frame marker the vehicle waits on: ask for the time
+            self.send(mavlink.MAVLink_command_long_message(
+                self.target_system, self.target_component, mavlink.MAV_CMD_REQUEST_MESSAGE, 0,
+                mavlink.MAVLINK_MSG_ID_SYSTEM_TIME, 0, 0, 0, 0, 0, 0))
+        await self._identify()
+
+    async def _identify(self) -> None:
+        try:
+            ack = await self.command(mavlink.MAV_CMD_REQUEST_MESSAGE,
+                                     (mavlink.MAVLINK_MSG_ID_AUTOPILOT_VERSION, 0, 0, 0, 0, 0, 0),
+                                     timeout_s=0.5, retries=3, check=False)
+            if ack == ACCEPTED and self.autopilot_version is None:
+                await self.wait_for(lambda m: self.autopilot_version is not None, 0.5, what="")
+        except (CommandTimeout, FlightError):
+            pass
+        av = self.autopilot_version
+        if av is not None:
+            caps = int(av.capabilities)
+            self.param_bytewise = not (caps & mavlink.MAV_PROTOCOL_CAPABILITY_PARAM_ENCODE_C_CAST) or \
+                bool(caps & mavlink.MAV_PROTOCOL_CAPABILITY_PARAM_ENCODE_BYTEWISE)
+            custom = bytes(bytearray(av.flight_custom_version)).rstrip(b"\0").lower()
+            if custom.startswith(b"simpla") or custom.startswith(b"splant"):
+                self.is_simplant = True
+        if not self.is_simplant:
+            # simplant also exposes its extension as a read-only parameter
+            with contextlib.suppress(ParamError, CommandTimeout):
+                await self.get_param("SPL_ACT_TARGET", timeout_s=0.3, retries=1)
+                self.is_simplant = True
+
+    async def close(self) -> None:
+        if self._closed:
+            return
+        self._closed = True
+        for t in self._tasks:
+            t.cancel()
+        for t in self._tasks:
+            with contextlib.suppress(asyncio.CancelledError, Exception):
+                await t
+        self._tasks.clear()
+        for c in self._conditions:
+            if not c.future.done():
+                c.future.cancel()
+        self._conditions.clear()
+        if self.link is not None:
+            # in lockstep leave the vehicle able to go on: grant the frame it waits on
+            if self.clock == "lockstep" and self._pending_marker is not None:
+                self._grant(self._pending_marker)
+            await self.link.close()
+
+    # ------------------------------------------------------------------ sending
+    def send(self, msg: MAVLinkMessage) -> None:
+        if self.link is not None:
+            self.link.send(msg)
+
+    def _grant(self, t_k_us: int) -> None:
+        self._pending_marker = None
+        self._last_granted = t_k_us
+        self.send(mavlink.MAVLink_system_time_message(0, t_k_us // 1000))
+
+    def granted_setpoint(self, t_k_us: int) -> None:
+        """The control runner sent a setpoint stamped ``t_k_us`` (which grants that frame)."""
+        if self._pending_marker is not None and t_k_us >= self._pending_marker:
+            self._pending_marker = None
+        self._last_granted = max(self._last_granted, t_k_us)
+
+    def _grant_if_idle(self) -> None:
+        if self.clock == "lockstep" and self.frame_handler is None and self._pending_marker is not None:
+            self._grant(self._pending_marker)
+
+    def grant_pending(self) -> None:
+        """Grant the frame the vehicle waits on, if any (lockstep)."""
+        if self._pending_marker is not None:
+            self._grant(self._pending_marker)
+
+    # ------------------------------------------------------------------ receiving
+    def add_tap(self, tap: MessageTap) -> None:
+        """Call ``tap(msg, t_us)`` synchronously for every message from the vehicle (logging, estimators)."""
+        self._taps.append(tap)
+
+    def remove_tap(self, tap: MessageTap) -> None:
+        with contextlib.suppress(ValueError):
+            self._taps.remove(tap)
+
+    def _on_message(self, msg: MAVLinkMessage) -> None:
+        name = msg.get_type()
+        src = msg.get_srcSystem()
+        if self.target_system is None:
+            if name != "HEARTBEAT" or msg.type == mavlink.MAV_TYPE_GCS or \
+                    msg.autopilot == mavlink.MAV_AUTOPILOT_INVALID:
+                return
+            if self._want_system is not None and src != self._want_system:
+                return
+            self.target_system = src
+            self.target_component = msg.get_srcComponent()
+            self.autopilot = msg.autopilot
+            self.vehicle_type = msg.type
+        elif src != self.target_system:
+            return
+        now = time.monotonic()
+        t_us = message_time_us(msg)
+        if name == "SYSTEM_TIME":
+            t_us = int(msg.time_boot_ms) * 1000
+        if t_us is not None and t_us >= self.vehicle_t_us:
+            self.vehicle_t_us = t_us
+            self._vehicle_t_rx_s = now
+        if name == "HEARTBEAT":
+            if msg.get_srcComponent() != self.target_component:
+                return
+            self.last_heartbeat_s = now
+            self.heartbeat_lost = False
+            self.armed = bool(msg.base_mode & mavlink.MAV_MODE_FLAG_SAFETY_ARMED)
+            self.custom_mode = int(msg.custom_mode)
+            self.system_status = int(msg.system_status)
+        elif name == "EXTENDED_SYS_STATE":
+            self.landed_state = int(msg.landed_state)
+        elif name == "AUTOPILOT_VERSION":
+            self.autopilot_version = msg
+        elif name == "STATUSTEXT":
+            self.statustext.append((self.vehicle_t_us, int(msg.severity), str(msg.text)))
+        elif name == "PARAM_VALUE":
+            self._params[str(msg.param_id)] = (float(msg.param_value), int(msg.param_type))
+        sample = Sample(msg, t_us, now)
+        self.cache[name] = sample
+        for tap in self._taps:
+            tap(msg, t_us)
+        for q in self._subscribers:
+            if q.qsize() < 1000:
+                q.put_nowait(sample)
+        if self._conditions:
+            self._check_conditions(msg)
+        if name == "SYSTEM_TIME" and self.clock == "lockstep":
+            self._on_marker(int(msg.time_boot_ms) * 1000)
+
+    def _on_marker(self, t_k_us: int) -> None:
+        if t_k_us <= self._last_granted:
+            return  # a repeated marker (e.g. answer to REQUEST_MESSAGE) for a frame already granted
+        self.frames += 1
+        self._pending_marker = t_k_us
+        if self.frame_handler is not None:
+            self.frame_handler(t_k_us)
+        elif self._conditions:
+            self._grant(t_k_us)
+
+    def _check_conditions(self, msg: MAVLinkMessage | None) -> None:
+        keep: list[_Condition] = []
+        for c in self._conditions:
+            if c.future.done():
+                continue
+            try:
+                ok = c.check(msg)
+            except Exception as e:  # a broken predicate must not break the receive path
+                c.future.set_exception(e)
+                continue
+            if ok:
+                c.future.set_result(msg)
+            else:
+                keep.append(c)
+        self._conditions = keep
+
+    # ------------------------------------------------------------------ waiting
+    def vehicle_now_us(self) -> int:
+        """Best estimate of the vehicle's current time: newest stamp, plus wall time since (realtime)."""
+        if self.clock == "lockstep":
+            return self.vehicle_t_us
+        return self.vehicle_t_us + int((time.monotonic() - self._vehicle_t_rx_s) * 1e6)
+
+    def condition(self, check: Callable[[MAVLinkMessage | None], bool], *, grant: bool = True
+                  ) -> asyncio.Future[Any]:
+        """Register a predicate checked on every arriving message; the future resolves with the message
+        that satisfied it.  In lockstep, a pending condition lets time advance (unless ``grant`` is off)."""
+        assert self._loop is not None, "session is not open"
+        fut: asyncio.Future[Any] = self._loop.create_future()
+        try:
+            if check(None):
+                fut.set_result(None)
+                return fut
+        except Exception as e:
+            fut.set_exception(e)
+            return fut
+        self._conditions.append(_Condition(check, fut))
+        if grant and self.clock == "lockstep" and self.frame_handler is None and \
+                self._pending_marker is not None:
+            self._grant(self._pending_marker)
+        return fut
+
+    async def wait_for(self, check: Callable[[MAVLinkMessage | None], bool], timeout_s: float,
+                       what: str = "condition", *, grant: bool = True) -> Any:
+        """Wait until ``check`` holds (checked on each message); raises FlightError after ``timeout_s``
+        of wall time, HeartbeatLost if the vehicle goes silent."""
+        fut = self.condition(check, grant=grant)
+        try:
+            return await asyncio.wait_for(asyncio.shield(fut), timeout_s)
+        except TimeoutError:
+            raise FlightError(f"timed out after {timeout_s:.1f} s waiting for {what}") from None
+        finally:
+            if not fut.done():
+                fut.cancel()
+
+    async def sleep_vehicle(self, duration_s: float, timeout_s: float | None = None) -> None:
+        """Sleep ``duration_s`` of vehicle time (lockstep: grants frames; realtime: wall time)."""
+        if self.clock != "lockstep":
+            await asyncio.sleep(duration_s)
+            return
+        end = self.vehicle_t_us + int(duration_s * 1e6)
+        await self.wait_for(lambda m: self.vehicle_t_us >= end, timeout_s or max(10.0, duration_s * 5),
+                            what=f"{duration_s:.2f} s of vehicle time")
+
+    async def messages(self, *names: str) -> AsyncIterator[Sample]:
+        """Async generator of telemetry samples (all, or only the given message types)."""
+        q: asyncio.Queue[Sample] = asyncio.Queue()
+        self._subscribers.append(q)
+        wanted = set(names)
+        try:
+            while True:
+                s = await q.get()
+                if not wanted or s.msg.get_type() in wanted:
+                    yield s
+        finally:
+            with contextlib.suppress(ValueError):
+                self._subscribers.remove(q)
+
+    async def positions(self) -> AsyncIterator[Position]:
+        """Async generator of poses (ODOMETRY, else LOCAL_POSITION_NED + the latest attitude)."""
+        async for s in self.messages("ODOMETRY", "LOCAL_POSITION_NED"):
+            p = self._position_from(s.msg)
+            if p is not None:
+                yield p
+
+    def _position_from(self, msg: MAVLinkMessage) -> Position | None:
+        if msg.get_type() == "ODOMETRY":
+            return odometry_to_position(msg)
+        att = self.cache.get("ATTITUDE_QUATERNION")
+        q = np.array((att.msg.q1, att.msg.q2, att.msg.q3, att.msg.q4)) if att is not None else None
+        rates = np.array((att.msg.rollspeed, att.msg.pitchspeed, att.msg.yawspeed)) if att is not None else None
+        return Position(message_time_us(msg) or 0, np.array((msg.x, msg.y, msg.z), dtype=float),
+                        np.array((msg.vx, msg.vy, msg.vz), dtype=float), q, rates)
+
+    def position(self) -> Position | None:
+        """The newest pose in the cache (ODOMETRY preferred when it is the newer one)."""
+        cands = [self.cache[n] for n in ("ODOMETRY", "LOCAL_POSITION_NED") if n in self.cache]
+        if not cands:
+            return None
+        best = max(cands, key=lambda s: (s.t_us or 0, s.rx_monotonic_s))
+        return self._position_from(best.msg)
+
+    @property
+    def mode_name(self) -> str:
+        return px4_mode_name(self.custom_mode)
+
+    def in_mode(self, main_mode: int, sub_mode: int = 0) -> bool:
+        return self.custom_mode is not None and _same_mode(self.custom_mode, main_mode, sub_mode)
+
+    async def _heartbeat_task(self) -> None:
+        hb = mavlink.MAVLink_heartbeat_message(mavlink.MAV_TYPE_GCS, mavlink.MAV_AUTOPILOT_INVALID, 0, 0,
+                                               mavlink.MAV_STATE_ACTIVE, 3)
+        while True:
+            self.send(hb)
+            await asyncio.sleep(0.5)
+            now = time.monotonic()
+            if self.last_heartbeat_s is not None and not self.heartbeat_lost and \
+                    now - self.last_heartbeat_s > self.heartbeat_timeout_s:
+                self.heartbeat_lost = True
+                err = HeartbeatLost(f"vehicle heartbeat lost (none for {self.heartbeat_timeout_s:.1f} s)")
+                for c in self._conditions:
+                    if not c.future.done():
+                        c.future.set_exception(err)
+                self._conditions = []
+
+    # ------------------------------------------------------------------ commands
+    def start_command(self, command: int, params: Iterable[float], confirmation: int = 0,
+                      acks: int = 1) -> asyncio.Future[Any]:
+        """Send COMMAND_LONG now and return a future resolving with the deciding COMMAND_ACK: the first
+        ack whose result is final (not IN_PROGRESS) and, when ``acks`` is 2 (DO_SET_MODE on PX4), the
+        second ACCEPTED one, or the first refusal.  Synchronous, so the lockstep runner can call it."""
+        p = [float(x) for x in params] + [0.0] * 7
+        seen = [0]
+
+        def check(m: MAVLinkMessage | None) -> bool:
+            if m is None or m.get_type() != "COMMAND_ACK" or m.command != command:
+                return False
+            tgt = getattr(m, "target_system", 0)
+            if tgt not in (0, self._src[0]):
+                return False
+            if m.result == IN_PROGRESS:
+                return False
+            if m.result != ACCEPTED:
+                return True
+            seen[0] += 1
+            return seen[0] >= acks
+
+        fut = self.condition(check, grant=False)
+        self.send(mavlink.MAVLink_command_long_message(self.target_system or 1, self.target_component or 1,
+                                                       command, confirmation, *p[:7]))
+        self._grant_if_idle()
+        return fut
+
+    async def command(self, command: int, params: Iterable[float] = (), *, timeout_s: float = 1.0,
+                      retries: int = 3, check: bool = True) -> int:
+        """COMMAND_LONG with retries; returns the MAV_RESULT (raises CommandDenied if ``check`` and not
+        ACCEPTED, CommandTimeout if no ack)."""
+        params = tuple(params)
+        for attempt in range(retries):
+            fut = self.start_command(command, params, confirmation=attempt)
+            try:
+                ack = await asyncio.wait_for(fut, timeout_s)
+            except TimeoutError:
+                continue
+            if check and ack.result != ACCEPTED:
+                raise CommandDenied(command, ack.result)
+            return int(ack.result)
+        raise CommandTimeout(command, retries, timeout_s * retries)
+
+    async def arm(self, *, force: bool = False, within_s: float = 5.0) -> None:
+        """Arm; a refusal (PX4 refuses for ~2 s after boot, or until its estimator is ready) is retried
+        every 0.25 s of vehicle time until ``within_s`` (vehicle time) has passed."""
+        start_us = self.vehicle_t_us
+        deadline = time.monotonic() + max(within_s * 4, 10.0)
+        while True:
+            result = await self.command(mavlink.MAV_CMD_COMPONENT_ARM_DISARM, (1, 21196 if force else 0),
+                                        check=False)
+            if result == ACCEPTED:
+                if not self.armed:  # wait for the heartbeat to show it (bounded)
+                    with contextlib.suppress(FlightError):
+                        await self.wait_for(lambda m: self.armed, 3.0, what="armed heartbeat")
+                self.armed = True
+                return
+            if result not in (mavlink.MAV_RESULT_TEMPORARILY_REJECTED, mavlink.MAV_RESULT_DENIED,
+                              mavlink.MAV_RESULT_FAILED) or \
+                    self.vehicle_t_us - start_us > within_s * 1e6 or time.monotonic() > deadline:
+                raise CommandDenied(mavlink.MAV_CMD_COMPONENT_ARM_DISARM, result,
+                                    f"arming refused by the vehicle: {_result(result)}"
+                                    f"{self._last_text()}")
+            await self.sleep_vehicle(0.25)
+
+    async def disarm(self, *, force: bool = False) -> None:
+        await self.command(mavlink.MAV_CMD_COMPONENT_ARM_DISARM, (0, 21196 if force else 0))
+        with contextlib.suppress(FlightError):
+            await self.wait_for(lambda m: not self.armed, 3.0, what="disarmed heartbeat")
+
+    def start_set_mode(self, main_mode: int, sub_mode: int = 0) -> asyncio.Future[Any]:
+        """Send DO_SET_MODE now; the future resolves with the verdict (second ACK on PX4, the first refusal,
+        or a heartbeat already showing the mode)."""
+        return self.start_command(mavlink.MAV_CMD_DO_SET_MODE,
+                                  (mavlink.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED, main_mode, sub_mode), acks=2)
+
+    async def set_mode(self, main_mode: int, sub_mode: int = 0, *, timeout_s: float = 1.5,
+                       retries: int = 3) -> None:
+        """Switch the PX4 custom mode; success = the commander's ACCEPTED (PX4's second ack) or the
+        heartbeat showing the mode; raises CommandDenied with the commander's MAV_RESULT."""
+        want = px4_mode_name(px4_custom_mode(main_mode, sub_mode))
+        for _ in range(retries):
+            fut = self.start_set_mode(main_mode, sub_mode)
+            hb = self.condition(lambda m: self.in_mode(main_mode, sub_mode))
+            try:
+                done, _ = await asyncio.wait({fut, hb}, timeout=timeout_s,
+                                             return_when=asyncio.FIRST_COMPLETED)
+            finally:
+                hb.cancel()
+            if hb in done or (fut in done and fut.result().result == ACCEPTED):
+                fut.cancel()
+                return
+            if fut in done:
+                raise CommandDenied(mavlink.MAV_CMD_DO_SET_MODE, fut.result().result,
+                                    f"mode {want} refused by the vehicle: {_result(fut.result().result)}"
+                                    f"{self._last_text()}")
+            fut.cancel()
+        raise CommandTimeout(mavlink.MAV_CMD_DO_SET_MODE, retries, timeout_s * retries,
+                             f"mode {want}: no verdict from the vehicle after {retries} attempts")
+
+    async def set_message_interval(self, msg_id: int, interval_us: int) -> None:
+        await self.command(mavlink.MAV_CMD_SET_MESSAGE_INTERVAL, (msg_id, interval_us))
+
+    async def takeoff(self, alt_m: float, *, tolerance_m: float = 0.1, timeout_s: float = 30.0) -> None:
+        """Arm and take off to ``alt_m`` above the current ground position, wait until there (within
+        ``tolerance_m``) and the vehicle holds (AUTO_LOITER)."""
+        if not math.isfinite(alt_m) or alt_m <= 0:
+            from flightsvc.errors import ConfigError
+
+            raise ConfigError(f"takeoff altitude must be a positive number of metres, got {alt_m}")
+        with contextlib.suppress(ParamError, CommandTimeout):
+            await self.set_param("MIS_TAKEOFF_ALT", float(alt_m))
+        pos = self.position()
+        z0 = float(pos.pos_ned_m[2]) if pos is not None else 0.0
+        if not self.armed:
+            await self.arm()
+        nan = float("nan")
+        await self.command(mavlink.MAV_CMD_NAV_TAKEOFF, (nan, 0, 0, nan, nan, nan, nan), timeout_s=1.0)
+        target_z = z0 - alt_m
+
+        def there(m: MAVLinkMessage | None) -> bool:
+            p = self.position()
+            if p is None:
+                return False
+            return abs(float(p.pos_ned_m[2]) - target_z) < tolerance_m and \
+                float(np.linalg.norm(p.vel_ned_m_s)) < 0.2 and not self.in_mode(PX4_MAIN_AUTO, PX4_AUTO_TAKEOFF)
+
+        await self.wait_for(there, timeout_s, what=f"takeoff to {alt_m:.2f} m")
+
+    async def land(self, *, timeout_s: float = 60.0, wait_disarm: bool = True) -> None:
+        """Land (AUTO_LAND) and wait until on the ground (EXTENDED_SYS_STATE landed_state, or disarmed) and,
+        if ``wait_disarm``, disarmed (PX4 auto-disarms after COM_DISARM_LAND)."""
+        await self.command(mavlink.MAV_CMD_NAV_LAND, (0, 0, 0, float("nan"), float("nan"), float("nan"), 0))
+        await self.wait_for(lambda m: self.landed_state == LANDED_ON_GROUND or not self.armed, timeout_s,
+                            what="landing")
+        if wait_disarm and self.armed:
+            try:
+                await self.wait_for(lambda m: not self.armed, 15.0, what="auto-disarm after landing")
+            except FlightError:
+                await self.disarm()
+
+    async def hold(self) -> None:
+        await self.set_mode(PX4_MAIN_AUTO, PX4_AUTO_LOITER)
+
+    # ------------------------------------------------------------------ parameters
+    def _decode_param(self, value: float, ptype: int) -> float:
+        if ptype in (mavlink.MAV_PARAM_TYPE_REAL32, mavlink.MAV_PARAM_TYPE_REAL64) or not self.param_bytewise:
+            return value
+        raw = struct.pack("<f", value)
+        fmt = {mavlink.MAV_PARAM_TYPE_INT32: "<i", mavlink.MAV_PARAM_TYPE_UINT32: "<I"}.get(ptype)
+        if fmt is not None:
+            return float(struct.unpack(fmt, raw)[0])
+        if ptype in (mavlink.MAV_PARAM_TYPE_INT8, mavlink.MAV_PARAM_TYPE_UINT8):
+            return float(struct.unpack("<b" if ptype == mavlink.MAV_PARAM_TYPE_INT8 else "<B", raw[:1])[0])
+        if ptype in (mavlink.MAV_PARAM_TYPE_INT16, mavlink.MAV_PARAM_TYPE_UINT16):
+            return float(struct.unpack("<h" if ptype == mavlink.MAV_PARAM_TYPE_INT16 else "<H", raw[:2])[0])
+        return value
+
+    def _encode_param(self, value: float, ptype: int) -> float:
+        if ptype in (mavlink.MAV_PARAM_TYPE_REAL32, mavlink.MAV_PARAM_TYPE_REAL64) or not self.param_bytewise:
+            return float(value)
+        fmt = "<I" if ptype == mavlink.MAV_PARAM_TYPE_UINT32 else "<i"
+        return struct.unpack("<f", struct.pack(fmt, round(value)))[0]
+
+    async def get_param(self, name: str, *, timeout_s: float = 0.5, retries: int = 3) -> float:
+        """Read one parameter by name (PARAM_REQUEST_READ); ParamError if the vehicle has no such one."""
+        pid = name.encode()[:16]
+        for _ in range(retries):
+            fut = self.condition(lambda m: m is not None and m.get_type() == "PARAM_VALUE" and
+                                 m.param_id == name, grant=False)
+            self.send(mavlink.MAVLink_param_request_read_message(self.target_system or 1,
+                                                                 self.target_component or 1, pid, -1))
+            self._grant_if_idle()
+            try:
+                m = await asyncio.wait_for(fut, timeout_s)
+            except TimeoutError:
+                continue
+            return self._decode_param(float(m.param_value), int(m.param_type))
+        raise ParamError(f"parameter {name}: the vehicle does not answer (no such parameter?)")
+
+    async def set_param(self, name: str, value: float, *, timeout_s: float = 0.5, retries: int = 3) -> float:
+        """Set one parameter and wait for the PARAM_VALUE echo; returns the value read back."""
+        if name not in self._params:
+            await self.get_param(name, timeout_s=timeout_s, retries=retries)
+        ptype = self._params[name][1]
+        enc = self._encode_param(value, ptype)
+        pid = name.encode()[:16]
+        for _ in range(retries):
+            fut = self.condition(lambda m: m is not None and m.get_type() == "PARAM_VALUE" and
+                                 m.param_id == name, grant=False)
+            self.send(mavlink.MAVLink_param_set_message(self.target_system or 1, self.target_component or 1,
+                                                        pid, enc, ptype))
+            self._grant_if_idle()
+            try:
+                m = await asyncio.wait_for(fut, timeout_s)
+            except TimeoutError:
+                continue
+            got = self._decode_param(float(m.param_value), int(m.param_type))
+            if not math.isclose(got, float(value), rel_tol=1e-5, abs_tol=1e-6):
+                raise ParamError(f"parameter {name}: set to {value} but the vehicle kept {got}")
+            return got
+        raise ParamError(f"parameter {name}: no PARAM_VALUE echo after {retries} attempts")
+
+    def _last_text(self) -> str:
+        if not self.statustext:
+            return ""
+        return f" ({self.statustext[-1][2]})"
+
+
+def _result(result: int | None) -> str:
+    from flightsvc.errors import mav_result_name
+
+    return mav_result_name(result)
