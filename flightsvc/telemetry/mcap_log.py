@@ -36,7 +36,7 @@ from firmware_profiles.frames import ned_to_enu, q_frd2ned_to_q_flu2enu
 
 from .schemas import EVENT_KINDS, schema_for_topic
 
-__all__ = ["BODY_FRAME", "WORLD_FRAME", "McapLogError", "McapLogWriter", "encode_metadata"]
+__all__ = ["BODY_FRAME", "WORLD_FRAME", "McapLogError", "McapLogWriter", "encode_metadata", "write_synthetic_log"]
 
 WORLD_FRAME = "world_enu"
 """Foxglove frame id of the world (ENU, origin at home)."""
@@ -266,3 +266,75 @@ class McapLogWriter:
         self._sync_io()
         if self._owns_io:
             self._io.close()
+
+
+def write_synthetic_log(
+    io: IO[bytes],
+    *,
+    duration_s: float = 10.0,
+    rate_hz: float = 100.0,
+    radius_m: float = 1.0,
+    period_s: float = 10.0,
+    altitude_m: float = 1.0,
+    offset_ned_m: tuple[float, float, float] = (0.0, 0.0, 0.0),
+    osc_amp_m: float = 0.0,
+    osc_hz: float = 2.0,
+    noise_m: float = 0.0,
+    hover_s: float = 1.0,
+    controller: str = "synthetic",
+    step_us: float = 20.0,
+    completed: bool = True,
+    seed: int = 0,
+    **writer_kw: Any,
+) -> dict[str, Any]:
+    """Write a synthetic flight (for tests and demos): hover ``hover_s``, a circle of ``radius_m`` at
+    ``altitude_m`` for ``duration_s`` (the reference), hover again; the flown path (/truth and
+    /mavlink/LOCAL_POSITION_NED) is the reference + ``offset_ned_m`` + a radial oscillation of
+    ``osc_amp_m`` at ``osc_hz`` (during the trajectory) + white noise ``noise_m``.
+    Returns what was written (segment times, counts)."""
+    rng = np.random.default_rng(seed)
+    dt_us = round(1e6 / rate_hz)
+    t_start = int(hover_s * 1e6)
+    t_end = t_start + int(duration_s * 1e6)
+    t_stop = t_end + int(hover_s * 1e6)
+    off = np.asarray(offset_ned_m, dtype=np.float64)
+    w = 2.0 * np.pi / period_s
+    meta = {"profile": "synthetic", "controller": controller, "trajectory": f"circle:radius_m={radius_m}", "seed": seed}
+    n = 0
+    with McapLogWriter(io, meta, **writer_kw) as log:
+        log.event(0, "takeoff_start", "synthetic")
+        for t in range(0, t_stop + 1, dt_us):
+            s = min(max(t - t_start, 0), t_end - t_start) * 1e-6
+            moving = t_start <= t <= t_end
+            c, sn = np.cos(w * s), np.sin(w * s)
+            ref = np.array([radius_m * c, radius_m * sn, -altitude_m])
+            vel = np.array([-radius_m * w * sn, radius_m * w * c, 0.0]) if moving else np.zeros(3)
+            acc = np.array([-radius_m * w * w * c, -radius_m * w * w * sn, 0.0]) if moving else np.zeros(3)
+            if t == t_start:
+                log.event(t, "trajectory_start", "circle")
+            osc = osc_amp_m * np.sin(2 * np.pi * osc_hz * s) if moving else 0.0
+            flown = ref + off + osc * np.array([c, sn, 0.0]) + rng.normal(0.0, noise_m, 3) * (noise_m > 0)
+            q = np.array([np.cos(0.5 * w * s), 0.0, 0.0, np.sin(0.5 * w * s)])
+            log.write("/reference", t, {"pos_ned_m": ref, "vel_ned_m_s": vel, "acc_ned_m_s2": acc, "yaw_rad": 0.0})
+            log.write("/truth", t, {"pos_ned_m": flown, "vel_ned_m_s": vel, "q_frd2ned": q, "rates_frd_rad_s": np.zeros(3)})
+            log.write(
+                "/mavlink/LOCAL_POSITION_NED",
+                t,
+                {"time_boot_ms": t // 1000, "x": flown[0], "y": flown[1], "z": flown[2], "vx": vel[0], "vy": vel[1], "vz": vel[2]},
+            )
+            log.write("/estimate", t, {"pos_ned_m": flown, "vel_ned_m_s": vel, "q_frd2ned": q, "rates_frd_rad_s": np.zeros(3)})
+            st = step_us + abs(rng.normal(0.0, 0.1 * step_us))
+            log.write("/controller", t, {"step_us": st})
+            log.write("/loop", t, {"period_us": dt_us, "jitter_us": float(rng.normal(0.0, 5.0)), "step_us": st, "fallback": False})
+            thrust = 0.5 + 0.05 * np.sin(2 * np.pi * osc_hz * s)
+            log.write("/setpoint", t, {"kind": "attitude", "q_frd2ned": q, "thrust_norm": thrust, "rates_frd_rad_s": np.zeros(3)})
+            log.write("/mavlink/ACTUATOR_OUTPUT_STATUS", t, {"time_usec": t, "active": 4, "actuator": [thrust] * 4 + [0.0] * 12})
+            log.write_pose(t, flown, q)
+            n += 1
+            if t == t_end:
+                log.event(t, "trajectory_end", "circle")
+        log.event(t_stop, "land_start", "")
+        log.event(t_stop, "landed", "")
+        if completed:
+            log.event(t_stop, "completed", "synthetic")
+    return {"t_start_us": t_start, "t_end_us": t_end, "t_stop_us": t_stop, "steps": n}

@@ -1,0 +1,310 @@
+"""Flight metrics (pure numpy/scipy, no I/O): tracking RMSE, curvature peaks, timing.
+
+Definitions (the PID/LQR/LQI/MPC comparison paper's, made precise):
+
+* **Tracking error** on the *reference's time base*: the flown position is interpolated linearly onto
+  each reference timestamp inside the segment (reference samples outside the flown position's time span
+  are dropped, never extrapolated); ``e(i) = p(t_ref_i) - p_ref(i)`` in NED metres.
+  ``rmse_x_m = sqrt(mean(e_x^2))`` etc., ``rmse_3d_m = sqrt(mean(e_x^2 + e_y^2 + e_z^2))``,
+  ``mean_err_m`` / ``max_err_m`` = mean / max of ``|e(i)|``.
+* **Curvature** ``kappa = |X' x X''| / |X'|^3`` (1/m) of the flown 3D path ``X(t)``: the path is
+  resampled onto a uniform grid at its own median sample period, and ``X'``, ``X''`` are Savitzky-Golay
+  derivatives (cubic, :data:`CURVATURE_WINDOW_S` window), i.e. smoothed numerical derivatives.  Where the
+  speed ``|X'|`` is below :data:`CURVATURE_MIN_SPEED_M_S` curvature is undefined (hover, the ramp-in) and
+  is left out (NaN); peaks are counted on each defined stretch.
+* **Curvature peaks** (the paper's oscillation measure, MATLAB ``findpeaks`` with a threshold):
+  ``scipy.signal.find_peaks(kappa, prominence=thr)`` with
+  ``thr = max(CURVATURE_PROMINENCE_MIN_1_M, CURVATURE_PROMINENCE_REL * p95(kappa_ref))``, ``kappa_ref``
+  being the reference path's own curvature over the segment.  So a bend must stand out from its
+  surroundings by at least 0.5 1/m (a 2 m radius) and by half the reference's typical curvature: a
+  smooth flight on a circle gives 0, every wobble of an oscillating controller gives one or two peaks,
+  and bends that the reference itself has (rose petal tips) count as they do in the paper.
+  ``curvature_peaks_ref`` (extra key) counts the reference's own peaks with the same threshold.
+* **Timing**: ``step_p50_us`` / ``step_p99_us`` = percentiles of the controller compute time per step;
+  ``jitter_p99_us`` = p99 of ``|jitter|`` of the control loop period.  ``None`` when the source has none.
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Mapping
+from dataclasses import dataclass
+from typing import Any
+
+import numpy as np
+from scipy.signal import find_peaks, savgol_filter
+
+from .flightlog import FlightLog, MissingDataError, Series
+
+__all__ = [
+    "CURVATURE_MIN_SPEED_M_S",
+    "CURVATURE_PROMINENCE_MIN_1_M",
+    "CURVATURE_PROMINENCE_REL",
+    "CURVATURE_WINDOW_S",
+    "METRIC_KEYS",
+    "CurvatureResult",
+    "TrackingErrors",
+    "compute_metrics",
+    "count_peaks",
+    "curvature",
+    "curvature_from_derivatives",
+    "curvature_peaks",
+    "interp_onto",
+    "percentile_or_none",
+    "rmse_metrics",
+    "tracking_errors",
+]
+
+METRIC_KEYS: tuple[str, ...] = (
+    "rmse_x_m",
+    "rmse_y_m",
+    "rmse_z_m",
+    "rmse_3d_m",
+    "mean_err_m",
+    "max_err_m",
+    "curvature_peaks",
+    "step_p50_us",
+    "step_p99_us",
+    "jitter_p99_us",
+    "completed",
+)
+"""The JSON keys of ``flightsvc analyze`` (issue 4), in order."""
+
+CURVATURE_WINDOW_S = 0.5
+"""Savitzky-Golay window of the path derivatives, seconds (cubic fit)."""
+CURVATURE_MIN_SPEED_M_S = 0.1
+"""Below this speed the path curvature is undefined (left out)."""
+CURVATURE_PROMINENCE_MIN_1_M = 0.5
+"""Absolute floor of the peak prominence threshold, 1/m."""
+CURVATURE_PROMINENCE_REL = 0.5
+"""Threshold share of the reference's 95th-percentile curvature."""
+
+
+def interp_onto(t_src_us: np.ndarray, values: np.ndarray, t_dst_us: np.ndarray) -> np.ndarray:
+    """Linear interpolation of ``values`` (N,) / (N, k) from ``t_src_us`` onto ``t_dst_us``; NaN outside
+    the source's span (no extrapolation) and where a bracketing source sample is NaN."""
+    t_src = np.asarray(t_src_us, dtype=np.float64)
+    t_dst = np.asarray(t_dst_us, dtype=np.float64)
+    v = np.asarray(values, dtype=np.float64)
+    one_d = v.ndim == 1
+    v2 = v[:, None] if one_d else v
+    out = np.full((len(t_dst), v2.shape[1]), np.nan)
+    if len(t_src) == 0:
+        return out[:, 0] if one_d else out
+    inside = (t_dst >= t_src[0]) & (t_dst <= t_src[-1])
+    for j in range(v2.shape[1]):
+        out[inside, j] = np.interp(t_dst[inside], t_src, v2[:, j])
+        bad = ~np.isfinite(v2[:, j])
+        if np.any(bad):
+            # a NaN source sample poisons the intervals around it
+            idx = np.searchsorted(t_src, t_dst[inside], side="right")
+            lo = np.clip(idx - 1, 0, len(t_src) - 1)
+            hi = np.clip(idx, 0, len(t_src) - 1)
+            col = out[inside, j]
+            col[bad[lo] | bad[hi]] = np.nan
+            out[inside, j] = col
+    return out[:, 0] if one_d else out
+
+
+@dataclass(frozen=True)
+class TrackingErrors:
+    t_us: np.ndarray  # reference timestamps used (N,)
+    ref_ned_m: np.ndarray  # (N, 3)
+    pos_ned_m: np.ndarray  # flown position interpolated onto t_us (N, 3)
+
+    @property
+    def err_ned_m(self) -> np.ndarray:
+        return self.pos_ned_m - self.ref_ned_m
+
+
+def tracking_errors(
+    ref_t_us: np.ndarray, ref_pos_ned_m: np.ndarray, pos_t_us: np.ndarray, pos_ned_m: np.ndarray
+) -> TrackingErrors:
+    """Flown position on the reference's time base (rows where either side is not finite are dropped)."""
+    ref = np.asarray(ref_pos_ned_m, dtype=np.float64).reshape(-1, 3)
+    rt = np.asarray(ref_t_us, dtype=np.int64)
+    p = interp_onto(pos_t_us, np.asarray(pos_ned_m, dtype=np.float64).reshape(-1, 3), rt)
+    ok = np.all(np.isfinite(ref), axis=1) & np.all(np.isfinite(p), axis=1)
+    return TrackingErrors(rt[ok], ref[ok], p[ok])
+
+
+def rmse_metrics(err_ned_m: np.ndarray) -> dict[str, float]:
+    """rmse_x/y/z/3d, mean and max |e| of (N, 3) errors (metres)."""
+    e = np.asarray(err_ned_m, dtype=np.float64).reshape(-1, 3)
+    if len(e) == 0:
+        raise MissingDataError("no samples where both the reference and the flown position exist")
+    sq = e * e
+    norm = np.sqrt(sq.sum(axis=1))
+    return {
+        "rmse_x_m": float(math.sqrt(sq[:, 0].mean())),
+        "rmse_y_m": float(math.sqrt(sq[:, 1].mean())),
+        "rmse_z_m": float(math.sqrt(sq[:, 2].mean())),
+        "rmse_3d_m": float(math.sqrt(sq.sum(axis=1).mean())),
+        "mean_err_m": float(norm.mean()),
+        "max_err_m": float(norm.max()),
+    }
+
+
+def curvature_from_derivatives(d1: np.ndarray, d2: np.ndarray, min_speed_m_s: float = CURVATURE_MIN_SPEED_M_S) -> np.ndarray:
+    """``|d1 x d2| / |d1|^3`` row-wise (1/m); NaN where ``|d1| < min_speed_m_s``."""
+    d1 = np.asarray(d1, dtype=np.float64).reshape(-1, 3)
+    d2 = np.asarray(d2, dtype=np.float64).reshape(-1, 3)
+    speed = np.linalg.norm(d1, axis=1)
+    with np.errstate(divide="ignore", invalid="ignore"):
+        k = np.linalg.norm(np.cross(d1, d2), axis=1) / speed**3
+    k[~(speed >= min_speed_m_s)] = np.nan
+    return k
+
+
+@dataclass(frozen=True)
+class CurvatureResult:
+    t_s: np.ndarray  # uniform grid (M,)
+    kappa_1_m: np.ndarray  # (M,), NaN where undefined
+    speed_m_s: np.ndarray  # (M,)
+
+
+def curvature(
+    t_s: np.ndarray,
+    pos_m: np.ndarray,
+    window_s: float = CURVATURE_WINDOW_S,
+    min_speed_m_s: float = CURVATURE_MIN_SPEED_M_S,
+) -> CurvatureResult:
+    """Curvature of a sampled 3D path from Savitzky-Golay derivatives on a uniform grid."""
+    t = np.asarray(t_s, dtype=np.float64)
+    p = np.asarray(pos_m, dtype=np.float64).reshape(-1, 3)
+    ok = np.all(np.isfinite(p), axis=1)
+    t, p = t[ok], p[ok]
+    if len(t) < 5:
+        return CurvatureResult(np.zeros(0), np.zeros(0), np.zeros(0))
+    keep = np.concatenate([[True], np.diff(t) > 0])
+    t, p = t[keep], p[keep]
+    dt = float(np.median(np.diff(t)))
+    grid = np.arange(t[0], t[-1] + 0.5 * dt, dt)
+    pg = np.column_stack([np.interp(grid, t, p[:, j]) for j in range(3)])
+    w = max(5, round(window_s / dt) | 1)
+    if w > len(grid):
+        w = len(grid) if len(grid) % 2 else len(grid) - 1
+    if w < 5:
+        return CurvatureResult(grid, np.full(len(grid), np.nan), np.zeros(len(grid)))
+    d1 = savgol_filter(pg, w, 3, deriv=1, delta=dt, axis=0, mode="interp")
+    d2 = savgol_filter(pg, w, 3, deriv=2, delta=dt, axis=0, mode="interp")
+    return CurvatureResult(grid, curvature_from_derivatives(d1, d2, min_speed_m_s), np.linalg.norm(d1, axis=1))
+
+
+def count_peaks(kappa: np.ndarray, prominence: float) -> np.ndarray:
+    """Indices of peaks with at least ``prominence``, found separately on every finite stretch."""
+    k = np.asarray(kappa, dtype=np.float64)
+    finite = np.isfinite(k)
+    peaks: list[np.ndarray] = []
+    i, n = 0, len(k)
+    while i < n:
+        if not finite[i]:
+            i += 1
+            continue
+        j = i
+        while j < n and finite[j]:
+            j += 1
+        if j - i >= 3:
+            idx, _ = find_peaks(k[i:j], prominence=prominence)
+            peaks.append(idx + i)
+        i = j
+    return np.concatenate(peaks) if peaks else np.zeros(0, dtype=np.int64)
+
+
+def curvature_peaks(
+    t_s: np.ndarray,
+    pos_m: np.ndarray,
+    ref_kappa_1_m: np.ndarray | None = None,
+    *,
+    window_s: float = CURVATURE_WINDOW_S,
+    min_speed_m_s: float = CURVATURE_MIN_SPEED_M_S,
+    prominence_min_1_m: float = CURVATURE_PROMINENCE_MIN_1_M,
+    prominence_rel: float = CURVATURE_PROMINENCE_REL,
+) -> tuple[int, CurvatureResult, np.ndarray, float]:
+    """(number of peaks, curvature signal, peak indices into it, threshold used) of a flown path."""
+    c = curvature(t_s, pos_m, window_s, min_speed_m_s)
+    thr = prominence_min_1_m
+    if ref_kappa_1_m is not None:
+        rk = np.asarray(ref_kappa_1_m, dtype=np.float64)
+        rk = rk[np.isfinite(rk)]
+        if len(rk):
+            thr = max(thr, prominence_rel * float(np.percentile(rk, 95)))
+    idx = count_peaks(c.kappa_1_m, thr)
+    return len(idx), c, idx, thr
+
+
+def percentile_or_none(x: np.ndarray | None, q: float) -> float | None:
+    if x is None:
+        return None
+    a = np.asarray(x, dtype=np.float64)
+    a = a[np.isfinite(a)]
+    return float(np.percentile(a, q)) if len(a) else None
+
+
+def _reference_curvature(ref: Series, t0: int, t1: int) -> np.ndarray:
+    r = ref.window(t0, t1)
+    v, a = r.get("vel_ned_m_s"), r.get("acc_ned_m_s2")
+    if v is not None and a is not None and v.shape[1:] == (3,) and a.shape[1:] == (3,) and np.isfinite(v).all() and np.isfinite(a).all():
+        return curvature_from_derivatives(v, a)
+    return curvature(r.t_s, r["pos_ned_m"]).kappa_1_m
+
+
+def _loop_jitter(log: FlightLog, t0: int, t1: int) -> np.ndarray | None:
+    if log.loop is not None and "jitter_us" in log.loop:
+        return np.abs(log.loop.window(t0, t1)["jitter_us"])
+    if log.loop is not None and "period_us" in log.loop:
+        per = log.loop.window(t0, t1)["period_us"]
+        per = per[np.isfinite(per)]
+        return np.abs(per - np.median(per)) if len(per) else None
+    return None
+
+
+def _step_times(log: FlightLog, t0: int, t1: int) -> np.ndarray | None:
+    for s in (log.controller, log.loop):
+        if s is not None and "step_us" in s:
+            return s.window(t0, t1)["step_us"]
+    return None
+
+
+def compute_metrics(log: FlightLog, segment: str = "trajectory") -> dict[str, Any]:
+    """Every metric of ``flightsvc analyze`` (:data:`METRIC_KEYS` first, then extra keys)."""
+    where = log.path or log.source
+    if log.reference is None or len(log.reference) == 0 or "pos_ned_m" not in log.reference:
+        raise MissingDataError(f"{where}: log has no position reference (no /reference or setpoints with a position)")
+    if log.position is None or len(log.position) == 0:
+        raise MissingDataError(f"{where}: log has no flown position")
+    t0, t1 = log.segment(segment)
+    ref = log.reference.window(t0, t1)
+    if len(ref) == 0:
+        raise MissingDataError(f"{where}: no reference samples in the {segment} segment [{t0}, {t1}] us")
+    te = tracking_errors(ref.t_us, ref["pos_ned_m"], log.position.t_us, log.position["pos_ned_m"])
+    out: dict[str, Any] = dict(rmse_metrics(te.err_ned_m))
+
+    pos = log.position.window(t0, t1)
+    ref_kappa = _reference_curvature(log.reference, t0, t1)
+    n_peaks, _c, _idx, thr = curvature_peaks(pos.t_s, pos["pos_ned_m"], ref_kappa)
+    out["curvature_peaks"] = int(n_peaks)
+    steps = _step_times(log, t0, t1)
+    out["step_p50_us"] = percentile_or_none(steps, 50)
+    out["step_p99_us"] = percentile_or_none(steps, 99)
+    out["jitter_p99_us"] = percentile_or_none(_loop_jitter(log, t0, t1), 99)
+    out["completed"] = bool(log.completed)
+    # extras
+    out["curvature_threshold_1_m"] = float(thr)
+    out["curvature_peaks_ref"] = len(count_peaks(ref_kappa, thr))
+    out["duration_s"] = (t1 - t0) * 1e-6
+    out["samples"] = len(te.t_us)
+    out["segment"] = segment
+    out["position_source"] = log.position_source
+    out["truncated"] = bool(log.truncated)
+    if log.loop is not None and "fallback" in log.loop:
+        fb = log.loop.window(t0, t1)["fallback"]
+        out["fallback_steps"] = int(np.sum(fb.astype(bool))) if fb.dtype != object else 0
+    return out
+
+
+def ordered(metrics: Mapping[str, Any]) -> dict[str, Any]:
+    """Metric keys in the documented order, then the rest."""
+    out = {k: metrics[k] for k in METRIC_KEYS if k in metrics}
+    out.update({k: v for k, v in metrics.items() if k not in out})
+    return out

@@ -1,0 +1,309 @@
+"""MCAP flight-log reader, robust to a truncated file.
+
+The data section is scanned record by record with our own small scanner (no seeking, no need for the
+summary or footer): a finished log and one whose writer was killed mid-flight are read the same way.
+The scan stops at the first incomplete record (or a chunk that fails to decompress / its CRC), so a
+killed run yields everything up to its last complete chunk; :attr:`FlightLog.truncated` tells which case
+it was.  Only JSON-encoded channels are decoded (ours are all JSON).
+"""
+
+from __future__ import annotations
+
+import os
+import struct
+import zlib
+from collections import defaultdict
+from collections.abc import Iterator
+from dataclasses import dataclass
+from pathlib import Path
+from typing import IO, Any
+
+import numpy as np
+import orjson
+
+from firmware_profiles.frames import euler_to_quat
+from flightsvc.analysis.flightlog import Event, FlightLog, LogFormatError, Series
+
+__all__ = ["McapMessage", "iter_messages", "read_log", "read_raw"]
+
+MAGIC = b"\x89MCAP0\r\n"
+_OP_HEADER, _OP_FOOTER, _OP_SCHEMA, _OP_CHANNEL, _OP_MESSAGE, _OP_CHUNK = 0x01, 0x02, 0x03, 0x04, 0x05, 0x06
+_OP_METADATA, _OP_DATA_END = 0x0C, 0x0F
+_U16 = struct.Struct("<H")
+_U32 = struct.Struct("<I")
+_U64 = struct.Struct("<Q")
+_REC = struct.Struct("<BQ")
+_MSG = struct.Struct("<HIQQ")
+_CHUNK = struct.Struct("<QQQI")
+
+
+@dataclass(frozen=True)
+class McapMessage:
+    topic: str
+    log_time_ns: int
+    publish_time_ns: int
+    data: bytes | memoryview
+
+
+@dataclass
+class _Raw:
+    messages: list[McapMessage]
+    metadata: dict[str, dict[str, str]]
+    complete: bool  # DataEnd seen (the writer closed the file)
+
+
+def _string(buf: memoryview, pos: int) -> tuple[str, int]:
+    (n,) = _U32.unpack_from(buf, pos)
+    pos += 4
+    return bytes(buf[pos : pos + n]).decode("utf-8", "replace"), pos + n
+
+
+def _decompress(compression: str, data: memoryview, size: int) -> bytes:
+    if compression == "":
+        return bytes(data)
+    if compression == "zstd":
+        import zstandard
+
+        return zstandard.ZstdDecompressor().decompress(bytes(data), max_output_size=size)
+    if compression == "lz4":
+        import lz4.frame
+
+        return lz4.frame.decompress(bytes(data))
+    raise ValueError(f"unsupported chunk compression {compression!r}")
+
+
+class _Scanner:
+    def __init__(self) -> None:
+        self.channels: dict[int, tuple[str, str]] = {}  # id -> (topic, message_encoding)
+        self.messages: list[McapMessage] = []
+        self.metadata: dict[str, dict[str, str]] = {}
+        self.complete = False
+
+    def records(self, buf: memoryview, pos: int, end: int, in_chunk: bool) -> bool:
+        """Handle records in buf[pos:end]; False when an incomplete / corrupt record stopped the scan."""
+        while pos < end:
+            if end - pos < 9:
+                return False
+            op, length = _REC.unpack_from(buf, pos)
+            body = pos + 9
+            nxt = body + length
+            if nxt > end:
+                return False
+            if op == _OP_MESSAGE:
+                cid, _seq, log_t, pub_t = _MSG.unpack_from(buf, body)
+                ch = self.channels.get(cid)
+                if ch is not None:
+                    self.messages.append(McapMessage(ch[0], log_t, pub_t, buf[body + 22 : nxt]))
+            elif op == _OP_CHANNEL:
+                (cid,) = _U16.unpack_from(buf, body)
+                topic, p = _string(buf, body + 4)
+                enc, _ = _string(buf, p)
+                self.channels[cid] = (topic, enc)
+            elif op == _OP_CHUNK and not in_chunk:
+                try:
+                    _t0, _t1, usize, crc = _CHUNK.unpack_from(buf, body)
+                    comp, p = _string(buf, body + 28)
+                    (n,) = _U64.unpack_from(buf, p)
+                    data = _decompress(comp, buf[p + 8 : p + 8 + n], usize)
+                except Exception:
+                    return False
+                if len(data) != usize or (crc != 0 and zlib.crc32(data) != crc):
+                    return False
+                inner = memoryview(data)
+                if not self.records(inner, 0, len(data), in_chunk=True):
+                    return False
+            elif op == _OP_METADATA and not in_chunk:
+                name, p = _string(buf, body)
+                (n,) = _U32.unpack_from(buf, p)
+                p += 4
+                stop = p + n
+                md: dict[str, str] = {}
+                while p < stop:
+                    k, p = _string(buf, p)
+                    v, p = _string(buf, p)
+                    md[k] = v
+                self.metadata[name] = md
+            elif (op == _OP_DATA_END and not in_chunk) or op == _OP_FOOTER:
+                self.complete = True
+                return True
+            pos = nxt
+        return True
+
+
+def _load_bytes(src: str | os.PathLike[str] | IO[bytes] | bytes) -> bytes:
+    if isinstance(src, bytes | bytearray | memoryview):
+        return bytes(src)
+    if isinstance(src, str | os.PathLike):
+        p = Path(src)
+        if not p.exists():
+            raise LogFormatError(f"{p}: no such file")
+        if p.is_dir():
+            raise LogFormatError(f"{p}: is a directory, not a log file")
+        return p.read_bytes()
+    pos = src.tell()
+    try:
+        src.seek(0)
+        return src.read()
+    finally:
+        src.seek(pos)
+
+
+def read_raw(src: str | os.PathLike[str] | IO[bytes] | bytes) -> _Raw:
+    """All messages (in file order) and metadata records of an MCAP file, complete or truncated."""
+    data = _load_bytes(src)
+    if not data.startswith(MAGIC):
+        raise LogFormatError(f"{_name(src)}: not an MCAP file (bad magic)")
+    sc = _Scanner()
+    buf = memoryview(data)
+    sc.records(buf, len(MAGIC), len(buf), in_chunk=False)
+    return _Raw(sc.messages, sc.metadata, sc.complete)
+
+
+def iter_messages(src: str | os.PathLike[str] | IO[bytes] | bytes) -> Iterator[tuple[str, int, int, Any]]:
+    """(topic, log_time_ns, publish_time_ns, decoded JSON payload) for every readable message."""
+    for m in read_raw(src).messages:
+        yield m.topic, m.log_time_ns, m.publish_time_ns, orjson.loads(m.data)
+
+
+def _name(src: object) -> str:
+    return str(src) if isinstance(src, str | os.PathLike) else type(src).__name__
+
+
+def _decode_metadata(md: dict[str, str]) -> dict[str, Any]:
+    """Values were strings or JSON (see encode_metadata): decode what parses as JSON."""
+    out: dict[str, Any] = {}
+    for k, v in md.items():
+        try:
+            out[k] = orjson.loads(v)
+        except orjson.JSONDecodeError:
+            out[k] = v
+    return out
+
+
+def _mavlink_position(s: Series) -> Series | None:
+    if all(k in s for k in ("x", "y", "z")):
+        return Series(s.t_us, {"pos_ned_m": np.column_stack([s["x"], s["y"], s["z"]])})
+    return None
+
+
+def _mavlink_attitude(topics: dict[str, Series]) -> Series | None:
+    s = topics.get("/mavlink/ATTITUDE_QUATERNION")
+    if s is not None and all(k in s for k in ("q1", "q2", "q3", "q4")):
+        return Series(s.t_us, {"q_frd2ned": np.column_stack([s["q1"], s["q2"], s["q3"], s["q4"]])})
+    s = topics.get("/mavlink/ATTITUDE")
+    if s is not None and all(k in s for k in ("roll", "pitch", "yaw")):
+        q = np.array([euler_to_quat(r, p, y) for r, p, y in zip(s["roll"], s["pitch"], s["yaw"])])
+        return Series(s.t_us, {"q_frd2ned": q.reshape(-1, 4)})
+    return None
+
+
+def _mavlink_actuators(topics: dict[str, Series]) -> Series | None:
+    s = topics.get("/mavlink/ACTUATOR_OUTPUT_STATUS")
+    if s is not None and "actuator" in s:
+        u = s["actuator"]
+        active = s.get("active")
+        if active is not None and np.all(np.isfinite(active)):
+            n = int(np.max(active)) if len(active) else u.shape[1]
+            n = max(1, min(n, u.shape[1])) if n > 0 else u.shape[1]
+            u = u[:, :n]
+        return Series(s.t_us, {"u_norm": u})
+    s = topics.get("/mavlink/SERVO_OUTPUT_RAW")
+    if s is not None:
+        cols = [s[f"servo{i}_raw"] for i in range(1, 17) if f"servo{i}_raw" in s]
+        if cols:
+            pwm = np.column_stack(cols)
+            used = np.nanmax(pwm, axis=0) > 0
+            pwm = pwm[:, used] if np.any(used) else pwm
+            return Series(s.t_us, {"u_norm": np.clip((pwm - 1000.0) / 1000.0, 0.0, 1.0)})
+    return None
+
+
+POSITION_SOURCES = ("truth", "vehicle", "estimate")
+"""Flown-position sources in ``auto`` priority: ``truth`` = simplant's /truth (the path really flown, when the
+simulator logs it), ``vehicle`` = the vehicle's own LOCAL_POSITION_NED (what a ULog's vehicle_local_position
+is), ``estimate`` = the service's /estimate."""
+
+
+def read_log(src: str | os.PathLike[str] | IO[bytes] | bytes, position_source: str = "auto") -> FlightLog:
+    """Read one of our MCAP logs into a :class:`FlightLog` (truncated files included).
+
+    ``position_source``: ``auto`` (truth, else vehicle, else estimate), or one of :data:`POSITION_SOURCES`.
+    """
+    if position_source != "auto" and position_source not in POSITION_SOURCES:
+        raise ValueError(f"position_source must be auto or one of {POSITION_SOURCES}, got {position_source!r}")
+    raw = read_raw(src)
+    recs: dict[str, list[dict[str, Any]]] = defaultdict(list)
+    times: dict[str, list[int]] = defaultdict(list)
+    pubs: dict[str, list[int]] = defaultdict(list)
+    for m in raw.messages:
+        try:
+            payload = orjson.loads(m.data)
+        except orjson.JSONDecodeError:
+            continue
+        if not isinstance(payload, dict):
+            continue
+        t = payload.get("t_us")
+        recs[m.topic].append(payload)
+        times[m.topic].append(int(t) if isinstance(t, int | float) else m.log_time_ns // 1000)
+        pubs[m.topic].append(m.publish_time_ns)
+    topics: dict[str, Series] = {}
+    for topic, rs in recs.items():
+        if topic in ("/pose", "/tf", "/events"):
+            continue
+        s = Series.from_records(rs, times[topic])
+        fields = dict(s.fields)
+        order = np.argsort(np.asarray(times[topic], dtype=np.int64), kind="stable")
+        fields["publish_time_ns"] = np.asarray(pubs[topic], dtype=np.int64)[order]
+        topics[topic] = Series(s.t_us, fields)
+
+    events = tuple(
+        sorted(
+            (Event(int(t), str(r.get("kind", "")), str(r.get("text", ""))) for r, t in zip(recs.get("/events", []), times.get("/events", []))),
+            key=lambda e: e.t_us,
+        )
+    )
+
+    candidates: dict[str, Series | None] = {
+        "vehicle": _mavlink_position(topics["/mavlink/LOCAL_POSITION_NED"]) if "/mavlink/LOCAL_POSITION_NED" in topics else None,
+        "estimate": topics.get("/estimate") if "pos_ned_m" in topics.get("/estimate", Series(np.zeros(0, np.int64))) else None,
+        "truth": topics.get("/truth") if "pos_ned_m" in topics.get("/truth", Series(np.zeros(0, np.int64))) else None,
+    }
+    order = POSITION_SOURCES if position_source == "auto" else (position_source,)
+    position, pos_src = None, ""
+    for name in order:
+        c = candidates.get(name)
+        if c is not None and len(c):
+            position, pos_src = Series(c.t_us, {"pos_ned_m": c["pos_ned_m"]}), name
+            break
+
+    attitude = None
+    est = topics.get("/estimate")
+    if est is not None and "q_frd2ned" in est:
+        attitude = Series(est.t_us, {"q_frd2ned": est["q_frd2ned"]})
+    else:
+        attitude = _mavlink_attitude(topics)
+
+    actuators = _mavlink_actuators(topics)
+    sp = topics.get("/setpoint")
+    if actuators is None and sp is not None and "u_norm" in sp:
+        actuators = Series(sp.t_us, {"u_norm": sp["u_norm"]})
+
+    md = _decode_metadata(raw.metadata.get("run", {}))
+    return FlightLog(
+        source="mcap",
+        path=_name(src) if isinstance(src, str | os.PathLike) else "",
+        metadata=md,
+        position=position,
+        position_source=pos_src,
+        reference=topics.get("/reference"),
+        estimate=topics.get("/estimate"),
+        attitude=attitude,
+        setpoints=sp,
+        actuators=actuators,
+        controller=topics.get("/controller"),
+        loop=topics.get("/loop"),
+        truth=topics.get("/truth"),
+        events=events,
+        topics=topics,
+        truncated=not raw.complete,
+    )
