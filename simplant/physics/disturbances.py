@@ -3,7 +3,8 @@
 A :class:`Disturbance` is evaluated in Python once per batch of ``k`` physics steps (typically one 10 ms
 frame) and returns arrays that the compiled physics loop consumes row by row: an external force (world
 NED, N), an external torque (body FRD, N m) and the air velocity (world NED, m/s) seen by the drag model.
-Row ``i`` holds the value at ``t_i = t0_s + i * dt_s`` (start of step ``i``) and is held during that step.
+Row ``i`` holds the value at ``t_i = (t0_us + i * dt_us) * 1e-6`` s (start of step ``i``; integer
+microseconds, so the times do not depend on how a run is split into batches) and is held during that step.
 Stochastic disturbances keep their random state between calls, so splitting a run into batches of any
 size gives bit-identical results.
 
@@ -60,11 +61,11 @@ class Disturbance(Protocol):
     name: str
 
     def sample(
-        self, t0_s: float, dt_s: float, k: int, state: np.ndarray
+        self, t0_us: int, dt_us: int, k: int, state: np.ndarray
     ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-        """Return ``(force_ned_n (k,3), torque_frd_nm (k,3), wind_ned_m_s (k,3))`` for the steps starting
-        at ``t0_s + i*dt_s``; ``state`` is the plant state at ``t0_s`` (read only).  Calls must follow
-        each other in time (stochastic models carry their state)."""
+        """Return ``(force_ned_n (k,3), torque_frd_nm (k,3), wind_ned_m_s (k,3))`` for the ``k`` steps
+        starting at ``t0_us + i*dt_us``; ``state`` is the plant state at ``t0_us`` (read only).  Calls
+        must follow each other in time (stochastic models carry their state, one update per step)."""
         ...
 
 
@@ -118,8 +119,9 @@ def _world_to_ned(frame: str) -> Callable[[np.ndarray], np.ndarray]:
     raise DisturbanceError(f"frame must be 'nwu' or 'enu', got {frame!r}")
 
 
-def _times(t0_s: float, dt_s: float, k: int) -> np.ndarray:
-    return t0_s + dt_s * np.arange(k, dtype=float)
+def _times(t0_us: int, dt_us: int, k: int) -> np.ndarray:
+    """Step start times in seconds, from exact integer microseconds."""
+    return (int(t0_us) + int(dt_us) * np.arange(k, dtype=np.int64)) * 1e-6
 
 
 # Frame maps applied to (k, 3) arrays at once: these are the frames.py permutations as sign/index maps,
@@ -139,7 +141,7 @@ class NoDisturbance:
 
     name = "none"
 
-    def sample(self, t0_s: float, dt_s: float, k: int, state: np.ndarray):
+    def sample(self, t0_us: int, dt_us: int, k: int, state: np.ndarray):
         z = np.zeros((k, 3))
         return z, z.copy(), z.copy()
 
@@ -152,7 +154,7 @@ class ConstantWind:
     def __init__(self, *, north_m_s: float = 0.0, east_m_s: float = 0.0, down_m_s: float = 0.0) -> None:
         self.wind_ned_m_s = np.array([north_m_s, east_m_s, down_m_s], dtype=float)
 
-    def sample(self, t0_s: float, dt_s: float, k: int, state: np.ndarray):
+    def sample(self, t0_us: int, dt_us: int, k: int, state: np.ndarray):
         z = np.zeros((k, 3))
         return z, z.copy(), np.tile(self.wind_ned_m_s, (k, 1))
 
@@ -218,9 +220,11 @@ class PaperWind:
         self.alpha = float(smoothing)
         self.q_coef = 0.5 * rho_kg_m3 * area_m2 * cd
         self.mode = mode
-        self._rng = np.random.default_rng(self.seed)
-        self._y_speed = float(self._rng.standard_normal()) * self.std_m_s
-        self._y_dir = float(self._rng.standard_normal()) * self.direction_std_rad
+        ss_speed, ss_dir = np.random.SeedSequence(self.seed).spawn(2)
+        self._rng_speed = np.random.default_rng(ss_speed)
+        self._rng_dir = np.random.default_rng(ss_dir)
+        self._y_speed = float(self._rng_speed.standard_normal()) * self.std_m_s
+        self._y_dir = float(self._rng_dir.standard_normal()) * self.direction_std_rad
         self._gain = math.sqrt(1.0 - self.alpha * self.alpha)
         idx, sign = _map_rows(flu_to_frd)
         self._idx, self._sign = idx, sign
@@ -229,12 +233,13 @@ class PaperWind:
         self.direction_paper_rad = np.zeros(0)
         """Wind direction (paper frame, from x toward y) of each step of the last call."""
 
-    def sample(self, t0_s: float, dt_s: float, k: int, state: np.ndarray):
-        r = self._rng.standard_normal((2, k))
+    def sample(self, t0_us: int, dt_us: int, k: int, state: np.ndarray):
         ys = np.empty(k)
         yd = np.empty(k)
-        self._y_speed = _ar1(self._y_speed, self.alpha, self.std_m_s * self._gain, r[0], ys)
-        self._y_dir = _ar1(self._y_dir, self.alpha, self.direction_std_rad * self._gain, r[1], yd)
+        r = self._rng_speed.standard_normal(k)
+        self._y_speed = _ar1(self._y_speed, self.alpha, self.std_m_s * self._gain, r, ys)
+        r = self._rng_dir.standard_normal(k)
+        self._y_dir = _ar1(self._y_dir, self.alpha, self.direction_std_rad * self._gain, r, yd)
         speed = self.mean_m_s + ys
         ang = self.direction_rad + yd
         self.speed_m_s = speed
@@ -302,8 +307,8 @@ class SsaSchedule:
         m[~on] = 0.0
         return f * self.force_scale, m * self.torque_scale
 
-    def sample(self, t0_s: float, dt_s: float, k: int, state: np.ndarray):
-        f, m = self.paper_values(_times(t0_s, dt_s, k) - self.start_s)
+    def sample(self, t0_us: int, dt_us: int, k: int, state: np.ndarray):
+        f, m = self.paper_values(_times(t0_us, dt_us, k) - self.start_s)
         (wi, ws), (bi, bs) = self._world, self._body
         return f[:, wi] * ws, m[:, bi] * bs, np.zeros((k, 3))
 
@@ -356,8 +361,8 @@ class CbfDisturbance:
         de[off] = 0.0
         return dp * self.scale, de * self.scale
 
-    def sample(self, t0_s: float, dt_s: float, k: int, state: np.ndarray):
-        dp, de = self.paper_values(_times(t0_s, dt_s, k) - self.start_s)
+    def sample(self, t0_us: int, dt_us: int, k: int, state: np.ndarray):
+        dp, de = self.paper_values(_times(t0_us, dt_us, k) - self.start_s)
         (wi, ws), (bi, bs) = self._world, self._body
         # the inertia is expressed in FRD: convert the angular acceleration to FRD first, then J @ .
         de_frd = de[:, bi] * bs

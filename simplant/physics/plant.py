@@ -21,7 +21,9 @@ def _physics_dt_us(profile: Profile) -> int:
         raise ValueError(f"{profile.name}: sim.physics_rate_hz must be > 0, got {rate}")
     dt_us = round(1e6 / rate)
     if abs(dt_us - 1e6 / rate) > 1e-9 or dt_us < 1:
-        raise ValueError(f"{profile.name}: sim.physics_rate_hz={rate} must divide 1 s into whole microseconds")
+        raise ValueError(
+            f"{profile.name}: sim.physics_rate_hz={rate} must divide 1 s into whole microseconds"
+        )
     return dt_us
 
 
@@ -170,7 +172,7 @@ class PlantSim:
                 self._zeros_k = np.zeros((k, 3))
                 self._buf_k = k
             return f, t, self._zeros_k
-        f, t, w = self.disturbance.sample(self.t_s, self.dt_s, k, self._x)
+        f, t, w = self.disturbance.sample(self.t_us, self.dt_us, k, self._x)
         f = np.ascontiguousarray(f, dtype=float) + self._hook_force_ned_n
         t = np.ascontiguousarray(t, dtype=float) + self._hook_torque_frd_nm
         w = np.ascontiguousarray(w, dtype=float)

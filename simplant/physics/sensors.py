@@ -80,7 +80,9 @@ class _VecSensor:
     name = "vec"
     _slice = slice(0, 3)
 
-    def __init__(self, *, noise_std: float = 0.0, bias=(0.0, 0.0, 0.0), seed: int | np.random.SeedSequence = 0):
+    def __init__(
+        self, *, noise_std: float = 0.0, bias=(0.0, 0.0, 0.0), seed: int | np.random.SeedSequence = 0
+    ):
         if not noise_std >= 0.0:
             raise SensorError(f"{self.name}: noise_std must be >= 0, got {noise_std}")
         self.noise_std = float(noise_std)
