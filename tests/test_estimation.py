@@ -8,59 +8,23 @@ import json
 import numpy as np
 import pytest
 
-from firmware_profiles.frames import GRAVITY_M_S2, R_frd2ned, dcm_to_quat, euler_to_quat, quat_mul
+from firmware_profiles.frames import GRAVITY_M_S2
 from flightsvc.estimation import ESTIMATORS, Estimator, LinearESO, make_estimator
-
-G_NED = np.array([0.0, 0.0, GRAVITY_M_S2])
-
-
-def helix_truth(t: np.ndarray, radius_m: float = 0.5, period_s: float = 6.0, climb_m_s: float = 0.1):
-    w = 2 * np.pi / period_s
-    pos = np.stack([radius_m * np.cos(w * t), radius_m * np.sin(w * t), -1.0 - climb_m_s * t], axis=1)
-    vel = np.stack([-radius_m * w * np.sin(w * t), radius_m * w * np.cos(w * t), -climb_m_s + 0 * t], axis=1)
-    acc = np.stack([-radius_m * w * w * np.cos(w * t), -radius_m * w * w * np.sin(w * t), 0 * t], axis=1)
-    f_ned = acc - G_NED  # specific force
-    qs = []
-    for f in f_ned:
-        zb = -f / np.linalg.norm(f)  # body down axis points against the specific force
-        xc = np.array([1.0, 0.0, 0.0])
-        yb = np.cross(zb, xc)
-        yb /= np.linalg.norm(yb)
-        xb = np.cross(yb, zb)
-        qs.append(dcm_to_quat(np.column_stack([xb, yb, zb])))
-    q = np.array(qs)
-    return pos, vel, acc, q
+from flightsvc.estimation.synthetic import helix_flight
 
 
 def run_filter(est: Estimator, drop: float = 0.0, seed: int = 1, duration_s: float = 12.0):
-    rng = np.random.default_rng(seed)
-    dt_imu, dt_pose = 0.004, 1.0 / 30.0
-    t_imu = np.arange(0.0, duration_s, dt_imu)
-    pos, vel, acc, q = helix_truth(t_imu)
-    # body rates from consecutive attitudes
-    rates = np.zeros_like(pos)
-    for i in range(len(t_imu) - 1):
-        R0, R1 = R_frd2ned(q[i]), R_frd2ned(q[i + 1])
-        W = (R0.T @ R1 - np.eye(3)) / dt_imu
-        rates[i] = [0.5 * (W[2, 1] - W[1, 2]), 0.5 * (W[0, 2] - W[2, 0]), 0.5 * (W[1, 0] - W[0, 1])]
-    rates[-1] = rates[-2]
-    next_pose = 0.0
     errs_p, errs_v, raw_p, health_bad = [], [], [], 0
-    for i, t in enumerate(t_imu):
-        t_us = round(t * 1e6)
-        f_frd = R_frd2ned(q[i]).T @ (acc[i] - G_NED) + rng.normal(0, 0.05, 3)
-        est.on_imu(t_us, f_frd, rates[i] + rng.normal(0, 0.0175, 3))
-        if t + 1e-9 >= next_pose:
-            next_pose += dt_pose
-            if rng.random() >= drop:
-                z = pos[i] + rng.normal(0, 0.010, 3)
-                dq = euler_to_quat(*rng.normal(0, 0.0175, 3))
-                est.on_pose(t_us, z, quat_mul(q[i], dq))
-                raw_p.append(z - pos[i])
-        s = est.estimate(t_us)
-        if s is not None and t > 2.0:
-            errs_p.append(s.pos_ned_m - pos[i])
-            errs_v.append(s.vel_ned_m_s - vel[i])
+    for ev in helix_flight(duration_s=duration_s, seed=seed, drop=drop):
+        if ev.kind == "imu":
+            est.on_imu(ev.t_us, *ev.data)
+        else:
+            est.on_pose(ev.t_us, *ev.data)
+            raw_p.append(ev.data[0] - ev.truth_pos_ned_m)
+        s = est.estimate(ev.t_us)
+        if s is not None and ev.t_us > 2_000_000 and ev.kind == "imu":
+            errs_p.append(s.pos_ned_m - ev.truth_pos_ned_m)
+            errs_v.append(s.vel_ned_m_s - ev.truth_vel_ned_m_s)
             if not est.health().ok:
                 health_bad += 1
     rmse = lambda e: float(np.sqrt(np.mean(np.sum(np.square(e), axis=1))))  # noqa: E731

@@ -65,4 +65,6 @@ class Estimator(Protocol):
 
 
 def finite(*arrays: Any) -> bool:
-    return all(a is None or bool(np.all(np.isfinite(np.asarray(a, dtype=float)))) for a in arrays)
+    """True when every given array (None skipped) holds only finite numbers."""
+    # the sum is NaN/Inf iff an element is (or on overflow, which is as unusable)
+    return all(a is None or bool(np.isfinite(np.sum(a))) for a in arrays)

@@ -93,29 +93,34 @@ class LinearESO:
         if y0 is not None:
             self.x[:, 0] = np.asarray(y0, float)
 
+    def _vec(self, v: Any) -> np.ndarray:
+        a = np.asarray(v, dtype=float)
+        return a if a.shape == (self.m,) else np.full(self.m, float(a))
+
     def update(self, y_meas: np.ndarray, u: np.ndarray, dt_s: float) -> np.ndarray:
         if dt_s <= 0.0:
             return self.x
-        y = np.broadcast_to(np.asarray(y_meas, float), (self.m,))
-        uu = np.broadcast_to(np.asarray(u, float), (self.m,))
+        y = self._vec(y_meas)
         Phi, Gamma, L = self._discrete(dt_s)
-        xbar = self.x @ Phi.T + uu[:, None] * Gamma[None, :]
+        xbar = self.x @ Phi.T + np.outer(self._vec(u), Gamma)
         self.x = xbar + L * (y - xbar[:, 0])[:, None]
         return self.x
 
     def predict(self, u: np.ndarray, dt_s: float) -> np.ndarray:
-        """Open-loop prediction (no measurement) of the chain of integrators, without changing state."""
-        x = self.x.copy()
+        """Open-loop prediction (no measurement) through the chain of integrators, state unchanged."""
         if dt_s <= 0.0:
-            return x
-        # y_n' = Delta + u, y_i' = y_{i+1}: integrate the polynomial exactly
-        uu = np.broadcast_to(np.asarray(u, float), (self.m,))
-        out = x.copy()
-        n = self.n
-        for i in range(n):
-            out[:, i] = sum(x[:, j] * dt_s ** (j - i) / _fact(j - i) for j in range(i, n)) + \
-                (x[:, n] + uu) * dt_s ** (n - i) / _fact(n - i)
-        return out
+            return self.x.copy()
+        n1 = self.n + 1
+        Phi = np.eye(n1)
+        Gamma = np.zeros(n1)
+        for i in range(self.n):
+            for j in range(i + 1, n1):
+                Phi[i, j] = dt_s ** (j - i) / _FACT[j - i]
+            Gamma[i] = dt_s ** (self.n - i) / _FACT[self.n - i]
+        return self.x @ Phi.T + np.outer(self._vec(u), Gamma)
+
+
+_FACT = (1.0, 1.0, 2.0, 6.0, 24.0, 120.0, 720.0, 5040.0, 40320.0)
 
 
 def _fact(k: int) -> float:

@@ -27,6 +27,7 @@ choice so that both can be measured (``bench/estimators.py``).
 from __future__ import annotations
 
 import bisect
+import math
 from collections.abc import Mapping
 from dataclasses import dataclass
 from typing import Any
@@ -40,6 +41,7 @@ from flightsvc.control.base import VehicleState
 from .base import EstimatorHealth, finite
 
 _CHI2_3DOF_999 = 16.266
+_G_NED = np.array([0.0, 0.0, GRAVITY_M_S2])
 
 
 @dataclass(frozen=True)
@@ -70,12 +72,12 @@ class KalmanConfig:
 
 
 def _small_rotation(rotvec: np.ndarray) -> np.ndarray:
-    ang = float(np.linalg.norm(rotvec))
+    x, y, z = float(rotvec[0]), float(rotvec[1]), float(rotvec[2])
+    ang = math.sqrt(x * x + y * y + z * z)
     if ang < 1e-12:
-        return np.array([1.0, 0.5 * rotvec[0], 0.5 * rotvec[1], 0.5 * rotvec[2]])
-    ax = rotvec / ang
-    s = np.sin(0.5 * ang)
-    return np.array([np.cos(0.5 * ang), ax[0] * s, ax[1] * s, ax[2] * s])
+        return np.array([1.0, 0.5 * x, 0.5 * y, 0.5 * z])
+    s = math.sin(0.5 * ang) / ang
+    return np.array([math.cos(0.5 * ang), x * s, y * s, z * s])
 
 
 def _slerp_toward(q: np.ndarray, q_target: np.ndarray, k: float) -> np.ndarray:
@@ -111,9 +113,11 @@ class KalmanEstimator:
         self._last_gyro = np.zeros(3)
         self._have_imu = False
         self._events: list[tuple[int, int, str, tuple]] = []  # (t_us, seq, kind, data), time-ordered
-        self._snapshots: list[tuple[int, int, tuple]] = []  # (t_us, seq, state) after applying event seq
+        self._snapshots: list[tuple[int, int, tuple]] = []  # (t_us, seq, state) after pose event seq
+        self._fg_cache: dict[int, tuple[np.ndarray, np.ndarray, np.ndarray]] = {}
         self._seq = 0
         self._fd_buf: list[tuple[int, np.ndarray]] = []
+        self._fd_cache: tuple[int, np.ndarray, float] | None = None
         self._last_pose_t_us: int | None = None
         self._now_us = 0
         self._n_pose = self._n_imu = self._n_late = self._n_rej = 0
@@ -161,7 +165,8 @@ class KalmanEstimator:
         if t_us >= self._t_us:
             self._events.append(ev)
             self._apply(ev)
-            self._snapshot(t_us)
+            if kind == "pose":
+                self._snapshot(t_us)
         else:
             self._n_late += 1
             idx = bisect.bisect_right([(e[0], e[1]) for e in self._events], (t_us, self._seq))
@@ -178,8 +183,10 @@ class KalmanEstimator:
             for e in self._events:
                 if (e[0], e[1]) > (s_t, s_seq) and e[0] >= s_t:
                     self._apply(e)
-                    self._snapshot(e[0], e[1])
-        self._prune()
+                    if e[2] == "pose":
+                        self._snapshot(e[0], e[1])
+        if len(self._events) > 64 and self._seq % 16 == 0:
+            self._prune()
 
     def _initialize(self, t_us: int, data: tuple) -> None:
         pos, q = data
@@ -227,7 +234,7 @@ class KalmanEstimator:
         dt = (t_us - self._t_us) * 1e-6
         if dt <= 0.0:
             return
-        F, G = self._FG(dt)
+        F, G, GGt = self._FG(dt)
         if self._have_imu:
             a = self._last_accel_ned
             sigma = self.cfg.accel_noise_m_s2
@@ -236,16 +243,20 @@ class KalmanEstimator:
         else:
             a = np.zeros(3)
             sigma = self.cfg.no_imu_accel_sigma_m_s2
-        Q = sigma**2 * (G @ G.T)
-        self.kf.predict(u=a.reshape(3, 1), B=G, F=F, Q=Q)
+        self.kf.predict(u=a.reshape(3, 1), B=G, F=F, Q=sigma**2 * GGt)
         self._t_us = t_us
 
-    @staticmethod
-    def _FG(dt: float) -> tuple[np.ndarray, np.ndarray]:
-        F = np.eye(6)
-        F[0, 3] = F[1, 4] = F[2, 5] = dt
-        G = np.vstack([0.5 * dt * dt * np.eye(3), dt * np.eye(3)])
-        return F, G
+    def _FG(self, dt: float) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        key = round(dt * 1e6)
+        hit = self._fg_cache.get(key)
+        if hit is None:
+            F = np.eye(6)
+            F[0, 3] = F[1, 4] = F[2, 5] = dt
+            G = np.vstack([0.5 * dt * dt * np.eye(3), dt * np.eye(3)])
+            if len(self._fg_cache) > 256:
+                self._fg_cache.clear()
+            hit = self._fg_cache[key] = (F, G, G @ G.T)
+        return hit
 
     def _apply(self, ev: tuple) -> None:
         t_us, _seq, kind, data = ev
@@ -253,7 +264,7 @@ class KalmanEstimator:
         if kind == "imu":
             f_frd, gyro = data
             self._last_gyro = gyro
-            self._last_accel_ned = R_frd2ned(self._q) @ f_frd + np.array([0.0, 0.0, GRAVITY_M_S2])
+            self._last_accel_ned = R_frd2ned(self._q) @ f_frd + _G_NED
             self._have_imu = True
             self._n_imu += 1
         else:
@@ -283,6 +294,15 @@ class KalmanEstimator:
     def _fd_velocity(self, v_kf: np.ndarray) -> np.ndarray:
         if len(self._fd_buf) < 2:
             return v_kf
+        key = self._fd_buf[-1][0]
+        if self._fd_cache is not None and self._fd_cache[0] == key:
+            v_fd, gate_base = self._fd_cache[1], self._fd_cache[2]
+            sigma_kf = np.sqrt(np.maximum(np.diag(self.kf.P)[3:], 0.0))
+            gate = self.cfg.fd_gate_sigma * np.sqrt(gate_base + sigma_kf**2)
+            if np.any(np.abs(v_fd - v_kf) > gate):
+                self._fd_fallbacks += 1
+                return v_kf
+            return v_fd
         t = np.array([b[0] for b in self._fd_buf], float) * 1e-6
         P = np.array([b[1] for b in self._fd_buf])
         tc = t - t.mean()
@@ -291,6 +311,7 @@ class KalmanEstimator:
             return v_kf
         v_fd = (tc @ (P - P.mean(axis=0))) / denom
         sigma_fd = self.cfg.pos_noise_m / np.sqrt(denom)
+        self._fd_cache = (key, v_fd, sigma_fd**2)
         sigma_kf = np.sqrt(np.maximum(np.diag(self.kf.P)[3:], 0.0))
         gate = self.cfg.fd_gate_sigma * np.sqrt(sigma_fd**2 + sigma_kf**2)
         if np.any(np.abs(v_fd - v_kf) > gate):
@@ -310,7 +331,8 @@ class KalmanEstimator:
         pos = x[:3] + x[3:] * dt + 0.5 * a * dt * dt
         v_kf = x[3:] + a * dt
         vel = v_kf if self.cfg.velocity == "filter" else self._fd_velocity(v_kf)
-        q = quat_normalize(quat_mul(self._q, _small_rotation(self._last_gyro * dt))) if self._have_imu else self._q
+        q = quat_normalize(quat_mul(self._q, _small_rotation(self._last_gyro * dt))) if (
+            self._have_imu and dt > 0.0) else self._q.copy()
         rates = self._last_gyro if self._have_imu else (self._rates_ext if self._rates_ext is not None
                                                         else np.zeros(3))
         self._v_out = vel
