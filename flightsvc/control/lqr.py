@@ -1,0 +1,219 @@
+"""``lqr`` and ``lqi``: the comparison paper's LQR and LQR-with-integral-action (sections "LQR", "LQI").
+
+Model: :func:`.model.hover_linear_model` (the paper's 12-state hover model, with the A-matrix typo fixed:
+``xdd = g theta``, ``ydd = -g phi``).  ``K`` from the continuous algebraic Riccati equation
+(``scipy.linalg.solve_continuous_are``), computed once in the constructor.
+
+Control law (paper): ``U = U_des - K (X - X_des)``, ``U_des = [m g, 0, 0, 0]``,
+``X_des = [x_r, vx_r, y_r, vy_r, z_r, vz_r, 0, 0, 0, 0, psi_r, psid_r]``; LQI adds
+``- K_I X_I`` with ``X_I' = X_des - X`` on x, y, z (the paper's ``A_bar = [[A, 0], [-C, 0]]``).
+
+Frames: the paper's ENU world / FLU body (see :mod:`.model`); horizontal errors in the heading frame so the
+psi = 0 linearization holds at any yaw (LQI integrates in the world frame and rotates the integral into the
+heading frame at use).  Torques go back to FRD.
+
+Options (not in the paper, off by default): ``acc_ff=True`` adds the reference acceleration as
+feed-forward: ``U1_des = m (g + a_z)`` and desired angles ``theta_des = a_x/g``, ``phi_des = -a_y/g``
+(heading frame) in ``X_des``.  Saturation: ``0 <= U1 <= max thrust``, ``|U2..4| <= max torque``; the LQI
+integral is clamped to ``integral_limit`` and frozen while the thrust or torques saturate (anti-windup).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+from collections.abc import Mapping, Sequence
+from typing import Any
+
+import numpy as np
+
+from firmware_profiles.frames import GRAVITY_M_S2
+
+from ._util import clip, finite, jsonable, wrap_pi
+from .base import Reference, ThrustTorques, VehicleState
+from .model import (
+    PAPER_VEHICLE,
+    NominalVehicle,
+    augment_integral,
+    hover_linear_model,
+    lqr_gain,
+    nominal_vehicle,
+    paper_reference,
+    paper_state,
+    torque_flu_to_frd,
+)
+
+PAPER_LQR_Q_DIAG: tuple[float, ...] = (449.0, 161.0, 392.0, 94.6, 486.0, 58.2, 13.1, 1.91, 310.0, 2.2, 297.0,
+                                       135.0)
+PAPER_LQR_R_DIAG: tuple[float, ...] = (0.104, 0.139, 0.033, 8.86)
+PAPER_LQI_Q_DIAG: tuple[float, ...] = (500.0, 0.196, 378.0, 75.4, 500.0, 238.0, 169.0, 1.7, 94.6, 0.015, 125.0,
+                                       234.0, 500.0, 443.0, 0.002)
+"""The paper's Q_bar diagonal (12 states + integrals of x, y, z).  The printed matrix has a spurious all-zero
+8th row; dropping it leaves exactly these 15 diagonal entries in order."""
+PAPER_LQI_R_DIAG: tuple[float, ...] = (0.313, 0.143, 0.04, 9.4)
+
+TORQUE_R_RETUNE_FACTOR = 1000.0
+"""Retuned weights = the paper's Q and thrust R, torque R entries x 1000.  With the paper's R the attitude
+poles sit at 170-660 rad/s (LQR) / 90-280 rad/s (LQI), beyond what a 100 Hz command path behind a 50 ms
+motor lag can realize: in the closed-loop test simulation the paper's weights fly only with ideal
+actuators and diverge with a 50 ms motor lag; x1000 brings the fastest pole to ~19-22 rad/s and flies
+both (tests/test_controllers.py)."""
+RETUNED_LQR_R_DIAG: tuple[float, ...] = (PAPER_LQR_R_DIAG[0],
+                                         *(r * TORQUE_R_RETUNE_FACTOR for r in PAPER_LQR_R_DIAG[1:]))
+RETUNED_LQI_R_DIAG: tuple[float, ...] = (PAPER_LQI_R_DIAG[0],
+                                         *(r * TORQUE_R_RETUNE_FACTOR for r in PAPER_LQI_R_DIAG[1:]))
+WEIGHT_SETS: dict[str, dict[str, tuple[tuple[float, ...], tuple[float, ...]]]] = {
+    "lqr": {"paper": (PAPER_LQR_Q_DIAG, PAPER_LQR_R_DIAG), "retuned": (PAPER_LQR_Q_DIAG, RETUNED_LQR_R_DIAG)},
+    "lqi": {"paper": (PAPER_LQI_Q_DIAG, PAPER_LQI_R_DIAG), "retuned": (PAPER_LQI_Q_DIAG, RETUNED_LQI_R_DIAG)},
+}
+
+_VEH_KEYS = {"mass_kg", "inertia_diag_kg_m2", "max_total_thrust_n", "max_torque_nm"}
+
+
+def _diag(values: Sequence[float], n: int, what: str) -> np.ndarray:
+    v = np.asarray(values, dtype=float).ravel()
+    if v.shape != (n,) or not np.all(np.isfinite(v)) or np.any(v < 0.0):
+        raise ValueError(f"{what}: need {n} finite non-negative diagonal entries, got {list(v)}")
+    return np.diag(v)
+
+
+class _LqBase:
+    name = ""
+    command_kind = ThrustTorques.kind
+    _integral = False
+
+    def __init__(self, profile: Any = None, *, weights: str = "retuned", q_diag: Sequence[float] | None = None,
+                 r_diag: Sequence[float] | None = None, acc_ff: bool = False, integral_limit: float = 5.0,
+                 scale_to_vehicle: bool = True, **vehicle: Any) -> None:
+        """``weights``: ``"retuned"`` (default) or ``"paper"``; ``q_diag`` / ``r_diag`` override them.
+        Weights are specified for :data:`.model.PAPER_VEHICLE`; with ``scale_to_vehicle`` R is rescaled
+        by ``(m_paper/m)^2`` (thrust) and ``(I_paper/I)^2`` (torques), which leaves the closed loop in
+        accelerations unchanged on another vehicle (identity on the paper's vehicle)."""
+        bad = set(vehicle) - _VEH_KEYS
+        if bad:
+            raise ValueError(f"{self.name}: unknown parameter(s) {sorted(bad)}")
+        sets = WEIGHT_SETS[self.name]
+        if weights not in sets:
+            raise ValueError(f"{self.name}: unknown weight set {weights!r} (known: {', '.join(sets)})")
+        self.weight_set = weights
+        q0, r0 = sets[weights]
+        if q_diag is not None or r_diag is not None:
+            self.weight_set += "+overrides"
+        self.vehicle: NominalVehicle = nominal_vehicle(profile, **vehicle)
+        n = 15 if self._integral else 12
+        self.Q = _diag(q0 if q_diag is None else q_diag, n, f"{self.name} q_diag")
+        self.R_paper_vehicle = _diag(r0 if r_diag is None else r_diag, 4, f"{self.name} r_diag")
+        if np.any(np.diag(self.R_paper_vehicle) <= 0.0):
+            raise ValueError(f"{self.name}: R must be positive definite")
+        self.scale_to_vehicle = bool(scale_to_vehicle)
+        self.R = self.R_paper_vehicle.copy()
+        if self.scale_to_vehicle:
+            ref = PAPER_VEHICLE
+            self.R[0, 0] *= (ref.mass_kg / self.vehicle.mass_kg) ** 2
+            for i in range(3):
+                self.R[i + 1, i + 1] *= (ref.inertia_diag_kg_m2[i] / self.vehicle.inertia_diag_kg_m2[i]) ** 2
+        self.A, self.B = hover_linear_model(self.vehicle.mass_kg, self.vehicle.inertia_diag_kg_m2)
+        if self._integral:
+            self.A_design, self.B_design = augment_integral(self.A, self.B)
+        else:
+            self.A_design, self.B_design = self.A, self.B
+        self.K, self.P = lqr_gain(self.A_design, self.B_design, self.Q, self.R)
+        self.acc_ff = bool(acc_ff)
+        self.integral_limit = float(integral_limit)
+        self._K12 = np.ascontiguousarray(self.K[:, :12])
+        self._KI = np.ascontiguousarray(self.K[:, 12:]) if self._integral else None
+        self._m = self.vehicle.mass_kg
+        self._tmax = self.vehicle.max_total_thrust_n
+        self._taumax = tuple(float(t) for t in self.vehicle.max_torque_nm)
+        self._xi = [0.0, 0.0, 0.0]  # world ENU integral of (ref - x), m s
+        self._err = np.zeros(12)
+        self._int: dict[str, Any] = {}
+
+    def closed_loop_eigenvalues(self) -> np.ndarray:
+        return np.linalg.eigvals(self.A_design - self.B_design @ self.K)
+
+    def reset(self, state: VehicleState, reference: Reference) -> None:
+        self._xi = [0.0, 0.0, 0.0]
+        self._int = {}
+
+    def step(self, state: VehicleState, reference: Reference, dt_s: float) -> ThrustTorques:
+        ps = paper_state(state)
+        pr = paper_reference(reference)
+        psi = ps.yaw_rad
+        c, s = math.cos(psi), math.sin(psi)
+        pos, vel = ps.pos_enu_m, ps.vel_enu_m_s
+        rp, rv, ra = pr.pos_enu_m, pr.vel_enu_m_s, pr.acc_enu_m_s2
+        ex_w, ey_w, ez = float(pos[0] - rp[0]), float(pos[1] - rp[1]), float(pos[2] - rp[2])
+        evx_w, evy_w, evz = float(vel[0] - rv[0]), float(vel[1] - rv[1]), float(vel[2] - rv[2])
+        u1_des = self._m * GRAVITY_M_S2
+        phi_des = theta_des = 0.0
+        if self.acc_ff:
+            ax_w, ay_w, az = float(ra[0]), float(ra[1]), float(ra[2])
+            u1_des = self._m * (GRAVITY_M_S2 + az)
+            theta_des = (c * ax_w + s * ay_w) / GRAVITY_M_S2
+            phi_des = -(-s * ax_w + c * ay_w) / GRAVITY_M_S2
+        p, q, r = (float(w) for w in ps.rates_flu_rad_s)
+        e = self._err
+        e[0] = c * ex_w + s * ey_w
+        e[1] = c * evx_w + s * evy_w
+        e[2] = -s * ex_w + c * ey_w
+        e[3] = -s * evx_w + c * evy_w
+        e[4] = ez
+        e[5] = evz
+        e[6] = ps.roll_rad - phi_des
+        e[7] = p
+        e[8] = ps.pitch_rad - theta_des
+        e[9] = q
+        e[10] = wrap_pi(psi - pr.yaw_rad)
+        e[11] = r - pr.yaw_rate_rad_s
+        du = self._K12 @ e
+        if self._KI is not None:
+            xi = self._xi
+            xih = np.array((c * xi[0] + s * xi[1], -s * xi[0] + c * xi[1], xi[2]))
+            du = du + self._KI @ xih
+        u1_raw = u1_des - float(du[0])
+        u2_raw, u3_raw, u4_raw = -float(du[1]), -float(du[2]), -float(du[3])
+        u1 = clip(u1_raw, 0.0, self._tmax)
+        u2 = clip(u2_raw, -self._taumax[0], self._taumax[0])
+        u3 = clip(u3_raw, -self._taumax[1], self._taumax[1])
+        u4 = clip(u4_raw, -self._taumax[2], self._taumax[2])
+        sat = (u1 != u1_raw, u2 != u2_raw, u3 != u3_raw, u4 != u4_raw)
+        if self._KI is not None and not any(sat) and dt_s > 0.0 and finite(ex_w, ey_w, ez, dt_s):
+            lim = self.integral_limit
+            self._xi = [clip(self._xi[0] - ex_w * dt_s, -lim, lim), clip(self._xi[1] - ey_w * dt_s, -lim, lim),
+                        clip(self._xi[2] - ez * dt_s, -lim, lim)]
+        self._int = {
+            "err_state_paper": [float(x) for x in e],
+            "u_paper": [u1, u2, u3, u4],
+            "sat_thrust": bool(sat[0]), "sat_torque": [bool(x) for x in sat[1:]],
+        }
+        if self._KI is not None:
+            self._int["integral_enu_m_s"] = list(self._xi)
+        return ThrustTorques(u1, torque_flu_to_frd(np.array((u2, u3, u4))))
+
+    def internals(self) -> Mapping[str, Any]:
+        return jsonable(self._int)
+
+    def config(self) -> Mapping[str, Any]:
+        return {"controller": self.name, "weight_set": self.weight_set,
+                "scale_to_vehicle": self.scale_to_vehicle,
+                "r_diag_paper_vehicle": [float(x) for x in np.diag(self.R_paper_vehicle)],
+                "q_diag": [float(x) for x in np.diag(self.Q)],
+                "r_diag": [float(x) for x in np.diag(self.R)], "acc_ff": self.acc_ff,
+                "integral_limit": self.integral_limit if self._integral else None,
+                "K": [[float(x) for x in row] for row in self.K],
+                "vehicle": dataclasses.asdict(self.vehicle)}
+
+
+class Lqr(_LqBase):
+    """LQR on the 12-state hover model (paper's Q, R; see the module doc)."""
+
+    name = "lqr"
+    _integral = False
+
+
+class Lqi(_LqBase):
+    """LQR with integral action on x, y, z (paper's Q_bar (15), R; see the module doc)."""
+
+    name = "lqi"
+    _integral = True
