@@ -331,3 +331,23 @@ def test_kernels_callable_directly():
         rb.rk4_step(x, u, params, z3, z3, z3, 0.001)
         rb.ground_contact(x, params)
     np.testing.assert_array_equal(x, x2)
+
+
+def test_batch_advance_equals_single_vehicle_runs():
+    p = with_drag(cf(), quad=(0.002, 0.002, 0.004))
+    unc = [None, Uncertainty(1.1), Uncertainty(0.9, 1.2)]
+    P = np.array([rb.pack_params(p, u) for u in unc])
+    X = np.tile(rb.initial_state(4), (3, 1))
+    X[:, 2] = -5.0
+    U = np.array([[0.6, 0.61, 0.6, 0.59], [0.7, 0.7, 0.7, 0.7], [0.0, 0.0, 0.0, 0.0]])
+    rng = np.random.default_rng(0)
+    F = rng.normal(0.0, 0.01, (3, 50, 3))
+    T = rng.normal(0.0, 1e-6, (3, 50, 3))
+    W = rng.normal(0.0, 1.0, (3, 50, 3))
+    singles = X.copy()
+    landed = np.zeros(3, dtype=np.bool_)
+    rb.advance_batch(X, U, P, F, T, W, 0.001, 50, landed)
+    for v in range(3):
+        rb.advance(singles[v], U[v], P[v], F[v], T[v], W[v], 0.001, 50)
+    np.testing.assert_array_equal(X, singles)
+    assert not landed.any()

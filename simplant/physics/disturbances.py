@@ -159,16 +159,6 @@ class ConstantWind:
         return z, z.copy(), np.tile(self.wind_ned_m_s, (k, 1))
 
 
-@njit(cache=True)
-def _ar1(y_prev: float, a: float, b: float, r: np.ndarray, out: np.ndarray) -> float:
-    """y_i = a y_{i-1} + b r_i for i = 0..k-1 into ``out``; returns the last y."""
-    y = y_prev
-    for i in range(r.shape[0]):
-        y = a * y + b * r[i]
-        out[i] = y
-    return y
-
-
 class PaperWind:
     """The PID/LQR/LQI/MPC comparison paper's gusting side wind.
 
@@ -234,25 +224,75 @@ class PaperWind:
         """Wind direction (paper frame, from x toward y) of each step of the last call."""
 
     def sample(self, t0_us: int, dt_us: int, k: int, state: np.ndarray):
-        ys = np.empty(k)
-        yd = np.empty(k)
-        r = self._rng_speed.standard_normal(k)
-        self._y_speed = _ar1(self._y_speed, self.alpha, self.std_m_s * self._gain, r, ys)
-        r = self._rng_dir.standard_normal(k)
-        self._y_dir = _ar1(self._y_dir, self.alpha, self.direction_std_rad * self._gain, r, yd)
-        speed = self.mean_m_s + ys
-        ang = self.direction_rad + yd
+        r_speed = self._rng_speed.standard_normal(k)
+        r_dir = self._rng_dir.standard_normal(k)
+        force = np.zeros((k, 3))
+        wind = np.zeros((k, 3))
+        speed = np.empty(k)
+        ang = np.empty(k)
+        self._y_speed, self._y_dir = _paper_wind_fill(
+            self._y_speed,
+            self._y_dir,
+            self.alpha,
+            self.std_m_s * self._gain,
+            self.direction_std_rad * self._gain,
+            r_speed,
+            r_dir,
+            self.mean_m_s,
+            self.direction_rad,
+            self.q_coef,
+            self.mode == "air",
+            self._idx,
+            self._sign,
+            force,
+            wind,
+            speed,
+            ang,
+        )
         self.speed_m_s = speed
         self.direction_paper_rad = ang
-        vec_paper = np.zeros((k, 3))
-        vec_paper[:, 0] = np.cos(ang)
-        vec_paper[:, 1] = np.sin(ang)
-        unit_ned = vec_paper[:, self._idx] * self._sign
-        zeros = np.zeros((k, 3))
-        if self.mode == "air":
-            return zeros, zeros.copy(), unit_ned * speed[:, None]
-        f = self.q_coef * speed * np.abs(speed)
-        return unit_ned * f[:, None], zeros, zeros.copy()
+        return force, np.zeros((k, 3)), wind
+
+
+@njit(cache=True)
+def _paper_wind_fill(
+    y_speed,
+    y_dir,
+    a,
+    b_speed,
+    b_dir,
+    r_speed,
+    r_dir,
+    mean,
+    dir0,
+    q_coef,
+    air,
+    idx,
+    sign,
+    force,
+    wind,
+    speed,
+    ang,
+):
+    """AR(1) speed and direction per step, then the paper's force (or the air velocity) in NED."""
+    v = np.zeros(3)
+    for i in range(r_speed.shape[0]):
+        y_speed = a * y_speed + b_speed * r_speed[i]
+        y_dir = a * y_dir + b_dir * r_dir[i]
+        sp = mean + y_speed
+        d = dir0 + y_dir
+        speed[i] = sp
+        ang[i] = d
+        v[0] = math.cos(d)
+        v[1] = math.sin(d)
+        mag = sp if air else q_coef * sp * abs(sp)
+        for j in range(3):
+            val = v[idx[j]] * sign[j] * mag
+            if air:
+                wind[i, j] = val
+            else:
+                force[i, j] = val
+    return y_speed, y_dir
 
 
 class SsaSchedule:

@@ -172,7 +172,7 @@ class PlantSim:
                 self._zeros_k = np.zeros((k, 3))
                 self._buf_k = k
             return f, t, self._zeros_k
-        f, t, w = self.disturbance.sample(self.t_us, self.dt_us, k, self._x)
+        f, t, w = self.disturbance.sample(self.t_us, self.dt_us, k, self.state)
         f = np.ascontiguousarray(f, dtype=float) + self._hook_force_ned_n
         t = np.ascontiguousarray(t, dtype=float) + self._hook_torque_frd_nm
         w = np.ascontiguousarray(w, dtype=float)

@@ -77,6 +77,7 @@ __all__ = [
     "ROTOR_STRIDE",
     "STATE",
     "advance",
+    "advance_batch",
     "command_for_thrust",
     "ground_contact",
     "initial_state",
@@ -496,3 +497,25 @@ def advance(x, u_cmd, params, forces_ned_n, torques_frd_nm, winds_ned_m_s, dt_s,
         rk4_step_ws(x, u_cmd, params, forces_ned_n[i], torques_frd_nm[i], winds_ned_m_s[i], dt_s, work)
         landed = ground_contact(x, params)
     return landed
+
+
+@njit(cache=True)
+def advance_batch(X, U, P, forces_ned_n, torques_frd_nm, winds_ned_m_s, dt_s, k, landed_out):
+    """Batched form: ``N`` independent vehicles of the same rotor count, ``k`` steps each, in place.
+
+    ``X`` (N, nx) states, ``U`` (N, n) commands, ``P`` (N, n_params) parameter vectors (vehicles may
+    differ, e.g. Monte-Carlo uncertainty), ``forces_ned_n``/``torques_frd_nm``/``winds_ned_m_s`` (N, k, 3);
+    ``landed_out`` (N,) bool receives each vehicle's ``landed`` after its last step.  Serial over vehicles
+    (the machine's cores are shared); one Python call for the whole batch.
+    """
+    nv = X.shape[0]
+    work = np.empty(6 * X.shape[1] + 6)
+    for v in range(nv):
+        x = X[v]
+        landed = False
+        for i in range(k):
+            rk4_step_ws(
+                x, U[v], P[v], forces_ned_n[v, i], torques_frd_nm[v, i], winds_ned_m_s[v, i], dt_s, work
+            )
+            landed = ground_contact(x, P[v])
+        landed_out[v] = landed

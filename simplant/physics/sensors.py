@@ -17,6 +17,7 @@ from dataclasses import dataclass
 from typing import TYPE_CHECKING, Any, Protocol, runtime_checkable
 
 import numpy as np
+from numba import njit
 
 from firmware_profiles.frames import quat_mul
 
@@ -57,16 +58,7 @@ class Sensor(Protocol):
 
 def rotvec_to_quat(rv: np.ndarray) -> np.ndarray:
     """Unit quaternion [w, x, y, z] of a rotation vector (axis * angle, rad)."""
-    ang = math.sqrt(float(rv[0] * rv[0] + rv[1] * rv[1] + rv[2] * rv[2]))
-    q = np.empty(4)
-    if ang < 1e-12:
-        q[0] = 1.0
-        q[1:] = 0.5 * rv
-        return q / np.linalg.norm(q)
-    s = math.sin(0.5 * ang) / ang
-    q[0] = math.cos(0.5 * ang)
-    q[1:] = s * rv
-    return q
+    return _rotvec_to_quat(np.ascontiguousarray(rv, dtype=float))
 
 
 def _vec3(v: Any, what: str) -> np.ndarray:
@@ -93,9 +85,13 @@ class _VecSensor:
         return x[self._slice]
 
     def measure(self, x: np.ndarray, specific_force_frd_m_s2: np.ndarray) -> np.ndarray:
-        out = self._true(x, specific_force_frd_m_s2) + self.bias
         if self.noise_std > 0.0:
-            out = out + self.noise_std * self.rng.standard_normal(3)
+            out = self.rng.standard_normal(3)
+            out *= self.noise_std
+            out += self.bias
+        else:
+            out = self.bias.copy()
+        out += self._true(x, specific_force_frd_m_s2)
         return out
 
 
@@ -145,8 +141,34 @@ class AttitudeSensor:
         q = np.ascontiguousarray(x[IX_Q : IX_Q + 4], dtype=float)
         if self.noise_std == 0.0:
             return q.copy()
-        dq = rotvec_to_quat(self.noise_std * self.rng.standard_normal(3))
-        return quat_mul(q, dq)
+        rv = self.rng.standard_normal(3)
+        rv *= self.noise_std
+        return _perturb_quat(q, rv)
+
+
+@njit(cache=True)
+def _rotvec_to_quat(rv: np.ndarray) -> np.ndarray:
+    ang = math.sqrt(rv[0] * rv[0] + rv[1] * rv[1] + rv[2] * rv[2])
+    q = np.empty(4)
+    if ang < 1e-12:
+        q[0] = 1.0
+        for i in range(3):
+            q[i + 1] = 0.5 * rv[i]
+        n = math.sqrt(q[0] * q[0] + q[1] * q[1] + q[2] * q[2] + q[3] * q[3])
+        for i in range(4):
+            q[i] /= n
+        return q
+    s = math.sin(0.5 * ang) / ang
+    q[0] = math.cos(0.5 * ang)
+    for i in range(3):
+        q[i + 1] = s * rv[i]
+    return q
+
+
+@njit(cache=True)
+def _perturb_quat(q: np.ndarray, rv_frd: np.ndarray) -> np.ndarray:
+    """q * exp(rv/2): the attitude rotated by the small body-frame rotation vector ``rv_frd``."""
+    return quat_mul(q, _rotvec_to_quat(rv_frd))
 
 
 SENSORS: dict[str, type] = {
