@@ -1,0 +1,385 @@
+"""FlightService: the Python API for offboard mission scripts.
+
+::
+
+    async with FlightService.connect("udp://:14540", profile="crazyflie21") as svc:
+        await svc.takeoff(1.0)
+        result = await svc.follow("spiral", controller="lqi")
+        await svc.land()
+
+    async with FlightService.simulate(profile="quad_1p25kg", clock="lockstep", wind="paper", seed=1,
+                                      log="run.mcap") as svc:
+        ...
+
+``simulate`` starts simplant as a companion process (``python -m simplant serve ...``) on a free port and
+stops it afterwards (it also dies with us: PR_SET_PDEATHSIG).  With ``log=`` everything goes to an MCAP
+file: every telemetry message, setpoints, reference, estimate, controller internals, loop timing, events,
+poses and the run metadata; the log is flushed at least twice a second and closed on every exit path.
+"""
+
+from __future__ import annotations
+
+import asyncio
+import contextlib
+import os
+import signal
+import subprocess
+import sys
+import tempfile
+from collections.abc import Mapping
+from pathlib import Path
+from typing import Any
+
+from flightsvc.errors import ConfigError, ConnectionTimeout, FlightServiceError
+from flightsvc.link import MavCodec, UdpLink, make_link, parse_url
+from flightsvc.offboard import ControlRunner, FollowResult, OffboardSession, RunnerConfig
+from flightsvc.vehicle import VehicleSession
+
+__all__ = ["CompanionSimplant", "FlightService", "FollowResult", "RunnerConfig", "load_profile_or_error",
+           "make_trajectory_or_error"]
+
+
+def versions() -> dict[str, str]:
+    out: dict[str, str] = {"python": sys.version.split()[0]}
+    for mod in ("flightsvc", "numpy", "scipy", "pymavlink", "mcap", "numba"):
+        try:
+            from importlib.metadata import version
+
+            out[mod] = version(mod)
+        except Exception:
+            continue
+    return out
+
+
+def load_profile_or_error(profile: Any) -> Any:
+    from firmware_profiles import ProfileError, list_profiles, load_profile
+    from firmware_profiles.schema import Profile
+
+    if isinstance(profile, Profile):
+        return profile
+    try:
+        return load_profile(profile)
+    except ProfileError as e:
+        msg = str(e)
+        if "known" not in msg and os.sep not in str(profile):
+            msg += f" (known profiles: {', '.join(list_profiles())})"
+        raise ConfigError(msg) from None
+    except FileNotFoundError:
+        raise ConfigError(f"unknown profile {profile!r} (known: {', '.join(list_profiles())})") from None
+
+
+def make_trajectory_or_error(spec: Any, start_pos_ned_m: Any, duration_s: float | None = None) -> Any:
+    """A trajectory object (``sample(t_s) -> Reference``, ``duration_s``) from a spec string
+    ``NAME:key=value,...`` or an object that already is one."""
+    if hasattr(spec, "sample") and hasattr(spec, "duration_s"):
+        return spec
+    try:
+        from flightsvc.trajectories import make_trajectory
+    except ImportError as e:  # pragma: no cover - until trajectories land
+        raise ConfigError(f"trajectories are not available: {e}") from None
+    kw: dict[str, Any] = {}
+    if duration_s is not None:
+        kw["duration_s"] = duration_s
+    try:
+        return make_trajectory(str(spec), start_pos_ned_m, **kw)
+    except (ValueError, KeyError, TypeError) as e:
+        raise ConfigError(f"trajectory {spec!r}: {e}") from None
+
+
+def make_controller_or_error(name: str, profile: Any, params: Mapping[str, Any] | None = None) -> Any:
+    from flightsvc.control import make_controller
+
+    if hasattr(name, "step") and hasattr(name, "command_kind"):
+        return name
+    try:
+        return make_controller(str(name), profile, **dict(params or {}))
+    except (ValueError, KeyError, TypeError) as e:
+        raise ConfigError(str(e)) from None
+
+
+def make_estimator_or_error(name: Any, profile: Any) -> Any:
+    if hasattr(name, "estimate") and hasattr(name, "on_pose"):
+        return name
+    from flightsvc.estimation import make_estimator
+
+    try:
+        return make_estimator(str(name), profile)
+    except (ValueError, KeyError, TypeError) as e:
+        raise ConfigError(str(e)) from None
+
+
+def _set_pdeathsig() -> None:  # pragma: no cover - runs in the child
+    try:
+        import ctypes
+
+        libc = ctypes.CDLL("libc.so.6", use_errno=True)
+        libc.prctl(1, signal.SIGTERM)  # PR_SET_PDEATHSIG: die with the service
+    except Exception:
+        pass
+
+
+class CompanionSimplant:
+    """A ``simplant serve`` process sending to our UDP port (started after we listen)."""
+
+    def __init__(self, profile: str, port: int, *, clock: str = "lockstep", wind: str | None = None,
+                 seed: int = 0, speed: float | None = None, extra_args: tuple[str, ...] = ()) -> None:
+        self.args = ["serve", "--profile", profile, "--mavlink", f"udp://127.0.0.1:{port}", "--clock", clock,
+                     "--seed", str(int(seed))]
+        if wind:
+            self.args += ["--wind", str(wind)]
+        if speed is not None:
+            self.args += ["--speed", str(speed)]
+        self.args += list(extra_args)
+        self.proc: subprocess.Popen[bytes] | None = None
+        self._stderr: Any = None
+
+    def start(self) -> None:
+        root = Path(__file__).resolve().parent.parent
+        if (root / "simplant" / "__main__.py").exists():
+            cmd = [sys.executable, "-m", "simplant", *self.args]
+        else:
+            cmd = [sys.executable, "-c", "import sys; from simplant.cli import main; sys.exit(main())", *self.args]
+        self._stderr = tempfile.TemporaryFile()  # noqa: SIM115 -- closed in stop()
+        env = dict(os.environ)
+        env.setdefault("PYTHONUNBUFFERED", "1")
+        self.proc = subprocess.Popen(cmd, stdin=subprocess.DEVNULL, stdout=subprocess.DEVNULL,
+                                     stderr=self._stderr, preexec_fn=_set_pdeathsig, env=env)
+
+    def failure(self) -> str | None:
+        """If the process has exited: its last stderr line."""
+        if self.proc is None or self.proc.poll() is None:
+            return None
+        return f"simplant exited with status {self.proc.returncode}: {self.stderr_tail() or 'no output'}"
+
+    def stderr_tail(self) -> str:
+        if self._stderr is None:
+            return ""
+        try:
+            self._stderr.seek(0)
+            lines = [ln for ln in self._stderr.read().decode(errors="replace").splitlines() if ln.strip()]
+        except (OSError, ValueError):
+            return ""
+        return lines[-1].strip() if lines else ""
+
+    def stop(self, timeout_s: float = 3.0) -> None:
+        p = self.proc
+        if p is not None and p.poll() is None:
+            p.send_signal(signal.SIGINT)
+            try:
+                p.wait(timeout_s)
+            except subprocess.TimeoutExpired:
+                p.kill()
+                p.wait(timeout_s)
+        if self._stderr is not None:
+            with contextlib.suppress(Exception):
+                self._stderr.close()
+            self._stderr = None
+
+
+class FlightService:
+    """An offboard flight service for one vehicle (see the module doc).  Use ``async with``."""
+
+    def __init__(self, url: str | None, profile: Any, *, clock: str = "realtime", log: str | os.PathLike[str] |
+                 None = None, metadata: Mapping[str, Any] | None = None, connect_timeout_s: float = 10.0,
+                 companion: CompanionSimplant | None = None, sim_options: Mapping[str, Any] | None = None,
+                 calibration: Any = None) -> None:
+        if clock not in ("realtime", "lockstep"):
+            raise ConfigError(f"clock must be 'realtime' or 'lockstep', got {clock!r}")
+        self.profile = load_profile_or_error(profile)
+        if url is not None:
+            parse_url(url)  # a bad URL fails here, before any I/O
+        self.url = url
+        self.clock = clock
+        self.log_path = Path(log) if log is not None else None
+        if self.log_path is not None and not self.log_path.parent.exists():
+            raise ConfigError(f"log directory does not exist: {self.log_path.parent}")
+        self.metadata: dict[str, Any] = dict(metadata or {})
+        self.connect_timeout_s = connect_timeout_s
+        self._sim_options = dict(sim_options or {})
+        self.companion = companion
+        self.calibration = calibration
+        self.vehicle: VehicleSession | None = None
+        self.log: Any = None
+        self.results: list[FollowResult] = []
+        self._run_md: dict[str, Any] = {}
+
+    # ------------------------------------------------------------------ constructors
+    @classmethod
+    def connect(cls, url: str = "udp://:14540", profile: Any = "crazyflie21", *, clock: str = "realtime",
+                log: str | os.PathLike[str] | None = None, **kw: Any) -> FlightService:
+        """A service for a vehicle at ``url`` (MAVSDK form).  ``clock="lockstep"`` for a lockstep simplant."""
+        return cls(url, profile, clock=clock, log=log, **kw)
+
+    @classmethod
+    def simulate(cls, profile: Any = "crazyflie21", *, clock: str = "lockstep", wind: str | None = None,
+                 seed: int = 0, speed: float | None = None, log: str | os.PathLike[str] | None = None,
+                 simplant_args: tuple[str, ...] = (), **kw: Any) -> FlightService:
+        """A service flying a simplant companion process it starts (and stops after)."""
+        svc = cls(None, profile, clock=clock, log=log,
+                  sim_options={"wind": wind, "seed": seed, "speed": speed, "extra_args": tuple(simplant_args)},
+                  **kw)
+        return svc
+
+    # ------------------------------------------------------------------ lifecycle
+    async def __aenter__(self) -> FlightService:
+        try:
+            await self._open()
+        except BaseException:
+            await self._close()
+            raise
+        return self
+
+    async def __aexit__(self, *exc: object) -> None:
+        await self._close()
+
+    async def _open(self) -> None:
+        md = {"profile": self.profile.name, "clock": self.clock, "versions": versions(),
+              "connect": self.url or "simplant companion"}
+        if self.url is None:
+            md["disturbance"] = self._sim_options.get("wind") or "none"
+            md["seed"] = self._sim_options.get("seed", 0)
+        md.update(self.metadata)
+        self._run_md = md
+        if self.log_path is not None:
+            from flightsvc.telemetry import McapLogWriter
+
+            try:
+                self.log = McapLogWriter.open(self.log_path, md)
+            except OSError as e:
+                raise ConfigError(f"cannot write log {self.log_path}: {e.strerror or e}") from None
+        if self.url is None:
+            link = UdpLink(parse_url("udpin://127.0.0.1:0"), MavCodec())
+            await link.open()
+            addr = link.local_address
+            assert addr is not None
+            o = self._sim_options
+            self.companion = CompanionSimplant(self.profile.path or self.profile.name, addr[1], clock=self.clock,
+                                               wind=o.get("wind"), seed=int(o.get("seed") or 0),
+                                               speed=o.get("speed"), extra_args=tuple(o.get("extra_args", ())))
+            self.companion.start()
+            self.vehicle = VehicleSession(link, clock=self.clock, connect_timeout_s=self.connect_timeout_s)
+            opener = asyncio.create_task(self.vehicle.open())
+            while not opener.done():
+                await asyncio.wait({opener}, timeout=0.2)
+                fail = self.companion.failure()
+                if fail is not None and not opener.done():
+                    opener.cancel()
+                    with contextlib.suppress(BaseException):
+                        await opener
+                    raise FlightServiceError(fail)
+            try:
+                opener.result()
+            except ConnectionTimeout:
+                fail = self.companion.failure() or self.companion.stderr_tail()
+                raise ConnectionTimeout(f"the simplant companion did not answer within "
+                                        f"{self.connect_timeout_s:.0f} s{': ' + fail if fail else ''}") from None
+        else:
+            link = make_link(self.url, MavCodec())
+            self.vehicle = VehicleSession(link, clock=self.clock, connect_timeout_s=self.connect_timeout_s)
+            await self.vehicle.open()
+        if self.log is not None:
+            self.vehicle.add_tap(self._log_message)
+        md["vehicle"] = {"sysid": self.vehicle.target_system, "compid": self.vehicle.target_component,
+                         "autopilot": self.vehicle.autopilot, "simplant": self.vehicle.is_simplant}
+
+    async def _close(self) -> None:
+        try:
+            if self.vehicle is not None:
+                with contextlib.suppress(Exception):
+                    await self.vehicle.close()
+        finally:
+            try:
+                if self.companion is not None:
+                    self.companion.stop()
+            finally:
+                if self.log is not None:
+                    with contextlib.suppress(Exception):
+                        self.log.close()
+
+    def _log_message(self, msg: Any, t_us: int | None) -> None:
+        t = t_us if t_us is not None else self.vehicle.vehicle_t_us  # type: ignore[union-attr]
+        d: dict[str, Any] = {"t_us": t}
+        for f in msg.get_fieldnames():
+            d[f] = getattr(msg, f)
+        self.log.write("/mavlink/" + msg.get_type(), t, d)
+
+    def _event(self, kind: str, text: str = "") -> None:
+        if self.log is not None and self.vehicle is not None:
+            self.log.event(self.vehicle.vehicle_t_us, kind, text)
+
+    def _require(self) -> VehicleSession:
+        if self.vehicle is None:
+            raise FlightServiceError("the service is not connected (use 'async with')")
+        return self.vehicle
+
+    # ------------------------------------------------------------------ missions
+    async def takeoff(self, alt_m: float = 1.0, **kw: Any) -> None:
+        v = self._require()
+        self._event("takeoff_start", f"{alt_m:.2f} m")
+        try:
+            await v.takeoff(alt_m, **kw)
+        except FlightServiceError as e:
+            self._event("error", f"takeoff: {e}")
+            raise
+
+    async def land(self, **kw: Any) -> None:
+        v = self._require()
+        self._event("land_start", "")
+        try:
+            await v.land(**kw)
+        except FlightServiceError as e:
+            self._event("error", f"land: {e}")
+            raise
+        self._event("landed", "")
+
+    async def hold(self) -> None:
+        await self._require().hold()
+
+    async def follow(self, trajectory: Any, controller: Any = "lqi", *, duration_s: float | None = None,
+                     rate_hz: float = 100.0, estimator: Any = "vehicle",
+                     controller_params: Mapping[str, Any] | None = None,
+                     config: RunnerConfig | None = None) -> FollowResult:
+        """Fly ``trajectory`` (a spec ``NAME:key=value,...`` or a trajectory object, started at the current
+        position) with ``controller`` in OFFBOARD, then hold; returns why it ended."""
+        v = self._require()
+        from flightsvc.actuation import ThrustMapping
+
+        ctrl = make_controller_or_error(controller, self.profile, controller_params)
+        est = make_estimator_or_error(estimator, self.profile)
+        pos = v.position()
+        if pos is None:
+            with contextlib.suppress(FlightServiceError):
+                await v.wait_for(lambda m: v.position() is not None, 5.0, what="a position")
+            pos = v.position()
+        if pos is None:
+            raise FlightServiceError("no position from the vehicle (LOCAL_POSITION_NED / ODOMETRY)")
+        traj = make_trajectory_or_error(trajectory, pos.pos_ned_m, duration_s)
+        cfg = config or RunnerConfig(rate_hz=rate_hz, duration_s=duration_s)
+        runner = ControlRunner(v, ctrl, ThrustMapping(self.profile, self.calibration), est, self.log, cfg.rate_hz)
+        if self.log is not None:
+            md = dict(self._run_md)
+            md.update({"controller": getattr(ctrl, "name", str(controller)),
+                       "controller_config": _safe(ctrl.config), "gains": _safe(ctrl.config),
+                       "estimator": getattr(est, "name", str(estimator)), "estimator_config": _safe(est.config),
+                       "trajectory": str(getattr(traj, "spec", trajectory) if not isinstance(trajectory, str)
+                                         else trajectory),
+                       "trajectory_params": _safe(getattr(traj, "params", None)),
+                       "duration_s": float(cfg.duration_s if cfg.duration_s is not None else traj.duration_s),
+                       "rate_hz": cfg.rate_hz, "thrust_mapping": runner.mapping.source})
+            md.update(self.metadata)
+            self._run_md = md
+            self.log.add_metadata("run", md)
+        session = OffboardSession(v, runner, traj, cfg, self.log)
+        result = await session.follow()
+        self.results.append(result)
+        if self.log is not None:
+            self.log.add_metadata("result", result.as_dict())
+        return result
+
+
+def _safe(f: Any) -> Any:
+    try:
+        return dict(f()) if callable(f) else f
+    except Exception:
+        return None
+

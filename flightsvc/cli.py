@@ -1,0 +1,229 @@
+"""The ``flightsvc`` command line.
+
+* ``flightsvc fly --profile P --controller C --trajectory T [--duration S] [--wind W] [--seed N]
+  [--clock lockstep|realtime] [--log run.mcap] [--connect URL]``: without ``--connect`` it starts simplant
+  as a companion process (and stops it after); takes off, flies the trajectory in OFFBOARD, holds, lands,
+  and prints a summary computed from the log (flightsvc.analysis).
+* ``flightsvc analyze`` / ``flightsvc compare``: flightsvc.analysis.cli.
+* ``flightsvc demo [--out DIR]``: the rose petal on quad_1p25kg with LQI and with the PX4 baseline.
+
+Errors a user can make give one line on stderr and a non-zero exit (2: bad input / no vehicle; 1: the
+flight did not complete; 130/143: interrupted), never a traceback (``FLIGHTSVC_DEBUG=1`` shows it).
+"""
+
+from __future__ import annotations
+
+import argparse
+import asyncio
+import contextlib
+import os
+import signal
+import sys
+import tempfile
+import traceback
+from collections.abc import Callable, Coroutine, Sequence
+from pathlib import Path
+from typing import Any
+
+from flightsvc.errors import ConfigError, FlightServiceError
+
+EXIT_FLIGHT_INCOMPLETE = 1
+EXIT_USAGE = 2
+
+
+class _Interrupted(Exception):
+    def __init__(self, signum: int) -> None:
+        self.signum = signum
+        super().__init__(signal.Signals(signum).name)
+
+
+def run_async(main: Callable[[], Coroutine[Any, Any, int]]) -> int:
+    """Run ``main()`` with SIGINT/SIGTERM cancelling it (so every ``finally`` -- log close -- runs)."""
+    got: list[int] = []
+
+    async def wrapper() -> int:
+        loop = asyncio.get_running_loop()
+        task = asyncio.current_task()
+        assert task is not None
+
+        def on_signal(signum: int) -> None:
+            got.append(signum)
+            task.cancel()
+
+        for s in (signal.SIGINT, signal.SIGTERM):
+            with contextlib.suppress(NotImplementedError, RuntimeError):
+                loop.add_signal_handler(s, on_signal, s)
+        try:
+            return await main()
+        except asyncio.CancelledError:
+            if got:
+                raise _Interrupted(got[0]) from None
+            raise
+
+    return asyncio.run(wrapper())
+
+
+def _validate_fly(args: argparse.Namespace) -> Any:
+    """Check profile, controller, trajectory and URL before any process or socket is started."""
+    from flightsvc.api import load_profile_or_error, make_controller_or_error, make_trajectory_or_error
+    from flightsvc.link import parse_url
+
+    profile = load_profile_or_error(args.profile)
+    make_controller_or_error(args.controller, profile)
+    make_trajectory_or_error(args.trajectory, (0.0, 0.0, -1.0), args.duration)
+    if args.connect:
+        parse_url(args.connect)
+    if args.duration is not None and not args.duration > 0:
+        raise ConfigError(f"--duration must be positive, got {args.duration}")
+    if args.log:
+        d = Path(args.log).resolve().parent
+        if not d.exists():
+            raise ConfigError(f"log directory does not exist: {d}")
+    return profile
+
+
+async def fly_once(*, profile: str, controller: str, trajectory: str, log: str | os.PathLike[str],
+                   duration_s: float | None = None, wind: str | None = None, seed: int = 0,
+                   clock: str = "lockstep", connect: str | None = None, altitude_m: float = 1.0,
+                   rate_hz: float = 100.0, estimator: str = "vehicle", connect_timeout_s: float = 15.0,
+                   land: bool = True, metadata: dict[str, Any] | None = None) -> Any:
+    """One full mission (takeoff, follow, hold, land) into ``log``; returns the FollowResult."""
+    from flightsvc.api import FlightService
+
+    md = {"trajectory": trajectory, "controller": controller, "disturbance": wind or "none", "seed": seed,
+          **(metadata or {})}
+    if connect:
+        svc = FlightService.connect(connect, profile, clock=clock, log=log, metadata=md,
+                                    connect_timeout_s=connect_timeout_s)
+    else:
+        svc = FlightService.simulate(profile, clock=clock, wind=wind, seed=seed, log=log, metadata=md,
+                                     connect_timeout_s=connect_timeout_s)
+    async with svc:
+        await svc.takeoff(altitude_m)
+        result = await svc.follow(trajectory, controller, duration_s=duration_s, rate_hz=rate_hz,
+                                  estimator=estimator)
+        if land and result.reason != "heartbeat_lost":
+            await svc.land()
+    return result
+
+
+def _summary(metrics: dict[str, Any], result: Any) -> str:
+    def f(key: str, scale: float = 1.0, fmt: str = "{:.4f}") -> str:
+        v = metrics.get(key)
+        return "-" if v is None else fmt.format(v * scale)
+
+    lines = [
+        f"result: {result.reason} ({result.text})",
+        f"rmse_m: x {f('rmse_x_m')}  y {f('rmse_y_m')}  z {f('rmse_z_m')}  3d {f('rmse_3d_m')}",
+        f"max_err_m: {f('max_err_m')}   mean_err_m: {f('mean_err_m')}",
+        f"step_us: p50 {f('step_p50_us', fmt='{:.1f}')}  p99 {f('step_p99_us', fmt='{:.1f}')}   "
+        f"jitter_p99_us: {f('jitter_p99_us', fmt='{:.1f}')}",
+    ]
+    return "\n".join(lines)
+
+
+def cmd_fly(args: argparse.Namespace) -> int:
+    _validate_fly(args)
+    tmp = None
+    log = args.log
+    if not log:
+        fd, tmp = tempfile.mkstemp(suffix=".mcap", prefix="flightsvc_")
+        os.close(fd)
+        log = tmp
+    try:
+        result = run_async(lambda: fly_once(
+            profile=args.profile, controller=args.controller, trajectory=args.trajectory, log=log,
+            duration_s=args.duration, wind=args.wind, seed=args.seed, clock=args.clock, connect=args.connect,
+            altitude_m=args.altitude, rate_hz=args.rate, estimator=args.estimator,
+            connect_timeout_s=args.timeout))
+        from flightsvc.analysis import analyze
+
+        try:
+            metrics = analyze(log)
+        except Exception as e:  # the flight happened; a log that cannot be analysed is not a crash
+            metrics = {}
+            print(f"flightsvc fly: warning: cannot analyse the log: {e}", file=sys.stderr)
+        print(_summary(metrics, result))
+        if args.log:
+            print(f"log: {args.log}")
+        return 0 if result.completed else EXIT_FLIGHT_INCOMPLETE
+    finally:
+        if tmp is not None:
+            with contextlib.suppress(OSError):
+                os.unlink(tmp)
+
+
+def cmd_demo(args: argparse.Namespace) -> int:
+    from flightsvc.demo import run_demo
+
+    out = Path(args.out)
+    if out.exists() and not out.is_dir():
+        raise ConfigError(f"--out {out} is not a directory")
+    out.mkdir(parents=True, exist_ok=True)
+    files = run_async(lambda: run_demo(out, duration_s=args.duration))
+    for p in files:
+        print(f"written: {p}")
+    return 0
+
+
+def build_parser() -> argparse.ArgumentParser:
+    p = argparse.ArgumentParser(prog="flightsvc", description="MAVLink offboard flight-control service")
+    sub = p.add_subparsers(dest="command", required=True)
+    f = sub.add_parser("fly", help="take off, fly a trajectory with a controller, hold, land; print a summary")
+    f.add_argument("--profile", default="crazyflie21", help="vehicle profile (default crazyflie21)")
+    f.add_argument("--controller", default="lqi", help="px4, pid, lqr, lqi, ... (default lqi)")
+    f.add_argument("--trajectory", default="hover", help="NAME[:key=value,...] (default hover)")
+    f.add_argument("--duration", type=float, default=None, help="trajectory seconds (default: its own)")
+    f.add_argument("--wind", default=None, help="simplant disturbance name (companion only)")
+    f.add_argument("--seed", type=int, default=0, help="simplant seed (companion only)")
+    f.add_argument("--clock", choices=["lockstep", "realtime"], default=None,
+                   help="lockstep (default with the companion) or realtime (default with --connect)")
+    f.add_argument("--log", default=None, help="MCAP log file to write (default: a temporary file)")
+    f.add_argument("--connect", default=None, help="vehicle URL, e.g. udp://:14540 (default: start simplant)")
+    f.add_argument("--altitude", type=float, default=1.0, help="takeoff altitude in m (default 1.0)")
+    f.add_argument("--rate", type=float, default=100.0, help="control rate in Hz (default 100)")
+    f.add_argument("--estimator", default="vehicle", help="vehicle, kalman, eso (default vehicle)")
+    f.add_argument("--timeout", type=float, default=15.0, help="seconds to wait for the vehicle (default 15)")
+    f.set_defaults(func=cmd_fly)
+    d = sub.add_parser("demo", help="rose petal on quad_1p25kg with LQI and PX4: logs, plot, table")
+    d.add_argument("--out", default=".", help="output directory (default: current directory)")
+    d.add_argument("--duration", type=float, default=None, help="trajectory seconds (default: the rose's 30 s)")
+    d.set_defaults(func=cmd_demo)
+    try:
+        from flightsvc.analysis.cli import register
+    except ImportError:  # pragma: no cover
+        pass
+    else:
+        register(sub)
+    return p
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    parser = build_parser()
+    args = parser.parse_args(argv)
+    if getattr(args, "command", None) == "fly" and args.clock is None:
+        args.clock = "realtime" if args.connect else "lockstep"
+    prog = f"flightsvc {args.command}"
+    try:
+        return int(args.func(args))
+    except _Interrupted as e:
+        print(f"{prog}: interrupted ({e}); log closed", file=sys.stderr)
+        return 128 + e.signum
+    except KeyboardInterrupt:
+        print(f"{prog}: interrupted", file=sys.stderr)
+        return 130
+    except (FlightServiceError, ValueError, OSError) as e:
+        if os.environ.get("FLIGHTSVC_DEBUG"):
+            traceback.print_exc()
+        msg = (str(e).splitlines() or [type(e).__name__])[0]
+        print(f"{prog}: error: {msg}", file=sys.stderr)
+        return EXIT_USAGE
+    except Exception as e:  # a bug: still one line (FLIGHTSVC_DEBUG=1 for the traceback)
+        if os.environ.get("FLIGHTSVC_DEBUG"):
+            traceback.print_exc()
+        print(f"{prog}: internal error: {type(e).__name__}: {e}", file=sys.stderr)
+        return 3
+
+
+if __name__ == "__main__":  # pragma: no cover
+    sys.exit(main())

@@ -1,0 +1,601 @@
+"""OffboardSession + ControlRunner: fly a trajectory in PX4's OFFBOARD mode (I/O glue around pure parts).
+
+``ControlRunner.tick(t_us)`` is one control step: the estimator's state at ``t_us`` and the trajectory's
+reference -> ``controller.step`` -> the command's MAVLink setpoint (position/velocity/acceleration target,
+attitude + thrust, body rates + thrust, or -- simplant's extension -- per-motor commands from thrust +
+torques), stamped ``t_us``.  It measures the step's compute time and the loop period; a step that raises or
+returns non-finite numbers is replaced by a position-hold setpoint at the current position (event
+``fallback``), and the runner keeps holding (``controller.reset`` before any resume).
+
+``OffboardSession.follow()`` applies PX4's offboard rules around it:
+
+1. stream hold setpoints for ``prestream_s`` (> 1 s) of vehicle time, then ask for OFFBOARD;
+2. once the commander's verdict (PX4's second COMMAND_ACK, or the heartbeat) says OFFBOARD, run the
+   controller on the trajectory for its duration, at a fixed rate on absolute deadlines;
+3. notice being thrown out (a heartbeat showing another mode: failsafe or a user's mode change, loss of
+   heartbeat, disarm) and stop streaming at once;
+4. at the end hold the last reference point, switch to AUTO_LOITER and stop streaming;
+
+and returns a :class:`FollowResult` saying why it ended.
+
+Clocks: in ``lockstep`` every tick runs synchronously in the link's receive callback on the vehicle's
+end-of-frame marker ``t_k`` and the setpoint stamped ``t_k`` is the grant of the next frame (without a
+setpoint -- stream cut -- the runner grants with SYSTEM_TIME), so a run is deterministic.  In ``realtime``
+a task follows ``time.monotonic()``: it sleeps to just before each absolute deadline and spins the rest.
+"""
+
+from __future__ import annotations
+
+import asyncio
+import contextlib
+import math
+import time
+from collections.abc import Mapping
+from dataclasses import dataclass
+from typing import Any
+
+import numpy as np
+
+from firmware_profiles.frames import GRAVITY_M_S2, rotate_frd2ned, yaw_from_quat
+from flightsvc.actuation import ThrustMapping
+from flightsvc.control.base import (
+    AttitudeThrust,
+    Command,
+    Controller,
+    PositionTarget,
+    RatesThrust,
+    Reference,
+    ThrustTorques,
+    VehicleState,
+)
+from flightsvc.errors import UnsupportedCommandKind
+from flightsvc.link import mavlink
+from flightsvc.vehicle import (
+    PX4_AUTO_LAND,
+    PX4_AUTO_LOITER,
+    PX4_AUTO_RTL,
+    PX4_MAIN_AUTO,
+    PX4_MAIN_OFFBOARD,
+    VehicleSession,
+    odometry_to_position,
+    px4_mode_name,
+)
+
+_POS_IGNORE = 1 | 2 | 4
+_VEL_IGNORE = 8 | 16 | 32
+_ACC_IGNORE = 64 | 128 | 256
+_YAW_IGNORE = 1024
+_YAW_RATE_IGNORE = 2048
+_ATT_RATES_IGNORE = 1 | 2 | 4
+_ATT_IGNORE = 128
+
+
+@dataclass(frozen=True)
+class RunnerConfig:
+    rate_hz: float = 100.0
+    prestream_s: float = 1.2
+    """Setpoints streamed (vehicle time) before asking for OFFBOARD (PX4 wants > 1 s... of a >= 2 Hz stream)."""
+    duration_s: float | None = None
+    """Trajectory time to fly; None: the trajectory's own duration."""
+    mode_timeout_s: float = 3.0
+    """Wall time to wait for a mode verdict before giving up."""
+    spin_s: float = 0.002
+    """Realtime: the last part of each period is busy-waited (asyncio's sleep resolution is ~1 ms)."""
+    resume_after_s: float | None = None
+    """After a fallback, resume the controller (reset first) after this many seconds of holding; None:
+    hold for the rest of the trajectory."""
+    stream_cutoff_s: float | None = None
+    """Fault injection (tests): stop sending setpoints this many trajectory seconds in, keep granting."""
+    set_odometry_rate: bool = True
+    """Ask the vehicle for ODOMETRY at the control rate (PX4's default is 30 Hz)."""
+
+
+@dataclass(frozen=True)
+class FollowResult:
+    """How a follow() ended."""
+
+    reason: str
+    """``completed``, ``failsafe``, ``mode_change``, ``offboard_refused``, ``heartbeat_lost``, ``disarmed``,
+    ``error``."""
+    text: str
+    mode: str
+    """The vehicle's mode at the end."""
+    t_start_us: int | None
+    t_end_us: int | None
+    steps: int
+    fallbacks: int
+    step_us_p50: float
+    step_us_p99: float
+    jitter_us_p99: float
+    setpoints: int
+
+    @property
+    def completed(self) -> bool:
+        return self.reason == "completed"
+
+    def as_dict(self) -> dict[str, Any]:
+        from dataclasses import asdict
+
+        d = asdict(self)
+        d["completed"] = self.completed
+        return d
+
+
+def _pct(values: list[float], q: float) -> float:
+    if not values:
+        return float("nan")
+    return float(np.percentile(np.asarray(values, float), q))
+
+
+def _vec(a: Any) -> list[float]:
+    return [float(x) for x in a]
+
+
+class ControlRunner:
+    """One control step at a time; owns the estimator feed, the controller call and the setpoint."""
+
+    def __init__(self, vehicle: VehicleSession, controller: Controller, mapping: ThrustMapping,
+                 estimator: Any, log: Any = None, rate_hz: float = 100.0) -> None:
+        self.vehicle = vehicle
+        self.controller = controller
+        self.mapping = mapping
+        self.estimator = estimator
+        self.log = log
+        self.dt_s = 1.0 / rate_hz
+        self.profile = mapping.profile
+        self.mass_kg = float(self.profile.vehicle.mass_kg)
+        self.step_us: list[float] = []
+        self.jitter_us: list[float] = []
+        self.setpoints = 0
+        self.last_setpoint_t_us: int | None = None
+        self.fallbacks = 0
+        self._use_odometry = False
+        self._last_ctrl_log: Mapping[str, Any] = {}
+        if controller.command_kind == ThrustTorques.kind and not vehicle.is_simplant:
+            raise UnsupportedCommandKind(
+                f"controller {controller.name!r} commands thrust + torques (direct motor commands), which "
+                "only simplant accepts (SET_ACTUATOR_CONTROL_TARGET); PX4 takes no actuator setpoints over "
+                "MAVLink -- use a position, attitude or rate controller (e.g. px4) against this vehicle")
+
+    # -- estimator feed (a session tap: runs synchronously for every message) ---------------------
+    def on_message(self, msg: Any, t_us: int | None) -> None:
+        name = msg.get_type()
+        if name == "ODOMETRY":
+            self._use_odometry = True
+            p = odometry_to_position(msg)
+            if p is not None and p.q_frd2ned is not None:
+                self.estimator.on_pose(p.t_us, p.pos_ned_m, p.q_frd2ned, p.vel_ned_m_s, p.rates_frd_rad_s)
+        elif name == "LOCAL_POSITION_NED" and not self._use_odometry:
+            att = self.vehicle.cache.get("ATTITUDE_QUATERNION")
+            if att is None:
+                return
+            a = att.msg
+            self.estimator.on_pose(int(msg.time_boot_ms) * 1000, np.array((msg.x, msg.y, msg.z)),
+                                   np.array((a.q1, a.q2, a.q3, a.q4)), np.array((msg.vx, msg.vy, msg.vz)),
+                                   np.array((a.rollspeed, a.pitchspeed, a.yawspeed)))
+        elif name == "HIGHRES_IMU":
+            self.estimator.on_imu(int(msg.time_usec), np.array((msg.xacc, msg.yacc, msg.zacc)),
+                                  np.array((msg.xgyro, msg.ygyro, msg.zgyro)))
+
+    def state(self, t_us: int) -> VehicleState | None:
+        s = self.estimator.estimate(t_us)
+        if s is not None:
+            return s
+        p = self.vehicle.position()
+        if p is None or p.q_frd2ned is None:
+            return None
+        return VehicleState(p.t_us, p.pos_ned_m, p.vel_ned_m_s, p.q_frd2ned,
+                            p.rates_frd_rad_s if p.rates_frd_rad_s is not None else np.zeros(3))
+
+    # -- one step ----------------------------------------------------------------------------------
+    def step(self, t_us: int, state: VehicleState, ref: Reference) -> tuple[Command, bool, float]:
+        """controller.step timed; returns (command, fallback, step_us)."""
+        t0 = time.perf_counter_ns()
+        try:
+            cmd = self.controller.step(state, ref, self.dt_s)
+            ok = isinstance(cmd, Command) and cmd.is_finite()
+            err = "" if ok else f"non-finite or invalid command {cmd!r}"
+        except Exception as e:  # a controller bug must not crash the flight: hold instead
+            ok, err, cmd = False, f"{type(e).__name__}: {e}", None
+        step_us = (time.perf_counter_ns() - t0) / 1000.0
+        self.step_us.append(step_us)
+        if not ok:
+            self.fallbacks += 1
+            if self.log is not None:
+                self.log.event(t_us, "fallback", f"controller {self.controller.name}: {err}; holding position")
+            return self.hold_command(state.pos_ned_m, yaw_from_quat(state.q_frd2ned)), True, step_us
+        if self.log is not None:
+            try:
+                internals = dict(self.controller.internals())
+            except Exception:
+                internals = {}
+            internals["t_us"] = t_us
+            internals["step_us"] = step_us
+            self.log.write("/controller", t_us, internals)
+        return cmd, False, step_us  # type: ignore[return-value]
+
+    @staticmethod
+    def hold_command(pos_ned_m: np.ndarray, yaw_rad: float) -> PositionTarget:
+        return PositionTarget(np.asarray(pos_ned_m, float).copy(), None, None, float(yaw_rad), None)
+
+    def send(self, t_us: int, cmd: Command) -> None:
+        """Turn a command into its MAVLink setpoint stamped ``t_us``, send and log it."""
+        v = self.vehicle
+        ts, tc = v.target_system or 1, v.target_component or 1
+        rec: dict[str, Any]
+        if isinstance(cmd, PositionTarget):
+            mask = 0
+            pos = cmd.pos_ned_m if cmd.pos_ned_m is not None else None
+            vel = cmd.vel_ned_m_s
+            acc = cmd.acc_ned_m_s2
+            if pos is None:
+                mask |= _POS_IGNORE
+            if vel is None:
+                mask |= _VEL_IGNORE
+            if acc is None:
+                mask |= _ACC_IGNORE
+            if cmd.yaw_rad is None:
+                mask |= _YAW_IGNORE
+            if cmd.yaw_rate_rad_s is None:
+                mask |= _YAW_RATE_IGNORE
+            p = pos if pos is not None else (0.0, 0.0, 0.0)
+            vv = vel if vel is not None else (0.0, 0.0, 0.0)
+            aa = acc if acc is not None else (0.0, 0.0, 0.0)
+            msg = mavlink.MAVLink_set_position_target_local_ned_message(
+                t_us // 1000, ts, tc, mavlink.MAV_FRAME_LOCAL_NED, mask,
+                float(p[0]), float(p[1]), float(p[2]), float(vv[0]), float(vv[1]), float(vv[2]),
+                float(aa[0]), float(aa[1]), float(aa[2]),
+                float(cmd.yaw_rad) if cmd.yaw_rad is not None else 0.0,
+                float(cmd.yaw_rate_rad_s) if cmd.yaw_rate_rad_s is not None else 0.0)
+            rec = {"t_us": t_us, "kind": "position"}
+            if pos is not None:
+                rec["pos_ned_m"] = _vec(pos)
+            if vel is not None:
+                rec["vel_ned_m_s"] = _vec(vel)
+            if acc is not None:
+                rec["acc_ned_m_s2"] = _vec(acc)
+            rec["yaw_rad"] = cmd.yaw_rad
+        elif isinstance(cmd, AttitudeThrust):
+            thr = self.mapping.thrust_normalized(cmd.thrust_n)
+            q = cmd.q_frd2ned
+            msg = mavlink.MAVLink_set_attitude_target_message(
+                t_us // 1000, ts, tc, _ATT_RATES_IGNORE, _vec(q), 0.0, 0.0, 0.0, thr)
+            rec = {"t_us": t_us, "kind": "attitude", "q_frd2ned": _vec(q), "thrust_n": float(cmd.thrust_n),
+                   "thrust_norm": thr}
+        elif isinstance(cmd, RatesThrust):
+            thr = self.mapping.thrust_normalized(cmd.thrust_n)
+            r = cmd.rates_frd_rad_s
+            msg = mavlink.MAVLink_set_attitude_target_message(
+                t_us // 1000, ts, tc, _ATT_IGNORE, [1.0, 0.0, 0.0, 0.0], float(r[0]), float(r[1]), float(r[2]),
+                thr)
+            rec = {"t_us": t_us, "kind": "rates", "rates_frd_rad_s": _vec(r), "thrust_n": float(cmd.thrust_n),
+                   "thrust_norm": thr}
+        elif isinstance(cmd, ThrustTorques):
+            _f, u = self.mapping.motors_for(cmd.thrust_n, cmd.torque_frd_nm)
+            controls = [0.0] * 8
+            controls[: len(u)] = [float(x) for x in u]
+            msg = mavlink.MAVLink_set_actuator_control_target_message(t_us, 0, ts, tc, controls)
+            rec = {"t_us": t_us, "kind": "actuators", "thrust_n": float(cmd.thrust_n),
+                   "torque_frd_nm": _vec(cmd.torque_frd_nm), "u_norm": controls[: len(u)]}
+        else:  # pragma: no cover - the Command kinds are closed
+            raise TypeError(f"unknown command type {type(cmd).__name__}")
+        v.send(msg)
+        v.granted_setpoint(t_us)
+        self.setpoints += 1
+        self.last_setpoint_t_us = t_us
+        if self.log is not None:
+            self.log.write("/setpoint", t_us, rec)
+        self._feed_command(t_us, cmd)
+
+    def _feed_command(self, t_us: int, cmd: Command) -> None:
+        """Tell the estimator the control input as accelerations (the ESO's u_v / u_omega)."""
+        acc = ang = None
+        if isinstance(cmd, ThrustTorques | AttitudeThrust):
+            s = self.estimator.estimate(t_us)
+            q = cmd.q_frd2ned if isinstance(cmd, AttitudeThrust) else (s.q_frd2ned if s is not None else None)
+            if q is not None:
+                acc = rotate_frd2ned(np.asarray(q, float), np.array((0.0, 0.0, -float(cmd.thrust_n) / self.mass_kg)))
+                acc[2] += GRAVITY_M_S2
+            if isinstance(cmd, ThrustTorques):
+                ang = np.linalg.solve(self.profile.vehicle.inertia, np.asarray(cmd.torque_frd_nm, float))
+        if acc is not None or ang is not None:
+            self.estimator.on_command(t_us, acc, ang)
+
+    def log_tick(self, t_us: int, state: VehicleState, ref: Reference | None, period_us: float,
+                 jitter_us: float, step_us: float, fallback: bool) -> None:
+        log = self.log
+        if log is None:
+            return
+        if ref is not None:
+            log.write("/reference", t_us, {"t_us": t_us, "pos_ned_m": _vec(ref.pos_ned_m),
+                                           "vel_ned_m_s": _vec(ref.vel_ned_m_s),
+                                           "acc_ned_m_s2": _vec(ref.acc_ned_m_s2), "yaw_rad": float(ref.yaw_rad)})
+        est: dict[str, Any] = {"t_us": t_us, "state_t_us": int(state.t_us), "pos_ned_m": _vec(state.pos_ned_m),
+                               "vel_ned_m_s": _vec(state.vel_ned_m_s), "q_frd2ned": _vec(state.q_frd2ned),
+                               "rates_frd_rad_s": _vec(state.rates_frd_rad_s)}
+        if state.disturbance_acc_ned_m_s2 is not None:
+            est["disturbance_acc_ned_m_s2"] = _vec(state.disturbance_acc_ned_m_s2)
+        log.write("/estimate", t_us, est)
+        log.write("/loop", t_us, {"t_us": t_us, "period_us": period_us, "jitter_us": jitter_us,
+                                  "step_us": step_us, "fallback": fallback})
+        log.write_pose(t_us, state.pos_ned_m, state.q_frd2ned)
+
+
+class OffboardSession:
+    """Fly one trajectory in OFFBOARD by PX4's rules (see the module doc)."""
+
+    def __init__(self, vehicle: VehicleSession, runner: ControlRunner, trajectory: Any,
+                 config: RunnerConfig | None = None, log: Any = None) -> None:
+        self.vehicle = vehicle
+        self.runner = runner
+        self.trajectory = trajectory
+        self.config = config or RunnerConfig(rate_hz=1.0 / runner.dt_s)
+        self.log = log
+        self.duration_s = float(self.config.duration_s if self.config.duration_s is not None
+                                else trajectory.duration_s)
+        self.period_us = round(1e6 / self.config.rate_hz)
+        self.phase = "idle"
+        self._done: asyncio.Future[FollowResult] | None = None
+        self._mode_fut: asyncio.Future[Any] | None = None
+        self._mode_deadline = 0.0
+        self._hold_pos: np.ndarray | None = None
+        self._hold_yaw = 0.0
+        self._t_pre_us = 0
+        self._t0_us: int | None = None
+        self._t_entry_s = 0.0
+        self._last_t_us: int | None = None
+        self._next_tick_us = 0
+        self._fallback_since_us: int | None = None
+        self._ending_since_s = 0.0
+        self.error: BaseException | None = None
+
+    # ------------------------------------------------------------------ public
+    async def follow(self) -> FollowResult:
+        v = self.vehicle
+        loop = asyncio.get_running_loop()
+        self._done = loop.create_future()
+        if self.config.set_odometry_rate:
+            with contextlib.suppress(Exception):
+                await v.set_message_interval(mavlink.MAVLINK_MSG_ID_ODOMETRY, self.period_us)
+        v.add_tap(self.runner.on_message)
+        state = self.runner.state(v.vehicle_t_us)
+        if state is None:
+            with contextlib.suppress(Exception):
+                await v.wait_for(lambda m: self.runner.state(v.vehicle_t_us) is not None, 5.0,
+                                 what="a position estimate")
+            state = self.runner.state(v.vehicle_t_us)
+        if state is None:
+            v.remove_tap(self.runner.on_message)
+            return self._result("error", "no position estimate from the vehicle")
+        self._hold_pos = np.asarray(state.pos_ned_m, float).copy()
+        self._hold_yaw = float(yaw_from_quat(state.q_frd2ned))
+        self.phase = "prestream"
+        self._t_pre_us = v.vehicle_now_us()
+        task: asyncio.Task[None] | None = None
+        try:
+            if v.clock == "lockstep":
+                v.frame_handler = self._on_frame
+                v.grant_pending()  # the frame we stand on: the next marker starts the stream
+            else:
+                task = asyncio.create_task(self._realtime_loop(), name="control-loop")
+            return await self._done
+        finally:
+            if v.frame_handler is self._on_frame:
+                v.frame_handler = None
+            if task is not None:
+                task.cancel()
+                with contextlib.suppress(asyncio.CancelledError):
+                    await task
+            v.remove_tap(self.runner.on_message)
+            if self._mode_fut is not None and not self._mode_fut.done():
+                self._mode_fut.cancel()
+
+    # ------------------------------------------------------------------ drivers
+    def _on_frame(self, t_k_us: int) -> None:
+        if self._next_tick_us and t_k_us < self._next_tick_us:
+            self.vehicle._grant(t_k_us)  # a frame between control ticks (rate below the frame rate)
+            return
+        self._next_tick_us = t_k_us + self.period_us
+        period = float(t_k_us - self._last_t_us) if self._last_t_us is not None else float(self.period_us)
+        self._last_t_us = t_k_us
+        try:
+            sent = self._tick(t_k_us, period, 0.0)
+        except Exception as e:  # never leave the vehicle waiting on a grant or the caller on a future
+            self.error = e
+            self._finish("error", f"{type(e).__name__}: {e}")
+            sent = False
+        if not sent:
+            self.vehicle._grant(t_k_us)
+
+    async def _realtime_loop(self) -> None:
+        period_s = 1.0 / self.config.rate_hz
+        spin = self.config.spin_s
+        mono = time.monotonic
+        deadline = mono() + period_s
+        prev = None
+        while self._done is not None and not self._done.done():
+            now = mono()
+            if deadline - now > spin:
+                await asyncio.sleep(deadline - now - spin)
+            while mono() < deadline:
+                pass
+            t = mono()
+            jitter_us = (t - deadline) * 1e6
+            period_us = (t - prev) * 1e6 if prev is not None else period_s * 1e6
+            prev = t
+            try:
+                self._tick(self.vehicle.vehicle_now_us(), period_us, jitter_us)
+                if self.phase == "active":
+                    self.runner.jitter_us.append(jitter_us)
+            except Exception as e:
+                self.error = e
+                self._finish("error", f"{type(e).__name__}: {e}")
+                return
+            deadline += period_s
+            if deadline < mono():  # overran a whole period: skip, keep the grid
+                missed = math.ceil((mono() - deadline) / period_s)
+                deadline += missed * period_s
+            await asyncio.sleep(0)
+
+    # ------------------------------------------------------------------ the phase machine
+    def _hold(self, t_us: int, state: VehicleState | None = None, period_us: float = 0.0,
+              jitter_us: float = 0.0) -> bool:
+        assert self._hold_pos is not None
+        cmd = ControlRunner.hold_command(self._hold_pos, self._hold_yaw)
+        self.runner.send(t_us, cmd)
+        if state is not None:
+            self.runner.log_tick(t_us, state, None, period_us, jitter_us, 0.0, False)
+        return True
+
+    def _thrown_out(self) -> str | None:
+        v = self.vehicle
+        if v.heartbeat_lost:
+            return "heartbeat_lost"
+        if time.monotonic() - self._t_entry_s < 0.5 and v.clock == "realtime":
+            return None  # a heartbeat sent before the switch may still arrive
+        if v.custom_mode is not None and not v.in_mode(PX4_MAIN_OFFBOARD):
+            if v.in_mode(PX4_MAIN_AUTO, PX4_AUTO_RTL) or v.in_mode(PX4_MAIN_AUTO, PX4_AUTO_LAND) or \
+                    any("failsafe" in t[2].lower() for t in list(v.statustext)[-5:]):
+                return "failsafe"
+            if v.in_mode(PX4_MAIN_AUTO, PX4_AUTO_LOITER) and self._stream_stale():
+                return "failsafe"
+            return "mode_change"
+        if not v.armed:
+            return "disarmed"
+        return None
+
+    def _stream_stale(self) -> bool:
+        """Our last setpoint is older than PX4's default COM_OF_LOSS_T: a hold now is the failsafe."""
+        last = self.runner.last_setpoint_t_us
+        return last is None or self.vehicle.vehicle_t_us - last > 500_000
+
+    def _tick(self, t_us: int, period_us: float, jitter_us: float) -> bool:
+        """One control period; returns True if a setpoint (a lockstep grant) was sent."""
+        v = self.vehicle
+        r = self.runner
+        state = r.state(t_us)
+        if self.phase == "prestream":
+            if state is None:
+                return False
+            self._hold(t_us, state, period_us, jitter_us)
+            if t_us - self._t_pre_us >= self.config.prestream_s * 1e6:
+                self.phase = "entering"
+                self._mode_fut = v.start_set_mode(PX4_MAIN_OFFBOARD)
+                self._mode_deadline = time.monotonic() + self.config.mode_timeout_s
+            return True
+        if self.phase == "entering":
+            f = self._mode_fut
+            assert f is not None
+            if f.done() and not f.cancelled() and f.result().result != mavlink.MAV_RESULT_ACCEPTED:
+                from flightsvc.errors import mav_result_name
+
+                self._finish("offboard_refused", f"OFFBOARD refused by the vehicle: "
+                             f"{mav_result_name(f.result().result)}")
+                return False
+            if (f.done() and not f.cancelled()) or v.in_mode(PX4_MAIN_OFFBOARD):
+                self.phase = "active"
+                self._t0_us = t_us
+                self._t_entry_s = time.monotonic()
+                if state is None:
+                    self._finish("error", "lost the position estimate")
+                    return False
+                ref0 = self.trajectory.sample(0.0)
+                r.controller.reset(state, ref0)
+                if self.log is not None:
+                    self.log.event(t_us, "mode_change", "OFFBOARD")
+                    self.log.event(t_us, "trajectory_start", f"{getattr(self.trajectory, 'name', '')} "
+                                   f"{self.duration_s:.3f} s")
+            else:
+                if time.monotonic() > self._mode_deadline:
+                    self._finish("offboard_refused", "no OFFBOARD verdict from the vehicle in "
+                                 f"{self.config.mode_timeout_s:.1f} s")
+                    return False
+                return self._hold(t_us, state, period_us, jitter_us) if state is not None else False
+        if self.phase == "active":
+            out = self._thrown_out()
+            if out is not None:
+                self._finish(out, self._out_text(out))
+                return False
+            assert self._t0_us is not None
+            t_s = (t_us - self._t0_us) / 1e6
+            if state is None:
+                self._finish("error", "lost the position estimate")
+                return False
+            if t_s >= self.duration_s - 1e-9:
+                ref_end = self.trajectory.sample(self.duration_s)
+                self._hold_pos = np.asarray(ref_end.pos_ned_m, float).copy()
+                self._hold_yaw = float(ref_end.yaw_rad)
+                if self.log is not None:
+                    self.log.event(t_us, "trajectory_end", f"{t_s:.3f} s")
+                self.phase = "ending"
+                self._mode_fut = v.start_set_mode(PX4_MAIN_AUTO, PX4_AUTO_LOITER)
+                self._mode_deadline = time.monotonic() + self.config.mode_timeout_s
+                return self._hold(t_us, state, period_us, jitter_us)
+            ref = self.trajectory.sample(t_s)
+            cut = self.config.stream_cutoff_s
+            if cut is not None and t_s >= cut:
+                r.log_tick(t_us, state, ref, period_us, jitter_us, 0.0, False)
+                return False  # fault injection: the stream stops, time still runs
+            if self._fallback_since_us is not None:
+                resume = self.config.resume_after_s
+                if resume is not None and t_us - self._fallback_since_us >= resume * 1e6:
+                    r.controller.reset(state, ref)
+                    self._fallback_since_us = None
+                else:
+                    cmd = ControlRunner.hold_command(self._hold_pos, self._hold_yaw)  # type: ignore[arg-type]
+                    r.send(t_us, cmd)
+                    r.log_tick(t_us, state, ref, period_us, jitter_us, 0.0, True)
+                    return True
+            cmd, fallback, step_us = r.step(t_us, state, ref)
+            if fallback:
+                self._fallback_since_us = t_us
+                self._hold_pos = np.asarray(state.pos_ned_m, float).copy()
+                self._hold_yaw = float(yaw_from_quat(state.q_frd2ned))
+                cmd = ControlRunner.hold_command(self._hold_pos, self._hold_yaw)
+            r.send(t_us, cmd)
+            r.log_tick(t_us, state, ref, period_us, jitter_us, step_us, fallback)
+            return True
+        if self.phase == "ending":
+            f = self._mode_fut
+            assert f is not None
+            if v.in_mode(PX4_MAIN_AUTO, PX4_AUTO_LOITER) or (f.done() and not f.cancelled()):
+                ok = v.in_mode(PX4_MAIN_AUTO, PX4_AUTO_LOITER) or f.result().result == mavlink.MAV_RESULT_ACCEPTED
+                if self.log is not None:
+                    self.log.event(t_us, "mode_change", "AUTO_LOITER" if ok else "hold refused")
+                    self.log.event(t_us, "completed", "trajectory flown, holding")
+                self._finish("completed", "trajectory flown; vehicle holding (AUTO_LOITER)" if ok else
+                             "trajectory flown; hold (AUTO_LOITER) refused, vehicle left in OFFBOARD")
+                return False
+            if time.monotonic() > self._mode_deadline:
+                self._finish("completed", "trajectory flown; no verdict on AUTO_LOITER")
+                return False
+            return self._hold(t_us, state, period_us, jitter_us) if state is not None else False
+        return False
+
+    def _out_text(self, reason: str) -> str:
+        v = self.vehicle
+        if reason == "heartbeat_lost":
+            return "vehicle heartbeat lost during the trajectory"
+        if reason == "disarmed":
+            return "vehicle disarmed during the trajectory"
+        last = f" ({v.statustext[-1][2]})" if v.statustext else ""
+        return f"thrown out of OFFBOARD: vehicle now in {px4_mode_name(v.custom_mode)}{last}"
+
+    def _finish(self, reason: str, text: str) -> None:
+        if self._done is None or self._done.done():
+            return
+        self.phase = "done"
+        v = self.vehicle
+        if v.frame_handler is self._on_frame:
+            v.frame_handler = None  # stop streaming at once
+        t_us = self._last_t_us if self._last_t_us is not None else v.vehicle_t_us
+        if self.log is not None and reason != "completed":
+            kind = {"failsafe": "failsafe", "mode_change": "mode_change"}.get(reason, "error")
+            self.log.event(t_us, kind, text)
+        self._done.set_result(self._result(reason, text, t_us))
+
+    def _result(self, reason: str, text: str, t_end_us: int | None = None) -> FollowResult:
+        r = self.runner
+        return FollowResult(reason, text, px4_mode_name(self.vehicle.custom_mode), self._t0_us, t_end_us,
+                            len(r.step_us), r.fallbacks, _pct(r.step_us, 50), _pct(r.step_us, 99),
+                            _pct(r.jitter_us, 99), r.setpoints)
