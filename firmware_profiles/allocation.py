@@ -78,70 +78,101 @@ def wrench_from_thrusts(geometry: Geometry | Profile, rotor_thrust_n: np.ndarray
 
 
 @njit(cache=True)
-def _desat_gain(d: np.ndarray, f: np.ndarray, lo: float, hi: float) -> float:
-    """Gain k such that f + k d brings the saturated entries back to [lo, hi] (PX4's
-    computeDesaturationGain: the largest correction needed in each direction, summed, so that a vector
-    saturated on both sides ends up balanced)."""
-    k_min = 0.0
-    k_max = 0.0
-    for i in range(f.shape[0]):
-        if abs(d[i]) < 1e-9:
+def _interval(a: np.ndarray, d: np.ndarray, lo: float, hi: float) -> tuple[float, float]:
+    """The set of scalars k with lo <= a_i + k d_i <= hi for every i, as (k_min, k_max); empty when
+    k_min > k_max."""
+    k_min = -np.inf
+    k_max = np.inf
+    tol = 1e-12 * max(1.0, hi)
+    for i in range(a.shape[0]):
+        if abs(d[i]) < 1e-15:
+            if a[i] < lo - tol or a[i] > hi + tol:
+                return np.inf, -np.inf
             continue
-        k = 0.0
-        if f[i] < lo:
-            k = (lo - f[i]) / d[i]
-        elif f[i] > hi:
-            k = (hi - f[i]) / d[i]
-        else:
-            continue
-        k_min = min(k_min, k)
-        k_max = max(k_max, k)
-    return k_min + k_max
-
-
-@njit(cache=True)
-def _desaturate(f: np.ndarray, d: np.ndarray, lo: float, hi: float, k_lo: float, k_hi: float) -> None:
-    """Move f along d (in place) to reduce saturation, with the total gain clamped to [k_lo, k_hi]."""
-    k1 = min(max(_desat_gain(d, f, lo, hi), k_lo), k_hi)
-    for i in range(f.shape[0]):
-        f[i] += k1 * d[i]
-    # Second, half-step pass (as PX4): balances the residual when both bounds are hit.
-    k2 = min(max(0.5 * _desat_gain(d, f, lo, hi), k_lo - k1), k_hi - k1)
-    for i in range(f.shape[0]):
-        f[i] += k2 * d[i]
+        k1 = (lo - a[i]) / d[i]
+        k2 = (hi - a[i]) / d[i]
+        if k1 > k2:
+            k1, k2 = k2, k1
+        k_min = max(k_min, k1)
+        k_max = min(k_max, k2)
+    return k_min, k_max
 
 
 @njit(cache=True)
 def allocate_kernel(
     pinv: np.ndarray, thrust_n: float, tau_x: float, tau_y: float, tau_z: float, max_rotor_thrust_n: float
 ) -> np.ndarray:
-    """Per-rotor thrust (N) in [0, max] for a wanted wrench, with priorities roll/pitch > thrust > yaw.
+    """Per-rotor thrust (N) in [0, max] for a wanted wrench, with strict priorities roll/pitch > thrust > yaw
+    (the order of PX4's sequential desaturation, solved exactly along each direction):
 
-    1. roll, pitch and thrust through the pseudo-inverse;
-    2. desaturate by moving the collective thrust (up or down): roll/pitch are kept exactly;
-    3. if roll/pitch alone cannot fit, scale them down (then re-centre the thrust);
-    4. add yaw and scale only the yaw part down until everything fits (yaw is sacrificed first);
-    5. clip to [0, max] (only bites when step 3 could not fully fit).
+    0. the full request if it fits; else thrust and roll/pitch as requested with the largest yaw fraction
+       in [0, 1] that fits, if any;
+    1. roll/pitch at the requested thrust; if some rotor leaves [0, max], shift the collective thrust
+       (direction ``pinv[:, 0]``) by the smallest amount that fits (roll/pitch kept exactly);
+    2. if no thrust shift can fit the roll/pitch torque, scale roll/pitch down to the largest fraction that
+       fits (bisection), with the thrust shift closest to the request;
+    3. add the largest fraction (<= 1) of the yaw torque that still fits: yaw is sacrificed first.
+
+    A request that is feasible as a whole is returned unchanged (``B @ f == wrench``).
     """
     n = pinv.shape[0]
     hi = max_rotor_thrust_n
-    f = np.empty(n)
     d_t = np.empty(n)
-    d_rp = np.empty(n)
+    rp = np.empty(n)
     d_y = np.empty(n)
+    base = np.empty(n)
+    f = np.empty(n)
     for i in range(n):
         d_t[i] = pinv[i, 0]
-        d_rp[i] = pinv[i, 1] * tau_x + pinv[i, 2] * tau_y
+        rp[i] = pinv[i, 1] * tau_x + pinv[i, 2] * tau_y
         d_y[i] = pinv[i, 3] * tau_z
-        f[i] = pinv[i, 0] * thrust_n + d_rp[i]
-    _desaturate(f, d_t, 0.0, hi, -1e30, 1e30)
-    _desaturate(f, d_rp, 0.0, hi, -1.0, 0.0)
-    _desaturate(f, d_t, 0.0, hi, -1e30, 1e30)
+        base[i] = pinv[i, 0] * thrust_n + rp[i]
+        f[i] = base[i] + d_y[i]
+    ok = True
     for i in range(n):
-        f[i] += d_y[i]
-    _desaturate(f, d_y, 0.0, hi, -1.0, 0.0)
+        if f[i] < 0.0 or f[i] > hi:
+            ok = False
+            break
+    if ok:
+        return f
+
+    # Thrust and roll/pitch as requested, with the largest part of the yaw that fits (yaw may help).
+    s_min, s_max = _interval(base, d_y, 0.0, hi)
+    if s_min <= s_max and s_max >= 0.0 and s_min <= 1.0:
+        s = min(1.0, s_max)
+        for i in range(n):
+            f[i] = min(max(base[i] + s * d_y[i], 0.0), hi)
+        return f
+
+    k_min, k_max = _interval(base, d_t, 0.0, hi)
+    r = 1.0
+    if k_min > k_max:
+        # Roll/pitch alone do not fit at any thrust: largest fraction r that fits for some thrust.
+        r_lo = 0.0
+        r_hi = 1.0
+        for _ in range(60):
+            r_mid = 0.5 * (r_lo + r_hi)
+            for i in range(n):
+                base[i] = pinv[i, 0] * thrust_n + r_mid * rp[i]
+            a, b = _interval(base, d_t, 0.0, hi)
+            if a <= b:
+                r_lo = r_mid
+            else:
+                r_hi = r_mid
+        r = r_lo
+        for i in range(n):
+            base[i] = pinv[i, 0] * thrust_n + r * rp[i]
+        k_min, k_max = _interval(base, d_t, 0.0, hi)
+    if k_min <= k_max:
+        k = min(max(0.0, k_min), k_max)
+        for i in range(n):
+            base[i] += k * d_t[i]
+    s_min, s_max = _interval(base, d_y, 0.0, hi)
+    s = 0.0
+    if s_min <= s_max:
+        s = min(1.0, max(0.0, s_max))
     for i in range(n):
-        f[i] = min(max(f[i], 0.0), hi)
+        f[i] = min(max(base[i] + s * d_y[i], 0.0), hi)
     return f
 
 
@@ -153,8 +184,8 @@ def allocate(
 ) -> np.ndarray:
     """Per-rotor thrust (N, shape (n,)) for a total thrust (N, up) and a body torque (N m, FRD).
 
-    Unsaturated requests are reproduced exactly (``B @ f == [thrust_n, *torque]``).  Saturated ones are
-    desaturated PX4-like: roll/pitch kept, then thrust, yaw sacrificed first (see :func:`allocate_kernel`).
+    Feasible requests are reproduced exactly (``B @ f == [thrust_n, *torque]``).  Others are desaturated
+    PX4-like: roll/pitch kept, then thrust, yaw sacrificed first (see :func:`allocate_kernel`).
     ``max_rotor_thrust_n`` defaults to the profile's curve at full command (required for a bare geometry).
     """
     if isinstance(profile_or_geometry, Profile):

@@ -57,6 +57,7 @@ parameter types), unknown keys.
 from __future__ import annotations
 
 import math
+import re
 import tomllib
 from collections.abc import Mapping
 from pathlib import Path
@@ -86,6 +87,7 @@ DATA_DIR = Path(__file__).resolve().parent / "data"
 SCHEMA_VERSION = 1
 
 RAW_UNITS = ("crazyflie_u16", "pwm_us", "normalized")
+_PARAM_NAME = re.compile(r"[A-Z][A-Z0-9_]*")
 FRAMES = ("quad_x", "quad_plus", "custom")
 
 # (x sign, y sign, direction) in PX4's motor order, FRD.
@@ -408,8 +410,8 @@ def _geometry(t: _Table) -> Geometry:
             ax = t.number("arm_x_m", gt=0.0)
             ay = t.number("arm_y_m", gt=0.0)
         else:
-            t.raw("arm_length_m")  # raises "missing required key"
-            raise AssertionError
+            alt = " (or arm_x_m + arm_y_m for quad_x)" if frame == "quad_x" else ""
+            raise t.error("arm_length_m", f"missing required key{alt}")
         layout = _QUAD_X if frame == "quad_x" else _QUAD_PLUS
         for sx, sy, direction in layout:
             rotors.append(Rotor(pos_frd_m=(sx * ax + 0.0, sy * ay + 0.0, z), direction=direction))  # type: ignore[arg-type]
@@ -540,8 +542,10 @@ def _autopilot(t: _Table) -> Autopilot:
 
 def _param(ptab: _Table, name: str) -> ParamValue:
     key = ptab.key(name)
-    if not (name.isupper() or name.replace("_", "").isalnum()) or len(name) > 16 or not name:
-        raise ptab.error(name, "expected a PX4 parameter name of at most 16 characters (MAVLink param_id)")
+    if not _PARAM_NAME.fullmatch(name) or len(name) > 16:
+        raise ptab.error(
+            name, "expected a PX4 parameter name: A-Z, 0-9 and _, at most 16 characters (MAVLink param_id)"
+        )
     v = ptab.raw(name)
     if not isinstance(v, dict):
         raise ptab.error(name, f"expected a table {{ value, type, unit, source }}, got {_describe(v)}")
