@@ -351,3 +351,26 @@ def test_batch_advance_equals_single_vehicle_runs():
         rb.advance(singles[v], U[v], P[v], F[v], T[v], W[v], 0.001, 50)
     np.testing.assert_array_equal(X, singles)
     assert not landed.any()
+
+
+def test_external_compiled_loop_seam_matches_step():
+    """A caller advancing state_buffer with the kernels (like the autopilot loop) == PlantSim.step."""
+    p = cf()
+    a = PlantSim(p, disturbance="paper_wind:seed=5,area_m2=0.001")
+    b = PlantSim(p, disturbance="paper_wind:seed=5,area_m2=0.001")
+    u = np.array([0.8, 0.81, 0.8, 0.79])
+    a.set_motor_commands(u)
+    b.set_motor_commands(u)
+    work = np.empty(6 * len(b.state) + 6)
+    for _ in range(30):
+        a.step(10)
+        f, t, w = inp = b.inputs(10)
+        x = b.state_buffer
+        landed = False
+        for i in range(10):
+            rb.rk4_step_ws(x, b.motor_commands, b.params, f[i], t[i], w[i], b.dt_s, work)
+            landed = rb.ground_contact(x, b.params)
+        b.commit_external_steps(10, landed, inp)
+    np.testing.assert_array_equal(a.state, b.state)
+    assert a.t_us == b.t_us == 300_000 and a.landed == b.landed
+    np.testing.assert_array_equal(a.specific_force_frd_m_s2, b.specific_force_frd_m_s2)

@@ -162,6 +162,34 @@ class PlantSim:
         self._hook_torque_frd_nm[:] = t
 
     # ----------------------------------------------------------------------------------------- stepping
+    def inputs(self, k: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """External inputs for the next ``k`` steps: ``(force_ned_n, torque_frd_nm, wind_ned_m_s)``, each
+        (k, 3), disturbance + held wrench hook.  Advances the disturbance's random state: call once per
+        batch of steps actually taken (``step`` does this itself)."""
+        return self._inputs(k)
+
+    @property
+    def state_buffer(self) -> np.ndarray:
+        """The writable state array itself, for a compiled loop that advances the plant with
+        :func:`rigid_body.rk4_step_ws` / :func:`rigid_body.ground_contact` (e.g. the autopilot's
+        lockstep loop).  After such a loop call :meth:`commit_external_steps`."""
+        return self._x
+
+    def commit_external_steps(
+        self, n: int, landed: bool, inputs: tuple[np.ndarray, np.ndarray, np.ndarray] | None = None
+    ) -> None:
+        """Account for ``n`` steps taken on :attr:`state_buffer` outside :meth:`step` (time, landed flag
+        and, if given, the ``inputs`` used, for :attr:`specific_force_frd_m_s2` and the truth)."""
+        if n < 0:
+            raise ValueError(f"n must be >= 0, got {n}")
+        self._steps += int(n)
+        self._landed = bool(landed)
+        if inputs is not None and n > 0:
+            f, t, w = inputs
+            self._last_force_ned_n = np.asarray(f[n - 1], dtype=float)
+            self._last_torque_frd_nm = np.asarray(t[n - 1], dtype=float)
+            self._last_wind_ned_m_s = np.asarray(w[n - 1], dtype=float)
+
     def _inputs(self, k: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         if self.disturbance is None:
             f = np.empty((k, 3))
