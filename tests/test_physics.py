@@ -18,7 +18,7 @@ from simplant.physics.plant import PlantSim
 
 G = GRAVITY_M_S2
 _AVAILABLE = set(list_profiles())
-HOVER_PROFILES = [n for n in ("crazyflie21", "px4_sih_quadx", "quad_1p44kg") if n in _AVAILABLE]
+HOVER_PROFILES = sorted(_AVAILABLE)
 
 
 def cf() -> Profile:
@@ -155,7 +155,7 @@ def test_torque_free_spin_conserves_world_angular_momentum():
 
 
 # ------------------------------------------------------------------------------------------------- motor
-@pytest.mark.parametrize("name", [n for n in ("crazyflie21", "px4_sih_quadx") if n in _AVAILABLE])
+@pytest.mark.parametrize("name", sorted(_AVAILABLE))
 def test_motor_step_response_shows_time_constant(name):
     p = load_profile(name)
     sim = PlantSim(p)
