@@ -179,7 +179,7 @@ class FlightLog:
         """A short label: the controller from the metadata, else the file name."""
         stem = Path(self.path).stem if self.path else self.source
         ctrl = self.metadata.get("controller")
-        if isinstance(ctrl, str) and ctrl:
+        if isinstance(ctrl, str) and ctrl and ctrl != stem:
             return f"{stem} ({ctrl})"
         return stem
 

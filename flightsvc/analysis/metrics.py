@@ -9,7 +9,8 @@ Definitions (the PID/LQR/LQI/MPC comparison paper's, made precise):
   ``mean_err_m`` / ``max_err_m`` = mean / max of ``|e(i)|``.
 * **Curvature** ``kappa = |X' x X''| / |X'|^3`` (1/m) of the flown 3D path ``X(t)``: the path is
   resampled onto a uniform grid at its own median sample period, and ``X'``, ``X''`` are Savitzky-Golay
-  derivatives (cubic, :data:`CURVATURE_WINDOW_S` window), i.e. smoothed numerical derivatives.  Where the
+  derivatives (quintic, :data:`CURVATURE_WINDOW_S` window), i.e. smoothed numerical derivatives; the first
+  and last half window (one-sided fits) are left out.  Where the
   speed ``|X'|`` is below :data:`CURVATURE_MIN_SPEED_M_S` curvature is undefined (hover, the ramp-in) and
   is left out (NaN); peaks are counted on each defined stretch.
 * **Curvature peaks** (the paper's oscillation measure, MATLAB ``findpeaks`` with a threshold):
@@ -38,6 +39,7 @@ from .flightlog import FlightLog, MissingDataError, Series
 
 __all__ = [
     "CURVATURE_MIN_SPEED_M_S",
+    "CURVATURE_POLYORDER",
     "CURVATURE_PROMINENCE_MIN_1_M",
     "CURVATURE_PROMINENCE_REL",
     "CURVATURE_WINDOW_S",
@@ -70,8 +72,10 @@ METRIC_KEYS: tuple[str, ...] = (
 )
 """The JSON keys of ``flightsvc analyze`` (issue 4), in order."""
 
-CURVATURE_WINDOW_S = 0.5
-"""Savitzky-Golay window of the path derivatives, seconds (cubic fit)."""
+CURVATURE_WINDOW_S = 0.6
+"""Savitzky-Golay window of the path derivatives, seconds (quintic fit: a wobble's curvature passes at
+98 % at 1 Hz, 81 % at 2 Hz, 41 % at 3 Hz; 1 mm position noise at 0.5 m/s stays below the threshold)."""
+CURVATURE_POLYORDER = 5
 CURVATURE_MIN_SPEED_M_S = 0.1
 """Below this speed the path curvature is undefined (left out)."""
 CURVATURE_PROMINENCE_MIN_1_M = 0.5
@@ -181,14 +185,18 @@ def curvature(
     dt = float(np.median(np.diff(t)))
     grid = np.arange(t[0], t[-1] + 0.5 * dt, dt)
     pg = np.column_stack([np.interp(grid, t, p[:, j]) for j in range(3)])
-    w = max(5, round(window_s / dt) | 1)
+    w = max(CURVATURE_POLYORDER + 2, round(window_s / dt) | 1)
     if w > len(grid):
         w = len(grid) if len(grid) % 2 else len(grid) - 1
-    if w < 5:
+    if w < CURVATURE_POLYORDER + 2:
         return CurvatureResult(grid, np.full(len(grid), np.nan), np.zeros(len(grid)))
-    d1 = savgol_filter(pg, w, 3, deriv=1, delta=dt, axis=0, mode="interp")
-    d2 = savgol_filter(pg, w, 3, deriv=2, delta=dt, axis=0, mode="interp")
-    return CurvatureResult(grid, curvature_from_derivatives(d1, d2, min_speed_m_s), np.linalg.norm(d1, axis=1))
+    d1 = savgol_filter(pg, w, CURVATURE_POLYORDER, deriv=1, delta=dt, axis=0, mode="interp")
+    d2 = savgol_filter(pg, w, CURVATURE_POLYORDER, deriv=2, delta=dt, axis=0, mode="interp")
+    kappa = curvature_from_derivatives(d1, d2, min_speed_m_s)
+    half = w // 2  # the fit is one-sided there: derivatives unreliable
+    kappa[:half] = np.nan
+    kappa[len(kappa) - half :] = np.nan
+    return CurvatureResult(grid, kappa, np.linalg.norm(d1, axis=1))
 
 
 def count_peaks(kappa: np.ndarray, prominence: float) -> np.ndarray:
