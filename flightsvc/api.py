@@ -68,7 +68,8 @@ def load_profile_or_error(profile: Any) -> Any:
         raise ConfigError(f"unknown profile {profile!r} (known: {', '.join(list_profiles())})") from None
 
 
-def make_trajectory_or_error(spec: Any, start_pos_ned_m: Any, duration_s: float | None = None) -> Any:
+def make_trajectory_or_error(spec: Any, start_pos_ned_m: Any, duration_s: float | None = None,
+                             start_yaw_rad: float = 0.0) -> Any:
     """A trajectory object (``sample(t_s) -> Reference``, ``duration_s``) from a spec string
     ``NAME:key=value,...`` or an object that already is one."""
     if hasattr(spec, "sample") and hasattr(spec, "duration_s"):
@@ -77,11 +78,8 @@ def make_trajectory_or_error(spec: Any, start_pos_ned_m: Any, duration_s: float 
         from flightsvc.trajectories import make_trajectory
     except ImportError as e:  # pragma: no cover - until trajectories land
         raise ConfigError(f"trajectories are not available: {e}") from None
-    kw: dict[str, Any] = {}
-    if duration_s is not None:
-        kw["duration_s"] = duration_s
     try:
-        return make_trajectory(str(spec), start_pos_ned_m, **kw)
+        return make_trajectory(str(spec), start_pos_ned_m, float(start_yaw_rad), duration_s)
     except (ValueError, KeyError, TypeError) as e:
         raise ConfigError(f"trajectory {spec!r}: {e}") from None
 
@@ -353,7 +351,10 @@ class FlightService:
             pos = v.position()
         if pos is None:
             raise FlightServiceError("no position from the vehicle (LOCAL_POSITION_NED / ODOMETRY)")
-        traj = make_trajectory_or_error(trajectory, pos.pos_ned_m, duration_s)
+        from firmware_profiles.frames import yaw_from_quat
+
+        yaw0 = float(yaw_from_quat(pos.q_frd2ned)) if pos.q_frd2ned is not None else 0.0
+        traj = make_trajectory_or_error(trajectory, pos.pos_ned_m, duration_s, yaw0)
         cfg = config or RunnerConfig(rate_hz=rate_hz, duration_s=duration_s)
         runner = ControlRunner(v, ctrl, ThrustMapping(self.profile, self.calibration), est, self.log, cfg.rate_hz)
         if self.log is not None:
@@ -361,8 +362,7 @@ class FlightService:
             md.update({"controller": getattr(ctrl, "name", str(controller)),
                        "controller_config": _safe(ctrl.config), "gains": _safe(ctrl.config),
                        "estimator": getattr(est, "name", str(estimator)), "estimator_config": _safe(est.config),
-                       "trajectory": str(getattr(traj, "spec", trajectory) if not isinstance(trajectory, str)
-                                         else trajectory),
+                       "trajectory": trajectory if isinstance(trajectory, str) else getattr(traj, "name", ""),
                        "trajectory_params": _safe(getattr(traj, "params", None)),
                        "duration_s": float(cfg.duration_s if cfg.duration_s is not None else traj.duration_s),
                        "rate_hz": cfg.rate_hz, "thrust_mapping": runner.mapping.source})

@@ -12,6 +12,7 @@ from pymavlink.dialects.v20 import common as mavlink
 
 MAVLinkMessage = mavlink.MAVLink_message
 
+_KNOWN = frozenset(mavlink.mavlink_map)
 _V2 = 0xFD
 _V1 = 0xFE
 _V2_HEADER = 10
@@ -73,6 +74,10 @@ class MavCodec:
             try:
                 msg = decode(bytearray(data[i:i + length]))
             except Exception:  # bad CRC, unknown id, bad payload: resync on the next marker
+                self.rx_errors += 1
+                i += 1
+                continue
+            if msg.get_msgId() not in _KNOWN:  # unknown id: its CRC cannot be checked, drop it
                 self.rx_errors += 1
                 i += 1
                 continue

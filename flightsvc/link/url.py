@@ -31,12 +31,12 @@ class LinkSpec:
         return f"{self.kind}://{self.host}:{self.port}"
 
 
-def _port(text: str, url: str) -> int:
+def _port(text: str, url: str, allow_zero: bool = False) -> int:
     try:
         port = int(text)
     except ValueError:
         raise LinkUrlError(f"bad connection URL {url!r}: port {text!r} is not a number") from None
-    if not 0 < port < 65536:
+    if not (0 if allow_zero else 1) <= port < 65536:
         raise LinkUrlError(f"bad connection URL {url!r}: port {port} is out of range 1..65535")
     return port
 
@@ -52,7 +52,7 @@ def parse_url(url: str) -> LinkSpec:
         if ":" not in rest:
             raise LinkUrlError(f"bad connection URL {url!r}: missing ':port'")
         host, port_text = rest.rsplit(":", 1)
-        port = _port(port_text, url)
+        port = _port(port_text, url, allow_zero=scheme != "udpout")  # 0: any free port (listen)
         if scheme == "udpout":
             if not host:
                 raise LinkUrlError(f"bad connection URL {url!r}: udpout needs a host to send to")
