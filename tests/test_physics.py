@@ -374,3 +374,22 @@ def test_external_compiled_loop_seam_matches_step():
     np.testing.assert_array_equal(a.state, b.state)
     assert a.t_us == b.t_us == 300_000 and a.landed == b.landed
     np.testing.assert_array_equal(a.specific_force_frd_m_s2, b.specific_force_frd_m_s2)
+
+
+@pytest.mark.parametrize("axis", [0, 1])
+def test_positive_roll_and_pitch_torque_signs(axis):
+    """+roll lowers the right side (body y points down-ish), +pitch raises the nose (FRD)."""
+    p = cf()
+    sim = PlantSim(p)
+    tau = np.zeros(3)
+    tau[axis] = 1e-5
+    u = exact_commands(sim, allocate(p, p.vehicle.mass_kg * G, tau))
+    airborne_at(sim, u)
+    sim.step(100)
+    euler = quat_to_euler(sim.q_frd2ned)
+    assert euler[axis] > 0.0
+    R = R_frd2ned(sim.q_frd2ned)
+    if axis == 0:
+        assert (R @ np.array([0.0, 1.0, 0.0]))[2] > 0.0  # right side goes down (NED z grows)
+    else:
+        assert (R @ np.array([1.0, 0.0, 0.0]))[2] < 0.0  # nose goes up
