@@ -59,10 +59,14 @@ R_flu2frd = np.array([[1.0, 0.0, 0.0], [0.0, -1.0, 0.0], [0.0, 0.0, -1.0]])
 @njit(cache=True)
 def wrap_pi(angle_rad: float) -> float:
     """Wrap an angle to [-pi, pi)."""
-    a = math.fmod(angle_rad + math.pi, 2.0 * math.pi)
-    if a < 0.0:
-        a += 2.0 * math.pi
-    return a - math.pi
+    # math.fmod is not supported by numba; floor-based wrap (also maps +pi to -pi).
+    two_pi = 2.0 * math.pi
+    a = angle_rad - two_pi * math.floor((angle_rad + math.pi) / two_pi)
+    if a >= math.pi:  # rounding at the upper edge
+        a -= two_pi
+    elif a < -math.pi:
+        a += two_pi
+    return a
 
 
 @njit(cache=True)
