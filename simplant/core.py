@@ -1,0 +1,825 @@
+"""VehicleCore: the simulated PX4-like vehicle's brain and body, advanced in fixed steps (pure: no I/O,
+no sockets, no wall clock; time is the simulation's ``t_us``).
+
+One ``advance(dt_us)`` runs, for each position-control period (``profile.autopilot.position_rate_hz``):
+
+1. in Python: the sensor estimate (truth + the profile's noise, seeded), the commander (modes, failsafes,
+   land detector, auto flight tasks) and PX4's PositionControl + thrust-to-attitude;
+2. one compiled loop (:func:`_advance_kernel`) over the physics steps of that period, interleaving the
+   inner loops at their own rates: PX4 attitude control (``attitude_rate_hz``) and rate control
+   (``rate_rate_hz``) with PX4's normalized allocation and desaturation, or, for ``autopilot.kind ==
+   "crazyflie"``, the Crazyflie firmware's attitude + rate PID and legacy power distribution; the motor
+   commands are held between controller updates (zero-order hold) and fed to the RK4 physics.
+
+Determinism: every noise stream comes from ``numpy.random.SeedSequence(seed)``; the same seed and the same
+sequence of calls give bit-identical states and estimates.  ``speed`` is only stored for the server's
+pacing: every timeout here (COM_OF_LOSS_T, auto-disarm, ...) is in simulation time.
+"""
+
+from __future__ import annotations
+
+import math
+from typing import TYPE_CHECKING
+
+import numpy as np
+from numba import njit
+
+from firmware_profiles.allocation import effectiveness_matrix
+from firmware_profiles.frames import quat_error_frd, quat_mul, quat_to_euler, rotate_ned2frd, yaw_from_quat
+from simplant.autopilot import crazyflie_pid as cf
+from simplant.autopilot import px4_control as px4
+from simplant.autopilot.commander import Commander, Directive, OffboardSetpoint
+from simplant.autopilot.params import ParamStore
+from simplant.physics import rigid_body as rb
+from simplant.physics.disturbances import Disturbance, Uncertainty, make_disturbance
+
+if TYPE_CHECKING:
+    from firmware_profiles.schema import ParamValue, Profile
+
+__all__ = ["SetpointError", "VehicleCore"]
+
+MODE_OFF = 0
+MODE_ATTITUDE = 1
+MODE_RATES = 2
+MODE_ACTUATOR = 3
+
+KIND_PX4 = 0
+KIND_CRAZYFLIE = 1
+
+# scalar config vector
+SC_DT = 0
+SC_K_ATT = 1
+SC_K_RATE = 2
+SC_KIND = 3
+SC_THR_FAC = 4
+SC_ALPHA_G = 5
+SC_ALPHA_DG = 6
+SC_RAW_MIN = 7
+SC_RAW_MAX = 8
+SC_ATT_GAIN = 9  # complementary-filter correction gain (1/s) of the onboard attitude estimator
+SC_N = 10
+
+# controller state vector
+ST_RATE_INT = 0
+ST_SAT = 3  # 6: positive[3], negative[3]
+ST_GYRO_F = 9
+ST_DGYRO_F = 12
+ST_GYRO_PREV = 15
+ST_RATES_SP = 18
+ST_TORQUE = 21
+ST_LANDED = 24
+ST_INIT = 25
+ST_QEST = 26  # 4: onboard attitude estimate (complementary filter)
+ST_N = 30
+
+# setpoint vector
+SP_MODE = 0
+SP_Q = 1
+SP_THRUST = 5
+SP_RATES = 6
+SP_YAWSPEED = 9
+SP_N = 10
+
+ATT_ESTIMATOR_GAIN_1_S = 2.0
+"""Correction gain of the onboard attitude estimator the inner loops use (a complementary filter on the
+gyro and the noisy attitude measurement, standing in for PX4's EKF2 / the Crazyflie's estimator: white
+attitude noise of 1 deg fed straight into a 500 Hz D term would shake the vehicle, which no real autopilot
+does).  The attitude noise reaching the inner loops is reduced by about sqrt(gain * dt / 2)."""
+
+_MAX_POS_M = 1e5
+_MAX_VEL_M_S = 100.0
+_MAX_ACC_M_S2 = 100.0
+_MAX_RATE_RAD_S = 50.0
+
+
+class SetpointError(ValueError):
+    """Raised only by helpers; the set_* methods return False for bad input (counted)."""
+
+
+@njit(cache=True)
+def _small_rot(q: np.ndarray, rv: np.ndarray) -> np.ndarray:
+    """q * exp(rv / 2) (rv a rotation vector in the body frame)."""
+    a = math.sqrt(rv[0] * rv[0] + rv[1] * rv[1] + rv[2] * rv[2])
+    d = np.empty(4)
+    if a < 1e-12:
+        d[0] = 1.0
+        d[1] = 0.5 * rv[0]
+        d[2] = 0.5 * rv[1]
+        d[3] = 0.5 * rv[2]
+    else:
+        s = math.sin(0.5 * a) / a
+        d[0] = math.cos(0.5 * a)
+        d[1] = rv[0] * s
+        d[2] = rv[1] * s
+        d[3] = rv[2] * s
+    out = quat_mul(q, d)
+    n = math.sqrt(out[0] ** 2 + out[1] ** 2 + out[2] ** 2 + out[3] ** 2)
+    return out / n
+
+
+@njit(cache=True)
+def _advance_kernel(
+    x: np.ndarray,
+    pp: np.ndarray,
+    n_steps: int,
+    step0: int,
+    forces: np.ndarray,
+    torques: np.ndarray,
+    winds: np.ndarray,
+    gyro_noise: np.ndarray,
+    att_noise: np.ndarray,
+    sp: np.ndarray,
+    u_direct: np.ndarray,
+    sc: np.ndarray,
+    ac: np.ndarray,
+    rc: np.ndarray,
+    mix: np.ndarray,
+    bn: np.ndarray,
+    cfg: np.ndarray,
+    cf_signs: np.ndarray,
+    st: np.ndarray,
+    cf_s: np.ndarray,
+    u_out: np.ndarray,
+    work: np.ndarray,
+) -> bool:
+    """``n_steps`` physics steps with the inner loops interleaved; returns the physics ``landed`` flag."""
+    dt = sc[SC_DT]
+    k_att = int(sc[SC_K_ATT])
+    k_rate = int(sc[SC_K_RATE])
+    kind = int(sc[SC_KIND])
+    mode = int(sp[SP_MODE])
+    n = u_out.shape[0]
+    landed = st[ST_LANDED] > 0.5
+    q_sp = sp[SP_Q : SP_Q + 4]
+    rates_sp = st[ST_RATES_SP : ST_RATES_SP + 3]
+    torque = st[ST_TORQUE : ST_TORQUE + 3]
+    rate_int = st[ST_RATE_INT : ST_RATE_INT + 3]
+    sat_pos = st[ST_SAT : ST_SAT + 3] > 0.5
+    sat_neg = st[ST_SAT + 3 : ST_SAT + 6] > 0.5
+    gyro_f = st[ST_GYRO_F : ST_GYRO_F + 3]
+    dgyro_f = st[ST_DGYRO_F : ST_DGYRO_F + 3]
+    gyro_prev = st[ST_GYRO_PREV : ST_GYRO_PREV + 3]
+    f_rot = np.zeros(n)
+    gyro = np.empty(3)
+    ang_acc = np.empty(3)
+    cf_cmd = np.zeros(3)
+    motors = np.zeros(n)
+    rate_dt = dt * k_rate
+    att_dt = dt * k_att
+    for i in range(n_steps):
+        s = step0 + i
+        # gyro: truth + noise, low-passed every physics step (PX4 IMU_GYRO_CUTOFF / Crazyflie gyro LPF)
+        for j in range(3):
+            gyro[j] = x[rb.IX_RATES + j] + gyro_noise[i, j]
+        if st[ST_INIT] < 0.5:
+            for j in range(3):
+                gyro_f[j] = gyro[j]
+                gyro_prev[j] = gyro[j]
+                dgyro_f[j] = 0.0
+            for j in range(4):
+                st[ST_QEST + j] = x[rb.IX_Q + j]
+            st[ST_INIT] = 1.0
+        # onboard attitude estimate: integrate the gyro, pull toward the noisy attitude measurement
+        q_meas = _small_rot(x[rb.IX_Q : rb.IX_Q + 4], att_noise[i])
+        q_est = st[ST_QEST : ST_QEST + 4]
+        if q_est[0] * q_meas[0] + q_est[1] * q_meas[1] + q_est[2] * q_meas[2] + q_est[3] * q_meas[3] < 0.0:
+            for j in range(4):
+                q_meas[j] = -q_meas[j]
+        corr = quat_error_frd(q_est, q_meas)
+        kc = sc[SC_ATT_GAIN]
+        for j in range(3):
+            corr[j] = (gyro[j] + kc * corr[j]) * dt
+        qn = _small_rot(q_est, corr)
+        for j in range(4):
+            st[ST_QEST + j] = qn[j]
+        a_g = sc[SC_ALPHA_G]
+        for j in range(3):
+            gyro_f[j] += a_g * (gyro[j] - gyro_f[j])
+        if mode == MODE_OFF:
+            for j in range(n):
+                u_out[j] = 0.0
+            for j in range(3):
+                rate_int[j] = 0.0
+                torque[j] = 0.0
+            cf.cf_reset(cf_s)
+        elif mode == MODE_ACTUATOR:
+            for j in range(n):
+                u_out[j] = min(max(u_direct[j], 0.0), 1.0)
+        elif kind == KIND_PX4:
+            if mode == MODE_ATTITUDE and s % k_att == 0:
+                r = px4.attitude_control(q_est, q_sp, sp[SP_YAWSPEED], ac)
+                for j in range(3):
+                    rates_sp[j] = r[j]
+            elif mode == MODE_RATES:
+                for j in range(3):
+                    rates_sp[j] = sp[SP_RATES + j]
+            if s % k_rate == 0:
+                a_dg = sc[SC_ALPHA_DG]
+                for j in range(3):
+                    d = (gyro_f[j] - gyro_prev[j]) / rate_dt
+                    gyro_prev[j] = gyro_f[j]
+                    dgyro_f[j] += a_dg * (d - dgyro_f[j])
+                    ang_acc[j] = dgyro_f[j]
+                px4.rate_control(gyro_f, rates_sp, ang_acc, rc, rate_int, sat_pos, sat_neg, rate_dt, landed, torque)
+                thrust = sp[SP_THRUST]
+                px4.mix_px4(mix, torque, thrust, f_rot)
+                # saturation feedback for the integrators (PX4 control_allocator_status)
+                for a in range(3):
+                    alloc = 0.0
+                    for j in range(n):
+                        alloc += bn[a, j] * f_rot[j]
+                    un = torque[a] - alloc
+                    sat_pos[a] = un > 1e-5
+                    sat_neg[a] = un < -1e-5
+                    st[ST_SAT + a] = 1.0 if sat_pos[a] else 0.0
+                    st[ST_SAT + 3 + a] = 1.0 if sat_neg[a] else 0.0
+                fac = sc[SC_THR_FAC]
+                for j in range(n):
+                    f = f_rot[j]
+                    if fac > 1e-6:
+                        b = 1.0 - fac
+                        u_out[j] = (-b + math.sqrt(b * b + 4.0 * fac * f)) / (2.0 * fac)
+                    else:
+                        u_out[j] = f
+        else:  # Crazyflie PID at its own rate
+            if s % k_rate == 0:
+                thrust_u16 = sp[SP_THRUST] * cf.CF_UINT16_MAX
+                if thrust_u16 <= 0.0:
+                    cf.cf_reset(cf_s)
+                    for j in range(n):
+                        u_out[j] = 0.0
+                else:
+                    deg = 180.0 / math.pi
+                    if mode == MODE_ATTITUDE:
+                        e = quat_to_euler(q_est) * deg
+                        e_sp = quat_to_euler(q_sp) * deg
+                        r_deg = np.empty(3)
+                        cf.cf_attitude_pid(e, e_sp, cfg, cf_s, att_dt, r_deg)
+                        for j in range(3):
+                            rates_sp[j] = r_deg[j] / deg
+                    else:
+                        for j in range(3):
+                            rates_sp[j] = sp[SP_RATES + j]
+                    cf.cf_rate_pid(gyro_f * deg, rates_sp * deg, cfg, cf_s, rate_dt, cf_cmd)
+                    for j in range(3):
+                        torque[j] = cf_cmd[j] / cf.CF_INT16_MAX
+                    cf.cf_power_distribution(thrust_u16, cf_cmd, cf_signs, motors)
+                    span = sc[SC_RAW_MAX] - sc[SC_RAW_MIN]
+                    for j in range(n):
+                        u_out[j] = min(max((motors[j] - sc[SC_RAW_MIN]) / span, 0.0), 1.0)
+        rb.rk4_step_ws(x, u_out, pp, forces[i], torques[i], winds[i], dt, work)
+        landed = rb.ground_contact(x, pp)
+    st[ST_LANDED] = 1.0 if landed else 0.0
+    return landed
+
+
+class VehicleCore:
+    """Physics + PX4-like autopilot + sensors of one vehicle (see the module docstring and
+    docs/architecture.md "simplant autopilot + VehicleCore")."""
+
+    def __init__(
+        self,
+        profile: Profile,
+        seed: int = 0,
+        disturbance: Disturbance | str | None = None,
+        uncertainty: Uncertainty | None = None,
+        sensors: bool = True,
+        speed: float = 1.0,
+    ) -> None:
+        self.profile = profile
+        self.seed = int(seed)
+        self.speed = float(speed)
+        self.n_rotors = profile.geometry.n_rotors
+        rate = float(profile.sim.physics_rate_hz)
+        self.dt_us = round(1e6 / rate)
+        if self.dt_us < 1 or abs(self.dt_us - 1e6 / rate) > 1e-9:
+            raise ValueError(f"{profile.name}: sim.physics_rate_hz={rate} must divide 1 s into whole microseconds")
+        self.dt_s = self.dt_us * 1e-6
+        ap = profile.autopilot
+        self._kind = KIND_CRAZYFLIE if ap.kind == "crazyflie" else KIND_PX4
+
+        def ratio(hz: float, what: str) -> int:
+            k = round(rate / float(hz))
+            if k < 1:
+                raise ValueError(f"{profile.name}: autopilot.{what}={hz} Hz is faster than the physics ({rate} Hz)")
+            return k
+
+        self.k_pos = ratio(ap.position_rate_hz, "position_rate_hz")
+        if self._kind == KIND_CRAZYFLIE and ap.crazyflie is not None:
+            self.k_att = self.k_rate = ratio(ap.crazyflie.rate_hz, "crazyflie.rate_hz")
+        else:
+            self.k_att = ratio(ap.attitude_rate_hz, "attitude_rate_hz")
+            self.k_rate = ratio(ap.rate_rate_hz, "rate_rate_hz")
+        self.pos_dt_s = self.k_pos * self.dt_s
+
+        self._pp = rb.pack_params(profile, uncertainty)
+        self._x = rb.initial_state(self.n_rotors)
+        if isinstance(disturbance, str):
+            disturbance = make_disturbance(
+                disturbance,
+                mass_kg=float(self._pp[rb.P_MASS]),
+                inertia_kg_m2=self._pp[rb.P_J : rb.P_J + 9].reshape(3, 3).copy(),
+                default_seed=seed,
+            )
+        self.disturbance = disturbance
+        self.sensors_enabled = bool(sensors)
+        ss = np.random.SeedSequence(self.seed)
+        s_in, s_out, s_tel = ss.spawn(3)
+        self._rng_inner = np.random.default_rng(s_in)
+        self._rng_outer = np.random.default_rng(s_out)
+        self._rng_tel = np.random.default_rng(s_tel)
+        sn = profile.sensors
+        on = 1.0 if self.sensors_enabled else 0.0
+        self._sig_pos = on * sn.pos_noise_m
+        self._sig_vel = on * sn.vel_noise_m_s
+        self._sig_att = on * sn.att_noise_rad
+        self._sig_gyro = on * sn.gyro_noise_rad_s
+        self._sig_acc = on * sn.accel_noise_m_s2
+        self._gyro_bias = on * np.asarray(sn.gyro_bias_rad_s, dtype=float)
+        self._acc_bias = on * np.asarray(sn.accel_bias_m_s2, dtype=float)
+
+        # allocation (PX4 normalized mixer) and Crazyflie mixer signs
+        B = np.asarray(effectiveness_matrix(profile.geometry), dtype=float)
+        t_max = float(profile.plant.command.max_thrust_n)
+        self._mix, self._alloc_scale = px4.allocation_mix(B * t_max)
+        self._bn = np.ascontiguousarray(np.linalg.pinv(self._mix).astype(float))  # rows roll, pitch, yaw, thrust
+        self._cf_signs = cf.cf_mixer_signs(B)
+        self._cf_gains = (
+            cf.cf_gain_table(ap.crazyflie) if ap.crazyflie is not None else np.zeros((6, 5))
+        )
+
+        self.params = ParamStore(ap.params)
+        self.params.add_listener(self._on_param)
+        self.commander = Commander(self.params)
+
+        # kernel arrays
+        self._sc = np.zeros(SC_N)
+        self._sc[SC_DT] = self.dt_s
+        self._sc[SC_K_ATT] = self.k_att
+        self._sc[SC_K_RATE] = self.k_rate
+        self._sc[SC_KIND] = self._kind
+        self._sc[SC_ATT_GAIN] = ATT_ESTIMATOR_GAIN_1_S
+        cmd = profile.plant.command
+        self._sc[SC_RAW_MIN] = 0.0 if self._kind == KIND_CRAZYFLIE and cmd.raw_min > 0 else cmd.raw_min
+        self._sc[SC_RAW_MAX] = cmd.raw_max
+        if self._kind == KIND_CRAZYFLIE:
+            self._sc[SC_RAW_MIN] = cmd.raw_min
+        self._st = np.zeros(ST_N)
+        self._st[ST_LANDED] = 1.0
+        self._sp = np.zeros(SP_N)
+        self._sp[SP_Q] = 1.0
+        self._sp[SP_YAWSPEED] = np.nan
+        self._u_direct = np.zeros(self.n_rotors)
+        self._u_out = np.zeros(self.n_rotors)
+        self._cf_s = np.zeros((6, 2))
+        self._work = np.empty(6 * self._x.shape[0] + 6)
+        self._pc = np.zeros(px4.PC_N)
+        self._ac = np.zeros(7)
+        self._rc = np.zeros((3, 6))
+        self._reload_gains()
+
+        # outer-loop state
+        self._steps = 0
+        self.t_us = 0
+        self._vel_int = np.zeros(3)
+        self._vel_prev: np.ndarray | None = None
+        self._vel_dot = np.zeros(3)
+        self._thr_sp = np.zeros(3)
+        self._vel_sp_out = np.full(3, np.nan)
+        self._acc_sp_out = np.full(3, np.nan)
+        self._pos_sp_out = np.full(3, np.nan)
+        self._yaw_sp = 0.0
+        self._yaw_hold: float | None = None
+        self._directive = Directive(kind="off")
+        self._last_force = np.zeros(3)
+        self._last_wind = np.zeros(3)
+        self._phys_landed = True
+        self.rejected_setpoints = 0
+        self.position_control_failures = 0
+        self._zero3 = np.zeros((0, 3))
+        self._sample_telemetry()
+
+    # ------------------------------------------------------------------------------------------ params
+
+    def _on_param(self, name: str) -> None:
+        self._reload_gains()
+
+    def _reload_gains(self) -> None:
+        v = self.params.value
+        pc = self._pc
+        pc[px4.PC_XY_P] = v("MPC_XY_P")
+        pc[px4.PC_Z_P] = v("MPC_Z_P")
+        pc[px4.PC_XY_VEL_P] = v("MPC_XY_VEL_P_ACC")
+        pc[px4.PC_XY_VEL_I] = v("MPC_XY_VEL_I_ACC")
+        pc[px4.PC_XY_VEL_D] = v("MPC_XY_VEL_D_ACC")
+        pc[px4.PC_Z_VEL_P] = v("MPC_Z_VEL_P_ACC")
+        pc[px4.PC_Z_VEL_I] = v("MPC_Z_VEL_I_ACC")
+        pc[px4.PC_Z_VEL_D] = v("MPC_Z_VEL_D_ACC")
+        pc[px4.PC_VEL_MAX_XY] = v("MPC_XY_VEL_MAX")
+        pc[px4.PC_VEL_MAX_UP] = v("MPC_Z_VEL_MAX_UP")
+        pc[px4.PC_VEL_MAX_DN] = v("MPC_Z_VEL_MAX_DN")
+        pc[px4.PC_HOVER] = v("MPC_THR_HOVER")
+        pc[px4.PC_THR_MIN] = v("MPC_THR_MIN")
+        pc[px4.PC_THR_MAX] = v("MPC_THR_MAX")
+        pc[px4.PC_TILT] = math.radians(v("MPC_TILTMAX_AIR"))
+        pc[px4.PC_XY_MARGIN] = v("MPC_THR_XY_MARG")
+        self._pc_base = pc.copy()
+        self._ac[:] = [
+            v("MC_ROLL_P"),
+            v("MC_PITCH_P"),
+            v("MC_YAW_P"),
+            v("MC_YAW_WEIGHT"),
+            math.radians(v("MC_ROLLRATE_MAX")),
+            math.radians(v("MC_PITCHRATE_MAX")),
+            math.radians(v("MC_YAWRATE_MAX")),
+        ]
+        for i, (ax, lim) in enumerate((("ROLLRATE", "RR"), ("PITCHRATE", "PR"), ("YAWRATE", "YR"))):
+            k = v(f"MC_{ax}_K")
+            self._rc[i] = [
+                k * v(f"MC_{ax}_P"),
+                k * v(f"MC_{ax}_I"),
+                k * v(f"MC_{ax}_D"),
+                v(f"MC_{ax}_FF"),
+                v(f"MC_{lim}_INT_LIM"),
+                k,
+            ]
+        self._sc[SC_THR_FAC] = min(max(v("THR_MDL_FAC"), 0.0), 1.0) if self._kind == KIND_PX4 else 0.0
+        dt = self.dt_s
+        if self._kind == KIND_CRAZYFLIE:
+            fc_g = 80.0  # Crazyflie firmware GYRO_LPF_CUTOFF_FREQ
+        else:
+            fc_g = v("IMU_GYRO_CUTOFF")
+        self._sc[SC_ALPHA_G] = 1.0 if fc_g <= 0 else dt / (dt + 1.0 / (2 * math.pi * fc_g))
+        fc_d = v("IMU_DGYRO_CUTOFF")
+        rdt = dt * self.k_rate
+        self._sc[SC_ALPHA_DG] = 1.0 if fc_d <= 0 else rdt / (rdt + 1.0 / (2 * math.pi * fc_d))
+        fc_v = v("MPC_VELD_LP")
+        pdt = dt * self.k_pos
+        self._alpha_veld = 1.0 if fc_v <= 0 else pdt / (pdt + 1.0 / (2 * math.pi * fc_v))
+
+    # --------------------------------------------------------------------------------------- commander
+
+    @property
+    def armed(self) -> bool:
+        return self.commander.armed
+
+    @property
+    def main_mode(self) -> int:
+        return self.commander.main_mode
+
+    @property
+    def sub_mode(self) -> int:
+        return self.commander.sub_mode
+
+    @property
+    def custom_mode(self) -> int:
+        return self.commander.custom_mode
+
+    @property
+    def system_status(self) -> int:
+        return self.commander.system_status
+
+    @property
+    def landed(self) -> bool:
+        return self.commander.landed
+
+    @property
+    def events(self) -> list[tuple[int, str]]:
+        return self.commander.events
+
+    @property
+    def home_ned_m(self) -> np.ndarray:
+        return self.commander.home_ned_m.copy()
+
+    def arm(self, force: bool = False) -> int:
+        return self.commander.arm(self.t_us, force)
+
+    def disarm(self, force: bool = False) -> int:
+        return self.commander.disarm(self.t_us, force)
+
+    def set_mode(self, main_mode: int, sub_mode: int = 0) -> int:
+        return self.commander.set_mode(self.t_us, main_mode, sub_mode)
+
+    def takeoff(self, alt_m: float | None = None) -> int:
+        return self.commander.takeoff(self.t_us, alt_m)
+
+    def land(self) -> int:
+        return self.commander.land(self.t_us)
+
+    # ---------------------------------------------------------------------------------------- setpoints
+
+    def _reject(self) -> bool:
+        self.rejected_setpoints += 1
+        return False
+
+    @staticmethod
+    def _vec(v: object, n: int, limit: float) -> np.ndarray | None:
+        a = np.asarray(v, dtype=float).reshape(-1)
+        if a.shape != (n,) or not np.all(np.isfinite(a)) or np.any(np.abs(a) > limit):
+            return None
+        return a.copy()
+
+    def set_position_target(
+        self,
+        pos_ned_m: object = None,
+        vel_ned_m_s: object = None,
+        acc_ned_m_s2: object = None,
+        yaw_rad: float | None = None,
+        yaw_rate_rad_s: float | None = None,
+        frame: str = "local_ned",
+    ) -> bool:
+        """Offboard position / velocity / acceleration setpoint (each None = not given, the others are
+        feed-forward as PX4).  ``frame="body_ned"``: vectors rotated by the current yaw and the position
+        taken relative to the current position.  Returns False (and counts) for NaN/Inf/out-of-range input."""
+        try:
+            pos = None if pos_ned_m is None else self._vec(pos_ned_m, 3, _MAX_POS_M)
+            vel = None if vel_ned_m_s is None else self._vec(vel_ned_m_s, 3, _MAX_VEL_M_S)
+            acc = None if acc_ned_m_s2 is None else self._vec(acc_ned_m_s2, 3, _MAX_ACC_M_S2)
+        except (TypeError, ValueError):
+            return self._reject()
+        if (pos_ned_m is not None and pos is None) or (vel_ned_m_s is not None and vel is None) or (
+            acc_ned_m_s2 is not None and acc is None
+        ):
+            return self._reject()
+        if pos is None and vel is None and acc is None:
+            return self._reject()
+        yaw = math.nan
+        yr = math.nan
+        try:
+            if yaw_rad is not None:
+                yaw = float(yaw_rad)
+                if not math.isfinite(yaw) or abs(yaw) > 4 * math.pi:
+                    return self._reject()
+            if yaw_rate_rad_s is not None:
+                yr = float(yaw_rate_rad_s)
+                if not math.isfinite(yr) or abs(yr) > _MAX_RATE_RAD_S:
+                    return self._reject()
+        except (TypeError, ValueError):
+            return self._reject()
+        if frame not in ("local_ned", "body_ned"):
+            return self._reject()
+        if frame == "body_ned":
+            psi = yaw_from_quat(self._est_q)
+            c, s = math.cos(psi), math.sin(psi)
+            Rz = np.array([[c, -s, 0.0], [s, c, 0.0], [0.0, 0.0, 1.0]])
+            if pos is not None:
+                pos = self._est_pos + Rz @ pos
+            if vel is not None:
+                vel = Rz @ vel
+            if acc is not None:
+                acc = Rz @ acc
+            if math.isfinite(yaw):
+                yaw = psi + yaw
+        nan3 = np.full(3, np.nan)
+        self.commander.set_offboard_setpoint(
+            OffboardSetpoint(
+                kind="position",
+                t_us=self.t_us,
+                pos_ned_m=pos if pos is not None else nan3,
+                vel_ned_m_s=vel if vel is not None else nan3.copy(),
+                acc_ned_m_s2=acc if acc is not None else nan3.copy(),
+                yaw_rad=yaw,
+                yawspeed_rad_s=yr,
+            )
+        )
+        return True
+
+    def set_attitude_target(self, q_frd2ned: object, thrust_norm: float, body_rates: object = None) -> bool:
+        """Attitude quaternion + collective thrust in [0, 1] (PX4: thrust_body z = -thrust; Crazyflie:
+        16-bit thrust = thrust x 65535).  ``body_rates[2]``, if given, is fed forward as the yaw rate."""
+        try:
+            q = np.asarray(q_frd2ned, dtype=float).reshape(-1)
+            t = float(thrust_norm)
+        except (TypeError, ValueError):
+            return self._reject()
+        if q.shape != (4,) or not np.all(np.isfinite(q)) or not math.isfinite(t) or not 0.0 <= t <= 1.0:
+            return self._reject()
+        nq = float(np.linalg.norm(q))
+        if abs(nq - 1.0) > 0.1:
+            return self._reject()
+        yr = math.nan
+        if body_rates is not None:
+            r = self._vec(body_rates, 3, _MAX_RATE_RAD_S) if np.asarray(body_rates).size == 3 else None
+            if r is None:
+                return self._reject()
+            yr = float(r[2])
+        self.commander.set_offboard_setpoint(
+            OffboardSetpoint(kind="attitude", t_us=self.t_us, q_frd2ned=q / nq, thrust_norm=t, yawspeed_rad_s=yr)
+        )
+        return True
+
+    def set_rates_target(self, rates_frd_rad_s: object, thrust_norm: float) -> bool:
+        try:
+            r = self._vec(rates_frd_rad_s, 3, _MAX_RATE_RAD_S)
+            t = float(thrust_norm)
+        except (TypeError, ValueError):
+            return self._reject()
+        if r is None or not math.isfinite(t) or not 0.0 <= t <= 1.0:
+            return self._reject()
+        self.commander.set_offboard_setpoint(OffboardSetpoint(kind="rates", t_us=self.t_us, rates_frd_rad_s=r, thrust_norm=t))
+        return True
+
+    def set_actuator_target(self, u_norm: object) -> bool:
+        """simplant extension: direct normalized motor commands (n,), each in [0, 1], bypassing the cascade."""
+        try:
+            u = np.asarray(u_norm, dtype=float).reshape(-1)
+        except (TypeError, ValueError):
+            return self._reject()
+        if u.shape != (self.n_rotors,) or not np.all(np.isfinite(u)) or np.any(u < 0.0) or np.any(u > 1.0):
+            return self._reject()
+        self.commander.set_offboard_setpoint(OffboardSetpoint(kind="actuator", t_us=self.t_us, u_norm=u.copy()))
+        return True
+
+    # ------------------------------------------------------------------------------------------- advance
+
+    def advance(self, dt_us: int) -> None:
+        """Advance simulation time by ``dt_us`` (int >= 0) in fixed physics steps."""
+        dt_us = int(dt_us)
+        if dt_us < 0:
+            raise ValueError(f"dt_us must be >= 0, got {dt_us}")
+        target_t = self.t_us + dt_us
+        target_steps = target_t // self.dt_us
+        k_pos = self.k_pos
+        while self._steps < target_steps:
+            if self._steps % k_pos == 0:
+                self._outer_tick()
+            n = min(target_steps - self._steps, k_pos - self._steps % k_pos)
+            self._run_kernel(n)
+            self._steps += n
+        self.t_us = target_t
+        self._sample_telemetry()
+
+    def _run_kernel(self, n: int) -> None:
+        x = self._x
+        if self.disturbance is not None:
+            F, T, W = self.disturbance.sample(self._steps * self.dt_s, self.dt_s, n, x)
+            F = np.ascontiguousarray(F, dtype=float)
+            T = np.ascontiguousarray(T, dtype=float)
+            W = np.ascontiguousarray(W, dtype=float)
+            self._last_force = F[-1]
+            self._last_wind = W[-1]
+        else:
+            if self._zero3.shape[0] != n:
+                self._zero3 = np.zeros((n, 3))
+            F = T = W = self._zero3
+        noise = self._rng_inner.standard_normal((n, 6))
+        gyro_noise = noise[:, 0:3] * self._sig_gyro + self._gyro_bias
+        att_noise = noise[:, 3:6] * self._sig_att
+        self._phys_landed = _advance_kernel(
+            x,
+            self._pp,
+            n,
+            self._steps,
+            F,
+            T,
+            W,
+            gyro_noise,
+            att_noise,
+            self._sp,
+            self._u_direct,
+            self._sc,
+            self._ac,
+            self._rc,
+            self._mix,
+            self._bn,
+            self._cf_gains,
+            self._cf_signs,
+            self._st,
+            self._cf_s,
+            self._u_out,
+            self._work,
+        )
+
+    def _estimate_sample(self, rng: np.random.Generator) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+        x = self._x
+        z = rng.standard_normal(12)
+        pos = x[0:3] + self._sig_pos * z[0:3]
+        vel = x[3:6] + self._sig_vel * z[3:6]
+        q = _small_rot(x[6:10], self._sig_att * z[6:9])
+        rates = x[10:13] + self._sig_gyro * z[9:12]
+        return pos, vel, q, rates
+
+    def _outer_tick(self) -> None:
+        t_us = self._steps * self.dt_us
+        pos, vel, q, rates = self._estimate_sample(self._rng_outer)
+        self._est_pos, self._est_vel, self._est_q = pos, vel, q
+        if self._vel_prev is None:
+            self._vel_prev = vel.copy()
+        self._vel_dot += self._alpha_veld * ((vel - self._vel_prev) / self.pos_dt_s - self._vel_dot)
+        self._vel_prev = vel
+        yaw = yaw_from_quat(q)
+        com = self.commander
+        d = com.update(t_us, pos, vel, yaw, rates)
+        self._directive = d
+        sp = self._sp
+        if d.reset_integrators or d.kind != "position":
+            self._vel_int[:] = 0.0
+            self._yaw_hold = None
+        if d.kind == "position":
+            pc = self._pc
+            pc[:] = self._pc_base
+            if math.isfinite(d.vel_max_up_m_s):
+                pc[px4.PC_VEL_MAX_UP] = min(pc[px4.PC_VEL_MAX_UP], d.vel_max_up_m_s)
+            if math.isfinite(d.vel_max_dn_m_s):
+                pc[px4.PC_VEL_MAX_DN] = min(pc[px4.PC_VEL_MAX_DN], d.vel_max_dn_m_s)
+            if math.isfinite(d.vel_max_xy_m_s):
+                pc[px4.PC_VEL_MAX_XY] = min(pc[px4.PC_VEL_MAX_XY], d.vel_max_xy_m_s)
+            ok = px4.position_control(
+                pos, vel, self._vel_dot, d.pos_ned_m, d.vel_ned_m_s, d.acc_ned_m_s2, pc, self._vel_int,
+                self.pos_dt_s, self._thr_sp, self._vel_sp_out, self._acc_sp_out,
+            )
+            if not ok:
+                # PX4 falls back to a failsafe setpoint (hold velocity 0, level) for invalid input
+                self.position_control_failures += 1
+                ok = px4.position_control(
+                    pos, vel, self._vel_dot, np.full(3, np.nan), np.zeros(3), np.full(3, np.nan), pc,
+                    self._vel_int, self.pos_dt_s, self._thr_sp, self._vel_sp_out, self._acc_sp_out,
+                )
+            yaw_sp = d.yaw_rad if math.isfinite(d.yaw_rad) else yaw
+            self._yaw_sp = yaw_sp
+            self._pos_sp_out = d.pos_ned_m.copy()
+            q_sp, thrust = px4.thrust_to_attitude(self._thr_sp, yaw_sp)
+            com.report_thrust(thrust)
+            sp[SP_MODE] = MODE_ATTITUDE
+            sp[SP_Q : SP_Q + 4] = q_sp
+            sp[SP_THRUST] = thrust
+            sp[SP_YAWSPEED] = d.yawspeed_rad_s if math.isfinite(d.yawspeed_rad_s) else 0.0
+        elif d.kind == "attitude":
+            sp[SP_MODE] = MODE_ATTITUDE
+            sp[SP_Q : SP_Q + 4] = d.q_frd2ned
+            sp[SP_THRUST] = d.thrust_norm
+            sp[SP_YAWSPEED] = d.yawspeed_rad_s
+        elif d.kind == "rates":
+            sp[SP_MODE] = MODE_RATES
+            sp[SP_RATES : SP_RATES + 3] = d.rates_frd_rad_s
+            sp[SP_THRUST] = d.thrust_norm
+        elif d.kind == "actuator":
+            sp[SP_MODE] = MODE_ACTUATOR
+            self._u_direct[:] = d.u_norm
+        else:
+            sp[SP_MODE] = MODE_OFF
+            sp[SP_THRUST] = 0.0
+        # PX4 rate controller: no integration while landed
+        self._st[ST_LANDED] = 1.0 if com.landed else 0.0
+
+    # ----------------------------------------------------------------------------------------- telemetry
+
+    def _sample_telemetry(self) -> None:
+        pos, vel, q, rates = self._estimate_sample(self._rng_tel)
+        self._tel = (pos, vel, q, rates)
+        if not hasattr(self, "_est_pos"):
+            self._est_pos, self._est_vel, self._est_q = pos, vel, q
+        sf = np.empty(3)
+        rb.specific_force_frd(self._x, self._pp, self._last_force, self._last_wind, self._phys_landed, sf)
+        z = self._rng_tel.standard_normal(6)
+        self._imu = (
+            sf + self._sig_acc * z[0:3] + self._acc_bias,
+            self._x[10:13] + self._sig_gyro * z[3:6] + self._gyro_bias,
+        )
+
+    def estimate(self) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+        """(pos_ned_m, vel_ned_m_s, q_frd2ned, rates_frd_rad_s): truth + the profile's noise, sampled once
+        at the end of each advance (seeded, deterministic)."""
+        p, v, q, r = self._tel
+        return p.copy(), v.copy(), q.copy(), r.copy()
+
+    def imu(self) -> tuple[np.ndarray, np.ndarray]:
+        """Raw IMU (accel_frd_m_s2 specific force, gyro_frd_rad_s) with noise and biases."""
+        return self._imu[0].copy(), self._imu[1].copy()
+
+    def truth(self) -> dict[str, object]:
+        x = self._x
+        return {
+            "t_us": self.t_us,
+            "pos_ned_m": x[0:3].copy(),
+            "vel_ned_m_s": x[3:6].copy(),
+            "q_frd2ned": x[6:10].copy(),
+            "rates_frd_rad_s": x[10:13].copy(),
+            "rotor_speed_rad_s": x[13:].copy(),
+            "on_ground": bool(self._phys_landed),
+        }
+
+    def attitude_target(self) -> tuple[np.ndarray, float, np.ndarray]:
+        """(q_sp_frd2ned, thrust_norm, body_rates_sp_frd_rad_s) the inner loops are tracking."""
+        return (
+            self._sp[SP_Q : SP_Q + 4].copy(),
+            float(self._sp[SP_THRUST]),
+            self._st[ST_RATES_SP : ST_RATES_SP + 3].copy(),
+        )
+
+    def position_target(self) -> tuple[np.ndarray, np.ndarray, np.ndarray, float]:
+        """(pos_sp_ned_m, vel_sp_ned_m_s, acc_sp_ned_m_s2, yaw_sp_rad) of the position controller (NaN
+        where not position controlled)."""
+        if self._directive.kind != "position":
+            nan3 = np.full(3, np.nan)
+            return nan3, nan3.copy(), nan3.copy(), math.nan
+        return self._pos_sp_out.copy(), self._vel_sp_out.copy(), self._acc_sp_out.copy(), float(self._yaw_sp)
+
+    def motor_outputs_norm(self) -> np.ndarray:
+        return self._u_out.copy()
+
+    def param_value(self, name: str) -> ParamValue:
+        return self.params.get(name)
+
+    def body_velocity_frd_m_s(self) -> np.ndarray:
+        return rotate_ned2frd(self._x[6:10].copy(), self._x[3:6].copy())
