@@ -1,0 +1,63 @@
+"""``simplant`` command line: ``simplant serve --profile crazyflie21 [...]``.
+
+Errors (unknown profile, port in use, bad arguments) are one line on stderr and a non-zero exit, never a
+traceback.  On success the first stdout line is the machine-readable ready line::
+
+    simplant ready bind=127.0.0.1:14580 target=127.0.0.1:14540 clock=lockstep profile=crazyflie21 ...
+"""
+
+from __future__ import annotations
+
+import argparse
+import sys
+from collections.abc import Sequence
+from typing import NoReturn
+
+
+class _Parser(argparse.ArgumentParser):
+    def error(self, message: str) -> NoReturn:
+        sys.stderr.write(f"simplant: error: {message} (see simplant {self.prog.split()[-1]} --help)\n")
+        raise SystemExit(2)
+
+
+def _parser() -> argparse.ArgumentParser:
+    p = _Parser(prog="simplant", description="simulated PX4-like vehicle on MAVLink 2")
+    sub = p.add_subparsers(dest="command", required=True, parser_class=_Parser)
+    s = sub.add_parser("serve", help="run a vehicle on MAVLink/UDP", description="run a vehicle on MAVLink/UDP")
+    s.add_argument("--profile", default="crazyflie21", help="vehicle profile name or TOML path")
+    s.add_argument("--mavlink", default="udp://127.0.0.1:14540",
+                   help="where telemetry goes until a peer talks to us (default udp://127.0.0.1:14540)")
+    s.add_argument("--bind", default="127.0.0.1:14580", help="own UDP address (default 127.0.0.1:14580; port 0 = any)")
+    s.add_argument("--sysid", type=int, default=1, help="MAVLink system id (default 1)")
+    s.add_argument("--clock", choices=("realtime", "lockstep"), default="realtime")
+    s.add_argument("--speed", type=float, default=1.0, help="realtime speed factor K (default 1)")
+    s.add_argument("--wind", default=None, help="wind model spec, e.g. paper_wind or constant_wind:...")
+    s.add_argument("--disturbance", default=None, help="disturbance spec (see simplant.physics.disturbances)")
+    s.add_argument("--seed", type=int, default=0, help="seed of sensor noise and stochastic disturbances")
+    s.add_argument("--lockstep-period-ms", type=int, default=10, help="lockstep frame period (default 10 ms)")
+    s.add_argument("--no-sensors", action="store_true", help="telemetry is the exact state (no sensor noise)")
+    return p
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    args = _parser().parse_args(argv)
+    if args.command == "serve":
+        from simplant.server import ServeConfig, ServeError, serve
+
+        cfg = ServeConfig(
+            profile=args.profile, mavlink=args.mavlink, bind=args.bind, sysid=args.sysid, clock=args.clock,
+            speed=args.speed, wind=args.wind, disturbance=args.disturbance, seed=args.seed,
+            lockstep_period_ms=args.lockstep_period_ms, sensors=not args.no_sensors,
+        )
+        try:
+            return serve(cfg)
+        except ServeError as e:
+            sys.stderr.write(f"simplant: error: {e}\n")
+            return 2
+        except KeyboardInterrupt:  # a signal before the handlers were installed
+            return 130
+    return 2  # pragma: no cover
+
+
+if __name__ == "__main__":  # pragma: no cover
+    sys.exit(main())

@@ -1,0 +1,202 @@
+"""simplant's thin MAVLink layer: UDP endpoint, per-datagram codec, streams, commands/params, clocks.
+
+Public API::
+
+    from simplant.server import ServeConfig, build, serve
+    cfg = ServeConfig(profile="crazyflie21", clock="lockstep")
+    serve(cfg)                      # blocks until SIGINT/SIGTERM (or stop() returns True)
+
+``build(cfg)`` returns ``(server, endpoint)`` without running a clock (tests, embedding).
+"""
+
+from __future__ import annotations
+
+import signal
+import sys
+from collections.abc import Callable
+from dataclasses import dataclass
+from typing import Any, Literal, TextIO
+
+from .codec import Encoder, Rx, RxStats, cstr, parse_datagram, spec
+from .endpoint import EndpointError, UdpAddress, UdpEndpoint, parse_host_port
+from .mavserver import MavServer, RateLimitedLog
+from .streams import DEFAULT_RATES_HZ, Streams
+
+
+class ServeError(Exception):
+    """A configuration problem reported as one line (unknown profile, port in use, bad argument)."""
+
+
+@dataclass(frozen=True)
+class ServeConfig:
+    profile: str = "crazyflie21"
+    mavlink: str = "udp://127.0.0.1:14540"
+    """Where telemetry goes until a peer talks to us (PX4 SITL's offboard API port)."""
+    bind: str = "127.0.0.1:14580"
+    sysid: int = 1
+    compid: int = 1
+    clock: Literal["realtime", "lockstep"] = "realtime"
+    speed: float = 1.0
+    wind: str | None = None
+    disturbance: str | None = None
+    seed: int = 0
+    lockstep_period_ms: int = 10
+    sensors: bool = True
+
+
+def _make_disturbance(cfg: ServeConfig, profile: Any) -> Any:
+    specs = [s for s in (cfg.wind, cfg.disturbance) if s]
+    if not specs:
+        return None
+    if len(specs) > 1:
+        raise ServeError("give either --wind or --disturbance, not both")
+    from simplant.physics.disturbances import DisturbanceError, make_disturbance
+
+    try:
+        return make_disturbance(
+            specs[0], mass_kg=profile.vehicle.mass_kg, inertia_kg_m2=profile.vehicle.inertia, default_seed=cfg.seed
+        )
+    except DisturbanceError as e:
+        raise ServeError(str(e)) from None
+
+
+def _validate(cfg: ServeConfig) -> None:
+    if not 1 <= cfg.sysid <= 255:
+        raise ServeError(f"--sysid {cfg.sysid} outside 1..255")
+    if not 1 <= cfg.compid <= 255:
+        raise ServeError(f"component id {cfg.compid} outside 1..255")
+    if cfg.clock not in ("realtime", "lockstep"):
+        raise ServeError(f"--clock must be realtime or lockstep, not {cfg.clock!r}")
+    if not (cfg.speed > 0.0 and cfg.speed <= 1000.0):
+        raise ServeError(f"--speed {cfg.speed} outside (0, 1000]")
+    if not 1 <= cfg.lockstep_period_ms <= 1000:
+        raise ServeError(f"--lockstep-period-ms {cfg.lockstep_period_ms} outside 1..1000")
+
+
+def build(cfg: ServeConfig, *, log_stream: TextIO | None = None) -> tuple[MavServer, UdpEndpoint]:
+    """Load the profile, build the core, open the socket.  Raises :class:`ServeError`."""
+    _validate(cfg)
+    from firmware_profiles.loader import ProfileError, list_profiles, load_profile
+
+    try:
+        profile = load_profile(cfg.profile)
+    except ProfileError as e:
+        msg = " ".join(str(e).split()) or repr(e)
+        if "profiles" not in msg:
+            msg += f" (known profiles: {', '.join(list_profiles())})"
+        raise ServeError(f"cannot load profile {cfg.profile!r}: {msg}") from None
+    except OSError as e:
+        raise ServeError(f"cannot load profile {cfg.profile!r}: {e}") from None
+    period_us = cfg.lockstep_period_ms * 1000
+    phys_dt_us = round(1e6 / profile.sim.physics_rate_hz)
+    if cfg.clock == "lockstep" and period_us % phys_dt_us:
+        raise ServeError(f"--lockstep-period-ms {cfg.lockstep_period_ms} is not a multiple of the physics step")
+    try:
+        target = parse_host_port(cfg.mavlink)
+        bind = parse_host_port(cfg.bind)
+    except EndpointError as e:
+        raise ServeError(str(e)) from None
+    disturbance = _make_disturbance(cfg, profile)
+
+    from simplant.core import VehicleCore
+
+    try:
+        core = VehicleCore(profile, seed=cfg.seed, disturbance=disturbance, sensors=cfg.sensors, speed=cfg.speed)
+    except (ValueError, TypeError) as e:
+        raise ServeError(f"cannot build the vehicle: {e}") from None
+    try:
+        ep = UdpEndpoint(bind, target)
+    except EndpointError as e:
+        raise ServeError(str(e)) from None
+    server = MavServer(
+        core, profile, ep, sysid=cfg.sysid, compid=cfg.compid, lockstep=cfg.clock == "lockstep",
+        log=RateLimitedLog(log_stream),
+    )
+    return server, ep
+
+
+def warm_up() -> None:
+    """Compile (or load from numba's cache) the frame functions the streams use, before the ready line."""
+    import numpy as np
+
+    from firmware_profiles.frames import (
+        euler_to_quat,
+        quat_to_euler,
+        rotate_frd2ned,
+        rotate_ned2frd,
+        yaw_from_quat,
+    )
+
+    q = np.array([1.0, 0.0, 0.0, 0.0])
+    v = np.zeros(3)
+    quat_to_euler(q)
+    rotate_ned2frd(q, v)
+    rotate_frd2ned(q, v)
+    euler_to_quat(0.0, 0.0, 0.0)
+    yaw_from_quat(q)
+
+
+def ready_line(cfg: ServeConfig, ep: UdpEndpoint) -> str:
+    return (
+        f"simplant ready bind={ep.bound} target={ep.target} clock={cfg.clock} profile={cfg.profile} "
+        f"sysid={cfg.sysid} speed={cfg.speed:g} period_ms={cfg.lockstep_period_ms}"
+    )
+
+
+def serve(cfg: ServeConfig, *, stop: Callable[[], bool] | None = None, out: TextIO | None = None,
+          install_signals: bool = True) -> int:
+    """Run the vehicle until SIGINT/SIGTERM (or ``stop()``); prints the ready line on ``out``."""
+    from .clock import run_lockstep, run_realtime
+
+    server, ep = build(cfg)
+    warm_up()
+    flag = {"stop": False}
+
+    def _on_signal(signum: int, frame: Any) -> None:
+        flag["stop"] = True
+
+    if install_signals:
+        signal.signal(signal.SIGTERM, _on_signal)
+        signal.signal(signal.SIGINT, _on_signal)
+
+    def _stop() -> bool:
+        return flag["stop"] or (stop is not None and stop())
+
+    out = out or sys.stdout
+    out.write(ready_line(cfg, ep) + "\n")
+    out.flush()
+    try:
+        if cfg.clock == "lockstep":
+            st = run_lockstep(server, _stop, period_us=cfg.lockstep_period_ms * 1000)
+        else:
+            st = run_realtime(server, _stop, speed=cfg.speed)
+    finally:
+        ep.close()
+    rs = server.rx_stats
+    sys.stderr.write(
+        f"simplant: stopped t={server.core.t_us / 1e6:.3f}s frames={st.frames} wall={st.wall_s:.2f}s "
+        f"overruns={st.overruns} rx_ok={rs.frames_ok} rx_dropped={rs.dropped} counters={server.counters}\n"
+    )
+    return 0
+
+
+__all__ = [
+    "DEFAULT_RATES_HZ",
+    "Encoder",
+    "EndpointError",
+    "MavServer",
+    "Rx",
+    "RxStats",
+    "ServeConfig",
+    "ServeError",
+    "Streams",
+    "UdpAddress",
+    "UdpEndpoint",
+    "build",
+    "cstr",
+    "parse_datagram",
+    "parse_host_port",
+    "ready_line",
+    "serve",
+    "spec",
+]

@@ -1,0 +1,114 @@
+"""The two clocks of ``simplant serve``.
+
+realtime (default, as PX4 SITL): the vehicle runs in frames of ``frame_us`` of simulation time, each paced
+to an absolute wall-clock deadline (``time.monotonic``) ``frame_us / speed`` after the previous one.
+Input is handled the moment it arrives (commands acked at once, setpoints applied to the core, used from
+the next physics step).  A vehicle that falls more than 0.2 s behind (overloaded machine) drops the lag
+instead of racing to catch up (``overruns`` counts it).  Every timeout is on simulation time, so
+``--speed K`` scales them all, like PX4's speed factor.
+
+lockstep (deterministic; see docs/architecture.md "Lockstep protocol"): frames of ``period_us``.  At the
+start of frame ``t_k`` the vehicle sends the streams due at ``t_k`` then ``SYSTEM_TIME(time_boot_ms =
+t_k / 1000, time_unix_usec = 0)`` as the end-of-frame marker, and waits for a **grant**: a message from
+its peer whose stamp is ``>= t_k`` (SYSTEM_TIME.time_boot_ms, an accepted SET_POSITION_TARGET_LOCAL_NED /
+SET_ATTITUDE_TARGET time_boot_ms, an accepted SET_ACTUATOR_CONTROL_TARGET time_usec).  Messages are applied
+in arrival order; the grant ends the frame's input (whatever arrived after it waits for the next frame),
+so the same messages give the same telemetry bytes whatever the timing.  One message grants one frame.
+While waiting the vehicle answers commands and parameters and re-sends HEARTBEAT and the marker once per
+wall-clock second, so a late client can discover it and learn ``t_k``.
+"""
+
+from __future__ import annotations
+
+import time
+from collections.abc import Callable
+from dataclasses import dataclass
+
+from .mavserver import MavServer
+
+
+@dataclass
+class ClockStats:
+    frames: int = 0
+    overruns: int = 0
+    wall_s: float = 0.0
+
+
+def realtime_frame_us(speed: float) -> int:
+    """Simulation time per realtime frame: 2 ms (500 Hz) up to 2x, 5 ms up to 5x, 10 ms beyond."""
+    if speed <= 2.0:
+        return 2000
+    if speed <= 5.0:
+        return 5000
+    return 10000
+
+
+def run_realtime(server: MavServer, stop: Callable[[], bool], *, speed: float = 1.0,
+                 frame_us: int | None = None, max_lag_s: float = 0.2) -> ClockStats:
+    frame_us = frame_us or realtime_frame_us(speed)
+    wall_per_frame = frame_us / 1e6 / speed
+    ep = server.ep
+    st = ClockStats()
+    t_start = time.monotonic()
+    deadline = t_start
+    while not stop():
+        server.begin_frame()
+        deadline += wall_per_frame
+        while True:
+            remaining = deadline - time.monotonic()
+            if remaining <= 0.0:
+                break
+            if ep.wait(remaining):
+                server.receive()
+                server.pump()
+            if stop():
+                break
+        # input that arrived exactly at the deadline still counts for this frame
+        server.receive()
+        server.pump()
+        server.advance(frame_us)
+        st.frames += 1
+        lag = time.monotonic() - deadline
+        if lag > max_lag_s:
+            st.overruns += 1
+            deadline = time.monotonic()
+    st.wall_s = time.monotonic() - t_start
+    return st
+
+
+def run_lockstep(server: MavServer, stop: Callable[[], bool], *, period_us: int = 10000,
+                 presence_interval_s: float = 1.0) -> ClockStats:
+    ep = server.ep
+    st = ClockStats()
+    t_start = time.monotonic()
+    core = server.core
+    monotonic = time.monotonic
+    while not stop():
+        server.begin_frame()
+        t_k = core.t_us
+        last_presence = monotonic()
+        granted = server.pump(t_k) if server.pending else False
+        while not granted:
+            # fast path: the answer is usually already there or arrives within microseconds
+            server.receive()
+            if server.pending:
+                granted = server.pump(t_k)
+                if granted:
+                    break
+            now = monotonic()
+            wait_s = last_presence + presence_interval_s - now
+            if wait_s <= 0.0:
+                server.resend_presence()
+                last_presence = now
+                continue
+            if stop():
+                st.wall_s = monotonic() - t_start
+                return st
+            ep.wait(min(wait_s, 0.2))
+        server.advance(period_us)
+        st.frames += 1
+    st.wall_s = monotonic() - t_start
+    return st
+
+
+__all__ = ["ClockStats", "realtime_frame_us", "run_lockstep", "run_realtime"]

@@ -1,0 +1,324 @@
+"""Lean MAVLink 2 codec for simplant (common dialect): pre-compiled encoders, per-datagram parsing.
+
+Why not ``pymavlink``'s ``MAVLink.send``/``parse_char``: packing costs ~5-8 us and parsing ~10 us per
+message in pymavlink, and its parser keeps state across datagrams (as PX4's does), so a frame truncated by
+one byte is completed by the first byte of the next datagram.  Here:
+
+* :class:`MessageSpec` is built once per message from pymavlink's generated metadata (id, CRC extra,
+  wire-order ``struct`` format); :meth:`Encoder.encode` packs a payload, strips MAVLink 2 trailing zeros,
+  adds the header and the CRC (``fastcrc``, a pymavlink dependency) in ~1.5 us.
+* :func:`parse_datagram` parses **one datagram on its own**: a frame must start, end and pass its CRC
+  inside the datagram; anything else is counted in :class:`RxStats` and skipped (the scan resumes at the
+  next magic byte, so a good frame after junk in the same datagram is still found).  MAVLink 1 frames are
+  accepted (pymavlink clients start in v1) only with their exact v1 payload length; MAVLink 2 frames with
+  unknown incompatibility flags are dropped; signed frames are accepted with the signature ignored.
+
+Decoded messages are :class:`Rx` records whose ``f`` is a per-message ``namedtuple`` (fields by name,
+arrays as tuples, ``char[]`` fields as raw ``bytes``: use :func:`cstr`).
+"""
+
+from __future__ import annotations
+
+import struct
+from collections import namedtuple
+from dataclasses import dataclass
+from typing import Any
+
+from pymavlink.dialects.v10 import common as _v10
+from pymavlink.dialects.v20 import common as mavlink2
+
+try:  # pymavlink depends on fastcrc; keep a pure-stdlib fallback anyway
+    from fastcrc import crc16 as _fastcrc16
+
+    _mcrf4xx = _fastcrc16.mcrf4xx
+
+    def crc_mcrf4xx(data: bytes) -> int:
+        """CRC-16/MCRF4XX (MAVLink's X.25 checksum) of ``data``, init 0xFFFF."""
+        return _mcrf4xx(data, 0xFFFF)
+
+except ImportError:  # pragma: no cover - fallback via binascii on bit-reversed bytes
+    import binascii
+
+    _REV = bytes(int(f"{i:08b}"[::-1], 2) for i in range(256))
+
+    def crc_mcrf4xx(data: bytes) -> int:
+        c = binascii.crc_hqx(data.translate(_REV), 0xFFFF)
+        return _REV[c >> 8] | (_REV[c & 0xFF] << 8)
+
+
+__all__ = [
+    "SPECS",
+    "SPECS_BY_NAME",
+    "Encoder",
+    "MessageSpec",
+    "Rx",
+    "RxStats",
+    "crc_mcrf4xx",
+    "cstr",
+    "mavlink2",
+    "parse_datagram",
+    "spec",
+]
+
+MAGIC_V2 = 0xFD
+MAGIC_V1 = 0xFE
+HEADER_V2 = 10
+HEADER_V1 = 6
+SIGNATURE_LEN = 13
+IFLAG_SIGNED = 0x01
+
+_HDR_V2 = struct.Struct("<BBBBBBBHB")
+
+
+class MessageSpec:
+    """Wire layout of one MAVLink message (built from pymavlink's generated class)."""
+
+    __slots__ = ("_groups", "_kinds", "extra", "fields", "msgid", "name", "nt", "size", "st", "v1_size")
+
+    def __init__(self, cls: Any, v1_size: int | None) -> None:
+        self.name: str = cls.msgname
+        self.msgid: int = cls.id
+        self.extra: bytes = bytes((cls.crc_extra,))
+        self.st: struct.Struct = struct.Struct(cls.unpacker.format)
+        self.size: int = self.st.size
+        self.v1_size = v1_size
+        names = list(cls.ordered_fieldnames)
+        types = dict(zip(cls.fieldnames, cls.fieldtypes))
+        self.fields: tuple[str, ...] = tuple(names)
+        groups: list[tuple[int, int]] = []  # (start, count) in the flat struct tuple, per wire field
+        pos = 0
+        has_arrays = False
+        for name, n in zip(names, cls.array_lengths):
+            if n and types[name] != "char":
+                groups.append((pos, n))
+                pos += n
+                has_arrays = True
+            else:
+                groups.append((pos, 0))
+                pos += 1
+        self._groups = None
+        if has_arrays:  # a compiled regrouping function: much faster than a generic loop
+            parts = ", ".join(f"f[{s}]" if c == 0 else f"f[{s}:{s + c}]" for s, c in groups)
+            self._groups = eval(f"lambda f: ({parts},)")
+        self._kinds = tuple(
+            ("c" if types[nm] == "char" else ("f" if types[nm] in ("float", "double") else "i"), c)
+            for nm, (_, c) in zip(names, groups)
+        )
+        self.nt = namedtuple(self.name.title().replace("_", ""), names)
+
+    def flat(self, **fields: Any) -> tuple:
+        """Flat wire-order value tuple from fields by name (missing ones zero; arrays as sequences;
+        ``char[]`` as ``str`` or ``bytes``).  Convenient and slower: for low-rate messages."""
+        out: list[Any] = []
+        for name, (kind, count) in zip(self.fields, self._kinds):
+            v = fields.get(name)
+            if kind == "c":
+                out.append(v.encode() if isinstance(v, str) else (v or b""))
+            elif count:
+                seq = list(v) if v is not None else []
+                seq += [0] * (count - len(seq))
+                out.extend((float(x) if kind == "f" else int(x)) for x in seq[:count])
+            elif v is None:
+                out.append(0.0 if kind == "f" else 0)
+            else:
+                out.append(float(v) if kind == "f" else int(v))
+        return tuple(out)
+
+    def pack_payload(self, values: tuple) -> bytes:
+        """Payload bytes from the flat wire-order value tuple (arrays expanded, char[] as bytes)."""
+        return self.st.pack(*values)
+
+    def unpack(self, payload: bytes) -> Any:
+        """Named tuple from a (possibly MAVLink 2-truncated, or longer) payload."""
+        n = len(payload)
+        if n < self.size:
+            payload = payload + bytes(self.size - n)
+        elif n > self.size:
+            payload = payload[: self.size]
+        flat = self.st.unpack(payload)
+        if self._groups is None:
+            return self.nt._make(flat)
+        return self.nt._make(self._groups(flat))
+
+
+def _build_specs() -> dict[int, MessageSpec]:
+    out: dict[int, MessageSpec] = {}
+    for msgid, cls in mavlink2.mavlink_map.items():
+        v1cls = _v10.mavlink_map.get(msgid)
+        out[msgid] = MessageSpec(cls, v1cls.unpacker.size if v1cls is not None else None)
+    return out
+
+
+SPECS: dict[int, MessageSpec] = _build_specs()
+SPECS_BY_NAME: dict[str, MessageSpec] = {s.name: s for s in SPECS.values()}
+
+
+def spec(name: str) -> MessageSpec:
+    """Spec of a message by its MAVLink name (``"ATTITUDE"``)."""
+    return SPECS_BY_NAME[name]
+
+
+def cstr(raw: bytes) -> str:
+    """A MAVLink ``char[]`` field as text (NUL-terminated or full length)."""
+    i = raw.find(b"\x00")
+    if i >= 0:
+        raw = raw[:i]
+    return raw.decode("ascii", "replace")
+
+
+class Encoder:
+    """Packs MAVLink 2 frames for one (sysid, compid), with its own sequence counter."""
+
+    __slots__ = ("compid", "seq", "sysid")
+
+    def __init__(self, sysid: int, compid: int) -> None:
+        self.sysid = sysid
+        self.compid = compid
+        self.seq = 0
+
+    def encode(self, sp: MessageSpec, values: tuple) -> bytes:
+        """One MAVLink 2 frame; ``values`` is the flat wire-order tuple of ``sp``."""
+        payload = sp.st.pack(*values).rstrip(b"\x00") or b"\x00"
+        msgid = sp.msgid
+        hdr = _HDR_V2.pack(MAGIC_V2, len(payload), 0, 0, self.seq, self.sysid, self.compid, msgid & 0xFFFF, msgid >> 16)
+        self.seq = (self.seq + 1) & 0xFF
+        body = hdr + payload
+        crc = crc_mcrf4xx(body[1:] + sp.extra)
+        return body + bytes((crc & 0xFF, crc >> 8))
+
+    def encode_payload(self, sp: MessageSpec, payload: bytes) -> bytes:
+        """One MAVLink 2 frame from an already packed payload of ``sp``'s layout (e.g. raw int32 bits in a
+        float field, which a float round trip could alter)."""
+        payload = payload.rstrip(b"\x00") or b"\x00"
+        msgid = sp.msgid
+        hdr = _HDR_V2.pack(MAGIC_V2, len(payload), 0, 0, self.seq, self.sysid, self.compid, msgid & 0xFFFF, msgid >> 16)
+        self.seq = (self.seq + 1) & 0xFF
+        body = hdr + payload
+        crc = crc_mcrf4xx(body[1:] + sp.extra)
+        return body + bytes((crc & 0xFF, crc >> 8))
+
+
+@dataclass(slots=True)
+class Rx:
+    """One decoded frame."""
+
+    name: str
+    msgid: int
+    sysid: int
+    compid: int
+    seq: int
+    f: Any
+    """Named tuple of the fields."""
+    v2: bool
+
+
+@dataclass(slots=True)
+class RxStats:
+    """Counters of what the parser dropped (cumulative)."""
+
+    datagrams: int = 0
+    frames_ok: int = 0
+    junk_bytes: int = 0
+    truncated: int = 0
+    bad_crc: int = 0
+    unknown_id: int = 0
+    bad_length: int = 0
+    bad_flags: int = 0
+
+    @property
+    def dropped(self) -> int:
+        return self.truncated + self.bad_crc + self.unknown_id + self.bad_length + self.bad_flags
+
+
+def _next_magic(data: bytes, i: int) -> int:
+    a = data.find(b"\xfd", i)
+    b = data.find(b"\xfe", i)
+    if a < 0:
+        return b
+    if b < 0:
+        return a
+    return min(a, b)
+
+
+def parse_datagram(data: bytes, stats: RxStats) -> list[Rx]:
+    """Every valid frame contained in ``data`` (one UDP datagram); fresh parser state each call."""
+    stats.datagrams += 1
+    out: list[Rx] = []
+    n = len(data)
+    i = 0
+    specs = SPECS
+    while i < n:
+        j = _next_magic(data, i)
+        if j < 0:
+            stats.junk_bytes += n - i
+            break
+        if j > i:
+            stats.junk_bytes += j - i
+            i = j
+        if data[i] == MAGIC_V2:
+            if n - i < HEADER_V2 + 2:
+                stats.truncated += 1
+                break
+            plen = data[i + 1]
+            iflags = data[i + 2]
+            if iflags & ~IFLAG_SIGNED:
+                stats.bad_flags += 1
+                i += 1
+                continue
+            end = i + HEADER_V2 + plen + 2
+            total_end = end + (SIGNATURE_LEN if iflags & IFLAG_SIGNED else 0)
+            if total_end > n:
+                stats.truncated += 1
+                i += 1
+                continue
+            msgid = data[i + 7] | (data[i + 8] << 8) | (data[i + 9] << 16)
+            sp = specs.get(msgid)
+            if sp is None:
+                stats.unknown_id += 1
+                i += 1
+                continue
+            if plen == 0 or plen > sp.size:
+                stats.bad_length += 1
+                i += 1
+                continue
+            crc = data[end - 2] | (data[end - 1] << 8)
+            if crc_mcrf4xx(data[i + 1 : end - 2] + sp.extra) != crc:
+                stats.bad_crc += 1
+                i += 1
+                continue
+            out.append(
+                Rx(sp.name, msgid, data[i + 5], data[i + 6], data[i + 4], sp.unpack(data[i + HEADER_V2 : end - 2]), True)
+            )
+            stats.frames_ok += 1
+            i = total_end
+        else:  # MAVLink 1
+            if n - i < HEADER_V1 + 2:
+                stats.truncated += 1
+                break
+            plen = data[i + 1]
+            end = i + HEADER_V1 + plen + 2
+            if end > n:
+                stats.truncated += 1
+                i += 1
+                continue
+            msgid = data[i + 5]
+            sp = specs.get(msgid)
+            if sp is None or sp.v1_size is None:
+                stats.unknown_id += 1
+                i += 1
+                continue
+            if plen != sp.v1_size:
+                stats.bad_length += 1
+                i += 1
+                continue
+            crc = data[end - 2] | (data[end - 1] << 8)
+            if crc_mcrf4xx(data[i + 1 : end - 2] + sp.extra) != crc:
+                stats.bad_crc += 1
+                i += 1
+                continue
+            out.append(
+                Rx(sp.name, msgid, data[i + 3], data[i + 4], data[i + 2], sp.unpack(data[i + HEADER_V1 : end - 2]), False)
+            )
+            stats.frames_ok += 1
+            i = end
+    return out

@@ -1,0 +1,143 @@
+"""Non-blocking UDP endpoint of simplant (no asyncio: one socket, ``selectors``, batched sends).
+
+Like PX4 SITL: it binds its own port (default 127.0.0.1:14580) and sends to the offboard API port
+(default 127.0.0.1:14540) until a peer talks to it; the first address that sends a *valid* MAVLink frame
+becomes the peer (junk never redirects the telemetry), and a new address takes over only after the peer
+has been silent for ``peer_timeout_s`` (wall clock).  Outgoing frames are queued and flushed as
+datagrams of at most ``mtu`` bytes (several MAVLink frames per datagram, as PX4 does on UDP).
+"""
+
+from __future__ import annotations
+
+import errno
+import selectors
+import socket
+import time
+from dataclasses import dataclass
+
+
+class EndpointError(Exception):
+    """The endpoint cannot be opened (bad address, port in use)."""
+
+
+@dataclass(frozen=True)
+class UdpAddress:
+    host: str
+    port: int
+
+    def __str__(self) -> str:
+        return f"{self.host}:{self.port}"
+
+
+def parse_host_port(text: str, *, default_host: str = "127.0.0.1") -> UdpAddress:
+    """``127.0.0.1:14580``, ``:14580`` or ``udp://127.0.0.1:14540`` (also ``udpout://``/``udpin://``)."""
+    s = text.strip()
+    for prefix in ("udp://", "udpout://", "udpin://", "udpout:", "udpin:", "udp:"):
+        if s.startswith(prefix):
+            s = s[len(prefix):]
+            break
+    if "://" in s:
+        raise EndpointError(f"unsupported MAVLink URL {text!r} (expected udp://HOST:PORT)")
+    host, sep, port = s.rpartition(":")
+    if not sep:
+        raise EndpointError(f"bad address {text!r} (expected HOST:PORT)")
+    try:
+        p = int(port)
+    except ValueError:
+        raise EndpointError(f"bad port in {text!r}") from None
+    if not 0 <= p <= 65535:
+        raise EndpointError(f"port out of range in {text!r}")
+    return UdpAddress(host or default_host, p)
+
+
+class UdpEndpoint:
+    """One UDP socket: ``recv_all()`` drains datagrams, ``queue()``/``flush()`` send to the peer."""
+
+    def __init__(self, bind: UdpAddress, target: UdpAddress, *, mtu: int = 1400, peer_timeout_s: float = 5.0) -> None:
+        try:
+            self.sock = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+        except OSError as e:  # pragma: no cover
+            raise EndpointError(f"cannot create UDP socket: {e}") from None
+        try:
+            self.sock.setsockopt(socket.SOL_SOCKET, socket.SO_RCVBUF, 1 << 20)
+            self.sock.setsockopt(socket.SOL_SOCKET, socket.SO_SNDBUF, 1 << 20)
+            self.sock.bind((bind.host, bind.port))
+        except OSError as e:
+            self.sock.close()
+            if e.errno == errno.EADDRINUSE:
+                raise EndpointError(f"cannot bind {bind}: port in use") from None
+            raise EndpointError(f"cannot bind {bind}: {e.strerror or e}") from None
+        self.sock.setblocking(False)
+        host, port = self.sock.getsockname()[:2]
+        self.bound = UdpAddress(host, port)
+        self.target = target
+        self.peer: tuple[str, int] = (target.host, target.port)
+        self._peer_latched = False
+        self._peer_seen = 0.0
+        self.peer_timeout_s = peer_timeout_s
+        self.mtu = mtu
+        self._tx: list[bytes] = []
+        self._tx_len = 0
+        self.sel = selectors.DefaultSelector()
+        self.sel.register(self.sock, selectors.EVENT_READ)
+        self.send_errors = 0
+        self.datagrams_out = 0
+        self._recv = self.sock.recvfrom
+        self._sendto = self.sock.sendto
+
+    # ------------------------------------------------------------ receive
+    def wait(self, timeout_s: float | None) -> bool:
+        """Block until readable or timeout; True if readable."""
+        return bool(self.sel.select(timeout_s))
+
+    def recv_all(self, limit: int = 4096) -> list[tuple[bytes, tuple[str, int]]]:
+        out = []
+        recv = self._recv
+        for _ in range(limit):
+            try:
+                out.append(recv(65536))
+            except (BlockingIOError, InterruptedError):
+                break
+            except OSError:  # e.g. ECONNREFUSED from an earlier send on some stacks
+                continue
+        return out
+
+    def saw_valid_from(self, addr: tuple[str, int]) -> None:
+        """Peer learning: call for each datagram that held at least one valid frame."""
+        now = time.monotonic()
+        if addr == self.peer:
+            self._peer_latched = True
+            self._peer_seen = now
+            return
+        if not self._peer_latched or now - self._peer_seen > self.peer_timeout_s:
+            self.peer = addr
+            self._peer_latched = True
+            self._peer_seen = now
+
+    # ------------------------------------------------------------ send
+    def queue(self, frame: bytes) -> None:
+        if self._tx_len + len(frame) > self.mtu and self._tx:
+            self.flush()
+        self._tx.append(frame)
+        self._tx_len += len(frame)
+
+    def flush(self) -> None:
+        if not self._tx:
+            return
+        data = b"".join(self._tx) if len(self._tx) > 1 else self._tx[0]
+        self._tx.clear()
+        self._tx_len = 0
+        try:
+            self._sendto(data, self.peer)
+            self.datagrams_out += 1
+        except OSError:
+            self.send_errors += 1
+
+    def close(self) -> None:
+        try:
+            self.sel.close()
+        finally:
+            self.sock.close()
+
+
+__all__ = ["EndpointError", "UdpAddress", "UdpEndpoint", "parse_host_port"]

@@ -1,0 +1,606 @@
+"""The MAVLink side of simplant: commands, parameters, setpoints and streams around a VehicleCore.
+
+PX4-style behaviour (MAVLink 2, common dialect):
+
+* Commands (COMMAND_LONG and COMMAND_INT, answered with COMMAND_ACK): COMPONENT_ARM_DISARM (param1 exactly
+  0 or 1, force with param2 = 21196), DO_SET_MODE (param1 with MAV_MODE_FLAG_CUSTOM_MODE_ENABLED, param2 PX4
+  main mode, param3 sub mode; answered with TWO acks as PX4: ACCEPTED at once from the "receiver", then the
+  commander's verdict), NAV_TAKEOFF (param7 AMSL altitude; NaN or below home -> MIS_TAKEOFF_ALT), NAV_LAND,
+  SET_MESSAGE_INTERVAL, GET_MESSAGE_INTERVAL, REQUEST_MESSAGE, REQUEST_AUTOPILOT_CAPABILITIES; anything else
+  MAV_RESULT_UNSUPPORTED.  Non-finite or non-integral parameters where an integer is meant -> DENIED.
+* Parameters: PARAM_REQUEST_LIST, PARAM_REQUEST_READ (name or index), PARAM_SET (echoed with PARAM_VALUE;
+  a refused set echoes the unchanged value).  INT32 parameters travel bytewise in the float field
+  (MAV_PROTOCOL_CAPABILITY_PARAM_ENCODE_BYTEWISE, as PX4; MAVSDK decodes them so for PX4).  Unknown names
+  get no PARAM_VALUE (as PX4) and a STATUSTEXT.
+* Setpoints, applied to the core as they arrive:
+  - SET_POSITION_TARGET_LOCAL_NED: MAV_FRAME_LOCAL_NED or MAV_FRAME_BODY_NED (position relative to the
+    current position, rotated by the current yaw; velocity/acceleration rotated by yaw); type_mask with
+    position / velocity / acceleration groups each fully used or fully ignored (partial groups refused),
+    yaw and/or yaw rate; FORCE bit refused.
+  - SET_ATTITUDE_TARGET: quaternion + thrust (rates ignored or as feed-forward), or body rates + thrust
+    (attitude ignored); thrust normalized 0..1.
+  - SET_ACTUATOR_CONTROL_TARGET (simplant extension; PX4 no longer accepts it): group_mlx 0, controls[i]
+    = normalized command of motor i (0..1) in the profile's motor order for i < n_rotors; the rest ignored.
+  Bounds: finite, |pos| <= 10 km, |vel| <= 100 m/s, |acc| <= 100 m/s^2, |rates| <= 50 rad/s, quaternion
+  norm within 10 % of 1.  Anything else is refused (counted, logged at a limited rate), never applied.
+* Messages whose target system/component is another one are ignored (0 = broadcast accepted).
+* Core events become STATUSTEXT (chunked beyond 50 characters).
+"""
+
+from __future__ import annotations
+
+import contextlib
+import math
+import struct
+import sys
+import time
+from collections import deque
+from collections.abc import Callable
+from typing import Any, TextIO
+
+import numpy as np
+
+from firmware_profiles.frames import euler_to_quat, rotate_frd2ned, yaw_from_quat
+
+from .codec import Encoder, Rx, RxStats, cstr, mavlink2, parse_datagram, spec
+from .endpoint import UdpEndpoint
+from .streams import HOME_ALT_AMSL_M, Streams
+
+M = mavlink2
+
+FORCE_MAGIC = 21196.0
+MAX_POS_M = 1.0e4
+MAX_VEL_M_S = 100.0
+MAX_ACC_M_S2 = 100.0
+MAX_RATE_RAD_S = 50.0
+MAX_YAW_ABS_RAD = 100.0
+
+# SET_POSITION_TARGET type_mask bits (POSITION_TARGET_TYPEMASK)
+_PT_POS = 0x007
+_PT_VEL = 0x038
+_PT_ACC = 0x1C0
+_PT_FORCE = 0x200
+_PT_YAW = 0x400
+_PT_YAW_RATE = 0x800
+# SET_ATTITUDE_TARGET type_mask bits (ATTITUDE_TARGET_TYPEMASK)
+_AT_RATES = 0x07
+_AT_THRUST = 0x40
+_AT_ATTITUDE = 0x80
+
+_PARAM_INT_TYPES = {
+    M.MAV_PARAM_TYPE_UINT8, M.MAV_PARAM_TYPE_INT8, M.MAV_PARAM_TYPE_UINT16, M.MAV_PARAM_TYPE_INT16,
+    M.MAV_PARAM_TYPE_UINT32, M.MAV_PARAM_TYPE_INT32,
+}
+_F32 = struct.Struct("<f")
+_I32 = struct.Struct("<i")
+_PARAM_VALUE_INT = struct.Struct("<iHH16sB")  # PARAM_VALUE wire layout with the value's raw int32 bits
+
+
+class RateLimitedLog:
+    """At most one line per key per ``interval_s`` (wall clock) on ``stream``; counts the rest."""
+
+    def __init__(self, stream: TextIO | None = None, interval_s: float = 1.0) -> None:
+        self.stream = stream if stream is not None else sys.stderr
+        self.interval_s = interval_s
+        self._last: dict[str, float] = {}
+        self._suppressed: dict[str, int] = {}
+
+    def __call__(self, key: str, text: str) -> None:
+        now = time.monotonic()
+        last = self._last.get(key)
+        if last is not None and now - last < self.interval_s:
+            self._suppressed[key] = self._suppressed.get(key, 0) + 1
+            return
+        n = self._suppressed.pop(key, 0)
+        self._last[key] = now
+        more = f" ({n} similar suppressed)" if n else ""
+        try:
+            self.stream.write(f"simplant: {text}{more}\n")
+            self.stream.flush()
+        except (OSError, ValueError):
+            pass
+
+
+def _finite_int(x: float, lo: int, hi: int) -> int | None:
+    """An integral finite float within [lo, hi] as int, else None."""
+    if not math.isfinite(x) or x != math.floor(x) or not lo <= x <= hi:
+        return None
+    return int(x)
+
+
+def _vec_ok(v: tuple, bound: float) -> bool:
+    return all(math.isfinite(x) and abs(x) <= bound for x in v)
+
+
+class MavServer:
+    """Protocol logic; the clock (``clock.py``) drives ``begin_frame``/``pump``/``advance``."""
+
+    def __init__(
+        self,
+        core: Any,
+        profile: Any,
+        endpoint: UdpEndpoint,
+        *,
+        sysid: int = 1,
+        compid: int = M.MAV_COMP_ID_AUTOPILOT1,
+        lockstep: bool = False,
+        log: Callable[[str, str], None] | None = None,
+    ) -> None:
+        self.core = core
+        self.profile = profile
+        self.ep = endpoint
+        self.sysid = sysid
+        self.compid = compid
+        self.lockstep = lockstep
+        self.enc = Encoder(sysid, compid)
+        self.rx_stats = RxStats()
+        self.counters: dict[str, int] = {
+            "foreign_target": 0, "rejected_setpoints": 0, "rejected_commands": 0, "unsupported_commands": 0,
+            "param_errors": 0, "ignored_messages": 0, "setpoints": 0, "commands": 0,
+        }
+        self.log = log or RateLimitedLog()
+        self.streams = Streams(core, profile, self.enc, counters=self._errors_comm, lockstep=lockstep)
+        self.pending: deque[tuple[Rx, tuple[str, int]]] = deque()
+        self._param_names: list[str] = list(core.params.names())
+        self._param_index = {n: i for i, n in enumerate(self._param_names)}
+        self._statustext_id = 0
+        self._sp_ack = spec("COMMAND_ACK")
+        self._sp_time = spec("SYSTEM_TIME")
+        self._sp_param = spec("PARAM_VALUE")
+        self._sp_text = spec("STATUSTEXT")
+        self._sp_tsync = spec("TIMESYNC")
+        self._sp_interval = spec("MESSAGE_INTERVAL")
+        self._n_motors = profile.geometry.n_rotors
+        self._handlers: dict[str, Callable[[Rx, tuple[str, int]], bool]] = {
+            "SET_POSITION_TARGET_LOCAL_NED": self._on_set_position_target,
+            "SET_ATTITUDE_TARGET": self._on_set_attitude_target,
+            "SET_ACTUATOR_CONTROL_TARGET": self._on_set_actuator_target,
+            "SYSTEM_TIME": self._on_system_time,
+            "COMMAND_LONG": self._on_command_long,
+            "COMMAND_INT": self._on_command_int,
+            "PARAM_REQUEST_LIST": self._on_param_request_list,
+            "PARAM_REQUEST_READ": self._on_param_request_read,
+            "PARAM_SET": self._on_param_set,
+            "TIMESYNC": self._on_timesync,
+            "HEARTBEAT": self._no_grant,
+        }
+        self._after_ack: list[bytes] = []
+        self._grant_at_us: int | None = None
+        self._granted = False
+        self._cmd_table: dict[int, Callable[[tuple, Rx], Any]] = {
+            M.MAV_CMD_COMPONENT_ARM_DISARM: self._cmd_arm,
+            M.MAV_CMD_DO_SET_MODE: self._cmd_set_mode,
+            M.MAV_CMD_NAV_TAKEOFF: self._cmd_takeoff,
+            M.MAV_CMD_NAV_LAND: self._cmd_land,
+            M.MAV_CMD_SET_MESSAGE_INTERVAL: self._cmd_set_interval,
+            M.MAV_CMD_GET_MESSAGE_INTERVAL: self._cmd_get_interval,
+            M.MAV_CMD_REQUEST_MESSAGE: self._cmd_request_message,
+            M.MAV_CMD_REQUEST_AUTOPILOT_CAPABILITIES: self._cmd_request_caps,
+        }
+
+    # ================================================================ frame / IO plumbing
+    def _errors_comm(self) -> int:
+        return self.rx_stats.dropped + self.counters["rejected_setpoints"] + self.counters["rejected_commands"]
+
+    def begin_frame(self) -> None:
+        """Send every stream due at the current time (+ STATUSTEXT of new core events); in lockstep also
+        the end-of-frame SYSTEM_TIME marker.  Flushes."""
+        t = self.core.t_us
+        q = self.ep.queue
+        for frame in self.streams.due(t):
+            q(frame)
+        self._drain_events()
+        if self.lockstep:
+            q(self.enc.encode(self._sp_time, (0, t // 1000)))
+        self.ep.flush()
+
+    def resend_presence(self) -> None:
+        """Lockstep, while waiting for a grant: HEARTBEAT (+ the frame marker) once per wall second."""
+        t = self.core.t_us
+        self.ep.queue(self.streams.heartbeat(t))
+        if self.lockstep:
+            self.ep.queue(self.enc.encode(self._sp_time, (0, t // 1000)))
+        self.ep.flush()
+
+    def receive(self) -> None:
+        """Drain the socket into the pending queue (each datagram parsed on its own)."""
+        stats = self.rx_stats
+        before = stats.dropped
+        for data, addr in self.ep.recv_all():
+            msgs = parse_datagram(data, stats)
+            if msgs:
+                self.ep.saw_valid_from(addr)
+                for m in msgs:
+                    self.pending.append((m, addr))
+        if stats.dropped != before:
+            self.log("rx", f"dropped malformed input: {stats}")
+
+    def pump(self, grant_at_us: int | None = None) -> bool:
+        """Apply pending messages in arrival order.  With ``grant_at_us`` (lockstep), stop right after the
+        first message that grants the frame starting at that time; return whether it was granted."""
+        self._grant_at_us = grant_at_us
+        self._granted = False
+        pending = self.pending
+        handlers = self._handlers
+        while pending:
+            rx, addr = pending.popleft()
+            h = handlers.get(rx.name)
+            if h is None:
+                self.counters["ignored_messages"] += 1
+            else:
+                try:
+                    h(rx, addr)
+                except Exception as e:  # never let one message kill the vehicle
+                    self.counters["ignored_messages"] += 1
+                    self.log("handler", f"error handling {rx.name}: {type(e).__name__}: {e}")
+            if self._granted:
+                break
+        self.ep.flush()
+        return self._granted
+
+    def advance(self, dt_us: int) -> None:
+        self.core.advance(dt_us)
+
+    def _stamp(self, stamp_us: int, addr: tuple[str, int]) -> None:
+        g = self._grant_at_us
+        if g is not None and stamp_us >= g and addr == self.ep.peer:
+            self._granted = True
+
+    def _send(self, frame: bytes) -> None:
+        self.ep.queue(frame)
+
+    def _for_me(self, ts: int, tc: int) -> bool:
+        if (ts == self.sysid or ts == 0) and (tc == self.compid or tc == 0):
+            return True
+        self.counters["foreign_target"] += 1
+        return False
+
+    def _no_grant(self, rx: Rx, addr: tuple[str, int]) -> bool:
+        return False
+
+    # ================================================================ events
+    def _drain_events(self) -> None:
+        ev = getattr(self.core, "events", None)
+        if not ev:
+            return
+        items = list(ev)
+        with contextlib.suppress(AttributeError):
+            ev.clear()
+        for item in items:
+            text = item[1] if isinstance(item, tuple) and len(item) >= 2 else str(item)
+            low = text.lower()
+            sev = M.MAV_SEVERITY_WARNING if ("failsafe" in low or "reject" in low or "denied" in low) else M.MAV_SEVERITY_INFO
+            self.statustext(text, sev)
+
+    def statustext(self, text: str, severity: int = M.MAV_SEVERITY_INFO) -> None:
+        raw = text.encode("ascii", "replace")
+        if len(raw) <= 50:
+            self._send(self.enc.encode(self._sp_text, (severity, raw, 0, 0)))
+            return
+        self._statustext_id = (self._statustext_id % 65535) + 1
+        chunks = [raw[i : i + 50] for i in range(0, len(raw), 50)]
+        for k, c in enumerate(chunks):
+            self._send(self.enc.encode(self._sp_text, (severity, c, self._statustext_id, k)))
+        if len(chunks[-1]) == 50:
+            self._send(self.enc.encode(self._sp_text, (severity, b"", self._statustext_id, len(chunks))))
+
+    # ================================================================ setpoints
+    def _reject_sp(self, what: str) -> bool:
+        self.counters["rejected_setpoints"] += 1
+        self.log("setpoint", f"rejected setpoint: {what}")
+        return False
+
+    def _on_set_position_target(self, rx: Rx, addr: tuple[str, int]) -> bool:
+        f = rx.f
+        if f.target_system != self.sysid or f.target_component not in (self.compid, 0):
+            self.counters["foreign_target"] += 1
+            return False
+        mask = f.type_mask & 0xFFF
+        if mask & _PT_FORCE:
+            return self._reject_sp("SET_POSITION_TARGET_LOCAL_NED force setpoints are not supported")
+        frame = f.coordinate_frame
+        if frame not in (M.MAV_FRAME_LOCAL_NED, M.MAV_FRAME_BODY_NED):
+            return self._reject_sp(f"SET_POSITION_TARGET_LOCAL_NED frame {frame} unsupported")
+        groups = []
+        for bits, vals, bound in ((_PT_POS, (f.x, f.y, f.z), MAX_POS_M), (_PT_VEL, (f.vx, f.vy, f.vz), MAX_VEL_M_S),
+                                  (_PT_ACC, (f.afx, f.afy, f.afz), MAX_ACC_M_S2)):
+            m = mask & bits
+            if m == bits:
+                groups.append(None)
+            elif m == 0:
+                if not _vec_ok(vals, bound):
+                    return self._reject_sp(f"SET_POSITION_TARGET_LOCAL_NED out of range {vals}")
+                groups.append(vals)
+            else:
+                return self._reject_sp(f"SET_POSITION_TARGET_LOCAL_NED partial axis mask 0x{f.type_mask:x}")
+        pos, vel, acc = groups
+        if pos is None and vel is None and acc is None:
+            return self._reject_sp("SET_POSITION_TARGET_LOCAL_NED with every field ignored")
+        yaw = None if mask & _PT_YAW else f.yaw
+        yaw_rate = None if mask & _PT_YAW_RATE else f.yaw_rate
+        if yaw is not None and not (math.isfinite(yaw) and abs(yaw) <= MAX_YAW_ABS_RAD):
+            return self._reject_sp(f"yaw {yaw}")
+        if yaw_rate is not None and not (math.isfinite(yaw_rate) and abs(yaw_rate) <= MAX_RATE_RAD_S):
+            return self._reject_sp(f"yaw_rate {yaw_rate}")
+        pos_a = np.array(pos, dtype=np.float64) if pos is not None else None
+        vel_a = np.array(vel, dtype=np.float64) if vel is not None else None
+        acc_a = np.array(acc, dtype=np.float64) if acc is not None else None
+        if frame == M.MAV_FRAME_BODY_NED:
+            p_now, _, q_now, _ = self.core.estimate()
+            q_yaw = euler_to_quat(0.0, 0.0, yaw_from_quat(np.asarray(q_now, dtype=np.float64)))
+            if pos_a is not None:
+                pos_a = np.asarray(p_now, dtype=np.float64) + rotate_frd2ned(q_yaw, pos_a)
+            if vel_a is not None:
+                vel_a = rotate_frd2ned(q_yaw, vel_a)
+            if acc_a is not None:
+                acc_a = rotate_frd2ned(q_yaw, acc_a)
+        ok = self.core.set_position_target(pos_a, vel_a, acc_a, yaw, yaw_rate)
+        if not ok:
+            return self._reject_sp("core refused SET_POSITION_TARGET_LOCAL_NED")
+        self.counters["setpoints"] += 1
+        self._stamp(f.time_boot_ms * 1000, addr)
+        return True
+
+    def _on_set_attitude_target(self, rx: Rx, addr: tuple[str, int]) -> bool:
+        f = rx.f
+        if f.target_system != self.sysid or f.target_component not in (self.compid, 0):
+            self.counters["foreign_target"] += 1
+            return False
+        mask = f.type_mask
+        if mask & _AT_THRUST:
+            return self._reject_sp("SET_ATTITUDE_TARGET without thrust")
+        thrust = f.thrust
+        if not (math.isfinite(thrust) and 0.0 <= thrust <= 1.0):
+            return self._reject_sp(f"SET_ATTITUDE_TARGET thrust {thrust} outside 0..1")
+        rbits = mask & _AT_RATES
+        if rbits not in (0, _AT_RATES):
+            return self._reject_sp(f"SET_ATTITUDE_TARGET partial rate mask 0x{mask:x}")
+        rates = None
+        if rbits == 0:
+            r = (f.body_roll_rate, f.body_pitch_rate, f.body_yaw_rate)
+            if not _vec_ok(r, MAX_RATE_RAD_S):
+                return self._reject_sp(f"SET_ATTITUDE_TARGET rates {r}")
+            rates = np.array(r, dtype=np.float64)
+        if mask & _AT_ATTITUDE:
+            if rates is None:
+                return self._reject_sp("SET_ATTITUDE_TARGET with neither attitude nor rates")
+            ok = self.core.set_rates_target(rates, float(thrust))
+        else:
+            q = f.q
+            if not _vec_ok(q, 2.0):
+                return self._reject_sp(f"SET_ATTITUDE_TARGET quaternion {q}")
+            n = math.sqrt(sum(x * x for x in q))
+            if not 0.9 <= n <= 1.1:
+                return self._reject_sp(f"SET_ATTITUDE_TARGET quaternion norm {n:.3f}")
+            qa = np.array(q, dtype=np.float64) / n
+            ok = self.core.set_attitude_target(qa, float(thrust), rates)
+        if not ok:
+            return self._reject_sp("core refused SET_ATTITUDE_TARGET")
+        self.counters["setpoints"] += 1
+        self._stamp(f.time_boot_ms * 1000, addr)
+        return True
+
+    def _on_set_actuator_target(self, rx: Rx, addr: tuple[str, int]) -> bool:
+        f = rx.f
+        if f.target_system != self.sysid or f.target_component not in (self.compid, 0):
+            self.counters["foreign_target"] += 1
+            return False
+        if f.group_mlx != 0:
+            return self._reject_sp(f"SET_ACTUATOR_CONTROL_TARGET group {f.group_mlx} (only 0)")
+        u = f.controls[: self._n_motors]
+        if not all(math.isfinite(x) and 0.0 <= x <= 1.0 for x in u):
+            return self._reject_sp(f"SET_ACTUATOR_CONTROL_TARGET controls {u} outside 0..1")
+        ok = self.core.set_actuator_target(np.array(u, dtype=np.float64))
+        if not ok:
+            return self._reject_sp("core refused SET_ACTUATOR_CONTROL_TARGET")
+        self.counters["setpoints"] += 1
+        self._stamp(int(f.time_usec), addr)
+        return True
+
+    def _on_system_time(self, rx: Rx, addr: tuple[str, int]) -> bool:
+        self._stamp(rx.f.time_boot_ms * 1000, addr)
+        return False
+
+    def _on_timesync(self, rx: Rx, addr: tuple[str, int]) -> bool:
+        f = rx.f
+        if f.tc1 == 0:  # a request: answer with our (simulation) time in ns
+            self._send(self.enc.encode(self._sp_tsync, (self.core.t_us * 1000, f.ts1)))
+        return False
+
+    # ================================================================ commands
+    def _on_command_long(self, rx: Rx, addr: tuple[str, int]) -> bool:
+        f = rx.f
+        if not self._for_me(f.target_system, f.target_component):
+            return False
+        self._command(f.command, (f.param1, f.param2, f.param3, f.param4, f.param5, f.param6, f.param7), rx)
+        return False
+
+    def _on_command_int(self, rx: Rx, addr: tuple[str, int]) -> bool:
+        f = rx.f
+        if not self._for_me(f.target_system, f.target_component):
+            return False
+        self._command(f.command, (f.param1, f.param2, f.param3, f.param4, float(f.x), float(f.y), f.z), rx)
+        return False
+
+    def _ack(self, command: int, result: int, rx: Rx, result_param2: int = 0) -> None:
+        self._send(self.enc.encode(self._sp_ack, (command, result, 0, result_param2, rx.sysid, rx.compid)))
+
+    def _command(self, command: int, p: tuple, rx: Rx) -> None:
+        self.counters["commands"] += 1
+        h = self._cmd_table.get(command)
+        if h is None:
+            self.counters["unsupported_commands"] += 1
+            self.log("cmd", f"unsupported command {command}")
+            self._ack(command, M.MAV_RESULT_UNSUPPORTED, rx)
+            return
+        self._after_ack.clear()
+        result = h(p, rx)
+        results = result if isinstance(result, list) else [result]
+        for r in results:
+            r = int(r)
+            if r in (M.MAV_RESULT_DENIED, M.MAV_RESULT_FAILED, M.MAV_RESULT_TEMPORARILY_REJECTED):
+                self.counters["rejected_commands"] += 1
+            self._ack(command, r, rx)
+        for frame in self._after_ack:  # replies (REQUEST_MESSAGE...) follow the ack, as PX4
+            self._send(frame)
+        self._after_ack.clear()
+
+    def _denied(self, what: str) -> int:
+        self.log("cmd", f"denied: {what}")
+        return M.MAV_RESULT_DENIED
+
+    def _cmd_arm(self, p: tuple, rx: Rx) -> int:
+        action = p[0]
+        if action not in (0.0, 1.0):
+            return self._denied(f"COMPONENT_ARM_DISARM param1={action} (must be 0 or 1)")
+        force = p[1] == FORCE_MAGIC
+        return self.core.arm(force=force) if action == 1.0 else self.core.disarm(force=force)
+
+    def _cmd_set_mode(self, p: tuple, rx: Rx) -> list[int]:
+        # PX4: the MAVLink receiver acks DO_SET_MODE at once, the commander answers later with the verdict
+        base = _finite_int(p[0], 0, 255)
+        main = _finite_int(p[1], 0, 255)
+        sub = _finite_int(p[2], 0, 255) if not (p[2] == 0.0 or math.isnan(p[2])) else 0
+        if base is None or not base & M.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED or main is None or sub is None:
+            return [M.MAV_RESULT_ACCEPTED, self._denied(f"DO_SET_MODE params {p[:3]}")]
+        return [M.MAV_RESULT_ACCEPTED, self.core.set_mode(main, sub)]
+
+    def _cmd_takeoff(self, p: tuple, rx: Rx) -> int:
+        alt_amsl = p[6]
+        alt_m = None
+        if math.isfinite(alt_amsl):
+            if abs(alt_amsl) > 1e5:
+                return self._denied(f"NAV_TAKEOFF altitude {alt_amsl}")
+            rel = alt_amsl - HOME_ALT_AMSL_M
+            alt_m = rel if rel > 0.0 else None
+        return self.core.takeoff(alt_m)
+
+    def _cmd_land(self, p: tuple, rx: Rx) -> int:
+        return self.core.land()
+
+    def _cmd_set_interval(self, p: tuple, rx: Rx) -> int:
+        msgid = _finite_int(p[0], 0, 2**24 - 1)
+        interval = _finite_int(p[1], -1, 2**31 - 1)
+        if msgid is None or interval is None:
+            return self._denied(f"SET_MESSAGE_INTERVAL params {p[:2]}")
+        if not self.streams.set_interval(msgid, interval, self.core.t_us):
+            return self._denied(f"SET_MESSAGE_INTERVAL: message {msgid} is not a stream of this vehicle")
+        return M.MAV_RESULT_ACCEPTED
+
+    def _cmd_get_interval(self, p: tuple, rx: Rx) -> int:
+        msgid = _finite_int(p[0], 0, 2**24 - 1)
+        if msgid is None:
+            return self._denied(f"GET_MESSAGE_INTERVAL param1={p[0]}")
+        iv = self.streams.get_interval(msgid)
+        self._after_ack.append(self.enc.encode(self._sp_interval, (iv if iv is not None else 0, msgid & 0xFFFF)))
+        return M.MAV_RESULT_ACCEPTED
+
+    def _cmd_request_message(self, p: tuple, rx: Rx) -> int:
+        msgid = _finite_int(p[0], 0, 2**24 - 1)
+        if msgid is None:
+            return self._denied(f"REQUEST_MESSAGE param1={p[0]}")
+        if msgid == M.MAVLINK_MSG_ID_PARAM_VALUE:
+            idx = _finite_int(p[1], 0, len(self._param_names) - 1)
+            if idx is None:
+                return self._denied(f"REQUEST_MESSAGE PARAM_VALUE index {p[1]}")
+            fr = self._param_frame(self._param_names[idx])
+            if fr is not None:
+                self._after_ack.append(fr)
+            return M.MAV_RESULT_ACCEPTED
+        frame = self.streams.produce(msgid, self.core.t_us)
+        if frame is None:
+            return M.MAV_RESULT_UNSUPPORTED
+        self._after_ack.append(frame)
+        return M.MAV_RESULT_ACCEPTED
+
+    def _cmd_request_caps(self, p: tuple, rx: Rx) -> int:
+        self._after_ack.append(self.streams.autopilot_version(self.core.t_us))
+        return M.MAV_RESULT_ACCEPTED
+
+    # ================================================================ parameters
+    def _param_frame(self, name: str) -> bytes | None:
+        try:
+            pv = self.core.params.get(name)
+        except Exception:
+            return None
+        idx = self._param_index.get(name, 65535)
+        count = len(self._param_names)
+        pid = name.encode("ascii")[:16]
+        if getattr(pv, "type", "float") == "int32":
+            payload_vals = (int(pv.value), count, idx, pid, M.MAV_PARAM_TYPE_INT32)
+            return self.enc.encode_payload(self._sp_param, _PARAM_VALUE_INT.pack(*payload_vals))
+        return self.enc.encode(self._sp_param, (float(pv.value), count, idx, pid, M.MAV_PARAM_TYPE_REAL32))
+
+    def _send_param(self, name: str) -> bool:
+        fr = self._param_frame(name)
+        if fr is None:
+            return False
+        self._send(fr)
+        return True
+
+    def _on_param_request_list(self, rx: Rx, addr: tuple[str, int]) -> bool:
+        f = rx.f
+        if not self._for_me(f.target_system, f.target_component):
+            return False
+        for name in self._param_names:
+            self._send_param(name)
+        return False
+
+    def _on_param_request_read(self, rx: Rx, addr: tuple[str, int]) -> bool:
+        f = rx.f
+        if not self._for_me(f.target_system, f.target_component):
+            return False
+        if f.param_index >= 0:
+            if f.param_index >= len(self._param_names):
+                self._param_error(f"PARAM_REQUEST_READ index {f.param_index} out of range")
+                return False
+            name = self._param_names[f.param_index]
+        else:
+            name = cstr(f.param_id)
+        if not self._send_param(name):
+            self._param_error(f"unknown param: {name}")
+        return False
+
+    def _param_error(self, text: str) -> None:
+        self.counters["param_errors"] += 1
+        self.log("param", text)
+        self.statustext(f"[pm] {text}"[:50], M.MAV_SEVERITY_ERROR)
+
+    def _on_param_set(self, rx: Rx, addr: tuple[str, int]) -> bool:
+        f = rx.f
+        if not self._for_me(f.target_system, f.target_component):
+            return False
+        name = cstr(f.param_id)
+        if name not in self._param_index:
+            self._param_error(f"unknown param: {name}")
+            return False
+        cur = self.core.params.get(name)
+        is_int = getattr(cur, "type", "float") == "int32"
+        value: float | int
+        if f.param_type in _PARAM_INT_TYPES:
+            value = _I32.unpack(_F32.pack(f.param_value))[0]  # bytewise encoding
+            if f.param_type == M.MAV_PARAM_TYPE_UINT32:
+                value &= 0xFFFFFFFF
+            if not is_int:
+                value = float(value)
+        else:
+            value = float(f.param_value)
+            if not math.isfinite(value):
+                self._param_error(f"{name}: non-finite value")
+                self._send_param(name)
+                return False
+            if is_int:
+                if value != math.floor(value):
+                    self._param_error(f"{name}: {value} is not an integer")
+                    self._send_param(name)
+                    return False
+                value = int(value)
+        try:
+            self.core.params.set(name, value)
+        except Exception as e:
+            self._param_error(f"{name}: {e}"[:60])
+        self._send_param(name)
+        return False
+
+
+__all__ = ["MavServer", "RateLimitedLog"]

@@ -1,0 +1,431 @@
+"""Telemetry streams of simplant: PX4's onboard-link set and rates, scheduled on simulation time.
+
+Default rates are PX4's ``MAVLINK_MODE_ONBOARD`` ones (``mavlink_main.cpp``): ATTITUDE 100 Hz,
+ATTITUDE_QUATERNION 50, HIGHRES_IMU 50, LOCAL_POSITION_NED 30, ODOMETRY 30, ATTITUDE_TARGET 10,
+POSITION_TARGET_LOCAL_NED 10, SERVO_OUTPUT_RAW 10, SYS_STATUS 5, EXTENDED_SYS_STATE 5, SYSTEM_TIME 1,
+BATTERY_STATUS 0.5, HOME_POSITION 0.5, plus HEARTBEAT 1 Hz.  GLOBAL_POSITION_INT (PX4: 50 Hz) is
+available (SET_MESSAGE_INTERVAL / REQUEST_MESSAGE) but off by default: this vehicle has a local frame
+only, the global position is the local one around a fixed home (PX4 SITL's default home).
+
+Every message is produced from the core at the frame time ``t_us``; a stream with interval ``T`` is
+sent at the first frame at or after each ``k*T`` (average rate exact, jitter < one frame).
+``SET_MESSAGE_INTERVAL`` semantics (MAVLink): interval ``-1`` disables, ``0`` restores the default,
+``> 0`` is the interval in microseconds (sent at most once per frame).
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Callable
+from typing import Any
+
+import numpy as np
+
+from firmware_profiles.frames import quat_to_euler, rotate_ned2frd
+
+from .codec import Encoder, MessageSpec, mavlink2, spec
+
+M = mavlink2
+
+HOME_LAT_DEG = 47.397742
+"""PX4 SITL's default home (Zurich), used for HOME_POSITION / GLOBAL_POSITION_INT."""
+HOME_LON_DEG = 8.545594
+HOME_ALT_AMSL_M = 488.0
+_EARTH_RADIUS_M = 6371000.0
+_MAG_NED_GAUSS = np.array([0.21, 0.015, 0.43])
+"""Nominal Earth field near the home point (north, east, down), gauss."""
+
+NAN = float("nan")
+
+SENSORS_PRESENT = (
+    M.MAV_SYS_STATUS_SENSOR_3D_GYRO
+    | M.MAV_SYS_STATUS_SENSOR_3D_ACCEL
+    | M.MAV_SYS_STATUS_SENSOR_3D_MAG
+    | M.MAV_SYS_STATUS_SENSOR_ABSOLUTE_PRESSURE
+    | M.MAV_SYS_STATUS_SENSOR_GPS
+    | M.MAV_SYS_STATUS_SENSOR_ANGULAR_RATE_CONTROL
+    | M.MAV_SYS_STATUS_SENSOR_ATTITUDE_STABILIZATION
+    | M.MAV_SYS_STATUS_SENSOR_YAW_POSITION
+    | M.MAV_SYS_STATUS_SENSOR_Z_ALTITUDE_CONTROL
+    | M.MAV_SYS_STATUS_SENSOR_XY_POSITION_CONTROL
+    | M.MAV_SYS_STATUS_SENSOR_MOTOR_OUTPUTS
+    | M.MAV_SYS_STATUS_AHRS
+    | M.MAV_SYS_STATUS_SENSOR_BATTERY
+    | M.MAV_SYS_STATUS_PREARM_CHECK
+)
+
+DEFAULT_RATES_HZ: dict[str, float] = {
+    "HEARTBEAT": 1.0,
+    "ATTITUDE": 100.0,
+    "ATTITUDE_QUATERNION": 50.0,
+    "HIGHRES_IMU": 50.0,
+    "LOCAL_POSITION_NED": 30.0,
+    "ODOMETRY": 30.0,
+    "ATTITUDE_TARGET": 10.0,
+    "POSITION_TARGET_LOCAL_NED": 10.0,
+    "SERVO_OUTPUT_RAW": 10.0,
+    "SYS_STATUS": 5.0,
+    "EXTENDED_SYS_STATE": 5.0,
+    "SYSTEM_TIME": 1.0,
+    "BATTERY_STATUS": 0.5,
+    "HOME_POSITION": 0.5,
+    "GLOBAL_POSITION_INT": 0.0,
+}
+"""Stream name -> default rate (0 = available, off by default).  Order = send order within a frame."""
+
+
+def _f(x: Any) -> float:
+    return float(x) if x is not None else NAN
+
+
+class Streams:
+    """Produces encoded telemetry frames from a VehicleCore; owns the stream schedule."""
+
+    def __init__(self, core: Any, profile: Any, encoder: Encoder, *, counters: Callable[[], int] | None = None,
+                 lockstep: bool = False) -> None:
+        self.core = core
+        self.profile = profile
+        self.enc = encoder
+        self._errors_comm = counters or (lambda: 0)
+        self._producers: dict[str, Callable[[int], bytes]] = {
+            "HEARTBEAT": self.heartbeat,
+            "ATTITUDE": self.attitude,
+            "ATTITUDE_QUATERNION": self.attitude_quaternion,
+            "HIGHRES_IMU": self.highres_imu,
+            "LOCAL_POSITION_NED": self.local_position_ned,
+            "ODOMETRY": self.odometry,
+            "ATTITUDE_TARGET": self.attitude_target,
+            "POSITION_TARGET_LOCAL_NED": self.position_target_local_ned,
+            "SERVO_OUTPUT_RAW": self.servo_output_raw,
+            "SYS_STATUS": self.sys_status,
+            "EXTENDED_SYS_STATE": self.extended_sys_state,
+            "SYSTEM_TIME": self.system_time,
+            "BATTERY_STATUS": self.battery_status,
+            "HOME_POSITION": self.home_position,
+            "GLOBAL_POSITION_INT": self.global_position_int,
+            "AUTOPILOT_VERSION": self.autopilot_version,
+        }
+        self._msgid_to_name = {spec(n).msgid: n for n in self._producers}
+        self._default_us: dict[str, int] = {
+            n: (round(1e6 / r) if r > 0 else -1) for n, r in DEFAULT_RATES_HZ.items()
+        }
+        if lockstep:
+            # the end-of-frame marker is a SYSTEM_TIME every frame: no separate 1 Hz stream
+            self._default_us["SYSTEM_TIME"] = -1
+        self.interval_us: dict[str, int] = dict(self._default_us)
+        self._next_due: dict[str, int] = dict.fromkeys(self.interval_us, 0)
+        self._order = list(DEFAULT_RATES_HZ)
+        self._active: list[str] = []
+        self._refresh_active()
+        self._frame_t_us = -1
+        self._est: tuple | None = None
+        self._euler: np.ndarray | None = None
+        cmd = profile.plant.command
+        self._raw_unit = cmd.raw_unit
+        self._cmd = cmd
+        self._n_motors = profile.geometry.n_rotors
+        cells = int(getattr(profile.plant, "battery_cells", 0) or 1)
+        self._cells = cells
+        self._sp_hb = spec("HEARTBEAT")
+        self._sp_att = spec("ATTITUDE")
+        self._sp_attq = spec("ATTITUDE_QUATERNION")
+        self._sp_imu = spec("HIGHRES_IMU")
+        self._sp_lpos = spec("LOCAL_POSITION_NED")
+        self._sp_odom = spec("ODOMETRY")
+        self._sp_att_sp = spec("ATTITUDE_TARGET")
+        self._sp_pos_sp = spec("POSITION_TARGET_LOCAL_NED")
+        self._sp_servo = spec("SERVO_OUTPUT_RAW")
+        self._sp_sys = spec("SYS_STATUS")
+        self._sp_ext = spec("EXTENDED_SYS_STATE")
+        self._sp_time = spec("SYSTEM_TIME")
+        self._sp_batt = spec("BATTERY_STATUS")
+        self._sp_home = spec("HOME_POSITION")
+        self._sp_gpos = spec("GLOBAL_POSITION_INT")
+        self._sp_ver = spec("AUTOPILOT_VERSION")
+        self._nan21 = (NAN,) + (0.0,) * 20  # covariance unknown (first element NaN, MAVLink convention)
+
+    # ---------------------------------------------------------------- schedule
+    def _refresh_active(self) -> None:
+        self._active = [n for n in self._order if self.interval_us.get(n, -1) > 0]
+
+    def can_send(self, msgid: int) -> bool:
+        return msgid in self._msgid_to_name
+
+    def streamable(self, msgid: int) -> bool:
+        return self._msgid_to_name.get(msgid) in self.interval_us
+
+    def set_interval(self, msgid: int, interval_us: int, t_us: int) -> bool:
+        """SET_MESSAGE_INTERVAL; False if the message cannot be streamed."""
+        name = self._msgid_to_name.get(msgid)
+        if name is None or name not in self.interval_us:
+            return False
+        if interval_us == 0:
+            interval_us = self._default_us[name]
+        elif interval_us < 0:
+            interval_us = -1
+        self.interval_us[name] = interval_us
+        self._next_due[name] = t_us
+        self._refresh_active()
+        return True
+
+    def get_interval(self, msgid: int) -> int | None:
+        """Current interval (us, -1 disabled), or None if not a stream."""
+        name = self._msgid_to_name.get(msgid)
+        if name is None or name not in self.interval_us:
+            return None
+        return self.interval_us[name]
+
+    def due(self, t_us: int) -> list[bytes]:
+        """Encoded frames of every stream due at ``t_us`` (call once per frame, in time order)."""
+        self._new_frame(t_us)
+        out = []
+        nd = self._next_due
+        for name in self._active:
+            due = nd[name]
+            if due <= t_us:
+                iv = self.interval_us[name]
+                due += iv
+                nd[name] = due if due > t_us else t_us + iv
+                out.append(self._producers[name](t_us))
+        return out
+
+    def produce(self, msgid: int, t_us: int) -> bytes | None:
+        """One message now (REQUEST_MESSAGE), or None if this vehicle cannot send it."""
+        name = self._msgid_to_name.get(msgid)
+        if name is None:
+            return None
+        self._new_frame(t_us)
+        return self._producers[name](t_us)
+
+    # ---------------------------------------------------------------- cached state per frame
+    def _new_frame(self, t_us: int) -> None:
+        if t_us != self._frame_t_us:
+            self._frame_t_us = t_us
+            self._est = None
+            self._euler = None
+
+    def _estimate(self) -> tuple:
+        if self._est is None:
+            self._est = self.core.estimate()
+        return self._est
+
+    def _rpy(self) -> np.ndarray:
+        if self._euler is None:
+            self._euler = quat_to_euler(np.asarray(self._estimate()[2], dtype=np.float64))
+        return self._euler
+
+    # ---------------------------------------------------------------- producers
+    def heartbeat(self, t_us: int) -> bytes:
+        c = self.core
+        base = M.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED
+        if c.armed:
+            base |= M.MAV_MODE_FLAG_SAFETY_ARMED
+        return self.enc.encode(
+            self._sp_hb,
+            (int(c.custom_mode), M.MAV_TYPE_QUADROTOR, M.MAV_AUTOPILOT_PX4, base, int(c.system_status), 3),
+        )
+
+    def attitude(self, t_us: int) -> bytes:
+        rpy = self._rpy()
+        w = self._estimate()[3]
+        return self.enc.encode(self._sp_att, (t_us // 1000, rpy[0], rpy[1], rpy[2], w[0], w[1], w[2]))
+
+    def attitude_quaternion(self, t_us: int) -> bytes:
+        _, _, q, w = self._estimate()
+        return self.enc.encode(
+            self._sp_attq, (t_us // 1000, q[0], q[1], q[2], q[3], w[0], w[1], w[2], 0.0, 0.0, 0.0, 0.0)
+        )
+
+    def highres_imu(self, t_us: int) -> bytes:
+        acc, gyro = self.core.imu()
+        pos, _, q, _ = self._estimate()
+        mag = rotate_ned2frd(np.asarray(q, dtype=np.float64), _MAG_NED_GAUSS)
+        alt = HOME_ALT_AMSL_M - float(pos[2])
+        p_hpa = 1013.25 * (1.0 - 2.25577e-5 * alt) ** 5.25588
+        return self.enc.encode(
+            self._sp_imu,
+            (t_us, acc[0], acc[1], acc[2], gyro[0], gyro[1], gyro[2], mag[0], mag[1], mag[2],
+             p_hpa, 0.0, alt, 25.0, 0x1BFF, 0),
+        )
+
+    def local_position_ned(self, t_us: int) -> bytes:
+        p, v, _, _ = self._estimate()
+        return self.enc.encode(self._sp_lpos, (t_us // 1000, p[0], p[1], p[2], v[0], v[1], v[2]))
+
+    def odometry(self, t_us: int) -> bytes:
+        p, v, q, w = self._estimate()
+        v_frd = rotate_ned2frd(np.asarray(q, dtype=np.float64), np.asarray(v, dtype=np.float64))
+        return self.enc.encode(
+            self._sp_odom,
+            (t_us, p[0], p[1], p[2], q[0], q[1], q[2], q[3], v_frd[0], v_frd[1], v_frd[2], w[0], w[1], w[2],
+             *self._nan21, *self._nan21, M.MAV_FRAME_LOCAL_NED, M.MAV_FRAME_BODY_FRD, 0,
+             M.MAV_ESTIMATOR_TYPE_VIO, 100),
+        )
+
+    def attitude_target(self, t_us: int) -> bytes:
+        q, thrust, rates = _attitude_target(self.core)
+        mask = 0
+        if rates is None:
+            rates = (0.0, 0.0, 0.0)
+            mask |= 0x07  # body rates ignored
+        if q is None:
+            q = (1.0, 0.0, 0.0, 0.0)
+            mask |= 0x80  # attitude ignored
+        return self.enc.encode(
+            self._sp_att_sp,
+            (t_us // 1000, q[0], q[1], q[2], q[3], rates[0], rates[1], rates[2], _f(thrust), mask),
+        )
+
+    def position_target_local_ned(self, t_us: int) -> bytes:
+        pos, vel, acc, yaw, yaw_rate = _position_target(self.core)
+        mask = 0
+        if pos is None:
+            pos = (NAN, NAN, NAN)
+            mask |= 0x007
+        if vel is None:
+            vel = (NAN, NAN, NAN)
+            mask |= 0x038
+        if acc is None:
+            acc = (NAN, NAN, NAN)
+            mask |= 0x1C0
+        if yaw is None:
+            mask |= 0x400
+        if yaw_rate is None:
+            mask |= 0x800
+        return self.enc.encode(
+            self._sp_pos_sp,
+            (t_us // 1000, pos[0], pos[1], pos[2], vel[0], vel[1], vel[2], acc[0], acc[1], acc[2],
+             _f(yaw), _f(yaw_rate), mask, M.MAV_FRAME_LOCAL_NED),
+        )
+
+    def raw_outputs(self) -> list[int]:
+        """Motor outputs in the profile's raw command unit as uint16 (``normalized`` profiles: a
+        PWM-like 1000 + 1000 u)."""
+        u = np.clip(np.asarray(self.core.motor_outputs_norm(), dtype=np.float64), 0.0, 1.0)
+        if self._raw_unit == "normalized":
+            raw = 1000.0 + 1000.0 * u
+        else:
+            raw = np.asarray(self._cmd.normalized_to_raw(u), dtype=np.float64)
+        return [min(65535, max(0, round(x))) for x in raw]
+
+    def servo_output_raw(self, t_us: int) -> bytes:
+        raw = self.raw_outputs()[:16]
+        raw += [0] * (16 - len(raw))
+        return self.enc.encode(self._sp_servo, ((t_us & 0xFFFFFFFF), *raw[:8], 0, *raw[8:]))
+
+    def sys_status(self, t_us: int) -> bytes:
+        errors = min(65535, int(self._errors_comm()))
+        mv = int(4200 * self._cells)
+        return self.enc.encode(
+            self._sp_sys,
+            (SENSORS_PRESENT, SENSORS_PRESENT, SENSORS_PRESENT, 100, mv, -1, 0, errors, 0, 0, 0, 0, 100, 0, 0, 0),
+        )
+
+    def extended_sys_state(self, t_us: int) -> bytes:
+        return self.enc.encode(self._sp_ext, (M.MAV_VTOL_STATE_UNDEFINED, landed_state(self.core)))
+
+    def system_time(self, t_us: int) -> bytes:
+        return self.enc.encode(self._sp_time, (0, t_us // 1000))
+
+    def battery_status(self, t_us: int) -> bytes:
+        cells = [4200] * min(self._cells, 10)
+        cells += [65535] * (10 - len(cells))
+        return self.enc.encode(
+            self._sp_batt,
+            self._sp_batt.flat(
+                current_consumed=-1, energy_consumed=-1, temperature=32767, voltages=cells, current_battery=-1,
+                id=0, battery_function=M.MAV_BATTERY_FUNCTION_ALL, type=M.MAV_BATTERY_TYPE_LIPO,
+                battery_remaining=100, time_remaining=0, charge_state=M.MAV_BATTERY_CHARGE_STATE_OK,
+            ),
+        )
+
+    def home_position(self, t_us: int) -> bytes:
+        return self.enc.encode(
+            self._sp_home,
+            (round(HOME_LAT_DEG * 1e7), round(HOME_LON_DEG * 1e7), round(HOME_ALT_AMSL_M * 1000), 0.0, 0.0, 0.0,
+             1.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, t_us),
+        )
+
+    def global_position_int(self, t_us: int) -> bytes:
+        p, v, _, _ = self._estimate()
+        lat = HOME_LAT_DEG + math.degrees(float(p[0]) / _EARTH_RADIUS_M)
+        lon = HOME_LON_DEG + math.degrees(float(p[1]) / (_EARTH_RADIUS_M * math.cos(math.radians(HOME_LAT_DEG))))
+        yaw = float(self._rpy()[2])
+        hdg = round(math.degrees(yaw) % 360.0 * 100) % 36000
+        return self.enc.encode(
+            self._sp_gpos,
+            (t_us // 1000, round(lat * 1e7), round(lon * 1e7), round((HOME_ALT_AMSL_M - float(p[2])) * 1000),
+             round(-float(p[2]) * 1000), _i16(v[0] * 100), _i16(v[1] * 100), _i16(v[2] * 100), hdg),
+        )
+
+    def autopilot_version(self, t_us: int) -> bytes:
+        caps = (
+            M.MAV_PROTOCOL_CAPABILITY_MISSION_FLOAT
+            | M.MAV_PROTOCOL_CAPABILITY_PARAM_ENCODE_BYTEWISE
+            | M.MAV_PROTOCOL_CAPABILITY_COMMAND_INT
+            | M.MAV_PROTOCOL_CAPABILITY_SET_ATTITUDE_TARGET
+            | M.MAV_PROTOCOL_CAPABILITY_SET_POSITION_TARGET_LOCAL_NED
+            | M.MAV_PROTOCOL_CAPABILITY_MAVLINK2
+        )
+        # flight_sw_version: major.minor.patch.type (0xFF = release), as PX4 v1.17.0
+        sw = (1 << 24) | (17 << 16) | (0 << 8) | 0xFF
+        return self.enc.encode(
+            self._sp_ver,
+            self._sp_ver.flat(
+                capabilities=caps, uid=0x53494D504C414E54, flight_sw_version=sw, middleware_sw_version=sw,
+                os_sw_version=0, board_version=0, vendor_id=0, product_id=0,
+                flight_custom_version=b"simplant"[:8],
+            ),
+        )
+
+
+def _i16(x: float) -> int:
+    return max(-32768, min(32767, round(float(x))))
+
+
+def _attitude_target(core: Any) -> tuple:
+    """(q_frd2ned | None, thrust_norm | None, rates_frd_rad_s | None) from the core."""
+    t = core.attitude_target()
+    if t is None:
+        return None, None, None
+    if isinstance(t, dict):
+        return t.get("q_frd2ned"), t.get("thrust_norm"), t.get("rates_frd_rad_s")
+    t = tuple(t)
+    return ((*t, None, None, None))[:3]
+
+
+def _position_target(core: Any) -> tuple:
+    """(pos, vel, acc, yaw, yaw_rate), each None when unset / NaN."""
+    t = core.position_target()
+    if t is None:
+        return None, None, None, None, None
+    if isinstance(t, dict):
+        t = (t.get("pos_ned_m"), t.get("vel_ned_m_s"), t.get("acc_ned_m_s2"), t.get("yaw_rad"), t.get("yaw_rate_rad_s"))
+    t = (tuple(t) + (None,) * 5)[:5]
+    out: list[Any] = []
+    for i, x in enumerate(t):
+        if x is None:
+            out.append(None)
+        elif i < 3:
+            a = np.asarray(x, dtype=np.float64)
+            out.append(None if not np.all(np.isfinite(a)) else a)
+        else:
+            out.append(float(x) if math.isfinite(float(x)) else None)
+    return tuple(out)
+
+
+def landed_state(core: Any) -> int:
+    """MAV_LANDED_STATE from the core (its own ``landed_state`` if it has one)."""
+    ls = getattr(core, "landed_state", None)
+    if ls is not None:
+        return int(ls)
+    if core.landed:
+        return M.MAV_LANDED_STATE_ON_GROUND
+    if core.main_mode == 4 and core.sub_mode == 2:
+        return M.MAV_LANDED_STATE_TAKEOFF
+    if core.main_mode == 4 and core.sub_mode == 6:
+        return M.MAV_LANDED_STATE_LANDING
+    return M.MAV_LANDED_STATE_IN_AIR
+
+
+__all__ = ["DEFAULT_RATES_HZ", "HOME_ALT_AMSL_M", "HOME_LAT_DEG", "HOME_LON_DEG", "MessageSpec", "Streams", "landed_state"]
