@@ -93,6 +93,8 @@ def _guard(name: str, func: Any) -> Any:
     def run(args: argparse.Namespace) -> int:
         try:
             return int(func(args))
+        except BrokenPipeError:  # output piped into head & co.
+            return 0
         except (FlightLogError, OSError, ValueError) as e:
             msg = str(e).splitlines()[0] if str(e) else type(e).__name__
             print(f"flightsvc {name}: error: {msg}", file=sys.stderr)

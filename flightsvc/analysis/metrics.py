@@ -278,7 +278,8 @@ def compute_metrics(log: FlightLog, segment: str = "trajectory") -> dict[str, An
     """Every metric of ``flightsvc analyze`` (:data:`METRIC_KEYS` first, then extra keys)."""
     where = log.path or log.source
     if log.reference is None or len(log.reference) == 0 or "pos_ned_m" not in log.reference:
-        raise MissingDataError(f"{where}: log has no position reference (no /reference or setpoints with a position)")
+        why = log.segment_note or "no /reference messages"
+        raise MissingDataError(f"{where}: log has no position reference to compare the flight with ({why})")
     if log.position is None or len(log.position) == 0:
         raise MissingDataError(f"{where}: log has no flown position")
     t0, t1 = log.segment(segment)
