@@ -49,9 +49,11 @@ Geometry generation (PX4 motor order, FRD, thrust along -z):
 * ``quad_plus``: 1 right CCW, 2 left CCW, 3 front CW, 4 rear CW (PX4 quad +).
 
 Validation: missing keys, wrong types, out-of-range values (mass > 0, inertia symmetric positive
-definite, time constants > 0, raw_max > raw_min, idle_raw in [raw_min, raw_max), thrust curve monotonic
-increasing on [idle, raw_max], rotors non-empty, unit axes, effectiveness matrix of full rank 4, PX4
-parameter types), unknown keys.
+definite with I1 + I2 >= I3, time constants > 0, raw_max > raw_min, idle_raw in [raw_min, raw_max),
+thrust curve monotonic increasing on [idle, raw_max], total thrust above the weight, k_f consistent with
+T_max = k_f w_max^2, rotors non-empty, unit axes, effectiveness matrix of full rank 4, loop rates that
+divide the physics rate, PX4 parameter names and types (int32 values integral), non-negative noises and
+drag), unknown keys.
 """
 
 from __future__ import annotations
@@ -330,6 +332,7 @@ def parse_profile(data: Mapping[str, Any], *, file: str = "<memory>", path: str 
 
     _check_allocation(file, geometry)
     _check_hover(file, vehicle, geometry, command)
+    _check_rates(file, sim, autopilot)
     return Profile(
         vehicle=vehicle,
         geometry=geometry,
@@ -605,3 +608,22 @@ def _check_hover(file: str, vehicle: VehicleInfo, geometry: Geometry, command: C
             f"expected a total thrust at full command above the weight ({weight:.4g} N), "
             f"got {vehicle.max_total_thrust_n:.4g} N",
         )
+
+
+def _check_rates(file: str, sim: Sim, autopilot: Autopilot) -> None:
+    """Every onboard loop runs every k-th physics step (k integer >= 1)."""
+    rates = {
+        "autopilot.position_rate_hz": autopilot.position_rate_hz,
+        "autopilot.attitude_rate_hz": autopilot.attitude_rate_hz,
+        "autopilot.rate_rate_hz": autopilot.rate_rate_hz,
+    }
+    if autopilot.crazyflie is not None:
+        rates["autopilot.crazyflie.rate_hz"] = autopilot.crazyflie.rate_hz
+    for key, hz in rates.items():
+        k = sim.physics_rate_hz / hz
+        if k < 1.0 - 1e-9 or abs(k - round(k)) > 1e-9:
+            raise ProfileError(
+                file,
+                key,
+                f"expected sim.physics_rate_hz ({sim.physics_rate_hz:g} Hz) / rate to be an integer >= 1, got {hz:g} Hz",
+            )

@@ -128,6 +128,37 @@ def test_saturation_sacrifices_yaw_first_keeps_roll_pitch_and_thrust() -> None:
     assert np.any(np.isclose(f, 0.0)) or np.any(np.isclose(f, 5.0))  # yaw used all the room left
 
 
+def test_yaw_that_relieves_saturation_is_kept() -> None:
+    """Roll alone would push rotor 3 (front-left CW) past its limit; a negative yaw lowers exactly that
+    rotor, so the request fits as a whole and is reproduced (no thrust change, no yaw loss)."""
+    p = PROFILES["px4_sih_quadx"]
+    B = effectiveness_matrix(p)
+    f_true = np.array([3.0, 4.0, 5.0, 2.0])
+    w = B @ f_true
+    f = allocate(p, w[0], w[1:])
+    assert np.allclose(f, f_true)
+    # Same roll/pitch with only part of that yaw: thrust and roll/pitch kept, the largest yaw that fits.
+    f = allocate(p, w[0], [w[1], w[2], 4.0 * w[3]])
+    w2 = B @ f
+    assert np.allclose(w2[:3], w[:3])
+    assert np.sign(w2[3]) == np.sign(w[3])
+    assert abs(w[3]) - 1e-12 <= abs(w2[3]) < 4.0 * abs(w[3])
+    assert np.any(np.isclose(f, 0.0)) or np.any(np.isclose(f, 5.0))
+
+
+def test_desaturation_is_continuous_in_the_request() -> None:
+    """A tiny change of a saturated request gives a tiny change of the rotor thrusts."""
+    p = PROFILES["quad_1kg"]
+    rng = np.random.default_rng(3)
+    f_max = p.plant.command.max_thrust_n
+    for _ in range(200):
+        thrust = rng.uniform(0.0, 4.0 * f_max)
+        tau = rng.uniform(-1.0, 1.0, 3) * np.array([1.5, 2.5, 0.16])
+        f1 = allocate(p, thrust, tau)
+        f2 = allocate(p, thrust + 1e-7, tau + 1e-7)
+        assert np.max(np.abs(f1 - f2)) < 1e-4 * f_max
+
+
 def test_saturation_raises_thrust_to_keep_roll_at_low_thrust() -> None:
     """At low collective thrust a large roll torque would need negative rotor thrust: thrust is raised
     (lower priority) so that the roll torque is kept."""

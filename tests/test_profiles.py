@@ -262,6 +262,12 @@ BROKEN = [
     ("max total thrust disagrees with the curve", 'mass_kg = { value = 1.0, source = "PX4 v1.17 SIH_MASS default (sih_params.yaml)" }\n',
      'mass_kg = { value = 1.0, source = "x" }\nmax_total_thrust_n = 30.0\n', "vehicle.max_total_thrust_n",
      "within 1 %"),
+    ("loop rate not a divisor of the physics rate", 'attitude_rate_hz = { value = 250.0,',
+     'attitude_rate_hz = { value = 300.0,', "autopilot.attitude_rate_hz", "integer >= 1, got 300 Hz"),
+    ("inertia violates the triangle inequality", "[[0.025, 0.0, 0.0], [0.0, 0.025, 0.0], [0.0, 0.0, 0.030]]",
+     "[[0.025, 0.0, 0.0], [0.0, 0.025, 0.0], [0.0, 0.0, 0.060]]", "vehicle.inertia_kg_m2", "I1 \\+ I2 >= I3"),
+    ("negative noise", "pos_noise_m = { value = 0.010,", "pos_noise_m = { value = -0.010,", "sensors.pos_noise_m",
+     ">= 0"),
     ("crazyflie table on a px4 vehicle", 'kind = "px4"\n', 'kind = "px4"\n[autopilot.crazyflie]\nrate_hz = 500.0\n',
      "autopilot.crazyflie", "only for kind"),
 ]  # fmt: skip
