@@ -133,7 +133,7 @@ def test_yaw_that_relieves_saturation_is_kept() -> None:
     rotor, so the request fits as a whole and is reproduced (no thrust change, no yaw loss)."""
     p = PROFILES["px4_sih_quadx"]
     B = effectiveness_matrix(p)
-    f_true = np.array([3.0, 4.0, 5.0, 2.0])
+    f_true = np.array([2.0, 4.5, 4.9, 0.4])  # without its yaw, rotor 3 would need 5.2 N > 5 N
     w = B @ f_true
     f = allocate(p, w[0], w[1:])
     assert np.allclose(f, f_true)
