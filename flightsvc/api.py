@@ -121,7 +121,8 @@ class CompanionSimplant:
 
     def __init__(self, profile: str, port: int, *, clock: str = "lockstep", wind: str | None = None,
                  seed: int = 0, speed: float | None = None, extra_args: tuple[str, ...] = ()) -> None:
-        self.args = ["serve", "--profile", profile, "--mavlink", f"udp://127.0.0.1:{port}", "--clock", clock,
+        self.args = ["serve", "--profile", profile, "--mavlink", f"udp://127.0.0.1:{port}", "--bind",
+                     "127.0.0.1:0", "--clock", clock,
                      "--seed", str(int(seed))]
         if wind:
             self.args += ["--wind", str(wind)]
@@ -200,6 +201,7 @@ class FlightService:
         self.log: Any = None
         self.results: list[FollowResult] = []
         self._run_md: dict[str, Any] = {}
+        self._watch: asyncio.Task[None] | None = None
 
     # ------------------------------------------------------------------ constructors
     @classmethod
@@ -277,10 +279,26 @@ class FlightService:
             await self.vehicle.open()
         if self.log is not None:
             self.vehicle.add_tap(self._log_message)
+        if self.companion is not None:
+            self._watch = asyncio.create_task(self._watch_companion(), name="companion-watch")
         md["vehicle"] = {"sysid": self.vehicle.target_system, "compid": self.vehicle.target_component,
                          "autopilot": self.vehicle.autopilot, "simplant": self.vehicle.is_simplant}
 
+    async def _watch_companion(self) -> None:
+        assert self.companion is not None
+        while True:
+            await asyncio.sleep(0.2)
+            fail = self.companion.failure()
+            if fail is not None:
+                if self.vehicle is not None:
+                    self.vehicle.abort(FlightServiceError(fail))
+                return
+
     async def _close(self) -> None:
+        if self._watch is not None:
+            self._watch.cancel()
+            with contextlib.suppress(BaseException):
+                await self._watch
         try:
             if self.vehicle is not None:
                 with contextlib.suppress(Exception):

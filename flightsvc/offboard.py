@@ -378,7 +378,11 @@ class OffboardSession:
                 v.grant_pending()  # the frame we stand on: the next marker starts the stream
             else:
                 task = asyncio.create_task(self._realtime_loop(), name="control-loop")
-            return await self._done
+            while not self._done.done():
+                await asyncio.wait({self._done}, timeout=0.25)
+                if not self._done.done() and v.heartbeat_lost:  # no frames come any more (lockstep)
+                    self._finish("heartbeat_lost", self._out_text("heartbeat_lost"))
+            return self._done.result()
         finally:
             if v.frame_handler is self._on_frame:
                 v.frame_handler = None

@@ -512,6 +512,14 @@ class VehicleSession:
                         c.future.set_exception(err)
                 self._conditions = []
 
+    def abort(self, err: BaseException) -> None:
+        """Fail every pending wait with ``err`` (e.g. the companion simulator died)."""
+        self.heartbeat_lost = True
+        for c in self._conditions:
+            if not c.future.done():
+                c.future.set_exception(err)
+        self._conditions = []
+
     # ------------------------------------------------------------------ commands
     def start_command(self, command: int, params: Iterable[float], confirmation: int = 0,
                       acks: int = 1) -> asyncio.Future[Any]:
