@@ -290,8 +290,11 @@ def list_profiles() -> list[str]:
     return sorted(p.stem for p in DATA_DIR.glob("*.toml"))
 
 
-def load_profile(name_or_path: str | Path) -> Profile:
-    """Load, validate and return one profile (see the module docstring for the format)."""
+def load_profile(name_or_path: str | Path | Profile) -> Profile:
+    """Load, validate and return one profile (see the module docstring for the format).  An already
+    loaded :class:`Profile` is returned as is."""
+    if isinstance(name_or_path, Profile):
+        return name_or_path
     path = profile_path(name_or_path)
     file = path.name
     try:
@@ -347,6 +350,7 @@ def parse_profile(data: Mapping[str, Any], *, file: str = "<memory>", path: str 
 
 # ---------------------------------------------------------------------------------------------- sections
 
+
 def _req(t: _Table | None) -> _Table:
     assert t is not None  # sub(required=True) raises instead of returning None
     return t
@@ -360,7 +364,9 @@ def _command(t: _Table) -> CommandCurve:
         raise t.error("raw_max", f"expected raw_max > raw_min ({raw_min:g}), got {raw_max:g}")
     idle_raw = t.number("idle_raw")
     if not raw_min <= idle_raw < raw_max:
-        raise t.error("idle_raw", f"expected raw_min <= idle_raw < raw_max ({raw_min:g}..{raw_max:g}), got {idle_raw:g}")
+        raise t.error(
+            "idle_raw", f"expected raw_min <= idle_raw < raw_max ({raw_min:g}..{raw_max:g}), got {idle_raw:g}"
+        )
     poly = t.vector("thrust_poly_raw_n", None)
     t.finish()
     # Monotonic increasing on [idle, raw_max] and positive thrust at the top.
@@ -375,7 +381,9 @@ def _command(t: _Table) -> CommandCurve:
         )
     if not thrust[-1] > 0.0:
         raise t.error("thrust_poly_raw_n", f"expected positive thrust at raw_max, got {thrust[-1]:g} N")
-    return CommandCurve(raw_unit=raw_unit, raw_min=raw_min, raw_max=raw_max, thrust_poly_raw_n=poly, idle_raw=idle_raw)
+    return CommandCurve(
+        raw_unit=raw_unit, raw_min=raw_min, raw_max=raw_max, thrust_poly_raw_n=poly, idle_raw=idle_raw
+    )
 
 
 def _geometry(t: _Table) -> Geometry:
@@ -385,7 +393,9 @@ def _geometry(t: _Table) -> Geometry:
     if frame == "custom":
         entries = t.raw("rotor")
         if not isinstance(entries, list) or not entries:
-            raise t.error("rotor", f"expected a non-empty array of [[geometry.rotor]] tables, got {_describe(entries)}")
+            raise t.error(
+                "rotor", f"expected a non-empty array of [[geometry.rotor]] tables, got {_describe(entries)}"
+            )
         for i, e in enumerate(entries):
             if not isinstance(e, dict):
                 raise t.error(f"rotor[{i}]", f"expected a table, got {_describe(e)}")
@@ -401,7 +411,7 @@ def _geometry(t: _Table) -> Geometry:
     else:
         if t.has("rotor"):
             t.raw("rotor")
-            raise t.error("rotor", f"explicit rotors need frame = \"custom\", got frame = {frame!r}")
+            raise t.error("rotor", f'explicit rotors need frame = "custom", got frame = {frame!r}')
         z = t.number("rotor_z_m", default=0.0)
         if t.has("arm_length_m"):
             if t.has("arm_x_m") or t.has("arm_y_m"):
@@ -438,7 +448,9 @@ def _vehicle(t: _Table, geometry: Geometry, command: CommandCurve) -> VehicleInf
     # Triangle inequality of principal moments (physically realizable body).
     e = np.sort(eig)
     if e[0] + e[1] < e[2] * (1.0 - 1e-9):
-        raise t.error("inertia_kg_m2", f"expected principal moments satisfying I1 + I2 >= I3, got {e.tolist()}")
+        raise t.error(
+            "inertia_kg_m2", f"expected principal moments satisfying I1 + I2 >= I3, got {e.tolist()}"
+        )
     derived_total = geometry.n_rotors * command.max_thrust_n
     if t.has("max_total_thrust_n"):
         max_total = t.number("max_total_thrust_n", gt=0.0)
@@ -479,7 +491,9 @@ def _plant(p: _Table, command: CommandCurve) -> Plant:
             )
     else:
         k_f = k_f_derived
-        m.sources[m.key("thrust_coefficient_n_s2")] = "derived: plant.command thrust at u = 1 / max_speed_rad_s^2"
+        m.sources[m.key("thrust_coefficient_n_s2")] = (
+            "derived: plant.command thrust at u = 1 / max_speed_rad_s^2"
+        )
     m.finish()
     d = _req(p.sub("drag"))
     drag = Drag(
@@ -528,10 +542,10 @@ def _autopilot(t: _Table) -> Autopilot:
     cf: CrazyflieGains | None = None
     if kind == "crazyflie":
         if cf_t is None:
-            raise t.error("crazyflie", "missing required table (kind = \"crazyflie\")")
+            raise t.error("crazyflie", 'missing required table (kind = "crazyflie")')
         cf = _crazyflie(cf_t)
     elif cf_t is not None:
-        raise t.error("crazyflie", "unexpected table (only for kind = \"crazyflie\")")
+        raise t.error("crazyflie", 'unexpected table (only for kind = "crazyflie")')
     t.finish()
     return Autopilot(
         kind=kind,  # type: ignore[arg-type]
@@ -559,11 +573,11 @@ def _param(ptab: _Table, name: str) -> ParamValue:
     value = t.raw("value")
     if ptype == "int32":
         if not isinstance(value, int) or isinstance(value, bool):
-            raise t.error("value", f"expected an integer (type = \"int32\"), got {_describe(value)}")
+            raise t.error("value", f'expected an integer (type = "int32"), got {_describe(value)}')
         if not -(2**31) <= value < 2**31:
             raise t.error("value", f"expected a 32-bit signed integer, got {value}")
     elif not _is_number(value) or not math.isfinite(float(value)):
-        raise t.error("value", f"expected a finite number (type = \"float\"), got {_describe(value)}")
+        raise t.error("value", f'expected a finite number (type = "float"), got {_describe(value)}')
     t.finish()
     if source:
         ptab.sources[key] = source

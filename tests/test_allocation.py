@@ -129,8 +129,8 @@ def test_saturation_sacrifices_yaw_first_keeps_roll_pitch_and_thrust() -> None:
 
 
 def test_yaw_that_relieves_saturation_is_kept() -> None:
-    """Roll alone would push rotor 3 (front-left CW) past its limit; a negative yaw lowers exactly that
-    rotor, so the request fits as a whole and is reproduced (no thrust change, no yaw loss)."""
+    """Roll/pitch alone would push rotor 3 (front-left CW) past its limit; the requested positive yaw
+    lowers the CW rotors, so the request fits as a whole and is reproduced (no thrust change, no yaw loss)."""
     p = PROFILES["px4_sih_quadx"]
     B = effectiveness_matrix(p)
     f_true = np.array([2.0, 4.5, 4.9, 0.4])  # without its yaw, rotor 3 would need 5.2 N > 5 N

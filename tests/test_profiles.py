@@ -183,6 +183,7 @@ def test_load_by_path_equals_load_by_name(tmp_path: Path) -> None:
     a, b = load_profile(f), load_profile("px4_sih_quadx")
     assert a.vehicle == b.vehicle and a.geometry == b.geometry and a.plant == b.plant
     assert load_profile(str(f)).path == str(f)
+    assert load_profile(b) is b
 
 
 # ---------------------------------------------------------------------------------------- broken profiles
