@@ -48,7 +48,6 @@ from flightsvc.control.model import (
     augment_integral,
     care_residual,
     hover_linear_model,
-    lqr_gain,
 )
 from flightsvc.trajectories import make_trajectory
 
@@ -116,14 +115,14 @@ def fly(ctrl, sample, duration_s, x0, veh: NominalVehicle = VEH, *, tau_s=0.0, e
     tmax, taumax = veh.max_total_thrust_n, np.asarray(veh.max_torque_nm, dtype=float)
     errs, xs = [], []
     ctrl.reset(_state(x, 0), sample(0.0))
-    for k in range(int(round(duration_s * rate_hz))):
+    for k in range(round(duration_s * rate_hz)):
         t = k * dt
         ref = sample(t)
         errs.append(x[0:3] - ref.pos_ned_m)
         xs.append(x.copy())
         if not np.all(np.isfinite(x)) or np.linalg.norm(errs[-1]) > diverge_m:
             return np.array(errs), False, np.array(xs)
-        cmd = ctrl.step(_state(x, int(round(t * 1e6))), ref, dt)
+        cmd = ctrl.step(_state(x, round(t * 1e6)), ref, dt)
         if not cmd.is_finite():
             return np.array(errs), False, np.array(xs)
         u = np.empty(4)
@@ -149,7 +148,6 @@ def rmse(e):
 
 
 HOVER_X0 = _x0((0.3, 0.0, -1.0), 0.05, -0.03, 0.3)
-HOLD = staticmethod(lambda t: Reference.hold([0.0, 0.0, -1.0], round(t * 1e6), 0.0))
 
 
 def _hold(t):
@@ -174,6 +172,9 @@ def test_lq_gain_matches_python_control_and_care(cls, weights):
     c = cls(VEH, weights=weights)
     K_ref, P_ref, E_ref = control.lqr(c.A_design, c.B_design, c.Q, c.R)
     np.testing.assert_allclose(c.K, np.asarray(K_ref), rtol=1e-6, atol=1e-8)
+    np.testing.assert_allclose(c.P, np.asarray(P_ref), rtol=1e-6, atol=1e-8 * np.abs(c.P).max())
+    np.testing.assert_allclose(np.sort_complex(c.closed_loop_eigenvalues()), np.sort_complex(np.asarray(E_ref)),
+                               rtol=1e-6)
     assert care_residual(c.A_design, c.B_design, c.Q, c.R, c.P) < 1e-8
     # the Riccati solution is symmetric positive semi-definite, the closed loop is stable
     np.testing.assert_allclose(c.P, c.P.T, atol=1e-8 * np.abs(c.P).max())

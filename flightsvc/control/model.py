@@ -109,9 +109,9 @@ class NominalVehicle:
                                                  float(inertia[2, 2])), max_t, tau, str(v.name))  # type: ignore[arg-type]
 
 
-PAPER_VEHICLE = NominalVehicle(1.25, (0.0123, 0.0123, 0.0224), 25.0, (7.0, 7.0, 7.0), "paper_1p25kg")
+PAPER_VEHICLE = NominalVehicle(1.25, (0.0115, 0.0115, 0.0216), 25.0, (7.0, 7.0, 7.0), "quad_1p25kg")
 """The comparison paper's vehicle: 1.25 kg, total thrust <= 25 N, torques <= 7 N m.  The paper does not print
-its inertia; 0.0123/0.0123/0.0224 kg m^2 is assumed (a 1.25 kg quad of ~0.45 m span).  Gains and weights
+its inertia; the quad_1p25kg profile's 0.0115/0.0115/0.0216 kg m^2 is used (so scaling is the identity there).  Gains and weights
 are *specified* for this vehicle; controllers with ``scale_to_vehicle=True`` rescale them to the profile's
 mass and inertia so the closed loop (in accelerations) is the same on every vehicle."""
 

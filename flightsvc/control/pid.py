@@ -22,7 +22,7 @@ Deviations from the paper's text, all physical sign/robustness fixes:
 
 Gains: ``gains="paper"`` is the paper's GA-tuned table.  It does not fly on our plant: with a 100 Hz
 zero-order-hold controller the attitude loops are pure P (Kd ~ 1e-4 N m s/rad, damping ratio ~ 0.001 at
-Kp ~ 8.9 N m/rad, natural frequency ~ 27 rad/s for I ~ 0.012 kg m^2) and x has no D term
+Kp ~ 8.9 N m/rad, natural frequency ~ 28 rad/s for I = 0.0115 kg m^2) and x has no D term
 (Kd,x = 0.00011); the vehicle diverges within seconds even at hover, with or without motor lag
 (tests/test_controllers.py records it).  The default ``gains="retuned"`` keeps the paper's position P and I
 gains and its z loop, adds the missing x/y damping (Kd = 4 N s/m, damping ratio ~ 0.8), and sets the

@@ -8,6 +8,7 @@ from typing import Any
 
 import numpy as np
 
+from ._util import jsonable
 from .base import PositionTarget, Reference, VehicleState
 
 
@@ -42,7 +43,7 @@ class Px4Baseline:
         )
 
     def internals(self) -> Mapping[str, Any]:
-        return dict(self._last)
+        return jsonable(self._last)
 
     def config(self) -> Mapping[str, Any]:
         return {"controller": self.name, "velocity_ff": self.velocity_ff,
