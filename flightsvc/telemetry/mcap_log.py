@@ -22,15 +22,16 @@ from __future__ import annotations
 
 import contextlib
 import os
+import struct
 import threading
 import time
+import zlib
 from collections.abc import Mapping
 from pathlib import Path
 from typing import IO, Any
 
 import numpy as np
 import orjson
-from mcap.writer import CompressionType, Writer
 
 from firmware_profiles.frames import ned_to_enu, q_frd2ned_to_q_flu2enu
 
@@ -70,6 +71,182 @@ def encode_metadata(metadata: Mapping[str, Any]) -> dict[str, str]:
     return out
 
 
+# -- a minimal, fast MCAP writer (spec: https://mcap.dev/spec) ------------------------------------------
+MCAP_MAGIC = b"\x89MCAP0\r\n"
+_REC = struct.Struct("<BQ")
+_MSG_HDR = struct.Struct("<BQHIQQ")  # record header + channel_id, sequence, log_time, publish_time
+_U16 = struct.Struct("<H")
+_U32 = struct.Struct("<I")
+_U64 = struct.Struct("<Q")
+_OP_HEADER, _OP_FOOTER, _OP_SCHEMA, _OP_CHANNEL, _OP_MESSAGE, _OP_CHUNK = 0x01, 0x02, 0x03, 0x04, 0x05, 0x06
+_OP_MESSAGE_INDEX, _OP_CHUNK_INDEX, _OP_STATISTICS, _OP_METADATA = 0x07, 0x08, 0x0B, 0x0C
+_OP_METADATA_INDEX, _OP_SUMMARY_OFFSET, _OP_DATA_END = 0x0D, 0x0E, 0x0F
+
+
+def _s(text: str) -> bytes:
+    b = text.encode()
+    return _U32.pack(len(b)) + b
+
+
+def _rec(op: int, body: bytes) -> bytes:
+    return _REC.pack(op, len(body)) + body
+
+
+class _McapStream:
+    """Chunked MCAP writer: schemas and channels go to the data section directly (so a truncated file
+    still names every channel), messages into chunks with message indexes; summary with schemas,
+    channels, statistics, chunk and metadata indexes and summary offsets.  Not thread-safe."""
+
+    def __init__(self, io: IO[bytes], chunk_size: int, compression: str) -> None:
+        self._io = io
+        self._pos = 0
+        self._chunk_size = chunk_size
+        self._compression = compression
+        if compression == "zstd":
+            import zstandard
+
+            self._compress = zstandard.ZstdCompressor(level=3).compress
+        elif compression == "lz4":
+            import lz4.frame
+
+            self._compress = lz4.frame.compress
+        else:
+            self._compress = bytes
+        self._chunk = bytearray()
+        self._index: dict[int, list[int]] = {}  # channel -> flat [log_time, offset, ...] of the open chunk
+        self._t0 = 0
+        self._t1 = 0
+        self.pending = 0
+        self._schemas: list[bytes] = []
+        self._channels: list[bytes] = []
+        self._chunk_indexes: list[bytes] = []
+        self._metadata_indexes: list[bytes] = []
+        self._counts: dict[int, int] = {}
+        self._message_count = 0
+        self._start_time: int | None = None
+        self._end_time = 0
+        self._chunk_count = 0
+        self._metadata_count = 0
+        self._out(MCAP_MAGIC + _rec(_OP_HEADER, _s("") + _s("flightsvc")))
+
+    def _out(self, b: bytes) -> None:
+        self._io.write(b)
+        self._pos += len(b)
+
+    def add_schema(self, sid: int, name: str, encoding: str, data: bytes) -> None:
+        r = _rec(_OP_SCHEMA, _U16.pack(sid) + _s(name) + _s(encoding) + _U32.pack(len(data)) + data)
+        self._schemas.append(r)
+        self._out(r)
+
+    def add_channel(self, cid: int, sid: int, topic: str, encoding: str) -> None:
+        r = _rec(_OP_CHANNEL, _U16.pack(cid) + _U16.pack(sid) + _s(topic) + _s(encoding) + _U32.pack(0))
+        self._channels.append(r)
+        self._counts[cid] = 0
+        self._out(r)
+
+    def add_message(self, cid: int, log_time: int, data: bytes, publish_time: int, seq: int) -> None:
+        ch = self._chunk
+        off = len(ch)
+        ch += _MSG_HDR.pack(_OP_MESSAGE, 22 + len(data), cid, seq, log_time, publish_time)
+        ch += data
+        idx = self._index.get(cid)
+        if idx is None:
+            idx = self._index[cid] = []
+        idx += (log_time, off)
+        if self.pending == 0:
+            self._t0 = self._t1 = log_time
+        elif log_time < self._t0:
+            self._t0 = log_time
+        elif log_time > self._t1:
+            self._t1 = log_time
+        self.pending += 1
+        if off >= self._chunk_size:
+            self.finalize_chunk()
+
+    def add_metadata(self, name: str, data: Mapping[str, str]) -> None:
+        m = b"".join(_s(k) + _s(v) for k, v in data.items())
+        start = self._pos
+        r = _rec(_OP_METADATA, _s(name) + _U32.pack(len(m)) + m)
+        self._out(r)
+        self._metadata_indexes.append(_rec(_OP_METADATA_INDEX, _U64.pack(start) + _U64.pack(len(r)) + _s(name)))
+        self._metadata_count += 1
+
+    def finalize_chunk(self) -> bool:
+        """Write the open chunk and its message indexes; False when there was nothing to write."""
+        if self.pending == 0:
+            return False
+        records = bytes(self._chunk)
+        comp = self._compress(records)
+        start = self._pos
+        body = struct.pack("<QQQI", self._t0, self._t1, len(records), zlib.crc32(records)) + _s(self._compression)
+        self._out(_REC.pack(_OP_CHUNK, len(body) + 8 + len(comp)) + body + _U64.pack(len(comp)))
+        self._out(comp)
+        chunk_len = self._pos - start
+        index_start = self._pos
+        offsets = []
+        for cid, flat in self._index.items():
+            offsets.append(_U16.pack(cid) + _U64.pack(self._pos))
+            entries = struct.pack(f"<{len(flat)}Q", *flat)
+            self._out(_rec(_OP_MESSAGE_INDEX, _U16.pack(cid) + _U32.pack(len(entries)) + entries))
+            self._counts[cid] += len(flat) // 2
+        offs = b"".join(offsets)
+        self._chunk_indexes.append(
+            _rec(
+                _OP_CHUNK_INDEX,
+                struct.pack("<QQQQ", self._t0, self._t1, start, chunk_len)
+                + _U32.pack(len(offs))
+                + offs
+                + _U64.pack(self._pos - index_start)
+                + _s(self._compression)
+                + _U64.pack(len(comp))
+                + _U64.pack(len(records)),
+            )
+        )
+        self._message_count += self.pending
+        self._start_time = self._t0 if self._start_time is None else min(self._start_time, self._t0)
+        self._end_time = max(self._end_time, self._t1)
+        self._chunk_count += 1
+        self._chunk = bytearray()
+        self._index = {}
+        self.pending = 0
+        return True
+
+    def finish(self) -> None:
+        self.finalize_chunk()
+        self._out(_rec(_OP_DATA_END, _U32.pack(0)))
+        summary_start = self._pos
+        groups: list[tuple[int, bytes]] = []
+        groups.append((_OP_SCHEMA, b"".join(self._schemas)))
+        groups.append((_OP_CHANNEL, b"".join(self._channels)))
+        counts = b"".join(_U16.pack(c) + _U64.pack(n) for c, n in self._counts.items())
+        stats = struct.pack(
+            "<QHIIIIQQ",
+            self._message_count,
+            len(self._schemas),
+            len(self._channels),
+            0,
+            self._metadata_count,
+            self._chunk_count,
+            self._start_time or 0,
+            self._end_time,
+        )
+        groups.append((_OP_STATISTICS, _rec(_OP_STATISTICS, stats + _U32.pack(len(counts)) + counts)))
+        groups.append((_OP_CHUNK_INDEX, b"".join(self._chunk_indexes)))
+        groups.append((_OP_METADATA_INDEX, b"".join(self._metadata_indexes)))
+        summary = bytearray()
+        offsets = bytearray()
+        for op, data in groups:
+            if not data:
+                continue
+            offsets += _rec(_OP_SUMMARY_OFFSET, struct.pack("<BQQ", op, summary_start + len(summary), len(data)))
+            summary += data
+        offset_start = summary_start + len(summary)
+        summary += offsets
+        footer_head = struct.pack("<BQQQ", _OP_FOOTER, 20, summary_start, offset_start)
+        crc = zlib.crc32(footer_head, zlib.crc32(bytes(summary)))
+        self._out(bytes(summary) + footer_head + _U32.pack(crc) + MCAP_MAGIC)
+
+
 class McapLogWriter:
     """Writes a flight log to any binary IO (a file, ``io.BytesIO``, ...).
 
@@ -97,9 +274,8 @@ class McapLogWriter:
     ) -> None:
         if flush_interval_s <= 0:
             raise ValueError(f"flush_interval_s must be > 0, got {flush_interval_s}")
-        comp = {"zstd": CompressionType.ZSTD, "lz4": CompressionType.LZ4, "none": CompressionType.NONE}
-        if compression not in comp:
-            raise ValueError(f"compression must be one of {sorted(comp)}, got {compression!r}")
+        if compression not in ("zstd", "lz4", "none"):
+            raise ValueError(f"compression must be zstd, lz4 or none, got {compression!r}")
         self._io = io
         self._owns_io = False
         self._fd: int | None = None
@@ -108,8 +284,7 @@ class McapLogWriter:
                 self._fd = io.fileno()
             except (AttributeError, OSError, ValueError):
                 self._fd = None
-        self._writer = Writer(io, chunk_size=chunk_size_bytes, compression=comp[compression])
-        self._writer.start(profile="", library="flightsvc")
+        self._writer = _McapStream(io, chunk_size_bytes, "" if compression == "none" else compression)
         self._channels: dict[str, int] = {}
         self._seq: dict[int, int] = {}
         self._lock = threading.Lock()
@@ -123,6 +298,7 @@ class McapLogWriter:
             self._writer.add_metadata("run", encode_metadata(metadata))
             self._sync_io()
         self._stop = threading.Event()
+        self._wake = threading.Event()
         self._thread: threading.Thread | None = None
         if background_flush:
             self._thread = threading.Thread(target=self._watchdog, name="mcap-flush", daemon=True)
@@ -157,17 +333,20 @@ class McapLogWriter:
     # -- writing ---------------------------------------------------------------------------------
     def _channel(self, topic: str, payload: Mapping[str, Any]) -> int:
         name, schema = schema_for_topic(topic, payload)
-        sid = self._writer.register_schema(name, "jsonschema", orjson.dumps(schema))
-        cid = self._writer.register_channel(topic, "json", sid)
+        cid = len(self._channels) + 1
+        self._writer.add_schema(cid, name, "jsonschema", orjson.dumps(schema))
+        self._writer.add_channel(cid, cid, topic, "json")
         self._channels[topic] = cid
         self._seq[cid] = 0
         return cid
 
     def write(self, topic: str, t_us: int, payload: Mapping[str, Any]) -> None:
         """Write one message; ``t_us`` (vehicle time) is added to the JSON body unless present."""
-        if "t_us" not in payload:
-            payload = {"t_us": int(t_us), **payload}
         data = orjson.dumps(payload, default=_default, option=_OPTS)
+        if "t_us" not in payload:
+            # splice '"t_us":N,' in front of the encoded fields (cheaper than copying the dict)
+            head = b'{"t_us":%d' % int(t_us)
+            data = head + b"}" if len(data) == 2 else head + b"," + data[1:]
         self.write_raw(topic, t_us, data, payload)
 
     def write_raw(self, topic: str, t_us: int, data: bytes, sample: Mapping[str, Any] | None = None) -> None:
@@ -185,9 +364,9 @@ class McapLogWriter:
             if self._pending == 0:
                 self._first_pending_ns = now
             self._pending += 1
-            due = now - self._first_pending_ns >= self._interval_ns
-        if due:
-            self.flush()
+            if now - self._first_pending_ns < self._interval_ns:
+                return
+        self.flush()
 
     def write_pose(self, t_us: int, pos_ned_m: Any, q_frd2ned: Any) -> None:
         """Vehicle pose as ``foxglove.PoseInFrame`` on ``/pose`` and ``foxglove.FrameTransform`` on
@@ -225,29 +404,44 @@ class McapLogWriter:
         self.flush()
 
     # -- flushing --------------------------------------------------------------------------------
-    def _sync_io(self) -> None:
+    def _flush_io(self) -> None:
         with contextlib.suppress(AttributeError, ValueError):
             self._io.flush()
+
+    def _fsync(self) -> None:
         if self._fd is not None:
             try:
                 os.fsync(self._fd)
             except OSError:
                 self._fd = None  # not a real file (pipe, socket): stop trying
 
+    def _sync_io(self) -> None:
+        self._flush_io()
+        self._fsync()
+
     def flush(self) -> None:
-        """Close the open chunk, write it to the IO and fsync it."""
+        """Close the open chunk and write it to the IO (a killed process loses nothing written so far);
+        then fsync it -- in the watchdog thread when there is one, so the caller never waits on the disk."""
         with self._lock:
             if self._closed:
                 return
-            self._writer.flush()
+            self._writer.finalize_chunk()
             self._pending = 0
             self.flush_count += 1
-        # fsync outside the lock: it may take milliseconds and needs no writer state
-        self._sync_io()
+            self._flush_io()
+        if self._fd is None:
+            return
+        if self._thread is not None and threading.current_thread() is not self._thread:
+            self._wake.set()
+        else:
+            self._fsync()
 
     def _watchdog(self) -> None:
         period = self._interval_ns / 4e9
-        while not self._stop.wait(period):
+        while not self._stop.is_set():
+            if self._wake.wait(period):
+                self._wake.clear()
+                self._fsync()
             with self._lock:
                 due = self._pending > 0 and time.monotonic_ns() - self._first_pending_ns >= self._interval_ns
             if due:
@@ -258,6 +452,7 @@ class McapLogWriter:
         if self._closed:
             return
         self._stop.set()
+        self._wake.set()
         if self._thread is not None and self._thread is not threading.current_thread():
             self._thread.join(timeout=2.0)
         with self._lock:
