@@ -232,17 +232,19 @@ def wait_heartbeat(conn: Any, timeout_s: float = 10.0) -> Any:
 class LockstepDriver:
     """Drives a lockstep vehicle through a pymavlink connection.
 
-    ``frame()`` returns ``(t_us, messages)`` of the next frame (everything up to its SYSTEM_TIME marker);
-    ``grant(t_us)`` lets the vehicle advance past it; ``step(send)`` does both, calling ``send(t_us)``
-    (for example a setpoint stamped ``t_us``, which is a grant itself) or sending a SYSTEM_TIME grant.
+    The vehicle waits at each frame ``t_k`` (after its SYSTEM_TIME marker) until it is granted.
+    ``step(send)`` answers the current frame -- ``send(t_k)`` (for example a setpoint stamped ``t_k``,
+    itself a grant) or a SYSTEM_TIME grant when ``send`` is None -- then waits for the next frame and
+    returns ``(t_us, messages)``; that frame stays unanswered until the next ``step``, so commands sent
+    in between are handled while the vehicle waits (their COMMAND_ACKs come back at once).
     """
 
     def __init__(self, conn: Any) -> None:
         self.conn = conn
         self.t_us = -1
-        self.other: list[Any] = []
+        self._answered = True
 
-    def frame(self, timeout_s: float = 10.0) -> tuple[int, list[Any]]:
+    def _next_frame(self, timeout_s: float) -> tuple[int, list[Any]]:
         msgs: list[Any] = []
         deadline = time.monotonic() + timeout_s
         while True:
@@ -256,37 +258,35 @@ class LockstepDriver:
                 if t <= self.t_us:  # a marker re-sent while the vehicle waited
                     continue
                 self.t_us = t
+                self._answered = False
                 return t, msgs
             msgs.append(m)
 
-    def grant(self, t_us: int | None = None) -> None:
-        t = self.t_us if t_us is None else t_us
-        self.conn.mav.system_time_send(0, t // 1000)
+    def grant(self) -> None:
+        self.conn.mav.system_time_send(0, self.t_us // 1000)
+        self._answered = True
 
-    def step(self, send: Callable[[int], Any] | None = None) -> tuple[int, list[Any]]:
-        t, msgs = self.frame()
-        if send is None:
-            self.grant(t)
-        else:
-            send(t)
-        return t, msgs
+    def step(self, send: Callable[[int], Any] | None = None, timeout_s: float = 10.0) -> tuple[int, list[Any]]:
+        if self.t_us >= 0 and not self._answered:
+            if send is None:
+                self.grant()
+            else:
+                send(self.t_us)
+                self._answered = True
+        return self._next_frame(timeout_s)
 
     def run(self, duration_s: float, send: Callable[[int], Any] | None = None,
             on_frame: Callable[[int, list[Any]], Any] | None = None) -> int:
-        """Step for ``duration_s`` of simulation time; returns the last frame time."""
-        t0 = self.t_us
+        """Step for ``duration_s`` of simulation time; returns the time of the last frame (unanswered)."""
+        t0 = None
         while True:
-            t, msgs = self.frame()
+            t, msgs = self.step(send)
             if on_frame is not None:
                 on_frame(t, msgs)
-            if send is None:
-                self.grant(t)
-            else:
-                send(t)
-            if t0 >= 0 and t - t0 >= duration_s * 1e6:
-                return t
-            if t0 < 0:
+            if t0 is None:
                 t0 = t
+            elif t - t0 >= duration_s * 1e6 - 1:
+                return t
 
 
 def command_long(conn: Any, command: int, *params: float, timeout_s: float = 5.0, n_acks: int = 1,
@@ -316,3 +316,41 @@ __all__ = [
     "pymavlink_connection",
     "wait_heartbeat",
 ]
+
+
+# ---------------------------------------------------------------------- lockstep flight helpers
+POS_ONLY_MASK = 0b110111111000
+"""SET_POSITION_TARGET_LOCAL_NED type_mask: position + yaw (velocity, acceleration, yaw rate ignored)."""
+
+
+def position_sender(conn: Any, target: Callable[[], tuple[float, float, float]], yaw_rad: float = 0.0
+                    ) -> Callable[[int], None]:
+    """A ``send(t_us)`` for :class:`LockstepDriver` streaming ``target()`` as a position setpoint stamped
+    ``t_us`` (the grant of that frame)."""
+
+    def send(t_us: int) -> None:
+        x, y, z = target()
+        conn.mav.set_position_target_local_ned_send(
+            t_us // 1000, conn.target_system, conn.target_component, 1, POS_ONLY_MASK,
+            x, y, z, 0, 0, 0, 0, 0, 0, yaw_rad, 0,
+        )
+
+    return send
+
+
+def lockstep_takeoff_offboard(conn: Any, drv: LockstepDriver, z_m: float = -1.0, settle_s: float = 6.0,
+                              ) -> Callable[[int], None]:
+    """From boot: stream a position setpoint, switch to OFFBOARD, arm after the preflight delay, climb to
+    ``z_m`` and settle.  Returns the sender (keep calling ``drv.step(sender)`` to hold)."""
+    conn.target_system = conn.target_system or 1
+    conn.target_component = conn.target_component or 1
+    send = position_sender(conn, lambda: (0.0, 0.0, z_m))
+    if drv.t_us < 0:
+        drv.step()
+    drv.run(2.5, send)
+    acks = command_long(conn, 176, 1, 6, 0, n_acks=2)
+    assert [a.result for a in acks] == [0, 0], acks
+    acks = command_long(conn, 400, 1.0)
+    assert acks[0].result == 0, acks
+    drv.run(settle_s, send)
+    return send

@@ -13,8 +13,8 @@ PX4-style behaviour (MAVLink 2, common dialect):
   (MAV_PROTOCOL_CAPABILITY_PARAM_ENCODE_BYTEWISE, as PX4; MAVSDK decodes them so for PX4).  Unknown names
   get no PARAM_VALUE (as PX4) and a STATUSTEXT.
 * Setpoints, applied to the core as they arrive:
-  - SET_POSITION_TARGET_LOCAL_NED: MAV_FRAME_LOCAL_NED or MAV_FRAME_BODY_NED (position relative to the
-    current position, rotated by the current yaw; velocity/acceleration rotated by yaw); type_mask with
+  - SET_POSITION_TARGET_LOCAL_NED: MAV_FRAME_LOCAL_NED or MAV_FRAME_BODY_NED (the core rotates vectors
+    by the current yaw and takes position and yaw relative to the current ones); type_mask with
     position / velocity / acceleration groups each fully used or fully ignored (partial groups refused),
     yaw and/or yaw rate; FORCE bit refused.
   - SET_ATTITUDE_TARGET: quaternion + thrust (rates ignored or as feed-forward), or body rates + thrust
@@ -39,8 +39,6 @@ from collections.abc import Callable
 from typing import Any, TextIO
 
 import numpy as np
-
-from firmware_profiles.frames import euler_to_quat, rotate_frd2ned, yaw_from_quat
 
 from .codec import Encoder, Rx, RxStats, cstr, mavlink2, parse_datagram, spec
 from .endpoint import UdpEndpoint
@@ -325,16 +323,8 @@ class MavServer:
         pos_a = np.array(pos, dtype=np.float64) if pos is not None else None
         vel_a = np.array(vel, dtype=np.float64) if vel is not None else None
         acc_a = np.array(acc, dtype=np.float64) if acc is not None else None
-        if frame == M.MAV_FRAME_BODY_NED:
-            p_now, _, q_now, _ = self.core.estimate()
-            q_yaw = euler_to_quat(0.0, 0.0, yaw_from_quat(np.asarray(q_now, dtype=np.float64)))
-            if pos_a is not None:
-                pos_a = np.asarray(p_now, dtype=np.float64) + rotate_frd2ned(q_yaw, pos_a)
-            if vel_a is not None:
-                vel_a = rotate_frd2ned(q_yaw, vel_a)
-            if acc_a is not None:
-                acc_a = rotate_frd2ned(q_yaw, acc_a)
-        ok = self.core.set_position_target(pos_a, vel_a, acc_a, yaw, yaw_rate)
+        kind = "body_ned" if frame == M.MAV_FRAME_BODY_NED else "local_ned"
+        ok = self.core.set_position_target(pos_a, vel_a, acc_a, yaw, yaw_rate, frame=kind)
         if not ok:
             return self._reject_sp("core refused SET_POSITION_TARGET_LOCAL_NED")
         self.counters["setpoints"] += 1
@@ -467,9 +457,9 @@ class MavServer:
 
     def _cmd_takeoff(self, p: tuple, rx: Rx) -> int:
         alt_amsl = p[6]
-        alt_m = None
-        if math.isfinite(alt_amsl):
-            if abs(alt_amsl) > 1e5:
+        alt_m = None  # NaN: MIS_TAKEOFF_ALT (PX4)
+        if not math.isnan(alt_amsl):
+            if not math.isfinite(alt_amsl) or abs(alt_amsl) > 1e5:
                 return self._denied(f"NAV_TAKEOFF altitude {alt_amsl}")
             rel = alt_amsl - HOME_ALT_AMSL_M
             alt_m = rel if rel > 0.0 else None
