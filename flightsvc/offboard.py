@@ -343,6 +343,7 @@ class OffboardSession:
         self._t_pre_us = 0
         self._t0_us: int | None = None
         self._t_entry_s = 0.0
+        self._hb_at_entry = 0
         self._last_t_us: int | None = None
         self._next_tick_us = 0
         self._fallback_since_us: int | None = None
@@ -455,8 +456,8 @@ class OffboardSession:
         v = self.vehicle
         if v.heartbeat_lost:
             return "heartbeat_lost"
-        if time.monotonic() - self._t_entry_s < 0.5 and v.clock == "realtime":
-            return None  # a heartbeat sent before the switch may still arrive
+        if v.heartbeats <= self._hb_at_entry + (1 if v.clock == "realtime" else 0):
+            return None  # no heartbeat since the switch yet (one sent just before it may still arrive)
         if v.custom_mode is not None and not v.in_mode(PX4_MAIN_OFFBOARD):
             if v.in_mode(PX4_MAIN_AUTO, PX4_AUTO_RTL) or v.in_mode(PX4_MAIN_AUTO, PX4_AUTO_LAND) or \
                     any("failsafe" in t[2].lower() for t in list(v.statustext)[-5:]):
@@ -500,6 +501,7 @@ class OffboardSession:
                 self.phase = "active"
                 self._t0_us = t_us
                 self._t_entry_s = time.monotonic()
+                self._hb_at_entry = v.heartbeats
                 if state is None:
                     self._finish("error", "lost the position estimate")
                     return False

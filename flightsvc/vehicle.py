@@ -193,6 +193,7 @@ class VehicleSession:
         self.system_status: int | None = None
         self.landed_state = LANDED_UNDEFINED
         self.last_heartbeat_s: float | None = None
+        self.heartbeats = 0
         self.heartbeat_lost = False
         self.vehicle_t_us = 0
         self._vehicle_t_rx_s = 0.0
@@ -354,6 +355,7 @@ class VehicleSession:
                 return
             self.last_heartbeat_s = now
             self.heartbeat_lost = False
+            self.heartbeats += 1
             self.armed = bool(msg.base_mode & mavlink.MAV_MODE_FLAG_SAFETY_ARMED)
             self.custom_mode = int(msg.custom_mode)
             self.system_status = int(msg.system_status)
