@@ -61,6 +61,16 @@ def test_mcap_package_reads_our_file_with_schemas_and_metadata() -> None:
     assert orjson.loads(msgs[3][2].data)["t_us"] == 1_030_000
 
 
+def test_stream_reader_validates_crcs_of_our_file() -> None:
+    from mcap.records import Chunk, DataEnd, Footer, MessageIndex, Statistics
+    from mcap.stream_reader import StreamReader
+
+    data = _small_log()
+    kinds = [type(r) for r in StreamReader(io.BytesIO(data), validate_crcs=True, emit_chunks=True).records]
+    assert kinds.count(Chunk) == 5 and MessageIndex in kinds and DataEnd in kinds and Statistics in kinds
+    assert kinds[-1] is Footer
+
+
 def test_pose_is_enu_flu_for_foxglove() -> None:
     buf = io.BytesIO()
     q = euler_to_quat(0.0, 0.0, np.pi / 2)  # nose east
@@ -185,3 +195,14 @@ def test_synthetic_log_roundtrip() -> None:
     assert log.actuators is not None and log.actuators["u_norm"].shape[1] == 4
     assert log.setpoints is not None and set(log.setpoints["kind"]) == {"attitude"}
     assert log.completed and not log.truncated
+
+
+def test_committed_fixture_still_reads() -> None:
+    from flightsvc.analysis import analyze
+
+    path = REPO / "tests" / "data" / "synthetic_circle.mcap"
+    log = read_log(path)
+    assert not log.truncated and log.metadata["controller"] == "fixture"
+    assert log.segment() == (500_000, 2_500_000)
+    m = analyze(path)
+    assert m["rmse_x_m"] == pytest.approx(0.1, abs=1e-9) and m["rmse_3d_m"] == pytest.approx(0.1, abs=1e-9)
