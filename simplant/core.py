@@ -86,6 +86,9 @@ gyro and the noisy attitude measurement, standing in for PX4's EKF2 / the Crazyf
 attitude noise of 1 deg fed straight into a 500 Hz D term would shake the vehicle, which no real autopilot
 does).  The attitude noise reaching the inner loops is reduced by about sqrt(gain * dt / 2)."""
 
+_NAN3 = np.full(3, np.nan)
+_NAN3.setflags(write=False)
+_NAN3L = [math.nan, math.nan, math.nan]
 _MAX_POS_M = 1e5
 _MAX_VEL_M_S = 100.0
 _MAX_ACC_M_S2 = 100.0
@@ -117,8 +120,163 @@ def _small_rot(q: np.ndarray, rv: np.ndarray) -> np.ndarray:
     return out / n
 
 
+# outer-loop state vector (position control, in the compiled period function)
+OB_POS = 0
+OB_VEL = 3
+OB_Q = 6
+OB_RATES = 10
+OB_VEL_PREV = 13
+OB_VEL_DOT = 16
+OB_VEL_INT = 19
+OB_THR_SP = 22
+OB_VEL_SP = 25
+OB_ACC_SP = 28
+OB_YAW_SP = 31
+OB_PC_FAIL = 32
+OB_INIT = 33
+OB_ALPHA_VELD = 34
+OB_POS_DT = 35
+OB_N = 36
+
+# directive vector (commander -> controllers)
+DV_KIND = 0  # 0 off, 1 position, 2 attitude, 3 rates, 4 actuator
+DV_POS = 1
+DV_VEL = 4
+DV_ACC = 7
+DV_YAW = 10
+DV_YAWSPEED = 11
+DV_VMAX_UP = 12
+DV_VMAX_DN = 13
+DV_VMAX_XY = 14
+DV_Q = 15
+DV_THRUST = 19
+DV_RATES = 20
+DV_RESET = 23
+DV_N = 24
+_DV_KINDS = {"off": 0, "position": 1, "attitude": 2, "rates": 3, "actuator": 4}
+
+
 @njit(cache=True)
-def _advance_kernel(
+def _outer_update(x: np.ndarray, nz: np.ndarray, sig: np.ndarray, dv: np.ndarray, pc_base: np.ndarray, pc: np.ndarray, ob: np.ndarray, sp: np.ndarray, u_direct: np.ndarray) -> None:
+    """One position-control period: estimate (truth + noise row ``nz`` (12,) x ``sig`` (4,)), velocity
+    derivative, PX4 PositionControl + thrustToAttitude for a position directive, else the directive's
+    attitude / rates / actuator setpoint, into the inner-loop setpoint vector ``sp``."""
+    for j in range(3):
+        ob[OB_POS + j] = x[j] + sig[0] * nz[j]
+        ob[OB_VEL + j] = x[3 + j] + sig[1] * nz[3 + j]
+        ob[OB_RATES + j] = x[10 + j] + sig[3] * nz[9 + j]
+    q = _small_rot(x[6:10], sig[2] * nz[6:9])
+    for j in range(4):
+        ob[OB_Q + j] = q[j]
+    pdt = ob[OB_POS_DT]
+    if ob[OB_INIT] < 0.5:
+        for j in range(3):
+            ob[OB_VEL_PREV + j] = ob[OB_VEL + j]
+            ob[OB_VEL_DOT + j] = 0.0
+        ob[OB_INIT] = 1.0
+    a = ob[OB_ALPHA_VELD]
+    for j in range(3):
+        d = (ob[OB_VEL + j] - ob[OB_VEL_PREV + j]) / pdt
+        ob[OB_VEL_DOT + j] += a * (d - ob[OB_VEL_DOT + j])
+        ob[OB_VEL_PREV + j] = ob[OB_VEL + j]
+    kind = int(dv[DV_KIND])
+    vel_int = ob[OB_VEL_INT : OB_VEL_INT + 3]
+    if dv[DV_RESET] > 0.5 or kind != 1:
+        for j in range(3):
+            vel_int[j] = 0.0
+    if kind == 1:
+        for j in range(pc.shape[0]):
+            pc[j] = pc_base[j]
+        if math.isfinite(dv[DV_VMAX_UP]):
+            pc[px4.PC_VEL_MAX_UP] = min(pc[px4.PC_VEL_MAX_UP], dv[DV_VMAX_UP])
+        if math.isfinite(dv[DV_VMAX_DN]):
+            pc[px4.PC_VEL_MAX_DN] = min(pc[px4.PC_VEL_MAX_DN], dv[DV_VMAX_DN])
+        if math.isfinite(dv[DV_VMAX_XY]):
+            pc[px4.PC_VEL_MAX_XY] = min(pc[px4.PC_VEL_MAX_XY], dv[DV_VMAX_XY])
+        pos = ob[OB_POS : OB_POS + 3]
+        vel = ob[OB_VEL : OB_VEL + 3]
+        veld = ob[OB_VEL_DOT : OB_VEL_DOT + 3]
+        thr = ob[OB_THR_SP : OB_THR_SP + 3]
+        vsp = ob[OB_VEL_SP : OB_VEL_SP + 3]
+        asp = ob[OB_ACC_SP : OB_ACC_SP + 3]
+        ok = px4.position_control(pos, vel, veld, dv[DV_POS : DV_POS + 3], dv[DV_VEL : DV_VEL + 3], dv[DV_ACC : DV_ACC + 3], pc, vel_int, pdt, thr, vsp, asp)
+        if not ok:
+            # PX4: invalid setpoint -> failsafe setpoint (velocity 0)
+            ob[OB_PC_FAIL] += 1.0
+            nan3 = np.full(3, np.nan)
+            px4.position_control(pos, vel, veld, nan3, np.zeros(3), nan3, pc, vel_int, pdt, thr, vsp, asp)
+        yaw_sp = dv[DV_YAW]
+        if not math.isfinite(yaw_sp):
+            yaw_sp = yaw_from_quat(q)
+        ob[OB_YAW_SP] = yaw_sp
+        q_sp, thrust = px4.thrust_to_attitude(thr, yaw_sp)
+        sp[SP_MODE] = MODE_ATTITUDE
+        for j in range(4):
+            sp[SP_Q + j] = q_sp[j]
+        sp[SP_THRUST] = thrust
+        ys = dv[DV_YAWSPEED]
+        sp[SP_YAWSPEED] = ys if math.isfinite(ys) else 0.0
+    elif kind == 2:
+        sp[SP_MODE] = MODE_ATTITUDE
+        for j in range(4):
+            sp[SP_Q + j] = dv[DV_Q + j]
+        sp[SP_THRUST] = dv[DV_THRUST]
+        sp[SP_YAWSPEED] = dv[DV_YAWSPEED]
+    elif kind == 3:
+        sp[SP_MODE] = MODE_RATES
+        for j in range(3):
+            sp[SP_RATES + j] = dv[DV_RATES + j]
+        sp[SP_THRUST] = dv[DV_THRUST]
+    elif kind == 4:
+        sp[SP_MODE] = MODE_ACTUATOR
+    else:
+        sp[SP_MODE] = MODE_OFF
+        sp[SP_THRUST] = 0.0
+
+
+@njit(cache=True)
+def _control_period(
+    x: np.ndarray,
+    pp: np.ndarray,
+    n_steps: int,
+    step0: int,
+    do_outer: bool,
+    forces: np.ndarray,
+    torques: np.ndarray,
+    winds: np.ndarray,
+    nz_in: np.ndarray,
+    i0: int,
+    nz_out: np.ndarray,
+    sig: np.ndarray,
+    dv: np.ndarray,
+    pc_base: np.ndarray,
+    pc: np.ndarray,
+    ob: np.ndarray,
+    sp: np.ndarray,
+    u_direct: np.ndarray,
+    sc: np.ndarray,
+    ac: np.ndarray,
+    rc: np.ndarray,
+    mix: np.ndarray,
+    bn: np.ndarray,
+    cfg: np.ndarray,
+    cf_signs: np.ndarray,
+    st: np.ndarray,
+    cf_s: np.ndarray,
+    u_out: np.ndarray,
+    work: np.ndarray,
+) -> bool:
+    """Optionally the outer update, then ``n_steps`` physics steps with the inner loops interleaved
+    (inner noise rows ``nz_in[i0 + i]``: gyro (3) and attitude (3), already scaled)."""
+    if do_outer:
+        _outer_update(x, nz_out, sig, dv, pc_base, pc, ob, sp, u_direct)
+    return _inner_steps(
+        x, pp, n_steps, step0, forces, torques, winds, nz_in, i0, sp, u_direct, sc, ac, rc, mix, bn, cfg, cf_signs, st, cf_s, u_out, work
+    )
+
+
+@njit(cache=True)
+def _inner_steps(
     x: np.ndarray,
     pp: np.ndarray,
     n_steps: int,
@@ -126,8 +284,8 @@ def _advance_kernel(
     forces: np.ndarray,
     torques: np.ndarray,
     winds: np.ndarray,
-    gyro_noise: np.ndarray,
-    att_noise: np.ndarray,
+    nz_in: np.ndarray,
+    i0: int,
     sp: np.ndarray,
     u_direct: np.ndarray,
     sc: np.ndarray,
@@ -170,7 +328,7 @@ def _advance_kernel(
         s = step0 + i
         # gyro: truth + noise, low-passed every physics step (PX4 IMU_GYRO_CUTOFF / Crazyflie gyro LPF)
         for j in range(3):
-            gyro[j] = x[rb.IX_RATES + j] + gyro_noise[i, j]
+            gyro[j] = x[rb.IX_RATES + j] + nz_in[i0 + i, j]
         if st[ST_INIT] < 0.5:
             for j in range(3):
                 gyro_f[j] = gyro[j]
@@ -180,7 +338,7 @@ def _advance_kernel(
                 st[ST_QEST + j] = x[rb.IX_Q + j]
             st[ST_INIT] = 1.0
         # onboard attitude estimate: integrate the gyro, pull toward the noisy attitude measurement
-        q_meas = _small_rot(x[rb.IX_Q : rb.IX_Q + 4], att_noise[i])
+        q_meas = _small_rot(x[rb.IX_Q : rb.IX_Q + 4], nz_in[i0 + i, 3:6])
         q_est = st[ST_QEST : ST_QEST + 4]
         if q_est[0] * q_meas[0] + q_est[1] * q_meas[1] + q_est[2] * q_meas[2] + q_est[3] * q_meas[3] < 0.0:
             for j in range(4):
@@ -374,6 +532,7 @@ class VehicleCore:
         self._cf_s = np.zeros((6, 2))
         self._work = np.empty(6 * self._x.shape[0] + 6)
         self._pc = np.zeros(px4.PC_N)
+        self._pc_base = np.zeros(px4.PC_N)
         self._ac = np.zeros(7)
         self._rc = np.zeros((3, 6))
         self._reload_gains()
@@ -381,23 +540,53 @@ class VehicleCore:
         # outer-loop state
         self._steps = 0
         self.t_us = 0
-        self._vel_int = np.zeros(3)
-        self._vel_prev: np.ndarray | None = None
-        self._vel_dot = np.zeros(3)
-        self._thr_sp = np.zeros(3)
-        self._vel_sp_out = np.full(3, np.nan)
-        self._acc_sp_out = np.full(3, np.nan)
-        self._pos_sp_out = np.full(3, np.nan)
-        self._yaw_sp = 0.0
-        self._yaw_hold: float | None = None
+        self._advances = 0
+        self._ob = np.zeros(OB_N)
+        self._ob[OB_ALPHA_VELD] = self._alpha_veld
+        self._ob[OB_POS_DT] = self.pos_dt_s
+        self._ob[OB_Q] = 1.0
+        self._dv = np.zeros(DV_N)
+        self._dv[DV_Q] = 1.0
+        self._sig = np.array([self._sig_pos, self._sig_vel, self._sig_att, self._sig_gyro])
         self._directive = Directive(kind="off")
         self._last_force = np.zeros(3)
         self._last_wind = np.zeros(3)
         self._phys_landed = True
         self.rejected_setpoints = 0
-        self.position_control_failures = 0
         self._zero3 = np.zeros((0, 3))
-        self._sample_telemetry()
+        # noise blocks (consumed row by row: the streams do not depend on how time is split into calls)
+        self._blk = 4096
+        self._nz_in = np.empty((0, 6))
+        self._nz_in_i = 0
+        self._nz_out = np.empty((0, 12))
+        self._nz_out_i = 0
+        self._nz_tel = np.empty((0, 18))
+        self._nz_tel_i = 0
+        self._tel_row: np.ndarray | None = None
+        self._tel_cache: tuple | None = None
+        self._imu_cache: tuple | None = None
+        self._ob_estimate_from_truth()
+        self._next_tel_row()
+        self._static_args = (
+            self._sig,
+            self._dv,
+            self._pc_base,
+            self._pc,
+            self._ob,
+            self._sp,
+            self._u_direct,
+            self._sc,
+            self._ac,
+            self._rc,
+            self._mix,
+            self._bn,
+            self._cf_gains,
+            self._cf_signs,
+            self._st,
+            self._cf_s,
+            self._u_out,
+            self._work,
+        )
 
     # ------------------------------------------------------------------------------------------ params
 
@@ -423,7 +612,7 @@ class VehicleCore:
         pc[px4.PC_THR_MAX] = v("MPC_THR_MAX")
         pc[px4.PC_TILT] = math.radians(v("MPC_TILTMAX_AIR"))
         pc[px4.PC_XY_MARGIN] = v("MPC_THR_XY_MARG")
-        self._pc_base = pc.copy()
+        self._pc_base[:] = pc
         self._ac[:] = [
             v("MC_ROLL_P"),
             v("MC_PITCH_P"),
@@ -456,6 +645,8 @@ class VehicleCore:
         fc_v = v("MPC_VELD_LP")
         pdt = dt * self.k_pos
         self._alpha_veld = 1.0 if fc_v <= 0 else pdt / (pdt + 1.0 / (2 * math.pi * fc_v))
+        if hasattr(self, "_ob"):
+            self._ob[OB_ALPHA_VELD] = self._alpha_veld
 
     # --------------------------------------------------------------------------------------- commander
 
@@ -514,10 +705,22 @@ class VehicleCore:
 
     @staticmethod
     def _vec(v: object, n: int, limit: float) -> np.ndarray | None:
-        a = np.asarray(v, dtype=float).reshape(-1)
-        if a.shape != (n,) or not np.all(np.isfinite(a)) or np.any(np.abs(a) > limit):
-            return None
-        return a.copy()
+        """Finite vector of length n with |components| <= limit, as a new float array, else None."""
+        if isinstance(v, np.ndarray):
+            if v.size != n:
+                return None
+            vals = [float(c) for c in v.reshape(-1)]
+        else:
+            try:
+                vals = [float(c) for c in v]  # type: ignore[union-attr]
+            except (TypeError, ValueError):
+                return None
+            if len(vals) != n:
+                return None
+        for c in vals:
+            if not (-limit <= c <= limit):  # also False for NaN
+                return None
+        return np.array(vals)
 
     def set_position_target(
         self,
@@ -531,12 +734,9 @@ class VehicleCore:
         """Offboard position / velocity / acceleration setpoint (each None = not given, the others are
         feed-forward as PX4).  ``frame="body_ned"``: vectors rotated by the current yaw and the position
         taken relative to the current position.  Returns False (and counts) for NaN/Inf/out-of-range input."""
-        try:
-            pos = None if pos_ned_m is None else self._vec(pos_ned_m, 3, _MAX_POS_M)
-            vel = None if vel_ned_m_s is None else self._vec(vel_ned_m_s, 3, _MAX_VEL_M_S)
-            acc = None if acc_ned_m_s2 is None else self._vec(acc_ned_m_s2, 3, _MAX_ACC_M_S2)
-        except (TypeError, ValueError):
-            return self._reject()
+        pos = None if pos_ned_m is None else self._vec(pos_ned_m, 3, _MAX_POS_M)
+        vel = None if vel_ned_m_s is None else self._vec(vel_ned_m_s, 3, _MAX_VEL_M_S)
+        acc = None if acc_ned_m_s2 is None else self._vec(acc_ned_m_s2, 3, _MAX_ACC_M_S2)
         if (pos_ned_m is not None and pos is None) or (vel_ned_m_s is not None and vel is None) or (
             acc_ned_m_s2 is not None and acc is None
         ):
@@ -570,16 +770,9 @@ class VehicleCore:
                 acc = Rz @ acc
             if math.isfinite(yaw):
                 yaw = psi + yaw
-        nan3 = np.full(3, np.nan)
         self.commander.set_offboard_setpoint(
             OffboardSetpoint(
-                kind="position",
-                t_us=self.t_us,
-                pos_ned_m=pos if pos is not None else nan3,
-                vel_ned_m_s=vel if vel is not None else nan3.copy(),
-                acc_ned_m_s2=acc if acc is not None else nan3.copy(),
-                yaw_rad=yaw,
-                yawspeed_rad_s=yr,
+                kind="position", t_us=self.t_us, pos_ned_m=pos, vel_ned_m_s=vel, acc_ned_m_s2=acc, yaw_rad=yaw, yawspeed_rad_s=yr
             )
         )
         return True
@@ -632,6 +825,13 @@ class VehicleCore:
 
     # ------------------------------------------------------------------------------------------- advance
 
+    def _ob_estimate_from_truth(self) -> None:
+        x = self._x
+        self._ob[OB_POS : OB_POS + 3] = x[0:3]
+        self._ob[OB_VEL : OB_VEL + 3] = x[3:6]
+        self._ob[OB_Q : OB_Q + 4] = x[6:10]
+        self._ob[OB_RATES : OB_RATES + 3] = x[10:13]
+
     def advance(self, dt_us: int) -> None:
         """Advance simulation time by ``dt_us`` (int >= 0) in fixed physics steps."""
         dt_us = int(dt_us)
@@ -641,15 +841,58 @@ class VehicleCore:
         target_steps = target_t // self.dt_us
         k_pos = self.k_pos
         while self._steps < target_steps:
-            if self._steps % k_pos == 0:
-                self._outer_tick()
-            n = min(target_steps - self._steps, k_pos - self._steps % k_pos)
-            self._run_kernel(n)
+            phase = self._steps % k_pos
+            do_outer = phase == 0
+            if do_outer:
+                self._commander_tick()
+            n = min(target_steps - self._steps, k_pos - phase)
+            self._run_period(n, do_outer)
             self._steps += n
         self.t_us = target_t
-        self._sample_telemetry()
+        self._next_tel_row()
 
-    def _run_kernel(self, n: int) -> None:
+    def _commander_tick(self) -> None:
+        """Commander on the last estimate (PX4's commander runs beside the controllers, a period behind)."""
+        o = self._ob[0:13].tolist()
+        t_us = self._steps * self.dt_us
+        w, qx, qy, qz = o[6], o[7], o[8], o[9]
+        yaw = math.atan2(2.0 * (w * qz + qx * qy), 1.0 - 2.0 * (qy * qy + qz * qz))
+        com = self.commander
+        d = com.update(t_us, o[0:3], o[3:6], yaw, o[10:13])
+        if d is not self._directive:
+            self._directive = d
+            k = d.kind
+            if k == "position":
+                row = [
+                    1.0,
+                    *(_NAN3L if d.pos_ned_m is None else d.pos_ned_m.tolist()),
+                    *(_NAN3L if d.vel_ned_m_s is None else d.vel_ned_m_s.tolist()),
+                    *(_NAN3L if d.acc_ned_m_s2 is None else d.acc_ned_m_s2.tolist()),
+                    d.yaw_rad,
+                    d.yawspeed_rad_s,
+                    d.vel_max_up_m_s,
+                    d.vel_max_dn_m_s,
+                    d.vel_max_xy_m_s,
+                ]
+                self._dv[0:15] = row
+                self._dv[DV_RESET] = 1.0 if d.reset_integrators else 0.0
+            else:
+                dv = self._dv
+                dv[DV_KIND] = _DV_KINDS[k]
+                dv[DV_RESET] = 1.0 if d.reset_integrators else 0.0
+                if k == "attitude":
+                    dv[DV_Q : DV_Q + 4] = d.q_frd2ned
+                    dv[DV_THRUST] = d.thrust_norm
+                    dv[DV_YAWSPEED] = d.yawspeed_rad_s
+                elif k == "rates":
+                    dv[DV_RATES : DV_RATES + 3] = d.rates_frd_rad_s
+                    dv[DV_THRUST] = d.thrust_norm
+                elif k == "actuator":
+                    self._u_direct[:] = d.u_norm
+        # PX4 rate controller: no integration while landed
+        self._st[ST_LANDED] = 1.0 if com.landed else 0.0
+
+    def _run_period(self, n: int, do_outer: bool) -> None:
         x = self._x
         if self.disturbance is not None:
             F, T, W = self.disturbance.sample(self._steps * self.dt_s, self.dt_s, n, x)
@@ -662,130 +905,79 @@ class VehicleCore:
             if self._zero3.shape[0] != n:
                 self._zero3 = np.zeros((n, 3))
             F = T = W = self._zero3
-        noise = self._rng_inner.standard_normal((n, 6))
-        gyro_noise = noise[:, 0:3] * self._sig_gyro + self._gyro_bias
-        att_noise = noise[:, 3:6] * self._sig_att
-        self._phys_landed = _advance_kernel(
-            x,
-            self._pp,
-            n,
-            self._steps,
-            F,
-            T,
-            W,
-            gyro_noise,
-            att_noise,
-            self._sp,
-            self._u_direct,
-            self._sc,
-            self._ac,
-            self._rc,
-            self._mix,
-            self._bn,
-            self._cf_gains,
-            self._cf_signs,
-            self._st,
-            self._cf_s,
-            self._u_out,
-            self._work,
-        )
-
-    def _estimate_sample(self, rng: np.random.Generator) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
-        x = self._x
-        z = rng.standard_normal(12)
-        pos = x[0:3] + self._sig_pos * z[0:3]
-        vel = x[3:6] + self._sig_vel * z[3:6]
-        q = _small_rot(x[6:10], self._sig_att * z[6:9])
-        rates = x[10:13] + self._sig_gyro * z[9:12]
-        return pos, vel, q, rates
-
-    def _outer_tick(self) -> None:
-        t_us = self._steps * self.dt_us
-        pos, vel, q, rates = self._estimate_sample(self._rng_outer)
-        self._est_pos, self._est_vel, self._est_q = pos, vel, q
-        if self._vel_prev is None:
-            self._vel_prev = vel.copy()
-        self._vel_dot += self._alpha_veld * ((vel - self._vel_prev) / self.pos_dt_s - self._vel_dot)
-        self._vel_prev = vel
-        yaw = yaw_from_quat(q)
-        com = self.commander
-        d = com.update(t_us, pos, vel, yaw, rates)
-        self._directive = d
-        sp = self._sp
-        if d.reset_integrators or d.kind != "position":
-            self._vel_int[:] = 0.0
-            self._yaw_hold = None
-        if d.kind == "position":
-            pc = self._pc
-            pc[:] = self._pc_base
-            if math.isfinite(d.vel_max_up_m_s):
-                pc[px4.PC_VEL_MAX_UP] = min(pc[px4.PC_VEL_MAX_UP], d.vel_max_up_m_s)
-            if math.isfinite(d.vel_max_dn_m_s):
-                pc[px4.PC_VEL_MAX_DN] = min(pc[px4.PC_VEL_MAX_DN], d.vel_max_dn_m_s)
-            if math.isfinite(d.vel_max_xy_m_s):
-                pc[px4.PC_VEL_MAX_XY] = min(pc[px4.PC_VEL_MAX_XY], d.vel_max_xy_m_s)
-            ok = px4.position_control(
-                pos, vel, self._vel_dot, d.pos_ned_m, d.vel_ned_m_s, d.acc_ned_m_s2, pc, self._vel_int,
-                self.pos_dt_s, self._thr_sp, self._vel_sp_out, self._acc_sp_out,
-            )
-            if not ok:
-                # PX4 falls back to a failsafe setpoint (hold velocity 0, level) for invalid input
-                self.position_control_failures += 1
-                ok = px4.position_control(
-                    pos, vel, self._vel_dot, np.full(3, np.nan), np.zeros(3), np.full(3, np.nan), pc,
-                    self._vel_int, self.pos_dt_s, self._thr_sp, self._vel_sp_out, self._acc_sp_out,
-                )
-            yaw_sp = d.yaw_rad if math.isfinite(d.yaw_rad) else yaw
-            self._yaw_sp = yaw_sp
-            self._pos_sp_out = d.pos_ned_m.copy()
-            q_sp, thrust = px4.thrust_to_attitude(self._thr_sp, yaw_sp)
-            com.report_thrust(thrust)
-            sp[SP_MODE] = MODE_ATTITUDE
-            sp[SP_Q : SP_Q + 4] = q_sp
-            sp[SP_THRUST] = thrust
-            sp[SP_YAWSPEED] = d.yawspeed_rad_s if math.isfinite(d.yawspeed_rad_s) else 0.0
-        elif d.kind == "attitude":
-            sp[SP_MODE] = MODE_ATTITUDE
-            sp[SP_Q : SP_Q + 4] = d.q_frd2ned
-            sp[SP_THRUST] = d.thrust_norm
-            sp[SP_YAWSPEED] = d.yawspeed_rad_s
-        elif d.kind == "rates":
-            sp[SP_MODE] = MODE_RATES
-            sp[SP_RATES : SP_RATES + 3] = d.rates_frd_rad_s
-            sp[SP_THRUST] = d.thrust_norm
-        elif d.kind == "actuator":
-            sp[SP_MODE] = MODE_ACTUATOR
-            self._u_direct[:] = d.u_norm
+        if self._nz_in_i + n > self._nz_in.shape[0]:
+            blk = self._rng_inner.standard_normal((max(self._blk, n), 6))
+            blk[:, 0:3] *= self._sig_gyro
+            blk[:, 0:3] += self._gyro_bias
+            blk[:, 3:6] *= self._sig_att
+            self._nz_in = blk
+            self._nz_in_i = 0
+        if do_outer:
+            if self._nz_out_i >= self._nz_out.shape[0]:
+                self._nz_out = self._rng_outer.standard_normal((self._blk, 12))
+                self._nz_out_i = 0
+            nz_out = self._nz_out[self._nz_out_i]
+            self._nz_out_i += 1
         else:
-            sp[SP_MODE] = MODE_OFF
-            sp[SP_THRUST] = 0.0
-        # PX4 rate controller: no integration while landed
-        self._st[ST_LANDED] = 1.0 if com.landed else 0.0
+            nz_out = self._nz_out[0] if self._nz_out.shape[0] else np.zeros(12)
+        self._phys_landed = _control_period(
+            x, self._pp, n, self._steps, do_outer, F, T, W, self._nz_in, self._nz_in_i, nz_out, *self._static_args
+        )
+        self._nz_in_i += n
+        if do_outer and self._directive.kind == "position":
+            self.commander.report_thrust(float(self._sp[SP_THRUST]))
+
+    @property
+    def position_control_failures(self) -> int:
+        return int(self._ob[OB_PC_FAIL])
+
+    @property
+    def _est_pos(self) -> np.ndarray:
+        return self._ob[OB_POS : OB_POS + 3].copy()
+
+    @property
+    def _est_q(self) -> np.ndarray:
+        return self._ob[OB_Q : OB_Q + 4].copy()
 
     # ----------------------------------------------------------------------------------------- telemetry
 
-    def _sample_telemetry(self) -> None:
-        pos, vel, q, rates = self._estimate_sample(self._rng_tel)
-        self._tel = (pos, vel, q, rates)
-        if not hasattr(self, "_est_pos"):
-            self._est_pos, self._est_vel, self._est_q = pos, vel, q
-        sf = np.empty(3)
-        rb.specific_force_frd(self._x, self._pp, self._last_force, self._last_wind, self._phys_landed, sf)
-        z = self._rng_tel.standard_normal(6)
-        self._imu = (
-            sf + self._sig_acc * z[0:3] + self._acc_bias,
-            self._x[10:13] + self._sig_gyro * z[3:6] + self._gyro_bias,
-        )
+    def _next_tel_row(self) -> None:
+        """One telemetry noise row per advance (always consumed, so the streams are independent of how
+        often estimate()/imu() are called); the samples themselves are computed lazily."""
+        if self._nz_tel_i >= self._nz_tel.shape[0]:
+            self._nz_tel = self._rng_tel.standard_normal((self._blk, 18))
+            self._nz_tel_i = 0
+        self._tel_row = self._nz_tel[self._nz_tel_i]
+        self._nz_tel_i += 1
+        self._tel_cache = None
+        self._imu_cache = None
 
     def estimate(self) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
-        """(pos_ned_m, vel_ned_m_s, q_frd2ned, rates_frd_rad_s): truth + the profile's noise, sampled once
-        at the end of each advance (seeded, deterministic)."""
-        p, v, q, r = self._tel
+        """(pos_ned_m, vel_ned_m_s, q_frd2ned, rates_frd_rad_s) at ``t_us``: truth + the profile's white
+        noise (one seeded sample per advance, deterministic)."""
+        if self._tel_cache is None:
+            x = self._x
+            z = self._tel_row
+            self._tel_cache = (
+                x[0:3] + self._sig_pos * z[0:3],
+                x[3:6] + self._sig_vel * z[3:6],
+                _small_rot(x[6:10], self._sig_att * z[6:9]),
+                x[10:13] + self._sig_gyro * z[9:12],
+            )
+        p, v, q, r = self._tel_cache
         return p.copy(), v.copy(), q.copy(), r.copy()
 
     def imu(self) -> tuple[np.ndarray, np.ndarray]:
-        """Raw IMU (accel_frd_m_s2 specific force, gyro_frd_rad_s) with noise and biases."""
-        return self._imu[0].copy(), self._imu[1].copy()
+        """Raw IMU at ``t_us``: (accel_frd_m_s2 specific force, gyro_frd_rad_s) with noise and biases."""
+        if self._imu_cache is None:
+            z = self._tel_row
+            sf = np.empty(3)
+            rb.specific_force_frd(self._x, self._pp, self._last_force, self._last_wind, self._phys_landed, sf)
+            self._imu_cache = (
+                sf + self._sig_acc * z[12:15] + self._acc_bias,
+                self._x[10:13] + self._sig_gyro * z[15:18] + self._gyro_bias,
+            )
+        return self._imu_cache[0].copy(), self._imu_cache[1].copy()
 
     def truth(self) -> dict[str, object]:
         x = self._x
@@ -813,7 +1005,13 @@ class VehicleCore:
         if self._directive.kind != "position":
             nan3 = np.full(3, np.nan)
             return nan3, nan3.copy(), nan3.copy(), math.nan
-        return self._pos_sp_out.copy(), self._vel_sp_out.copy(), self._acc_sp_out.copy(), float(self._yaw_sp)
+        ob = self._ob
+        return (
+            self._dv[DV_POS : DV_POS + 3].copy(),
+            ob[OB_VEL_SP : OB_VEL_SP + 3].copy(),
+            ob[OB_ACC_SP : OB_ACC_SP + 3].copy(),
+            float(ob[OB_YAW_SP]),
+        )
 
     def motor_outputs_norm(self) -> np.ndarray:
         return self._u_out.copy()

@@ -36,7 +36,8 @@ What it emulates (PX4 v1.17, as measured on SITL where noted in issue 3):
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass, field
+from collections.abc import Sequence
+from dataclasses import dataclass
 
 import numpy as np
 from pymavlink.dialects.v20 import common as mavcommon
@@ -126,33 +127,35 @@ def mode_name(main_mode: int, sub_mode: int) -> str:
     return _NAMES.get((main_mode, sub_mode), f"MODE({main_mode},{sub_mode})")
 
 
-@dataclass
+@dataclass(slots=True)
 class OffboardSetpoint:
     """The last valid offboard setpoint (one kind at a time, as PX4's offboard control mode)."""
 
     kind: str
     """``position`` (pos/vel/acc with NaN per unused component), ``attitude``, ``rates`` or ``actuator``."""
     t_us: int
-    pos_ned_m: np.ndarray = field(default_factory=lambda: np.full(3, np.nan))
-    vel_ned_m_s: np.ndarray = field(default_factory=lambda: np.full(3, np.nan))
-    acc_ned_m_s2: np.ndarray = field(default_factory=lambda: np.full(3, np.nan))
+    pos_ned_m: np.ndarray | None = None
+    """None (or NaN components) where not given."""
+    vel_ned_m_s: np.ndarray | None = None
+    acc_ned_m_s2: np.ndarray | None = None
     yaw_rad: float = math.nan
     yawspeed_rad_s: float = math.nan
-    q_frd2ned: np.ndarray = field(default_factory=lambda: np.array([1.0, 0.0, 0.0, 0.0]))
+    q_frd2ned: np.ndarray | None = None
     thrust_norm: float = 0.0
-    rates_frd_rad_s: np.ndarray = field(default_factory=lambda: np.zeros(3))
-    u_norm: np.ndarray = field(default_factory=lambda: np.zeros(0))
+    rates_frd_rad_s: np.ndarray | None = None
+    u_norm: np.ndarray | None = None
 
 
-@dataclass
+@dataclass(slots=True)
 class Directive:
     """What the controllers should do during the next control period (produced by Commander.update)."""
 
     kind: str
     """``off`` (motors stopped: disarmed or ground idle), ``position``, ``attitude``, ``rates``, ``actuator``."""
-    pos_ned_m: np.ndarray = field(default_factory=lambda: np.full(3, np.nan))
-    vel_ned_m_s: np.ndarray = field(default_factory=lambda: np.full(3, np.nan))
-    acc_ned_m_s2: np.ndarray = field(default_factory=lambda: np.full(3, np.nan))
+    pos_ned_m: np.ndarray | None = None
+    """Position-controller setpoints, None (or NaN components) where not given."""
+    vel_ned_m_s: np.ndarray | None = None
+    acc_ned_m_s2: np.ndarray | None = None
     yaw_rad: float = math.nan
     yawspeed_rad_s: float = math.nan
     vel_max_up_m_s: float = math.nan
@@ -180,8 +183,8 @@ class LandDetector:
         self,
         t_us: int,
         armed: bool,
-        vel_ned_m_s: np.ndarray,
-        rates_frd_rad_s: np.ndarray,
+        vel_ned_m_s: Sequence[float],
+        rates_frd_rad_s: Sequence[float],
         thrust_norm: float,
         params: ParamStore,
     ) -> bool:
@@ -198,7 +201,8 @@ class LandDetector:
         still = (
             abs(float(vel_ned_m_s[2])) < vz_max
             and math.hypot(float(vel_ned_m_s[0]), float(vel_ned_m_s[1])) < vxy_max
-            and float(np.linalg.norm(rates_frd_rad_s)) < self.ROT_MAX_RAD_S
+            and math.sqrt(float(rates_frd_rad_s[0]) ** 2 + float(rates_frd_rad_s[1]) ** 2 + float(rates_frd_rad_s[2]) ** 2)
+            < self.ROT_MAX_RAD_S
         )
         if low and still:
             if self._since_us is None:
@@ -306,7 +310,7 @@ class Commander:
         self._ramp_start_us = None
         self._landed_since_us = None
         if self.land_detector.landed:
-            self.home_ned_m = self._pos.copy()
+            self.home_ned_m = np.array(self._pos, dtype=float)
         self._mode_entry = None
         self._event("Armed by external command" if not force else "Armed by external command (forced)")
         return MAV_RESULT_ACCEPTED
@@ -395,8 +399,16 @@ class Commander:
 
     # ------------------------------------------------------------------------------------------ update
 
-    def update(self, t_us: int, pos_ned_m: np.ndarray, vel_ned_m_s: np.ndarray, yaw_rad: float, rates_frd_rad_s: np.ndarray) -> Directive:
-        """One control period: land detector, timers, failsafes, then the setpoint for the controllers."""
+    def update(
+        self,
+        t_us: int,
+        pos_ned_m: Sequence[float],
+        vel_ned_m_s: Sequence[float],
+        yaw_rad: float,
+        rates_frd_rad_s: Sequence[float],
+    ) -> Directive:
+        """One control period: land detector, timers, failsafes, then the setpoint for the controllers
+        (the estimate as plain sequences: lists are cheapest)."""
         self.t_us = t_us
         self._pos = pos_ned_m
         self._vel = vel_ned_m_s
@@ -478,7 +490,7 @@ class Commander:
 
     def _enter(self, mode: tuple[int, int]) -> None:
         self._mode_entry = mode
-        self._hold_ned_m = self._pos.copy()
+        self._hold_ned_m = np.array(self._pos, dtype=float)
         self._hold_yaw = self._yaw
         if mode == AUTO_TAKEOFF:
             alt = self._takeoff_alt_m if self._takeoff_alt_m is not None else self.params.value("MIS_TAKEOFF_ALT")
@@ -512,11 +524,11 @@ class Commander:
         return d
 
     def _wants_climb(self, d: Directive) -> bool:
-        if math.isfinite(d.pos_ned_m[2]) and d.pos_ned_m[2] < self._pos[2] - 0.2:
+        if d.pos_ned_m is not None and d.pos_ned_m[2] < self._pos[2] - 0.2:
             return True
-        if math.isfinite(d.vel_ned_m_s[2]) and d.vel_ned_m_s[2] < -0.1 * self.params.value("MPC_TKO_SPEED"):
+        if d.vel_ned_m_s is not None and d.vel_ned_m_s[2] < -0.1 * self.params.value("MPC_TKO_SPEED"):
             return True
-        return bool(math.isfinite(d.acc_ned_m_s2[2]) and d.acc_ned_m_s2[2] < -0.5)
+        return bool(d.acc_ned_m_s2 is not None and d.acc_ned_m_s2[2] < -0.5)
 
     def _directive(self, t_us: int) -> Directive:
         if not self.armed:
