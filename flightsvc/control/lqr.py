@@ -38,9 +38,9 @@ from .model import (
     hover_linear_model,
     lqr_gain,
     nominal_vehicle,
-    paper_reference,
-    paper_state,
-    torque_flu_to_frd,
+    paper_reference_list,
+    paper_state_list,
+    torque_flu_to_frd_fast,
 )
 
 PAPER_LQR_Q_DIAG: tuple[float, ...] = (449.0, 161.0, 392.0, 94.6, 486.0, 58.2, 13.1, 1.91, 310.0, 2.2, 297.0,
@@ -120,79 +120,66 @@ class _LqBase:
         self.K, self.P = lqr_gain(self.A_design, self.B_design, self.Q, self.R)
         self.acc_ff = bool(acc_ff)
         self.integral_limit = float(integral_limit)
-        self._K12 = np.ascontiguousarray(self.K[:, :12])
-        self._KI = np.ascontiguousarray(self.K[:, 12:]) if self._integral else None
+        self._K = np.ascontiguousarray(self.K)
         self._m = self.vehicle.mass_kg
         self._tmax = self.vehicle.max_total_thrust_n
         self._taumax = tuple(float(t) for t in self.vehicle.max_torque_nm)
         self._xi = [0.0, 0.0, 0.0]  # world ENU integral of (ref - x), m s
-        self._err = np.zeros(12)
-        self._int: dict[str, Any] = {}
+        self._mg = self._m * GRAVITY_M_S2
+        self._last: tuple[Any, ...] | None = None
 
     def closed_loop_eigenvalues(self) -> np.ndarray:
         return np.linalg.eigvals(self.A_design - self.B_design @ self.K)
 
     def reset(self, state: VehicleState, reference: Reference) -> None:
         self._xi = [0.0, 0.0, 0.0]
-        self._int = {}
+        self._last = None
 
     def step(self, state: VehicleState, reference: Reference, dt_s: float) -> ThrustTorques:
-        ps = paper_state(state)
-        pr = paper_reference(reference)
-        psi = ps.yaw_rad
+        x, y, z, vx, vy, vz, roll, pitch, psi, p, q, r = paper_state_list(state)
+        rx, ry, rz, rvx, rvy, rvz, rax, ray, raz, ryaw, ryawr = paper_reference_list(reference)
         c, s = math.cos(psi), math.sin(psi)
-        pos, vel = ps.pos_enu_m, ps.vel_enu_m_s
-        rp, rv, ra = pr.pos_enu_m, pr.vel_enu_m_s, pr.acc_enu_m_s2
-        ex_w, ey_w, ez = float(pos[0] - rp[0]), float(pos[1] - rp[1]), float(pos[2] - rp[2])
-        evx_w, evy_w, evz = float(vel[0] - rv[0]), float(vel[1] - rv[1]), float(vel[2] - rv[2])
-        u1_des = self._m * GRAVITY_M_S2
+        ex_w, ey_w, ez = x - rx, y - ry, z - rz
+        evx_w, evy_w, evz = vx - rvx, vy - rvy, vz - rvz
+        u1_des = self._mg
         phi_des = theta_des = 0.0
         if self.acc_ff:
-            ax_w, ay_w, az = float(ra[0]), float(ra[1]), float(ra[2])
-            u1_des = self._m * (GRAVITY_M_S2 + az)
-            theta_des = (c * ax_w + s * ay_w) / GRAVITY_M_S2
-            phi_des = -(-s * ax_w + c * ay_w) / GRAVITY_M_S2
-        p, q, r = (float(w) for w in ps.rates_flu_rad_s)
-        e = self._err
-        e[0] = c * ex_w + s * ey_w
-        e[1] = c * evx_w + s * evy_w
-        e[2] = -s * ex_w + c * ey_w
-        e[3] = -s * evx_w + c * evy_w
-        e[4] = ez
-        e[5] = evz
-        e[6] = ps.roll_rad - phi_des
-        e[7] = p
-        e[8] = ps.pitch_rad - theta_des
-        e[9] = q
-        e[10] = wrap_pi(psi - pr.yaw_rad)
-        e[11] = r - pr.yaw_rate_rad_s
-        du = self._K12 @ e
-        if self._KI is not None:
-            xi = self._xi
-            xih = np.array((c * xi[0] + s * xi[1], -s * xi[0] + c * xi[1], xi[2]))
-            du = du + self._KI @ xih
-        u1_raw = u1_des - float(du[0])
-        u2_raw, u3_raw, u4_raw = -float(du[1]), -float(du[2]), -float(du[3])
+            u1_des = self._m * (GRAVITY_M_S2 + raz)
+            theta_des = (c * rax + s * ray) / GRAVITY_M_S2
+            phi_des = -(-s * rax + c * ray) / GRAVITY_M_S2
+        e = [c * ex_w + s * ey_w, c * evx_w + s * evy_w, -s * ex_w + c * ey_w, -s * evx_w + c * evy_w,
+             ez, evz, roll - phi_des, p, pitch - theta_des, q, wrap_pi(psi - ryaw), r - ryawr]
+        xi = self._xi
+        if self._integral:
+            e_full = [*e, c * xi[0] + s * xi[1], -s * xi[0] + c * xi[1], xi[2]]
+        else:
+            e_full = e
+        du = (self._K @ np.array(e_full)).tolist()
+        u1_raw = u1_des - du[0]
+        u2_raw, u3_raw, u4_raw = -du[1], -du[2], -du[3]
+        tm = self._taumax
         u1 = clip(u1_raw, 0.0, self._tmax)
-        u2 = clip(u2_raw, -self._taumax[0], self._taumax[0])
-        u3 = clip(u3_raw, -self._taumax[1], self._taumax[1])
-        u4 = clip(u4_raw, -self._taumax[2], self._taumax[2])
+        u2 = clip(u2_raw, -tm[0], tm[0])
+        u3 = clip(u3_raw, -tm[1], tm[1])
+        u4 = clip(u4_raw, -tm[2], tm[2])
         sat = (u1 != u1_raw, u2 != u2_raw, u3 != u3_raw, u4 != u4_raw)
-        if self._KI is not None and not any(sat) and dt_s > 0.0 and finite(ex_w, ey_w, ez, dt_s):
+        if self._integral and dt_s > 0.0 and not (sat[0] or sat[1] or sat[2] or sat[3]) \
+                and finite(ex_w, ey_w, ez, dt_s):
             lim = self.integral_limit
-            self._xi = [clip(self._xi[0] - ex_w * dt_s, -lim, lim), clip(self._xi[1] - ey_w * dt_s, -lim, lim),
-                        clip(self._xi[2] - ez * dt_s, -lim, lim)]
-        self._int = {
-            "err_state_paper": [float(x) for x in e],
-            "u_paper": [u1, u2, u3, u4],
-            "sat_thrust": bool(sat[0]), "sat_torque": [bool(x) for x in sat[1:]],
-        }
-        if self._KI is not None:
-            self._int["integral_enu_m_s"] = list(self._xi)
-        return ThrustTorques(u1, torque_flu_to_frd(np.array((u2, u3, u4))))
+            self._xi = [clip(xi[0] - ex_w * dt_s, -lim, lim), clip(xi[1] - ey_w * dt_s, -lim, lim),
+                        clip(xi[2] - ez * dt_s, -lim, lim)]
+        self._last = (e, (u1, u2, u3, u4), sat)
+        return ThrustTorques(u1, torque_flu_to_frd_fast(u2, u3, u4))
 
     def internals(self) -> Mapping[str, Any]:
-        return jsonable(self._int)
+        if self._last is None:
+            return {}
+        e, u, sat = self._last
+        d: dict[str, Any] = {"err_state_paper": list(e), "u_paper": list(u), "sat_thrust": bool(sat[0]),
+                             "sat_torque": [bool(x) for x in sat[1:]]}
+        if self._integral:
+            d["integral_enu_m_s"] = list(self._xi)
+        return jsonable(d)
 
     def config(self) -> Mapping[str, Any]:
         return {"controller": self.name, "weight_set": self.weight_set,

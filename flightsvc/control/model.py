@@ -32,9 +32,11 @@ from typing import Any
 
 import numpy as np
 import scipy.linalg
+from numba import njit
 
 from firmware_profiles.frames import (
     GRAVITY_M_S2,
+    R_flu2frd,
     flu_to_frd,
     frd_to_flu,
     ned_to_enu,
@@ -56,7 +58,9 @@ __all__ = [
     "lqr_gain",
     "nominal_vehicle",
     "paper_reference",
+    "paper_reference_list",
     "paper_state",
+    "paper_state_list",
     "torque_flu_to_frd",
 ]
 
@@ -217,21 +221,66 @@ class PaperReference:
     yaw_rate_rad_s: float
 
 
+@njit(cache=True)
+def _paper_state_kernel(pos_ned_m: np.ndarray, vel_ned_m_s: np.ndarray, q_frd2ned: np.ndarray,
+                        rates_frd_rad_s: np.ndarray) -> np.ndarray:
+    """[pos_enu(3), vel_enu(3), roll, pitch, yaw (FLU -> ENU ZYX), rates_flu(3)] in one compiled call
+    (the conversions themselves are frames.py's)."""
+    out = np.empty(12)
+    out[0:3] = ned_to_enu(pos_ned_m)
+    out[3:6] = ned_to_enu(vel_ned_m_s)
+    out[6:9] = quat_to_euler(q_frd2ned_to_q_flu2enu(q_frd2ned))
+    out[9:12] = frd_to_flu(rates_frd_rad_s)
+    return out
+
+
+@njit(cache=True)
+def _paper_reference_kernel(pos_ned_m: np.ndarray, vel_ned_m_s: np.ndarray, acc_ned_m_s2: np.ndarray
+                            ) -> np.ndarray:
+    out = np.empty(9)
+    out[0:3] = ned_to_enu(pos_ned_m)
+    out[3:6] = ned_to_enu(vel_ned_m_s)
+    out[6:9] = ned_to_enu(acc_ned_m_s2)
+    return out
+
+
+def _f64(a: Any) -> np.ndarray:
+    return np.asarray(a, dtype=np.float64)
+
+
+def paper_state_list(state: VehicleState) -> list[float]:
+    """Fast path of :func:`paper_state`: ``[x, y, z, vx, vy, vz (ENU), roll, pitch, yaw, p, q, r (FLU)]``."""
+    return _paper_state_kernel(_f64(state.pos_ned_m), _f64(state.vel_ned_m_s), _f64(state.q_frd2ned),
+                               _f64(state.rates_frd_rad_s)).tolist()
+
+
+def paper_reference_list(ref: Reference) -> list[float]:
+    """Fast path of :func:`paper_reference`: ``[pos, vel, acc (ENU, 9), yaw_enu, yaw_rate_enu]``."""
+    out = _paper_reference_kernel(_f64(ref.pos_ned_m), _f64(ref.vel_ned_m_s), _f64(ref.acc_ned_m_s2)).tolist()
+    out.append(0.5 * math.pi - float(ref.yaw_rad))
+    out.append(-float(ref.yaw_rate_rad_s))
+    return out
+
+
 def paper_state(state: VehicleState) -> PaperState:
-    q = np.asarray(state.q_frd2ned, dtype=float)
-    eul = quat_to_euler(q_frd2ned_to_q_flu2enu(q))
-    return PaperState(ned_to_enu(np.asarray(state.pos_ned_m, dtype=float)),
-                      ned_to_enu(np.asarray(state.vel_ned_m_s, dtype=float)),
-                      float(eul[0]), float(eul[1]), float(eul[2]),
-                      frd_to_flu(np.asarray(state.rates_frd_rad_s, dtype=float)))
+    v = paper_state_list(state)
+    return PaperState(np.array(v[0:3]), np.array(v[3:6]), v[6], v[7], v[8], np.array(v[9:12]))
 
 
 def paper_reference(ref: Reference) -> PaperReference:
-    return PaperReference(ned_to_enu(np.asarray(ref.pos_ned_m, dtype=float)),
-                          ned_to_enu(np.asarray(ref.vel_ned_m_s, dtype=float)),
-                          ned_to_enu(np.asarray(ref.acc_ned_m_s2, dtype=float)),
-                          0.5 * math.pi - float(ref.yaw_rad), -float(ref.yaw_rate_rad_s))
+    v = paper_reference_list(ref)
+    return PaperReference(np.array(v[0:3]), np.array(v[3:6]), np.array(v[6:9]), v[9], v[10])
 
 
 def torque_flu_to_frd(torque_flu_nm: np.ndarray) -> np.ndarray:
     return flu_to_frd(np.asarray(torque_flu_nm, dtype=float))
+
+
+assert np.count_nonzero(R_flu2frd - np.diag(np.diag(R_flu2frd))) == 0
+_FLU2FRD = tuple(float(x) for x in np.diag(R_flu2frd))
+
+
+def torque_flu_to_frd_fast(tx: float, ty: float, tz: float) -> np.ndarray:
+    """Same as :func:`torque_flu_to_frd` for three floats, without a compiled call (frames' constant
+    ``R_flu2frd`` is diagonal)."""
+    return np.array((_FLU2FRD[0] * tx, _FLU2FRD[1] * ty, _FLU2FRD[2] * tz))

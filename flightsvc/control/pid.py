@@ -42,8 +42,6 @@ from collections.abc import Mapping
 from dataclasses import dataclass
 from typing import Any
 
-import numpy as np
-
 from firmware_profiles.frames import GRAVITY_M_S2
 
 from ._util import clip, finite, jsonable, wrap_pi
@@ -52,9 +50,9 @@ from .model import (
     PAPER_VEHICLE,
     NominalVehicle,
     nominal_vehicle,
-    paper_reference,
-    paper_state,
-    torque_flu_to_frd,
+    paper_reference_list,
+    paper_state_list,
+    torque_flu_to_frd_fast,
 )
 
 
@@ -155,27 +153,22 @@ class CascadedPid:
         self._m = self.vehicle.mass_kg
         self._tmax = self.vehicle.max_total_thrust_n
         self._taumax = tuple(float(t) for t in self.vehicle.max_torque_nm)
+        self._u1_floor = 0.1 * self._m * GRAVITY_M_S2
         self._i = [0.0] * 6  # x, y, z (world ENU), roll, pitch, yaw
-        self._int: dict[str, Any] = {}
+        self._last: tuple[Any, ...] | None = None
 
     def reset(self, state: VehicleState, reference: Reference) -> None:
         self._i = [0.0] * 6
-        self._int = {}
+        self._last = None
 
     def step(self, state: VehicleState, reference: Reference, dt_s: float) -> ThrustTorques:
         g = self.gains
         m = self._m
-        ps = paper_state(state)
-        pr = paper_reference(reference)
-        psi = ps.yaw_rad
+        x, y, z, vx, vy, vz, roll, pitch, psi, p, q, r = paper_state_list(state)
+        rx, ry, rz, rvx, rvy, rvz, ax_w, ay_w, az, psi_des, psi_rate_des = paper_reference_list(reference)
         c, s = math.cos(psi), math.sin(psi)
-        ex_w = float(pr.pos_enu_m[0] - ps.pos_enu_m[0])
-        ey_w = float(pr.pos_enu_m[1] - ps.pos_enu_m[1])
-        ez = float(pr.pos_enu_m[2] - ps.pos_enu_m[2])
-        evx_w = float(pr.vel_enu_m_s[0] - ps.vel_enu_m_s[0])
-        evy_w = float(pr.vel_enu_m_s[1] - ps.vel_enu_m_s[1])
-        evz = float(pr.vel_enu_m_s[2] - ps.vel_enu_m_s[2])
-        ax_w, ay_w, az = (float(a) for a in pr.acc_enu_m_s2)
+        ex_w, ey_w, ez = rx - x, ry - y, rz - z  # e = r - X (paper)
+        evx_w, evy_w, evz = rvx - vx, rvy - vy, rvz - vz
         # heading frame
         ex, ey = c * ex_w + s * ey_w, -s * ex_w + c * ey_w
         evx, evy = c * evx_w + s * evy_w, -s * evx_w + c * evy_w
@@ -184,51 +177,59 @@ class CascadedPid:
         ix, iy = c * ix_w + s * iy_w, -s * ix_w + c * iy_w
 
         # altitude -> U1 (paper: m/(cos phi cos theta) (g + PID_z))
-        cc = max(math.cos(ps.roll_rad) * math.cos(ps.pitch_rad), self.min_cos_tilt)
+        cc = max(math.cos(roll) * math.cos(pitch), self.min_cos_tilt)
         acc_z = g.kp_z * ez + g.ki_z * iz + g.kd_z * evz + (az if self.z_acc_ff else 0.0)
         u1_raw = m / cc * (GRAVITY_M_S2 + acc_z)
         u1 = clip(u1_raw, 0.0, self._tmax)
-        u1_div = max(u1, 0.1 * m * GRAVITY_M_S2) if u1 == u1 else u1
+        u1_div = max(u1, self._u1_floor) if u1 == u1 else u1
         # x, y -> desired pitch / roll
         fx = m * ax + g.kp_x * ex + g.ki_x * ix + g.kd_x * evx
         fy = m * ay + g.kp_y * ey + g.ki_y * iy + g.kd_y * evy
         theta_des_raw = fx / u1_div
         phi_des_raw = -fy / u1_div
-        theta_des = clip(theta_des_raw, -self.max_tilt_rad, self.max_tilt_rad)
-        phi_des = clip(phi_des_raw, -self.max_tilt_rad, self.max_tilt_rad)
-        psi_des = pr.yaw_rad
+        tilt = self.max_tilt_rad
+        theta_des = clip(theta_des_raw, -tilt, tilt)
+        phi_des = clip(phi_des_raw, -tilt, tilt)
         # attitude -> torques (FLU)
-        p, q, r = (float(w) for w in ps.rates_flu_rad_s)
-        ephi = phi_des - ps.roll_rad
-        etheta = theta_des - ps.pitch_rad
+        ephi = phi_des - roll
+        etheta = theta_des - pitch
         epsi = wrap_pi(psi_des - psi)
         u2_raw = g.kp_roll * ephi + g.ki_roll * iphi - g.kd_roll * p
         u3_raw = g.kp_pitch * etheta + g.ki_pitch * itheta - g.kd_pitch * q
-        u4_raw = g.kp_yaw * epsi + g.ki_yaw * ipsi + g.kd_yaw * (pr.yaw_rate_rad_s - r)
-        u2 = clip(u2_raw, -self._taumax[0], self._taumax[0])
-        u3 = clip(u3_raw, -self._taumax[1], self._taumax[1])
-        u4 = clip(u4_raw, -self._taumax[2], self._taumax[2])
+        u4_raw = g.kp_yaw * epsi + g.ki_yaw * ipsi + g.kd_yaw * (psi_rate_des - r)
+        tm = self._taumax
+        u2 = clip(u2_raw, -tm[0], tm[0])
+        u3 = clip(u3_raw, -tm[1], tm[1])
+        u4 = clip(u4_raw, -tm[2], tm[2])
         sat_thrust = u1 != u1_raw
         sat_tilt = theta_des != theta_des_raw or phi_des != phi_des_raw
         sat_torque = (u2 != u2_raw, u3 != u3_raw, u4 != u4_raw)
 
         # integrators (frozen when the output they drive saturates, or on non-finite input)
-        if finite(ex_w, ey_w, ez, ephi, etheta, epsi, dt_s) and dt_s > 0.0:
+        if dt_s > 0.0 and finite(ex_w, ey_w, ez, ephi, etheta, epsi, dt_s):
             lim = self.integral_limit
-            pos_free = not (sat_thrust or sat_tilt)
-            if pos_free:
-                self._i[0] = clip(ix_w + ex_w * dt_s, -lim, lim)
-                self._i[1] = clip(iy_w + ey_w * dt_s, -lim, lim)
+            i = self._i
+            if not (sat_thrust or sat_tilt):
+                i[0] = clip(ix_w + ex_w * dt_s, -lim, lim)
+                i[1] = clip(iy_w + ey_w * dt_s, -lim, lim)
             if not sat_thrust:
-                self._i[2] = clip(iz + ez * dt_s, -lim, lim)
+                i[2] = clip(iz + ez * dt_s, -lim, lim)
             if not sat_torque[0]:
-                self._i[3] = clip(iphi + ephi * dt_s, -lim, lim)
+                i[3] = clip(iphi + ephi * dt_s, -lim, lim)
             if not sat_torque[1]:
-                self._i[4] = clip(itheta + etheta * dt_s, -lim, lim)
+                i[4] = clip(itheta + etheta * dt_s, -lim, lim)
             if not sat_torque[2]:
-                self._i[5] = clip(ipsi + epsi * dt_s, -lim, lim)
+                i[5] = clip(ipsi + epsi * dt_s, -lim, lim)
+        self._last = (ex, ey, ez, ephi, etheta, epsi, phi_des, theta_des, psi_des, u1, u2, u3, u4, sat_thrust,
+                      sat_tilt, sat_torque)
+        return ThrustTorques(u1, torque_flu_to_frd_fast(u2, u3, u4))
 
-        self._int = {
+    def internals(self) -> Mapping[str, Any]:
+        if self._last is None:
+            return {}
+        (ex, ey, ez, ephi, etheta, epsi, phi_des, theta_des, psi_des, u1, u2, u3, u4, sat_thrust, sat_tilt,
+         sat_torque) = self._last
+        return jsonable({
             "err_pos_heading_m": [ex, ey, ez],
             "err_att_rad": [ephi, etheta, epsi],
             "att_des_paper_rad": [phi_des, theta_des, psi_des],
@@ -236,11 +237,7 @@ class CascadedPid:
             "u_paper": [u1, u2, u3, u4],
             "sat_thrust": bool(sat_thrust), "sat_tilt": bool(sat_tilt),
             "sat_torque": [bool(x) for x in sat_torque],
-        }
-        return ThrustTorques(u1, torque_flu_to_frd(np.array((u2, u3, u4))))
-
-    def internals(self) -> Mapping[str, Any]:
-        return jsonable(self._int)
+        })
 
     def config(self) -> Mapping[str, Any]:
         return {"controller": self.name, "gain_set": self.gain_set, "gains": dataclasses.asdict(self.gains),
