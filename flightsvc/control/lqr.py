@@ -38,8 +38,7 @@ from .model import (
     hover_linear_model,
     lqr_gain,
     nominal_vehicle,
-    paper_reference_list,
-    paper_state_list,
+    paper_inputs_list,
     torque_flu_to_frd_fast,
 )
 
@@ -136,8 +135,8 @@ class _LqBase:
         self._last = None
 
     def step(self, state: VehicleState, reference: Reference, dt_s: float) -> ThrustTorques:
-        x, y, z, vx, vy, vz, roll, pitch, psi, p, q, r = paper_state_list(state)
-        rx, ry, rz, rvx, rvy, rvz, rax, ray, raz, ryaw, ryawr = paper_reference_list(reference)
+        (x, y, z, vx, vy, vz, roll, pitch, psi, p, q, r,
+         rx, ry, rz, rvx, rvy, rvz, rax, ray, raz, ryaw, ryawr) = paper_inputs_list(state, reference)
         c, s = math.cos(psi), math.sin(psi)
         ex_w, ey_w, ez = x - rx, y - ry, z - rz
         evx_w, evy_w, evz = vx - rvx, vy - rvy, vz - rvz

@@ -57,6 +57,7 @@ __all__ = [
     "hover_linear_model",
     "lqr_gain",
     "nominal_vehicle",
+    "paper_inputs_list",
     "paper_reference",
     "paper_reference_list",
     "paper_state",
@@ -244,6 +245,16 @@ def _paper_reference_kernel(pos_ned_m: np.ndarray, vel_ned_m_s: np.ndarray, acc_
     return out
 
 
+@njit(cache=True)
+def _paper_inputs_kernel(pos_ned_m: np.ndarray, vel_ned_m_s: np.ndarray, q_frd2ned: np.ndarray,
+                         rates_frd_rad_s: np.ndarray, ref_pos_ned_m: np.ndarray, ref_vel_ned_m_s: np.ndarray,
+                         ref_acc_ned_m_s2: np.ndarray) -> np.ndarray:
+    out = np.empty(21)
+    out[0:12] = _paper_state_kernel(pos_ned_m, vel_ned_m_s, q_frd2ned, rates_frd_rad_s)
+    out[12:21] = _paper_reference_kernel(ref_pos_ned_m, ref_vel_ned_m_s, ref_acc_ned_m_s2)
+    return out
+
+
 def _f64(a: Any) -> np.ndarray:
     return np.asarray(a, dtype=np.float64)
 
@@ -257,6 +268,16 @@ def paper_state_list(state: VehicleState) -> list[float]:
 def paper_reference_list(ref: Reference) -> list[float]:
     """Fast path of :func:`paper_reference`: ``[pos, vel, acc (ENU, 9), yaw_enu, yaw_rate_enu]``."""
     out = _paper_reference_kernel(_f64(ref.pos_ned_m), _f64(ref.vel_ned_m_s), _f64(ref.acc_ned_m_s2)).tolist()
+    out.append(0.5 * math.pi - float(ref.yaw_rad))
+    out.append(-float(ref.yaw_rate_rad_s))
+    return out
+
+
+def paper_inputs_list(state: VehicleState, ref: Reference) -> list[float]:
+    """:func:`paper_state_list` + :func:`paper_reference_list` in one compiled call (23 floats)."""
+    out = _paper_inputs_kernel(_f64(state.pos_ned_m), _f64(state.vel_ned_m_s), _f64(state.q_frd2ned),
+                               _f64(state.rates_frd_rad_s), _f64(ref.pos_ned_m), _f64(ref.vel_ned_m_s),
+                               _f64(ref.acc_ned_m_s2)).tolist()
     out.append(0.5 * math.pi - float(ref.yaw_rad))
     out.append(-float(ref.yaw_rate_rad_s))
     return out

@@ -50,8 +50,7 @@ from .model import (
     PAPER_VEHICLE,
     NominalVehicle,
     nominal_vehicle,
-    paper_reference_list,
-    paper_state_list,
+    paper_inputs_list,
     torque_flu_to_frd_fast,
 )
 
@@ -164,8 +163,8 @@ class CascadedPid:
     def step(self, state: VehicleState, reference: Reference, dt_s: float) -> ThrustTorques:
         g = self.gains
         m = self._m
-        x, y, z, vx, vy, vz, roll, pitch, psi, p, q, r = paper_state_list(state)
-        rx, ry, rz, rvx, rvy, rvz, ax_w, ay_w, az, psi_des, psi_rate_des = paper_reference_list(reference)
+        (x, y, z, vx, vy, vz, roll, pitch, psi, p, q, r,
+         rx, ry, rz, rvx, rvy, rvz, ax_w, ay_w, az, psi_des, psi_rate_des) = paper_inputs_list(state, reference)
         c, s = math.cos(psi), math.sin(psi)
         ex_w, ey_w, ez = rx - x, ry - y, rz - z  # e = r - X (paper)
         evx_w, evy_w, evz = rvx - vx, rvy - vy, rvz - vz
