@@ -1,0 +1,124 @@
+"""The service flies the real simplant process over real UDP (lockstep, so every run is deterministic).
+
+RMSE bounds come from measured runs (crazyflie21, seed 1, 1.0 m takeoff, position source = the vehicle's
+LOCAL_POSITION_NED as logged, which carries the profile's ~1 cm position noise):
+
+=========  =========================  ==================================
+controller hover 3 s: rmse_3d / max    spiral (8 s cut): rmse_3d / max
+=========  =========================  ==================================
+px4        0.020 / 0.042 m             0.040 / 0.073 m
+pid        0.017 / 0.042 m             0.019 / 0.042 m
+lqr        0.016 / 0.041 m             0.055 / 0.090 m
+lqi        0.017 / 0.042 m             0.035 / 0.072 m
+=========  =========================  ==================================
+
+Hover bound 0.04 m (2x the worst, and 4x the 1 cm sensor noise floor: a controller that drifts or
+oscillates fails it); spiral bound 0.11 m = 2x the worst (lqr: no integrator, so the feed-forward-free
+lag on the 2 m spiral shows) -- a wrong sign or frame would give errors of the order of the 2 m radius.
+"""
+
+from __future__ import annotations
+
+import asyncio
+from pathlib import Path
+
+import orjson
+import pytest
+
+from flightsvc.analysis import analyze
+from flightsvc.api import FlightService
+from flightsvc.errors import UnsupportedCommandKind
+from flightsvc.offboard import RunnerConfig
+from flightsvc.telemetry.reader import read_raw
+
+pytestmark = pytest.mark.sitl
+
+HOVER_RMSE_BOUND_M = 0.04
+SPIRAL_RMSE_BOUND_M = 0.11
+
+
+async def _mission(log: Path, controller: str, trajectory: str, duration_s: float | None = None,
+                   seed: int = 1, config: RunnerConfig | None = None) -> object:
+    async with FlightService.simulate(profile="crazyflie21", log=log, seed=seed) as svc:
+        await svc.takeoff(1.0)
+        assert svc.vehicle is not None and svc.vehicle.is_simplant
+        z = svc.vehicle.position().pos_ned_m[2]
+        assert -1.1 < z < -0.85, f"takeoff should end ~1 m up (NED z < 0), got z={z}"
+        result = await svc.follow(trajectory, controller=controller, duration_s=duration_s, config=config)
+        if result.reason != "heartbeat_lost":
+            await svc.land()
+            assert not svc.vehicle.armed, "auto-disarm after landing"
+        return result
+
+
+@pytest.mark.parametrize("controller", ["px4", "pid", "lqr", "lqi"])
+def test_controller_hover_and_spiral(tmp_path: Path, controller: str) -> None:
+    async def main() -> None:
+        for traj, dur, bound in (("hover:time_s=3", None, HOVER_RMSE_BOUND_M), ("spiral", 8.0, SPIRAL_RMSE_BOUND_M)):
+            log = tmp_path / f"{controller}_{traj[:5]}.mcap"
+            result = await _mission(log, controller, traj, dur)
+            assert result.completed, result
+            assert result.fallbacks == 0
+            assert result.steps == pytest.approx((dur or 3.0) * 100, abs=2)  # 100 Hz on vehicle time
+            m = analyze(log)
+            assert m["completed"]
+            assert m["rmse_3d_m"] < bound, (controller, traj, m)
+            assert m["max_err_m"] < 3 * bound, (controller, traj, m)
+
+    asyncio.run(main())
+
+
+def test_lockstep_runs_repeat_bit_identically(tmp_path: Path) -> None:
+    async def run(i: int) -> tuple[list[bytes], dict]:
+        log = tmp_path / f"rep{i}.mcap"
+        await _mission(log, "lqi", "circle", 4.0, seed=7)
+        raw = read_raw(str(log))
+        sps = [m.data for m in raw.messages if m.topic == "/setpoint"]
+        return sps, analyze(log)
+
+    async def main() -> None:
+        a, ma = await run(0)
+        b, mb = await run(1)
+        assert len(a) > 400
+        assert a == b, "same seed + lockstep -> the same setpoint bytes"
+        for k in ("rmse_x_m", "rmse_y_m", "rmse_z_m", "rmse_3d_m", "max_err_m"):
+            assert ma[k] == mb[k]
+
+    asyncio.run(main())
+
+
+def test_offboard_loss_ends_in_the_vehicles_failsafe(tmp_path: Path) -> None:
+    async def main() -> None:
+        log = tmp_path / "loss.mcap"
+        cfg = RunnerConfig(rate_hz=100.0, duration_s=8.0, stream_cutoff_s=1.0)
+        async with FlightService.simulate(profile="crazyflie21", log=log, seed=2) as svc:
+            await svc.takeoff(1.0)
+            result = await svc.follow("hover", controller="lqi", config=cfg)
+            v = svc.vehicle
+            assert result.reason == "failsafe", result
+            assert result.t_end_us is not None and result.t_start_us is not None
+            # COM_OF_LOSS_T (1 s) after the last setpoint, seen at the next heartbeat (1 Hz)
+            lost_s = (result.t_end_us - result.t_start_us) / 1e6 - 1.0
+            assert 0.9 <= lost_s <= 2.6, lost_s
+            assert not v.in_mode(6)  # not OFFBOARD any more
+        raw = read_raw(str(log))
+        kinds = [orjson.loads(m.data)["kind"] for m in raw.messages if m.topic == "/events"]
+        assert "failsafe" in kinds and "completed" not in kinds
+
+    asyncio.run(main())
+
+
+def test_thrust_torque_controller_is_refused_against_a_non_simplant_vehicle(tmp_path: Path) -> None:
+    async def main() -> None:
+        async with FlightService.simulate(profile="crazyflie21") as svc:
+            assert svc.vehicle is not None
+            svc.vehicle.is_simplant = False  # what a real PX4 looks like to the service
+            from flightsvc.control import make_controller
+
+            ctrl = make_controller("lqi", svc.profile)
+            if ctrl.command_kind != "thrust_torques":
+                pytest.skip("lqi does not command thrust + torques")
+            with pytest.raises(UnsupportedCommandKind, match="PX4 takes no actuator setpoints"):
+                await svc.follow("hover:time_s=1", controller="lqi")
+
+    asyncio.run(main())
