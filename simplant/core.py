@@ -136,7 +136,8 @@ OB_PC_FAIL = 32
 OB_INIT = 33
 OB_ALPHA_VELD = 34
 OB_POS_DT = 35
-OB_N = 36
+OB_THRUST = 36  # collective thrust of the position controller (PX4 normalized, force-linear)
+OB_N = 37
 
 # directive vector (commander -> controllers)
 DV_KIND = 0  # 0 off, 1 position, 2 attitude, 3 rates, 4 actuator
@@ -157,7 +158,18 @@ _DV_KINDS = {"off": 0, "position": 1, "attitude": 2, "rates": 3, "actuator": 4}
 
 
 @njit(cache=True)
-def _outer_update(x: np.ndarray, nz: np.ndarray, sig: np.ndarray, dv: np.ndarray, pc_base: np.ndarray, pc: np.ndarray, ob: np.ndarray, sp: np.ndarray, u_direct: np.ndarray) -> None:
+def _thrust_model_inverse(f: float, fac: float) -> float:
+    """PX4's thrust model: normalized thrust f = (1 - fac) u + fac u^2 -> command u (THR_MDL_FAC)."""
+    if fac <= 1e-6:
+        return f
+    b = 1.0 - fac
+    return (-b + math.sqrt(max(b * b + 4.0 * fac * f, 0.0))) / (2.0 * fac)
+
+
+@njit(cache=True)
+def _outer_update(
+    x: np.ndarray, nz: np.ndarray, sig: np.ndarray, dv: np.ndarray, pc_base: np.ndarray, pc: np.ndarray, ob: np.ndarray, sp: np.ndarray, sc: np.ndarray
+) -> None:
     """One position-control period: estimate (truth + noise row ``nz`` (12,) x ``sig`` (4,)), velocity
     derivative, PX4 PositionControl + thrustToAttitude for a position directive, else the directive's
     attitude / rates / actuator setpoint, into the inner-loop setpoint vector ``sp``."""
@@ -210,6 +222,11 @@ def _outer_update(x: np.ndarray, nz: np.ndarray, sig: np.ndarray, dv: np.ndarray
             yaw_sp = yaw_from_quat(q)
         ob[OB_YAW_SP] = yaw_sp
         q_sp, thrust = px4.thrust_to_attitude(thr, yaw_sp)
+        ob[OB_THRUST] = thrust
+        if int(sc[SC_KIND]) == KIND_CRAZYFLIE:
+            # PX4's force-linear collective thrust -> the Crazyflie's 16-bit thrust command / 65535 through
+            # PX4's thrust model (THR_MDL_FAC): f = (1 - fac) u + fac u^2
+            thrust = _thrust_model_inverse(thrust, sc[SC_THR_FAC])
         sp[SP_MODE] = MODE_ATTITUDE
         for j in range(4):
             sp[SP_Q + j] = q_sp[j]
@@ -269,7 +286,7 @@ def _control_period(
     """Optionally the outer update, then ``n_steps`` physics steps with the inner loops interleaved
     (inner noise rows ``nz_in[i0 + i]``: gyro (3) and attitude (3), already scaled)."""
     if do_outer:
-        _outer_update(x, nz_out, sig, dv, pc_base, pc, ob, sp, u_direct)
+        _outer_update(x, nz_out, sig, dv, pc_base, pc, ob, sp, sc)
     return _inner_steps(
         x, pp, n_steps, step0, forces, torques, winds, nz_in, i0, sp, u_direct, sc, ac, rc, mix, bn, cfg, cf_signs, st, cf_s, u_out, work
     )
@@ -393,12 +410,7 @@ def _inner_steps(
                     st[ST_SAT + 3 + a] = 1.0 if sat_neg[a] else 0.0
                 fac = sc[SC_THR_FAC]
                 for j in range(n):
-                    f = f_rot[j]
-                    if fac > 1e-6:
-                        b = 1.0 - fac
-                        u_out[j] = (-b + math.sqrt(b * b + 4.0 * fac * f)) / (2.0 * fac)
-                    else:
-                        u_out[j] = f
+                    u_out[j] = _thrust_model_inverse(f_rot[j], fac)
         else:  # Crazyflie PID at its own rate
             if s % k_rate == 0:
                 thrust_u16 = sp[SP_THRUST] * cf.CF_UINT16_MAX
@@ -632,7 +644,7 @@ class VehicleCore:
                 v(f"MC_{lim}_INT_LIM"),
                 k,
             ]
-        self._sc[SC_THR_FAC] = min(max(v("THR_MDL_FAC"), 0.0), 1.0) if self._kind == KIND_PX4 else 0.0
+        self._sc[SC_THR_FAC] = min(max(v("THR_MDL_FAC"), 0.0), 1.0)
         dt = self.dt_s
         if self._kind == KIND_CRAZYFLIE:
             fc_g = 80.0  # Crazyflie firmware GYRO_LPF_CUTOFF_FREQ
@@ -925,7 +937,7 @@ class VehicleCore:
         )
         self._nz_in_i += n
         if do_outer and self._directive.kind == "position":
-            self.commander.report_thrust(float(self._sp[SP_THRUST]))
+            self.commander.report_thrust(float(self._ob[OB_THRUST]))
 
     @property
     def position_control_failures(self) -> int:
