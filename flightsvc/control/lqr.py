@@ -26,10 +26,11 @@ from collections.abc import Mapping, Sequence
 from typing import Any
 
 import numpy as np
+from numba import njit
 
-from firmware_profiles.frames import GRAVITY_M_S2
+from firmware_profiles.frames import GRAVITY_M_S2, flu_to_frd
 
-from ._util import clip, finite, jsonable, wrap_pi
+from ._util import jsonable
 from .base import Reference, ThrustTorques, VehicleState
 from .model import (
     PAPER_VEHICLE,
@@ -38,8 +39,7 @@ from .model import (
     hover_linear_model,
     lqr_gain,
     nominal_vehicle,
-    paper_inputs_list,
-    torque_flu_to_frd_fast,
+    paper_inputs_kernel,
 )
 
 PAPER_LQR_Q_DIAG: tuple[float, ...] = (449.0, 161.0, 392.0, 94.6, 486.0, 58.2, 13.1, 1.91, 310.0, 2.2, 297.0,
@@ -74,6 +74,86 @@ def _diag(values: Sequence[float], n: int, what: str) -> np.ndarray:
     if v.shape != (n,) or not np.all(np.isfinite(v)) or np.any(v < 0.0):
         raise ValueError(f"{what}: need {n} finite non-negative diagonal entries, got {list(v)}")
     return np.diag(v)
+
+
+def _f64(a: Any) -> np.ndarray:
+    return np.asarray(a, dtype=np.float64)
+
+
+@njit(cache=True)
+def _clip(x: float, lo: float, hi: float) -> float:
+    if x != x:
+        return x
+    return lo if x < lo else hi if x > hi else x
+
+
+@njit(cache=True)
+def _lq_step_kernel(pos_ned_m, vel_ned_m_s, q_frd2ned, rates_frd_rad_s, ref_pos_ned_m, ref_vel_ned_m_s,
+                    ref_acc_ned_m_s2, ref_yaw_ned_rad, ref_yaw_rate_ned_rad_s, dt_s, K, xi, params):
+    """One LQR/LQI step, compiled.  ``xi`` (world-ENU integral) is updated in place.  ``params``:
+    [m, max thrust, max torque x/y/z (3), integral limit, integral on, acc_ff on].  Returns
+    [u1..u4 (paper, FLU), sat flags (4), error state (12), torque FRD (3)]."""
+    st = paper_inputs_kernel(pos_ned_m, vel_ned_m_s, q_frd2ned, rates_frd_rad_s, ref_pos_ned_m,
+                             ref_vel_ned_m_s, ref_acc_ned_m_s2)
+    m, tmax = params[0], params[1]
+    lim = params[5]
+    integral = params[6] > 0.5
+    psi = st[8]
+    c, s = math.cos(psi), math.sin(psi)
+    ex_w, ey_w, ez = st[0] - st[12], st[1] - st[13], st[2] - st[14]
+    evx_w, evy_w, evz = st[3] - st[15], st[4] - st[16], st[5] - st[17]
+    u1_des = m * GRAVITY_M_S2
+    phi_des = 0.0
+    theta_des = 0.0
+    if params[7] > 0.5:
+        rax, ray, raz = st[18], st[19], st[20]
+        u1_des = m * (GRAVITY_M_S2 + raz)
+        theta_des = (c * rax + s * ray) / GRAVITY_M_S2
+        phi_des = -(-s * rax + c * ray) / GRAVITY_M_S2
+    ryaw = 0.5 * math.pi - ref_yaw_ned_rad  # ENU yaw of the reference
+    dpsi = psi - ryaw
+    dpsi = dpsi - 2.0 * math.pi * math.floor((dpsi + math.pi) / (2.0 * math.pi))
+    n = K.shape[1]
+    e = np.zeros(n)
+    e[0] = c * ex_w + s * ey_w
+    e[1] = c * evx_w + s * evy_w
+    e[2] = -s * ex_w + c * ey_w
+    e[3] = -s * evx_w + c * evy_w
+    e[4] = ez
+    e[5] = evz
+    e[6] = st[6] - phi_des
+    e[7] = st[9]
+    e[8] = st[7] - theta_des
+    e[9] = st[10]
+    e[10] = dpsi
+    e[11] = st[11] + ref_yaw_rate_ned_rad_s  # ENU yaw rate of the reference is minus the NED one
+    if integral:
+        e[12] = c * xi[0] + s * xi[1]
+        e[13] = -s * xi[0] + c * xi[1]
+        e[14] = xi[2]
+    out = np.empty(23)
+    sat_any = False
+    for i in range(4):
+        du = 0.0
+        for j in range(n):
+            du += K[i, j] * e[j]
+        raw = (u1_des - du) if i == 0 else -du
+        lo = 0.0 if i == 0 else -params[1 + i]
+        hi = tmax if i == 0 else params[1 + i]
+        u = _clip(raw, lo, hi)
+        out[i] = u
+        sat = u != raw
+        out[4 + i] = 1.0 if sat else 0.0
+        sat_any = sat_any or sat
+    for j in range(12):
+        out[8 + j] = e[j]
+    out[20:23] = flu_to_frd(out[1:4].copy())
+    if (integral and dt_s > 0.0 and not sat_any and math.isfinite(ex_w) and math.isfinite(ey_w)
+            and math.isfinite(ez) and math.isfinite(dt_s)):
+        xi[0] = _clip(xi[0] - ex_w * dt_s, -lim, lim)
+        xi[1] = _clip(xi[1] - ey_w * dt_s, -lim, lim)
+        xi[2] = _clip(xi[2] - ez * dt_s, -lim, lim)
+    return out
 
 
 class _LqBase:
@@ -123,61 +203,36 @@ class _LqBase:
         self._m = self.vehicle.mass_kg
         self._tmax = self.vehicle.max_total_thrust_n
         self._taumax = tuple(float(t) for t in self.vehicle.max_torque_nm)
-        self._xi = [0.0, 0.0, 0.0]  # world ENU integral of (ref - x), m s
-        self._mg = self._m * GRAVITY_M_S2
-        self._last: tuple[Any, ...] | None = None
+        self._xi = np.zeros(3)  # world ENU integral of (ref - x), m s (updated in place by the kernel)
+        self._params = np.array([self._m, self._tmax, *self._taumax, self.integral_limit,
+                                 1.0 if self._integral else 0.0, 1.0 if self.acc_ff else 0.0])
+        self._last: np.ndarray | None = None
 
     def closed_loop_eigenvalues(self) -> np.ndarray:
         return np.linalg.eigvals(self.A_design - self.B_design @ self.K)
 
     def reset(self, state: VehicleState, reference: Reference) -> None:
-        self._xi = [0.0, 0.0, 0.0]
+        self._xi[:] = 0.0
         self._last = None
 
     def step(self, state: VehicleState, reference: Reference, dt_s: float) -> ThrustTorques:
-        (x, y, z, vx, vy, vz, roll, pitch, psi, p, q, r,
-         rx, ry, rz, rvx, rvy, rvz, rax, ray, raz, ryaw, ryawr) = paper_inputs_list(state, reference)
-        c, s = math.cos(psi), math.sin(psi)
-        ex_w, ey_w, ez = x - rx, y - ry, z - rz
-        evx_w, evy_w, evz = vx - rvx, vy - rvy, vz - rvz
-        u1_des = self._mg
-        phi_des = theta_des = 0.0
-        if self.acc_ff:
-            u1_des = self._m * (GRAVITY_M_S2 + raz)
-            theta_des = (c * rax + s * ray) / GRAVITY_M_S2
-            phi_des = -(-s * rax + c * ray) / GRAVITY_M_S2
-        e = [c * ex_w + s * ey_w, c * evx_w + s * evy_w, -s * ex_w + c * ey_w, -s * evx_w + c * evy_w,
-             ez, evz, roll - phi_des, p, pitch - theta_des, q, wrap_pi(psi - ryaw), r - ryawr]
-        xi = self._xi
-        if self._integral:
-            e_full = [*e, c * xi[0] + s * xi[1], -s * xi[0] + c * xi[1], xi[2]]
-        else:
-            e_full = e
-        du = (self._K @ np.array(e_full)).tolist()
-        u1_raw = u1_des - du[0]
-        u2_raw, u3_raw, u4_raw = -du[1], -du[2], -du[3]
-        tm = self._taumax
-        u1 = clip(u1_raw, 0.0, self._tmax)
-        u2 = clip(u2_raw, -tm[0], tm[0])
-        u3 = clip(u3_raw, -tm[1], tm[1])
-        u4 = clip(u4_raw, -tm[2], tm[2])
-        sat = (u1 != u1_raw, u2 != u2_raw, u3 != u3_raw, u4 != u4_raw)
-        if self._integral and dt_s > 0.0 and not (sat[0] or sat[1] or sat[2] or sat[3]) \
-                and finite(ex_w, ey_w, ez, dt_s):
-            lim = self.integral_limit
-            self._xi = [clip(xi[0] - ex_w * dt_s, -lim, lim), clip(xi[1] - ey_w * dt_s, -lim, lim),
-                        clip(xi[2] - ez * dt_s, -lim, lim)]
-        self._last = (e, (u1, u2, u3, u4), sat)
-        return ThrustTorques(u1, torque_flu_to_frd_fast(u2, u3, u4))
+        out = _lq_step_kernel(
+            _f64(state.pos_ned_m), _f64(state.vel_ned_m_s), _f64(state.q_frd2ned), _f64(state.rates_frd_rad_s),
+            _f64(reference.pos_ned_m), _f64(reference.vel_ned_m_s), _f64(reference.acc_ned_m_s2),
+            float(reference.yaw_rad), float(reference.yaw_rate_rad_s), float(dt_s), self._K, self._xi,
+            self._params)
+        self._last = out
+        return ThrustTorques(float(out[0]), out[20:23].copy())
 
     def internals(self) -> Mapping[str, Any]:
-        if self._last is None:
+        out = self._last
+        if out is None:
             return {}
-        e, u, sat = self._last
-        d: dict[str, Any] = {"err_state_paper": list(e), "u_paper": list(u), "sat_thrust": bool(sat[0]),
-                             "sat_torque": [bool(x) for x in sat[1:]]}
+        v = out.tolist()
+        d: dict[str, Any] = {"err_state_paper": v[8:20], "u_paper": v[0:4], "sat_thrust": bool(v[4]),
+                             "sat_torque": [bool(x) for x in v[5:8]]}
         if self._integral:
-            d["integral_enu_m_s"] = list(self._xi)
+            d["integral_enu_m_s"] = self._xi.tolist()
         return jsonable(d)
 
     def config(self) -> Mapping[str, Any]:

@@ -57,6 +57,7 @@ __all__ = [
     "hover_linear_model",
     "lqr_gain",
     "nominal_vehicle",
+    "paper_inputs_kernel",
     "paper_inputs_list",
     "paper_reference",
     "paper_reference_list",
@@ -246,7 +247,7 @@ def _paper_reference_kernel(pos_ned_m: np.ndarray, vel_ned_m_s: np.ndarray, acc_
 
 
 @njit(cache=True)
-def _paper_inputs_kernel(pos_ned_m: np.ndarray, vel_ned_m_s: np.ndarray, q_frd2ned: np.ndarray,
+def paper_inputs_kernel(pos_ned_m: np.ndarray, vel_ned_m_s: np.ndarray, q_frd2ned: np.ndarray,
                          rates_frd_rad_s: np.ndarray, ref_pos_ned_m: np.ndarray, ref_vel_ned_m_s: np.ndarray,
                          ref_acc_ned_m_s2: np.ndarray) -> np.ndarray:
     out = np.empty(21)
@@ -275,7 +276,7 @@ def paper_reference_list(ref: Reference) -> list[float]:
 
 def paper_inputs_list(state: VehicleState, ref: Reference) -> list[float]:
     """:func:`paper_state_list` + :func:`paper_reference_list` in one compiled call (23 floats)."""
-    out = _paper_inputs_kernel(_f64(state.pos_ned_m), _f64(state.vel_ned_m_s), _f64(state.q_frd2ned),
+    out = paper_inputs_kernel(_f64(state.pos_ned_m), _f64(state.vel_ned_m_s), _f64(state.q_frd2ned),
                                _f64(state.rates_frd_rad_s), _f64(ref.pos_ned_m), _f64(ref.vel_ned_m_s),
                                _f64(ref.acc_ned_m_s2)).tolist()
     out.append(0.5 * math.pi - float(ref.yaw_rad))
