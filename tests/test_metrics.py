@@ -150,3 +150,28 @@ def test_missing_reference_is_a_clear_error() -> None:
     buf.seek(0)
     with pytest.raises(MissingDataError, match="no position reference"):
         analyze(buf)
+
+
+def test_noise_estimate_and_adaptive_window() -> None:
+    from flightsvc.analysis.metrics import CURVATURE_WINDOW_MAX_S, CURVATURE_WINDOW_S, position_noise_m
+
+    rng = np.random.default_rng(3)
+    t = np.arange(0.0, 20.0, 0.01)
+    r_m, w = 0.5, 2 * np.pi / 8.0  # the Crazyflie circle: 0.39 m/s
+    clean = np.column_stack([r_m * np.cos(w * t), r_m * np.sin(w * t), np.full_like(t, -1.0)])
+    noisy = clean + rng.normal(0.0, 0.005, clean.shape)
+    assert position_noise_m(noisy) == pytest.approx(0.005, rel=0.1)
+    assert position_noise_m(clean) < 1e-4
+    ref_k = np.full(len(t), 1.0 / r_m)
+    n_clean, c_clean, _, _ = curvature_peaks(t, clean, ref_k)
+    assert n_clean == 0 and c_clean.window_s == pytest.approx(CURVATURE_WINDOW_S, abs=0.011)
+    # 5 mm of estimate noise at 0.39 m/s: a fixed 0.6 s window sees dozens of "peaks", the adapted one none
+    n_fixed, *_ = curvature_peaks(t, noisy, ref_k, window_s=CURVATURE_WINDOW_S)
+    n_adapt, c_adapt, _, _ = curvature_peaks(t, noisy, ref_k)
+    assert n_fixed > 20
+    assert n_adapt <= 2 and CURVATURE_WINDOW_S < c_adapt.window_s <= CURVATURE_WINDOW_MAX_S + 0.011
+    # a real 0.5 Hz radial wobble of 2 cm on top of the noise is still counted: it modulates the curvature
+    # (1/R +- a (2 pi f)^2 / v^2 = 2 +- 1.3 1/m) once per period, 10 periods minus the trimmed ends
+    wob = noisy + 0.02 * np.sin(2 * np.pi * 0.5 * t)[:, None] * np.column_stack([np.cos(w * t), np.sin(w * t), 0 * t])
+    n_wob, *_ = curvature_peaks(t, wob, ref_k)
+    assert 8 <= n_wob <= 10

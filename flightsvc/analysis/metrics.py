@@ -9,10 +9,14 @@ Definitions (the PID/LQR/LQI/MPC comparison paper's, made precise):
   ``mean_err_m`` / ``max_err_m`` = mean / max of ``|e(i)|``.
 * **Curvature** ``kappa = |X' x X''| / |X'|^3`` (1/m) of the flown 3D path ``X(t)``: the path is
   resampled onto a uniform grid at its own median sample period, and ``X'``, ``X''`` are Savitzky-Golay
-  derivatives (quintic, :data:`CURVATURE_WINDOW_S` window), i.e. smoothed numerical derivatives; the first
-  and last half window (one-sided fits) are left out.  Where the
-  speed ``|X'|`` is below :data:`CURVATURE_MIN_SPEED_M_S` curvature is undefined (hover, the ramp-in) and
-  is left out (NaN); peaks are counted on each defined stretch.
+  derivatives (quintic), i.e. smoothed numerical derivatives; the first and last half window (one-sided
+  fits) are left out.  The window is :data:`CURVATURE_WINDOW_S` (0.6 s) for a clean path and grows (up to
+  :data:`CURVATURE_WINDOW_MAX_S`) with the path's white position noise, estimated from its second
+  differences, until that noise alone (4 sigma, at the median speed) stays below the peak threshold --
+  curvature is ``a_perp / v^2``, so a few mm of estimate noise at 0.4 m/s would otherwise count as
+  dozens of "oscillations".  Where the speed ``|X'|`` is below :data:`CURVATURE_MIN_SPEED_M_S` or 40 % of
+  the median speed, curvature is undefined (hover, the ramp-in) and left out (NaN); peaks are
+  counted on each defined stretch.
 * **Curvature peaks** (the paper's oscillation measure, MATLAB ``findpeaks`` with a threshold):
   ``scipy.signal.find_peaks(kappa, prominence=thr)`` with
   ``thr = max(CURVATURE_PROMINENCE_MIN_1_M, CURVATURE_PROMINENCE_REL * p95(kappa_ref))``, ``kappa_ref``
@@ -33,15 +37,18 @@ from dataclasses import dataclass
 from typing import Any
 
 import numpy as np
-from scipy.signal import find_peaks, savgol_filter
+from scipy.signal import find_peaks, savgol_coeffs, savgol_filter
 
 from .flightlog import FlightLog, MissingDataError, Series
 
 __all__ = [
     "CURVATURE_MIN_SPEED_M_S",
+    "CURVATURE_MIN_SPEED_REL",
+    "CURVATURE_NOISE_SIGMAS",
     "CURVATURE_POLYORDER",
     "CURVATURE_PROMINENCE_MIN_1_M",
     "CURVATURE_PROMINENCE_REL",
+    "CURVATURE_WINDOW_MAX_S",
     "CURVATURE_WINDOW_S",
     "METRIC_KEYS",
     "CurvatureResult",
@@ -52,7 +59,9 @@ __all__ = [
     "curvature_from_derivatives",
     "curvature_peaks",
     "interp_onto",
+    "noise_window_s",
     "percentile_or_none",
+    "position_noise_m",
     "rmse_metrics",
     "tracking_errors",
 ]
@@ -76,6 +85,12 @@ CURVATURE_WINDOW_S = 0.6
 """Savitzky-Golay window of the path derivatives, seconds (quintic fit: a wobble's curvature passes at
 98 % at 1 Hz, 81 % at 2 Hz, 41 % at 3 Hz; 1 mm position noise at 0.5 m/s stays below the threshold)."""
 CURVATURE_POLYORDER = 5
+CURVATURE_WINDOW_MAX_S = 2.0
+"""Longest window the noise adaptation may choose (passes ~0.6 Hz wobbles at 80 %)."""
+CURVATURE_MIN_SPEED_REL = 0.4
+"""Curvature is also undefined below this share of the path's median speed (ramp-in / ramp-out)."""
+CURVATURE_NOISE_SIGMAS = 4.0
+"""The adapted window keeps this many sigmas of noise-induced curvature below the peak threshold."""
 CURVATURE_MIN_SPEED_M_S = 0.1
 """Below this speed the path curvature is undefined (left out)."""
 CURVATURE_PROMINENCE_MIN_1_M = 0.5
@@ -165,6 +180,51 @@ class CurvatureResult:
     t_s: np.ndarray  # uniform grid (M,)
     kappa_1_m: np.ndarray  # (M,), NaN where undefined
     speed_m_s: np.ndarray  # (M,)
+    window_s: float = CURVATURE_WINDOW_S  # Savitzky-Golay window used
+    noise_m: float = 0.0  # white position noise estimated from second differences
+
+
+def _uniform(t_s: np.ndarray, pos_m: np.ndarray) -> tuple[np.ndarray, np.ndarray, float]:
+    """The path on a uniform grid at its median sample period (finite samples, increasing time)."""
+    t = np.asarray(t_s, dtype=np.float64)
+    p = np.asarray(pos_m, dtype=np.float64).reshape(-1, 3)
+    ok = np.all(np.isfinite(p), axis=1)
+    t, p = t[ok], p[ok]
+    if len(t) < 2:
+        return t, p, 0.0
+    keep = np.concatenate([[True], np.diff(t) > 0])
+    t, p = t[keep], p[keep]
+    dt = float(np.median(np.diff(t)))
+    grid = np.arange(t[0], t[-1] + 0.5 * dt, dt)
+    return grid, np.column_stack([np.interp(grid, t, p[:, j]) for j in range(3)]), dt
+
+
+def position_noise_m(pos_grid_m: np.ndarray) -> float:
+    """White position noise (m, per axis) of a uniformly sampled path, from its second differences
+    (robust MAD; a smooth flight's own acceleration contributes only a*dt^2)."""
+    p = np.asarray(pos_grid_m, dtype=np.float64).reshape(-1, 3)
+    if len(p) < 5:
+        return 0.0
+    d2 = p[2:] - 2.0 * p[1:-1] + p[:-2]
+    mad = np.median(np.abs(d2 - np.median(d2, axis=0)), axis=0)
+    return float(np.mean(1.4826 * mad / math.sqrt(6.0)))
+
+
+def noise_window_s(noise_m: float, dt_s: float, speed_m_s: float, threshold_1_m: float) -> float:
+    """Shortest Savitzky-Golay window in [CURVATURE_WINDOW_S, CURVATURE_WINDOW_MAX_S] for which white
+    position noise ``noise_m`` makes curvature noise (:data:`CURVATURE_NOISE_SIGMAS` sigma) below ``threshold_1_m`` at ``speed_m_s``:
+    ``kappa_noise = sqrt(2) * noise * |c2| / v^2`` with ``c2`` the second-derivative filter coefficients."""
+    n_min = max(CURVATURE_POLYORDER + 2, round(CURVATURE_WINDOW_S / dt_s) | 1)
+    n_max = max(n_min, round(CURVATURE_WINDOW_MAX_S / dt_s) | 1)
+    if noise_m <= 0.0 or speed_m_s <= 0.0:
+        return n_min * dt_s
+    n = n_min
+    while n <= n_max:
+        g2 = float(np.linalg.norm(savgol_coeffs(n, CURVATURE_POLYORDER, deriv=2, delta=dt_s)))
+        if CURVATURE_NOISE_SIGMAS * math.sqrt(2.0) * noise_m * g2 / speed_m_s**2 <= threshold_1_m:
+            return n * dt_s
+        n += 2
+    return n_max * dt_s
 
 
 def curvature(
@@ -173,30 +233,27 @@ def curvature(
     window_s: float = CURVATURE_WINDOW_S,
     min_speed_m_s: float = CURVATURE_MIN_SPEED_M_S,
 ) -> CurvatureResult:
-    """Curvature of a sampled 3D path from Savitzky-Golay derivatives on a uniform grid."""
-    t = np.asarray(t_s, dtype=np.float64)
-    p = np.asarray(pos_m, dtype=np.float64).reshape(-1, 3)
-    ok = np.all(np.isfinite(p), axis=1)
-    t, p = t[ok], p[ok]
-    if len(t) < 5:
-        return CurvatureResult(np.zeros(0), np.zeros(0), np.zeros(0))
-    keep = np.concatenate([[True], np.diff(t) > 0])
-    t, p = t[keep], p[keep]
-    dt = float(np.median(np.diff(t)))
-    grid = np.arange(t[0], t[-1] + 0.5 * dt, dt)
-    pg = np.column_stack([np.interp(grid, t, p[:, j]) for j in range(3)])
+    """Curvature of a sampled 3D path from Savitzky-Golay derivatives on a uniform grid.  Undefined
+    (NaN) in the first / last half window and where the speed is below ``min_speed_m_s`` or below
+    :data:`CURVATURE_MIN_SPEED_REL` of the median speed."""
+    grid, pg, dt = _uniform(t_s, pos_m)
+    if len(grid) < CURVATURE_POLYORDER + 2:
+        return CurvatureResult(grid, np.full(len(grid), np.nan), np.zeros(len(grid)), window_s)
     w = max(CURVATURE_POLYORDER + 2, round(window_s / dt) | 1)
     if w > len(grid):
         w = len(grid) if len(grid) % 2 else len(grid) - 1
     if w < CURVATURE_POLYORDER + 2:
-        return CurvatureResult(grid, np.full(len(grid), np.nan), np.zeros(len(grid)))
+        return CurvatureResult(grid, np.full(len(grid), np.nan), np.zeros(len(grid)), window_s)
     d1 = savgol_filter(pg, w, CURVATURE_POLYORDER, deriv=1, delta=dt, axis=0, mode="interp")
     d2 = savgol_filter(pg, w, CURVATURE_POLYORDER, deriv=2, delta=dt, axis=0, mode="interp")
-    kappa = curvature_from_derivatives(d1, d2, min_speed_m_s)
+    speed = np.linalg.norm(d1, axis=1)
+    moving = speed[speed >= min_speed_m_s]
+    v_min = max(min_speed_m_s, CURVATURE_MIN_SPEED_REL * float(np.median(moving))) if len(moving) else min_speed_m_s
+    kappa = curvature_from_derivatives(d1, d2, v_min)
     half = w // 2  # the fit is one-sided there: derivatives unreliable
     kappa[:half] = np.nan
     kappa[len(kappa) - half :] = np.nan
-    return CurvatureResult(grid, kappa, np.linalg.norm(d1, axis=1))
+    return CurvatureResult(grid, kappa, speed, w * dt, position_noise_m(pg))
 
 
 def count_peaks(kappa: np.ndarray, prominence: float) -> np.ndarray:
@@ -224,19 +281,31 @@ def curvature_peaks(
     pos_m: np.ndarray,
     ref_kappa_1_m: np.ndarray | None = None,
     *,
-    window_s: float = CURVATURE_WINDOW_S,
+    window_s: float | None = None,
     min_speed_m_s: float = CURVATURE_MIN_SPEED_M_S,
     prominence_min_1_m: float = CURVATURE_PROMINENCE_MIN_1_M,
     prominence_rel: float = CURVATURE_PROMINENCE_REL,
 ) -> tuple[int, CurvatureResult, np.ndarray, float]:
-    """(number of peaks, curvature signal, peak indices into it, threshold used) of a flown path."""
-    c = curvature(t_s, pos_m, window_s, min_speed_m_s)
+    """(number of peaks, curvature signal, peak indices into it, threshold used) of a flown path.
+
+    ``window_s=None``: the smoothing window adapts to the path's position noise (:func:`noise_window_s`
+    at the median speed), from :data:`CURVATURE_WINDOW_S` up to :data:`CURVATURE_WINDOW_MAX_S`."""
     thr = prominence_min_1_m
     if ref_kappa_1_m is not None:
         rk = np.asarray(ref_kappa_1_m, dtype=np.float64)
         rk = rk[np.isfinite(rk)]
         if len(rk):
             thr = max(thr, prominence_rel * float(np.percentile(rk, 95)))
+    if window_s is None:
+        grid, pg, dt = _uniform(t_s, pos_m)
+        window_s = CURVATURE_WINDOW_S
+        if len(grid) > 2 * (CURVATURE_POLYORDER + 2) and dt > 0:
+            n = min(len(grid) - (1 - len(grid) % 2), round(CURVATURE_WINDOW_MAX_S / dt) | 1)
+            speed = np.linalg.norm(savgol_filter(pg, n, 3, deriv=1, delta=dt, axis=0, mode="interp"), axis=1)
+            moving = speed[speed >= min_speed_m_s]
+            if len(moving):
+                window_s = noise_window_s(position_noise_m(pg), dt, float(np.median(moving)), thr)
+    c = curvature(t_s, pos_m, window_s, min_speed_m_s)
     idx = count_peaks(c.kappa_1_m, thr)
     return len(idx), c, idx, thr
 
@@ -300,6 +369,8 @@ def compute_metrics(log: FlightLog, segment: str = "trajectory") -> dict[str, An
     out["completed"] = bool(log.completed)
     # extras
     out["curvature_threshold_1_m"] = float(thr)
+    out["curvature_window_s"] = float(_c.window_s)
+    out["position_noise_m"] = float(_c.noise_m)
     out["curvature_peaks_ref"] = len(count_peaks(ref_kappa, thr))
     out["duration_s"] = (t1 - t0) * 1e-6
     out["samples"] = len(te.t_us)

@@ -122,7 +122,7 @@ class _Scanner:
                     k, p = _string(buf, p)
                     v, p = _string(buf, p)
                     md[k] = v
-                self.metadata[name] = md
+                self.metadata.setdefault(name, {}).update(md)  # a later record of the same name adds/overrides
             elif (op == _OP_DATA_END and not in_chunk) or op == _OP_FOOTER:
                 self.complete = True
                 return True
