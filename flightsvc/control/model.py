@@ -36,7 +36,6 @@ from numba import njit
 
 from firmware_profiles.frames import (
     GRAVITY_M_S2,
-    R_flu2frd,
     flu_to_frd,
     frd_to_flu,
     ned_to_enu,
@@ -297,12 +296,3 @@ def paper_reference(ref: Reference) -> PaperReference:
 def torque_flu_to_frd(torque_flu_nm: np.ndarray) -> np.ndarray:
     return flu_to_frd(np.asarray(torque_flu_nm, dtype=float))
 
-
-assert np.count_nonzero(R_flu2frd - np.diag(np.diag(R_flu2frd))) == 0
-_FLU2FRD = tuple(float(x) for x in np.diag(R_flu2frd))
-
-
-def torque_flu_to_frd_fast(tx: float, ty: float, tz: float) -> np.ndarray:
-    """Same as :func:`torque_flu_to_frd` for three floats, without a compiled call (frames' constant
-    ``R_flu2frd`` is diagonal)."""
-    return np.array((_FLU2FRD[0] * tx, _FLU2FRD[1] * ty, _FLU2FRD[2] * tz))

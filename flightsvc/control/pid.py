@@ -42,16 +42,18 @@ from collections.abc import Mapping
 from dataclasses import dataclass
 from typing import Any
 
-from firmware_profiles.frames import GRAVITY_M_S2
+import numpy as np
+from numba import njit
 
-from ._util import clip, finite, jsonable, wrap_pi
+from firmware_profiles.frames import GRAVITY_M_S2, flu_to_frd
+
+from ._util import jsonable
 from .base import Reference, ThrustTorques, VehicleState
 from .model import (
     PAPER_VEHICLE,
     NominalVehicle,
     nominal_vehicle,
-    paper_inputs_list,
-    torque_flu_to_frd_fast,
+    paper_inputs_kernel,
 )
 
 
@@ -108,6 +110,103 @@ vehicle (see the module doc for why)."""
 GAIN_SETS: dict[str, PidGains] = {"paper": PAPER_PID_GAINS, "retuned": RETUNED_PID_GAINS}
 
 
+def _f64(a: Any) -> np.ndarray:
+    return np.asarray(a, dtype=np.float64)
+
+
+@njit(cache=True)
+def _clip(x: float, lo: float, hi: float) -> float:
+    if x != x:
+        return x
+    return lo if x < lo else hi if x > hi else x
+
+
+@njit(cache=True)
+def _pid_step_kernel(pos_ned_m, vel_ned_m_s, q_frd2ned, rates_frd_rad_s, ref_pos_ned_m, ref_vel_ned_m_s,
+                     ref_acc_ned_m_s2, ref_yaw_ned_rad, ref_yaw_rate_ned_rad_s, dt_s, gains, integ, params):
+    """One cascaded-PID step, compiled.  ``gains`` in :class:`PidGains` field order; ``integ`` [x, y, z
+    (world ENU), roll, pitch, yaw] updated in place; ``params`` [m, max thrust, max torque (3), max tilt,
+    min cos tilt, integral limit, z_acc_ff].  Returns [u1..u4 (paper, FLU), sat thrust, sat tilt,
+    sat torque (3), pos error heading frame (3), attitude error (3), desired attitude (3), torque FRD (3)]."""
+    st = paper_inputs_kernel(pos_ned_m, vel_ned_m_s, q_frd2ned, rates_frd_rad_s, ref_pos_ned_m,
+                             ref_vel_ned_m_s, ref_acc_ned_m_s2)
+    (kp_x, ki_x, kd_x, kp_y, ki_y, kd_y, kp_z, ki_z, kd_z, kp_r, ki_r, kd_r, kp_p, ki_p, kd_p, kp_w, ki_w,
+     kd_w) = (gains[0], gains[1], gains[2], gains[3], gains[4], gains[5], gains[6], gains[7], gains[8],
+              gains[9], gains[10], gains[11], gains[12], gains[13], gains[14], gains[15], gains[16], gains[17])
+    m, tmax = params[0], params[1]
+    tilt, min_cos, lim = params[5], params[6], params[7]
+    roll, pitch, psi = st[6], st[7], st[8]
+    p, q, r = st[9], st[10], st[11]
+    c, s = math.cos(psi), math.sin(psi)
+    ex_w, ey_w, ez = st[12] - st[0], st[13] - st[1], st[14] - st[2]  # e = r - X (paper)
+    evx_w, evy_w, evz = st[15] - st[3], st[16] - st[4], st[17] - st[5]
+    ax_w, ay_w, az = st[18], st[19], st[20]
+    ex, ey = c * ex_w + s * ey_w, -s * ex_w + c * ey_w  # heading frame
+    evx, evy = c * evx_w + s * evy_w, -s * evx_w + c * evy_w
+    ax, ay = c * ax_w + s * ay_w, -s * ax_w + c * ay_w
+    ix, iy = c * integ[0] + s * integ[1], -s * integ[0] + c * integ[1]
+    # altitude -> U1 (paper: m / (cos phi cos theta) (g + PID_z))
+    cc = math.cos(roll) * math.cos(pitch)
+    if cc < min_cos:
+        cc = min_cos
+    acc_z = kp_z * ez + ki_z * integ[2] + kd_z * evz
+    if params[8] > 0.5:
+        acc_z += az
+    u1_raw = m / cc * (GRAVITY_M_S2 + acc_z)
+    u1 = _clip(u1_raw, 0.0, tmax)
+    floor = 0.1 * m * GRAVITY_M_S2
+    u1_div = u1 if (u1 != u1 or u1 > floor) else floor
+    # x, y -> desired pitch / roll (paper; physical sign on roll: ydd = -U1/m sin(phi))
+    fx = m * ax + kp_x * ex + ki_x * ix + kd_x * evx
+    fy = m * ay + kp_y * ey + ki_y * iy + kd_y * evy
+    theta_des_raw = fx / u1_div
+    phi_des_raw = -fy / u1_div
+    theta_des = _clip(theta_des_raw, -tilt, tilt)
+    phi_des = _clip(phi_des_raw, -tilt, tilt)
+    psi_des = 0.5 * math.pi - ref_yaw_ned_rad  # ENU yaw of the reference
+    psi_rate_des = -ref_yaw_rate_ned_rad_s
+    # attitude -> torques (FLU); derivative on measurement for roll/pitch
+    ephi = phi_des - roll
+    etheta = theta_des - pitch
+    epsi = psi_des - psi
+    epsi = epsi - 2.0 * math.pi * math.floor((epsi + math.pi) / (2.0 * math.pi))
+    u2_raw = kp_r * ephi + ki_r * integ[3] - kd_r * p
+    u3_raw = kp_p * etheta + ki_p * integ[4] - kd_p * q
+    u4_raw = kp_w * epsi + ki_w * integ[5] + kd_w * (psi_rate_des - r)
+    u2 = _clip(u2_raw, -params[2], params[2])
+    u3 = _clip(u3_raw, -params[3], params[3])
+    u4 = _clip(u4_raw, -params[4], params[4])
+    sat_thrust = u1 != u1_raw
+    sat_tilt = theta_des != theta_des_raw or phi_des != phi_des_raw
+    sat2, sat3, sat4 = u2 != u2_raw, u3 != u3_raw, u4 != u4_raw
+    # integrators: frozen while the output they drive saturates, or on non-finite input
+    if (dt_s > 0.0 and math.isfinite(dt_s) and math.isfinite(ex_w) and math.isfinite(ey_w)
+            and math.isfinite(ez) and math.isfinite(ephi) and math.isfinite(etheta) and math.isfinite(epsi)):
+        if not (sat_thrust or sat_tilt):
+            integ[0] = _clip(integ[0] + ex_w * dt_s, -lim, lim)
+            integ[1] = _clip(integ[1] + ey_w * dt_s, -lim, lim)
+        if not sat_thrust:
+            integ[2] = _clip(integ[2] + ez * dt_s, -lim, lim)
+        if not sat2:
+            integ[3] = _clip(integ[3] + ephi * dt_s, -lim, lim)
+        if not sat3:
+            integ[4] = _clip(integ[4] + etheta * dt_s, -lim, lim)
+        if not sat4:
+            integ[5] = _clip(integ[5] + epsi * dt_s, -lim, lim)
+    out = np.empty(21)
+    out[0], out[1], out[2], out[3] = u1, u2, u3, u4
+    out[4] = 1.0 if sat_thrust else 0.0
+    out[5] = 1.0 if sat_tilt else 0.0
+    out[6] = 1.0 if sat2 else 0.0
+    out[7] = 1.0 if sat3 else 0.0
+    out[8] = 1.0 if sat4 else 0.0
+    out[9], out[10], out[11] = ex, ey, ez
+    out[12], out[13], out[14] = ephi, etheta, epsi
+    out[15], out[16], out[17] = phi_des, theta_des, psi_des
+    out[18:21] = flu_to_frd(out[1:4].copy())
+    return out
+
+
 class CascadedPid:
     name = "pid"
     command_kind = ThrustTorques.kind
@@ -152,90 +251,38 @@ class CascadedPid:
         self._m = self.vehicle.mass_kg
         self._tmax = self.vehicle.max_total_thrust_n
         self._taumax = tuple(float(t) for t in self.vehicle.max_torque_nm)
-        self._u1_floor = 0.1 * self._m * GRAVITY_M_S2
-        self._i = [0.0] * 6  # x, y, z (world ENU), roll, pitch, yaw
-        self._last: tuple[Any, ...] | None = None
+        self._i = np.zeros(6)  # x, y, z (world ENU), roll, pitch, yaw; updated in place by the kernel
+        self._g = np.array([getattr(g, f.name) for f in dataclasses.fields(PidGains)])
+        self._params = np.array([self._m, self._tmax, *self._taumax, self.max_tilt_rad, self.min_cos_tilt,
+                                 self.integral_limit, 1.0 if self.z_acc_ff else 0.0])
+        self._last: np.ndarray | None = None
 
     def reset(self, state: VehicleState, reference: Reference) -> None:
-        self._i = [0.0] * 6
+        self._i[:] = 0.0
         self._last = None
 
     def step(self, state: VehicleState, reference: Reference, dt_s: float) -> ThrustTorques:
-        g = self.gains
-        m = self._m
-        (x, y, z, vx, vy, vz, roll, pitch, psi, p, q, r,
-         rx, ry, rz, rvx, rvy, rvz, ax_w, ay_w, az, psi_des, psi_rate_des) = paper_inputs_list(state, reference)
-        c, s = math.cos(psi), math.sin(psi)
-        ex_w, ey_w, ez = rx - x, ry - y, rz - z  # e = r - X (paper)
-        evx_w, evy_w, evz = rvx - vx, rvy - vy, rvz - vz
-        # heading frame
-        ex, ey = c * ex_w + s * ey_w, -s * ex_w + c * ey_w
-        evx, evy = c * evx_w + s * evy_w, -s * evx_w + c * evy_w
-        ax, ay = c * ax_w + s * ay_w, -s * ax_w + c * ay_w
-        ix_w, iy_w, iz, iphi, itheta, ipsi = self._i
-        ix, iy = c * ix_w + s * iy_w, -s * ix_w + c * iy_w
-
-        # altitude -> U1 (paper: m/(cos phi cos theta) (g + PID_z))
-        cc = max(math.cos(roll) * math.cos(pitch), self.min_cos_tilt)
-        acc_z = g.kp_z * ez + g.ki_z * iz + g.kd_z * evz + (az if self.z_acc_ff else 0.0)
-        u1_raw = m / cc * (GRAVITY_M_S2 + acc_z)
-        u1 = clip(u1_raw, 0.0, self._tmax)
-        u1_div = max(u1, self._u1_floor) if u1 == u1 else u1
-        # x, y -> desired pitch / roll
-        fx = m * ax + g.kp_x * ex + g.ki_x * ix + g.kd_x * evx
-        fy = m * ay + g.kp_y * ey + g.ki_y * iy + g.kd_y * evy
-        theta_des_raw = fx / u1_div
-        phi_des_raw = -fy / u1_div
-        tilt = self.max_tilt_rad
-        theta_des = clip(theta_des_raw, -tilt, tilt)
-        phi_des = clip(phi_des_raw, -tilt, tilt)
-        # attitude -> torques (FLU)
-        ephi = phi_des - roll
-        etheta = theta_des - pitch
-        epsi = wrap_pi(psi_des - psi)
-        u2_raw = g.kp_roll * ephi + g.ki_roll * iphi - g.kd_roll * p
-        u3_raw = g.kp_pitch * etheta + g.ki_pitch * itheta - g.kd_pitch * q
-        u4_raw = g.kp_yaw * epsi + g.ki_yaw * ipsi + g.kd_yaw * (psi_rate_des - r)
-        tm = self._taumax
-        u2 = clip(u2_raw, -tm[0], tm[0])
-        u3 = clip(u3_raw, -tm[1], tm[1])
-        u4 = clip(u4_raw, -tm[2], tm[2])
-        sat_thrust = u1 != u1_raw
-        sat_tilt = theta_des != theta_des_raw or phi_des != phi_des_raw
-        sat_torque = (u2 != u2_raw, u3 != u3_raw, u4 != u4_raw)
-
-        # integrators (frozen when the output they drive saturates, or on non-finite input)
-        if dt_s > 0.0 and finite(ex_w, ey_w, ez, ephi, etheta, epsi, dt_s):
-            lim = self.integral_limit
-            i = self._i
-            if not (sat_thrust or sat_tilt):
-                i[0] = clip(ix_w + ex_w * dt_s, -lim, lim)
-                i[1] = clip(iy_w + ey_w * dt_s, -lim, lim)
-            if not sat_thrust:
-                i[2] = clip(iz + ez * dt_s, -lim, lim)
-            if not sat_torque[0]:
-                i[3] = clip(iphi + ephi * dt_s, -lim, lim)
-            if not sat_torque[1]:
-                i[4] = clip(itheta + etheta * dt_s, -lim, lim)
-            if not sat_torque[2]:
-                i[5] = clip(ipsi + epsi * dt_s, -lim, lim)
-        self._last = (ex, ey, ez, ephi, etheta, epsi, phi_des, theta_des, psi_des, u1, u2, u3, u4, sat_thrust,
-                      sat_tilt, sat_torque)
-        return ThrustTorques(u1, torque_flu_to_frd_fast(u2, u3, u4))
+        out = _pid_step_kernel(
+            _f64(state.pos_ned_m), _f64(state.vel_ned_m_s), _f64(state.q_frd2ned), _f64(state.rates_frd_rad_s),
+            _f64(reference.pos_ned_m), _f64(reference.vel_ned_m_s), _f64(reference.acc_ned_m_s2),
+            float(reference.yaw_rad), float(reference.yaw_rate_rad_s), float(dt_s), self._g, self._i,
+            self._params)
+        self._last = out
+        return ThrustTorques(float(out[0]), out[18:21].copy())
 
     def internals(self) -> Mapping[str, Any]:
-        if self._last is None:
+        out = self._last
+        if out is None:
             return {}
-        (ex, ey, ez, ephi, etheta, epsi, phi_des, theta_des, psi_des, u1, u2, u3, u4, sat_thrust, sat_tilt,
-         sat_torque) = self._last
+        v = out.tolist()
         return jsonable({
-            "err_pos_heading_m": [ex, ey, ez],
-            "err_att_rad": [ephi, etheta, epsi],
-            "att_des_paper_rad": [phi_des, theta_des, psi_des],
-            "integrators": list(self._i),
-            "u_paper": [u1, u2, u3, u4],
-            "sat_thrust": bool(sat_thrust), "sat_tilt": bool(sat_tilt),
-            "sat_torque": [bool(x) for x in sat_torque],
+            "err_pos_heading_m": v[9:12],
+            "err_att_rad": v[12:15],
+            "att_des_paper_rad": v[15:18],
+            "integrators": self._i.tolist(),
+            "u_paper": v[0:4],
+            "sat_thrust": bool(v[4]), "sat_tilt": bool(v[5]),
+            "sat_torque": [bool(x) for x in v[6:9]],
         })
 
     def config(self) -> Mapping[str, Any]:
