@@ -2,23 +2,26 @@
 small pure-Python nonlinear rigid body (quaternion attitude, NED/FRD, 1.25 kg, RK4 at 1 kHz, 100 Hz
 zero-order-hold controller, optional first-order actuator lag).
 
-Measured here (RMSE 3D over the whole flight, the spiral from make_trajectory("spiral") = radius 2 m,
-15 s per turn, 0.1 m/s climb, 33 s; hover from a 0.3 m / 0.05 rad / 0.3 rad yaw offset, after 2 s):
+Measured here (RMSE 3D; spiral = make_trajectory("spiral"): radius 2 m, 15 s per turn, 0.1 m/s climb,
+33 s; rose = make_trajectory("rose"): r = 2 cos(2 theta) m, 30 s, z +-0.5 m; hover from a 0.3 m /
+0.05 rad / 0.3 rad yaw offset, after 2 s).  Vehicle: quad_1p25kg (1.25 kg, I = 0.0115/0.0115/0.0216).
 
-================================  =========  ===========  =========  ============
-controller (1.25 kg, I 0.0123)    hover      hover, lag   spiral     spiral, lag
-================================  =========  ===========  =========  ============
-pid  (retuned, default)           0.003 m    0.003 m      0.005 m    0.005 m
-lqr  (retuned, default)           0.003 m    0.003 m      0.052 m    0.052 m
-lqi  (retuned, default)           0.007 m    0.007 m      0.019 m    0.019 m
-lqr  (paper weights)              0.024 m    diverges     0.046 m    diverges
-lqi  (paper weights)              0.011 m    diverges     0.022 m    diverges
-pid  (paper gains)                diverges   diverges     diverges   diverges
-================================  =========  ===========  =========  ============
+==============================  =========  ===========  =========  ============  ==========
+controller                      hover      hover, lag   spiral     spiral, lag   rose, lag
+==============================  =========  ===========  =========  ============  ==========
+pid  (retuned, default)         0.003 m    0.003 m      0.006 m    0.006 m       0.008 m
+lqr  (retuned, default)         0.003 m    0.003 m      0.054 m    0.054 m       0.056 m
+lqi  (retuned, default)         0.007 m    0.007 m      0.021 m    0.021 m       0.029 m
+lqi  (retuned, acc_ff=True)     0.007 m    0.007 m      0.002 m    0.002 m       0.002 m
+lqr  (paper weights)            0.036 m    diverges     0.052 m    diverges      diverges
+lqi  (paper weights)            0.014 m    diverges     0.024 m    diverges      diverges
+pid  (paper gains)              diverges   diverges     diverges   diverges      diverges
+==============================  =========  ===========  =========  ============  ==========
 
 "lag" = 50 ms first-order lag on thrust and torques (the profiles' motor time constant).  The paper's PID
 gains diverge already at hover (undamped attitude loops, no x damping); the paper reports its PID
-diverging on the rose.  The retuned PID flies the rose (RMSE recorded in test_rose_pid).
+diverging on the rose.  The same numbers come out of simplant's PlantSim (rotor-speed lag, allocation,
+command curve) flown through firmware_profiles.allocation.mix_normalized; the paper sets crash there too.
 """
 
 from __future__ import annotations
