@@ -419,3 +419,38 @@ def test_internals_and_config_json_after_flight():
         fly(c, traj.sample, 2.0, _x0())
         json.dumps(c.internals())
         json.dumps(c.config())
+
+
+@pytest.mark.parametrize("profile_name", ["quad_1p25kg", "crazyflie21"])
+def test_flies_simplant_physics(profile_name):
+    """The retuned controllers on simplant's own plant (PlantSim: rotor-speed lag, command curve, PX4-like
+    allocation with desaturation), 100 Hz, spiral: same RMSE as the test plant above."""
+    from firmware_profiles import load_profile
+    from firmware_profiles.allocation import mix_normalized
+    from simplant.physics import rigid_body as rb
+    from simplant.physics.plant import PlantSim
+
+    p = load_profile(profile_name)
+    traj = make_trajectory("spiral", [0.0, 0.0, -1.0])
+    for name, bound in (("pid", 0.02), ("lqi", 0.05)):
+        sim = PlantSim(p, seed=0)
+        u = sim.hover_command()
+        sim.set_state(pos_ned_m=[0.0, 0.0, -1.0],
+                      rotor_speed_rad_s=[rb.rotor_speed_for_command(u, sim.params)] * sim.n_rotors)
+        sim.set_motor_commands([u] * sim.n_rotors)
+        c = make_controller(name, p)
+        n = round(0.01 / sim.dt_s)
+        errs = []
+        for k in range(round(traj.duration_s * 100)):
+            ref = traj.sample(k * 0.01)
+            st = VehicleState(sim.t_us, sim.pos_ned_m.copy(), sim.vel_ned_m_s.copy(), sim.q_frd2ned.copy(),
+                              sim.rates_frd_rad_s.copy())
+            if k == 0:
+                c.reset(st, ref)
+            errs.append(st.pos_ned_m - ref.pos_ned_m)
+            cmd = c.step(st, ref, 0.01)
+            sim.set_motor_commands(mix_normalized(p, cmd.thrust_n, cmd.torque_frd_nm))
+            sim.step(n)
+        r = rmse(np.array(errs))
+        print(f"simplant {profile_name} {name} spiral: rmse_3d {r:.4f} m")
+        assert r < bound, name
