@@ -19,6 +19,7 @@ from .base import (
     VehicleState,
 )
 from .lqr import Lqi, Lqr
+from .model import PAPER_VEHICLE, NominalVehicle
 from .pid import CascadedPid
 from .px4 import Px4Baseline
 
@@ -45,12 +46,14 @@ def make_controller(name: str, profile: Any = None, **params: Any) -> Controller
 
 __all__ = [
     "CONTROLLERS",
+    "PAPER_VEHICLE",
     "AttitudeThrust",
     "CascadedPid",
     "Command",
     "Controller",
     "Lqi",
     "Lqr",
+    "NominalVehicle",
     "PositionTarget",
     "Px4Baseline",
     "RatesThrust",

@@ -116,8 +116,8 @@ class NominalVehicle:
 
 PAPER_VEHICLE = NominalVehicle(1.25, (0.0115, 0.0115, 0.0216), 25.0, (7.0, 7.0, 7.0), "quad_1p25kg")
 """The comparison paper's vehicle: 1.25 kg, total thrust <= 25 N, torques <= 7 N m.  The paper does not print
-its inertia; the quad_1p25kg profile's 0.0115/0.0115/0.0216 kg m^2 is used (so scaling is the identity there).  Gains and weights
-are *specified* for this vehicle; controllers with ``scale_to_vehicle=True`` rescale them to the profile's
+its inertia; the quad_1p25kg profile's 0.0115/0.0115/0.0216 kg m^2 is used (so scaling is the identity
+there).  Gains and weights are *specified* for this vehicle; controllers with ``scale_to_vehicle=True`` rescale them to the profile's
 mass and inertia so the closed loop (in accelerations) is the same on every vehicle."""
 
 
@@ -132,7 +132,7 @@ def nominal_vehicle(profile: Any = None, **overrides: Any) -> NominalVehicle:
             raise TypeError("controller needs a profile (firmware_profiles Profile or NominalVehicle) "
                             "or mass_kg=, inertia_diag_kg_m2=, max_total_thrust_n=, max_torque_nm=")
         m = float(overrides["mass_kg"])
-        base = NominalVehicle(m, tuple(overrides.get("inertia_diag_kg_m2", (0.0123, 0.0123, 0.0224))),
+        base = NominalVehicle(m, tuple(overrides.get("inertia_diag_kg_m2", PAPER_VEHICLE.inertia_diag_kg_m2)),
                               float(overrides.get("max_total_thrust_n", 2.0 * m * GRAVITY_M_S2)),
                               tuple(overrides.get("max_torque_nm", (7.0, 7.0, 7.0))))
         return base
