@@ -25,7 +25,7 @@ import numpy as np
 from numba import njit
 
 from firmware_profiles.allocation import effectiveness_matrix
-from firmware_profiles.frames import quat_error_frd, quat_mul, quat_to_euler, rotate_ned2frd, yaw_from_quat
+from firmware_profiles.frames import quat_mul, quat_to_euler, rotate_ned2frd, yaw_from_quat
 from simplant.autopilot import crazyflie_pid as cf
 from simplant.autopilot import px4_control as px4
 from simplant.autopilot.commander import Commander, Directive, OffboardSetpoint
@@ -158,6 +158,38 @@ _DV_KINDS = {"off": 0, "position": 1, "attitude": 2, "rates": 3, "actuator": 4}
 
 
 @njit(cache=True)
+def _att_estimator_step(st: np.ndarray, x: np.ndarray, gyro: np.ndarray, nz: np.ndarray, row: int, kc: float, dt: float) -> None:
+    """Complementary filter, allocation free: q_est <- q_est * exp((gyro + kc * e) dt / 2) with e the
+    small-angle error toward the measurement q_meas = q_true * exp(noise / 2) (both in FRD)."""
+    # measurement (first-order exp of the small noise rotation, renormalized)
+    tw, tx, ty, tz = x[rb.IX_Q], x[rb.IX_Q + 1], x[rb.IX_Q + 2], x[rb.IX_Q + 3]
+    hx, hy, hz = 0.5 * nz[row, 3], 0.5 * nz[row, 4], 0.5 * nz[row, 5]
+    mw = tw - tx * hx - ty * hy - tz * hz
+    mx = tw * hx + tx + ty * hz - tz * hy
+    my = tw * hy - tx * hz + ty + tz * hx
+    mz = tw * hz + tx * hy - ty * hx + tz
+    ew, ex, ey, ez = st[ST_QEST], st[ST_QEST + 1], st[ST_QEST + 2], st[ST_QEST + 3]
+    # error quaternion q_est^-1 * q_meas
+    dw = ew * mw + ex * mx + ey * my + ez * mz
+    dx = ew * mx - ex * mw - ey * mz + ez * my
+    dy = ew * my + ex * mz - ey * mw - ez * mx
+    dz = ew * mz - ex * my + ey * mx - ez * mw
+    sg = 2.0 if dw >= 0.0 else -2.0
+    wx = (gyro[0] + kc * sg * dx) * dt * 0.5
+    wy = (gyro[1] + kc * sg * dy) * dt * 0.5
+    wz = (gyro[2] + kc * sg * dz) * dt * 0.5
+    nw = ew - ex * wx - ey * wy - ez * wz
+    nx = ew * wx + ex + ey * wz - ez * wy
+    ny = ew * wy - ex * wz + ey + ez * wx
+    nz_ = ew * wz + ex * wy - ey * wx + ez
+    n = math.sqrt(nw * nw + nx * nx + ny * ny + nz_ * nz_)
+    st[ST_QEST] = nw / n
+    st[ST_QEST + 1] = nx / n
+    st[ST_QEST + 2] = ny / n
+    st[ST_QEST + 3] = nz_ / n
+
+
+@njit(cache=True)
 def _thrust_model_inverse(f: float, fac: float) -> float:
     """PX4's thrust model: normalized thrust f = (1 - fac) u + fac u^2 -> command u (THR_MDL_FAC)."""
     if fac <= 1e-6:
@@ -264,6 +296,7 @@ def _control_period(
     nz_in: np.ndarray,
     i0: int,
     nz_out: np.ndarray,
+    i_out: int,
     sig: np.ndarray,
     dv: np.ndarray,
     pc_base: np.ndarray,
@@ -286,7 +319,7 @@ def _control_period(
     """Optionally the outer update, then ``n_steps`` physics steps with the inner loops interleaved
     (inner noise rows ``nz_in[i0 + i]``: gyro (3) and attitude (3), already scaled)."""
     if do_outer:
-        _outer_update(x, nz_out, sig, dv, pc_base, pc, ob, sp, sc)
+        _outer_update(x, nz_out[i_out], sig, dv, pc_base, pc, ob, sp, sc)
     return _inner_steps(
         x, pp, n_steps, step0, forces, torques, winds, nz_in, i0, sp, u_direct, sc, ac, rc, mix, bn, cfg, cf_signs, st, cf_s, u_out, work
     )
@@ -339,6 +372,7 @@ def _inner_steps(
     ang_acc = np.empty(3)
     cf_cmd = np.zeros(3)
     motors = np.zeros(n)
+    mix_ws = np.empty((4, n))
     rate_dt = dt * k_rate
     att_dt = dt * k_att
     for i in range(n_steps):
@@ -355,18 +389,8 @@ def _inner_steps(
                 st[ST_QEST + j] = x[rb.IX_Q + j]
             st[ST_INIT] = 1.0
         # onboard attitude estimate: integrate the gyro, pull toward the noisy attitude measurement
-        q_meas = _small_rot(x[rb.IX_Q : rb.IX_Q + 4], nz_in[i0 + i, 3:6])
+        _att_estimator_step(st, x, gyro, nz_in, i0 + i, sc[SC_ATT_GAIN], dt)
         q_est = st[ST_QEST : ST_QEST + 4]
-        if q_est[0] * q_meas[0] + q_est[1] * q_meas[1] + q_est[2] * q_meas[2] + q_est[3] * q_meas[3] < 0.0:
-            for j in range(4):
-                q_meas[j] = -q_meas[j]
-        corr = quat_error_frd(q_est, q_meas)
-        kc = sc[SC_ATT_GAIN]
-        for j in range(3):
-            corr[j] = (gyro[j] + kc * corr[j]) * dt
-        qn = _small_rot(q_est, corr)
-        for j in range(4):
-            st[ST_QEST + j] = qn[j]
         a_g = sc[SC_ALPHA_G]
         for j in range(3):
             gyro_f[j] += a_g * (gyro[j] - gyro_f[j])
@@ -397,7 +421,7 @@ def _inner_steps(
                     ang_acc[j] = dgyro_f[j]
                 px4.rate_control(gyro_f, rates_sp, ang_acc, rc, rate_int, sat_pos, sat_neg, rate_dt, landed, torque)
                 thrust = sp[SP_THRUST]
-                px4.mix_px4(mix, torque, thrust, f_rot)
+                px4.mix_px4_ws(mix, torque, thrust, f_rot, mix_ws)
                 # saturation feedback for the integrators (PX4 control_allocator_status)
                 for a in range(3):
                     alloc = 0.0
@@ -571,6 +595,7 @@ class VehicleCore:
         self._nz_in = np.empty((0, 6))
         self._nz_in_i = 0
         self._nz_out = np.empty((0, 12))
+        self._nz_dummy = np.zeros((1, 12))
         self._nz_out_i = 0
         self._nz_tel = np.empty((0, 18))
         self._nz_tel_i = 0
@@ -906,38 +931,45 @@ class VehicleCore:
 
     def _run_period(self, n: int, do_outer: bool) -> None:
         x = self._x
+        steps = self._steps
         if self.disturbance is not None:
-            F, T, W = self.disturbance.sample(self._steps * self.dt_s, self.dt_s, n, x)
+            F, T, W = self.disturbance.sample(steps * self.dt_s, self.dt_s, n, x)
             F = np.ascontiguousarray(F, dtype=float)
             T = np.ascontiguousarray(T, dtype=float)
             W = np.ascontiguousarray(W, dtype=float)
             self._last_force = F[-1]
             self._last_wind = W[-1]
         else:
-            if self._zero3.shape[0] != n:
-                self._zero3 = np.zeros((n, 3))
-            F = T = W = self._zero3
-        if self._nz_in_i + n > self._nz_in.shape[0]:
+            F = self._zero3
+            if F.shape[0] != n:
+                F = self._zero3 = np.zeros((n, 3))
+            T = W = F
+        i_in = self._nz_in_i
+        if i_in + n > self._nz_in.shape[0]:
             blk = self._rng_inner.standard_normal((max(self._blk, n), 6))
             blk[:, 0:3] *= self._sig_gyro
             blk[:, 0:3] += self._gyro_bias
             blk[:, 3:6] *= self._sig_att
             self._nz_in = blk
-            self._nz_in_i = 0
+            i_in = 0
+        self._nz_in_i = i_in + n
+        i_out = self._nz_out_i
+        nz_out = self._nz_out
         if do_outer:
-            if self._nz_out_i >= self._nz_out.shape[0]:
-                self._nz_out = self._rng_outer.standard_normal((self._blk, 12))
-                self._nz_out_i = 0
-            nz_out = self._nz_out[self._nz_out_i]
-            self._nz_out_i += 1
+            if i_out >= nz_out.shape[0]:
+                nz_out = self._nz_out = self._rng_outer.standard_normal((self._blk, 12))
+                i_out = 0
+            self._nz_out_i = i_out + 1
+        elif nz_out.shape[0] == 0:
+            nz_out = self._nz_dummy
+            i_out = 0
         else:
-            nz_out = self._nz_out[0] if self._nz_out.shape[0] else np.zeros(12)
+            i_out = 0
         self._phys_landed = _control_period(
-            x, self._pp, n, self._steps, do_outer, F, T, W, self._nz_in, self._nz_in_i, nz_out, *self._static_args
+            x, self._pp, n, steps, do_outer, F, T, W, self._nz_in, i_in, nz_out, i_out, *self._static_args
         )
-        self._nz_in_i += n
         if do_outer and self._directive.kind == "position":
-            self.commander.report_thrust(float(self._ob[OB_THRUST]))
+            self.commander.report_thrust(self._ob[OB_THRUST])
 
     @property
     def position_control_failures(self) -> int:

@@ -188,16 +188,17 @@ class LandDetector:
         thrust_norm: float,
         params: ParamStore,
     ) -> bool:
-        vz_max = params.value("LNDMC_Z_VEL_MAX")
-        vxy_max = params.value("LNDMC_XY_VEL_MAX")
+        pv = params.values
+        vz_max = pv["LNDMC_Z_VEL_MAX"]
+        vxy_max = pv["LNDMC_XY_VEL_MAX"]
         if not armed:
             # disarmed: on the ground unless clearly falling
             self.landed = abs(float(vel_ned_m_s[2])) < 2.0 * vz_max
             self._since_us = t_us if self.landed else None
             return self.landed
-        thr_min = params.value("MPC_THR_MIN")
-        hover = params.value("MPC_THR_HOVER")
-        low = thrust_norm <= thr_min + (hover - thr_min) * params.value("LNDMC_LOW_T_THR")
+        thr_min = pv["MPC_THR_MIN"]
+        hover = pv["MPC_THR_HOVER"]
+        low = thrust_norm <= thr_min + (hover - thr_min) * pv["LNDMC_LOW_T_THR"]
         still = (
             abs(float(vel_ned_m_s[2])) < vz_max
             and math.hypot(float(vel_ned_m_s[0]), float(vel_ned_m_s[1])) < vxy_max
@@ -284,9 +285,11 @@ class Commander:
         self.events.append((self.t_us, text))
 
     def offboard_fresh(self, t_us: int) -> bool:
-        if self.offboard is None:
+        """A valid offboard setpoint arrived within the last COM_OF_LOSS_T (sim time)."""
+        sp = self.offboard
+        if sp is None:
             return False
-        return (t_us - self.offboard.t_us) <= self.params.value("COM_OF_LOSS_T") * 1e6
+        return (t_us - sp.t_us) <= self.params.values["COM_OF_LOSS_T"] * 1e6
 
     # ---------------------------------------------------------------------------------------- commands
 
@@ -549,7 +552,7 @@ class Commander:
                     yaw_rad=sp.yaw_rad,
                     yawspeed_rad_s=sp.yawspeed_rad_s,
                 )
-                return self._ground_idle_or_takeoff(t_us, d, self._wants_climb(d))
+                return self._ground_idle_or_takeoff(t_us, d, self._flying or self._wants_climb(d))
             self._flying = True
             self._ramp_start_us = None
             if sp.kind == "attitude":

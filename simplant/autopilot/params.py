@@ -155,6 +155,11 @@ class ParamStore:
         except KeyError:
             raise UnknownParamError(name) from None
 
+    @property
+    def values(self) -> Mapping[str, float]:
+        """Live read-only view name -> float value (fast access for the control loops; do not mutate)."""
+        return self._values
+
     def set(self, name: str, value: float) -> ParamValue:
         old = self.get(name)
         try:

@@ -55,6 +55,7 @@ __all__ = [
     "desaturate_px4",
     "limit_tilt",
     "mix_px4",
+    "mix_px4_ws",
     "position_control",
     "quat_from_two_vectors",
     "rate_control",
@@ -501,11 +502,17 @@ def mix_px4(mix: np.ndarray, torque_norm: np.ndarray, thrust_norm: float, out_f:
     first (thrust only ever reduced, then roll and pitch reduced if they alone do not fit), yaw added last
     and reduced to fit (with 15 % headroom above full, then thrust reduced).  ``out_f`` (n,) gets normalized
     rotor thrusts, clipped to [0, 1]."""
+    mix_px4_ws(mix, torque_norm, thrust_norm, out_f, np.empty((4, mix.shape[0])))
+
+
+@njit(cache=True)
+def mix_px4_ws(mix: np.ndarray, torque_norm: np.ndarray, thrust_norm: float, out_f: np.ndarray, ws: np.ndarray) -> None:
+    """:func:`mix_px4` with a caller-owned (4, n) scratch array (no allocation)."""
     n = mix.shape[0]
-    d_t = np.empty(n)
-    d_r = np.empty(n)
-    d_p = np.empty(n)
-    d_y = np.empty(n)
+    d_t = ws[0]
+    d_r = ws[1]
+    d_p = ws[2]
+    d_y = ws[3]
     for i in range(n):
         d_r[i] = mix[i, 0] * torque_norm[0]
         d_p[i] = mix[i, 1] * torque_norm[1]
