@@ -94,7 +94,8 @@ def test_any_valid_mode_switch_accepted_while_disarmed(profile):
         assert (core.main_mode, core.sub_mode) == mode
         assert core.custom_mode == custom_mode(*mode)
     assert core.set_mode(42, 0) == mav.MAV_RESULT_DENIED
-    assert core.set_mode(4, 99) == mav.MAV_RESULT_DENIED
+    assert core.set_mode(4, 99) == mav.MAV_RESULT_TEMPORARILY_REJECTED  # PX4: "Unsupported auto mode"
+    assert (core.main_mode, core.sub_mode) == AUTO_RTL
 
 
 # --------------------------------------------------------------------------------------------- arming
@@ -137,7 +138,7 @@ def test_force_arm_bypasses_preflight_delay(profile):
 
 def test_disarm_in_flight_denied_unless_forced(profile):
     core = in_offboard_flight(profile)
-    assert core.disarm() == mav.MAV_RESULT_DENIED
+    assert core.disarm() == mav.MAV_RESULT_TEMPORARILY_REJECTED  # "Disarming denied: not landed"
     assert core.armed
     assert core.disarm(force=True) == mav.MAV_RESULT_ACCEPTED
     assert not core.armed

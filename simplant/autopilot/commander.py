@@ -14,7 +14,10 @@ What it emulates (PX4 v1.17, as measured on SITL where noted in issue 3):
   preflight-check delay after boot (sim time; real PX4 SITL refuses arming for about 2 s after boot
   while its checks settle; param free here), in OFFBOARD without a fresh setpoint, in a manual mode, in
   AUTO_LAND / AUTO_RTL (PX4 prevents arming in those).  ``force`` (21196) bypasses every check.
-  Disarming in flight without force is DENIED.
+  Disarming in flight without force is refused too (TEMPORARILY_REJECTED, "Disarming denied: not
+  landed", as PX4's commander answers every denied arm/disarm transition).
+* DO_SET_MODE: an unsupported AUTO sub mode is TEMPORARILY_REJECTED (PX4: "Unsupported auto mode"); AUTO
+  without a sub mode means Mission; an unknown main mode is DENIED (PX4 acks it ACCEPTED and ignores it).
 * offboard loss: armed in OFFBOARD and no valid setpoint for more than ``COM_OF_LOSS_T`` -> failsafe
   action ``COM_OBL_RC_ACT`` (0 Position, 1 Altitude, 2 Manual -> with no RC, PX4 falls back to Return;
   3 Return, 4 Land, 5 Hold, 6 Terminate, 7 Disarm).  The user's mode stays OFFBOARD (heartbeat reports the
@@ -336,7 +339,7 @@ class Commander:
             return MAV_RESULT_ACCEPTED
         if not force and not self.land_detector.landed:
             self._event("Disarming denied: not landed")
-            return MAV_RESULT_DENIED
+            return MAV_RESULT_TEMPORARILY_REJECTED  # PX4 answers every denied (dis)arming so
         self._do_disarm(f"Disarmed by {reason}")
         return MAV_RESULT_ACCEPTED
 
@@ -354,16 +357,16 @@ class Commander:
         main_mode = int(main_mode)
         sub_mode = int(sub_mode)
         if main_mode == MAIN_AUTO:
-            if sub_mode not in _VALID_AUTO_SUBS:
-                return MAV_RESULT_DENIED
-            if sub_mode == SUB_AUTO_READY:
-                sub_mode = SUB_AUTO_LOITER
+            if sub_mode == 0:
+                sub_mode = SUB_AUTO_MISSION  # PX4: AUTO without a sub mode is Mission
+            if sub_mode not in _VALID_AUTO_SUBS or sub_mode == SUB_AUTO_READY:
+                self._event("Unsupported auto mode")
+                return MAV_RESULT_TEMPORARILY_REJECTED  # PX4: TRANSITION_DENIED
         elif main_mode in _MANUAL_MAINS or main_mode == MAIN_OFFBOARD:
-            if main_mode == MAIN_POSCTL and sub_mode not in (0, 1):
-                return MAV_RESULT_DENIED
-            if main_mode != MAIN_POSCTL:
+            if main_mode != MAIN_POSCTL or sub_mode not in (0, 1):
                 sub_mode = 0
         else:
+            # PX4 acks an unknown main mode ACCEPTED and changes nothing; we refuse it explicitly
             return MAV_RESULT_DENIED
         mode = (main_mode, sub_mode)
         if self.armed:
