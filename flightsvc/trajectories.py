@@ -36,9 +36,8 @@ from typing import Any
 
 import numpy as np
 
-from firmware_profiles.frames import R_enu2ned
+from firmware_profiles.frames import R_enu2ned, wrap_pi
 
-from .control._util import wrap_pi
 from .control.base import Reference
 
 __all__ = ["TRAJECTORIES", "Trajectory", "TrajectoryError", "list_trajectories", "make_trajectory",

@@ -1,28 +1,10 @@
-"""Small float helpers shared by the controllers (NaN-preserving, plain Python floats for speed)."""
+"""Small helpers shared by the controllers."""
 
 from __future__ import annotations
 
 import math
 from collections.abc import Mapping
 from typing import Any
-
-
-def clip(x: float, lo: float, hi: float) -> float:
-    """Clip that keeps NaN as NaN (the builtins ``min``/``max`` may silently drop it)."""
-    if x != x:
-        return x
-    return lo if x < lo else hi if x > hi else x
-
-
-def wrap_pi(a: float) -> float:
-    """Wrap to [-pi, pi) (NaN stays NaN)."""
-    if not math.isfinite(a):
-        return a
-    return (a + math.pi) % (2.0 * math.pi) - math.pi
-
-
-def finite(*xs: float) -> bool:
-    return all(math.isfinite(x) for x in xs)
 
 
 def jsonable(d: Mapping[str, Any]) -> dict[str, Any]:
