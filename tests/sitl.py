@@ -25,6 +25,7 @@ Usage::
 from __future__ import annotations
 
 import os
+import random
 import signal
 import socket
 import subprocess
@@ -45,9 +46,19 @@ class SimplantError(RuntimeError):
 
 
 def free_udp_port(host: str = "127.0.0.1") -> int:
-    with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as s:
-        s.bind((host, 0))
-        return s.getsockname()[1]
+    """A UDP port free now, chosen below the kernel's ephemeral range (32768-60999), so that no later
+    ``bind(port 0)`` of another process (a vehicle's own port, say) can be handed the same number before
+    our client binds it."""
+    rng = random.SystemRandom()
+    for _ in range(200):
+        port = rng.randrange(20000, 32000)
+        with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as s:
+            try:
+                s.bind((host, port))
+            except OSError:
+                continue
+            return port
+    raise OSError("no free UDP port found in 20000-32000")
 
 
 def _parse_ready(line: str) -> dict[str, str]:
@@ -255,7 +266,9 @@ class LockstepDriver:
                 continue
             if m.get_type() == "SYSTEM_TIME" and m.time_unix_usec == 0:
                 t = m.time_boot_ms * 1000
-                if t <= self.t_us:  # a marker re-sent while the vehicle waited
+                if t <= self.t_us:  # a marker re-sent while the vehicle waits (once per wall second)
+                    if t == self.t_us and self._answered:  # our answer got lost: grant again
+                        self.conn.mav.system_time_send(0, t // 1000)
                     continue
                 self.t_us = t
                 self._answered = False
@@ -308,11 +321,14 @@ def command_long(conn: Any, command: int, *params: float, timeout_s: float = 5.0
 
 
 __all__ = [
+    "POS_ONLY_MASK",
     "LockstepDriver",
     "SimplantError",
     "SimplantProcess",
     "command_long",
     "free_udp_port",
+    "lockstep_takeoff_offboard",
+    "position_sender",
     "pymavlink_connection",
     "wait_heartbeat",
 ]

@@ -44,7 +44,7 @@ def _last(msgs: list, name: str):
 
 
 def test_offboard_refused_without_stream_and_accepted_with_one(vehicle):
-    sp, conn, drv = vehicle
+    _sp, conn, drv = vehicle
     drv.run(2.5)  # past the preflight delay, no setpoints at all
     # while disarmed any mode switch is accepted (PX4 v1.17), but arming in OFFBOARD needs a fresh stream
     assert [a.result for a in command_long(conn, SET_MODE, 1, 6, 0, n_acks=2)] == [0, 0]
@@ -67,7 +67,7 @@ def test_offboard_refused_without_stream_and_accepted_with_one(vehicle):
 
 
 def test_offboard_loss_failsafe_at_com_of_loss_t(vehicle):
-    sp, conn, drv = vehicle
+    _sp, conn, drv = vehicle
     # heartbeat every frame so the mode change is seen at the frame it happens
     assert command_long(conn, M.MAV_CMD_SET_MESSAGE_INTERVAL, M.MAVLINK_MSG_ID_HEARTBEAT, 10000)[0].result == 0
     send = lockstep_takeoff_offboard(conn, drv, z_m=-1.0, settle_s=6.0)
@@ -87,7 +87,7 @@ def test_offboard_loss_failsafe_at_com_of_loss_t(vehicle):
 
 
 def test_arming_rules_and_bad_params(vehicle):
-    sp, conn, drv = vehicle
+    _sp, conn, drv = vehicle
     # too early after boot: preflight checks not done
     assert command_long(conn, ARM, 1.0)[0].result == M.MAV_RESULT_TEMPORARILY_REJECTED
     drv.run(2.5)
@@ -102,9 +102,8 @@ def test_arming_rules_and_bad_params(vehicle):
     assert command_long(conn, ARM, 0.0)[0].result == M.MAV_RESULT_ACCEPTED  # landed: disarm ok
     assert [a.result for a in command_long(conn, SET_MODE, 1, 4, 3, n_acks=2)] == [0, 0]
     assert command_long(conn, ARM, 1.0)[0].result == M.MAV_RESULT_ACCEPTED
-    t, msgs = drv.step()
+    _, msgs = drv.step()
     hb = [m for m in msgs if m.get_type() == "HEARTBEAT"]
-    t, msgs = drv.step()
     drv.run(1.1, None, lambda t, m: hb.extend(x for x in m if x.get_type() == "HEARTBEAT"))
     assert hb and hb[-1].base_mode & M.MAV_MODE_FLAG_SAFETY_ARMED
     # DO_SET_MODE with garbage: ACCEPTED by the receiver, DENIED by the commander; mode unchanged
@@ -114,7 +113,7 @@ def test_arming_rules_and_bad_params(vehicle):
 
 
 def test_attitude_and_actuator_setpoints_are_accepted_in_offboard(vehicle):
-    sp, conn, drv = vehicle
+    _sp, conn, drv = vehicle
     send_pos = lockstep_takeoff_offboard(conn, drv, z_m=-1.0, settle_s=5.0)
     hover = {"thr": None}
     seen: list = []

@@ -320,11 +320,8 @@ class MavServer:
             return self._reject_sp(f"yaw {yaw}")
         if yaw_rate is not None and not (math.isfinite(yaw_rate) and abs(yaw_rate) <= MAX_RATE_RAD_S):
             return self._reject_sp(f"yaw_rate {yaw_rate}")
-        pos_a = np.array(pos, dtype=np.float64) if pos is not None else None
-        vel_a = np.array(vel, dtype=np.float64) if vel is not None else None
-        acc_a = np.array(acc, dtype=np.float64) if acc is not None else None
         kind = "body_ned" if frame == M.MAV_FRAME_BODY_NED else "local_ned"
-        ok = self.core.set_position_target(pos_a, vel_a, acc_a, yaw, yaw_rate, frame=kind)
+        ok = self.core.set_position_target(pos, vel, acc, yaw, yaw_rate, frame=kind)
         if not ok:
             return self._reject_sp("core refused SET_POSITION_TARGET_LOCAL_NED")
         self.counters["setpoints"] += 1

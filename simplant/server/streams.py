@@ -119,7 +119,8 @@ class Streams:
         self._refresh_active()
         self._frame_t_us = -1
         self._est: tuple | None = None
-        self._euler: np.ndarray | None = None
+        self._est_q = np.array([1.0, 0.0, 0.0, 0.0])
+        self._euler: list | None = None
         cmd = profile.plant.command
         self._raw_unit = cmd.raw_unit
         self._cmd = cmd
@@ -205,13 +206,17 @@ class Streams:
             self._euler = None
 
     def _estimate(self) -> tuple:
+        """(pos, vel, q, rates) of the core's estimate as Python lists (fast element access)."""
         if self._est is None:
-            self._est = self.core.estimate()
+            p, v, q, w = self.core.estimate()
+            self._est = (p.tolist(), v.tolist(), q.tolist(), w.tolist())
+            self._est_q = np.asarray(q, dtype=np.float64)
         return self._est
 
-    def _rpy(self) -> np.ndarray:
+    def _rpy(self) -> list:
         if self._euler is None:
-            self._euler = quat_to_euler(np.asarray(self._estimate()[2], dtype=np.float64))
+            self._estimate()
+            self._euler = quat_to_euler(self._est_q).tolist()
         return self._euler
 
     # ---------------------------------------------------------------- producers
@@ -237,9 +242,9 @@ class Streams:
         )
 
     def highres_imu(self, t_us: int) -> bytes:
-        acc, gyro = self.core.imu()
-        pos, _, q, _ = self._estimate()
-        mag = rotate_ned2frd(np.asarray(q, dtype=np.float64), _MAG_NED_GAUSS)
+        acc, gyro = (a.tolist() for a in self.core.imu())
+        pos = self._estimate()[0]
+        mag = rotate_ned2frd(self._est_q, _MAG_NED_GAUSS).tolist()
         alt = HOME_ALT_AMSL_M - float(pos[2])
         p_hpa = 1013.25 * (1.0 - 2.25577e-5 * alt) ** 5.25588
         return self.enc.encode(
@@ -254,7 +259,7 @@ class Streams:
 
     def odometry(self, t_us: int) -> bytes:
         p, v, q, w = self._estimate()
-        v_frd = rotate_ned2frd(np.asarray(q, dtype=np.float64), np.asarray(v, dtype=np.float64))
+        v_frd = rotate_ned2frd(self._est_q, np.asarray(v, dtype=np.float64)).tolist()
         return self.enc.encode(
             self._sp_odom,
             (t_us, p[0], p[1], p[2], q[0], q[1], q[2], q[3], v_frd[0], v_frd[1], v_frd[2], w[0], w[1], w[2],
@@ -264,6 +269,8 @@ class Streams:
 
     def attitude_target(self, t_us: int) -> bytes:
         q, thrust, rates = _attitude_target(self.core)
+        q = None if q is None else [float(x) for x in q]
+        rates = None if rates is None else [float(x) for x in rates]
         mask = 0
         if rates is None:
             rates = (0.0, 0.0, 0.0)

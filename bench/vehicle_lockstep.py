@@ -1,0 +1,122 @@
+"""Benchmark: `simplant serve --clock lockstep` driven by a minimal 100 Hz setpoint client over UDP.
+
+The vehicle (Crazyflie profile, 1 kHz physics, default streams) runs in its own process; this client
+waits for each frame's end-of-frame SYSTEM_TIME marker, decodes every message of the frame (simplant's
+lean codec; ``--pymavlink`` decodes with pymavlink instead) and answers with one
+SET_POSITION_TARGET_LOCAL_NED stamped with the frame time (the grant).  The vehicle is armed in OFFBOARD
+and hovers at 1 m, so the whole cascade runs.  Prints ``name: value unit`` lines, the headline last:
+
+    vehicle_lockstep_rtf: X
+"""
+
+from __future__ import annotations
+
+import argparse
+import socket
+import sys
+import time
+from pathlib import Path
+
+sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
+
+from simplant.server.codec import Encoder, RxStats, parse_datagram, spec
+from tests.sitl import SimplantProcess
+
+SP_POS = spec("SET_POSITION_TARGET_LOCAL_NED")
+SP_CMD = spec("COMMAND_LONG")
+SP_TIME = spec("SYSTEM_TIME")
+MASK = 0b110111111000
+
+
+def main() -> int:
+    ap = argparse.ArgumentParser(description=__doc__)
+    ap.add_argument("--profile", default="crazyflie21")
+    ap.add_argument("--sim-s", type=float, default=30.0, help="simulated seconds measured")
+    ap.add_argument("--pymavlink", action="store_true", help="decode telemetry with pymavlink")
+    ap.add_argument("--period-ms", type=int, default=10)
+    ap.add_argument("--profile-vehicle", default=None, metavar="FILE",
+                    help="run the vehicle under cProfile, stats written to FILE")
+    args = ap.parse_args()
+
+    sock = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+    sock.bind(("127.0.0.1", 0))
+    port = sock.getsockname()[1]
+    sock.settimeout(10.0)
+    enc = Encoder(255, 190)
+    stats = RxStats()
+    mav = None
+    if args.pymavlink:
+        from pymavlink.dialects.v20 import common
+
+        mav = common.MAVLink(None, 255, 190)
+        mav.robust_parsing = True
+
+    command = None
+    if args.profile_vehicle:
+        command = [sys.executable, "-m", "cProfile", "-o", args.profile_vehicle, "-m", "simplant"]
+    with SimplantProcess(profile=args.profile, clock="lockstep", client_port=port, command=command,
+                         extra_args=["--lockstep-period-ms", str(args.period_ms)]) as sp:
+        vehicle = ("127.0.0.1", sp.vehicle_port)
+        n_msgs = 0
+        frames = 0
+
+        def next_frame() -> int:
+            nonlocal n_msgs
+            while True:
+                data, _ = sock.recvfrom(65536)
+                if mav is not None:
+                    msgs = mav.parse_buffer(data) or []
+                    n_msgs += len(msgs)
+                    for m in msgs:
+                        if m.get_msgId() == 2 and m.time_unix_usec == 0:
+                            return m.time_boot_ms * 1000
+                else:
+                    msgs = parse_datagram(data, stats)
+                    n_msgs += len(msgs)
+                    for m in msgs:
+                        if m.msgid == 2 and m.f.time_unix_usec == 0:
+                            return m.f.time_boot_ms * 1000
+
+        def setpoint(t_us: int) -> None:
+            sock.sendto(enc.encode(SP_POS, (t_us // 1000, 0.0, 0.0, -1.0, 0, 0, 0, 0, 0, 0, 0, 0, MASK, 1, 1, 1)),
+                        vehicle)
+
+        def command(cmd: int, *p: float) -> None:
+            pp = [*p, 0, 0, 0, 0, 0, 0, 0][:7]
+            sock.sendto(enc.encode(SP_CMD, (*pp, cmd, 1, 1, 0)), vehicle)
+
+        # boot: stream setpoints, OFFBOARD, arm after the preflight delay, climb
+        t = next_frame()
+        t_arm = None
+        while t < 5_000_000:
+            if t >= 2_500_000 and t_arm is None:
+                command(176, 1, 6, 0)
+                command(400, 1)
+                t_arm = t
+            setpoint(t)
+            t = next_frame()
+        n_msgs = 0
+        t0_sim = t
+        w0 = time.perf_counter()
+        c0 = time.process_time()
+        while t - t0_sim < args.sim_s * 1e6:
+            setpoint(t)
+            t = next_frame()
+            frames += 1
+        wall = time.perf_counter() - w0
+        cpu = time.process_time() - c0
+        sim = (t - t0_sim) / 1e6
+    rtf = sim / wall
+    print(f"vehicle_lockstep_frames: {frames}")
+    print(f"vehicle_lockstep_sim_s: {sim:.2f} s")
+    print(f"vehicle_lockstep_wall_s: {wall:.3f} s")
+    print(f"vehicle_lockstep_msgs_per_frame: {n_msgs / max(frames, 1):.2f}")
+    print(f"vehicle_lockstep_frame_us: {wall / max(frames, 1) * 1e6:.1f} us")
+    print(f"vehicle_lockstep_client_cpu_per_frame_us: {cpu / max(frames, 1) * 1e6:.1f} us")
+    print(f"vehicle_lockstep_client: {'pymavlink' if args.pymavlink else 'simplant-codec'}")
+    print(f"vehicle_lockstep_rtf: {rtf:.1f}")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
