@@ -32,7 +32,8 @@ What it emulates (PX4 v1.17, as measured on SITL where noted in issue 3):
   on the ground the position setpoint only takes off once it asks for a climb (> 0.2 m above or an upward
   velocity), the upward speed then ramps up over ``MPC_TKO_RAMP_T``.
 * land detector: PX4's multicopter conditions (low thrust below ``MPC_THR_MIN + (MPC_THR_HOVER -
-  MPC_THR_MIN) * LNDMC_LOW_T_THR``, no vertical / horizontal movement, no rotation) held for 0.9 s (PX4's
+  MPC_THR_MIN) * LNDMC_LOW_T_THR`` or, while descending at the land speed, no vertical movement any more
+  (PX4's hit_ground), no vertical / horizontal movement, no rotation) held for 0.9 s (PX4's
   ground contact 0.35 s + maybe landed 0.25 s + landed 0.3 s); leaving the ground clears it at once.
 """
 
@@ -190,7 +191,11 @@ class LandDetector:
         rates_frd_rad_s: Sequence[float],
         thrust_norm: float,
         params: ParamStore,
+        in_descend: bool = False,
     ) -> bool:
+        """``in_descend``: the controller is commanding a descent at about MPC_LAND_SPEED (PX4's
+        ``_in_descend``): then hitting the ground (no vertical movement) counts as ground contact even
+        before the thrust has dropped."""
         pv = params.values
         vz_max = pv["LNDMC_Z_VEL_MAX"]
         vxy_max = pv["LNDMC_XY_VEL_MAX"]
@@ -202,8 +207,11 @@ class LandDetector:
         thr_min = pv["MPC_THR_MIN"]
         hover = pv["MPC_THR_HOVER"]
         low = thrust_norm <= thr_min + (hover - thr_min) * pv["LNDMC_LOW_T_THR"]
+        vz = abs(float(vel_ned_m_s[2]))
+        if in_descend and vz < min(0.45 * pv["MPC_LAND_SPEED"], vz_max):
+            low = True  # PX4: hit_ground = in_descend && !vertical_movement
         still = (
-            abs(float(vel_ned_m_s[2])) < vz_max
+            vz < vz_max
             and math.hypot(float(vel_ned_m_s[0]), float(vel_ned_m_s[1])) < vxy_max
             and math.sqrt(float(rates_frd_rad_s[0]) ** 2 + float(rates_frd_rad_s[1]) ** 2 + float(rates_frd_rad_s[2]) ** 2)
             < self.ROT_MAX_RAD_S
@@ -254,6 +262,7 @@ class Commander:
         self._rtl_phase = 0
         self._rtl_alt_m = 0.0
         self._last_thrust = 0.0
+        self._in_descend = False
 
     # ------------------------------------------------------------------------------------------- state
 
@@ -420,7 +429,9 @@ class Commander:
         self._vel = vel_ned_m_s
         self._yaw = yaw_rad
         p = self.params
-        landed = self.land_detector.update(t_us, self.armed, vel_ned_m_s, rates_frd_rad_s, self._last_thrust, p)
+        landed = self.land_detector.update(
+            t_us, self.armed, vel_ned_m_s, rates_frd_rad_s, self._last_thrust, p, self._in_descend
+        )
 
         if self.armed:
             if not landed:
@@ -454,6 +465,9 @@ class Commander:
                 self._event("Failsafe: offboard regained, back to Offboard")
 
         d = self._directive(t_us)
+        self._in_descend = bool(
+            d.kind == "position" and d.vel_ned_m_s is not None and d.vel_ned_m_s[2] >= 0.9 * p.values["MPC_LAND_SPEED"]
+        )
         if d.kind == "position":
             pass
         elif d.kind in ("attitude", "rates"):
