@@ -9,6 +9,7 @@ import subprocess
 import sys
 from pathlib import Path
 
+import numpy as np
 import pytest
 
 from flightsvc.analysis import METRIC_KEYS
@@ -111,3 +112,31 @@ def test_progress_bar() -> None:
     progress_bar(4, 4, "done", stream=s)
     text = s.getvalue()
     assert "1/4" in text and "4/4" in text and text.endswith("\n") and "#" * 30 in text
+
+
+@pytest.mark.sitl
+def test_compare_two_short_real_flights(tmp_path: Path) -> None:
+    """Fly the PX4 baseline and LQI for 3 s of the Crazyflie circle on the real stack, then compare."""
+    logs = {}
+    for ctrl in ("px4", "lqi"):
+        log = tmp_path / f"{ctrl}.mcap"
+        r = subprocess.run(
+            [sys.executable, "-m", "flightsvc", "fly", "--profile", "crazyflie21", "--controller", ctrl,
+             "--trajectory", "circle", "--duration", "3", "--log", str(log)],
+            capture_output=True, text=True, timeout=240,
+        )
+        assert r.returncode == 0, r.stderr[-2000:]
+        logs[ctrl] = log
+    res = compare([logs["lqi"]], baseline=logs["px4"], out_dir=tmp_path / "cmp", progress=False)
+    for run in res.runs:
+        m = run.metrics
+        assert not run.error and m["completed"] is True and not m["truncated"]
+        assert m["duration_s"] == pytest.approx(3.0, abs=0.05)
+        assert 0.0 < m["rmse_3d_m"] < 0.15 and m["max_err_m"] < 0.3  # a 0.5 m circle, tracked to cm
+        assert m["step_p50_us"] is not None and 0 < m["step_p50_us"] <= m["step_p99_us"]
+        assert m["position_source"] == "vehicle"
+        assert run.log is not None and run.log.actuators is not None
+        u = run.log.actuators["u_norm"]
+        assert 0.3 < float(np.median(u)) < 0.9  # Crazyflie hovers near 60 % command
+    assert res.ratio(res.runs[1], "rmse_3d_m") is not None
+    assert (tmp_path / "cmp" / "compare.html").read_text().count("data:image/png;base64,") == 5

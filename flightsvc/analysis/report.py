@@ -180,6 +180,24 @@ def _seg(run: Run, segment: str) -> tuple[int, int]:
     return run.log.segment(segment)
 
 
+def _own_reference(runs: list[Run], i: int, segment: str) -> bool:
+    """Whether run i's reference differs (> 5 mm) from the first run's, so it needs its own line."""
+    if i == 0:
+        return True
+    a, b = runs[0], runs[i]
+    assert a.log is not None and b.log is not None and a.log.reference is not None and b.log.reference is not None
+    ra = a.log.reference.window(*_seg(a, segment))
+    rb = b.log.reference.window(*_seg(b, segment))
+    if len(ra) == 0 or len(rb) == 0:
+        return True
+    ta, tb = ra.t_us - ra.t_us[0], rb.t_us - rb.t_us[0]
+    from .metrics import interp_onto
+
+    d = interp_onto(ta, ra["pos_ned_m"], tb) - rb["pos_ned_m"]
+    d = d[np.all(np.isfinite(d), axis=1)]
+    return len(d) == 0 or float(np.max(np.abs(d))) > 0.005
+
+
 def _nea(pos_ned_m: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """North, east, altitude (= -down)."""
     return pos_ned_m[:, 0], pos_ned_m[:, 1], -pos_ned_m[:, 2]
@@ -188,15 +206,16 @@ def _nea(pos_ned_m: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
 def _plot_paths_3d(runs: list[Run], segment: str, path: Path) -> None:
     fig = _fig(7.5, 6.5)
     ax = fig.add_subplot(projection="3d")
-    ref_drawn = False
     for i, r in enumerate(runs):
         assert r.log is not None and r.log.position is not None and r.log.reference is not None
         t0, t1 = _seg(r, segment)
-        if not ref_drawn:
+        if _own_reference(runs, i, segment):
             ref = r.log.reference.window(t0, t1)["pos_ned_m"]
             n, e, a = _nea(ref)
-            ax.plot(n, e, a, "k--", lw=1.5, label="reference")
-            ref_drawn = True
+            if i == 0:
+                ax.plot(n, e, a, "k--", lw=1.5, label="reference")
+            else:
+                ax.plot(n, e, a, "--", color=_COLORS[i % len(_COLORS)], lw=0.8, alpha=0.7, label=f"{r.label} reference")
         p = r.log.position.window(t0, t1)["pos_ned_m"]
         n, e, a = _nea(p)
         ax.plot(n, e, a, color=_COLORS[i % len(_COLORS)], lw=1.2, label=r.label)
@@ -218,32 +237,33 @@ def _plot_paths_3d(runs: list[Run], segment: str, path: Path) -> None:
 
 
 def _plot_position_error(runs: list[Run], segment: str, path: Path) -> None:
-    fig = _fig(11, 8)
+    fig = _fig(11, 8.5)
     axes = fig.subplots(3, 2, sharex=True)
     names = ["north x [m]", "east y [m]", "altitude -z [m]"]
     enames = ["error x [m]", "error y [m]", "error z [m]"]
     sign = np.array([1.0, 1.0, -1.0])
-    ref_drawn = False
     for i, r in enumerate(runs):
         assert r.log is not None and r.log.position is not None and r.log.reference is not None
         t0, t1 = _seg(r, segment)
         ref = r.log.reference.window(t0, t1)
+        own_ref = _own_reference(runs, i, segment)
         pos = r.log.position.window(t0, t1)
         c = _COLORS[i % len(_COLORS)]
         from .metrics import tracking_errors
 
         te = tracking_errors(ref.t_us, ref["pos_ned_m"], r.log.position.t_us, r.log.position["pos_ned_m"])
         for j in range(3):
-            if not ref_drawn:
-                axes[j, 0].plot((ref.t_us - t0) * 1e-6, sign[j] * ref["pos_ned_m"][:, j], "k--", lw=1.2, label="reference")
+            if own_ref:
+                rc, rl = ("k", "reference") if i == 0 else (c, f"{r.label} reference")
+                axes[j, 0].plot((ref.t_us - t0) * 1e-6, sign[j] * ref["pos_ned_m"][:, j], "--", color=rc, lw=1.2 if i == 0 else 0.8, label=rl)
             axes[j, 0].plot((pos.t_us - t0) * 1e-6, sign[j] * pos["pos_ned_m"][:, j], color=c, lw=1.0, label=r.label)
             axes[j, 1].plot((te.t_us - t0) * 1e-6, sign[j] * te.err_ned_m[:, j], color=c, lw=1.0, label=r.label)
             axes[j, 0].set_ylabel(names[j])
             axes[j, 1].set_ylabel(enames[j] + (" (up +)" if j == 2 else ""))
-        ref_drawn = True
     for ax in axes.flat:
         ax.grid(True, alpha=0.3)
-    axes[0, 0].legend(fontsize=8)
+    handles, labels = axes[0, 0].get_legend_handles_labels()
+    fig.legend(handles, labels, loc="outside lower center", ncol=4, fontsize=8)
     axes[0, 0].set_title("position vs reference")
     axes[0, 1].set_title("error = flown - reference (reference time base)")
     axes[2, 0].set_xlabel("time since segment start [s]")
@@ -373,8 +393,6 @@ def _plot_step_hist(runs: list[Run], segment: str, path: Path) -> None:
 
             ax.set_xscale("log")
             ax.xaxis.set_major_formatter(ScalarFormatter())
-            ax.xaxis.set_minor_formatter(ScalarFormatter())
-            ax.tick_params(axis="x", which="minor", labelsize=7)
     if not any_data:
         ax.text(0.5, 0.5, "no controller step times in these logs", ha="center", va="center", transform=ax.transAxes)
     ax.set_xlabel("controller step time [us]")

@@ -197,24 +197,41 @@ def _mavlink_attitude(topics: dict[str, Series]) -> Series | None:
     return None
 
 
-def _mavlink_actuators(topics: dict[str, Series]) -> Series | None:
+def _raw_to_norm(profile: object) -> Any:
+    """The profile's raw-command -> [0, 1] map, when its raw range is an integer command (not 0-1)."""
+    if not isinstance(profile, str) or not profile:
+        return None
+    try:
+        from firmware_profiles import load_profile
+
+        cmd = load_profile(profile).plant.command
+    except Exception:
+        return None
+    return cmd.raw_to_normalized if cmd.raw_max - cmd.raw_min >= 100 else None
+
+
+def _mavlink_actuators(topics: dict[str, Series], profile: object) -> Series | None:
     s = topics.get("/mavlink/ACTUATOR_OUTPUT_STATUS")
     if s is not None and "actuator" in s:
         u = s["actuator"]
         active = s.get("active")
-        if active is not None and np.all(np.isfinite(active)):
-            n = int(np.max(active)) if len(active) else u.shape[1]
-            n = max(1, min(n, u.shape[1])) if n > 0 else u.shape[1]
-            u = u[:, :n]
+        if active is not None and len(active) and np.all(np.isfinite(active)) and np.max(active) > 0:
+            u = u[:, : max(1, min(int(np.max(active)), u.shape[1]))]
         return Series(s.t_us, {"u_norm": u})
     s = topics.get("/mavlink/SERVO_OUTPUT_RAW")
     if s is not None:
         cols = [s[f"servo{i}_raw"] for i in range(1, 17) if f"servo{i}_raw" in s]
         if cols:
-            pwm = np.column_stack(cols)
-            used = np.nanmax(pwm, axis=0) > 0
-            pwm = pwm[:, used] if np.any(used) else pwm
-            return Series(s.t_us, {"u_norm": np.clip((pwm - 1000.0) / 1000.0, 0.0, 1.0)})
+            raw = np.column_stack(cols)
+            used = np.nanmax(raw, axis=0) > 0
+            if not np.any(used):
+                return None
+            raw = raw[:, used]
+            to_norm = _raw_to_norm(profile)
+            if to_norm is not None:  # the profile's raw command (e.g. Crazyflie 0-65535)
+                return Series(s.t_us, {"u_norm": np.asarray(to_norm(raw), dtype=np.float64)})
+            if 800.0 <= np.nanmax(raw) <= 2500.0:  # PWM microseconds
+                return Series(s.t_us, {"u_norm": np.clip((raw - 1000.0) / 1000.0, 0.0, 1.0)})
     return None
 
 
@@ -283,12 +300,12 @@ def read_log(src: str | os.PathLike[str] | IO[bytes] | bytes, position_source: s
     else:
         attitude = _mavlink_attitude(topics)
 
-    actuators = _mavlink_actuators(topics)
+    md = _decode_metadata(raw.metadata.get("run", {}))
+    actuators = _mavlink_actuators(topics, md.get("profile"))
     sp = topics.get("/setpoint")
     if actuators is None and sp is not None and "u_norm" in sp:
         actuators = Series(sp.t_us, {"u_norm": sp["u_norm"]})
 
-    md = _decode_metadata(raw.metadata.get("run", {}))
     return FlightLog(
         source="mcap",
         path=_name(src) if isinstance(src, str | os.PathLike) else "",
