@@ -454,3 +454,28 @@ def test_flies_simplant_physics(profile_name):
         r = rmse(np.array(errs))
         print(f"simplant {profile_name} {name} spiral: rmse_3d {r:.4f} m")
         assert r < bound, name
+
+
+@pytest.mark.parametrize("name", THRUST_TORQUE)
+def test_yaw_rate_feedforward_sign(name):
+    """A clockwise (positive NED) yaw-rate reference at zero yaw error gives a positive FRD yaw torque."""
+    c = make_controller(name, VEH)
+    st = VehicleState.hover_at([0.0, 0.0, -1.0])
+    ref = Reference(0, np.array([0.0, 0.0, -1.0]), np.zeros(3), np.zeros(3), 0.0, 0.5)
+    c.reset(st, ref)
+    assert c.step(st, ref, 0.01).torque_frd_nm[2] > 0.0
+
+
+@pytest.mark.parametrize("name,bound_m", [("pid", 0.1), ("lqr", 0.5), ("lqi", 0.35)])
+def test_cbf_helix_with_changing_yaw(name, bound_m):
+    """The CBF paper's helix (2 m/s, psi = sin(cos 0.5t)): heading-frame errors keep tracking while the
+    yaw swings by 1.7 rad; measured rmse_3d pid 0.049, lqr 0.24, lqi 0.17 m; yaw error < 0.08 rad."""
+    traj = make_trajectory("cbf_helix", [0.0, 0.0, -1.0])
+    e, ok, xs = fly(make_controller(name, VEH), traj.sample, traj.duration_s, _x0(), tau_s=0.05)
+    assert ok
+    assert rmse(e) < bound_m
+    from firmware_profiles.frames import yaw_from_quat
+
+    yaw_err = [abs(math.remainder(yaw_from_quat(x[6:10]) - traj.sample(k * 0.01).yaw_rad, 2 * math.pi))
+               for k, x in enumerate(xs)]
+    assert max(yaw_err) < 0.15
