@@ -14,6 +14,19 @@ One ``advance(dt_us)`` runs, for each position-control period (``profile.autopil
 Determinism: every noise stream comes from ``numpy.random.SeedSequence(seed)``; the same seed and the same
 sequence of calls give bit-identical states and estimates.  ``speed`` is only stored for the server's
 pacing: every timeout here (COM_OF_LOSS_T, auto-disarm, ...) is in simulation time.
+
+Sensors and estimation.  The telemetry estimate (:meth:`VehicleCore.estimate`) is the truth plus the
+profile's white noise, one sample per ``advance``.  The onboard loops use: for the position controller a
+fresh noisy sample each period (PX4's EKF output stand-in), for the rate loops the noisy gyro low-passed
+like PX4 (``IMU_GYRO_CUTOFF``, D term on ``IMU_DGYRO_CUTOFF``; the Crazyflie's 80 Hz gyro LPF), and for the
+attitude loops a complementary filter on the gyro and the noisy attitude (:data:`ATT_ESTIMATOR_GAIN_1_S`).
+The commander sees the previous period's estimate (it runs beside the controllers, as in PX4).
+
+Thrust units.  PX4 profiles: the cascade's collective thrust and the offboard attitude/rates thrust are
+PX4's normalized thrust, allocated per rotor and turned into motor commands through ``THR_MDL_FAC``.
+Crazyflie: the internal position loop's (force-linear, ``MPC_THR_HOVER``) thrust goes through
+``THR_MDL_FAC`` to the 16-bit thrust command; an offboard SET_ATTITUDE_TARGET thrust is the 16-bit thrust
+command / 65535 directly (issue 3), fed to the Crazyflie PID and power distribution.
 """
 
 from __future__ import annotations
