@@ -34,19 +34,22 @@ __all__ = [
 ]
 
 
-def load(src: str | os.PathLike[str] | IO[bytes], position_source: str = "auto") -> FlightLog:
-    """Read an MCAP or ULog file; ``position_source`` applies to MCAP logs (see telemetry.reader)."""
-    if position_source != "auto":
+def load(src: str | os.PathLike[str] | IO[bytes], position_source: str = "auto", all_topics: bool = False) -> FlightLog:
+    """Read an MCAP or ULog file for analysis; ``position_source`` applies to MCAP logs (see
+    telemetry.reader.read_log), ``all_topics`` too (default: only the topics analysis needs)."""
+    if _head(src).startswith(b"\x89MCAP"):
         from flightsvc.telemetry.reader import read_log
 
-        head = _head(src)
-        if head.startswith(b"\x89MCAP"):
-            return read_log(src, position_source=position_source)
+        return read_log(src, position_source=position_source, all_topics=all_topics)
     return load_flight_log(src)
 
 
 def _head(src: str | os.PathLike[str] | IO[bytes]) -> bytes:
     if isinstance(src, str | os.PathLike):
+        if not os.path.exists(src):
+            raise LogFormatError(f"{src}: no such file")
+        if os.path.isdir(src):
+            raise LogFormatError(f"{src}: is a directory, not a log file")
         try:
             with open(src, "rb") as f:
                 return f.read(8)

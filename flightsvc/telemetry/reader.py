@@ -24,7 +24,7 @@ import orjson
 from firmware_profiles.frames import euler_to_quat
 from flightsvc.analysis.flightlog import Event, FlightLog, LogFormatError, Series
 
-__all__ = ["McapMessage", "iter_messages", "read_log", "read_raw"]
+__all__ = ["ANALYSIS_TOPICS", "POSITION_SOURCES", "McapMessage", "iter_messages", "read_log", "read_raw"]
 
 MAGIC = b"\x89MCAP0\r\n"
 _OP_HEADER, _OP_FOOTER, _OP_SCHEMA, _OP_CHANNEL, _OP_MESSAGE, _OP_CHUNK = 0x01, 0x02, 0x03, 0x04, 0x05, 0x06
@@ -73,7 +73,8 @@ def _decompress(compression: str, data: memoryview, size: int) -> bytes:
 
 
 class _Scanner:
-    def __init__(self) -> None:
+    def __init__(self, topics: frozenset[str] | None = None) -> None:
+        self.wanted = topics
         self.channels: dict[int, tuple[str, str]] = {}  # id -> (topic, message_encoding)
         self.messages: list[McapMessage] = []
         self.metadata: dict[str, dict[str, str]] = {}
@@ -98,7 +99,8 @@ class _Scanner:
                 (cid,) = _U16.unpack_from(buf, body)
                 topic, p = _string(buf, body + 4)
                 enc, _ = _string(buf, p)
-                self.channels[cid] = (topic, enc)
+                if self.wanted is None or topic in self.wanted:
+                    self.channels[cid] = (topic, enc)
             elif op == _OP_CHUNK and not in_chunk:
                 try:
                     _t0, _t1, usize, crc = _CHUNK.unpack_from(buf, body)
@@ -148,12 +150,13 @@ def _load_bytes(src: str | os.PathLike[str] | IO[bytes] | bytes) -> bytes:
         src.seek(pos)
 
 
-def read_raw(src: str | os.PathLike[str] | IO[bytes] | bytes) -> _Raw:
-    """All messages (in file order) and metadata records of an MCAP file, complete or truncated."""
+def read_raw(src: str | os.PathLike[str] | IO[bytes] | bytes, topics: frozenset[str] | None = None) -> _Raw:
+    """All messages (in file order; only ``topics`` when given) and metadata records of an MCAP file,
+    complete or truncated."""
     data = _load_bytes(src)
     if not data.startswith(MAGIC):
         raise LogFormatError(f"{_name(src)}: not an MCAP file (bad magic)")
-    sc = _Scanner()
+    sc = _Scanner(topics)
     buf = memoryview(data)
     sc.records(buf, len(MAGIC), len(buf), in_chunk=False)
     return _Raw(sc.messages, sc.metadata, sc.complete)
@@ -241,14 +244,37 @@ simulator logs it), ``vehicle`` = the vehicle's own LOCAL_POSITION_NED (what a U
 is), ``estimate`` = the service's /estimate."""
 
 
-def read_log(src: str | os.PathLike[str] | IO[bytes] | bytes, position_source: str = "auto") -> FlightLog:
+ANALYSIS_TOPICS = frozenset(
+    {
+        "/reference",
+        "/estimate",
+        "/setpoint",
+        "/controller",
+        "/loop",
+        "/truth",
+        "/events",
+        "/mavlink/LOCAL_POSITION_NED",
+        "/mavlink/ATTITUDE_QUATERNION",
+        "/mavlink/ATTITUDE",
+        "/mavlink/ACTUATOR_OUTPUT_STATUS",
+        "/mavlink/SERVO_OUTPUT_RAW",
+    }
+)
+"""The topics the standard FlightLog series are built from (``read_log(..., all_topics=False)``)."""
+
+
+def read_log(
+    src: str | os.PathLike[str] | IO[bytes] | bytes, position_source: str = "auto", all_topics: bool = True
+) -> FlightLog:
     """Read one of our MCAP logs into a :class:`FlightLog` (truncated files included).
 
     ``position_source``: ``auto`` (truth, else vehicle, else estimate), or one of :data:`POSITION_SOURCES`.
+    ``all_topics=False`` decodes only :data:`ANALYSIS_TOPICS` (faster; ``FlightLog.topics`` then holds
+    only those).
     """
     if position_source != "auto" and position_source not in POSITION_SOURCES:
         raise ValueError(f"position_source must be auto or one of {POSITION_SOURCES}, got {position_source!r}")
-    raw = read_raw(src)
+    raw = read_raw(src, None if all_topics else ANALYSIS_TOPICS)
     recs: dict[str, list[dict[str, Any]]] = defaultdict(list)
     times: dict[str, list[int]] = defaultdict(list)
     pubs: dict[str, list[int]] = defaultdict(list)
