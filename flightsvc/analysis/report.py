@@ -122,18 +122,21 @@ class CompareResult:
 
     def html_table(self) -> str:
         header, rows = self._cells()
-        best: dict[str, int] = {}
+        best: dict[str, set[int]] = {}
         for k in METRIC_KEYS:
             vals = [(i, r.metrics.get(k)) for i, r in enumerate(self.runs) if not r.error]
             vals = [(i, v) for i, v in vals if isinstance(v, int | float) and not isinstance(v, bool) and math.isfinite(v)]
             if len(vals) > 1 and k in _LOWER_IS_BETTER:
-                best[k] = min(vals, key=lambda iv: iv[1])[0]
+                lo = min(v for _, v in vals)
+                winners = {i for i, v in vals if v == lo}
+                if len(winners) < len(vals):  # no highlight when all are equal
+                    best[k] = winners
         h = ["<table>", "<tr>" + "".join(f"<th>{html.escape(c)}</th>" for c in header) + "</tr>"]
         for row in rows:
             k = row[0]
             tds = [f"<td class='k'>{html.escape(k)}</td>"]
             for i, c in enumerate(row[1:]):
-                cls = " class='best'" if best.get(k) == i else ""
+                cls = " class='best'" if i in best.get(k, ()) else ""
                 tds.append(f"<td{cls}>{html.escape(c)}</td>")
             h.append("<tr>" + "".join(tds) + "</tr>")
         h.append("</table>")
