@@ -38,7 +38,14 @@ import numpy as np
 from numba import njit
 
 from firmware_profiles.allocation import effectiveness_matrix
-from firmware_profiles.frames import quat_mul, quat_to_euler, rotate_ned2frd, yaw_from_quat
+from firmware_profiles.frames import (
+    euler_to_quat,
+    quat_mul,
+    quat_to_euler,
+    rotate_frd2ned,
+    rotate_ned2frd,
+    yaw_from_quat,
+)
 from simplant.autopilot import crazyflie_pid as cf
 from simplant.autopilot import px4_control as px4
 from simplant.autopilot.commander import Commander, Directive, OffboardSetpoint
@@ -809,15 +816,15 @@ class VehicleCore:
         if frame not in ("local_ned", "body_ned"):
             return self._reject()
         if frame == "body_ned":
+            # MAV_FRAME_BODY_NED: the heading-aligned frame (yaw only) -> NED
             psi = yaw_from_quat(self._est_q)
-            c, s = math.cos(psi), math.sin(psi)
-            Rz = np.array([[c, -s, 0.0], [s, c, 0.0], [0.0, 0.0, 1.0]])
+            q_yaw = euler_to_quat(0.0, 0.0, psi)
             if pos is not None:
-                pos = self._est_pos + Rz @ pos
+                pos = self._est_pos + rotate_frd2ned(q_yaw, pos)
             if vel is not None:
-                vel = Rz @ vel
+                vel = rotate_frd2ned(q_yaw, vel)
             if acc is not None:
-                acc = Rz @ acc
+                acc = rotate_frd2ned(q_yaw, acc)
             if math.isfinite(yaw):
                 yaw = psi + yaw
         self.commander.set_offboard_setpoint(

@@ -28,7 +28,7 @@ import math
 import numpy as np
 from numba import njit
 
-from firmware_profiles.frames import GRAVITY_M_S2, quat_mul, quat_to_dcm
+from firmware_profiles.frames import GRAVITY_M_S2, dcm_to_quat, quat_mul, quat_to_dcm
 
 __all__ = [
     "PC_HOVER",
@@ -137,40 +137,6 @@ def limit_tilt(body_unit: np.ndarray, world_unit: np.ndarray, max_angle_rad: flo
 
 
 @njit(cache=True)
-def _dcm_to_quat_px4(R: np.ndarray) -> np.ndarray:
-    """matrix::Quaternion(Dcm) (Shepperd), canonical w >= 0."""
-    q = np.empty(4)
-    tr = R[0, 0] + R[1, 1] + R[2, 2]
-    if tr > 0.0:
-        s = math.sqrt(tr + 1.0) * 2.0
-        q[0] = 0.25 * s
-        q[1] = (R[2, 1] - R[1, 2]) / s
-        q[2] = (R[0, 2] - R[2, 0]) / s
-        q[3] = (R[1, 0] - R[0, 1]) / s
-    elif R[0, 0] > R[1, 1] and R[0, 0] > R[2, 2]:
-        s = math.sqrt(1.0 + R[0, 0] - R[1, 1] - R[2, 2]) * 2.0
-        q[0] = (R[2, 1] - R[1, 2]) / s
-        q[1] = 0.25 * s
-        q[2] = (R[0, 1] + R[1, 0]) / s
-        q[3] = (R[0, 2] + R[2, 0]) / s
-    elif R[1, 1] > R[2, 2]:
-        s = math.sqrt(1.0 + R[1, 1] - R[0, 0] - R[2, 2]) * 2.0
-        q[0] = (R[0, 2] - R[2, 0]) / s
-        q[1] = (R[0, 1] + R[1, 0]) / s
-        q[2] = 0.25 * s
-        q[3] = (R[1, 2] + R[2, 1]) / s
-    else:
-        s = math.sqrt(1.0 + R[2, 2] - R[0, 0] - R[1, 1]) * 2.0
-        q[0] = (R[1, 0] - R[0, 1]) / s
-        q[1] = (R[0, 2] + R[2, 0]) / s
-        q[2] = (R[1, 2] + R[2, 1]) / s
-        q[3] = 0.25 * s
-    n = math.sqrt(q[0] * q[0] + q[1] * q[1] + q[2] * q[2] + q[3] * q[3])
-    sgn = 1.0 if q[0] >= 0.0 else -1.0
-    return q * (sgn / n)
-
-
-@njit(cache=True)
 def bodyz_to_attitude(body_z_ned: np.ndarray, yaw_sp_rad: float) -> np.ndarray:
     """ControlMath::bodyzToAttitude: attitude q_frd2ned whose body z axis is ``body_z_ned`` (any length)
     with heading ``yaw_sp_rad``."""
@@ -192,7 +158,7 @@ def bodyz_to_attitude(body_z_ned: np.ndarray, yaw_sp_rad: float) -> np.ndarray:
         R[i, 0] = bx[i]
         R[i, 1] = by[i]
         R[i, 2] = bz[i]
-    return _dcm_to_quat_px4(R)
+    return dcm_to_quat(R)
 
 
 @njit(cache=True)
