@@ -52,6 +52,8 @@ class McapLogError(RuntimeError):
 
 
 def _default(obj: Any) -> Any:
+    if isinstance(obj, Mapping):
+        return dict(obj)
     if isinstance(obj, np.generic):
         return obj.item()
     if isinstance(obj, tuple | set | frozenset):
