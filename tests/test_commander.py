@@ -233,13 +233,17 @@ def test_rtl_lands_disarms_and_heartbeat_keeps_offboard(profile):
 # --------------------------------------------------------------------------------------------- auto
 
 
-def test_takeoff_hold_land_auto_disarm(profile):
+@pytest.mark.parametrize("name", ["px4_sih_quadx", "crazyflie21"])
+def test_takeoff_hold_land_auto_disarm(name):
+    profile = load_profile(name)
     core = make_core(profile, MIS_TAKEOFF_ALT=1.5)
     assert core.takeoff() == mav.MAV_RESULT_ACCEPTED
     assert (core.main_mode, core.sub_mode) == AUTO_TAKEOFF
     assert core.arm() == mav.MAV_RESULT_ACCEPTED
-    fly(core, 20.0, until=lambda c: (c.main_mode, c.sub_mode) == AUTO_LOITER)
+    t_tko = fly(core, 20.0, until=lambda c: (c.main_mode, c.sub_mode) == AUTO_LOITER)
     assert (core.main_mode, core.sub_mode) == AUTO_LOITER
+    # no faster than MPC_TKO_SPEED (after the 1 s spool-up)
+    assert t_tko >= 1.0 + 0.9 * 1.5 / core.params.value("MPC_TKO_SPEED")
     fly(core, 3.0)
     assert alt(core) == pytest.approx(1.5, abs=0.1)
     assert not core.landed
@@ -263,7 +267,6 @@ def test_takeoff_command_altitude(profile):
     fly(core, 25.0, until=lambda c: (c.main_mode, c.sub_mode) == AUTO_LOITER)
     fly(core, 3.0)
     assert alt(core) == pytest.approx(3.0, abs=0.1)
-    # climbed no faster than MPC_TKO_SPEED
     assert core.takeoff(-1.0) == mav.MAV_RESULT_DENIED
 
 
