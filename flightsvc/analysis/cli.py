@@ -78,7 +78,7 @@ def _cmd_compare(args: argparse.Namespace) -> int:
         out_dir=args.out,
         segment=args.segment,
         position_source=args.position,
-        progress=not args.no_progress,
+        progress=False if args.no_progress else None,
         plots=not args.no_plots,
     )
     if args.json:
@@ -131,7 +131,7 @@ def register(subparsers: Any) -> None:
     c.add_argument("--segment", choices=["trajectory", "all"], default="trajectory")
     c.add_argument("--position", choices=pos_choices, default="auto")
     c.add_argument("--no-plots", action="store_true", help="table only")
-    c.add_argument("--no-progress", action="store_true", help="no progress bar on stderr")
+    c.add_argument("--no-progress", action="store_true", help="no progress bar (default: shown on a terminal)")
     c.set_defaults(func=_guard("compare", _cmd_compare))
 
 

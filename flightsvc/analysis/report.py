@@ -461,19 +461,22 @@ def compare(
     *,
     segment: str = "trajectory",
     position_source: str = "auto",
-    progress: bool = True,
+    progress: bool | None = None,
     plots: bool = True,
 ) -> CompareResult:
     """Analyse every log (and the baseline), write the table, HTML page and plots into ``out_dir``.
 
     A run that cannot be analysed is reported in the table (and on stderr) and left out of the plots;
-    if the baseline or every run fails, the error is raised (:class:`FlightLogError`)."""
+    if the baseline or every run fails, the error is raised (:class:`FlightLogError`).  ``progress``:
+    a stderr progress bar over the logs (``None``: when stderr is a terminal and there are several logs)."""
     out = Path(out_dir)
     out.mkdir(parents=True, exist_ok=True)
     paths: list[tuple[str, bool]] = [(str(p), False) for p in logs]
     if baseline is not None:
         paths = [(str(baseline), True)] + [(p, False) for p, _ in paths if os.path.abspath(p) != os.path.abspath(str(baseline))]
     runs: list[Run] = []
+    if progress is None:
+        progress = sys.stderr.isatty()
     show = progress and len(paths) > 1
     labels_seen: dict[str, int] = {}
     for i, (p, is_base) in enumerate(paths):
