@@ -377,7 +377,8 @@ def _inner_steps(
     kind = int(sc[SC_KIND])
     mode = int(sp[SP_MODE])
     n = u_out.shape[0]
-    landed = st[ST_LANDED] > 0.5
+    ctrl_landed = st[ST_LANDED] > 0.5  # the land detector's verdict (rate integrators frozen)
+    on_ground = False
     q_sp = sp[SP_Q : SP_Q + 4]
     rates_sp = st[ST_RATES_SP : ST_RATES_SP + 3]
     torque = st[ST_TORQUE : ST_TORQUE + 3]
@@ -439,7 +440,7 @@ def _inner_steps(
                     gyro_prev[j] = gyro_f[j]
                     dgyro_f[j] += a_dg * (d - dgyro_f[j])
                     ang_acc[j] = dgyro_f[j]
-                px4.rate_control(gyro_f, rates_sp, ang_acc, rc, rate_int, sat_pos, sat_neg, rate_dt, landed, torque)
+                px4.rate_control(gyro_f, rates_sp, ang_acc, rc, rate_int, sat_pos, sat_neg, rate_dt, ctrl_landed, torque)
                 thrust = sp[SP_THRUST]
                 px4.mix_px4_ws(mix, torque, thrust, f_rot, mix_ws)
                 # saturation feedback for the integrators (PX4 control_allocator_status)
@@ -482,9 +483,8 @@ def _inner_steps(
                     for j in range(n):
                         u_out[j] = min(max((motors[j] - sc[SC_RAW_MIN]) / span, 0.0), 1.0)
         rb.rk4_step_ws(x, u_out, pp, forces[i], torques[i], winds[i], dt, work)
-        landed = rb.ground_contact(x, pp)
-    st[ST_LANDED] = 1.0 if landed else 0.0
-    return landed
+        on_ground = rb.ground_contact(x, pp)
+    return on_ground
 
 
 class VehicleCore:
