@@ -181,7 +181,7 @@ class FlightService:
     def __init__(self, url: str | None, profile: Any, *, clock: str = "realtime", log: str | os.PathLike[str] |
                  None = None, metadata: Mapping[str, Any] | None = None, connect_timeout_s: float = 10.0,
                  companion: CompanionSimplant | None = None, sim_options: Mapping[str, Any] | None = None,
-                 calibration: Any = None) -> None:
+                 calibration: Any = None, heartbeat_timeout_s: float | None = None) -> None:
         if clock not in ("realtime", "lockstep"):
             raise ConfigError(f"clock must be 'realtime' or 'lockstep', got {clock!r}")
         self.profile = load_profile_or_error(profile)
@@ -197,6 +197,8 @@ class FlightService:
         self._sim_options = dict(sim_options or {})
         self.companion = companion
         self.calibration = calibration
+        # a companion may stall for seconds while numba compiles its kernels on first use (no heartbeat)
+        self.heartbeat_timeout_s = heartbeat_timeout_s or (3.0 if url is not None else 15.0)
         self.vehicle: VehicleSession | None = None
         self.log: Any = None
         self.results: list[FollowResult] = []
@@ -257,7 +259,8 @@ class FlightService:
                                                wind=o.get("wind"), seed=int(o.get("seed") or 0),
                                                speed=o.get("speed"), extra_args=tuple(o.get("extra_args", ())))
             self.companion.start()
-            self.vehicle = VehicleSession(link, clock=self.clock, connect_timeout_s=self.connect_timeout_s)
+            self.vehicle = VehicleSession(link, clock=self.clock, connect_timeout_s=self.connect_timeout_s,
+                                          heartbeat_timeout_s=self.heartbeat_timeout_s)
             opener = asyncio.create_task(self.vehicle.open())
             while not opener.done():
                 await asyncio.wait({opener}, timeout=0.2)
@@ -275,7 +278,8 @@ class FlightService:
                                         f"{self.connect_timeout_s:.0f} s{': ' + fail if fail else ''}") from None
         else:
             link = make_link(self.url, MavCodec())
-            self.vehicle = VehicleSession(link, clock=self.clock, connect_timeout_s=self.connect_timeout_s)
+            self.vehicle = VehicleSession(link, clock=self.clock, connect_timeout_s=self.connect_timeout_s,
+                                          heartbeat_timeout_s=self.heartbeat_timeout_s)
             await self.vehicle.open()
         if self.log is not None:
             self.vehicle.add_tap(self._log_message)
@@ -374,7 +378,8 @@ class FlightService:
         yaw0 = float(yaw_from_quat(pos.q_frd2ned)) if pos.q_frd2ned is not None else 0.0
         traj = make_trajectory_or_error(trajectory, pos.pos_ned_m, duration_s, yaw0)
         cfg = config or RunnerConfig(rate_hz=rate_hz, duration_s=duration_s)
-        runner = ControlRunner(v, ctrl, ThrustMapping(self.profile, self.calibration), est, self.log, cfg.rate_hz)
+        runner = ControlRunner(v, ctrl, ThrustMapping(self.profile, self.calibration), est, self.log, cfg.rate_hz,
+                               cfg.pose_source)
         if self.log is not None:
             md = dict(self._run_md)
             md.update({"controller": getattr(ctrl, "name", str(controller)),

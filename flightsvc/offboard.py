@@ -86,8 +86,10 @@ class RunnerConfig:
     hold for the rest of the trajectory."""
     stream_cutoff_s: float | None = None
     """Fault injection (tests): stop sending setpoints this many trajectory seconds in, keep granting."""
-    set_odometry_rate: bool = True
-    """Ask the vehicle for ODOMETRY at the control rate (PX4's default is 30 Hz)."""
+    set_stream_rates: bool = True
+    """Ask the vehicle for the pose messages at the control rate (PX4's defaults are 30-50 Hz)."""
+    pose_source: str = "local_position"
+    """``local_position`` (LOCAL_POSITION_NED + ATTITUDE_QUATERNION) or ``odometry`` (ODOMETRY)."""
 
 
 @dataclass(frozen=True)
@@ -135,7 +137,10 @@ class ControlRunner:
     """One control step at a time; owns the estimator feed, the controller call and the setpoint."""
 
     def __init__(self, vehicle: VehicleSession, controller: Controller, mapping: ThrustMapping,
-                 estimator: Any, log: Any = None, rate_hz: float = 100.0) -> None:
+                 estimator: Any, log: Any = None, rate_hz: float = 100.0,
+                 pose_source: str = "local_position") -> None:
+        if pose_source not in ("local_position", "odometry"):
+            raise ValueError(f"pose_source must be 'local_position' or 'odometry', got {pose_source!r}")
         self.vehicle = vehicle
         self.controller = controller
         self.mapping = mapping
@@ -149,7 +154,10 @@ class ControlRunner:
         self.setpoints = 0
         self.last_setpoint_t_us: int | None = None
         self.fallbacks = 0
-        self._use_odometry = False
+        self.pose_source = pose_source
+        self._pose_dirty = True
+        self._wants_imu = getattr(estimator, "name", "") != "vehicle"
+        self._wants_command = self._wants_imu  # the pass-through ignores the control input
         self._last_ctrl_log: Mapping[str, Any] = {}
         if controller.command_kind == ThrustTorques.kind and not vehicle.is_simplant:
             raise UnsupportedCommandKind(
@@ -159,25 +167,37 @@ class ControlRunner:
 
     # -- estimator feed (a session tap: runs synchronously for every message) ---------------------
     def on_message(self, msg: Any, t_us: int | None) -> None:
+        """Feed the estimator.  Pose source ``local_position``: LOCAL_POSITION_NED + ATTITUDE_QUATERNION
+        (small messages, both asked at the control rate); they are paired at the next tick, so the order
+        in which a frame's messages arrive does not matter.  ``odometry``: ODOMETRY as it arrives."""
         name = msg.get_type()
-        if name == "ODOMETRY":
-            self._use_odometry = True
-            p = odometry_to_position(msg)
-            if p is not None and p.q_frd2ned is not None:
-                self.estimator.on_pose(p.t_us, p.pos_ned_m, p.q_frd2ned, p.vel_ned_m_s, p.rates_frd_rad_s)
-        elif name == "LOCAL_POSITION_NED" and not self._use_odometry:
-            att = self.vehicle.cache.get("ATTITUDE_QUATERNION")
-            if att is None:
-                return
-            a = att.msg
-            self.estimator.on_pose(int(msg.time_boot_ms) * 1000, np.array((msg.x, msg.y, msg.z)),
-                                   np.array((a.q1, a.q2, a.q3, a.q4)), np.array((msg.vx, msg.vy, msg.vz)),
-                                   np.array((a.rollspeed, a.pitchspeed, a.yawspeed)))
-        elif name == "HIGHRES_IMU":
+        if name == "LOCAL_POSITION_NED" or name == "ATTITUDE_QUATERNION":
+            if self.pose_source == "local_position":
+                self._pose_dirty = True
+        elif name == "ODOMETRY":
+            if self.pose_source == "odometry":
+                p = odometry_to_position(msg)
+                if p is not None and p.q_frd2ned is not None:
+                    self.estimator.on_pose(p.t_us, p.pos_ned_m, p.q_frd2ned, p.vel_ned_m_s, p.rates_frd_rad_s)
+        elif name == "HIGHRES_IMU" and self._wants_imu:
             self.estimator.on_imu(int(msg.time_usec), np.array((msg.xacc, msg.yacc, msg.zacc)),
                                   np.array((msg.xgyro, msg.ygyro, msg.zgyro)))
 
+    def _flush_pose(self) -> None:
+        if not self._pose_dirty:
+            return
+        self._pose_dirty = False
+        c = self.vehicle.cache
+        lp, aq = c.get("LOCAL_POSITION_NED"), c.get("ATTITUDE_QUATERNION")
+        if lp is None or aq is None:
+            return
+        m, a = lp.msg, aq.msg
+        self.estimator.on_pose(int(m.time_boot_ms) * 1000, np.array((m.x, m.y, m.z)),
+                               np.array((a.q1, a.q2, a.q3, a.q4)), np.array((m.vx, m.vy, m.vz)),
+                               np.array((a.rollspeed, a.pitchspeed, a.yawspeed)))
+
     def state(self, t_us: int) -> VehicleState | None:
+        self._flush_pose()
         s = self.estimator.estimate(t_us)
         if s is not None:
             return s
@@ -285,7 +305,8 @@ class ControlRunner:
         self.last_setpoint_t_us = t_us
         if self.log is not None:
             self.log.write("/setpoint", t_us, rec)
-        self._feed_command(t_us, cmd)
+        if self._wants_command:
+            self._feed_command(t_us, cmd)
 
     def _feed_command(self, t_us: int, cmd: Command) -> None:
         """Tell the estimator the control input as accelerations (the ESO's u_v / u_omega)."""
@@ -355,9 +376,12 @@ class OffboardSession:
         v = self.vehicle
         loop = asyncio.get_running_loop()
         self._done = loop.create_future()
-        if self.config.set_odometry_rate:
-            with contextlib.suppress(Exception):
-                await v.set_message_interval(mavlink.MAVLINK_MSG_ID_ODOMETRY, self.period_us)
+        if self.config.set_stream_rates:
+            ids = ((mavlink.MAVLINK_MSG_ID_ODOMETRY,) if self.runner.pose_source == "odometry" else
+                   (mavlink.MAVLINK_MSG_ID_LOCAL_POSITION_NED, mavlink.MAVLINK_MSG_ID_ATTITUDE_QUATERNION))
+            for msg_id in ids:
+                with contextlib.suppress(Exception):
+                    await v.set_message_interval(msg_id, self.period_us)
         v.add_tap(self.runner.on_message)
         state = self.runner.state(v.vehicle_t_us)
         if state is None:
@@ -602,6 +626,8 @@ class OffboardSession:
 
     def _result(self, reason: str, text: str, t_end_us: int | None = None) -> FollowResult:
         r = self.runner
-        return FollowResult(reason, text, px4_mode_name(self.vehicle.custom_mode), self._t0_us, t_end_us,
+        mode = "AUTO_LOITER" if reason == "completed" and "holding" in text else px4_mode_name(
+            self.vehicle.custom_mode)
+        return FollowResult(reason, text, mode, self._t0_us, t_end_us,
                             len(r.step_us), r.fallbacks, _pct(r.step_us, 50), _pct(r.step_us, 99),
                             _pct(r.jitter_us, 99), r.setpoints)
