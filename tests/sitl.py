@@ -13,8 +13,10 @@ Usage::
         sp.ready             # the ready line parsed: {"bind": "...", "target": "...", "clock": ...}
         conn = pymavlink_connection(sp.client_url)
 
-* The vehicle binds ``127.0.0.1:0`` (a free port, reported on its ready line) and sends to a client port
-  picked free here; whoever then talks to it becomes its peer.
+* The vehicle binds a free port (reported on its ready line) and sends to a client port picked free
+  here (both below the kernel's ephemeral range, so a stale client of an earlier run is unlikely to
+  find them); the client should talk first (``wait_heartbeat`` sends a GCS heartbeat) so the vehicle
+  latches onto it.
 * ``start()`` waits for the ready line (default 90 s: the first run compiles numba kernels) and raises
   :class:`SimplantError` with the process's stderr if it exits or times out.
 * ``stop()`` sends SIGTERM, waits, kills after ``stop_timeout_s``; leaving the ``with`` block because of an
@@ -93,6 +95,7 @@ class SimplantProcess:
         self.sysid = sysid
         self.extra_args = list(extra_args)
         self.client_port = client_port or free_udp_port()
+        self._bind_port = free_udp_port()
         self.ready_timeout_s = ready_timeout_s
         self.stop_timeout_s = stop_timeout_s
         self.command = list(command) if command is not None else [sys.executable, "-m", "simplant"]
@@ -124,7 +127,7 @@ class SimplantProcess:
     @property
     def args(self) -> list[str]:
         a = [*self.command, "serve", "--profile", self.profile, "--clock", self.clock,
-             "--bind", "127.0.0.1:0", "--mavlink", f"udp://127.0.0.1:{self.client_port}"]
+             "--bind", f"127.0.0.1:{self._bind_port}", "--mavlink", f"udp://127.0.0.1:{self.client_port}"]
         if self.speed is not None:
             a += ["--speed", str(self.speed)]
         if self.seed is not None:
@@ -229,13 +232,15 @@ def pymavlink_connection(url: str, source_system: int = 255, source_component: i
 
 
 def wait_heartbeat(conn: Any, timeout_s: float = 10.0) -> Any:
-    """First HEARTBEAT from an autopilot (sets the connection's target system/component)."""
+    """Wait for the autopilot's first HEARTBEAT (sets the connection's target system/component), then
+    answer with a GCS HEARTBEAT so that the vehicle latches onto this client as its peer."""
     deadline = time.monotonic() + timeout_s
     while time.monotonic() < deadline:
         m = conn.recv_match(type="HEARTBEAT", blocking=True, timeout=0.5)
         if m is not None and m.get_srcComponent() == 1:
             conn.target_system = m.get_srcSystem()
             conn.target_component = m.get_srcComponent()
+            conn.mav.heartbeat_send(6, 8, 0, 0, 0)  # MAV_TYPE_GCS, MAV_AUTOPILOT_INVALID
             return m
     raise TimeoutError("no HEARTBEAT from the vehicle")
 

@@ -2,8 +2,8 @@
 
 Like PX4 SITL: it binds its own port (default 127.0.0.1:14580) and sends to the offboard API port
 (default 127.0.0.1:14540) until a peer talks to it; the first address that sends a *valid* MAVLink frame
-becomes the peer (junk never redirects the telemetry), and a new address takes over only after the peer
-has been silent for ``peer_timeout_s`` (wall clock).  Outgoing frames are queued and flushed as
+becomes the peer (junk never redirects the telemetry), a new address takes over only after the peer has
+been silent for ``peer_timeout_s`` (wall clock), and the configured target always wins once it speaks.  Outgoing frames are queued and flushed as
 datagrams of at most ``mtu`` bytes (several MAVLink frames per datagram, as PX4 does on UDP).
 """
 
@@ -73,6 +73,7 @@ class UdpEndpoint:
         self.target = target
         self.peer: tuple[str, int] = (target.host, target.port)
         self._peer_latched = False
+        self._target_heard = False
         self._peer_seen = 0.0
         self.peer_timeout_s = peer_timeout_s
         self.mtu = mtu
@@ -103,11 +104,24 @@ class UdpEndpoint:
         return out
 
     def saw_valid_from(self, addr: tuple[str, int]) -> None:
-        """Peer learning: call for each datagram that held at least one valid frame."""
+        """Peer learning: call for each datagram that held at least one valid frame.
+
+        The configured target, once it has spoken, is the peer for good; any other address becomes the
+        peer only while no peer has been heard for ``peer_timeout_s`` (a stale client of an earlier run
+        that still sends to this port cannot keep the telemetry away from the configured one)."""
         now = time.monotonic()
         if addr == self.peer:
             self._peer_latched = True
             self._peer_seen = now
+            return
+        target = (self.target.host, self.target.port)
+        if addr == target:
+            self.peer = addr
+            self._peer_latched = True
+            self._peer_seen = now
+            self._target_heard = True
+            return
+        if self._target_heard and now - self._peer_seen <= self.peer_timeout_s:
             return
         if not self._peer_latched or now - self._peer_seen > self.peer_timeout_s:
             self.peer = addr
