@@ -1,0 +1,254 @@
+"""MAVLink layer of simplant: codec (against pymavlink), per-datagram parsing, CLI errors, signals,
+commands and targeting over real UDP, lockstep determinism."""
+
+from __future__ import annotations
+
+import signal
+import socket
+import subprocess
+import sys
+import time
+
+import numpy as np
+import pytest
+from pymavlink import mavutil
+from pymavlink.dialects.v10 import common as mav1
+from pymavlink.dialects.v20 import common as mav2
+
+from firmware_profiles.loader import load_profile
+from simplant.core import VehicleCore
+from simplant.server.codec import Encoder, RxStats, crc_mcrf4xx, parse_datagram, spec
+from simplant.server.streams import Streams
+from tests.sitl import (
+    REPO,
+    LockstepDriver,
+    SimplantProcess,
+    command_long,
+    free_udp_port,
+    position_sender,
+    pymavlink_connection,
+    wait_heartbeat,
+)
+
+M = mavutil.mavlink
+
+
+# ------------------------------------------------------------------------------------------ codec units
+def _pymav() -> mav2.MAVLink:
+    m = mav2.MAVLink(None, 1, 1)
+    m.robust_parsing = True
+    return m
+
+
+def test_every_stream_decodes_with_pymavlink_and_carries_the_core_state():
+    profile = load_profile("crazyflie21")
+    core = VehicleCore(profile, seed=3)
+    core.advance(20_000)
+    streams = Streams(core, profile, Encoder(1, 1))
+    names = [*streams._producers]
+    decoded = {}
+    for name in names:
+        frame = streams.produce(spec(name).msgid, core.t_us)
+        msg = _pymav().decode(bytearray(frame))
+        assert msg.get_type() == name
+        decoded[name] = msg
+    pos, vel, q, _ = core.estimate()
+    lp = decoded["LOCAL_POSITION_NED"]
+    assert np.allclose([lp.x, lp.y, lp.z, lp.vx, lp.vy, lp.vz], [*pos, *vel], atol=1e-6)
+    aq = decoded["ATTITUDE_QUATERNION"]
+    assert np.allclose([aq.q1, aq.q2, aq.q3, aq.q4], q, atol=1e-6)
+    assert decoded["ATTITUDE"].time_boot_ms == core.t_us // 1000
+    od = decoded["ODOMETRY"]
+    assert od.frame_id == M.MAV_FRAME_LOCAL_NED and od.child_frame_id == M.MAV_FRAME_BODY_FRD
+    hb = decoded["HEARTBEAT"]
+    assert hb.custom_mode == core.custom_mode and hb.autopilot == M.MAV_AUTOPILOT_PX4
+    av = decoded["AUTOPILOT_VERSION"]
+    for cap in (M.MAV_PROTOCOL_CAPABILITY_MAVLINK2, M.MAV_PROTOCOL_CAPABILITY_SET_ATTITUDE_TARGET,
+                M.MAV_PROTOCOL_CAPABILITY_SET_POSITION_TARGET_LOCAL_NED,
+                M.MAV_PROTOCOL_CAPABILITY_PARAM_ENCODE_BYTEWISE, M.MAV_PROTOCOL_CAPABILITY_COMMAND_INT):
+        assert av.capabilities & cap
+
+
+def test_parser_is_per_datagram_and_resynchronises():
+    enc = Encoder(255, 190)
+    sp = spec("SET_POSITION_TARGET_LOCAL_NED")
+    frame = enc.encode(sp, (1000, 1.0, 2.0, -3.0, 0, 0, 0, 0, 0, 0, 0.5, 0, 0b110111111000, 1, 1, 1))
+    st = RxStats()
+    # the PX4 failure: a frame one byte short, its last byte in the next datagram -> nothing accepted
+    assert parse_datagram(frame[:-1], st) == []
+    assert parse_datagram(frame[-1:], st) == []
+    assert st.truncated == 1
+    # several frames in one datagram, junk before/between, a corrupted copy in the middle
+    bad = bytearray(frame)
+    bad[15] ^= 0x10
+    out = parse_datagram(b"\x00\xfdjunk" + frame + bytes(bad) + b"\xfe\x01" + frame, st)
+    assert [m.name for m in out] == ["SET_POSITION_TARGET_LOCAL_NED"] * 2
+    assert out[0].f.x == 1.0 and out[0].f.z == -3.0 and out[0].sysid == 255
+    assert st.bad_crc >= 1
+    # pymavlink frames decode: MAVLink 1 with its exact length, MAVLink 2 truncated payloads, signed frames
+    v1 = mav1.MAVLink_heartbeat_message(6, 8, 0, 0, 0, 3).pack(mav1.MAVLink(None, 9, 9))
+    (hb,) = parse_datagram(v1, st)
+    assert hb.name == "HEARTBEAT" and hb.sysid == 9 and not hb.v2
+    st_msg = mav2.MAVLink_system_time_message(0, 0).pack(mav2.MAVLink(None, 3, 3))  # all-zero payload
+    (m,) = parse_datagram(st_msg, st)
+    assert m.f.time_boot_ms == 0
+    signed = bytearray(frame[:-2])
+    signed[2] |= 0x01  # MAVLINK_IFLAG_SIGNED: 13 signature bytes follow the CRC (not verified here)
+    crc = crc_mcrf4xx(bytes(signed[1:]) + sp.extra)
+    signed += bytes((crc & 0xFF, crc >> 8)) + bytes(13)
+    (m,) = parse_datagram(bytes(signed) + frame, st)[:1]
+    assert m.f.x == 1.0
+    assert len(parse_datagram(bytes(signed) + frame, st)) == 2
+    # unknown incompatibility flags are dropped
+    weird = bytearray(frame)
+    weird[2] = 0x80
+    n = st.bad_flags
+    assert parse_datagram(bytes(weird), st) == [] and st.bad_flags == n + 1
+
+
+def test_encoder_strips_trailing_zeros_and_counts_sequence():
+    enc = Encoder(1, 1)
+    sp = spec("ATTITUDE")
+    a = enc.encode(sp, (5, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0))
+    b = enc.encode(sp, (5, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0))
+    assert a[1] == 1 and a[4] == 0 and b[4] == 1  # payload = 1 byte (time 5), seq 0 then 1
+    assert _pymav().decode(bytearray(a)).time_boot_ms == 5
+
+
+# ------------------------------------------------------------------------------------------ CLI
+def _run_cli(*args: str, timeout: float = 60) -> subprocess.CompletedProcess:
+    return subprocess.run([sys.executable, "-m", "simplant", *args], capture_output=True, text=True,
+                          timeout=timeout, cwd=str(REPO))
+
+
+@pytest.mark.sitl
+@pytest.mark.parametrize(
+    ("args", "needle"),
+    [
+        (["serve", "--profile", "no_such_vehicle"], "no_such_vehicle"),
+        (["serve", "--speed", "fast"], "--speed"),
+        (["serve", "--mavlink", "tcp://1.2.3.4:5"], "tcp://"),
+        (["serve", "--sysid", "0"], "--sysid"),
+        (["serve", "--wind", "hurricane"], "hurricane"),
+        (["serve", "--clock", "sundial"], "--clock"),
+    ],
+)
+def test_cli_errors_are_one_line_without_traceback(args, needle):
+    r = _run_cli(*args, "--bind", f"127.0.0.1:{free_udp_port()}")
+    assert r.returncode != 0
+    lines = r.stderr.strip().splitlines()
+    assert len(lines) == 1 and needle in lines[0] and "Traceback" not in r.stderr, r.stderr
+    assert r.stdout == ""
+
+
+@pytest.mark.sitl
+def test_port_in_use_is_a_clear_error():
+    with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as s:
+        s.bind(("127.0.0.1", 0))
+        port = s.getsockname()[1]
+        r = _run_cli("serve", "--bind", f"127.0.0.1:{port}")
+    assert r.returncode != 0 and "port in use" in r.stderr and "Traceback" not in r.stderr
+    assert len(r.stderr.strip().splitlines()) == 1
+
+
+@pytest.mark.sitl
+@pytest.mark.parametrize("sig", [signal.SIGTERM, signal.SIGINT])
+def test_signals_end_it_cleanly(sig):
+    sp = SimplantProcess(clock="realtime").start()
+    try:
+        assert sp.ready["clock"] == "realtime" and sp.ready["bind"].startswith("127.0.0.1:")
+        assert sp.ready["target"] == f"127.0.0.1:{sp.client_port}"
+        time.sleep(0.3)
+        sp.proc.send_signal(sig)
+        assert sp.proc.wait(10) == 0
+        err = sp.stderr_text()
+        assert "Traceback" not in err and "stopped" in err
+    finally:
+        sp.stop()
+
+
+# ------------------------------------------------------------------------------------------ over UDP
+@pytest.fixture(scope="module")
+def rt_vehicle():
+    with SimplantProcess(clock="realtime", speed=2.0) as sp:
+        conn = pymavlink_connection(sp.client_url)
+        wait_heartbeat(conn)
+        yield sp, conn
+        conn.close()
+
+
+@pytest.mark.sitl
+def test_request_message_and_unsupported_commands(rt_vehicle):
+    _, conn = rt_vehicle
+    assert command_long(conn, M.MAV_CMD_REQUEST_MESSAGE, M.MAVLINK_MSG_ID_AUTOPILOT_VERSION)[0].result == 0
+    av = conn.recv_match(type="AUTOPILOT_VERSION", blocking=True, timeout=2)
+    assert av is not None and av.capabilities & M.MAV_PROTOCOL_CAPABILITY_MAVLINK2
+    assert command_long(conn, M.MAV_CMD_REQUEST_MESSAGE, M.MAVLINK_MSG_ID_HOME_POSITION)[0].result == 0
+    assert conn.recv_match(type="HOME_POSITION", blocking=True, timeout=2) is not None
+    assert command_long(conn, M.MAV_CMD_REQUEST_MESSAGE, M.MAVLINK_MSG_ID_VFR_HUD)[0].result == M.MAV_RESULT_UNSUPPORTED
+    assert command_long(conn, M.MAV_CMD_DO_REPOSITION)[0].result == M.MAV_RESULT_UNSUPPORTED
+    assert command_long(conn, 31999)[0].result == M.MAV_RESULT_UNSUPPORTED
+    # COMMAND_INT works too
+    conn.mav.command_int_send(1, 1, 0, M.MAV_CMD_REQUEST_MESSAGE, 0, 0, M.MAVLINK_MSG_ID_HEARTBEAT, 0, 0, 0, 0, 0, 0)
+    ack = conn.recv_match(type="COMMAND_ACK", blocking=True, timeout=2)
+    assert ack is not None and ack.command == M.MAV_CMD_REQUEST_MESSAGE and ack.result == 0
+    # TIMESYNC request answered with the vehicle's time (ns) and our ts1
+    conn.mav.timesync_send(0, 123456789)
+    ts = conn.recv_match(type="TIMESYNC", blocking=True, timeout=2)
+    assert ts is not None and ts.ts1 == 123456789 and ts.tc1 > 0
+
+
+@pytest.mark.sitl
+def test_messages_for_another_system_are_ignored(rt_vehicle):
+    _, conn = rt_vehicle
+    conn.mav.command_long_send(2, 1, M.MAV_CMD_DO_SET_MODE, 0, 1, 6, 0, 0, 0, 0, 0)
+    conn.mav.command_long_send(1, 42, M.MAV_CMD_DO_SET_MODE, 0, 1, 6, 0, 0, 0, 0, 0)
+    assert conn.recv_match(type="COMMAND_ACK", blocking=True, timeout=0.7) is None
+    hb = conn.recv_match(type="HEARTBEAT", blocking=True, timeout=2)
+    assert (hb.custom_mode >> 16) & 0xFF != 6
+
+
+@pytest.mark.sitl
+def test_do_set_mode_double_ack(rt_vehicle):
+    _, conn = rt_vehicle
+    acks = command_long(conn, M.MAV_CMD_DO_SET_MODE, 1, 4, 3, n_acks=2)
+    assert [a.result for a in acks] == [M.MAV_RESULT_ACCEPTED, M.MAV_RESULT_ACCEPTED]
+    acks = command_long(conn, M.MAV_CMD_DO_SET_MODE, 1, 4, 77, n_acks=2)  # no such AUTO sub mode
+    assert acks[0].result == M.MAV_RESULT_ACCEPTED  # the receiver
+    assert acks[1].result in (M.MAV_RESULT_DENIED, M.MAV_RESULT_TEMPORARILY_REJECTED)  # the commander
+    hb = conn.recv_match(type="HEARTBEAT", blocking=True, timeout=2)
+    assert hb.custom_mode == (4 << 16) | (3 << 24)  # still AUTO LOITER
+
+
+# ------------------------------------------------------------------------------------------ determinism
+def _lockstep_flight_bytes(seed: int) -> bytes:
+    """Raw telemetry payloads (msgid + payload, no sequence numbers) of a short lockstep flight."""
+    payloads: list[bytes] = []
+    with SimplantProcess(clock="lockstep", seed=seed) as sp:
+        conn = pymavlink_connection(sp.client_url)
+        conn.target_system, conn.target_component = 1, 1
+        drv = LockstepDriver(conn)
+        drv.step()
+        send = position_sender(conn, lambda: (0.3, -0.2, -0.8))
+
+        def keep(t, msgs):
+            for m in msgs:
+                if m.get_type() not in ("HEARTBEAT", "COMMAND_ACK", "STATUSTEXT"):
+                    payloads.append(bytes([m.get_msgId() & 0xFF]) + bytes(m.get_payload()))
+
+        drv.run(2.5, send, keep)
+        command_long(conn, M.MAV_CMD_DO_SET_MODE, 1, 6, 0, n_acks=2)
+        command_long(conn, M.MAV_CMD_COMPONENT_ARM_DISARM, 1)
+        drv.run(3.0, send, keep)
+        conn.close()
+    return b"".join(payloads)
+
+
+@pytest.mark.sitl
+def test_lockstep_is_bit_identical_for_the_same_seed():
+    a = _lockstep_flight_bytes(seed=5)
+    b = _lockstep_flight_bytes(seed=5)
+    assert len(a) > 50_000
+    assert a == b
+    c = _lockstep_flight_bytes(seed=6)
+    assert c != a  # the seed matters (sensor noise)
