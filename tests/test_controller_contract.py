@@ -166,4 +166,6 @@ def test_profile_and_paper_vehicle_agree():
     assert v.mass_kg == PAPER_VEHICLE.mass_kg
     assert v.inertia_diag_kg_m2 == pytest.approx(PAPER_VEHICLE.inertia_diag_kg_m2)
     assert v.max_total_thrust_n == pytest.approx(25.0)
-    assert v.max_torque_nm == pytest.approx((7.0, 7.0, 7.0))
+    # the paper's 7 N m controller-side limit is above what the rotors give: the physical limit applies
+    # (roll/pitch: one 6.25 N rotor at 0.25 m; yaw: two rotors at full thrust x 0.016 m)
+    assert v.max_torque_nm == pytest.approx((1.5625, 1.5625, 0.2))

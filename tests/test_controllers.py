@@ -355,11 +355,43 @@ def test_spiral_closed_loop(name, bound_m, tau_s):
 
 def test_lqr_acc_feedforward_improves_spiral():
     traj = make_trajectory("spiral", [0.0, 0.0, -1.0])
-    e0, ok0, _ = fly(Lqr(VEH), traj.sample, traj.duration_s, _x0())
-    e1, ok1, _ = fly(Lqr(VEH, acc_ff=True), traj.sample, traj.duration_s, _x0())
+    e0, ok0, _ = fly(Lqr(VEH, acc_ff=False), traj.sample, traj.duration_s, _x0())
+    e1, ok1, _ = fly(Lqr(VEH), traj.sample, traj.duration_s, _x0())  # acc_ff is the default
     assert ok0 and ok1
     print(f"lqr spiral rmse: {rmse(e0):.4f} m, with acc_ff {rmse(e1):.4f} m")
     assert rmse(e1) < 0.5 * rmse(e0)
+
+
+def _min_damping_behind_lag(ctrl, tau_s=0.05, dt_s=0.01):
+    """Smallest damping ratio (and its |s|, rad/s) of the 100 Hz ZOH closed loop of the design model with a
+    first-order lag tau_s on all four inputs (the profiles' rotor lag), ignoring the near-integrator poles."""
+    A, B, K = ctrl.A_design, ctrl.B_design, ctrl.K
+    n = A.shape[0]
+    Aa = np.zeros((n + 4, n + 4))
+    Aa[:n, :n], Aa[:n, n:], Aa[n:, n:] = A, B, -np.eye(4) / tau_s
+    Ba = np.zeros((n + 4, 4))
+    Ba[n:, :] = np.eye(4) / tau_s
+    M = scipy.linalg.expm(np.block([[Aa, Ba], [np.zeros((4, n + 8))]]) * dt_s)
+    Ad, Bd = M[: n + 4, : n + 4], M[: n + 4, n + 4 :]
+    z = np.linalg.eigvals(Ad - Bd @ np.hstack([K, np.zeros((4, 4))])).astype(complex)
+    s = np.log(z) / dt_s
+    fast = np.abs(s) > 1.0
+    zeta = np.where(fast, -s.real / np.abs(s), np.inf)
+    j = int(np.argmin(zeta))
+    return float(zeta[j]), float(abs(s[j])), float(np.max(np.abs(z)))
+
+
+@pytest.mark.parametrize("cls", [Lqr, Lqi])
+def test_retuned_lq_is_damped_behind_the_motor_lag(cls):
+    """The real stack's failure: the first retune (torque R x 1000) left a roll/pitch mode with damping
+    0.011 (LQR) / 0.056 (LQI) behind the 50 ms rotor lag, which the vehicle's estimate noise excited into
+    divergence.  The retuned weights keep every mode damped >= 0.3 with the lag and the 100 Hz hold."""
+    zeta, w, zmax = _min_damping_behind_lag(cls(VEH))
+    print(f"{cls.name}: min damping {zeta:.3f} at {w:.1f} rad/s behind a 50 ms lag")
+    assert zeta > 0.3 and zmax <= 1.0 + 1e-9
+    r0 = PAPER_LQR_R_DIAG if cls is Lqr else PAPER_LQI_R_DIAG
+    first_retune = (r0[0], *(r * 1000.0 for r in r0[1:]))
+    assert _min_damping_behind_lag(cls(VEH, r_diag=first_retune))[0] < 0.06
 
 
 def test_paper_pid_gains_diverge_retuned_fly_the_rose():

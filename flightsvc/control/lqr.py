@@ -12,9 +12,12 @@ Frames: the paper's ENU world / FLU body (see :mod:`.model`); horizontal errors 
 psi = 0 linearization holds at any yaw (LQI integrates in the world frame and rotates the integral into the
 heading frame at use).  Torques go back to FRD.
 
-Options (not in the paper, off by default): ``acc_ff=True`` adds the reference acceleration as
-feed-forward: ``U1_des = m (g + a_z)`` and desired angles ``theta_des = a_x/g``, ``phi_des = -a_y/g``
-(heading frame) in ``X_des``.  Saturation: ``0 <= U1 <= max thrust``, ``|U2..4| <= max torque``; the LQI
+Feed-forward (``acc_ff=True``, the default): ``U_des`` and ``X_des`` are the equilibrium along the
+reference, not only at hover -- ``U1_des = m (g + a_z)`` and desired angles ``theta_des = a_x/g``,
+``phi_des = -a_y/g`` (heading frame).  The paper writes ``U = U_des - K (X - X_des)`` with the hover
+``U_des = [m g, 0, 0, 0]`` and zero desired angles, which is this with ``acc_ff=False``; without the
+feed-forward the feedback alone must produce every trajectory acceleration, which lags (stack, rose:
+LQI 0.044 m without, ~0.01 m with).  Saturation: ``0 <= U1 <= max thrust``, ``|U2..4| <= max torque``; the LQI
 integral is clamped to ``integral_limit`` and frozen while the thrust or torques saturate (anti-windup).
 """
 
@@ -51,16 +54,30 @@ PAPER_LQI_Q_DIAG: tuple[float, ...] = (500.0, 0.196, 378.0, 75.4, 500.0, 238.0, 
 8th row; dropping it leaves exactly these 15 diagonal entries in order."""
 PAPER_LQI_R_DIAG: tuple[float, ...] = (0.313, 0.143, 0.04, 9.4)
 
-TORQUE_R_RETUNE_FACTOR = 1000.0
-"""Retuned weights = the paper's Q and thrust R, torque R entries x 1000.  With the paper's R the attitude
-poles sit at 170-660 rad/s (LQR) / 90-280 rad/s (LQI), beyond what a 100 Hz command path behind a 50 ms
-motor lag can realize: in the closed-loop test simulation the paper's weights fly only with ideal
-actuators and diverge with a 50 ms motor lag; x1000 brings the fastest pole to ~19-22 rad/s and flies
-both (tests/test_controllers.py)."""
-RETUNED_LQR_R_DIAG: tuple[float, ...] = (PAPER_LQR_R_DIAG[0],
-                                         *(r * TORQUE_R_RETUNE_FACTOR for r in PAPER_LQR_R_DIAG[1:]))
-RETUNED_LQI_R_DIAG: tuple[float, ...] = (PAPER_LQI_R_DIAG[0],
-                                         *(r * TORQUE_R_RETUNE_FACTOR for r in PAPER_LQI_R_DIAG[1:]))
+LQR_ROLL_PITCH_R_RETUNE_FACTOR = 1.0e5
+LQI_ROLL_PITCH_R_RETUNE_FACTOR = 3.0e4
+YAW_R_RETUNE_FACTOR = 1.0e3
+"""Retuned weights = the paper's Q and thrust R; roll/pitch torque R x 1e5 (LQR) / x 3e4 (LQI), yaw torque
+R x 1e3.
+
+Why.  The 12-state model has no motor dynamics.  With the paper's R the attitude poles sit at 170-660
+rad/s (LQR) / 90-280 rad/s (LQI): unstable behind the profiles' 50 ms rotor lag.  A first retune (x1000
+on all torques, fastest design pole ~19-22 rad/s) flew the noise-free test plants but not the real stack:
+the discrete (100 Hz ZOH) closed loop *with the 50 ms lag* keeps a roll/pitch mode at 25 rad/s with damping
+0.011 (LQR) / 18 rad/s with damping 0.056 (LQI) (``tests/test_controllers.py::
+test_retuned_lq_is_damped_behind_the_motor_lag``).  The vehicle's 1 cm / 0.0175 rad estimate noise excites
+that mode into +-0.3 rad pitch oscillations, the rotors hit 0 and full thrust, the allocation sacrifices
+thrust and yaw and the vehicle falls (stack, rose on quad_1p25kg: LQI 0.56-1.19 m RMSE, LQR 2.0 m).
+The new factors give damping >= 0.35 for every mode behind the lag (attitude crossover ~12 rad/s); with
+``acc_ff`` the stack then flies the rose at ~1-2 cm (truth), also with the pose at 30 Hz (held between
+updates), where LQR at x3e4 (damping 0.235) still diverged.  Yaw keeps x1000: its mode is well damped, and
+more R would leave it at ~1 rad/s."""
+RETUNED_LQR_R_DIAG: tuple[float, ...] = (PAPER_LQR_R_DIAG[0], PAPER_LQR_R_DIAG[1] * LQR_ROLL_PITCH_R_RETUNE_FACTOR,
+                                         PAPER_LQR_R_DIAG[2] * LQR_ROLL_PITCH_R_RETUNE_FACTOR,
+                                         PAPER_LQR_R_DIAG[3] * YAW_R_RETUNE_FACTOR)
+RETUNED_LQI_R_DIAG: tuple[float, ...] = (PAPER_LQI_R_DIAG[0], PAPER_LQI_R_DIAG[1] * LQI_ROLL_PITCH_R_RETUNE_FACTOR,
+                                         PAPER_LQI_R_DIAG[2] * LQI_ROLL_PITCH_R_RETUNE_FACTOR,
+                                         PAPER_LQI_R_DIAG[3] * YAW_R_RETUNE_FACTOR)
 WEIGHT_SETS: dict[str, dict[str, tuple[tuple[float, ...], tuple[float, ...]]]] = {
     "lqr": {"paper": (PAPER_LQR_Q_DIAG, PAPER_LQR_R_DIAG), "retuned": (PAPER_LQR_Q_DIAG, RETUNED_LQR_R_DIAG)},
     "lqi": {"paper": (PAPER_LQI_Q_DIAG, PAPER_LQI_R_DIAG), "retuned": (PAPER_LQI_Q_DIAG, RETUNED_LQI_R_DIAG)},
@@ -162,7 +179,7 @@ class _LqBase:
     _integral = False
 
     def __init__(self, profile: Any = None, *, weights: str = "retuned", q_diag: Sequence[float] | None = None,
-                 r_diag: Sequence[float] | None = None, acc_ff: bool = False, integral_limit: float = 5.0,
+                 r_diag: Sequence[float] | None = None, acc_ff: bool = True, integral_limit: float = 5.0,
                  scale_to_vehicle: bool = True, **vehicle: Any) -> None:
         """``weights``: ``"retuned"`` (default) or ``"paper"``; ``q_diag`` / ``r_diag`` override them.
         Weights are specified for :data:`.model.PAPER_VEHICLE`; with ``scale_to_vehicle`` R is rescaled

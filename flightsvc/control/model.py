@@ -95,21 +95,23 @@ class NominalVehicle:
 
     @staticmethod
     def from_profile(profile: Any) -> NominalVehicle:
-        """From a :class:`firmware_profiles.schema.Profile` (uses ``vehicle.*``; when the profile gives no
-        ``max_torque_nm`` the limit is the torque of one side of rotors at full thrust)."""
+        """From a :class:`firmware_profiles.schema.Profile` (uses ``vehicle.*``).  The torque limit is what
+        the rotors can give (one side of rotors at full thrust, the other off; yaw: half the rotors at full
+        thrust times the moment ratio), or the profile's ``max_torque_nm`` where that is smaller: a
+        controller-side limit above the physical one (quad_1p25kg: the paper's 7 N m vs 1.56 / 0.2 N m)
+        would let the controller believe in torque the allocation then cuts, with its integrators running."""
         v = profile.vehicle
         inertia = np.asarray(v.inertia, dtype=float)
         max_t = float(v.max_total_thrust_n)
+        rotors = profile.geometry.rotors
+        n = len(rotors)
+        per = max_t / n
+        tx = sum(abs(r.pos_frd_m[1]) for r in rotors if r.pos_frd_m[1] > 0.0) * per
+        ty = sum(abs(r.pos_frd_m[0]) for r in rotors if r.pos_frd_m[0] > 0.0) * per
+        tz = profile.geometry.moment_ratio_m * per * max(1, n // 2)
+        tau = (max(tx, 1e-6), max(ty, 1e-6), max(tz, 1e-6))
         if v.max_torque_nm is not None:
-            tau = tuple(float(x) for x in v.max_torque_nm)
-        else:
-            rotors = profile.geometry.rotors
-            n = len(rotors)
-            per = max_t / n
-            tx = sum(abs(r.pos_frd_m[1]) for r in rotors if r.pos_frd_m[1] > 0.0) * per
-            ty = sum(abs(r.pos_frd_m[0]) for r in rotors if r.pos_frd_m[0] > 0.0) * per
-            tz = profile.geometry.moment_ratio_m * per * max(1, n // 2)
-            tau = (max(tx, 1e-6), max(ty, 1e-6), max(tz, 1e-6))
+            tau = tuple(min(float(a), b) for a, b in zip(v.max_torque_nm, tau, strict=True))
         return NominalVehicle(float(v.mass_kg), (float(inertia[0, 0]), float(inertia[1, 1]),
                                                  float(inertia[2, 2])), max_t, tau, str(v.name))  # type: ignore[arg-type]
 
