@@ -2,7 +2,7 @@
 
 The vehicle (Crazyflie profile, 1 kHz physics, default streams) runs in its own process; this client
 waits for each frame's end-of-frame SYSTEM_TIME marker, decodes every message of the frame (simplant's
-lean codec; ``--pymavlink`` decodes with pymavlink instead) and answers with one
+lean codec; ``--client pymavlink`` decodes with pymavlink, ``--client marker`` only the marker) and answers with one
 SET_POSITION_TARGET_LOCAL_NED stamped with the frame time (the grant).  The vehicle is armed in OFFBOARD
 and hovers at 1 m, so the whole cascade runs.  Prints ``name: value unit`` lines, the headline last:
 
@@ -12,6 +12,7 @@ and hovers at 1 m, so the whole cascade runs.  Prints ``name: value unit`` lines
 from __future__ import annotations
 
 import argparse
+import os
 import socket
 import sys
 import time
@@ -28,11 +29,22 @@ SP_TIME = spec("SYSTEM_TIME")
 MASK = 0b110111111000
 
 
+def _proc_cpu_s(pid: int) -> float:
+    """utime + stime of a process (Linux /proc), seconds."""
+    try:
+        fields = Path(f"/proc/{pid}/stat").read_text().rsplit(")", 1)[1].split()
+        return (int(fields[11]) + int(fields[12])) / os.sysconf("SC_CLK_TCK")
+    except (OSError, IndexError, ValueError):
+        return float("nan")
+
+
 def main() -> int:
     ap = argparse.ArgumentParser(description=__doc__)
     ap.add_argument("--profile", default="crazyflie21")
     ap.add_argument("--sim-s", type=float, default=30.0, help="simulated seconds measured")
-    ap.add_argument("--pymavlink", action="store_true", help="decode telemetry with pymavlink")
+    ap.add_argument("--client", choices=("codec", "pymavlink", "marker"), default="codec",
+                    help="codec: decode every message with simplant's codec (default); pymavlink: decode "
+                         "with pymavlink; marker: decode only the end-of-frame marker (vehicle-bound ceiling)")
     ap.add_argument("--period-ms", type=int, default=10)
     ap.add_argument("--profile-vehicle", default=None, metavar="FILE",
                     help="run the vehicle under cProfile, stats written to FILE")
@@ -45,7 +57,7 @@ def main() -> int:
     enc = Encoder(255, 190)
     stats = RxStats()
     mav = None
-    if args.pymavlink:
+    if args.client == "pymavlink":
         from pymavlink.dialects.v20 import common
 
         mav = common.MAVLink(None, 255, 190)
@@ -71,7 +83,8 @@ def main() -> int:
                         if m.get_msgId() == 2 and m.time_unix_usec == 0:
                             return m.time_boot_ms * 1000
                 else:
-                    msgs = parse_datagram(data, stats)
+                    # the marker is the datagram's last frame (<= 24 bytes); the parser resyncs on the tail
+                    msgs = parse_datagram(data if args.client == "codec" else data[-24:], stats)
                     n_msgs += len(msgs)
                     for m in msgs:
                         if m.msgid == 2 and m.f.time_unix_usec == 0:
@@ -97,6 +110,7 @@ def main() -> int:
             t = next_frame()
         n_msgs = 0
         t0_sim = t
+        vcpu0 = _proc_cpu_s(sp.proc.pid)
         w0 = time.perf_counter()
         c0 = time.process_time()
         while t - t0_sim < args.sim_s * 1e6:
@@ -106,6 +120,8 @@ def main() -> int:
         wall = time.perf_counter() - w0
         cpu = time.process_time() - c0
         sim = (t - t0_sim) / 1e6
+        vcpu = _proc_cpu_s(sp.proc.pid) - vcpu0
+    print(f"vehicle_lockstep_vehicle_cpu_per_frame_us: {vcpu / max(frames, 1) * 1e6:.1f} us")
     rtf = sim / wall
     print(f"vehicle_lockstep_frames: {frames}")
     print(f"vehicle_lockstep_sim_s: {sim:.2f} s")
@@ -113,7 +129,7 @@ def main() -> int:
     print(f"vehicle_lockstep_msgs_per_frame: {n_msgs / max(frames, 1):.2f}")
     print(f"vehicle_lockstep_frame_us: {wall / max(frames, 1) * 1e6:.1f} us")
     print(f"vehicle_lockstep_client_cpu_per_frame_us: {cpu / max(frames, 1) * 1e6:.1f} us")
-    print(f"vehicle_lockstep_client: {'pymavlink' if args.pymavlink else 'simplant-codec'}")
+    print(f"vehicle_lockstep_client: {args.client}")
     print(f"vehicle_lockstep_rtf: {rtf:.1f}")
     return 0
 

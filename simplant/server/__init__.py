@@ -13,6 +13,7 @@ from __future__ import annotations
 
 import signal
 import sys
+import time
 from collections.abc import Callable
 from dataclasses import dataclass
 from typing import Any, Literal, TextIO
@@ -165,6 +166,7 @@ def serve(cfg: ServeConfig, *, stop: Callable[[], bool] | None = None, out: Text
     out = out or sys.stdout
     out.write(ready_line(cfg, ep) + "\n")
     out.flush()
+    cpu0 = time.process_time()
     try:
         if cfg.clock == "lockstep":
             st = run_lockstep(server, _stop, period_us=cfg.lockstep_period_ms * 1000)
@@ -175,6 +177,7 @@ def serve(cfg: ServeConfig, *, stop: Callable[[], bool] | None = None, out: Text
     rs = server.rx_stats
     sys.stderr.write(
         f"simplant: stopped t={server.core.t_us / 1e6:.3f}s frames={st.frames} wall={st.wall_s:.2f}s "
+        f"cpu={time.process_time() - cpu0:.2f}s "
         f"overruns={st.overruns} rx_ok={rs.frames_ok} rx_dropped={rs.dropped} counters={server.counters}\n"
     )
     return 0

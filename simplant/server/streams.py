@@ -125,6 +125,10 @@ class Streams:
         self._raw_unit = cmd.raw_unit
         self._cmd = cmd
         self._n_motors = profile.geometry.n_rotors
+        if cmd.raw_unit == "normalized":
+            self._raw_lo, self._raw_span = 1000.0, 1000.0
+        else:
+            self._raw_lo, self._raw_span = float(cmd.raw_min), float(cmd.raw_max) - float(cmd.raw_min)
         cells = int(getattr(profile.plant, "battery_cells", 0) or 1)
         self._cells = cells
         self._sp_hb = spec("HEARTBEAT")
@@ -269,8 +273,8 @@ class Streams:
 
     def attitude_target(self, t_us: int) -> bytes:
         q, thrust, rates = _attitude_target(self.core)
-        q = None if q is None else [float(x) for x in q]
-        rates = None if rates is None else [float(x) for x in rates]
+        q = None if q is None else _finite_list(q)
+        rates = None if rates is None else _finite_list(rates)
         mask = 0
         if rates is None:
             rates = (0.0, 0.0, 0.0)
@@ -308,12 +312,13 @@ class Streams:
     def raw_outputs(self) -> list[int]:
         """Motor outputs in the profile's raw command unit as uint16 (``normalized`` profiles: a
         PWM-like 1000 + 1000 u)."""
-        u = np.clip(np.asarray(self.core.motor_outputs_norm(), dtype=np.float64), 0.0, 1.0)
-        if self._raw_unit == "normalized":
-            raw = 1000.0 + 1000.0 * u
-        else:
-            raw = np.asarray(self._cmd.normalized_to_raw(u), dtype=np.float64)
-        return [min(65535, max(0, round(x))) for x in raw]
+        lo, span = self._raw_lo, self._raw_span
+        out = []
+        for u in self.core.motor_outputs_norm().tolist():
+            u = 0.0 if not u > 0.0 else (1.0 if u > 1.0 else u)  # NaN -> 0
+            r = round(lo + u * span)
+            out.append(0 if r < 0 else (65535 if r > 65535 else r))
+        return out
 
     def servo_output_raw(self, t_us: int) -> bytes:
         raw = self.raw_outputs()[:16]
@@ -401,6 +406,12 @@ def _attitude_target(core: Any) -> tuple:
     return ((*t, None, None, None))[:3]
 
 
+def _finite_list(x: Any) -> list | None:
+    """A vector as a list of floats, or None if any element is not finite."""
+    v = x.tolist() if hasattr(x, "tolist") else [float(e) for e in x]
+    return v if all(math.isfinite(e) for e in v) else None
+
+
 def _position_target(core: Any) -> tuple:
     """(pos, vel, acc, yaw, yaw_rate), each None when unset / NaN."""
     t = core.position_target()
@@ -408,16 +419,10 @@ def _position_target(core: Any) -> tuple:
         return None, None, None, None, None
     if isinstance(t, dict):
         t = (t.get("pos_ned_m"), t.get("vel_ned_m_s"), t.get("acc_ned_m_s2"), t.get("yaw_rad"), t.get("yaw_rate_rad_s"))
-    t = (tuple(t) + (None,) * 5)[:5]
-    out: list[Any] = []
-    for i, x in enumerate(t):
-        if x is None:
-            out.append(None)
-        elif i < 3:
-            a = np.asarray(x, dtype=np.float64)
-            out.append(None if not np.all(np.isfinite(a)) else a)
-        else:
-            out.append(float(x) if math.isfinite(float(x)) else None)
+    t = (*t, None, None, None, None, None)[:5]
+    out: list[Any] = [None if x is None else _finite_list(x) for x in t[:3]]
+    for x in t[3:]:
+        out.append(float(x) if x is not None and math.isfinite(float(x)) else None)
     return tuple(out)
 
 
