@@ -29,13 +29,14 @@ SP_TIME = spec("SYSTEM_TIME")
 MASK = 0b110111111000
 
 
-def _proc_cpu_s(pid: int) -> float:
-    """utime + stime of a process (Linux /proc), seconds."""
+def _proc_cpu_s(pid: int) -> tuple[float, float]:
+    """(user, system) CPU seconds of a process (Linux /proc)."""
     try:
         fields = Path(f"/proc/{pid}/stat").read_text().rsplit(")", 1)[1].split()
-        return (int(fields[11]) + int(fields[12])) / os.sysconf("SC_CLK_TCK")
+        tck = os.sysconf("SC_CLK_TCK")
+        return int(fields[11]) / tck, int(fields[12]) / tck
     except (OSError, IndexError, ValueError):
-        return float("nan")
+        return float("nan"), float("nan")
 
 
 def main() -> int:
@@ -120,8 +121,11 @@ def main() -> int:
         wall = time.perf_counter() - w0
         cpu = time.process_time() - c0
         sim = (t - t0_sim) / 1e6
-        vcpu = _proc_cpu_s(sp.proc.pid) - vcpu0
-    print(f"vehicle_lockstep_vehicle_cpu_per_frame_us: {vcpu / max(frames, 1) * 1e6:.1f} us")
+        vu1, vs1 = _proc_cpu_s(sp.proc.pid)
+    vu0, vs0 = vcpu0
+    nf = max(frames, 1)
+    print(f"vehicle_lockstep_vehicle_user_cpu_per_frame_us: {(vu1 - vu0) / nf * 1e6:.1f} us")
+    print(f"vehicle_lockstep_vehicle_sys_cpu_per_frame_us: {(vs1 - vs0) / nf * 1e6:.1f} us")
     rtf = sim / wall
     print(f"vehicle_lockstep_frames: {frames}")
     print(f"vehicle_lockstep_sim_s: {sim:.2f} s")

@@ -79,6 +79,7 @@ def run_realtime(server: MavServer, stop: Callable[[], bool], *, speed: float = 
 def run_lockstep(server: MavServer, stop: Callable[[], bool], *, period_us: int = 10000,
                  presence_interval_s: float = 1.0) -> ClockStats:
     ep = server.ep
+    ep.set_blocking_timeout(0.2)  # one recvfrom per wait; wakes up at least every 0.2 s for stop/presence
     st = ClockStats()
     t_start = time.monotonic()
     core = server.core
@@ -89,22 +90,19 @@ def run_lockstep(server: MavServer, stop: Callable[[], bool], *, period_us: int 
         last_presence = monotonic()
         granted = server.pump(t_k) if server.pending else False
         while not granted:
-            # fast path: the answer is usually already there or arrives within microseconds
-            server.receive()
-            if server.pending:
+            got = ep.recv_wait()
+            if got is not None:
+                server.receive_datagram(*got)
                 granted = server.pump(t_k)
                 if granted:
                     break
             now = monotonic()
-            wait_s = last_presence + presence_interval_s - now
-            if wait_s <= 0.0:
+            if now - last_presence >= presence_interval_s:
                 server.resend_presence()
                 last_presence = now
-                continue
             if stop():
                 st.wall_s = monotonic() - t_start
                 return st
-            ep.wait(min(wait_s, 0.2))
         server.advance(period_us)
         st.frames += 1
     st.wall_s = monotonic() - t_start

@@ -12,6 +12,7 @@ from __future__ import annotations
 import errno
 import selectors
 import socket
+import struct
 import time
 from dataclasses import dataclass
 
@@ -94,14 +95,42 @@ class UdpEndpoint:
     def recv_all(self, limit: int = 4096) -> list[tuple[bytes, tuple[str, int]]]:
         out = []
         recv = self._recv
+        flags = 0 if self.sock.getblocking() is False else socket.MSG_DONTWAIT
         for _ in range(limit):
             try:
-                out.append(recv(65536))
+                out.append(recv(65536, flags))
             except (BlockingIOError, InterruptedError):
                 break
             except OSError:  # e.g. ECONNREFUSED from an earlier send on some stacks
                 continue
         return out
+
+    def set_blocking_timeout(self, timeout_s: float) -> None:
+        """Lockstep mode: a blocking socket whose receives time out in the kernel (SO_RCVTIMEO), so
+        waiting for the next datagram is one ``recvfrom`` system call instead of poll + recv."""
+        sec = int(timeout_s)
+        usec = int((timeout_s - sec) * 1e6)
+        self.sock.setsockopt(socket.SOL_SOCKET, socket.SO_RCVTIMEO, struct.pack("ll", sec, usec))
+        self.sock.setblocking(True)
+        self._recv = self.sock.recvfrom
+
+    def recv_wait(self) -> tuple[bytes, tuple[str, int]] | None:
+        """Blocking mode: the next datagram, or None after the kernel timeout."""
+        try:
+            return self._recv(65536)
+        except (BlockingIOError, InterruptedError, TimeoutError):
+            return None
+        except OSError:
+            return None
+
+    def recv_nowait(self) -> tuple[bytes, tuple[str, int]] | None:
+        """Blocking mode: a datagram if one is queued, else None (MSG_DONTWAIT)."""
+        try:
+            return self._recv(65536, socket.MSG_DONTWAIT)
+        except (BlockingIOError, InterruptedError, TimeoutError):
+            return None
+        except OSError:
+            return None
 
     def saw_valid_from(self, addr: tuple[str, int]) -> None:
         """Peer learning: call for each datagram that held at least one valid frame.

@@ -202,14 +202,17 @@ class MavServer:
 
     def receive(self) -> None:
         """Drain the socket into the pending queue (each datagram parsed on its own)."""
+        for data, addr in self.ep.recv_all():
+            self.receive_datagram(data, addr)
+
+    def receive_datagram(self, data: bytes, addr: tuple[str, int]) -> None:
         stats = self.rx_stats
         before = stats.dropped
-        for data, addr in self.ep.recv_all():
-            msgs = parse_datagram(data, stats)
-            if msgs:
-                self.ep.saw_valid_from(addr)
-                for m in msgs:
-                    self.pending.append((m, addr))
+        msgs = parse_datagram(data, stats)
+        if msgs:
+            self.ep.saw_valid_from(addr)
+            for m in msgs:
+                self.pending.append((m, addr))
         if stats.dropped != before:
             self.log("rx", f"dropped malformed input: {stats}")
 
