@@ -392,15 +392,17 @@ class OffboardSession:
         if state is None:
             v.remove_tap(self.runner.on_message)
             return self._result("error", "no position estimate from the vehicle")
-        self._hold_pos = np.asarray(state.pos_ned_m, float).copy()
-        self._hold_yaw = float(yaw_from_quat(state.q_frd2ned))
+        self._hold_pos = None  # captured at the first tick (deterministic in lockstep)
         self.phase = "prestream"
-        self._t_pre_us = v.vehicle_now_us()
+        self._t_pre_us = v.vehicle_now_us() if v.clock != "lockstep" else (
+            v.pending_marker if v.pending_marker is not None else v.vehicle_now_us() + self.period_us)
         task: asyncio.Task[None] | None = None
         try:
             if v.clock == "lockstep":
                 v.frame_handler = self._on_frame
-                v.grant_pending()  # the frame we stand on: the next marker starts the stream
+                pending = v.pending_marker
+                if pending is not None:  # the frame we stand on (else the marker still to come) is tick 0
+                    self._on_frame(pending)
             else:
                 task = asyncio.create_task(self._realtime_loop(), name="control-loop")
             while not self._done.done():
@@ -506,6 +508,9 @@ class OffboardSession:
         if self.phase == "prestream":
             if state is None:
                 return False
+            if self._hold_pos is None:
+                self._hold_pos = np.asarray(state.pos_ned_m, float).copy()
+                self._hold_yaw = float(yaw_from_quat(state.q_frd2ned))
             self._hold(t_us, state, period_us, jitter_us)
             if t_us - self._t_pre_us >= self.config.prestream_s * 1e6:
                 self.phase = "entering"
@@ -616,6 +621,8 @@ class OffboardSession:
             return
         self.phase = "done"
         v = self.vehicle
+        if self._mode_fut is not None and not self._mode_fut.done():
+            self._mode_fut.cancel()  # now, not when the coroutine resumes: a pending wait lets time run
         if v.frame_handler is self._on_frame:
             v.frame_handler = None  # stop streaming at once
         t_us = self._last_t_us if self._last_t_us is not None else v.vehicle_t_us

@@ -310,6 +310,11 @@ class VehicleSession:
             self._pending_marker = None
         self._last_granted = max(self._last_granted, t_k_us)
 
+    @property
+    def pending_marker(self) -> int | None:
+        """Lockstep: the frame the vehicle waits on (not granted yet), if its marker has arrived."""
+        return self._pending_marker
+
     def _grant_if_idle(self) -> None:
         if self.clock == "lockstep" and self.frame_handler is None and self._pending_marker is not None:
             self._grant(self._pending_marker)
@@ -387,7 +392,9 @@ class VehicleSession:
         if self.frame_handler is not None:
             self.frame_handler(t_k_us)
         elif self._conditions:
-            self._grant(t_k_us)
+            self._conditions = [c for c in self._conditions if not c.future.done()]
+            if self._conditions:  # somebody waits on the vehicle: let time run
+                self._grant(t_k_us)
 
     def _check_conditions(self, msg: MAVLinkMessage | None) -> None:
         keep: list[_Condition] = []
@@ -409,7 +416,9 @@ class VehicleSession:
     def vehicle_now_us(self) -> int:
         """Best estimate of the vehicle's current time: newest stamp, plus wall time since (realtime)."""
         if self.clock == "lockstep":
-            return self.vehicle_t_us
+            # the last frame we granted: deterministic, unlike the newest stamp (which depends on whether
+            # the next frame's messages have already been read when a coroutine resumes)
+            return max(self._last_granted, 0)
         return self.vehicle_t_us + int((time.monotonic() - self._vehicle_t_rx_s) * 1e6)
 
     def condition(self, check: Callable[[MAVLinkMessage | None], bool], *, grant: bool = True
@@ -449,8 +458,8 @@ class VehicleSession:
         if self.clock != "lockstep":
             await asyncio.sleep(duration_s)
             return
-        end = self.vehicle_t_us + int(duration_s * 1e6)
-        await self.wait_for(lambda m: self.vehicle_t_us >= end, timeout_s or max(10.0, duration_s * 5),
+        end = self.vehicle_now_us() + int(duration_s * 1e6)
+        await self.wait_for(lambda m: self._last_granted >= end, timeout_s or max(10.0, duration_s * 5),
                             what=f"{duration_s:.2f} s of vehicle time")
 
     async def messages(self, *names: str) -> AsyncIterator[Sample]:
@@ -569,20 +578,19 @@ class VehicleSession:
     async def arm(self, *, force: bool = False, within_s: float = 5.0) -> None:
         """Arm; a refusal (PX4 refuses for ~2 s after boot, or until its estimator is ready) is retried
         every 0.25 s of vehicle time until ``within_s`` (vehicle time) has passed."""
-        start_us = self.vehicle_t_us
+        start_us = self.vehicle_now_us()
         deadline = time.monotonic() + max(within_s * 4, 10.0)
         while True:
             result = await self.command(mavlink.MAV_CMD_COMPONENT_ARM_DISARM, (1, 21196 if force else 0),
                                         check=False)
             if result == ACCEPTED:
-                if not self.armed:  # wait for the heartbeat to show it (bounded)
-                    with contextlib.suppress(FlightError):
-                        await self.wait_for(lambda m: self.armed, 3.0, what="armed heartbeat")
+                with contextlib.suppress(FlightError):  # the heartbeat shows it (bounded)
+                    await self.wait_for(lambda m: self.armed, 3.0, what="armed heartbeat")
                 self.armed = True
                 return
             if result not in (mavlink.MAV_RESULT_TEMPORARILY_REJECTED, mavlink.MAV_RESULT_DENIED,
                               mavlink.MAV_RESULT_FAILED) or \
-                    self.vehicle_t_us - start_us > within_s * 1e6 or time.monotonic() > deadline:
+                    self.vehicle_now_us() - start_us > within_s * 1e6 or time.monotonic() > deadline:
                 raise CommandDenied(mavlink.MAV_CMD_COMPONENT_ARM_DISARM, result,
                                     f"arming refused by the vehicle: {_result(result)}"
                                     f"{self._last_text()}")
@@ -658,7 +666,7 @@ class VehicleSession:
         await self.command(mavlink.MAV_CMD_NAV_LAND, (0, 0, 0, float("nan"), float("nan"), float("nan"), 0))
         await self.wait_for(lambda m: self.landed_state == LANDED_ON_GROUND or not self.armed, timeout_s,
                             what="landing")
-        if wait_disarm and self.armed:
+        if wait_disarm:  # a condition, not an `if self.armed`: decided per message (lockstep determinism)
             try:
                 await self.wait_for(lambda m: not self.armed, 15.0, what="auto-disarm after landing")
             except FlightError:
