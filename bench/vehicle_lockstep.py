@@ -14,6 +14,7 @@ from __future__ import annotations
 import argparse
 import os
 import socket
+import struct
 import sys
 import time
 from pathlib import Path
@@ -54,7 +55,8 @@ def main() -> int:
     sock = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
     sock.bind(("127.0.0.1", 0))
     port = sock.getsockname()[1]
-    sock.settimeout(10.0)
+    # blocking socket with a kernel receive timeout: one recvfrom per wait (no poll)
+    sock.setsockopt(socket.SOL_SOCKET, socket.SO_RCVTIMEO, struct.pack("ll", 10, 0))
     enc = Encoder(255, 190)
     stats = RxStats()
     mav = None

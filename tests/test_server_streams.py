@@ -112,3 +112,17 @@ def test_telemetry_content_on_the_ground(vehicle):
     assert abs(lp.z) < 0.1
     sys_status = got["SYS_STATUS"][-1][1]
     assert sys_status.onboard_control_sensors_health & M.MAV_SYS_STATUS_PREARM_CHECK
+
+
+def test_speed_factor_scales_vehicle_time_against_the_wall_clock():
+    with SimplantProcess(profile="crazyflie21", clock="realtime", speed=5.0) as sp:
+        conn = pymavlink_connection(sp.client_url)
+        wait_heartbeat(conn)
+        got = _collect(conn, 2.0)
+        conn.close()
+    att = got["ATTITUDE"]
+    sim_span_s = (att[-1][1].time_boot_ms - att[0][1].time_boot_ms) / 1000.0
+    wall_span_s = att[-1][0] - att[0][0]
+    assert abs(sim_span_s / wall_span_s / 5.0 - 1) < 0.10, (sim_span_s, wall_span_s)
+    # streams are scheduled on vehicle time: 100 Hz of vehicle time = 500 messages per wall second
+    assert abs(_sim_rate(att, "ATTITUDE") / 100.0 - 1) < 0.10
