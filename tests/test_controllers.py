@@ -10,13 +10,19 @@ Measured here (RMSE 3D; spiral = make_trajectory("spiral"): radius 2 m, 15 s per
 controller                      hover      hover, lag   spiral     spiral, lag   rose, lag
 ==============================  =========  ===========  =========  ============  ==========
 pid  (retuned, default)         0.003 m    0.003 m      0.006 m    0.006 m       0.008 m
-lqr  (retuned, default)         0.003 m    0.003 m      0.054 m    0.054 m       0.056 m
-lqi  (retuned, default)         0.007 m    0.007 m      0.021 m    0.021 m       0.029 m
-lqi  (retuned, acc_ff=True)     0.007 m    0.007 m      0.002 m    0.002 m       0.002 m
+lqr  (retuned, default: acc_ff) 0.004 m    0.004 m      0.011 m    0.011 m       0.014 m
+lqi  (retuned, default: acc_ff) 0.010 m    0.010 m      0.005 m    0.005 m       0.006 m
+lqr  (retuned, acc_ff=False)    0.004 m    0.004 m      0.108 m    0.108 m       0.114 m
+lqi  (retuned, acc_ff=False)    0.010 m    0.010 m      0.039 m    0.039 m       0.052 m
 lqr  (paper weights)            0.036 m    diverges     0.052 m    diverges      diverges
 lqi  (paper weights)            0.014 m    diverges     0.024 m    diverges      diverges
 pid  (paper gains)              diverges   diverges     diverges   diverges      diverges
 ==============================  =========  ===========  =========  ============  ==========
+
+These plants are noise-free: a lightly damped mode does not show here.  The first retune (torque R x 1000)
+flew them at 0.02-0.06 m but diverged on the real stack, where the estimate noise excites its roll/pitch
+mode (damping 0.011 / 0.056 behind the lag); test_retuned_lq_is_damped_behind_the_motor_lag checks the
+damping directly, tests/test_stack_paper_vehicle.py flies the stack.
 
 "lag" = 50 ms first-order lag on thrust and torques (the profiles' motor time constant).  The paper's PID
 gains diverge already at hover (undamped attitude loops, no x damping); the paper reports its PID
