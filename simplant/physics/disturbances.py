@@ -39,6 +39,8 @@ __all__ = [
     "ConstantWind",
     "Disturbance",
     "DisturbanceError",
+    "ForceSine",
+    "ForceStep",
     "NoDisturbance",
     "PaperWind",
     "SsaSchedule",
@@ -409,12 +411,59 @@ class CbfDisturbance:
         return self.mass_kg * dp[:, wi] * ws, de_frd @ self.inertia_kg_m2.T, np.zeros((k, 3))
 
 
+class ForceStep:
+    """A known external force step (world NED, N), for observer tests: zero before ``start_s``, then
+    ``[north_n, east_n, down_n]`` until ``end_s`` (never ends when ``end_s`` <= ``start_s``)."""
+
+    name = "force_step"
+
+    def __init__(self, *, north_n: float = 0.0, east_n: float = 0.0, down_n: float = 0.0, start_s: float = 0.0,
+                 end_s: float = 0.0) -> None:
+        self.force_ned_n = np.array([north_n, east_n, down_n], dtype=float)
+        if not np.all(np.isfinite(self.force_ned_n)):
+            raise DisturbanceError("force_step: force components must be finite")
+        self.start_s = float(start_s)
+        self.end_s = float(end_s)
+
+    def sample(self, t0_us: int, dt_us: int, k: int, state: np.ndarray):
+        t = _times(t0_us, dt_us, k)
+        on = t >= self.start_s
+        if self.end_s > self.start_s:
+            on &= t < self.end_s
+        f = np.outer(on.astype(float), self.force_ned_n)
+        z = np.zeros((k, 3))
+        return f, z, z.copy()
+
+
+class ForceSine:
+    """A known sinusoidal external force (world NED, N): ``amp * sin(2 pi freq (t - start))`` for
+    ``t >= start_s`` along ``[north, east, down]`` amplitudes; for observer phase-delay tests."""
+
+    name = "force_sine"
+
+    def __init__(self, *, north_n: float = 0.0, east_n: float = 0.0, down_n: float = 0.0, freq_hz: float = 0.5,
+                 start_s: float = 0.0) -> None:
+        self.amp_ned_n = np.array([north_n, east_n, down_n], dtype=float)
+        if not np.all(np.isfinite(self.amp_ned_n)) or not (math.isfinite(freq_hz) and freq_hz > 0):
+            raise DisturbanceError("force_sine: amplitudes must be finite and freq_hz > 0")
+        self.freq_hz = float(freq_hz)
+        self.start_s = float(start_s)
+
+    def sample(self, t0_us: int, dt_us: int, k: int, state: np.ndarray):
+        t = _times(t0_us, dt_us, k) - self.start_s
+        s = np.where(t >= 0.0, np.sin(2.0 * np.pi * self.freq_hz * t), 0.0)
+        z = np.zeros((k, 3))
+        return np.outer(s, self.amp_ned_n), z, z.copy()
+
+
 DISTURBANCES: dict[str, type] = {
     "none": NoDisturbance,
     "paper_wind": PaperWind,
     "ssa_schedule": SsaSchedule,
     "cbf": CbfDisturbance,
     "constant_wind": ConstantWind,
+    "force_step": ForceStep,
+    "force_sine": ForceSine,
 }
 """Registered disturbances by name."""
 
