@@ -48,6 +48,7 @@ def main() -> int:
                     help="codec: decode every message with simplant's codec (default); pymavlink: decode "
                          "with pymavlink; marker: decode only the end-of-frame marker (vehicle-bound ceiling)")
     ap.add_argument("--period-ms", type=int, default=10)
+    ap.add_argument("--pin", action="store_true", help="pin the vehicle to CPU 0 and this client to CPU 1")
     ap.add_argument("--profile-vehicle", default=None, metavar="FILE",
                     help="run the vehicle under cProfile, stats written to FILE")
     args = ap.parse_args()
@@ -72,6 +73,9 @@ def main() -> int:
     with SimplantProcess(profile=args.profile, clock="lockstep", client_port=port, command=command,
                          extra_args=["--lockstep-period-ms", str(args.period_ms)]) as sp:
         vehicle = ("127.0.0.1", sp.vehicle_port)
+        if args.pin and len(os.sched_getaffinity(0)) >= 2:
+            os.sched_setaffinity(sp.proc.pid, {0})
+            os.sched_setaffinity(0, {1})
         n_msgs = 0
         frames = 0
 
