@@ -152,11 +152,12 @@ def test_port_in_use_is_a_clear_error():
 
 
 @pytest.mark.sitl
-@pytest.mark.parametrize("sig", [signal.SIGTERM, signal.SIGINT])
-def test_signals_end_it_cleanly(sig):
-    sp = SimplantProcess(clock="realtime").start()
+@pytest.mark.parametrize(("sig", "clock"), [(signal.SIGTERM, "realtime"), (signal.SIGINT, "realtime"),
+                                            (signal.SIGTERM, "lockstep")])
+def test_signals_end_it_cleanly(sig, clock):
+    sp = SimplantProcess(clock=clock).start()
     try:
-        assert sp.ready["clock"] == "realtime" and sp.ready["bind"].startswith("127.0.0.1:")
+        assert sp.ready["clock"] == clock and sp.ready["bind"].startswith("127.0.0.1:")
         assert sp.ready["target"] == f"127.0.0.1:{sp.client_port}"
         time.sleep(0.3)
         sp.proc.send_signal(sig)
