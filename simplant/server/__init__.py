@@ -11,6 +11,7 @@ Public API::
 
 from __future__ import annotations
 
+import gc
 import signal
 import sys
 import time
@@ -151,6 +152,11 @@ def serve(cfg: ServeConfig, *, stop: Callable[[], bool] | None = None, out: Text
 
     server, ep = build(cfg)
     warm_up()
+    # the run loop allocates many short-lived objects and creates no reference cycles of note: move the
+    # start-up objects (modules, numba, pymavlink tables) out of the collector's way and collect less often
+    gc.collect()
+    gc.freeze()
+    gc.set_threshold(50_000, 50, 100)
     flag = {"stop": False}
 
     def _on_signal(signum: int, frame: Any) -> None:
