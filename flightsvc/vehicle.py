@@ -204,6 +204,7 @@ class VehicleSession:
         self._last_granted: int = -1
         self.frame_handler: FrameHandler | None = None
         self.frames = 0
+        self._time_users = 0
         # waiting
         self._conditions: list[_Condition] = []
         self._subscribers: list[asyncio.Queue[Sample]] = []
@@ -391,6 +392,8 @@ class VehicleSession:
         self._pending_marker = t_k_us
         if self.frame_handler is not None:
             self.frame_handler(t_k_us)
+        elif self._time_users:
+            self._grant(t_k_us)
         elif self._conditions:
             self._conditions = [c for c in self._conditions if not c.future.done()]
             if self._conditions:  # somebody waits on the vehicle: let time run
@@ -467,12 +470,15 @@ class VehicleSession:
         q: asyncio.Queue[Sample] = asyncio.Queue()
         self._subscribers.append(q)
         wanted = set(names)
+        self._time_users += 1  # lockstep: while somebody listens, time runs
+        self._grant_if_idle()
         try:
             while True:
                 s = await q.get()
                 if not wanted or s.msg.get_type() in wanted:
                     yield s
         finally:
+            self._time_users -= 1
             with contextlib.suppress(ValueError):
                 self._subscribers.remove(q)
 

@@ -1,0 +1,91 @@
+"""VehicleSession against a real simplant process: discovery, typed requests with MAV_RESULTs, params,
+telemetry generators, the PX4 arming delay, heartbeat loss."""
+
+from __future__ import annotations
+
+import asyncio
+import os
+import signal
+import time
+
+import pytest
+
+from flightsvc.errors import CommandDenied, ConnectionTimeout, HeartbeatLost, ParamError
+from flightsvc.link import mavlink
+from flightsvc.vehicle import (
+    LANDED_ON_GROUND,
+    PX4_AUTO_LOITER,
+    PX4_MAIN_AUTO,
+    PX4_MAIN_OFFBOARD,
+    PX4_MAIN_POSCTL,
+    VehicleSession,
+    px4_mode_name,
+)
+from tests.sitl import SimplantProcess, free_udp_port
+
+pytestmark = pytest.mark.sitl
+
+
+def test_session_requests_params_telemetry_and_heartbeat_loss() -> None:
+    async def main(sp: SimplantProcess) -> None:
+        async with VehicleSession(sp.service_url, clock="lockstep", heartbeat_timeout_s=2.0) as v:
+            # discovery by heartbeat: the autopilot's ids, PX4 autopilot type, simplant detected
+            assert v.target_system == 1 and v.target_component == 1
+            assert v.autopilot == mavlink.MAV_AUTOPILOT_PX4 and v.is_simplant
+            # params: typed read, set with echo, unknown name -> ParamError
+            loss_t = await v.get_param("COM_OF_LOSS_T")
+            assert loss_t == pytest.approx(1.0)
+            assert await v.set_param("MPC_XY_P", 0.9) == pytest.approx(0.9)
+            assert await v.get_param("MPC_XY_P") == pytest.approx(0.9)
+            with pytest.raises(ParamError, match="NO_SUCH_PARAM"):
+                await v.get_param("NO_SUCH_PARAM", timeout_s=0.2, retries=2)
+            # telemetry generator with vehicle time stamps, cleaned up on exit
+            n = 0
+            last_t = -1
+            gen = v.messages("ATTITUDE")
+            async for s in gen:
+                assert s.t_us is not None and s.t_us > last_t
+                last_t = s.t_us
+                n += 1
+                if n == 5:
+                    break
+            await gen.aclose()
+            assert not v._subscribers
+            # a refused command raises CommandDenied carrying the MAV_RESULT (OFFBOARD while armed without
+            # a setpoint stream is TEMPORARILY_REJECTED by PX4; arming after the ~2 s boot delay is retried)
+            await v.arm()
+            assert v.armed
+            with pytest.raises(CommandDenied) as ei:
+                await v.set_mode(PX4_MAIN_OFFBOARD)
+            assert ei.value.result == mavlink.MAV_RESULT_TEMPORARILY_REJECTED
+            with pytest.raises(CommandDenied):  # PX4 refuses POSCTL without a manual-control link
+                await v.set_mode(PX4_MAIN_POSCTL)
+            await v.set_mode(PX4_MAIN_AUTO, PX4_AUTO_LOITER)
+            assert px4_mode_name(v.custom_mode) == "AUTO_LOITER"
+            await v.disarm()
+            assert not v.armed and v.landed_state == LANDED_ON_GROUND
+            # heartbeat loss: freeze the vehicle process, the session notices within its timeout
+            assert sp.proc is not None
+            os.kill(sp.proc.pid, signal.SIGSTOP)
+            try:
+                t0 = time.monotonic()
+                with pytest.raises(HeartbeatLost):
+                    await v.wait_for(lambda m: False, 10.0, what="nothing")
+                assert 1.5 < time.monotonic() - t0 < 4.0
+                assert v.heartbeat_lost
+            finally:
+                os.kill(sp.proc.pid, signal.SIGCONT)
+
+    with SimplantProcess(profile="crazyflie21", clock="lockstep") as sp:
+        asyncio.run(main(sp))
+
+
+def test_no_vehicle_is_a_connection_timeout() -> None:
+    async def main() -> None:
+        t0 = time.monotonic()
+        with pytest.raises(ConnectionTimeout, match="no vehicle answered"):
+            async with VehicleSession(f"udp://127.0.0.1:{free_udp_port()}", connect_timeout_s=0.5):
+                pass
+        assert time.monotonic() - t0 < 3.0
+
+    asyncio.run(main())
