@@ -89,3 +89,66 @@ def test_no_vehicle_is_a_connection_timeout() -> None:
         assert time.monotonic() - t0 < 3.0
 
     asyncio.run(main())
+
+
+def _pty_udp_relay(master: int, udp_port: int, stop: list[bool]) -> None:
+    """Bridge a pty (serial side) to the vehicle's UDP port: datagrams -> bytes; bytes -> one datagram per
+    MAVLink frame (the vehicle parses each datagram on its own)."""
+    import select
+    import socket
+
+    sock = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+    sock.bind(("127.0.0.1", udp_port))
+    peer = None
+    buf = bytearray()
+    while not stop[0]:
+        r, _, _ = select.select([sock, master], [], [], 0.05)
+        if sock in r:
+            data, peer = sock.recvfrom(65536)
+            os.write(master, data)
+        if master in r:
+            try:
+                buf += os.read(master, 4096)
+            except OSError:
+                break
+            while len(buf) >= 3:
+                if buf[0] != 0xFD:
+                    del buf[0]
+                    continue
+                n = 12 + buf[1] + (13 if buf[2] & 1 else 0)
+                if len(buf) < n:
+                    break
+                if peer is not None:
+                    sock.sendto(bytes(buf[:n]), peer)
+                del buf[:n]
+    sock.close()
+
+
+def test_serial_link_flies_simplant_over_a_pty() -> None:
+    import threading
+    import tty
+
+    master, slave = os.openpty()
+    tty.setraw(master)
+    port = free_udp_port()
+    stop = [False]
+    relay = threading.Thread(target=_pty_udp_relay, args=(master, port, stop), daemon=True)
+    relay.start()
+
+    async def main() -> None:
+        async with VehicleSession(f"serial://{os.ttyname(slave)}:921600", clock="lockstep") as v:
+            assert v.is_simplant and v.target_system == 1
+            assert await v.get_param("COM_OF_LOSS_T") == pytest.approx(1.0)
+            await v.arm()
+            assert v.armed
+            await v.disarm()
+            assert not v.armed
+
+    try:
+        with SimplantProcess(profile="crazyflie21", clock="lockstep", client_port=port):
+            asyncio.run(main())
+    finally:
+        stop[0] = True
+        relay.join(2.0)
+        os.close(master)
+        os.close(slave)
