@@ -4,6 +4,9 @@ Errors (unknown profile, port in use, bad arguments) are one line on stderr and 
 traceback.  On success the first stdout line is the machine-readable ready line::
 
     simplant ready bind=127.0.0.1:14580 target=127.0.0.1:14540 clock=lockstep profile=crazyflie21 ...
+
+Debug modes: ``--truth`` streams the exact state (LOCAL_POSITION_NED_COV + ATTITUDE_QUATERNION_COV);
+``--thrust-stand`` clamps the vehicle on a load cell (NAMED_VALUE_FLOAT STAND_N); see ``simplant.server``.
 """
 
 from __future__ import annotations
@@ -36,6 +39,10 @@ def _parser() -> argparse.ArgumentParser:
     s.add_argument("--seed", type=int, default=0, help="seed of sensor noise and stochastic disturbances")
     s.add_argument("--lockstep-period-ms", type=int, default=10, help="lockstep frame period (default 10 ms)")
     s.add_argument("--no-sensors", action="store_true", help="telemetry is the exact state (no sensor noise)")
+    s.add_argument("--truth", action="store_true",
+                   help="debug: also stream the exact state (LOCAL_POSITION_NED_COV + ATTITUDE_QUATERNION_COV, 50 Hz)")
+    s.add_argument("--thrust-stand", action="store_true",
+                   help="clamp the vehicle on a load cell: SET_ACTUATOR_CONTROL_TARGET in, NAMED_VALUE_FLOAT STAND_N out")
     return p
 
 
@@ -47,7 +54,8 @@ def main(argv: Sequence[str] | None = None) -> int:
         cfg = ServeConfig(
             profile=args.profile, mavlink=args.mavlink, bind=args.bind, sysid=args.sysid, clock=args.clock,
             speed=args.speed, wind=args.wind, disturbance=args.disturbance, seed=args.seed,
-            lockstep_period_ms=args.lockstep_period_ms, sensors=not args.no_sensors,
+            lockstep_period_ms=args.lockstep_period_ms, sensors=not args.no_sensors, truth=args.truth,
+            thrust_stand=args.thrust_stand,
         )
         try:
             return serve(cfg)

@@ -7,6 +7,18 @@ Public API::
     serve(cfg)                      # blocks until SIGINT/SIGTERM (or stop() returns True)
 
 ``build(cfg)`` returns ``(server, endpoint)`` without running a clock (tests, embedding).
+
+Debug modes (off by default: PX4 has neither):
+
+* ``truth=True`` (``--truth``): the exact state as LOCAL_POSITION_NED_COV (true pos/vel NED, float32) +
+  ATTITUDE_QUATERNION_COV (true q_frd2ned, body rates FRD), both 50 Hz, ``time_usec`` = simulation time
+  (see ``streams.py``).  The normal telemetry still carries the noisy estimate.
+* ``thrust_stand=True`` (``--thrust-stand``): the vehicle is clamped on a load cell (``stand.py``: a
+  downward force of 10 x max thrust + 10 N holds it on the ground while the real motor model runs); armed
+  in OFFBOARD it takes SET_ACTUATOR_CONTROL_TARGET (normalized per-motor commands) and streams the measured
+  total thrust (seeded load-cell noise, 0.2 % of full scale) as NAMED_VALUE_FLOAT ``STAND_N`` (N, 50 Hz).
+  Auto-disarm (``COM_DISARM_LAND``, ``COM_DISARM_PRFLT``) is disabled on the stand (a clamped vehicle is
+  "landed" at low thrust and never "takes off"); no wind or disturbance may be given with it.
 """
 
 from __future__ import annotations
@@ -44,6 +56,10 @@ class ServeConfig:
     seed: int = 0
     lockstep_period_ms: int = 10
     sensors: bool = True
+    truth: bool = False
+    """Stream the exact state (debug channel; see the module docstring)."""
+    thrust_stand: bool = False
+    """Clamp the vehicle on a load cell and stream NAMED_VALUE_FLOAT STAND_N."""
 
 
 def _make_disturbance(cfg: ServeConfig, profile: Any) -> Any:
@@ -73,6 +89,8 @@ def _validate(cfg: ServeConfig) -> None:
         raise ServeError(f"--speed {cfg.speed} outside (0, 1000]")
     if not 1 <= cfg.lockstep_period_ms <= 1000:
         raise ServeError(f"--lockstep-period-ms {cfg.lockstep_period_ms} outside 1..1000")
+    if cfg.thrust_stand and (cfg.wind or cfg.disturbance):
+        raise ServeError("--thrust-stand holds the vehicle on a load cell: no --wind or --disturbance with it")
 
 
 def build(cfg: ServeConfig, *, log_stream: TextIO | None = None) -> tuple[MavServer, UdpEndpoint]:
@@ -102,8 +120,18 @@ def build(cfg: ServeConfig, *, log_stream: TextIO | None = None) -> tuple[MavSer
 
     from simplant.core import VehicleCore
 
+    from .stand import LoadCell, StandClamp
+
+    load_cell = None
     try:
+        if cfg.thrust_stand:
+            disturbance = StandClamp(float(profile.vehicle.max_total_thrust_n))
         core = VehicleCore(profile, seed=cfg.seed, disturbance=disturbance, sensors=cfg.sensors, speed=cfg.speed)
+        if cfg.thrust_stand:
+            load_cell = LoadCell(core, profile, seed=cfg.seed)
+            # a clamped vehicle is "landed" at low thrust and never takes off: no auto-disarm on the stand
+            core.params.set("COM_DISARM_LAND", 0.0)
+            core.params.set("COM_DISARM_PRFLT", 0.0)
     except (ValueError, TypeError) as e:
         raise ServeError(f"cannot build the vehicle: {e}") from None
     try:
@@ -112,7 +140,7 @@ def build(cfg: ServeConfig, *, log_stream: TextIO | None = None) -> tuple[MavSer
         raise ServeError(str(e)) from None
     server = MavServer(
         core, profile, ep, sysid=cfg.sysid, compid=cfg.compid, lockstep=cfg.clock == "lockstep",
-        log=RateLimitedLog(log_stream),
+        log=RateLimitedLog(log_stream), truth=cfg.truth, load_cell=load_cell,
     )
     return server, ep
 
@@ -142,6 +170,7 @@ def ready_line(cfg: ServeConfig, ep: UdpEndpoint) -> str:
     return (
         f"simplant ready bind={ep.bound} target={ep.target} clock={cfg.clock} profile={cfg.profile} "
         f"sysid={cfg.sysid} speed={cfg.speed:g} period_ms={cfg.lockstep_period_ms}"
+        + (" truth=1" if cfg.truth else "") + (" thrust_stand=1" if cfg.thrust_stand else "")
     )
 
 

@@ -25,6 +25,10 @@ PX4-style behaviour (MAVLink 2, common dialect):
   norm within 10 % of 1.  Anything else is refused (counted, logged at a limited rate), never applied.
 * Messages whose target system/component is another one are ignored (0 = broadcast accepted).
 * Core events become STATUSTEXT (chunked beyond 50 characters).
+* Debug options of ``simplant serve`` (see ``streams.py``): ``--truth`` adds the exact-state channel
+  (LOCAL_POSITION_NED_COV + ATTITUDE_QUATERNION_COV, 50 Hz, stamped with simulation time);
+  ``--thrust-stand`` clamps the vehicle on a load cell (``stand.py``) and streams NAMED_VALUE_FLOAT
+  ``STAND_N`` (measured total thrust, N, 50 Hz).
 """
 
 from __future__ import annotations
@@ -123,6 +127,8 @@ class MavServer:
         compid: int = M.MAV_COMP_ID_AUTOPILOT1,
         lockstep: bool = False,
         log: Callable[[str, str], None] | None = None,
+        truth: bool = False,
+        load_cell: Any = None,
     ) -> None:
         self.core = core
         self.profile = profile
@@ -137,7 +143,8 @@ class MavServer:
             "param_errors": 0, "ignored_messages": 0, "setpoints": 0, "commands": 0,
         }
         self.log = log or RateLimitedLog()
-        self.streams = Streams(core, profile, self.enc, counters=self._errors_comm, lockstep=lockstep)
+        self.streams = Streams(core, profile, self.enc, counters=self._errors_comm, lockstep=lockstep, truth=truth,
+                               load_cell=load_cell)
         self.pending: deque[tuple[Rx, tuple[str, int]]] = deque()
         self._param_names: list[str] = list(core.params.names())
         self._param_index = {n: i for i, n in enumerate(self._param_names)}

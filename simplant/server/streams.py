@@ -11,6 +11,21 @@ Every message is produced from the core at the frame time ``t_us``; a stream wit
 sent at the first frame at or after each ``k*T`` (average rate exact, jitter < one frame).
 ``SET_MESSAGE_INTERVAL`` semantics (MAVLink): interval ``-1`` disables, ``0`` restores the default,
 ``> 0`` is the interval in microseconds (sent at most once per frame).
+
+Optional debug streams (not sent by PX4, so off unless the server is started with them):
+
+* ``--truth``: the TRUE state (no sensor noise) at 50 Hz, as a pair of messages PX4 never sends, both
+  stamped ``time_usec`` = the exact simulation time ``t_us`` of the frame and sent together in it:
+
+  - ``LOCAL_POSITION_NED_COV``: ``x, y, z`` = true ``pos_ned_m``, ``vx, vy, vz`` = true ``vel_ned_m_s``
+    (float32: sub-millimetre within km, unlike HIL_STATE_QUATERNION's degE7 / mm / cm/s fields), ``ax..az``
+    NaN (not provided), ``covariance[0]`` NaN (unknown), ``estimator_type = MAV_ESTIMATOR_TYPE_NAIVE``;
+  - ``ATTITUDE_QUATERNION_COV``: ``q`` = true ``q_frd2ned`` [w, x, y, z], ``rollspeed..yawspeed`` = true
+    ``rates_frd_rad_s``, ``covariance[0]`` NaN.
+
+  Each is its own stream: SET_MESSAGE_INTERVAL / GET_MESSAGE_INTERVAL / REQUEST_MESSAGE work on either.
+* ``--thrust-stand``: ``NAMED_VALUE_FLOAT`` name ``STAND_N``, the load cell's measured total thrust in
+  newtons (``simplant.server.stand``), 50 Hz, ``time_boot_ms`` = simulation time.
 """
 
 from __future__ import annotations
@@ -73,6 +88,11 @@ DEFAULT_RATES_HZ: dict[str, float] = {
 }
 """Stream name -> default rate (0 = available, off by default).  Order = send order within a frame."""
 
+TRUTH_RATES_HZ: dict[str, float] = {"LOCAL_POSITION_NED_COV": 50.0, "ATTITUDE_QUATERNION_COV": 50.0}
+"""The truth debug channel (``--truth``)."""
+STAND_RATES_HZ: dict[str, float] = {"NAMED_VALUE_FLOAT": 50.0}
+"""The load cell of the thrust stand (``--thrust-stand``)."""
+
 
 def _f(x: Any) -> float:
     return float(x) if x is not None else NAN
@@ -82,7 +102,7 @@ class Streams:
     """Produces encoded telemetry frames from a VehicleCore; owns the stream schedule."""
 
     def __init__(self, core: Any, profile: Any, encoder: Encoder, *, counters: Callable[[], int] | None = None,
-                 lockstep: bool = False) -> None:
+                 lockstep: bool = False, truth: bool = False, load_cell: Any = None) -> None:
         self.core = core
         self.profile = profile
         self.enc = encoder
@@ -105,16 +125,25 @@ class Streams:
             "GLOBAL_POSITION_INT": self.global_position_int,
             "AUTOPILOT_VERSION": self.autopilot_version,
         }
+        rates = dict(DEFAULT_RATES_HZ)
+        if truth:
+            self._producers["LOCAL_POSITION_NED_COV"] = self.truth_position
+            self._producers["ATTITUDE_QUATERNION_COV"] = self.truth_attitude
+            rates.update(TRUTH_RATES_HZ)
+        self.load_cell = load_cell
+        if load_cell is not None:
+            self._producers["NAMED_VALUE_FLOAT"] = self.stand_thrust
+            rates.update(STAND_RATES_HZ)
         self._msgid_to_name = {spec(n).msgid: n for n in self._producers}
         self._default_us: dict[str, int] = {
-            n: (round(1e6 / r) if r > 0 else -1) for n, r in DEFAULT_RATES_HZ.items()
+            n: (round(1e6 / r) if r > 0 else -1) for n, r in rates.items()
         }
         if lockstep:
             # the end-of-frame marker is a SYSTEM_TIME every frame: no separate 1 Hz stream
             self._default_us["SYSTEM_TIME"] = -1
         self.interval_us: dict[str, int] = dict(self._default_us)
         self._next_due: dict[str, int] = dict.fromkeys(self.interval_us, 0)
-        self._order = list(DEFAULT_RATES_HZ)
+        self._order = list(rates)
         self._active: list[str] = []
         self._refresh_active()
         self._frame_t_us = -1
@@ -148,6 +177,12 @@ class Streams:
         self._sp_gpos = spec("GLOBAL_POSITION_INT")
         self._sp_ver = spec("AUTOPILOT_VERSION")
         self._nan21 = (NAN,) + (0.0,) * 20  # covariance unknown (first element NaN, MAVLink convention)
+        self._sp_tpos = spec("LOCAL_POSITION_NED_COV")
+        self._sp_tatt = spec("ATTITUDE_QUATERNION_COV")
+        self._sp_nvf = spec("NAMED_VALUE_FLOAT")
+        self._nan45 = (NAN,) + (0.0,) * 44
+        self._nan9 = (NAN,) + (0.0,) * 8
+        self._stand_name = b"STAND_N"
 
     # ---------------------------------------------------------------- schedule
     def _refresh_active(self) -> None:
@@ -370,6 +405,36 @@ class Streams:
              round(-float(p[2]) * 1000), _i16(v[0] * 100), _i16(v[1] * 100), _i16(v[2] * 100), hdg),
         )
 
+    # ---------------------------------------------------------------- debug: truth, thrust stand
+    def truth_position(self, t_us: int) -> bytes:
+        """LOCAL_POSITION_NED_COV with the true position and velocity (see the module docstring)."""
+        tr = self.core.truth()
+        p = tr["pos_ned_m"].tolist()
+        v = tr["vel_ned_m_s"].tolist()
+        return self.enc.encode(
+            self._sp_tpos,
+            self._sp_tpos.flat(time_usec=t_us, x=p[0], y=p[1], z=p[2], vx=v[0], vy=v[1], vz=v[2], ax=NAN, ay=NAN,
+                               az=NAN, covariance=self._nan45, estimator_type=M.MAV_ESTIMATOR_TYPE_NAIVE),
+        )
+
+    def truth_attitude(self, t_us: int) -> bytes:
+        """ATTITUDE_QUATERNION_COV with the true attitude and body rates (see the module docstring)."""
+        tr = self.core.truth()
+        q = tr["q_frd2ned"].tolist()
+        w = tr["rates_frd_rad_s"].tolist()
+        return self.enc.encode(
+            self._sp_tatt,
+            self._sp_tatt.flat(time_usec=t_us, q=q, rollspeed=w[0], pitchspeed=w[1], yawspeed=w[2],
+                               covariance=self._nan9),
+        )
+
+    def stand_thrust(self, t_us: int) -> bytes:
+        """NAMED_VALUE_FLOAT STAND_N: the load cell's measured total thrust (N)."""
+        return self.enc.encode(
+            self._sp_nvf, self._sp_nvf.flat(time_boot_ms=t_us // 1000, value=self.load_cell.read_n(),
+                                            name=self._stand_name),
+        )
+
     def autopilot_version(self, t_us: int) -> bytes:
         caps = (
             M.MAV_PROTOCOL_CAPABILITY_MISSION_FLOAT
@@ -440,4 +505,4 @@ def landed_state(core: Any) -> int:
     return M.MAV_LANDED_STATE_IN_AIR
 
 
-__all__ = ["DEFAULT_RATES_HZ", "HOME_ALT_AMSL_M", "HOME_LAT_DEG", "HOME_LON_DEG", "MessageSpec", "Streams", "landed_state"]
+__all__ = ["DEFAULT_RATES_HZ", "HOME_ALT_AMSL_M", "HOME_LAT_DEG", "HOME_LON_DEG", "STAND_RATES_HZ", "TRUTH_RATES_HZ", "MessageSpec", "Streams", "landed_state"]
