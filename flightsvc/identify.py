@@ -13,7 +13,7 @@ In lockstep the sweep runs as fast as the vehicle computes; the setpoint of each
 CLI (the lead wires it into ``flightsvc identify``)::
 
     python -m flightsvc.identify --profile crazyflie21 [--connect URL [--clock realtime|lockstep]]
-        [--out cal.json] [--points N] [--fit linear|quadratic] [--seed S]
+        [--out cal.json] [--points N] [--fit linear|quadratic] [--seed S] [--timeout-s T]
 
 Without ``--connect`` it starts ``python -m simplant serve --thrust-stand --clock lockstep`` itself on
 free loopback ports.  It prints one line per point, both fits, and as its LAST line ``r2_linear: X``.
@@ -207,6 +207,7 @@ def _parser() -> argparse.ArgumentParser:
     p.add_argument("--fit", choices=("linear", "quadratic"), default="quadratic",
                    help="fit the calibration uses (both are reported; default quadratic)")
     p.add_argument("--seed", type=int, default=0, help="seed of our simplant's load-cell noise")
+    p.add_argument("--timeout-s", type=float, default=10.0, help="connection timeout (default 10 s)")
     return p
 
 
@@ -219,10 +220,11 @@ async def _run(args: argparse.Namespace, out: Any) -> Calibration:
     from flightsvc.api import FlightService
 
     if args.connect:
-        svc = FlightService.connect(args.connect, args.profile, clock=args.clock or "realtime")
+        svc = FlightService.connect(args.connect, args.profile, clock=args.clock or "realtime",
+                                    connect_timeout_s=args.timeout_s)
     else:
         svc = FlightService.simulate(args.profile, clock=args.clock or "lockstep", seed=args.seed,
-                                     simplant_args=("--thrust-stand",))
+                                     simplant_args=("--thrust-stand",), connect_timeout_s=args.timeout_s)
     async with svc:
         assert svc.vehicle is not None
 
