@@ -217,6 +217,7 @@ class FlightService:
                  seed: int = 0, speed: float | None = None, log: str | os.PathLike[str] | None = None,
                  simplant_args: tuple[str, ...] = (), **kw: Any) -> FlightService:
         """A service flying a simplant companion process it starts (and stops after)."""
+        kw.setdefault("connect_timeout_s", 60.0)  # the first start compiles numba kernels (tens of s)
         svc = cls(None, profile, clock=clock, log=log,
                   sim_options={"wind": wind, "seed": seed, "speed": speed, "extra_args": tuple(simplant_args)},
                   **kw)

@@ -85,7 +85,7 @@ def _validate_fly(args: argparse.Namespace) -> Any:
 async def fly_once(*, profile: str, controller: str, trajectory: str, log: str | os.PathLike[str],
                    duration_s: float | None = None, wind: str | None = None, seed: int = 0,
                    clock: str = "lockstep", connect: str | None = None, altitude_m: float = 1.0,
-                   rate_hz: float = 100.0, estimator: str = "vehicle", connect_timeout_s: float = 15.0,
+                   rate_hz: float = 100.0, estimator: str = "vehicle", connect_timeout_s: float = 60.0,
                    land: bool = True, metadata: dict[str, Any] | None = None) -> Any:
     """One full mission (takeoff, follow, hold, land) into ``log``; returns the FollowResult."""
     from flightsvc.api import FlightService
@@ -135,7 +135,7 @@ def cmd_fly(args: argparse.Namespace) -> int:
             profile=args.profile, controller=args.controller, trajectory=args.trajectory, log=log,
             duration_s=args.duration, wind=args.wind, seed=args.seed, clock=args.clock, connect=args.connect,
             altitude_m=args.altitude, rate_hz=args.rate, estimator=args.estimator,
-            connect_timeout_s=args.timeout))
+            connect_timeout_s=args.timeout or (15.0 if args.connect else 60.0)))
         from flightsvc.analysis import analyze
 
         try:
@@ -183,7 +183,8 @@ def build_parser() -> argparse.ArgumentParser:
     f.add_argument("--altitude", type=float, default=1.0, help="takeoff altitude in m (default 1.0)")
     f.add_argument("--rate", type=float, default=100.0, help="control rate in Hz (default 100)")
     f.add_argument("--estimator", default="vehicle", help="vehicle, kalman, eso (default vehicle)")
-    f.add_argument("--timeout", type=float, default=15.0, help="seconds to wait for the vehicle (default 15)")
+    f.add_argument("--timeout", type=float, default=None,
+                   help="seconds to wait for the vehicle (default 15 with --connect, 60 for the companion)")
     f.set_defaults(func=cmd_fly)
     d = sub.add_parser("demo", help="rose petal on quad_1p25kg with LQI and PX4: logs, plot, table")
     d.add_argument("--out", default=".", help="output directory (default: current directory)")
