@@ -11,7 +11,6 @@ import argparse
 import asyncio
 import os
 import tempfile
-import time
 
 from flightsvc.api import FlightService
 
@@ -21,11 +20,10 @@ async def main(args: argparse.Namespace) -> None:
         log = os.path.join(d, "bench.mcap") if not args.no_log else None
         async with FlightService.simulate(profile=args.profile, clock="lockstep", log=log) as svc:
             await svc.takeoff(1.0)
-            t0 = time.monotonic()
             result = await svc.follow(args.trajectory, controller=args.controller, duration_s=args.duration)
-            wall = time.monotonic() - t0
             await svc.land()
         sim_s = (result.t_end_us - result.t_start_us) / 1e6 if result.t_end_us and result.t_start_us else 0.0
+        wall = result.wall_s  # wall time of the same segment (trajectory start to the end)
         print(f"result: {result.reason}")
         print(f"steps: {result.steps}")
         print(f"step_p50_us: {result.step_us_p50:.1f} us")

@@ -98,6 +98,10 @@ def make_controller_or_error(name: str, profile: Any, params: Mapping[str, Any] 
 def make_estimator_or_error(name: Any, profile: Any) -> Any:
     if hasattr(name, "estimate") and hasattr(name, "on_pose"):
         return name
+    if name == "vehicle":  # the default: no need to import the filters (filterpy -> scipy.stats takes ~2 s)
+        from flightsvc.estimation.vehicle import VehicleEstimator
+
+        return VehicleEstimator()
     from flightsvc.estimation import make_estimator
 
     try:

@@ -110,6 +110,8 @@ class FollowResult:
     step_us_p99: float
     jitter_us_p99: float
     setpoints: int
+    wall_s: float = float("nan")
+    """Wall (monotonic) seconds from the trajectory start to the end."""
 
     @property
     def completed(self) -> bool:
@@ -637,4 +639,5 @@ class OffboardSession:
             self.vehicle.custom_mode)
         return FollowResult(reason, text, mode, self._t0_us, t_end_us,
                             len(r.step_us), r.fallbacks, _pct(r.step_us, 50), _pct(r.step_us, 99),
-                            _pct(r.jitter_us, 99), r.setpoints)
+                            _pct(r.jitter_us, 99), r.setpoints,
+                            time.monotonic() - self._t_entry_s if self._t0_us is not None else float("nan"))
