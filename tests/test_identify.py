@@ -148,3 +148,18 @@ def test_stand_holds_full_thrust_and_refuses_bad_setpoints():
         assert acks[0].result == 0
         drv.grant()
         assert "rejected setpoint: SET_ACTUATOR_CONTROL_TARGET" in sp.stderr_text()
+
+
+def test_identify_against_a_realtime_stand_via_connect():
+    """The realtime path (setpoints streamed at 50 Hz by a task) against a vehicle we did not start."""
+    with SimplantProcess(profile="crazyflie21", clock="realtime", extra_args=["--thrust-stand", "--seed", "1"]) as sp:
+        buf = io.StringIO()
+        rc = main(["--profile", "crazyflie21", "--connect", sp.service_url, "--points", "5", "--settle-s", "0.4",
+                   "--average-s", "0.3", "--fit", "linear"], out=buf)
+        out = buf.getvalue().strip().splitlines()
+        assert rc == 0, buf.getvalue() + sp.stderr_text()
+        pts = [ln for ln in out if ln.startswith("u=")]
+        assert len(pts) == 5
+        assert "calibration uses: linear" in buf.getvalue()
+        r2 = float(out[-1].split(": ")[1])
+        assert 0.98 < r2 <= 1.0  # 5 points over the envelope
