@@ -11,6 +11,7 @@ the differences.  MPC joins in a later issue.
     python scripts/replicate_comparison_paper.py --quick     # shortened flights, one seed (the tests)
 """
 
+# test-args: --quick --controllers lqr,lqi
 from __future__ import annotations
 
 import argparse

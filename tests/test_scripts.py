@@ -15,7 +15,12 @@ SCRIPTS = sorted((REPO / "scripts").glob("*.py"))
 @pytest.mark.sitl
 @pytest.mark.parametrize("script", SCRIPTS, ids=[s.name for s in SCRIPTS])
 def test_script_runs(script: Path) -> None:
-    p = subprocess.run([sys.executable, str(script)], capture_output=True, text=True, timeout=180, cwd=REPO)
+    # a script may name the arguments its test run uses in a line "# test-args: ..." (e.g. a shortened run)
+    args: list[str] = []
+    for line in script.read_text().splitlines():
+        if line.startswith("# test-args:"):
+            args = line.split(":", 1)[1].split()
+    p = subprocess.run([sys.executable, str(script), *args], capture_output=True, text=True, timeout=180, cwd=REPO)
     assert p.returncode == 0, (p.stdout, p.stderr)
     assert "Traceback" not in p.stderr
 
