@@ -953,7 +953,7 @@ class VehicleCore:
         x = self._x
         steps = self._steps
         if self.disturbance is not None:
-            F, T, W = self.disturbance.sample(steps * self.dt_s, self.dt_s, n, x)
+            F, T, W = self.disturbance.sample(steps * self.dt_us, self.dt_us, n, x)
             F = np.ascontiguousarray(F, dtype=float)
             T = np.ascontiguousarray(T, dtype=float)
             W = np.ascontiguousarray(W, dtype=float)

@@ -211,3 +211,22 @@ def test_telemetry_accessors(profile):
     np.testing.assert_allclose(p_sp, [0.0, 0.0, -1.0])
     assert core.motor_outputs_norm().shape == (profile.geometry.n_rotors,)
     assert not core.landed and core.armed
+
+
+def test_time_dependent_disturbance_acts_at_its_start_time():
+    """A known north force step starting at 16 s pushes the hovering vehicle north, not before."""
+    prof = load_profile("px4_sih_quadx")
+    core = VehicleCore(prof, seed=0, disturbance="force_step:north_n=2.0,start_s=16.0")
+    core.advance(PREFLIGHT_DELAY_US + FRAME_US)
+    core.set_position_target([0.0, 0.0, -1.0], None, None, 0.0)
+    assert core.set_mode(6, 0) == mav.MAV_RESULT_ACCEPTED
+    assert core.arm() == mav.MAV_RESULT_ACCEPTED
+    while core.t_us < 16_000_000:
+        core.set_position_target([0.0, 0.0, -1.0], None, None, 0.0)
+        core.advance(FRAME_US)
+    x_before = core.truth()["pos_ned_m"][0]
+    for _ in range(30):  # 0.3 s after the step: pushed north before the integrator catches up
+        core.set_position_target([0.0, 0.0, -1.0], None, None, 0.0)
+        core.advance(FRAME_US)
+    assert abs(x_before) < 0.02
+    assert core.truth()["pos_ned_m"][0] - x_before > 0.01

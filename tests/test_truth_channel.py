@@ -163,19 +163,15 @@ def test_stand_refuses_disturbances(bad):
     assert r.stderr.startswith("simplant: error:") and "--thrust-stand" in r.stderr
 
 
-def test_serve_disturbances_get_integer_microseconds():
-    """The core passes seconds to Disturbance.sample (whose Protocol wants integer us); the server adapts,
-    so time-dependent disturbances start when they should (and stay right if the core passes us)."""
+def test_serve_time_dependent_disturbance_starts_on_time():
+    """simplant serve's --disturbance reaches the core, and a force step is zero before its start time and
+    on after it (Disturbance.sample takes integer microseconds)."""
     srv, ep = build(ServeConfig(profile="crazyflie21", bind="127.0.0.1:0",
                                 disturbance="force_step:north_n=0.05,start_s=1.0"))
     try:
         d = srv.core.disturbance
-        x = np.zeros(17)
-        for t0, dt in ((0.998, 0.001), (998_000, 1000)):  # the core's seconds, the Protocol's microseconds
-            f, _, _ = d.sample(t0, dt, 4, x)
-            np.testing.assert_array_equal(f[:, 0], [0.0, 0.0, 0.05, 0.05])
-        srv.core.advance(1_500_000)  # and through the core itself
-        f, _, _ = d.sample(1.5, 0.001, 1, x)
-        assert f[0, 0] == 0.05
+        f, _, _ = d.sample(998_000, 1000, 4, np.zeros(17))
+        np.testing.assert_array_equal(f[:, 0], [0.0, 0.0, 0.05, 0.05])
+        # its effect on a flying vehicle: tests/test_core.py::test_time_dependent_disturbance_acts_at_its_start_time
     finally:
         ep.close()

@@ -62,23 +62,6 @@ class ServeConfig:
     """Clamp the vehicle on a load cell and stream NAMED_VALUE_FLOAT STAND_N."""
 
 
-class _MicrosecondDisturbance:
-    """Calls a :class:`~simplant.physics.disturbances.Disturbance` with integer microseconds, as its
-    Protocol says, also when the caller passes seconds: ``VehicleCore._run_period`` passes
-    ``steps * dt_s, dt_s`` (seconds), with which the time-dependent disturbances (force_step, force_sine,
-    the paper schedules) never start.  A ``dt`` below 1 is seconds (a physics step is >= 1 us), anything
-    else passes through unchanged, so this stays correct once the core passes microseconds."""
-
-    def __init__(self, inner: Any) -> None:
-        self.inner = inner
-        self.name = getattr(inner, "name", type(inner).__name__)
-
-    def sample(self, t0: Any, dt: Any, k: int, state: Any) -> Any:
-        if isinstance(dt, float) and 0.0 < dt < 1.0:
-            t0, dt = round(t0 * 1e6), round(dt * 1e6)
-        return self.inner.sample(int(t0), int(dt), k, state)
-
-
 def _make_disturbance(cfg: ServeConfig, profile: Any) -> Any:
     specs = [s for s in (cfg.wind, cfg.disturbance) if s]
     if not specs:
@@ -88,9 +71,9 @@ def _make_disturbance(cfg: ServeConfig, profile: Any) -> Any:
     from simplant.physics.disturbances import DisturbanceError, make_disturbance
 
     try:
-        return _MicrosecondDisturbance(make_disturbance(
+        return make_disturbance(
             specs[0], mass_kg=profile.vehicle.mass_kg, inertia_kg_m2=profile.vehicle.inertia, default_seed=cfg.seed
-        ))
+        )
     except DisturbanceError as e:
         raise ServeError(str(e)) from None
 
