@@ -1,7 +1,10 @@
-"""Every mission script in scripts/ runs against the embedded simulator and exits 0."""
+"""Every mission script in scripts/ runs against the embedded simulator and exits 0.
+
+A script may name the arguments its test run uses in a ``# test-args: ...`` line (e.g. ``--quick``)."""
 
 from __future__ import annotations
 
+import shlex
 import subprocess
 import sys
 from pathlib import Path
@@ -19,7 +22,7 @@ def test_script_runs(script: Path) -> None:
     args: list[str] = []
     for line in script.read_text().splitlines():
         if line.startswith("# test-args:"):
-            args = line.split(":", 1)[1].split()
+            args = shlex.split(line.split(":", 1)[1])
     p = subprocess.run([sys.executable, str(script), *args], capture_output=True, text=True, timeout=180, cwd=REPO)
     assert p.returncode == 0, (p.stdout, p.stderr)
     assert "Traceback" not in p.stderr
