@@ -41,6 +41,8 @@ def _parser() -> argparse.ArgumentParser:
     s.add_argument("--no-sensors", action="store_true", help="telemetry is the exact state (no sensor noise)")
     s.add_argument("--truth", action="store_true",
                    help="debug: also stream the exact state (LOCAL_POSITION_NED_COV + ATTITUDE_QUATERNION_COV, 50 Hz)")
+    s.add_argument("--pose-loss", type=float, default=0.0, metavar="P",
+                   help="fault injection: drop each frame's position messages with probability P (seeded)")
     s.add_argument("--thrust-stand", action="store_true",
                    help="clamp the vehicle on a load cell: SET_ACTUATOR_CONTROL_TARGET in, NAMED_VALUE_FLOAT STAND_N out")
     return p
@@ -55,7 +57,7 @@ def main(argv: Sequence[str] | None = None) -> int:
             profile=args.profile, mavlink=args.mavlink, bind=args.bind, sysid=args.sysid, clock=args.clock,
             speed=args.speed, wind=args.wind, disturbance=args.disturbance, seed=args.seed,
             lockstep_period_ms=args.lockstep_period_ms, sensors=not args.no_sensors, truth=args.truth,
-            thrust_stand=args.thrust_stand,
+            thrust_stand=args.thrust_stand, pose_loss=args.pose_loss,
         )
         try:
             return serve(cfg)

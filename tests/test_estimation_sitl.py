@@ -33,8 +33,9 @@ pytestmark = pytest.mark.sitl
 SEED = 3
 
 
-async def _fly(profile: str, estimator: str, log: Path, trajectory: str, disturbance: str | None = None) -> None:
-    args: tuple[str, ...] = ("--truth",) + (("--disturbance", disturbance) if disturbance else ())
+async def _fly(profile: str, estimator: str, log: Path, trajectory: str, disturbance: str | None = None,
+               extra: tuple[str, ...] = ()) -> None:
+    args: tuple[str, ...] = ("--truth",) + (("--disturbance", disturbance) if disturbance else ()) + extra
     async with FlightService.simulate(profile=profile, log=log, seed=SEED, simplant_args=args) as svc:
         await svc.takeoff(1.0)
         result = await svc.follow(trajectory, controller="lqi", estimator=estimator)
@@ -83,6 +84,30 @@ def test_kalman_beats_raw_position_on_the_helix(tmp_path: Path, profile: str) ->
     assert raw == pytest.approx(np.sqrt(3) * sig, rel=0.2)  # the measurement is truth + the profile's noise
     assert 2.0 * kf <= raw, (kf, raw)
     assert _rmse(est_v, tru_v) < 0.05
+
+
+def test_kalman_degrades_gracefully_with_30_percent_of_positions_dropped(tmp_path: Path) -> None:
+    """simplant drops each frame's position messages with probability 0.3 (--pose-loss); the Kalman filter
+    predicts through the gaps on the IMU: the error stays bounded and below the raw measurement's.
+    Measured (seed 3): 68.9 Hz of positions arrived; position RMSE 6.6 mm (4.9 mm without loss), max
+    20 mm, velocity RMSE 0.029 m/s.  (Prediction-only health flagging is tested on the pure filter in
+    tests/test_estimation.py: random 30 % loss rarely leaves a 200 ms gap.)"""
+    log = tmp_path / "kalman_loss.mcap"
+    asyncio.run(_fly("crazyflie21", "kalman", log, "helix", extra=("--pose-loss", "0.3")))
+    L = _load(log)
+    seg = [t for t in sorted(L["est"]) if t in L["truth"]]
+    span = (seg[-1] - seg[0]) * 1e-6
+    got = sum(1 for t in L["raw"] if seg[0] <= t <= seg[-1])
+    rate = got / span
+    assert 55.0 < rate < 85.0, rate  # ~70 % of the 100 Hz position stream the service asks for arrived
+    est_p = np.array([L["est"][t]["pos_ned_m"] for t in seg])
+    tru_p = np.array([_xyz(L["truth"][t]) for t in seg])
+    est_v = np.array([L["est"][t]["vel_ned_m_s"] for t in seg])
+    tru_v = np.array([_xyz(L["truth"][t], v=True) for t in seg])
+    kf = _rmse(est_p, tru_p)
+    assert kf < load_profile("crazyflie21").sensors.pos_noise_m  # still well below the 1.7 cm raw noise
+    assert np.max(np.linalg.norm(est_p - tru_p, axis=1)) < 0.05  # bounded
+    assert _rmse(est_v, tru_v) < 0.08
 
 
 def _eso_run(tmp_path: Path, disturbance: str, hover_s: float) -> tuple[np.ndarray, np.ndarray]:

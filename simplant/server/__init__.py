@@ -59,6 +59,8 @@ class ServeConfig:
     truth: bool = False
     """Stream the exact state (debug channel; see the module docstring)."""
     thrust_stand: bool = False
+    pose_loss: float = 0.0
+    """Fault injection: probability that one frame's position messages are dropped (seeded)."""
     """Clamp the vehicle on a load cell and stream NAMED_VALUE_FLOAT STAND_N."""
 
 
@@ -89,6 +91,8 @@ def _validate(cfg: ServeConfig) -> None:
         raise ServeError(f"--speed {cfg.speed} outside (0, 1000]")
     if not 1 <= cfg.lockstep_period_ms <= 1000:
         raise ServeError(f"--lockstep-period-ms {cfg.lockstep_period_ms} outside 1..1000")
+    if not 0.0 <= cfg.pose_loss < 1.0:
+        raise ServeError(f"--pose-loss {cfg.pose_loss} outside [0, 1)")
     if cfg.thrust_stand and (cfg.wind or cfg.disturbance):
         raise ServeError("--thrust-stand holds the vehicle on a load cell: no --wind or --disturbance with it")
 
@@ -140,7 +144,7 @@ def build(cfg: ServeConfig, *, log_stream: TextIO | None = None) -> tuple[MavSer
         raise ServeError(str(e)) from None
     server = MavServer(
         core, profile, ep, sysid=cfg.sysid, compid=cfg.compid, lockstep=cfg.clock == "lockstep",
-        log=RateLimitedLog(log_stream), truth=cfg.truth, load_cell=load_cell,
+        log=RateLimitedLog(log_stream), truth=cfg.truth, load_cell=load_cell, pose_loss=cfg.pose_loss, seed=cfg.seed,
     )
     return server, ep
 

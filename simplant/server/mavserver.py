@@ -128,6 +128,8 @@ class MavServer:
         lockstep: bool = False,
         log: Callable[[str, str], None] | None = None,
         truth: bool = False,
+        pose_loss: float = 0.0,
+        seed: int = 0,
         load_cell: Any = None,
     ) -> None:
         self.core = core
@@ -144,7 +146,7 @@ class MavServer:
         }
         self.log = log or RateLimitedLog()
         self.streams = Streams(core, profile, self.enc, counters=self._errors_comm, lockstep=lockstep, truth=truth,
-                               load_cell=load_cell)
+                               load_cell=load_cell, pose_loss=pose_loss, seed=seed)
         self.pending: deque[tuple[Rx, tuple[str, int]]] = deque()
         self._param_names: list[str] = list(core.params.names())
         self._param_index = {n: i for i, n in enumerate(self._param_names)}

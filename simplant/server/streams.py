@@ -98,12 +98,21 @@ def _f(x: Any) -> float:
     return float(x) if x is not None else NAN
 
 
+_POSE_STREAMS = frozenset(("LOCAL_POSITION_NED", "ODOMETRY"))
+
+
 class Streams:
     """Produces encoded telemetry frames from a VehicleCore; owns the stream schedule."""
 
     def __init__(self, core: Any, profile: Any, encoder: Encoder, *, counters: Callable[[], int] | None = None,
-                 lockstep: bool = False, truth: bool = False, load_cell: Any = None) -> None:
+                 lockstep: bool = False, truth: bool = False, load_cell: Any = None, pose_loss: float = 0.0,
+                 seed: int = 0) -> None:
         self.core = core
+        # fault injection (--pose-loss): each frame's position messages (LOCAL_POSITION_NED and ODOMETRY,
+        # together) are dropped with this probability, from their own seeded generator
+        self.pose_loss = float(pose_loss)
+        self._loss_rng = np.random.default_rng([int(seed), 0x9057])
+        self.poses_dropped = 0
         self.profile = profile
         self.enc = encoder
         self._errors_comm = counters or (lambda: 0)
@@ -220,12 +229,19 @@ class Streams:
         self._new_frame(t_us)
         out = []
         nd = self._next_due
+        drop_pose: bool | None = None
         for name in self._active:
             due = nd[name]
             if due <= t_us:
                 iv = self.interval_us[name]
                 due += iv
                 nd[name] = due if due > t_us else t_us + iv
+                if self.pose_loss > 0.0 and name in _POSE_STREAMS:
+                    if drop_pose is None:
+                        drop_pose = bool(self._loss_rng.random() < self.pose_loss)
+                        self.poses_dropped += drop_pose
+                    if drop_pose:
+                        continue
                 out.append(self._producers[name](t_us))
         return out
 
