@@ -22,6 +22,7 @@ from __future__ import annotations
 import asyncio
 from pathlib import Path
 
+import numpy as np
 import orjson
 import pytest
 
@@ -120,5 +121,64 @@ def test_thrust_torque_controller_is_refused_against_a_non_simplant_vehicle(tmp_
                 pytest.skip("lqi does not command thrust + torques")
             with pytest.raises(UnsupportedCommandKind, match="PX4 takes no actuator setpoints"):
                 await svc.follow("hover:time_s=1", controller="lqi")
+
+    asyncio.run(main())
+
+
+class _FailingController:
+    """A controller plug-in that goes bad after ``fail_at`` steps (NaN thrust), to exercise the fallback."""
+
+    name = "failing"
+    command_kind = "position"
+
+    def __init__(self, fail_at: int) -> None:
+        self.fail_at = fail_at
+        self.n = 0
+        self.resets = 0
+
+    def reset(self, state, reference) -> None:
+        self.resets += 1
+
+    def step(self, state, reference, dt_s):
+        import numpy as np
+
+        from flightsvc.control.base import PositionTarget
+
+        self.n += 1
+        if self.n == self.fail_at:
+            raise RuntimeError("boom")
+        if self.n > self.fail_at:
+            return PositionTarget(np.array([np.nan, 0.0, -1.0]))
+        return PositionTarget(reference.pos_ned_m, reference.vel_ned_m_s, reference.acc_ned_m_s2, reference.yaw_rad)
+
+    def internals(self) -> dict:
+        return {"n": self.n}
+
+    def config(self) -> dict:
+        return {"fail_at": self.fail_at}
+
+
+def test_failing_controller_falls_back_to_position_hold(tmp_path: Path) -> None:
+    async def main() -> None:
+        log = tmp_path / "fallback.mcap"
+        ctrl = _FailingController(fail_at=150)
+        async with FlightService.simulate(profile="crazyflie21", log=log, seed=3) as svc:
+            await svc.takeoff(1.0)
+            result = await svc.follow("circle", controller=ctrl, duration_s=4.0)
+            assert result.completed and result.fallbacks == 1, result
+            held = svc.vehicle.position().pos_ned_m
+        raw = read_raw(str(log))
+        events = [orjson.loads(m.data) for m in raw.messages if m.topic == "/events"]
+        fb = [e for e in events if e["kind"] == "fallback"]
+        assert len(fb) == 1 and "boom" in fb[0]["text"]
+        sps = [orjson.loads(m.data) for m in raw.messages if m.topic == "/setpoint"]
+        after = [s for s in sps if s["t_us"] > fb[0]["t_us"]]
+        # after the failure every setpoint is the same finite hold point, and the vehicle is near it
+        holds = {tuple(s["pos_ned_m"]) for s in after}
+        assert len(holds) == 2  # the hold at the failure point, then the end-of-trajectory hold into LOITER
+        hold0 = np.array(after[0]["pos_ned_m"])
+        assert np.all(np.isfinite(hold0))
+        assert ctrl.n == 150  # the controller is not stepped again while holding (no resume configured)
+        assert np.linalg.norm(held[:2] - hold0[:2]) < 1.0
 
     asyncio.run(main())
