@@ -203,6 +203,7 @@ class FlightService:
         self.calibration = calibration
         # a companion may stall for seconds while numba compiles its kernels on first use (no heartbeat)
         self.heartbeat_timeout_s = heartbeat_timeout_s or (3.0 if url is not None else 15.0)
+        self._truth_parts: dict[int, dict[str, Any]] = {}
         self.vehicle: VehicleSession | None = None
         self.log: Any = None
         self.results: list[FollowResult] = []
@@ -219,11 +220,20 @@ class FlightService:
     @classmethod
     def simulate(cls, profile: Any = "crazyflie21", *, clock: str = "lockstep", wind: str | None = None,
                  seed: int = 0, speed: float | None = None, log: str | os.PathLike[str] | None = None,
-                 simplant_args: tuple[str, ...] = (), **kw: Any) -> FlightService:
-        """A service flying a simplant companion process it starts (and stops after)."""
+                 simplant_args: tuple[str, ...] = (), truth: bool = True, disturbance: str | None = None,
+                 **kw: Any) -> FlightService:
+        """A service flying a simplant companion process it starts (and stops after).  ``truth`` asks
+        simplant for its exact-state debug channel, logged as ``/truth`` (the analysis then measures the
+        path really flown, not the noisy estimate); ``disturbance`` is a simplant disturbance spec."""
         kw.setdefault("connect_timeout_s", 60.0)  # the first start compiles numba kernels (tens of s)
+        extra = tuple(simplant_args)
+        if truth and "--truth" not in extra:
+            extra += ("--truth",)
+        if disturbance:
+            extra += ("--disturbance", str(disturbance))
         svc = cls(None, profile, clock=clock, log=log,
-                  sim_options={"wind": wind, "seed": seed, "speed": speed, "extra_args": tuple(simplant_args)},
+                  sim_options={"wind": wind, "seed": seed, "speed": speed, "extra_args": extra,
+                               "disturbance": disturbance},
                   **kw)
         return svc
 
@@ -243,7 +253,7 @@ class FlightService:
         md = {"profile": self.profile.name, "clock": self.clock, "versions": versions(),
               "connect": self.url or "simplant companion"}
         if self.url is None:
-            md["disturbance"] = self._sim_options.get("wind") or "none"
+            md["disturbance"] = self._sim_options.get("wind") or self._sim_options.get("disturbance") or "none"
             md["seed"] = self._sim_options.get("seed", 0)
         md.update(self.metadata)
         self._run_md = md
@@ -326,7 +336,30 @@ class FlightService:
         d: dict[str, Any] = {"t_us": t}
         for f in msg.get_fieldnames():
             d[f] = getattr(msg, f)
-        self.log.write("/mavlink/" + msg.get_type(), t, d)
+        typ = msg.get_type()
+        self.log.write("/mavlink/" + typ, t, d)
+        if typ in _TRUTH_TYPES:
+            self._join_truth(typ, d)
+
+    def _join_truth(self, typ: str, d: dict[str, Any]) -> None:
+        """simplant's --truth channel: LOCAL_POSITION_NED_COV (estimator_type NAIVE: true pos/vel NED) and
+        ATTITUDE_QUATERNION_COV (true attitude and rates) with the same time_usec -> one /truth record."""
+        if typ == "LOCAL_POSITION_NED_COV" and d.get("estimator_type") != _MAV_ESTIMATOR_TYPE_NAIVE:
+            return  # a real vehicle's covariance message, not simplant's truth
+        t = int(d["time_usec"])
+        part = self._truth_parts.setdefault(t, {})
+        if typ == "LOCAL_POSITION_NED_COV":
+            part["pos_ned_m"] = [d["x"], d["y"], d["z"]]
+            part["vel_ned_m_s"] = [d["vx"], d["vy"], d["vz"]]
+        else:
+            part["q_frd2ned"] = list(d["q"])
+            part["rates_frd_rad_s"] = [d["rollspeed"], d["pitchspeed"], d["yawspeed"]]
+        if len(part) == 4:
+            del self._truth_parts[t]
+            self.log.write("/truth", t, {"t_us": t, **part})
+        if len(self._truth_parts) > 8:  # unmatched halves (a dropped datagram): forget the oldest
+            for k in sorted(self._truth_parts)[:-8]:
+                del self._truth_parts[k]
 
     def _event(self, kind: str, text: str = "") -> None:
         if self.log is not None and self.vehicle is not None:
@@ -403,6 +436,10 @@ class FlightService:
         if self.log is not None:
             self.log.add_metadata("result", result.as_dict())
         return result
+
+
+_TRUTH_TYPES = frozenset(("LOCAL_POSITION_NED_COV", "ATTITUDE_QUATERNION_COV"))
+_MAV_ESTIMATOR_TYPE_NAIVE = 1
 
 
 def _safe(f: Any) -> Any:

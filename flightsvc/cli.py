@@ -1,11 +1,14 @@
 """The ``flightsvc`` command line.
 
 * ``flightsvc fly --profile P --controller C --trajectory T [--duration S] [--wind W] [--seed N]
-  [--clock lockstep|realtime] [--log run.mcap] [--connect URL]``: without ``--connect`` it starts simplant
+  [--clock lockstep|realtime] [--log run.mcap] [--connect URL] [--estimator vehicle|kalman|eso]
+  [--disturbance SPEC] [--calibration FILE]``: without ``--connect`` it starts simplant
   as a companion process (and stops it after); takes off, flies the trajectory in OFFBOARD, holds, lands,
   and prints a summary computed from the log (flightsvc.analysis).
 * ``flightsvc analyze`` / ``flightsvc compare``: flightsvc.analysis.cli.
 * ``flightsvc demo [--out DIR]``: the rose petal on quad_1p25kg with LQI and with the PX4 baseline.
+* ``flightsvc identify --profile P [--connect URL] [--out cal.json]``: thrust-stand identification
+  (flightsvc.identify); ``fly --calibration cal.json`` then maps newtons through it.
 
 Errors a user can make give one line on stderr and a non-zero exit (2: bad input / no vehicle; 1: the
 flight did not complete; 130/143: interrupted), never a traceback (``FLIGHTSVC_DEBUG=1`` shows it).
@@ -86,18 +89,28 @@ async def fly_once(*, profile: str, controller: str, trajectory: str, log: str |
                    duration_s: float | None = None, wind: str | None = None, seed: int = 0,
                    clock: str = "lockstep", connect: str | None = None, altitude_m: float = 1.0,
                    rate_hz: float = 100.0, estimator: str = "vehicle", connect_timeout_s: float = 60.0,
-                   land: bool = True, metadata: dict[str, Any] | None = None) -> Any:
+                   land: bool = True, metadata: dict[str, Any] | None = None, disturbance: str | None = None,
+                   calibration: str | os.PathLike[str] | None = None) -> Any:
     """One full mission (takeoff, follow, hold, land) into ``log``; returns the FollowResult."""
     from flightsvc.api import FlightService
 
-    md = {"trajectory": trajectory, "controller": controller, "disturbance": wind or "none", "seed": seed,
-          **(metadata or {})}
+    cal = None
+    if calibration is not None:
+        from flightsvc.calibration import Calibration, CalibrationError
+
+        try:
+            cal = Calibration.load(calibration)
+        except CalibrationError as e:
+            raise ConfigError(str(e)) from None
+    md = {"trajectory": trajectory, "controller": controller, "disturbance": wind or disturbance or "none",
+          "seed": seed, "calibration": str(calibration) if calibration else "profile curve", **(metadata or {})}
     if connect:
         svc = FlightService.connect(connect, profile, clock=clock, log=log, metadata=md,
-                                    connect_timeout_s=connect_timeout_s)
+                                    connect_timeout_s=connect_timeout_s, calibration=cal)
     else:
         svc = FlightService.simulate(profile, clock=clock, wind=wind, seed=seed, log=log, metadata=md,
-                                     connect_timeout_s=connect_timeout_s)
+                                     connect_timeout_s=connect_timeout_s, disturbance=disturbance,
+                                     calibration=cal)
     async with svc:
         await svc.takeoff(altitude_m)
         result = await svc.follow(trajectory, controller, duration_s=duration_s, rate_hz=rate_hz,
@@ -117,7 +130,8 @@ def _summary(metrics: dict[str, Any], result: Any) -> str:
         f"rmse_m: x {f('rmse_x_m')}  y {f('rmse_y_m')}  z {f('rmse_z_m')}  3d {f('rmse_3d_m')}",
         f"max_err_m: {f('max_err_m')}   mean_err_m: {f('mean_err_m')}",
         f"step_us: p50 {f('step_p50_us', fmt='{:.1f}')}  p99 {f('step_p99_us', fmt='{:.1f}')}   "
-        f"jitter_p99_us: {f('jitter_p99_us', fmt='{:.1f}')}",
+        f"jitter_p99_us: {f('jitter_p99_us', fmt='{:.1f}')}   curvature_peaks: {f('curvature_peaks', fmt='{:.0f}')}"
+        f"   (position: {metrics.get('position_source', '-')})",
     ]
     return "\n".join(lines)
 
@@ -135,7 +149,8 @@ def cmd_fly(args: argparse.Namespace) -> int:
             profile=args.profile, controller=args.controller, trajectory=args.trajectory, log=log,
             duration_s=args.duration, wind=args.wind, seed=args.seed, clock=args.clock, connect=args.connect,
             altitude_m=args.altitude, rate_hz=args.rate, estimator=args.estimator,
-            connect_timeout_s=args.timeout or (15.0 if args.connect else 60.0)))
+            connect_timeout_s=args.timeout or (15.0 if args.connect else 60.0), disturbance=args.disturbance,
+            calibration=args.calibration))
         from flightsvc.analysis import analyze
 
         try:
@@ -166,6 +181,12 @@ def cmd_demo(args: argparse.Namespace) -> int:
     return 0
 
 
+def cmd_identify(args: argparse.Namespace) -> int:
+    from flightsvc.identify import main as identify_main
+
+    return identify_main(args.identify_args)
+
+
 def build_parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(prog="flightsvc", description="MAVLink offboard flight-control service")
     sub = p.add_subparsers(dest="command", required=True)
@@ -175,6 +196,10 @@ def build_parser() -> argparse.ArgumentParser:
     f.add_argument("--trajectory", default="hover", help="NAME[:key=value,...] (default hover)")
     f.add_argument("--duration", type=float, default=None, help="trajectory seconds (default: its own)")
     f.add_argument("--wind", default=None, help="simplant disturbance name (companion only)")
+    f.add_argument("--disturbance", default=None,
+                   help="simplant disturbance spec, e.g. force_step:north_n=0.5,start_s=10 (companion only)")
+    f.add_argument("--calibration", default=None,
+                   help="thrust calibration JSON from `flightsvc identify` (default: the profile's curve)")
     f.add_argument("--seed", type=int, default=0, help="simplant seed (companion only)")
     f.add_argument("--clock", choices=["lockstep", "realtime"], default=None,
                    help="lockstep (default with the companion) or realtime (default with --connect)")
@@ -190,6 +215,10 @@ def build_parser() -> argparse.ArgumentParser:
     d.add_argument("--out", default=".", help="output directory (default: current directory)")
     d.add_argument("--duration", type=float, default=None, help="trajectory seconds (default: the rose's 30 s)")
     d.set_defaults(func=cmd_demo)
+    i = sub.add_parser("identify", add_help=False,
+                       help="identify the thrust -> command map on a thrust stand (see `identify --help`)")
+    i.add_argument("identify_args", nargs=argparse.REMAINDER)
+    i.set_defaults(func=cmd_identify)
     try:
         from flightsvc.analysis.cli import register
     except ImportError:  # pragma: no cover
@@ -200,6 +229,11 @@ def build_parser() -> argparse.ArgumentParser:
 
 
 def main(argv: Sequence[str] | None = None) -> int:
+    argv = list(sys.argv[1:] if argv is None else argv)
+    if argv[:1] == ["identify"]:  # its own parser (argparse's REMAINDER does not take leading options)
+        from flightsvc.identify import main as identify_main
+
+        return identify_main(argv[1:])
     parser = build_parser()
     args = parser.parse_args(argv)
     if getattr(args, "command", None) == "fly" and args.clock is None:
