@@ -140,6 +140,34 @@ def _small_rot(q: np.ndarray, rv: np.ndarray) -> np.ndarray:
     return out / n
 
 
+@njit(cache=True)
+def _tel_estimate(x: np.ndarray, z: np.ndarray, sig: np.ndarray, out: np.ndarray) -> None:
+    """Telemetry estimate into ``out`` (13,): truth + ``sig`` (pos, vel, att, gyro) x noise row ``z``."""
+    for j in range(3):
+        out[j] = x[j] + sig[0] * z[j]
+        out[3 + j] = x[3 + j] + sig[1] * z[3 + j]
+        out[10 + j] = x[10 + j] + sig[3] * z[9 + j]
+    rv = np.empty(3)
+    for j in range(3):
+        rv[j] = sig[2] * z[6 + j]
+    q = _small_rot(x[6:10], rv)
+    for j in range(4):
+        out[6 + j] = q[j]
+
+
+@njit(cache=True)
+def _tel_imu(
+    x: np.ndarray, pp: np.ndarray, force: np.ndarray, wind: np.ndarray, landed: bool, z: np.ndarray, sig_acc: float,
+    sig_gyro: float, acc_bias: np.ndarray, gyro_bias: np.ndarray, out: np.ndarray,
+) -> None:
+    """Raw IMU into ``out`` (6,): specific force and gyro, + noise (row ``z`` [12:18]) + biases."""
+    sf = np.empty(3)
+    rb.specific_force_frd(x, pp, force, wind, landed, sf)
+    for j in range(3):
+        out[j] = sf[j] + sig_acc * z[12 + j] + acc_bias[j]
+        out[3 + j] = x[10 + j] + sig_gyro * z[15 + j] + gyro_bias[j]
+
+
 # outer-loop state vector (position control, in the compiled period function)
 OB_POS = 0
 OB_VEL = 3
@@ -620,8 +648,10 @@ class VehicleCore:
         self._nz_tel = np.empty((0, 18))
         self._nz_tel_i = 0
         self._tel_row: np.ndarray | None = None
-        self._tel_cache: tuple | None = None
-        self._imu_cache: tuple | None = None
+        self._tel_cache: list[float] | None = None
+        self._imu_cache: list[float] | None = None
+        self._tel_buf = np.zeros(13)
+        self._imu_buf = np.zeros(6)
         self._ob_estimate_from_truth()
         self._next_tel_row()
         self._static_args = (
@@ -1020,28 +1050,43 @@ class VehicleCore:
         """(pos_ned_m, vel_ned_m_s, q_frd2ned, rates_frd_rad_s) at ``t_us``: truth + the profile's white
         noise (one seeded sample per advance, deterministic)."""
         if self._tel_cache is None:
-            x = self._x
-            z = self._tel_row
-            self._tel_cache = (
-                x[0:3] + self._sig_pos * z[0:3],
-                x[3:6] + self._sig_vel * z[3:6],
-                _small_rot(x[6:10], self._sig_att * z[6:9]),
-                x[10:13] + self._sig_gyro * z[9:12],
-            )
-        p, v, q, r = self._tel_cache
-        return p.copy(), v.copy(), q.copy(), r.copy()
+            self._compute_estimate()
+        b = self._tel_buf
+        return b[0:3].copy(), b[3:6].copy(), b[6:10].copy(), b[10:13].copy()
+
+    def _compute_estimate(self) -> None:
+        _tel_estimate(self._x, self._tel_row, self._sig, self._tel_buf)
+        self._tel_cache = self._tel_buf.tolist()
+
+    def estimate_flat(self) -> list[float]:
+        """The estimate of :meth:`estimate` as one list of 13 Python floats ``[pos(3), vel(3), q(4),
+        rates(3)]`` (cached per advance; the caller must not modify it): the telemetry's fast path."""
+        c = self._tel_cache
+        if c is None:
+            self._compute_estimate()
+            c = self._tel_cache
+        return c  # type: ignore[return-value]
+
+    def _compute_imu(self) -> None:
+        _tel_imu(self._x, self._pp, self._last_force, self._last_wind, self._phys_landed, self._tel_row,
+                 self._sig_acc, self._sig_gyro, self._acc_bias, self._gyro_bias, self._imu_buf)
+        self._imu_cache = self._imu_buf.tolist()
 
     def imu(self) -> tuple[np.ndarray, np.ndarray]:
         """Raw IMU at ``t_us``: (accel_frd_m_s2 specific force, gyro_frd_rad_s) with noise and biases."""
         if self._imu_cache is None:
-            z = self._tel_row
-            sf = np.empty(3)
-            rb.specific_force_frd(self._x, self._pp, self._last_force, self._last_wind, self._phys_landed, sf)
-            self._imu_cache = (
-                sf + self._sig_acc * z[12:15] + self._acc_bias,
-                self._x[10:13] + self._sig_gyro * z[15:18] + self._gyro_bias,
-            )
-        return self._imu_cache[0].copy(), self._imu_cache[1].copy()
+            self._compute_imu()
+        b = self._imu_buf
+        return b[0:3].copy(), b[3:6].copy()
+
+    def imu_flat(self) -> list[float]:
+        """:meth:`imu` as one list of 6 Python floats ``[accel(3), gyro(3)]`` (cached per advance; do not
+        modify)."""
+        c = self._imu_cache
+        if c is None:
+            self._compute_imu()
+            c = self._imu_cache
+        return c  # type: ignore[return-value]
 
     def truth(self) -> dict[str, object]:
         x = self._x

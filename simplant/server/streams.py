@@ -35,6 +35,7 @@ from collections.abc import Callable
 from typing import Any
 
 import numpy as np
+from numba import njit
 
 from firmware_profiles.frames import quat_to_euler, rotate_ned2frd
 
@@ -158,7 +159,11 @@ class Streams:
         self._frame_t_us = -1
         self._est: tuple | None = None
         self._est_q = np.array([1.0, 0.0, 0.0, 0.0])
-        self._euler: list | None = None
+        self._est_flat: list | None = None
+        self._der: list | None = None
+        self._der_buf = np.zeros(9)
+        self._estimate_flat = getattr(core, "estimate_flat", None)
+        self._imu_flat = getattr(core, "imu_flat", None)
         cmd = profile.plant.command
         self._raw_unit = cmd.raw_unit
         self._cmd = cmd
@@ -258,21 +263,41 @@ class Streams:
         if t_us != self._frame_t_us:
             self._frame_t_us = t_us
             self._est = None
-            self._euler = None
+            self._est_flat = None
+            self._der = None
 
     def _estimate(self) -> tuple:
         """(pos, vel, q, rates) of the core's estimate as Python lists (fast element access)."""
         if self._est is None:
-            p, v, q, w = self.core.estimate()
-            self._est = (p.tolist(), v.tolist(), q.tolist(), w.tolist())
-            self._est_q = np.asarray(q, dtype=np.float64)
-        return self._est
+            self._flat()
+        return self._est  # type: ignore[return-value]
+
+    def _flat(self) -> list:
+        """The frame's estimate as one flat list of 13 floats [pos, vel, q, rates] (cached per frame)."""
+        e = self._est_flat
+        if e is None:
+            fast = self._estimate_flat
+            if fast is not None:
+                e = fast()
+            else:
+                p, v, q, w = self.core.estimate()
+                e = p.tolist() + v.tolist() + q.tolist() + w.tolist()
+            self._est_flat = e
+            self._est = (e[0:3], e[3:6], e[6:10], e[10:13])
+        return e
+
+    def _derived(self) -> list:
+        """[roll, pitch, yaw, mag_frd (3), vel_frd (3)] of the frame's estimate (one compiled call)."""
+        d = self._der
+        if d is None:
+            e = self._flat()
+            buf = self._der_buf
+            _derive(np.array(e[3:10]), _MAG_NED_GAUSS, buf)
+            d = self._der = buf.tolist()
+        return d
 
     def _rpy(self) -> list:
-        if self._euler is None:
-            self._estimate()
-            self._euler = quat_to_euler(self._est_q).tolist()
-        return self._euler
+        return self._derived()[0:3]
 
     # ---------------------------------------------------------------- producers
     def heartbeat(self, t_us: int) -> bytes:
@@ -286,38 +311,41 @@ class Streams:
         )
 
     def attitude(self, t_us: int) -> bytes:
-        rpy = self._rpy()
-        w = self._estimate()[3]
-        return self.enc.encode(self._sp_att, (t_us // 1000, rpy[0], rpy[1], rpy[2], w[0], w[1], w[2]))
+        d = self._derived()
+        e = self._est_flat
+        return self.enc.encode(self._sp_att, (t_us // 1000, d[0], d[1], d[2], e[10], e[11], e[12]))  # type: ignore[index]
 
     def attitude_quaternion(self, t_us: int) -> bytes:
-        _, _, q, w = self._estimate()
+        e = self._flat()
         return self.enc.encode(
-            self._sp_attq, (t_us // 1000, q[0], q[1], q[2], q[3], w[0], w[1], w[2], 0.0, 0.0, 0.0, 0.0)
+            self._sp_attq, (t_us // 1000, e[6], e[7], e[8], e[9], e[10], e[11], e[12], 0.0, 0.0, 0.0, 0.0)
         )
 
     def highres_imu(self, t_us: int) -> bytes:
-        acc, gyro = (a.tolist() for a in self.core.imu())
-        pos = self._estimate()[0]
-        mag = rotate_ned2frd(self._est_q, _MAG_NED_GAUSS).tolist()
-        alt = HOME_ALT_AMSL_M - float(pos[2])
+        fast = self._imu_flat
+        if fast is not None:
+            m = fast()
+        else:
+            a, g = self.core.imu()
+            m = a.tolist() + g.tolist()
+        d = self._derived()
+        alt = HOME_ALT_AMSL_M - self._est_flat[2]  # type: ignore[index]
         p_hpa = 1013.25 * (1.0 - 2.25577e-5 * alt) ** 5.25588
         return self.enc.encode(
             self._sp_imu,
-            (t_us, acc[0], acc[1], acc[2], gyro[0], gyro[1], gyro[2], mag[0], mag[1], mag[2],
-             p_hpa, 0.0, alt, 25.0, 0x1BFF, 0),
+            (t_us, m[0], m[1], m[2], m[3], m[4], m[5], d[3], d[4], d[5], p_hpa, 0.0, alt, 25.0, 0x1BFF, 0),
         )
 
     def local_position_ned(self, t_us: int) -> bytes:
-        p, v, _, _ = self._estimate()
-        return self.enc.encode(self._sp_lpos, (t_us // 1000, p[0], p[1], p[2], v[0], v[1], v[2]))
+        e = self._flat()
+        return self.enc.encode(self._sp_lpos, (t_us // 1000, e[0], e[1], e[2], e[3], e[4], e[5]))
 
     def odometry(self, t_us: int) -> bytes:
-        p, v, q, w = self._estimate()
-        v_frd = rotate_ned2frd(self._est_q, np.asarray(v, dtype=np.float64)).tolist()
+        d = self._derived()
+        e = self._est_flat
         return self.enc.encode(
             self._sp_odom,
-            (t_us, p[0], p[1], p[2], q[0], q[1], q[2], q[3], v_frd[0], v_frd[1], v_frd[2], w[0], w[1], w[2],
+            (t_us, e[0], e[1], e[2], e[6], e[7], e[8], e[9], d[6], d[7], d[8], e[10], e[11], e[12],  # type: ignore[index]
              *self._nan21, *self._nan21, M.MAV_FRAME_LOCAL_NED, M.MAV_FRAME_BODY_FRD, 0,
              M.MAV_ESTIMATOR_TYPE_VIO, 100),
         )
@@ -470,6 +498,19 @@ class Streams:
                 flight_custom_version=b"simplant"[:8],
             ),
         )
+
+
+@njit(cache=True)
+def _derive(vq: np.ndarray, mag_ned: np.ndarray, out: np.ndarray) -> None:
+    """From ``vq`` = [vel_ned (3), q_frd2ned (4)]: out = [roll, pitch, yaw, mag_frd (3), vel_frd (3)]."""
+    q = vq[3:7]
+    rpy = quat_to_euler(q)
+    mag = rotate_ned2frd(q, mag_ned)
+    vb = rotate_ned2frd(q, vq[0:3])
+    for j in range(3):
+        out[j] = rpy[j]
+        out[3 + j] = mag[j]
+        out[6 + j] = vb[j]
 
 
 def _i16(x: float) -> int:
