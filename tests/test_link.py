@@ -128,3 +128,81 @@ def test_serial_missing_device_is_a_link_error() -> None:
             await open_link("serial:///dev/does-not-exist:57600")
 
     asyncio.run(main())
+
+
+# -- the lean decoder/encoder agrees with pymavlink ------------------------------------------------------
+def _random_message(cls, rng):
+    import struct as _struct
+
+    args = []
+    lengths = dict(zip(cls.ordered_fieldnames, cls.array_lengths))
+    for name, ftype in zip(cls.fieldnames, cls.fieldtypes):
+        n = lengths[name]
+        def one(t=ftype):
+            if t in ("float", "double"):
+                v = float(rng.normal(0.0, 100.0))
+                return _struct.unpack("<f", _struct.pack("<f", v))[0] if t == "float" else v
+            bits = int(t.replace("uint", "").replace("int", "").replace("_t", ""))
+            lo, hi = (0, 2**bits - 1) if t.startswith("u") else (-(2 ** (bits - 1)), 2 ** (bits - 1) - 1)
+            return int(rng.integers(0, 2**62)) % (hi - lo + 1) + lo
+        args.append([one() for _ in range(n)] if n else one())
+    return cls(*args)
+
+
+def test_lean_codec_agrees_with_pymavlink_on_every_message_it_handles() -> None:
+    import numpy as np
+
+    from flightsvc.link.codec import LEAN
+
+    rng = np.random.default_rng(1)
+    assert {mavlink.MAVLINK_MSG_ID_LOCAL_POSITION_NED, mavlink.MAVLINK_MSG_ID_ATTITUDE_QUATERNION,
+            mavlink.MAVLINK_MSG_ID_SYSTEM_TIME, mavlink.MAVLINK_MSG_ID_HEARTBEAT,
+            mavlink.MAVLINK_MSG_ID_ODOMETRY, mavlink.MAVLINK_MSG_ID_SET_ATTITUDE_TARGET} <= set(LEAN)
+    ref = MavCodec(7, 1, lean=False)
+    fast = MavCodec(7, 1)
+    sender_ref, sender_fast = MavCodec(1, 1, lean=False), MavCodec(1, 1)
+    for sp in LEAN.values():
+        for k in range(3):
+            msg = _random_message(sp.cls, rng)
+            if k == 2:  # all zero: the MAVLink 2 payload shrinks to one byte
+                lengths = dict(zip(sp.cls.ordered_fieldnames, sp.cls.array_lengths))
+                msg = sp.cls(*[[0] * lengths[f] if lengths[f] else 0 for f in sp.cls.fieldnames])
+            frame = sender_ref.encode(msg)
+            assert sender_fast.encode(msg) == frame, sp.name  # byte-identical encoding
+            a, b = ref.decode_datagram(frame), fast.decode_datagram(frame)
+            assert len(a) == len(b) == 1, sp.name
+            va, vb = dict(vars(a[0])), dict(vars(b[0]))
+            assert type(a[0]) is type(b[0])
+            assert vars(va.pop("_header")) == vars(vb.pop("_header"))
+            assert va == vb, sp.name
+            assert b[0].get_type() == sp.name and b[0].get_srcSystem() == 1 and b[0].to_dict() == a[0].to_dict()
+    # a longer payload than the message (newer dialect) is cut, a MAVLink 1 frame is read, as pymavlink does
+    m = mavlink.MAVLink_attitude_quaternion_message(5, 1, 0, 0, 0, 0.1, 0.2, 0.3, [1, 2, 3, 4])
+    v1 = bytes(m.pack(mavlink.MAVLink(None, 1, 1), force_mavlink1=True))
+    (x,), (y,) = ref.decode_datagram(v1), fast.decode_datagram(v1)
+    assert x.to_dict() == y.to_dict() and x.get_header().mlen == y.get_header().mlen
+
+
+def test_lean_codec_drops_bad_crc_truncated_and_junk() -> None:
+    from flightsvc.link.codec import LEAN
+
+    tx = MavCodec(1, 1)
+    good = tx.encode(mavlink.MAVLink_local_position_ned_message(100, 1.0, -2.0, -3.0, 0.1, 0.2, 0.3))
+    assert good[7] in LEAN
+    hb = tx.encode(mavlink.MAVLink_heartbeat_message(2, 12, 0, 0, 4, 3))
+    for lean in (True, False):
+        rx = MavCodec(lean=lean)
+        bad = bytearray(good)
+        bad[12] ^= 0x40  # payload bit flip -> CRC mismatch
+        assert rx.decode_datagram(bytes(bad)) == []
+        assert rx.decode_datagram(good[:-1]) == []  # truncated at the end of the datagram
+        assert rx.rx_errors >= 2
+        # junk, a corrupted frame and a truncated one around good frames: only the good ones survive
+        got = rx.decode_datagram(b"\x00\x01junk" + bytes(bad) + good + b"\xfe\x03" + hb + good[:20])
+        assert [m.get_type() for m in got] == ["LOCAL_POSITION_NED", "HEARTBEAT"]
+        assert got[0].z == -3.0 and got[0].time_boot_ms == 100
+        # a serial stream: the truncated tail is completed by the next read
+        sd = StreamDecoder(rx)
+        assert sd.feed(good[:15]) == []
+        (m,) = sd.feed(good[15:])
+        assert m.x == 1.0

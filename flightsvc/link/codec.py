@@ -1,13 +1,29 @@
-"""MAVLink 2 codec (pymavlink, common dialect).
+"""MAVLink 2 codec (pymavlink's common dialect, with a lean fast path).
 
 On UDP every datagram is parsed on its own (:meth:`MavCodec.decode_datagram`): a frame truncated at the end
 of a datagram is dropped, never completed by the next datagram's bytes (PX4's parser keeps state across
 datagrams, which turns fuzzed garbage into valid commands).  A serial link is a byte stream, so
 :class:`StreamDecoder` keeps the unfinished tail between reads.
+
+Fast path: pymavlink's ``MAVLink.decode`` costs ~25 us per message (struct calls for the header and CRC, a
+pure-Python CRC accumulator, a generic field-reordering loop, the generated ``__init__``) and its ``pack``
+~8 us.  For every message without ``char[]`` fields (all the hot telemetry and the setpoints) a
+:class:`LeanSpec` is built once from pymavlink's generated metadata (wire ``struct`` format, CRC extra,
+field order, array lengths) with a compiled regrouping function; decoding is then one CRC call (``fastcrc``,
+a pymavlink dependency), one ``struct.unpack`` and the construction of *the same pymavlink message object*
+(same class, same instance attributes, header included) without running its ``__init__``.  Messages with
+``char[]`` fields (STATUSTEXT, PARAM_VALUE, ...) go through pymavlink.  The result is identical to
+pymavlink's (tests/test_link.py checks every lean message type against it), including its acceptance rules:
+a MAVLink 2 payload shorter than the message is zero-extended, a longer one is cut, a bad CRC or an unknown
+message id is dropped and the scan resumes at the next byte.
 """
 
 from __future__ import annotations
 
+import struct
+from typing import Any
+
+from fastcrc import crc16 as _crc16
 from pymavlink.dialects.v20 import common as mavlink
 
 MAVLinkMessage = mavlink.MAVLink_message
@@ -18,6 +34,71 @@ _V1 = 0xFE
 _V2_HEADER = 10
 _V1_HEADER = 6
 _SIGNATURE = 13
+_SIGNED = 0x01
+_crc = _crc16.mcrf4xx
+_HDR_V2 = struct.Struct("<BBBBBBBHB")
+_new = object.__new__
+_Header = mavlink.MAVLink_header
+
+
+def crc_mcrf4xx(data: bytes | bytearray) -> int:
+    """CRC-16/MCRF4XX (MAVLink's X.25 checksum) of ``data``, init 0xFFFF."""
+    return _crc(data, 0xFFFF)
+
+
+class LeanSpec:
+    """Everything needed to decode / encode one message type without pymavlink's generic code."""
+
+    __slots__ = ("cls", "extra", "flat", "group", "msgid", "name", "size", "st")
+
+    def __init__(self, cls: Any) -> None:
+        self.cls = cls
+        self.name: str = cls.msgname
+        self.msgid: int = cls.id
+        self.extra = bytes((cls.crc_extra,))
+        self.st = struct.Struct(cls.unpacker.format)
+        self.size: int = self.st.size
+        wire = list(cls.ordered_fieldnames)
+        lengths = dict(zip(cls.ordered_fieldnames, cls.array_lengths))  # array_lengths: wire order
+        parts: list[str] = []
+        flat: list[str] = []
+        pos = 0
+        for name in wire:
+            n = lengths[name]
+            if n:
+                parts.append(f"{name!r}: list(f[{pos}:{pos + n}])")
+                flat.extend(f"s.{name}[{k}]" for k in range(n))
+                pos += n
+            else:
+                parts.append(f"{name!r}: f[{pos}]")
+                flat.append(f"s.{name}")
+                pos += 1
+        # (wire-order flat tuple, header, msgbuf, payload, crc) -> the instance dict pymavlink's decode leaves
+        # (arrays as lists), built in one go; constants bound through the eval namespace
+        ns = {"FN": cls.fieldnames, "TYPE": cls.msgname, "IFIELD": cls.instance_field,
+              "IOFF": cls.instance_offset}
+        self.group = eval(  # generated from pymavlink's metadata
+            "lambda f, h, buf, pl, crc: {'_header': h, '_payload': pl, '_msgbuf': buf, '_crc': crc, "
+            "'_fieldnames': FN, '_type': TYPE, '_signed': False, '_link_id': None, '_instances': None, "
+            f"'_instance_field': IFIELD, '_instance_offset': IOFF, {', '.join(parts)}}}", ns)
+        # message object -> wire-order flat tuple (what the generated pack() passes to struct)
+        self.flat = eval(f"lambda s: ({', '.join(flat)},)")
+
+    def make(self, values: tuple, msgbuf: bytearray, payload: bytearray, crc: int, header: Any) -> MAVLinkMessage:
+        """The pymavlink message object, as ``MAVLink.decode`` builds it (without calling ``__init__``),
+        from the wire-order flat tuple ``values``."""
+        m = _new(self.cls)
+        m.__dict__ = self.group(values, header, msgbuf, payload, crc)
+        return m
+
+
+def _leanable(cls: Any) -> bool:
+    return "char" not in cls.fieldtypes and "s" not in cls.unpacker.format
+
+
+LEAN: dict[int, LeanSpec] = {i: LeanSpec(c) for i, c in mavlink.mavlink_map.items() if _leanable(c)}
+"""Message ids decoded (and encoded) by the fast path: every message of the dialect without char[] fields."""
+LEAN_BY_CLASS: dict[type, LeanSpec] = {s.cls: s for s in LEAN.values()}
 
 
 def _frame_length(buf: bytes | bytearray | memoryview, i: int, n: int) -> int:
@@ -35,10 +116,14 @@ def _frame_length(buf: bytes | bytearray | memoryview, i: int, n: int) -> int:
 
 
 class MavCodec:
-    """Encoder (our system/component id, sequence numbers) and frame decoder."""
+    """Encoder (our system/component id, sequence numbers) and frame decoder.
 
-    def __init__(self, src_system: int = 255, src_component: int = 190) -> None:
+    ``lean=False`` uses pymavlink for everything (the reference the fast path is tested against)."""
+
+    def __init__(self, src_system: int = 255, src_component: int = 190, *, lean: bool = True) -> None:
         self._mav = mavlink.MAVLink(None, srcSystem=src_system, srcComponent=src_component)
+        self._lean = LEAN if lean else {}
+        self._lean_enc = LEAN_BY_CLASS if lean else {}
         self.rx_errors = 0
         self.rx_messages = 0
         self.tx_messages = 0
@@ -49,10 +134,21 @@ class MavCodec:
         return self._mav
 
     def encode(self, msg: MAVLinkMessage) -> bytes:
-        buf = msg.pack(self._mav)
-        self._mav.seq = (self._mav.seq + 1) % 256
+        """One MAVLink 2 frame (byte-identical to pymavlink's ``msg.pack``)."""
+        mav = self._mav
+        sp = self._lean_enc.get(type(msg))
+        if sp is None or mav.signing.sign_outgoing:
+            buf = bytes(msg.pack(mav))
+        else:
+            payload = sp.st.pack(*sp.flat(msg)).rstrip(b"\x00") or b"\x00"
+            msgid = sp.msgid
+            body = _HDR_V2.pack(_V2, len(payload), 0, 0, mav.seq, mav.srcSystem, mav.srcComponent,
+                                msgid & 0xFFFF, msgid >> 16) + payload
+            crc = _crc(body[1:] + sp.extra, 0xFFFF)
+            buf = body + bytes((crc & 0xFF, crc >> 8))
+        mav.seq = (mav.seq + 1) % 256
         self.tx_messages += 1
-        return bytes(buf)
+        return buf
 
     def _decode_frames(self, data: bytes | bytearray, out: list[MAVLinkMessage], *, keep_tail: bool) -> int:
         """Decode every complete frame in ``data``; returns the index where an incomplete tail starts
@@ -60,17 +156,61 @@ class MavCodec:
         n = len(data)
         i = 0
         decode = self._mav.decode
+        lean = self._lean
         while i < n:
             b = data[i]
             if b != _V2 and b != _V1:
-                i += 1
-                continue
+                j = data.find(b"\xfd", i)  # skip junk in C, not byte by byte
+                k = data.find(b"\xfe", i)
+                if j < 0 or 0 <= k < j:
+                    j = k
+                if j < 0:
+                    return n
+                i = j
+                b = data[i]
             length = _frame_length(data, i, n)
             if length == 0 or i + length > n:
                 if keep_tail:
                     return i
                 self.rx_errors += 1
                 return n
+            if b == _V2:
+                msgid = data[i + 7] | (data[i + 8] << 8) | (data[i + 9] << 16)
+                hl = _V2_HEADER
+            else:
+                msgid = data[i + 5]
+                hl = _V1_HEADER
+            sp = lean.get(msgid)
+            if sp is not None:
+                sig = _SIGNATURE if (b == _V2 and data[i + 2] & _SIGNED) else 0
+                end = i + length - sig  # end of the CRC
+                crc = data[end - 2] | (data[end - 1] << 8)
+                if _crc(bytes(data[i + 1:end - 2]) + sp.extra, 0xFFFF) != crc:
+                    self.rx_errors += 1
+                    i += 1
+                    continue
+                msgbuf = bytearray(data[i:i + length])
+                plen = length - hl - 2 - sig
+                size = sp.size
+                if plen >= size:
+                    values = sp.st.unpack_from(msgbuf, hl)
+                else:
+                    values = sp.st.unpack(bytes(msgbuf[hl:hl + plen]) + bytes(size - plen))
+                h = _new(_Header)
+                if b == _V2:
+                    h.__dict__ = {"mlen": plen, "seq": msgbuf[4], "srcSystem": msgbuf[5],
+                                  "srcComponent": msgbuf[6], "msgId": msgid, "incompat_flags": msgbuf[2],
+                                  "compat_flags": msgbuf[3]}
+                else:
+                    h.__dict__ = {"mlen": plen, "seq": msgbuf[2], "srcSystem": msgbuf[3],
+                                  "srcComponent": msgbuf[4], "msgId": msgid, "incompat_flags": 0,
+                                  "compat_flags": 0}
+                m = _new(sp.cls)
+                m.__dict__ = sp.group(values, h, msgbuf, msgbuf[6:length - 2 - sig], crc)
+                out.append(m)
+                self.rx_messages += 1
+                i += length
+                continue
             try:
                 msg = decode(bytearray(data[i:i + length]))
             except Exception:  # bad CRC, unknown id, bad payload: resync on the next marker
