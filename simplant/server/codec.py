@@ -36,6 +36,8 @@ try:  # pymavlink depends on fastcrc; keep a pure-stdlib fallback anyway
         """CRC-16/MCRF4XX (MAVLink's X.25 checksum) of ``data``, init 0xFFFF."""
         return _mcrf4xx(data, 0xFFFF)
 
+    _crc_raw = _mcrf4xx
+
 except ImportError:  # pragma: no cover - fallback via binascii on bit-reversed bytes
     import binascii
 
@@ -44,6 +46,9 @@ except ImportError:  # pragma: no cover - fallback via binascii on bit-reversed 
     def crc_mcrf4xx(data: bytes) -> int:
         c = binascii.crc_hqx(data.translate(_REV), 0xFFFF)
         return _REV[c >> 8] | (_REV[c & 0xFF] << 8)
+
+    def _crc_raw(data: bytes, initial: int = 0xFFFF) -> int:  # initial is always 0xFFFF here
+        return crc_mcrf4xx(data)
 
 
 __all__ = [
@@ -68,12 +73,14 @@ SIGNATURE_LEN = 13
 IFLAG_SIGNED = 0x01
 
 _HDR_V2 = struct.Struct("<BBBBBBBHB")
+_CRC_LE = struct.Struct("<H")
+_HDR_V2_IN = struct.Struct("<BBBBBBHB")  # after the magic: len, incompat, compat, seq, sysid, compid, msgid
 
 
 class MessageSpec:
     """Wire layout of one MAVLink message (built from pymavlink's generated class)."""
 
-    __slots__ = ("_groups", "_kinds", "extra", "fields", "msgid", "name", "nt", "size", "st", "v1_size")
+    __slots__ = ("_groups", "_kinds", "extra", "fields", "msgid", "name", "nt", "size", "st", "unpack_at", "v1_size")
 
     def __init__(self, cls: Any, v1_size: int | None) -> None:
         self.name: str = cls.msgname
@@ -105,6 +112,12 @@ class MessageSpec:
             for nm, (_, c) in zip(names, groups)
         )
         self.nt = namedtuple(self.name.title().replace("_", ""), names)
+        make, unpack_from, regroup = self.nt._make, self.st.unpack_from, self._groups
+        if regroup is None:
+            self.unpack_at: Any = lambda data, off: make(unpack_from(data, off))
+        else:
+            self.unpack_at = lambda data, off: make(regroup(unpack_from(data, off)))
+        """Named tuple from a full-length payload at ``data[off:]`` (no copy)."""
 
     def flat(self, **fields: Any) -> tuple:
         """Flat wire-order value tuple from fields by name (missing ones zero; arrays as sequences;
@@ -180,11 +193,10 @@ class Encoder:
         """One MAVLink 2 frame; ``values`` is the flat wire-order tuple of ``sp``."""
         payload = sp.st.pack(*values).rstrip(b"\x00") or b"\x00"
         msgid = sp.msgid
-        hdr = _HDR_V2.pack(MAGIC_V2, len(payload), 0, 0, self.seq, self.sysid, self.compid, msgid & 0xFFFF, msgid >> 16)
-        self.seq = (self.seq + 1) & 0xFF
-        body = hdr + payload
-        crc = crc_mcrf4xx(body[1:] + sp.extra)
-        return body + bytes((crc & 0xFF, crc >> 8))
+        seq = self.seq
+        self.seq = (seq + 1) & 0xFF
+        body = _HDR_V2.pack(MAGIC_V2, len(payload), 0, 0, seq, self.sysid, self.compid, msgid & 0xFFFF, msgid >> 16) + payload
+        return body + _CRC_LE.pack(_crc_raw(body[1:] + sp.extra, 0xFFFF))
 
     def encode_payload(self, sp: MessageSpec, payload: bytes) -> bytes:
         """One MAVLink 2 frame from an already packed payload of ``sp``'s layout (e.g. raw int32 bits in a
@@ -246,21 +258,25 @@ def parse_datagram(data: bytes, stats: RxStats) -> list[Rx]:
     out: list[Rx] = []
     n = len(data)
     i = 0
+    ok = 0
     specs = SPECS
+    hdr_from = _HDR_V2_IN.unpack_from
+    crc = _crc_raw
     while i < n:
-        j = _next_magic(data, i)
-        if j < 0:
-            stats.junk_bytes += n - i
-            break
-        if j > i:
+        c = data[i]
+        if c != MAGIC_V2 and c != MAGIC_V1:
+            j = _next_magic(data, i)
+            if j < 0:
+                stats.junk_bytes += n - i
+                break
             stats.junk_bytes += j - i
             i = j
-        if data[i] == MAGIC_V2:
+            c = data[i]
+        if c == MAGIC_V2:
             if n - i < HEADER_V2 + 2:
                 stats.truncated += 1
                 break
-            plen = data[i + 1]
-            iflags = data[i + 2]
+            plen, iflags, _compat, seq, sysid, compid, mid_lo, mid_hi = hdr_from(data, i + 1)
             if iflags & ~IFLAG_SIGNED:
                 stats.bad_flags += 1
                 i += 1
@@ -271,7 +287,7 @@ def parse_datagram(data: bytes, stats: RxStats) -> list[Rx]:
                 stats.truncated += 1
                 i += 1
                 continue
-            msgid = data[i + 7] | (data[i + 8] << 8) | (data[i + 9] << 16)
+            msgid = mid_lo | (mid_hi << 16)
             sp = specs.get(msgid)
             if sp is None:
                 stats.unknown_id += 1
@@ -281,15 +297,16 @@ def parse_datagram(data: bytes, stats: RxStats) -> list[Rx]:
                 stats.bad_length += 1
                 i += 1
                 continue
-            crc = data[end - 2] | (data[end - 1] << 8)
-            if crc_mcrf4xx(data[i + 1 : end - 2] + sp.extra) != crc:
+            if crc(data[i + 1 : end - 2] + sp.extra, 0xFFFF) != data[end - 2] | (data[end - 1] << 8):
                 stats.bad_crc += 1
                 i += 1
                 continue
-            out.append(
-                Rx(sp.name, msgid, data[i + 5], data[i + 6], data[i + 4], sp.unpack(data[i + HEADER_V2 : end - 2]), True)
-            )
-            stats.frames_ok += 1
+            if plen == sp.size:
+                f = sp.unpack_at(data, i + HEADER_V2)
+            else:
+                f = sp.unpack(data[i + HEADER_V2 : end - 2])
+            out.append(Rx(sp.name, msgid, sysid, compid, seq, f, True))
+            ok += 1
             i = total_end
         else:  # MAVLink 1
             if n - i < HEADER_V1 + 2:
@@ -319,6 +336,7 @@ def parse_datagram(data: bytes, stats: RxStats) -> list[Rx]:
             out.append(
                 Rx(sp.name, msgid, data[i + 3], data[i + 4], data[i + 2], sp.unpack(data[i + HEADER_V1 : end - 2]), False)
             )
-            stats.frames_ok += 1
+            ok += 1
             i = end
+    stats.frames_ok += ok
     return out
