@@ -170,3 +170,14 @@ def test_position_eso_tracks_half_hertz_sinusoid_with_expected_phase_delay():
     expected = 3 * np.arctan(w / 15.0) / w
     assert abs(delay - expected) <= 0.02, (delay, expected)
     assert np.max(np.abs(np.interp(ts[m] - delay, ts, d) - dh[m])) < 0.1
+
+
+def test_kalman_compiled_update_equals_filterpy_update():
+    a, b = make_estimator("kalman"), make_estimator("kalman", update="filterpy")
+    for e in (a, b):
+        run_filter(e, duration_s=4.0)
+    sa, sb = a.estimate(4_000_000), b.estimate(4_000_000)
+    assert np.allclose(sa.pos_ned_m, sb.pos_ned_m, atol=1e-10)
+    assert np.allclose(sa.vel_ned_m_s, sb.vel_ned_m_s, atol=1e-10)
+    assert np.allclose(a.kf.P, b.kf.P, atol=1e-12)
+    assert a.health().n_rejected == b.health().n_rejected

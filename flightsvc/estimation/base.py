@@ -15,6 +15,7 @@ out of order or not at all -- and asks for the state at the control instant:
 
 from __future__ import annotations
 
+import math
 from collections.abc import Mapping
 from dataclasses import dataclass
 from typing import Any, Protocol, runtime_checkable
@@ -66,5 +67,12 @@ class Estimator(Protocol):
 
 def finite(*arrays: Any) -> bool:
     """True when every given array (None skipped) holds only finite numbers."""
-    # the sum is NaN/Inf iff an element is (or on overflow, which is as unusable)
-    return all(a is None or bool(np.isfinite(np.sum(a))) for a in arrays)
+    # the sum is NaN/Inf iff an element is (or on overflow, which is as unusable); tolist + sum is the
+    # cheapest reduction for the 3- and 4-vectors seen here
+    for a in arrays:
+        if a is None:
+            continue
+        vals = a.tolist() if isinstance(a, np.ndarray) else np.asarray(a, dtype=float).tolist()
+        if not math.isfinite(sum(vals) if isinstance(vals, list) else vals):
+            return False
+    return True

@@ -30,6 +30,7 @@ from math import comb
 from typing import Any
 
 import numpy as np
+from numba import njit
 
 from firmware_profiles.frames import quat_normalize
 from flightsvc.control.base import VehicleState
@@ -100,27 +101,53 @@ class LinearESO:
     def update(self, y_meas: np.ndarray, u: np.ndarray, dt_s: float) -> np.ndarray:
         if dt_s <= 0.0:
             return self.x
-        y = self._vec(y_meas)
         Phi, Gamma, L = self._discrete(dt_s)
-        xbar = self.x @ Phi.T + np.outer(self._vec(u), Gamma)
-        self.x = xbar + L * (y - xbar[:, 0])[:, None]
+        _eso_update_kernel(self.x, Phi, Gamma, L, self._vec(y_meas), self._vec(u))
         return self.x
 
     def predict(self, u: np.ndarray, dt_s: float) -> np.ndarray:
         """Open-loop prediction (no measurement) through the chain of integrators, state unchanged."""
         if dt_s <= 0.0:
             return self.x.copy()
-        n1 = self.n + 1
-        Phi = np.eye(n1)
-        Gamma = np.zeros(n1)
-        for i in range(self.n):
-            for j in range(i + 1, n1):
-                Phi[i, j] = dt_s ** (j - i) / _FACT[j - i]
-            Gamma[i] = dt_s ** (self.n - i) / _FACT[self.n - i]
-        return self.x @ Phi.T + np.outer(self._vec(u), Gamma)
+        return _eso_predict_kernel(self.x, self._vec(u), dt_s)
 
 
 _FACT = (1.0, 1.0, 2.0, 6.0, 24.0, 120.0, 720.0, 5040.0, 40320.0)
+
+
+@njit(cache=True)
+def _eso_update_kernel(x: np.ndarray, Phi: np.ndarray, Gamma: np.ndarray, L: np.ndarray, y: np.ndarray,
+                       u: np.ndarray) -> None:
+    """In place, per channel k: xbar = Phi x_k + Gamma u_k; x_k = xbar + L_k (y_k - xbar_0)."""
+    m, n1 = x.shape
+    xbar = np.empty(n1)
+    for k in range(m):
+        for i in range(n1):
+            acc = Gamma[i] * u[k]
+            for j in range(n1):
+                acc += Phi[i, j] * x[k, j]
+            xbar[i] = acc
+        e = y[k] - xbar[0]
+        for i in range(n1):
+            x[k, i] = xbar[i] + L[k, i] * e
+
+
+@njit(cache=True)
+def _eso_predict_kernel(x: np.ndarray, u: np.ndarray, dt: float) -> np.ndarray:
+    """The chain of integrators y_i' = y_{i+1}, y_n' = Delta + u advanced exactly by dt (Delta held)."""
+    m, n1 = x.shape
+    n = n1 - 1
+    out = x.copy()
+    for k in range(m):
+        for i in range(n):
+            acc = 0.0
+            f = 1.0
+            for j in range(i, n):
+                acc += x[k, j] * dt ** (j - i) / f
+                f *= j - i + 1
+            acc += (x[k, n] + u[k]) * dt ** (n - i) / f
+            out[k, i] = acc
+    return out
 
 
 def _fact(k: int) -> float:

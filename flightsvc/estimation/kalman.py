@@ -34,6 +34,7 @@ from typing import Any
 
 import numpy as np
 from filterpy.kalman import KalmanFilter
+from numba import njit
 
 from firmware_profiles.frames import GRAVITY_M_S2, R_frd2ned, quat_mul, quat_normalize
 from flightsvc.control.base import VehicleState
@@ -57,6 +58,9 @@ class KalmanConfig:
     velocity: str = "filter"
     fd_window: int = 5
     fd_gate_sigma: float = 4.0
+    update: str = "compiled"
+    """``compiled``: the position update as one numba kernel (same Joseph-form arithmetic as filterpy's,
+    tested equal); ``filterpy``: ``KalmanFilter.update`` itself (~3x the cost)."""
 
     def __post_init__(self) -> None:
         if self.velocity not in ("filter", "finite_difference"):
@@ -67,23 +71,118 @@ class KalmanConfig:
                 raise ValueError(f"kalman: {name} must be a positive number, got {v!r}")
         if not 0.0 < self.attitude_gain <= 1.0:
             raise ValueError(f"kalman: attitude_gain must be in (0, 1], got {self.attitude_gain!r}")
+        if self.update not in ("compiled", "filterpy"):
+            raise ValueError(f"kalman: update must be 'compiled' or 'filterpy', not {self.update!r}")
         if self.fd_window < 2:
             raise ValueError("kalman: fd_window must be >= 2")
-
-
-def _small_rotation(rotvec: np.ndarray) -> np.ndarray:
-    x, y, z = float(rotvec[0]), float(rotvec[1]), float(rotvec[2])
-    ang = math.sqrt(x * x + y * y + z * z)
-    if ang < 1e-12:
-        return np.array([1.0, 0.5 * x, 0.5 * y, 0.5 * z])
-    s = math.sin(0.5 * ang) / ang
-    return np.array([math.cos(0.5 * ang), x * s, y * s, z * s])
 
 
 def _slerp_toward(q: np.ndarray, q_target: np.ndarray, k: float) -> np.ndarray:
     if float(np.dot(q, q_target)) < 0.0:
         q_target = -q_target
     return quat_normalize((1.0 - k) * q + k * q_target)  # nlerp: fine for the small steps used here
+
+
+_ZERO3 = np.zeros(3)
+
+
+@njit(cache=True)
+def _predict_kernel(x: np.ndarray, P: np.ndarray, q: np.ndarray, a: np.ndarray, gyro: np.ndarray, dt: float,
+                    sigma: float, rotate: bool) -> None:
+    """In place: constant-acceleration prediction of x (6, 1) and P (6, 6) over dt, and the attitude
+    quaternion q by the gyro (when ``rotate``)."""
+    h = 0.5 * dt * dt
+    for i in range(3):
+        x[i, 0] += dt * x[i + 3, 0] + h * a[i]
+        x[i + 3, 0] += dt * a[i]
+    # P <- F P F' with F = [[I, dt I], [0, I]]
+    for i in range(3):  # rows: top block gets dt * bottom rows
+        for j in range(6):
+            P[i, j] += dt * P[i + 3, j]
+    for j in range(3):  # columns: left block gets dt * right columns
+        for i in range(6):
+            P[i, j] += dt * P[i, j + 3]
+    s2 = sigma * sigma
+    for i in range(3):
+        P[i, i] += s2 * h * h
+        P[i, i + 3] += s2 * h * dt
+        P[i + 3, i] += s2 * h * dt
+        P[i + 3, i + 3] += s2 * dt * dt
+    if rotate:
+        qn = quat_mul(q, _small_rotation_nb(gyro[0] * dt, gyro[1] * dt, gyro[2] * dt))
+        qn = quat_normalize(qn)
+        for i in range(4):
+            q[i] = qn[i]
+
+
+@njit(cache=True)
+def _position_update_kernel(x: np.ndarray, P: np.ndarray, z: np.ndarray, r: float) -> float:
+    """In place: the Kalman update of x (6, 1), P (6, 6) with a position measurement z (H = [I 0],
+    R = r I), Joseph form -- the same arithmetic as filterpy's KalmanFilter.update for this H.  Returns
+    the innovation's Mahalanobis distance (for the gate; the caller discards x, P when it rejects)."""
+    S = np.empty((3, 3))
+    for i in range(3):
+        for j in range(3):
+            S[i, j] = P[i, j] + (r if i == j else 0.0)
+    SI = np.linalg.inv(S)
+    y = np.empty(3)
+    for i in range(3):
+        y[i] = z[i] - x[i, 0]
+    d2 = 0.0
+    for i in range(3):
+        for j in range(3):
+            d2 += y[i] * SI[i, j] * y[j]
+    K = P[:, 0:3] @ SI  # (6, 3) = P H' S^-1
+    for i in range(6):
+        acc = 0.0
+        for j in range(3):
+            acc += K[i, j] * y[j]
+        x[i, 0] += acc
+    IKH = np.eye(6)
+    for i in range(6):
+        for j in range(3):
+            IKH[i, j] -= K[i, j]
+    Pn = IKH @ P @ IKH.T + r * (K @ K.T)
+    for i in range(6):
+        for j in range(6):
+            P[i, j] = 0.5 * (Pn[i, j] + Pn[j, i])
+    return d2
+
+
+@njit(cache=True)
+def _extrapolate_kernel(x: np.ndarray, q: np.ndarray, a: np.ndarray, gyro: np.ndarray, dt: float,
+                        rotate: bool) -> np.ndarray:
+    """[pos(3), vel(3), q(4)] predicted dt ahead without changing the filter."""
+    out = np.empty(10)
+    h = 0.5 * dt * dt
+    for i in range(3):
+        out[i] = x[i, 0] + dt * x[i + 3, 0] + h * a[i]
+        out[i + 3] = x[i + 3, 0] + dt * a[i]
+    if rotate and dt > 0.0:
+        qn = quat_normalize(quat_mul(q, _small_rotation_nb(gyro[0] * dt, gyro[1] * dt, gyro[2] * dt)))
+    else:
+        qn = q
+    for i in range(4):
+        out[6 + i] = qn[i]
+    return out
+
+
+@njit(cache=True)
+def _small_rotation_nb(x: float, y: float, z: float) -> np.ndarray:
+    out = np.empty(4)
+    ang = math.sqrt(x * x + y * y + z * z)
+    if ang < 1e-12:
+        out[0] = 1.0
+        out[1] = 0.5 * x
+        out[2] = 0.5 * y
+        out[3] = 0.5 * z
+        return out
+    s = math.sin(0.5 * ang) / ang
+    out[0] = math.cos(0.5 * ang)
+    out[1] = x * s
+    out[2] = y * s
+    out[3] = z * s
+    return out
 
 
 class KalmanEstimator:
@@ -114,7 +213,6 @@ class KalmanEstimator:
         self._have_imu = False
         self._events: list[tuple[int, int, str, tuple]] = []  # (t_us, seq, kind, data), time-ordered
         self._snapshots: list[tuple[int, int, tuple]] = []  # (t_us, seq, state) after pose event seq
-        self._fg_cache: dict[int, tuple[np.ndarray, np.ndarray, np.ndarray]] = {}
         self._seq = 0
         self._fd_buf: list[tuple[int, np.ndarray]] = []
         self._fd_cache: tuple[int, np.ndarray, float] | None = None
@@ -234,29 +332,15 @@ class KalmanEstimator:
         dt = (t_us - self._t_us) * 1e-6
         if dt <= 0.0:
             return
-        F, G, GGt = self._FG(dt)
+        # the prediction (x = F x + G a, P = F P F' + sigma^2 G G', attitude by the gyro) is one compiled
+        # call: filterpy's predict() costs ~3x as much for this 6-state filter; the update is filterpy's
         if self._have_imu:
-            a = self._last_accel_ned
-            sigma = self.cfg.accel_noise_m_s2
-            # attitude propagation with the last gyro sample
-            self._q = quat_normalize(quat_mul(self._q, _small_rotation(self._last_gyro * dt)))
+            _predict_kernel(self.kf.x, self.kf.P, self._q, self._last_accel_ned, self._last_gyro, dt,
+                            self.cfg.accel_noise_m_s2, True)
         else:
-            a = np.zeros(3)
-            sigma = self.cfg.no_imu_accel_sigma_m_s2
-        self.kf.predict(u=a.reshape(3, 1), B=G, F=F, Q=sigma**2 * GGt)
+            _predict_kernel(self.kf.x, self.kf.P, self._q, _ZERO3, _ZERO3, dt, self.cfg.no_imu_accel_sigma_m_s2,
+                            False)
         self._t_us = t_us
-
-    def _FG(self, dt: float) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-        key = round(dt * 1e6)
-        hit = self._fg_cache.get(key)
-        if hit is None:
-            F = np.eye(6)
-            F[0, 3] = F[1, 4] = F[2, 5] = dt
-            G = np.vstack([0.5 * dt * dt * np.eye(3), dt * np.eye(3)])
-            if len(self._fg_cache) > 256:
-                self._fg_cache.clear()
-            hit = self._fg_cache[key] = (F, G, G @ G.T)
-        return hit
 
     def _apply(self, ev: tuple) -> None:
         t_us, _seq, kind, data = ev
@@ -269,14 +353,23 @@ class KalmanEstimator:
             self._n_imu += 1
         else:
             pos, q = data
-            self.kf.R = np.eye(3) * self.cfg.pos_noise_m**2
-            y = pos.reshape(3, 1) - self.kf.H @ self.kf.x
-            S = self.kf.H @ self.kf.P @ self.kf.H.T + self.kf.R
-            d2 = (y.T @ np.linalg.solve(S, y)).item()
-            if d2 > self.cfg.gate_chi2 and self._pose_recent(t_us):
+            kf = self.kf
+            if self.cfg.update == "filterpy":
+                x0, P0 = kf.x, kf.P  # filterpy's update rebinds x and P: keeping the references is the undo
+                kf.update(pos.reshape(3, 1))
+                d2 = float(kf.y[:, 0] @ (kf.SI @ kf.y[:, 0]))  # Mahalanobis distance of the innovation
+                rejected = d2 > self.cfg.gate_chi2 and self._pose_recent(t_us)
+                if rejected:
+                    kf.x, kf.P = x0, P0
+            else:
+                xn, Pn = kf.x.copy(), kf.P.copy()
+                d2 = _position_update_kernel(xn, Pn, pos, self.cfg.pos_noise_m**2)
+                rejected = d2 > self.cfg.gate_chi2 and self._pose_recent(t_us)
+                if not rejected:
+                    kf.x, kf.P = xn, Pn
+            if rejected:
                 self._n_rej += 1
             else:
-                self.kf.update(pos.reshape(3, 1))
                 self._last_pose_t_us = t_us
                 self._n_pose += 1
             self._q = _slerp_toward(self._q, q, self.cfg.attitude_gain)
@@ -325,16 +418,13 @@ class KalmanEstimator:
             return None
         assert self._t_us is not None
         self._now_us = max(self._now_us, int(t_us))
-        x = self.kf.x[:, 0]
         dt = max(0.0, (int(t_us) - self._t_us) * 1e-6)
-        a = self._last_accel_ned if self._have_imu else np.zeros(3)
-        pos = x[:3] + x[3:] * dt + 0.5 * a * dt * dt
-        v_kf = x[3:] + a * dt
+        a = self._last_accel_ned if self._have_imu else _ZERO3
+        out = _extrapolate_kernel(self.kf.x, self._q, a, self._last_gyro, dt, self._have_imu)
+        pos, v_kf, q = out[0:3], out[3:6], out[6:10]
         vel = v_kf if self.cfg.velocity == "filter" else self._fd_velocity(v_kf)
-        q = quat_normalize(quat_mul(self._q, _small_rotation(self._last_gyro * dt))) if (
-            self._have_imu and dt > 0.0) else self._q.copy()
         rates = self._last_gyro if self._have_imu else (self._rates_ext if self._rates_ext is not None
-                                                        else np.zeros(3))
+                                                        else _ZERO3)
         self._v_out = vel
         return VehicleState(int(t_us), pos, vel, q, rates.copy(), acc_ned_m_s2=a.copy())
 
