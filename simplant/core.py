@@ -113,6 +113,7 @@ _MAX_POS_M = 1e5
 _MAX_VEL_M_S = 100.0
 _MAX_ACC_M_S2 = 100.0
 _MAX_RATE_RAD_S = 50.0
+_YAW_LIMIT_RAD = 4 * math.pi
 
 
 class SetpointError(ValueError):
@@ -864,6 +865,55 @@ class VehicleCore:
         )
         return True
 
+    def set_position_target_local(
+        self,
+        pos_ned_m: tuple[float, float, float] | None,
+        vel_ned_m_s: tuple[float, float, float] | None,
+        acc_ned_m_s2: tuple[float, float, float] | None,
+        yaw_rad: float | None,
+        yaw_rate_rad_s: float | None,
+    ) -> bool:
+        """:meth:`set_position_target` with ``frame="local_ned"`` for 3-tuples of Python floats (or None)
+        and float (or None) yaw / yaw rate, as the MAVLink server passes them: the same checks and the
+        same resulting setpoint, without the generic conversions."""
+        lim = _MAX_POS_M
+        if pos_ned_m is not None:
+            a, b, c = pos_ned_m
+            if not (-lim <= a <= lim and -lim <= b <= lim and -lim <= c <= lim):  # also False for NaN
+                return self._reject()
+        lim = _MAX_VEL_M_S
+        if vel_ned_m_s is not None:
+            a, b, c = vel_ned_m_s
+            if not (-lim <= a <= lim and -lim <= b <= lim and -lim <= c <= lim):
+                return self._reject()
+        lim = _MAX_ACC_M_S2
+        if acc_ned_m_s2 is not None:
+            a, b, c = acc_ned_m_s2
+            if not (-lim <= a <= lim and -lim <= b <= lim and -lim <= c <= lim):
+                return self._reject()
+        if pos_ned_m is None and vel_ned_m_s is None and acc_ned_m_s2 is None:
+            return self._reject()
+        yaw = math.nan
+        yr = math.nan
+        if yaw_rad is not None:
+            yaw = float(yaw_rad)
+            if not abs(yaw) <= _YAW_LIMIT_RAD:  # also True for NaN / Inf
+                return self._reject()
+        if yaw_rate_rad_s is not None:
+            yr = float(yaw_rate_rad_s)
+            if not abs(yr) <= _MAX_RATE_RAD_S:
+                return self._reject()
+        self.commander.set_offboard_setpoint(
+            OffboardSetpoint(
+                kind="position", t_us=self.t_us,
+                pos_ned_m=None if pos_ned_m is None else np.array(pos_ned_m),
+                vel_ned_m_s=None if vel_ned_m_s is None else np.array(vel_ned_m_s),
+                acc_ned_m_s2=None if acc_ned_m_s2 is None else np.array(acc_ned_m_s2),
+                yaw_rad=yaw, yawspeed_rad_s=yr,
+            )
+        )
+        return True
+
     def set_attitude_target(self, q_frd2ned: object, thrust_norm: float, body_rates: object = None) -> bool:
         """Attitude quaternion + collective thrust in [0, 1] (PX4: thrust_body z = -thrust; Crazyflie:
         16-bit thrust = thrust x 65535).  ``body_rates[2]``, if given, is fed forward as the yaw rate."""
@@ -950,19 +1000,18 @@ class VehicleCore:
             self._directive = d
             k = d.kind
             if k == "position":
-                row = [
-                    1.0,
-                    *(_NAN3L if d.pos_ned_m is None else d.pos_ned_m.tolist()),
-                    *(_NAN3L if d.vel_ned_m_s is None else d.vel_ned_m_s.tolist()),
-                    *(_NAN3L if d.acc_ned_m_s2 is None else d.acc_ned_m_s2.tolist()),
-                    d.yaw_rad,
-                    d.yawspeed_rad_s,
-                    d.vel_max_up_m_s,
-                    d.vel_max_dn_m_s,
-                    d.vel_max_xy_m_s,
-                ]
-                self._dv[0:15] = row
-                self._dv[DV_RESET] = 1.0 if d.reset_integrators else 0.0
+                # slice copies from the arrays and scalar stores: no list -> array conversion
+                dv = self._dv
+                dv[DV_KIND] = 1.0
+                dv[DV_POS : DV_POS + 3] = _NAN3 if d.pos_ned_m is None else d.pos_ned_m
+                dv[DV_VEL : DV_VEL + 3] = _NAN3 if d.vel_ned_m_s is None else d.vel_ned_m_s
+                dv[DV_ACC : DV_ACC + 3] = _NAN3 if d.acc_ned_m_s2 is None else d.acc_ned_m_s2
+                dv[DV_YAW] = d.yaw_rad
+                dv[DV_YAWSPEED] = d.yawspeed_rad_s
+                dv[DV_VMAX_UP] = d.vel_max_up_m_s
+                dv[DV_VMAX_DN] = d.vel_max_dn_m_s
+                dv[DV_VMAX_XY] = d.vel_max_xy_m_s
+                dv[DV_RESET] = 1.0 if d.reset_integrators else 0.0
             else:
                 dv = self._dv
                 dv[DV_KIND] = _DV_KINDS[k]

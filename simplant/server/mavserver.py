@@ -158,6 +158,8 @@ class MavServer:
         self._sp_tsync = spec("TIMESYNC")
         self._sp_interval = spec("MESSAGE_INTERVAL")
         self._n_motors = profile.geometry.n_rotors
+        # the core's fast path for LOCAL_NED position targets of Python floats (same checks and result)
+        self._set_pos_local: Callable[..., bool] | None = getattr(core, "set_position_target_local", None)
         self._handlers: dict[str, Callable[[Rx, tuple[str, int]], bool]] = {
             "SET_POSITION_TARGET_LOCAL_NED": self._on_set_position_target,
             "SET_ATTITUDE_TARGET": self._on_set_attitude_target,
@@ -311,29 +313,45 @@ class MavServer:
         frame = f.coordinate_frame
         if frame not in (M.MAV_FRAME_LOCAL_NED, M.MAV_FRAME_BODY_NED):
             return self._reject_sp(f"SET_POSITION_TARGET_LOCAL_NED frame {frame} unsupported")
-        groups = []
-        for bits, vals, bound in ((_PT_POS, (f.x, f.y, f.z), MAX_POS_M), (_PT_VEL, (f.vx, f.vy, f.vz), MAX_VEL_M_S),
-                                  (_PT_ACC, (f.afx, f.afy, f.afz), MAX_ACC_M_S2)):
-            m = mask & bits
-            if m == bits:
-                groups.append(None)
-            elif m == 0:
-                if not _vec_ok(vals, bound):
-                    return self._reject_sp(f"SET_POSITION_TARGET_LOCAL_NED out of range {vals}")
-                groups.append(vals)
-            else:
-                return self._reject_sp(f"SET_POSITION_TARGET_LOCAL_NED partial axis mask 0x{f.type_mask:x}")
-        pos, vel, acc = groups
+        # each axis group: all ignored (None) or all given and in range; partial masks are refused
+        pos = vel = acc = None
+        m = mask & _PT_POS
+        if m == 0:
+            pos = (f.x, f.y, f.z)
+            if not (-MAX_POS_M <= pos[0] <= MAX_POS_M and -MAX_POS_M <= pos[1] <= MAX_POS_M
+                    and -MAX_POS_M <= pos[2] <= MAX_POS_M):  # also False for NaN
+                return self._reject_sp(f"SET_POSITION_TARGET_LOCAL_NED out of range {pos}")
+        elif m != _PT_POS:
+            return self._reject_sp(f"SET_POSITION_TARGET_LOCAL_NED partial axis mask 0x{f.type_mask:x}")
+        m = mask & _PT_VEL
+        if m == 0:
+            vel = (f.vx, f.vy, f.vz)
+            if not (-MAX_VEL_M_S <= vel[0] <= MAX_VEL_M_S and -MAX_VEL_M_S <= vel[1] <= MAX_VEL_M_S
+                    and -MAX_VEL_M_S <= vel[2] <= MAX_VEL_M_S):
+                return self._reject_sp(f"SET_POSITION_TARGET_LOCAL_NED out of range {vel}")
+        elif m != _PT_VEL:
+            return self._reject_sp(f"SET_POSITION_TARGET_LOCAL_NED partial axis mask 0x{f.type_mask:x}")
+        m = mask & _PT_ACC
+        if m == 0:
+            acc = (f.afx, f.afy, f.afz)
+            if not (-MAX_ACC_M_S2 <= acc[0] <= MAX_ACC_M_S2 and -MAX_ACC_M_S2 <= acc[1] <= MAX_ACC_M_S2
+                    and -MAX_ACC_M_S2 <= acc[2] <= MAX_ACC_M_S2):
+                return self._reject_sp(f"SET_POSITION_TARGET_LOCAL_NED out of range {acc}")
+        elif m != _PT_ACC:
+            return self._reject_sp(f"SET_POSITION_TARGET_LOCAL_NED partial axis mask 0x{f.type_mask:x}")
         if pos is None and vel is None and acc is None:
             return self._reject_sp("SET_POSITION_TARGET_LOCAL_NED with every field ignored")
         yaw = None if mask & _PT_YAW else f.yaw
         yaw_rate = None if mask & _PT_YAW_RATE else f.yaw_rate
-        if yaw is not None and not (math.isfinite(yaw) and abs(yaw) <= MAX_YAW_ABS_RAD):
+        if yaw is not None and not -MAX_YAW_ABS_RAD <= yaw <= MAX_YAW_ABS_RAD:
             return self._reject_sp(f"yaw {yaw}")
-        if yaw_rate is not None and not (math.isfinite(yaw_rate) and abs(yaw_rate) <= MAX_RATE_RAD_S):
+        if yaw_rate is not None and not -MAX_RATE_RAD_S <= yaw_rate <= MAX_RATE_RAD_S:
             return self._reject_sp(f"yaw_rate {yaw_rate}")
-        kind = "body_ned" if frame == M.MAV_FRAME_BODY_NED else "local_ned"
-        ok = self.core.set_position_target(pos, vel, acc, yaw, yaw_rate, frame=kind)
+        if frame == M.MAV_FRAME_LOCAL_NED and self._set_pos_local is not None:
+            ok = self._set_pos_local(pos, vel, acc, yaw, yaw_rate)
+        else:
+            kind = "body_ned" if frame == M.MAV_FRAME_BODY_NED else "local_ned"
+            ok = self.core.set_position_target(pos, vel, acc, yaw, yaw_rate, frame=kind)
         if not ok:
             return self._reject_sp("core refused SET_POSITION_TARGET_LOCAL_NED")
         self.counters["setpoints"] += 1
