@@ -1,8 +1,10 @@
 """Benchmark: `simplant serve --clock lockstep` driven by a minimal 100 Hz setpoint client over UDP.
 
 The vehicle (Crazyflie profile, 1 kHz physics, default streams) runs in its own process; this client
-waits for each frame's end-of-frame SYSTEM_TIME marker, decodes every message of the frame (simplant's
-lean codec; ``--client pymavlink`` decodes with pymavlink, ``--client marker`` only the marker) and answers with one
+waits for each frame's end-of-frame SYSTEM_TIME marker, checks the CRC of and decodes every message of the frame
+into a flat value tuple (``--client lean``, the default: one header ``unpack_from``, the CRC and one payload
+``unpack`` per message; ``--client codec`` decodes into simplant's ``Rx`` records with named fields,
+``--client pymavlink`` with pymavlink, ``--client marker`` only the marker) and answers with one
 SET_POSITION_TARGET_LOCAL_NED stamped with the frame time (the grant).  The vehicle is armed in OFFBOARD
 and hovers at 1 m, so the whole cascade runs.  Prints ``name: value unit`` lines, the headline last:
 
@@ -21,13 +23,51 @@ from pathlib import Path
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
-from simplant.server.codec import Encoder, RxStats, parse_datagram, spec
+from simplant.server.codec import SPECS, Encoder, RxStats, crc_mcrf4xx, parse_datagram, spec
 from tests.sitl import SimplantProcess
 
 SP_POS = spec("SET_POSITION_TARGET_LOCAL_NED")
 SP_CMD = spec("COMMAND_LONG")
 SP_TIME = spec("SYSTEM_TIME")
 MASK = 0b110111111000
+_HDR = struct.Struct("<BBBBBBBHB")  # MAVLink 2 header: magic, len, incompat, compat, seq, sysid, compid, msgid
+
+
+def lean_decode(data: bytes, stats: RxStats) -> tuple[int, int | None]:
+    """(number of messages, marker time_boot_ms or None) of one datagram: every MAVLink 2 frame CRC-checked
+    and unpacked into its flat wire-order tuple.  Anything unusual (junk, MAVLink 1, signed, unknown id,
+    bad CRC) falls back to :func:`parse_datagram` for the whole datagram."""
+    n_msgs = 0
+    marker = None
+    i = 0
+    n = len(data)
+    hdr = _HDR.unpack_from
+    specs = SPECS
+    while i < n:
+        if n - i < 12:
+            break
+        magic, plen, incompat, _c, _s, _sy, _co, mlo, mhi = hdr(data, i)
+        sp = specs.get(mlo | (mhi << 16))
+        end = i + 10 + plen
+        if magic != 0xFD or incompat or sp is None or end + 2 > n or not 0 < plen <= sp.size:
+            break
+        if crc_mcrf4xx(data[i + 1 : end] + sp.extra) != data[end] | (data[end + 1] << 8):
+            break
+        payload = data[i + 10 : end]
+        if plen < sp.size:
+            payload += bytes(sp.size - plen)
+        vals = sp.st.unpack(payload)
+        if sp.msgid == 2 and vals[0] == 0:
+            marker = vals[1]
+        n_msgs += 1
+        i = end + 2
+    else:
+        return n_msgs, marker
+    msgs = parse_datagram(data, stats)
+    for m in msgs:
+        if m.msgid == 2 and m.f.time_unix_usec == 0:
+            return len(msgs), m.f.time_boot_ms
+    return len(msgs), None
 
 
 def _proc_cpu_s(pid: int) -> tuple[float, float]:
@@ -44,9 +84,10 @@ def main() -> int:
     ap = argparse.ArgumentParser(description=__doc__)
     ap.add_argument("--profile", default="crazyflie21")
     ap.add_argument("--sim-s", type=float, default=30.0, help="simulated seconds measured")
-    ap.add_argument("--client", choices=("codec", "pymavlink", "marker"), default="codec",
-                    help="codec: decode every message with simplant's codec (default); pymavlink: decode "
-                         "with pymavlink; marker: decode only the end-of-frame marker (vehicle-bound ceiling)")
+    ap.add_argument("--client", choices=("lean", "codec", "pymavlink", "marker"), default="lean",
+                    help="lean: CRC-check and unpack every message into a flat tuple (default); codec: decode "
+                         "every message into simplant's Rx records; pymavlink: decode with pymavlink; marker: "
+                         "decode only the end-of-frame marker (vehicle-bound ceiling)")
     ap.add_argument("--period-ms", type=int, default=10)
     ap.add_argument("--pin", action="store_true", help="pin the vehicle to CPU 0 and this client to CPU 1")
     ap.add_argument("--profile-vehicle", default=None, metavar="FILE",
@@ -79,11 +120,19 @@ def main() -> int:
         n_msgs = 0
         frames = 0
 
+        recvfrom = sock.recvfrom
+        lean = args.client == "lean"
+
         def next_frame() -> int:
             nonlocal n_msgs
             while True:
-                data, _ = sock.recvfrom(65536)
-                if mav is not None:
+                data, _ = recvfrom(65536)
+                if lean:
+                    k, marker = lean_decode(data, stats)
+                    n_msgs += k
+                    if marker is not None:
+                        return marker * 1000
+                elif mav is not None:
                     msgs = mav.parse_buffer(data) or []
                     n_msgs += len(msgs)
                     for m in msgs:
@@ -97,9 +146,11 @@ def main() -> int:
                         if m.msgid == 2 and m.f.time_unix_usec == 0:
                             return m.f.time_boot_ms * 1000
 
+        sendto = sock.sendto
+        encode = enc.encode
+
         def setpoint(t_us: int) -> None:
-            sock.sendto(enc.encode(SP_POS, (t_us // 1000, 0.0, 0.0, -1.0, 0, 0, 0, 0, 0, 0, 0, 0, MASK, 1, 1, 1)),
-                        vehicle)
+            sendto(encode(SP_POS, (t_us // 1000, 0.0, 0.0, -1.0, 0, 0, 0, 0, 0, 0, 0, 0, MASK, 1, 1, 1)), vehicle)
 
         def command(cmd: int, *p: float) -> None:
             pp = [*p, 0, 0, 0, 0, 0, 0, 0][:7]
