@@ -56,7 +56,7 @@ from simplant.physics.disturbances import Disturbance, Uncertainty, make_disturb
 if TYPE_CHECKING:
     from firmware_profiles.schema import ParamValue, Profile
 
-__all__ = ["SetpointError", "VehicleCore"]
+__all__ = ["MAG_NED_GAUSS", "TEL_N", "SetpointError", "VehicleCore"]
 
 MODE_OFF = 0
 MODE_ATTITUDE = 1
@@ -141,32 +141,43 @@ def _small_rot(q: np.ndarray, rv: np.ndarray) -> np.ndarray:
     return out / n
 
 
+TEL_N = 28
+"""Length of :meth:`VehicleCore.telemetry_flat`: pos_ned_m (3), vel_ned_m_s (3), q_frd2ned (4),
+rates_frd_rad_s (3) of the estimate, its [roll, pitch, yaw] (3), the magnetometer field in FRD (gauss, 3), the
+velocity in FRD (3), then the raw IMU accel_frd_m_s2 (3) and gyro_frd_rad_s (3)."""
+MAG_NED_GAUSS = (0.21, 0.015, 0.43)
+"""Nominal Earth field near PX4 SITL's default home (north, east, down), gauss."""
+
+
 @njit(cache=True)
-def _tel_estimate(x: np.ndarray, z: np.ndarray, sig: np.ndarray, out: np.ndarray) -> None:
-    """Telemetry estimate into ``out`` (13,): truth + ``sig`` (pos, vel, att, gyro) x noise row ``z``."""
+def _tel_all(
+    x: np.ndarray, z: np.ndarray, tp: np.ndarray, pp: np.ndarray, force: np.ndarray, wind: np.ndarray, landed: bool,
+    out: np.ndarray,
+) -> None:
+    """Every telemetry value of one frame into ``out`` (:data:`TEL_N`) from the truth ``x`` and the frame's
+    noise row ``z`` (18); ``tp`` = [sig_pos, sig_vel, sig_att, sig_gyro, sig_acc, acc_bias (3), gyro_bias (3),
+    mag_ned (3)]."""
     for j in range(3):
-        out[j] = x[j] + sig[0] * z[j]
-        out[3 + j] = x[3 + j] + sig[1] * z[3 + j]
-        out[10 + j] = x[10 + j] + sig[3] * z[9 + j]
+        out[j] = x[j] + tp[0] * z[j]
+        out[3 + j] = x[3 + j] + tp[1] * z[3 + j]
+        out[10 + j] = x[10 + j] + tp[3] * z[9 + j]
     rv = np.empty(3)
     for j in range(3):
-        rv[j] = sig[2] * z[6 + j]
+        rv[j] = tp[2] * z[6 + j]
     q = _small_rot(x[6:10], rv)
     for j in range(4):
         out[6 + j] = q[j]
-
-
-@njit(cache=True)
-def _tel_imu(
-    x: np.ndarray, pp: np.ndarray, force: np.ndarray, wind: np.ndarray, landed: bool, z: np.ndarray, sig_acc: float,
-    sig_gyro: float, acc_bias: np.ndarray, gyro_bias: np.ndarray, out: np.ndarray,
-) -> None:
-    """Raw IMU into ``out`` (6,): specific force and gyro, + noise (row ``z`` [12:18]) + biases."""
+    rpy = quat_to_euler(q)
+    mag = rotate_ned2frd(q, tp[11:14])
+    vb = rotate_ned2frd(q, out[3:6])
     sf = np.empty(3)
     rb.specific_force_frd(x, pp, force, wind, landed, sf)
     for j in range(3):
-        out[j] = sf[j] + sig_acc * z[12 + j] + acc_bias[j]
-        out[3 + j] = x[10 + j] + sig_gyro * z[15 + j] + gyro_bias[j]
+        out[13 + j] = rpy[j]
+        out[16 + j] = mag[j]
+        out[19 + j] = vb[j]
+        out[22 + j] = sf[j] + tp[4] * z[12 + j] + tp[5 + j]
+        out[25 + j] = x[10 + j] + tp[3] * z[15 + j] + tp[8 + j]
 
 
 # outer-loop state vector (position control, in the compiled period function)
@@ -650,9 +661,11 @@ class VehicleCore:
         self._nz_tel_i = 0
         self._tel_row: np.ndarray | None = None
         self._tel_cache: list[float] | None = None
-        self._imu_cache: list[float] | None = None
-        self._tel_buf = np.zeros(13)
-        self._imu_buf = np.zeros(6)
+        self._tel_buf = np.zeros(TEL_N)
+        self._tel_par = np.array(
+            [self._sig_pos, self._sig_vel, self._sig_att, self._sig_gyro, self._sig_acc,
+             *self._acc_bias.tolist(), *self._gyro_bias.tolist(), *MAG_NED_GAUSS]
+        )
         self._ob_estimate_from_truth()
         self._next_tel_row()
         self._static_args = (
@@ -1093,49 +1106,32 @@ class VehicleCore:
         self._tel_row = self._nz_tel[self._nz_tel_i]
         self._nz_tel_i += 1
         self._tel_cache = None
-        self._imu_cache = None
 
     def estimate(self) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
         """(pos_ned_m, vel_ned_m_s, q_frd2ned, rates_frd_rad_s) at ``t_us``: truth + the profile's white
         noise (one seeded sample per advance, deterministic)."""
         if self._tel_cache is None:
-            self._compute_estimate()
+            self.telemetry_flat()
         b = self._tel_buf
         return b[0:3].copy(), b[3:6].copy(), b[6:10].copy(), b[10:13].copy()
 
-    def _compute_estimate(self) -> None:
-        _tel_estimate(self._x, self._tel_row, self._sig, self._tel_buf)
-        self._tel_cache = self._tel_buf.tolist()
-
-    def estimate_flat(self) -> list[float]:
-        """The estimate of :meth:`estimate` as one list of 13 Python floats ``[pos(3), vel(3), q(4),
-        rates(3)]`` (cached per advance; the caller must not modify it): the telemetry's fast path."""
-        c = self._tel_cache
-        if c is None:
-            self._compute_estimate()
-            c = self._tel_cache
-        return c  # type: ignore[return-value]
-
-    def _compute_imu(self) -> None:
-        _tel_imu(self._x, self._pp, self._last_force, self._last_wind, self._phys_landed, self._tel_row,
-                 self._sig_acc, self._sig_gyro, self._acc_bias, self._gyro_bias, self._imu_buf)
-        self._imu_cache = self._imu_buf.tolist()
-
     def imu(self) -> tuple[np.ndarray, np.ndarray]:
         """Raw IMU at ``t_us``: (accel_frd_m_s2 specific force, gyro_frd_rad_s) with noise and biases."""
-        if self._imu_cache is None:
-            self._compute_imu()
-        b = self._imu_buf
-        return b[0:3].copy(), b[3:6].copy()
+        if self._tel_cache is None:
+            self.telemetry_flat()
+        b = self._tel_buf
+        return b[22:25].copy(), b[25:28].copy()
 
-    def imu_flat(self) -> list[float]:
-        """:meth:`imu` as one list of 6 Python floats ``[accel(3), gyro(3)]`` (cached per advance; do not
-        modify)."""
-        c = self._imu_cache
+    def telemetry_flat(self) -> list[float]:
+        """The frame's estimate, its derived values and the raw IMU as one list of :data:`TEL_N` Python
+        floats (one compiled call per advance, cached; the caller must not modify it): the telemetry's fast
+        path.  The same values as :meth:`estimate` and :meth:`imu`."""
+        c = self._tel_cache
         if c is None:
-            self._compute_imu()
-            c = self._imu_cache
-        return c  # type: ignore[return-value]
+            _tel_all(self._x, self._tel_row, self._tel_par, self._pp, self._last_force, self._last_wind,
+                     self._phys_landed, self._tel_buf)
+            c = self._tel_cache = self._tel_buf.tolist()
+        return c
 
     def truth(self) -> dict[str, object]:
         x = self._x

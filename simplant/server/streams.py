@@ -158,12 +158,8 @@ class Streams:
         self._refresh_active()
         self._frame_t_us = -1
         self._est: tuple | None = None
-        self._est_q = np.array([1.0, 0.0, 0.0, 0.0])
-        self._est_flat: list | None = None
-        self._der: list | None = None
-        self._der_buf = np.zeros(9)
-        self._estimate_flat = getattr(core, "estimate_flat", None)
-        self._imu_flat = getattr(core, "imu_flat", None)
+        self._tel: list | None = None
+        self._telemetry_flat = getattr(core, "telemetry_flat", None)
         cmd = profile.plant.command
         self._raw_unit = cmd.raw_unit
         self._cmd = cmd
@@ -263,41 +259,36 @@ class Streams:
         if t_us != self._frame_t_us:
             self._frame_t_us = t_us
             self._est = None
-            self._est_flat = None
-            self._der = None
+            self._tel = None
 
     def _estimate(self) -> tuple:
         """(pos, vel, q, rates) of the core's estimate as Python lists (fast element access)."""
         if self._est is None:
-            self._flat()
-        return self._est  # type: ignore[return-value]
+            e = self._flat()
+            self._est = (e[0:3], e[3:6], e[6:10], e[10:13])
+        return self._est
 
     def _flat(self) -> list:
-        """The frame's estimate as one flat list of 13 floats [pos, vel, q, rates] (cached per frame)."""
-        e = self._est_flat
+        """The frame's telemetry values as one flat list (layout of ``simplant.core.TEL_N``: estimate pos,
+        vel, q, rates, then roll/pitch/yaw, mag_frd, vel_frd, IMU accel, gyro), cached per frame."""
+        e = self._tel
         if e is None:
-            fast = self._estimate_flat
-            if fast is not None:
-                e = fast()
-            else:
-                p, v, q, w = self.core.estimate()
-                e = p.tolist() + v.tolist() + q.tolist() + w.tolist()
-            self._est_flat = e
-            self._est = (e[0:3], e[3:6], e[6:10], e[10:13])
+            fast = self._telemetry_flat
+            e = fast() if fast is not None else self._generic_flat()
+            self._tel = e
         return e
 
-    def _derived(self) -> list:
-        """[roll, pitch, yaw, mag_frd (3), vel_frd (3)] of the frame's estimate (one compiled call)."""
-        d = self._der
-        if d is None:
-            e = self._flat()
-            buf = self._der_buf
-            _derive(np.array(e[3:10]), _MAG_NED_GAUSS, buf)
-            d = self._der = buf.tolist()
-        return d
+    def _generic_flat(self) -> list:
+        """The same list from any core with ``estimate()`` and ``imu()``."""
+        p, v, q, w = self.core.estimate()
+        q = np.ascontiguousarray(q, dtype=np.float64)
+        acc, gyro = self.core.imu()
+        d = np.zeros(9)
+        _derive(np.concatenate((np.asarray(v, dtype=np.float64), q)), _MAG_NED_GAUSS, d)
+        return p.tolist() + v.tolist() + q.tolist() + w.tolist() + d.tolist() + acc.tolist() + gyro.tolist()
 
     def _rpy(self) -> list:
-        return self._derived()[0:3]
+        return self._flat()[13:16]
 
     # ---------------------------------------------------------------- producers
     def heartbeat(self, t_us: int) -> bytes:
@@ -311,9 +302,8 @@ class Streams:
         )
 
     def attitude(self, t_us: int) -> bytes:
-        d = self._derived()
-        e = self._est_flat
-        return self.enc.encode(self._sp_att, (t_us // 1000, d[0], d[1], d[2], e[10], e[11], e[12]))  # type: ignore[index]
+        e = self._flat()
+        return self.enc.encode(self._sp_att, (t_us // 1000, e[13], e[14], e[15], e[10], e[11], e[12]))
 
     def attitude_quaternion(self, t_us: int) -> bytes:
         e = self._flat()
@@ -322,18 +312,12 @@ class Streams:
         )
 
     def highres_imu(self, t_us: int) -> bytes:
-        fast = self._imu_flat
-        if fast is not None:
-            m = fast()
-        else:
-            a, g = self.core.imu()
-            m = a.tolist() + g.tolist()
-        d = self._derived()
-        alt = HOME_ALT_AMSL_M - self._est_flat[2]  # type: ignore[index]
+        e = self._flat()
+        alt = HOME_ALT_AMSL_M - e[2]
         p_hpa = 1013.25 * (1.0 - 2.25577e-5 * alt) ** 5.25588
         return self.enc.encode(
             self._sp_imu,
-            (t_us, m[0], m[1], m[2], m[3], m[4], m[5], d[3], d[4], d[5], p_hpa, 0.0, alt, 25.0, 0x1BFF, 0),
+            (t_us, e[22], e[23], e[24], e[25], e[26], e[27], e[16], e[17], e[18], p_hpa, 0.0, alt, 25.0, 0x1BFF, 0),
         )
 
     def local_position_ned(self, t_us: int) -> bytes:
@@ -341,11 +325,10 @@ class Streams:
         return self.enc.encode(self._sp_lpos, (t_us // 1000, e[0], e[1], e[2], e[3], e[4], e[5]))
 
     def odometry(self, t_us: int) -> bytes:
-        d = self._derived()
-        e = self._est_flat
+        e = self._flat()
         return self.enc.encode(
             self._sp_odom,
-            (t_us, e[0], e[1], e[2], e[6], e[7], e[8], e[9], d[6], d[7], d[8], e[10], e[11], e[12],  # type: ignore[index]
+            (t_us, e[0], e[1], e[2], e[6], e[7], e[8], e[9], e[19], e[20], e[21], e[10], e[11], e[12],
              *self._nan21, *self._nan21, M.MAV_FRAME_LOCAL_NED, M.MAV_FRAME_BODY_FRD, 0,
              M.MAV_ESTIMATOR_TYPE_VIO, 100),
         )
