@@ -164,6 +164,16 @@ class UdpEndpoint:
         self._tx.append(frame)
         self._tx_len += len(frame)
 
+    def queue_all(self, frames: list[bytes]) -> None:
+        """``queue`` each frame (one length check when they all fit the current datagram)."""
+        n = self._tx_len + sum(map(len, frames))
+        if n <= self.mtu:
+            self._tx.extend(frames)
+            self._tx_len = n
+        else:
+            for f in frames:
+                self.queue(f)
+
     def flush(self) -> None:
         if not self._tx:
             return

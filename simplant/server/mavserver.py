@@ -195,13 +195,14 @@ class MavServer:
         """Send every stream due at the current time (+ STATUSTEXT of new core events); in lockstep also
         the end-of-frame SYSTEM_TIME marker.  Flushes."""
         t = self.core.t_us
-        q = self.ep.queue
-        for frame in self.streams.due(t):
-            q(frame)
+        ep = self.ep
+        frames = self.streams.due(t)
+        if frames:
+            ep.queue_all(frames)
         self._drain_events()
         if self.lockstep:
-            q(self.enc.encode(self._sp_time, (0, t // 1000)))
-        self.ep.flush()
+            ep.queue(self.enc.encode(self._sp_time, (0, t // 1000)))
+        ep.flush()
 
     def resend_presence(self) -> None:
         """Lockstep, while waiting for a grant: HEARTBEAT (+ the frame marker) once per wall second."""

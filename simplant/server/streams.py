@@ -197,6 +197,8 @@ class Streams:
     # ---------------------------------------------------------------- schedule
     def _refresh_active(self) -> None:
         self._active = [n for n in self._order if self.interval_us.get(n, -1) > 0]
+        # (name, producer, interval, is a pose stream) of each active stream, in send order (for due())
+        self._active_p = [(n, self._producers[n], self.interval_us[n], n in _POSE_STREAMS) for n in self._active]
 
     def can_send(self, msgid: int) -> bool:
         return msgid in self._msgid_to_name
@@ -227,23 +229,24 @@ class Streams:
 
     def due(self, t_us: int) -> list[bytes]:
         """Encoded frames of every stream due at ``t_us`` (call once per frame, in time order)."""
-        self._new_frame(t_us)
+        if t_us != self._frame_t_us:
+            self._new_frame(t_us)
         out = []
         nd = self._next_due
+        lossy = self.pose_loss > 0.0
         drop_pose: bool | None = None
-        for name in self._active:
+        for name, producer, iv, pose in self._active_p:
             due = nd[name]
             if due <= t_us:
-                iv = self.interval_us[name]
                 due += iv
                 nd[name] = due if due > t_us else t_us + iv
-                if self.pose_loss > 0.0 and name in _POSE_STREAMS:
+                if lossy and pose:
                     if drop_pose is None:
                         drop_pose = bool(self._loss_rng.random() < self.pose_loss)
                         self.poses_dropped += drop_pose
                     if drop_pose:
                         continue
-                out.append(self._producers[name](t_us))
+                out.append(producer(t_us))
         return out
 
     def produce(self, msgid: int, t_us: int) -> bytes | None:
