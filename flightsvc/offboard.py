@@ -112,6 +112,10 @@ class FollowResult:
     setpoints: int
     wall_s: float = float("nan")
     """Wall (monotonic) seconds from the trajectory start to the end."""
+    tick_us_p50: float = float("nan")
+    tick_us_p99: float = float("nan")
+    """Whole control tick of the active phase (state, reference, step, setpoint, logging): the loop's own
+    overhead is ``tick - step``."""
 
     @property
     def completed(self) -> bool:
@@ -132,7 +136,26 @@ def _pct(values: list[float], q: float) -> float:
 
 
 def _vec(a: Any) -> list[float]:
+    if isinstance(a, np.ndarray) and a.dtype.kind == "f":
+        return a.tolist()  # the same Python floats as float(x) per element, without the per-element calls
     return [float(x) for x in a]
+
+
+_isfinite = math.isfinite
+
+
+def _command_finite(cmd: Command) -> bool:
+    """``cmd.is_finite()`` without a numpy reduction per array (the commands are a few small vectors)."""
+    for a in cmd.arrays():
+        if isinstance(a, float | int):
+            if not _isfinite(a):
+                return False
+        elif isinstance(a, np.ndarray) and a.dtype.kind == "f":
+            if not all(map(_isfinite, a.ravel().tolist())):
+                return False
+        elif not bool(np.all(np.isfinite(np.asarray(a, dtype=float)))):
+            return False
+    return True
 
 
 class ControlRunner:
@@ -152,6 +175,7 @@ class ControlRunner:
         self.profile = mapping.profile
         self.mass_kg = float(self.profile.vehicle.mass_kg)
         self.step_us: list[float] = []
+        self.tick_us: list[float] = []
         self.jitter_us: list[float] = []
         self.setpoints = 0
         self.last_setpoint_t_us: int | None = None
@@ -161,6 +185,7 @@ class ControlRunner:
         self._wants_imu = getattr(estimator, "name", "") != "vehicle"
         self._wants_command = self._wants_imu  # the pass-through ignores the control input
         self._last_ctrl_log: Mapping[str, Any] = {}
+        self._ctrl_log: tuple[int, float] | None = None
         if controller.command_kind == ThrustTorques.kind and not vehicle.is_simplant:
             raise UnsupportedCommandKind(
                 f"controller {controller.name!r} commands thrust + torques (direct motor commands), which "
@@ -211,15 +236,19 @@ class ControlRunner:
 
     # -- one step ----------------------------------------------------------------------------------
     def step(self, t_us: int, state: VehicleState, ref: Reference) -> tuple[Command, bool, float]:
-        """controller.step timed; returns (command, fallback, step_us)."""
-        t0 = time.perf_counter_ns()
+        """controller.step timed (the call alone: the validity check and the logging are outside the
+        timer, in the tick time); returns (command, fallback, step_us)."""
+        clock = time.perf_counter_ns
         try:
+            t0 = clock()
             cmd = self.controller.step(state, ref, self.dt_s)
-            ok = isinstance(cmd, Command) and cmd.is_finite()
+            t1 = clock()
+            ok = isinstance(cmd, Command) and _command_finite(cmd)
             err = "" if ok else f"non-finite or invalid command {cmd!r}"
         except Exception as e:  # a controller bug must not crash the flight: hold instead
+            t1 = clock()
             ok, err, cmd = False, f"{type(e).__name__}: {e}", None
-        step_us = (time.perf_counter_ns() - t0) / 1000.0
+        step_us = (t1 - t0) / 1000.0
         self.step_us.append(step_us)
         if not ok:
             self.fallbacks += 1
@@ -227,13 +256,7 @@ class ControlRunner:
                 self.log.event(t_us, "fallback", f"controller {self.controller.name}: {err}; holding position")
             return self.hold_command(state.pos_ned_m, yaw_from_quat(state.q_frd2ned)), True, step_us
         if self.log is not None:
-            try:
-                internals = dict(self.controller.internals())
-            except Exception:
-                internals = {}
-            internals["t_us"] = t_us
-            internals["step_us"] = step_us
-            self.log.write("/controller", t_us, internals)
+            self._ctrl_log = (t_us, step_us)  # written after the setpoint is out (log_tick)
         return cmd, False, step_us  # type: ignore[return-value]
 
     @staticmethod
@@ -329,6 +352,16 @@ class ControlRunner:
         log = self.log
         if log is None:
             return
+        if self._ctrl_log is not None:
+            ct_us, step_us_ = self._ctrl_log
+            self._ctrl_log = None
+            try:
+                internals = dict(self.controller.internals())
+            except Exception:
+                internals = {}
+            internals["t_us"] = ct_us
+            internals["step_us"] = step_us_
+            log.write("/controller", ct_us, internals)
         if ref is not None:
             log.write("/reference", t_us, {"t_us": t_us, "pos_ned_m": _vec(ref.pos_ned_m),
                                            "vel_ned_m_s": _vec(ref.vel_ned_m_s),
@@ -431,8 +464,13 @@ class OffboardSession:
         self._next_tick_us = t_k_us + self.period_us
         period = float(t_k_us - self._last_t_us) if self._last_t_us is not None else float(self.period_us)
         self._last_t_us = t_k_us
+        r = self.runner
+        n = len(r.step_us)
+        t0 = time.perf_counter_ns()
         try:
             sent = self._tick(t_k_us, period, 0.0)
+            if len(r.step_us) != n:
+                r.tick_us.append((time.perf_counter_ns() - t0) / 1000.0)
         except Exception as e:  # never leave the vehicle waiting on a grant or the caller on a future
             self.error = e
             self._finish("error", f"{type(e).__name__}: {e}")
@@ -457,7 +495,12 @@ class OffboardSession:
             period_us = (t - prev) * 1e6 if prev is not None else period_s * 1e6
             prev = t
             try:
+                r = self.runner
+                n = len(r.step_us)
+                t0 = time.perf_counter_ns()
                 self._tick(self.vehicle.vehicle_now_us(), period_us, jitter_us)
+                if len(r.step_us) != n:
+                    r.tick_us.append((time.perf_counter_ns() - t0) / 1000.0)
                 if self.phase == "active":
                     self.runner.jitter_us.append(jitter_us)
             except Exception as e:
@@ -640,4 +683,5 @@ class OffboardSession:
         return FollowResult(reason, text, mode, self._t0_us, t_end_us,
                             len(r.step_us), r.fallbacks, _pct(r.step_us, 50), _pct(r.step_us, 99),
                             _pct(r.jitter_us, 99), r.setpoints,
-                            time.monotonic() - self._t_entry_s if self._t0_us is not None else float("nan"))
+                            time.monotonic() - self._t_entry_s if self._t0_us is not None else float("nan"),
+                            _pct(r.tick_us, 50), _pct(r.tick_us, 99))

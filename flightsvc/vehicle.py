@@ -35,7 +35,7 @@ import time
 from collections import deque
 from collections.abc import AsyncIterator, Callable, Iterable
 from dataclasses import dataclass
-from typing import Any
+from typing import Any, NamedTuple
 
 import numpy as np
 
@@ -100,9 +100,8 @@ def _same_mode(custom_mode: int, main_mode: int, sub_mode: int) -> bool:
     return main == main_mode and (main_mode != PX4_MAIN_AUTO or sub == sub_mode)
 
 
-@dataclass(frozen=True)
-class Sample:
-    """A cached telemetry message with its times."""
+class Sample(NamedTuple):
+    """A cached telemetry message with its times (immutable; a tuple: one is made per message)."""
 
     msg: MAVLinkMessage
     t_us: int | None
@@ -131,6 +130,37 @@ def message_time_us(msg: MAVLinkMessage) -> int | None:
     if us is not None and 0 < us < 10**15:  # larger: a UNIX time, not time since boot
         return int(us)
     return None
+
+
+def _stamp_field(cls: type) -> str | None:
+    names = getattr(cls, "fieldnames", None)
+    if names is None:
+        return "?"  # not a generated message class: look at the instance
+    if "time_boot_ms" in names:
+        return "time_boot_ms"
+    if "time_usec" in names:
+        return "time_usec"
+    return None
+
+
+_STAMP: dict[type, str | None] = {}
+
+
+def _message_time_us(msg: MAVLinkMessage) -> int | None:
+    """:func:`message_time_us` with the stamp field looked up once per message class."""
+    cls = type(msg)
+    try:
+        field = _STAMP[cls]
+    except KeyError:
+        field = _STAMP[cls] = _stamp_field(cls)
+    if field is None:
+        return None
+    if field == "time_boot_ms":
+        return int(msg.time_boot_ms) * 1000
+    if field == "time_usec":
+        us = msg.time_usec
+        return int(us) if 0 < us < 10**15 else None  # larger: a UNIX time, not time since boot
+    return message_time_us(msg)
 
 
 def odometry_to_position(msg: MAVLinkMessage) -> Position | None:
@@ -209,6 +239,8 @@ class VehicleSession:
         self._conditions: list[_Condition] = []
         self._subscribers: list[asyncio.Queue[Sample]] = []
         self._taps: list[MessageTap] = []
+        self._late_taps: list[MessageTap] = []
+        self._late: list[tuple[MAVLinkMessage, int | None]] = []
         self._tasks: list[asyncio.Task[None]] = []
         self._loop: asyncio.AbstractEventLoop | None = None
         self._params: dict[str, tuple[float, int]] = {}
@@ -229,12 +261,12 @@ class VehicleSession:
         self._loop = asyncio.get_running_loop()
         if isinstance(self._url, Link):
             self.link = self._url
-            self.link.set_receiver(self._on_message)
+            self.link.set_receiver(self._on_message, self._run_late_taps)
             if self.link.closed:
                 await self.link.open()
         else:
             self.link = make_link(self._url, MavCodec(*self._src))
-            self.link.set_receiver(self._on_message)
+            self.link.set_receiver(self._on_message, self._run_late_taps)
             await self.link.open()
         try:
             await self.wait_for(lambda m: self.target_system is not None, self.connect_timeout_s,
@@ -326,13 +358,28 @@ class VehicleSession:
             self._grant(self._pending_marker)
 
     # ------------------------------------------------------------------ receiving
-    def add_tap(self, tap: MessageTap) -> None:
-        """Call ``tap(msg, t_us)`` synchronously for every message from the vehicle (logging, estimators)."""
-        self._taps.append(tap)
+    def add_tap(self, tap: MessageTap, *, after_frame: bool = False) -> None:
+        """Call ``tap(msg, t_us)`` synchronously for every message from the vehicle (estimators, logging).
+
+        ``after_frame=True`` (for taps that only record, like the flight log): the tap still sees every
+        message, in order, from the same receive callback, but after the whole datagram has been handled --
+        in lockstep after the frame handler has sent its setpoint (the grant), so the vehicle computes the
+        next frame while the tap runs."""
+        (self._late_taps if after_frame else self._taps).append(tap)
 
     def remove_tap(self, tap: MessageTap) -> None:
-        with contextlib.suppress(ValueError):
-            self._taps.remove(tap)
+        for taps in (self._taps, self._late_taps):
+            with contextlib.suppress(ValueError):
+                taps.remove(tap)
+
+    def _run_late_taps(self) -> None:
+        late = self._late
+        if not late:
+            return
+        self._late = []
+        for tap in self._late_taps:
+            for msg, t_us in late:
+                tap(msg, t_us)
 
     def _on_message(self, msg: MAVLinkMessage) -> None:
         name = msg.get_type()
@@ -350,7 +397,7 @@ class VehicleSession:
         elif src != self.target_system:
             return
         now = time.monotonic()
-        t_us = message_time_us(msg)
+        t_us = _message_time_us(msg)
         if name == "SYSTEM_TIME":
             t_us = int(msg.time_boot_ms) * 1000
         if t_us is not None and t_us >= self.vehicle_t_us:
@@ -377,6 +424,8 @@ class VehicleSession:
         self.cache[name] = sample
         for tap in self._taps:
             tap(msg, t_us)
+        if self._late_taps:
+            self._late.append((msg, t_us))
         for q in self._subscribers:
             if q.qsize() < 1000:
                 q.put_nowait(sample)

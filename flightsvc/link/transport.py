@@ -20,6 +20,7 @@ from flightsvc.link.codec import MavCodec, MAVLinkMessage, StreamDecoder
 from flightsvc.link.url import LinkSpec, parse_url
 
 Receiver = Callable[[MAVLinkMessage], None]
+BatchDone = Callable[[], None]
 
 
 class Link:
@@ -31,10 +32,14 @@ class Link:
         self.spec = spec
         self.codec = codec or MavCodec()
         self._receiver: Receiver | None = None
+        self._batch_done: BatchDone | None = None
         self.closed = True
 
-    def set_receiver(self, receiver: Receiver | None) -> None:
+    def set_receiver(self, receiver: Receiver | None, batch_done: BatchDone | None = None) -> None:
+        """``receiver(msg)`` for every message, in order; then ``batch_done()`` once per datagram (UDP) or
+        read (serial), after the last message of it."""
         self._receiver = receiver
+        self._batch_done = batch_done
 
     def _deliver(self, msgs: list[MAVLinkMessage]) -> None:
         r = self._receiver
@@ -42,6 +47,8 @@ class Link:
             return
         for m in msgs:
             r(m)
+        if self._batch_done is not None:
+            self._batch_done()
 
     async def open(self) -> None:
         raise NotImplementedError

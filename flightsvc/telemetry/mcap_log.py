@@ -43,8 +43,12 @@ WORLD_FRAME = "world_enu"
 """Foxglove frame id of the world (ENU, origin at home)."""
 BODY_FRAME = "body_flu"
 """Foxglove frame id of the vehicle body (FLU)."""
+_WORLD = WORLD_FRAME.encode()
+_BODY = BODY_FRAME.encode()
 
 _OPTS = orjson.OPT_SERIALIZE_NUMPY | orjson.OPT_NON_STR_KEYS
+_dumps = orjson.dumps
+_monotonic_ns = time.monotonic_ns
 
 
 class McapLogError(RuntimeError):
@@ -77,6 +81,7 @@ def encode_metadata(metadata: Mapping[str, Any]) -> dict[str, str]:
 MCAP_MAGIC = b"\x89MCAP0\r\n"
 _REC = struct.Struct("<BQ")
 _MSG_HDR = struct.Struct("<BQHIQQ")  # record header + channel_id, sequence, log_time, publish_time
+_pack_msg_hdr = _MSG_HDR.pack
 _U16 = struct.Struct("<H")
 _U32 = struct.Struct("<I")
 _U64 = struct.Struct("<Q")
@@ -149,12 +154,13 @@ class _McapStream:
     def add_message(self, cid: int, log_time: int, data: bytes, publish_time: int, seq: int) -> None:
         ch = self._chunk
         off = len(ch)
-        ch += _MSG_HDR.pack(_OP_MESSAGE, 22 + len(data), cid, seq, log_time, publish_time)
+        ch += _pack_msg_hdr(_OP_MESSAGE, 22 + len(data), cid, seq, log_time, publish_time)
         ch += data
         idx = self._index.get(cid)
         if idx is None:
             idx = self._index[cid] = []
-        idx += (log_time, off)
+        idx.append(log_time)
+        idx.append(off)
         if self.pending == 0:
             self._t0 = self._t1 = log_time
         elif log_time < self._t0:
@@ -287,6 +293,7 @@ class McapLogWriter:
             except (AttributeError, OSError, ValueError):
                 self._fd = None
         self._writer = _McapStream(io, chunk_size_bytes, "" if compression == "none" else compression)
+        self._add = self._writer.add_message
         self._channels: dict[str, int] = {}
         self._seq: dict[int, int] = {}
         self._lock = threading.Lock()
@@ -344,7 +351,7 @@ class McapLogWriter:
 
     def write(self, topic: str, t_us: int, payload: Mapping[str, Any]) -> None:
         """Write one message; ``t_us`` (vehicle time) is added to the JSON body unless present."""
-        data = orjson.dumps(payload, default=_default, option=_OPTS)
+        data = _dumps(payload, default=_default, option=_OPTS)
         if "t_us" not in payload:
             # splice '"t_us":N,' in front of the encoded fields (cheaper than copying the dict)
             head = b'{"t_us":%d' % int(t_us)
@@ -353,15 +360,16 @@ class McapLogWriter:
 
     def write_raw(self, topic: str, t_us: int, data: bytes, sample: Mapping[str, Any] | None = None) -> None:
         """Write an already JSON-encoded message (``sample`` builds the schema of a new topic)."""
-        now = time.monotonic_ns()
+        now = _monotonic_ns()
         with self._lock:
             if self._closed:
                 raise McapLogError("write on a closed McapLogWriter")
             cid = self._channels.get(topic)
             if cid is None:
                 cid = self._channel(topic, sample if sample is not None else orjson.loads(data))
-            seq = self._seq[cid] = self._seq[cid] + 1
-            self._writer.add_message(cid, int(t_us) * 1000, data, now, seq)
+            seqs = self._seq
+            seq = seqs[cid] = seqs[cid] + 1
+            self._add(cid, int(t_us) * 1000, data, now, seq)
             self.message_count += 1
             if self._pending == 0:
                 self._first_pending_ns = now
@@ -373,23 +381,18 @@ class McapLogWriter:
     def write_pose(self, t_us: int, pos_ned_m: Any, q_frd2ned: Any) -> None:
         """Vehicle pose as ``foxglove.PoseInFrame`` on ``/pose`` and ``foxglove.FrameTransform`` on
         ``/tf`` (world ENU ``world_enu`` -> body FLU ``body_flu``), converted with frames.py."""
-        p = ned_to_enu(np.asarray(pos_ned_m, dtype=np.float64))
-        q = q_frd2ned_to_q_flu2enu(np.asarray(q_frd2ned, dtype=np.float64))
+        p = ned_to_enu(np.asarray(pos_ned_m, dtype=np.float64)).tolist()
+        q = q_frd2ned_to_q_flu2enu(np.asarray(q_frd2ned, dtype=np.float64)).tolist()
         sec, usec = divmod(int(t_us), 1_000_000)
-        stamp = {"sec": sec, "nsec": usec * 1000}
-        pos = {"x": float(p[0]), "y": float(p[1]), "z": float(p[2])}
-        rot = {"x": float(q[1]), "y": float(q[2]), "z": float(q[3]), "w": float(q[0])}
-        pose = {"timestamp": stamp, "frame_id": WORLD_FRAME, "pose": {"position": pos, "orientation": rot}}
-        tf = {
-            "timestamp": stamp,
-            "parent_frame_id": WORLD_FRAME,
-            "child_frame_id": BODY_FRAME,
-            "translation": pos,
-            "rotation": rot,
-        }
-        # Foxglove messages exactly as the well-known schemas (no extra t_us: log_time carries it)
-        self.write_raw("/pose", t_us, orjson.dumps(pose), pose)
-        self.write_raw("/tf", t_us, orjson.dumps(tf), tf)
+        # Foxglove messages exactly as the well-known schemas (no extra t_us: log_time carries it); the
+        # shared parts are encoded once: the bytes equal orjson.dumps of the nested dicts
+        stamp = b'{"sec":%d,"nsec":%d}' % (sec, usec * 1000)
+        pos = _dumps({"x": p[0], "y": p[1], "z": p[2]})
+        rot = _dumps({"x": q[1], "y": q[2], "z": q[3], "w": q[0]})
+        self.write_raw("/pose", t_us, b'{"timestamp":' + stamp + b',"frame_id":"' + _WORLD + b'","pose":{"position":'
+                       + pos + b',"orientation":' + rot + b"}}")
+        self.write_raw("/tf", t_us, b'{"timestamp":' + stamp + b',"parent_frame_id":"' + _WORLD
+                       + b'","child_frame_id":"' + _BODY + b'","translation":' + pos + b',"rotation":' + rot + b"}")
 
     def event(self, t_us: int, kind: str, text: str = "") -> None:
         """An ``/events`` message; ``kind`` must be one of :data:`~flightsvc.telemetry.schemas.EVENT_KINDS`."""
