@@ -230,3 +230,77 @@ def test_time_dependent_disturbance_acts_at_its_start_time():
         core.advance(FRAME_US)
     assert abs(x_before) < 0.02
     assert core.truth()["pos_ned_m"][0] - x_before > 0.01
+
+
+def test_telemetry_flat_matches_estimate_and_imu(profile):
+    """The streams' fast path (one compiled call per frame) carries exactly the estimate and IMU values,
+    the Euler angles of the estimated attitude and the estimated velocity in FRD."""
+    from firmware_profiles.frames import rotate_ned2frd
+    from simplant.core import MAG_NED_GAUSS, TEL_N
+
+    core = offboard_hover(profile, seconds=2.0)
+    core.advance(FRAME_US)
+    tel = core.telemetry_flat()
+    assert len(tel) == TEL_N
+    pos, vel, q, rates = core.estimate()
+    acc, gyro = core.imu()
+    assert tel[0:13] == [*pos.tolist(), *vel.tolist(), *q.tolist(), *rates.tolist()]
+    assert tel[22:28] == [*acc.tolist(), *gyro.tolist()]
+    assert tel[13:16] == quat_to_euler(q).tolist()
+    assert tel[16:19] == rotate_ned2frd(q, np.array(MAG_NED_GAUSS)).tolist()
+    assert tel[19:22] == rotate_ned2frd(q, vel).tolist()
+    # hovering: the accelerometer reads about +g upward (FRD z negative), the estimate is near the truth
+    assert tel[24] == pytest.approx(-9.81, abs=1.5)
+    assert np.linalg.norm(pos - core.truth()["pos_ned_m"]) < 0.1
+    # cached per advance, a new sample after the next one
+    assert core.telemetry_flat() is tel
+    core.advance(FRAME_US)
+    assert core.telemetry_flat() != tel
+
+
+def test_local_position_target_fast_path_same_as_generic():
+    """set_position_target_local (the server's fast path) accepts and refuses exactly what
+    set_position_target(frame="local_ned") does, and the two give bit-identical flights."""
+    p = load_profile("crazyflie21")
+    nan, inf = math.nan, math.inf
+    cases = [
+        ((0.0, 0.0, -1.0), None, None, 0.0, None),
+        (None, (0.5, 0.0, -0.2), None, None, 0.3),
+        ((1.0, 2.0, -1.0), (0.1, 0.0, 0.0), (0.0, 0.0, 0.5), 1.0, None),
+        ((nan, 0.0, -1.0), None, None, None, None),
+        ((0.0, inf, -1.0), None, None, None, None),
+        ((2e5, 0.0, -1.0), None, None, None, None),
+        (None, (101.0, 0.0, 0.0), None, None, None),
+        (None, None, (0.0, 0.0, -101.0), None, None),
+        (None, None, None, 0.0, None),
+        ((0.0, 0.0, -1.0), None, None, 13.0, None),
+        ((0.0, 0.0, -1.0), None, None, nan, None),
+        ((0.0, 0.0, -1.0), None, None, None, 51.0),
+        ((0.0, 0.0, -1.0), None, None, None, nan),
+    ]
+    a, b = VehicleCore(p, seed=4), VehicleCore(p, seed=4)
+    for c in cases:
+        ra = a.set_position_target(*c, frame="local_ned")
+        rb = b.set_position_target_local(*c)
+        assert ra == rb, c
+        assert a.rejected_setpoints == b.rejected_setpoints
+        if ra:
+            oa, ob = a.commander.offboard, b.commander.offboard
+            for name in ("pos_ned_m", "vel_ned_m_s", "acc_ned_m_s2"):
+                va, vb = getattr(oa, name), getattr(ob, name)
+                assert (va is None) == (vb is None)
+                if va is not None:
+                    assert va.tolist() == vb.tolist()
+            assert repr((oa.yaw_rad, oa.yawspeed_rad_s)) == repr((ob.yaw_rad, ob.yawspeed_rad_s))
+    for core in (a, b):
+        core.advance(PREFLIGHT_DELAY_US + FRAME_US)
+        core.set_position_target((0.2, 0.0, -1.0), None, None, 0.0)
+        assert core.set_mode(6, 0) == mav.MAV_RESULT_ACCEPTED
+        assert core.arm() == mav.MAV_RESULT_ACCEPTED
+    for _ in range(600):
+        a.set_position_target((0.2, 0.0, -1.0), None, None, 0.0, frame="local_ned")
+        b.set_position_target_local((0.2, 0.0, -1.0), None, None, 0.0, None)
+        a.advance(FRAME_US)
+        b.advance(FRAME_US)
+    assert a.truth()["pos_ned_m"].tolist() == b.truth()["pos_ned_m"].tolist()
+    assert a.truth()["pos_ned_m"][2] < -0.5  # it took off toward the setpoint
