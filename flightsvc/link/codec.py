@@ -157,6 +157,7 @@ class MavCodec:
         i = 0
         decode = self._mav.decode
         lean = self._lean
+        mv: memoryview | None = None
         while i < n:
             b = data[i]
             if b != _V2 and b != _V1:
@@ -168,7 +169,11 @@ class MavCodec:
                     return n
                 i = j
                 b = data[i]
-            length = _frame_length(data, i, n)
+            if b == _V2:  # frame length (inline _frame_length)
+                length = 0 if i + 3 > n else _V2_HEADER + data[i + 1] + 2 + (_SIGNATURE if data[i + 2] & _SIGNED
+                                                                              else 0)
+            else:
+                length = 0 if i + 2 > n else _V1_HEADER + data[i + 1] + 2
             if length == 0 or i + length > n:
                 if keep_tail:
                     return i
@@ -176,28 +181,32 @@ class MavCodec:
                 return n
             if b == _V2:
                 msgid = data[i + 7] | (data[i + 8] << 8) | (data[i + 9] << 16)
-                hl = _V2_HEADER
             else:
                 msgid = data[i + 5]
-                hl = _V1_HEADER
             sp = lean.get(msgid)
             if sp is not None:
-                sig = _SIGNATURE if (b == _V2 and data[i + 2] & _SIGNED) else 0
+                if mv is None:
+                    mv = memoryview(data)
+                if b == _V2:
+                    hl = _V2_HEADER
+                    sig = _SIGNATURE if data[i + 2] & _SIGNED else 0
+                else:
+                    hl = _V1_HEADER
+                    sig = 0
                 end = i + length - sig  # end of the CRC
                 crc = data[end - 2] | (data[end - 1] << 8)
-                if _crc(bytes(data[i + 1:end - 2]) + sp.extra, 0xFFFF) != crc:
+                if _crc(sp.extra, _crc(mv[i + 1:end - 2], 0xFFFF)) != crc:
                     self.rx_errors += 1
                     i += 1
                     continue
-                msgbuf = bytearray(data[i:i + length])
+                msgbuf = bytearray(mv[i:i + length])
                 plen = length - hl - 2 - sig
-                size = sp.size
-                if plen >= size:
+                if plen >= sp.size:
                     values = sp.st.unpack_from(msgbuf, hl)
                 else:
-                    values = sp.st.unpack(bytes(msgbuf[hl:hl + plen]) + bytes(size - plen))
+                    values = sp.st.unpack(bytes(msgbuf[hl:hl + plen]) + bytes(sp.size - plen))
                 h = _new(_Header)
-                if b == _V2:
+                if hl == _V2_HEADER:
                     h.__dict__ = {"mlen": plen, "seq": msgbuf[4], "srcSystem": msgbuf[5],
                                   "srcComponent": msgbuf[6], "msgId": msgid, "incompat_flags": msgbuf[2],
                                   "compat_flags": msgbuf[3]}
