@@ -169,6 +169,7 @@ def main() -> int:
         n_msgs = 0
         t0_sim = t
         vcpu0 = _proc_cpu_s(sp.proc.pid)
+        ccpu0 = _proc_cpu_s(os.getpid())
         w0 = time.perf_counter()
         c0 = time.process_time()
         while t - t0_sim < args.sim_s * 1e6:
@@ -179,6 +180,7 @@ def main() -> int:
         cpu = time.process_time() - c0
         sim = (t - t0_sim) / 1e6
         vu1, vs1 = _proc_cpu_s(sp.proc.pid)
+        cu1, cs1 = _proc_cpu_s(os.getpid())
     vu0, vs0 = vcpu0
     nf = max(frames, 1)
     print(f"vehicle_lockstep_vehicle_user_cpu_per_frame_us: {(vu1 - vu0) / nf * 1e6:.1f} us")
@@ -190,6 +192,9 @@ def main() -> int:
     print(f"vehicle_lockstep_msgs_per_frame: {n_msgs / max(frames, 1):.2f}")
     print(f"vehicle_lockstep_frame_us: {wall / max(frames, 1) * 1e6:.1f} us")
     print(f"vehicle_lockstep_client_cpu_per_frame_us: {cpu / max(frames, 1) * 1e6:.1f} us")
+    cu0, cs0 = ccpu0
+    print(f"vehicle_lockstep_client_user_cpu_per_frame_us: {(cu1 - cu0) / nf * 1e6:.1f} us")
+    print(f"vehicle_lockstep_client_sys_cpu_per_frame_us: {(cs1 - cs0) / nf * 1e6:.1f} us")
     print(f"vehicle_lockstep_client: {args.client}")
     print(f"vehicle_lockstep_rtf: {rtf:.1f}")
     return 0
