@@ -152,3 +152,37 @@ def test_serial_link_flies_simplant_over_a_pty() -> None:
         relay.join(2.0)
         os.close(master)
         os.close(slave)
+
+
+def test_after_frame_taps_see_every_message_in_order_after_the_grant() -> None:
+    """A tap added with ``after_frame=True`` (the flight log) sees the same messages in the same order as a
+    synchronous tap, but only once the frame handler has answered the frame (lockstep)."""
+
+    async def main(sp: SimplantProcess) -> None:
+        async with VehicleSession(sp.service_url, clock="lockstep") as v:
+            early: list[tuple[str, int | None]] = []
+            late: list[tuple[str, int | None]] = []
+            handled: list[int] = []
+            order_ok: list[bool] = []
+
+            def on_frame(t_k_us: int) -> None:
+                handled.append(t_k_us)
+                v.grant_pending()
+
+            def late_tap(msg: mavlink.MAVLink_message, t_us: int | None) -> None:
+                late.append((msg.get_type(), t_us))
+                if msg.get_type() == "SYSTEM_TIME":  # its frame was handled (granted) before we see it
+                    order_ok.append(bool(handled) and handled[-1] == msg.time_boot_ms * 1000)
+
+            v.add_tap(lambda m, t: early.append((m.get_type(), t)))
+            v.add_tap(late_tap, after_frame=True)
+            v.frame_handler = on_frame
+            await v.sleep_vehicle(0.3, timeout_s=10.0)
+            v.frame_handler = None
+            v.remove_tap(late_tap)
+            n = len(late)
+            assert n > 30 and early[:n] == late
+            assert len(order_ok) >= 20 and all(order_ok)
+
+    with SimplantProcess(profile="crazyflie21", clock="lockstep") as sp:
+        asyncio.run(main(sp))
