@@ -152,7 +152,7 @@ def _random_message(cls, rng):
 def test_lean_codec_agrees_with_pymavlink_on_every_message_it_handles() -> None:
     import numpy as np
 
-    from flightsvc.link.codec import LEAN
+    from flightsvc.link.codec import LEAN, message_fields
 
     rng = np.random.default_rng(1)
     assert {mavlink.MAVLINK_MSG_ID_LOCAL_POSITION_NED, mavlink.MAVLINK_MSG_ID_ATTITUDE_QUATERNION,
@@ -176,6 +176,7 @@ def test_lean_codec_agrees_with_pymavlink_on_every_message_it_handles() -> None:
             assert vars(va.pop("_header")) == vars(vb.pop("_header"))
             assert va == vb, sp.name
             assert b[0].get_type() == sp.name and b[0].get_srcSystem() == 1 and b[0].to_dict() == a[0].to_dict()
+            assert message_fields(b[0]) == {f: getattr(a[0], f) for f in a[0].get_fieldnames()}
     # a longer payload than the message (newer dialect) is cut, a MAVLink 1 frame is read, as pymavlink does
     m = mavlink.MAVLink_attitude_quaternion_message(5, 1, 0, 0, 0, 0.1, 0.2, 0.3, [1, 2, 3, 4])
     v1 = bytes(m.pack(mavlink.MAVLink(None, 1, 1), force_mavlink1=True))

@@ -101,6 +101,13 @@ LEAN: dict[int, LeanSpec] = {i: LeanSpec(c) for i, c in mavlink.mavlink_map.item
 LEAN_BY_CLASS: dict[type, LeanSpec] = {s.cls: s for s in LEAN.values()}
 
 
+def message_fields(msg: MAVLinkMessage) -> dict[str, Any]:
+    """``{field: value}`` of a decoded message in declaration order (what ``getattr`` per
+    ``get_fieldnames()`` gives, in one dict comprehension; for logging)."""
+    d = msg.__dict__
+    return {f: d[f] for f in msg._fieldnames}
+
+
 def _frame_length(buf: bytes | bytearray | memoryview, i: int, n: int) -> int:
     """Length of the frame starting at ``buf[i]`` (a marker byte), or 0 if its header is incomplete."""
     if buf[i] == _V2:
