@@ -77,13 +77,20 @@ class KalmanConfig:
             raise ValueError("kalman: fd_window must be >= 2")
 
 
+@njit(cache=True)
 def _slerp_toward(q: np.ndarray, q_target: np.ndarray, k: float) -> np.ndarray:
-    if float(np.dot(q, q_target)) < 0.0:
-        q_target = -q_target
-    return quat_normalize((1.0 - k) * q + k * q_target)  # nlerp: fine for the small steps used here
+    """Normalized linear interpolation of q toward q_target by k (the shorter way): for the small steps
+    of a complementary filter it equals slerp to first order."""
+    d = q[0] * q_target[0] + q[1] * q_target[1] + q[2] * q_target[2] + q[3] * q_target[3]
+    sgn = -1.0 if d < 0.0 else 1.0
+    out = np.empty(4)
+    for i in range(4):
+        out[i] = (1.0 - k) * q[i] + k * sgn * q_target[i]
+    return quat_normalize(out)
 
 
 _ZERO3 = np.zeros(3)
+SNAPSHOT_EVERY_US = 50_000
 
 
 @njit(cache=True)
@@ -302,6 +309,10 @@ class KalmanEstimator:
         self._snapshot(t_us)
 
     def _snapshot(self, t_us: int, seq: int | None = None) -> None:
+        # one snapshot per SNAPSHOT_EVERY_US is enough: a late measurement rewinds to the one before it and
+        # replays at most that much of the event log
+        if self._snapshots and t_us - self._snapshots[-1][0] < SNAPSHOT_EVERY_US:
+            return
         state = (self.kf.x.copy(), self.kf.P.copy(), self._q.copy(), self._last_accel_ned.copy(),
                  self._last_gyro.copy(), self._have_imu, self._last_pose_t_us)
         self._snapshots.append((t_us, self._seq if seq is None else seq, state))
@@ -373,7 +384,8 @@ class KalmanEstimator:
                 self._last_pose_t_us = t_us
                 self._n_pose += 1
             self._q = _slerp_toward(self._q, q, self.cfg.attitude_gain)
-            self._fd_update(t_us, pos)
+            if self.cfg.velocity == "finite_difference":
+                self._fd_update(t_us, pos)
 
     def _pose_recent(self, t_us: int) -> bool:
         # after a long gap the filter is uncertain anyway; do not gate out the measurement that re-anchors it
