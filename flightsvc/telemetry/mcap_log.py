@@ -120,6 +120,8 @@ class _McapStream:
         else:
             self._compress = bytes
         self._chunk = bytearray()
+        self.inline_overflow = True
+        """Finalize a chunk grown beyond ``chunk_size`` inside add_message (off: the owner does it)."""
         self._index: dict[int, list[int]] = {}  # channel -> flat [log_time, offset, ...] of the open chunk
         self._t0 = 0
         self._t1 = 0
@@ -168,7 +170,7 @@ class _McapStream:
         elif log_time > self._t1:
             self._t1 = log_time
         self.pending += 1
-        if off >= self._chunk_size:
+        if off >= self._chunk_size and self.inline_overflow:
             self.finalize_chunk()
 
     def add_metadata(self, name: str, data: Mapping[str, str]) -> None:
@@ -181,18 +183,35 @@ class _McapStream:
 
     def finalize_chunk(self) -> bool:
         """Write the open chunk and its message indexes; False when there was nothing to write."""
-        if self.pending == 0:
+        taken = self.take_chunk()
+        if taken is None:
             return False
-        records = bytes(self._chunk)
-        comp = self._compress(records)
+        self.write_chunk(taken, self._compress(taken[0]))
+        return True
+
+    def take_chunk(self) -> tuple[bytes, dict[int, list[int]], int, int, int] | None:
+        """Detach the open chunk (records, index, t0, t1, count) and start a new one; None when empty.
+        The caller compresses the records (no lock needed) and hands them to :meth:`write_chunk`; chunks
+        must be written in the order they were taken."""
+        if self.pending == 0:
+            return None
+        taken = (bytes(self._chunk), self._index, self._t0, self._t1, self.pending)
+        self._chunk = bytearray()
+        self._index = {}
+        self.pending = 0
+        return taken
+
+    def write_chunk(self, taken: tuple[bytes, dict[int, list[int]], int, int, int], comp: bytes) -> None:
+        """Write a chunk detached by :meth:`take_chunk` (``comp``: its records compressed)."""
+        records, index, t0, t1, count = taken
         start = self._pos
-        body = struct.pack("<QQQI", self._t0, self._t1, len(records), zlib.crc32(records)) + _s(self._compression)
+        body = struct.pack("<QQQI", t0, t1, len(records), zlib.crc32(records)) + _s(self._compression)
         self._out(_REC.pack(_OP_CHUNK, len(body) + 8 + len(comp)) + body + _U64.pack(len(comp)))
         self._out(comp)
         chunk_len = self._pos - start
         index_start = self._pos
         offsets = []
-        for cid, flat in self._index.items():
+        for cid, flat in index.items():
             offsets.append(_U16.pack(cid) + _U64.pack(self._pos))
             entries = struct.pack(f"<{len(flat)}Q", *flat)
             self._out(_rec(_OP_MESSAGE_INDEX, _U16.pack(cid) + _U32.pack(len(entries)) + entries))
@@ -201,7 +220,7 @@ class _McapStream:
         self._chunk_indexes.append(
             _rec(
                 _OP_CHUNK_INDEX,
-                struct.pack("<QQQQ", self._t0, self._t1, start, chunk_len)
+                struct.pack("<QQQQ", t0, t1, start, chunk_len)
                 + _U32.pack(len(offs))
                 + offs
                 + _U64.pack(self._pos - index_start)
@@ -210,14 +229,10 @@ class _McapStream:
                 + _U64.pack(len(records)),
             )
         )
-        self._message_count += self.pending
-        self._start_time = self._t0 if self._start_time is None else min(self._start_time, self._t0)
-        self._end_time = max(self._end_time, self._t1)
+        self._message_count += count
+        self._start_time = t0 if self._start_time is None else min(self._start_time, t0)
+        self._end_time = max(self._end_time, t1)
         self._chunk_count += 1
-        self._chunk = bytearray()
-        self._index = {}
-        self.pending = 0
-        return True
 
     def finish(self) -> None:
         self.finalize_chunk()
@@ -297,6 +312,9 @@ class McapLogWriter:
         self._channels: dict[str, int] = {}
         self._seq: dict[int, int] = {}
         self._lock = threading.Lock()
+        self._flush_lock = threading.Lock()  # one flush at a time: chunks are written in the order taken
+        self._flush_requested = False
+        self._chunk_size = chunk_size_bytes
         self._interval_ns = int(flush_interval_s * 1e9)
         self._pending = 0  # messages in the open chunk
         self._first_pending_ns = 0  # monotonic time of the oldest unflushed message
@@ -310,6 +328,7 @@ class McapLogWriter:
         self._wake = threading.Event()
         self._thread: threading.Thread | None = None
         if background_flush:
+            self._writer.inline_overflow = False  # the watchdog closes full chunks too
             self._thread = threading.Thread(target=self._watchdog, name="mcap-flush", daemon=True)
             self._thread.start()
 
@@ -374,7 +393,12 @@ class McapLogWriter:
             if self._pending == 0:
                 self._first_pending_ns = now
             self._pending += 1
-            if now - self._first_pending_ns < self._interval_ns:
+            if now - self._first_pending_ns < self._interval_ns and len(self._writer._chunk) < self._chunk_size:
+                return
+            if self._thread is not None:  # the watchdog closes the chunk, compressing off this thread
+                if not self._flush_requested:
+                    self._flush_requested = True
+                    self._wake.set()
                 return
         self.flush()
 
@@ -426,14 +450,22 @@ class McapLogWriter:
 
     def flush(self) -> None:
         """Close the open chunk and write it to the IO (a killed process loses nothing written so far);
-        then fsync it -- in the watchdog thread when there is one, so the caller never waits on the disk."""
-        with self._lock:
-            if self._closed:
-                return
-            self._writer.finalize_chunk()
-            self._pending = 0
-            self.flush_count += 1
-            self._flush_io()
+        then fsync it -- in the watchdog thread when there is one, so the caller never waits on the disk.
+        The chunk is compressed outside the writer lock, so writers are held up only while it is detached
+        and while its bytes are written."""
+        with self._flush_lock:
+            with self._lock:
+                if self._closed:
+                    return
+                taken = self._writer.take_chunk()
+                self._pending = 0
+                self._flush_requested = False
+            comp = self._writer._compress(taken[0]) if taken is not None else b""
+            with self._lock:
+                if taken is not None:
+                    self._writer.write_chunk(taken, comp)
+                self.flush_count += 1
+                self._flush_io()
         if self._fd is None:
             return
         if self._thread is not None and threading.current_thread() is not self._thread:
@@ -444,13 +476,16 @@ class McapLogWriter:
     def _watchdog(self) -> None:
         period = self._interval_ns / 4e9
         while not self._stop.is_set():
-            if self._wake.wait(period):
+            woke = self._wake.wait(period)
+            if woke:
                 self._wake.clear()
-                self._fsync()
             with self._lock:
-                due = self._pending > 0 and time.monotonic_ns() - self._first_pending_ns >= self._interval_ns
+                due = self._flush_requested or (
+                    self._pending > 0 and time.monotonic_ns() - self._first_pending_ns >= self._interval_ns)
             if due:
-                self.flush()
+                self.flush()  # fsyncs here (this thread)
+            elif woke:
+                self._fsync()  # a flush by the writer thread asked for the disk sync
 
     def close(self) -> None:
         """Write the last chunk, the summary and the footer; close the file if :meth:`open` made it."""
@@ -460,7 +495,7 @@ class McapLogWriter:
         self._wake.set()
         if self._thread is not None and self._thread is not threading.current_thread():
             self._thread.join(timeout=2.0)
-        with self._lock:
+        with self._flush_lock, self._lock:
             self._writer.finish()
             self._closed = True
         self._sync_io()
