@@ -32,6 +32,7 @@ from typing import Any
 
 from flightsvc.errors import ConfigError, ConnectionTimeout, FlightServiceError
 from flightsvc.link import MavCodec, UdpLink, make_link, parse_url
+from flightsvc.link.codec import message_fields
 from flightsvc.offboard import ControlRunner, FollowResult, OffboardSession, RunnerConfig
 from flightsvc.vehicle import VehicleSession
 
@@ -297,7 +298,7 @@ class FlightService:
                                           heartbeat_timeout_s=self.heartbeat_timeout_s)
             await self.vehicle.open()
         if self.log is not None:
-            self.vehicle.add_tap(self._log_message)
+            self.vehicle.add_tap(self._log_message, after_frame=True)  # logged after the frame's setpoint
         if self.companion is not None:
             self._watch = asyncio.create_task(self._watch_companion(), name="companion-watch")
         md["vehicle"] = {"sysid": self.vehicle.target_system, "compid": self.vehicle.target_component,
@@ -333,9 +334,7 @@ class FlightService:
 
     def _log_message(self, msg: Any, t_us: int | None) -> None:
         t = t_us if t_us is not None else self.vehicle.vehicle_t_us  # type: ignore[union-attr]
-        d: dict[str, Any] = {"t_us": t}
-        for f in msg.get_fieldnames():
-            d[f] = getattr(msg, f)
+        d: dict[str, Any] = {"t_us": t, **message_fields(msg)}
         typ = msg.get_type()
         self.log.write("/mavlink/" + typ, t, d)
         if typ in _TRUTH_TYPES:

@@ -134,7 +134,7 @@ def test_compare_two_short_real_flights(tmp_path: Path) -> None:
         assert m["duration_s"] == pytest.approx(3.0, abs=0.05)
         assert 0.0 < m["rmse_3d_m"] < 0.15 and m["max_err_m"] < 0.3  # a 0.5 m circle, tracked to cm
         assert m["step_p50_us"] is not None and 0 < m["step_p50_us"] <= m["step_p99_us"]
-        assert m["position_source"] == "vehicle"
+        assert m["position_source"] == "truth"  # companions stream simplant's truth channel (--truth)
         assert run.log is not None and run.log.actuators is not None
         u = run.log.actuators["u_norm"]
         assert 0.3 < float(np.median(u)) < 0.9  # Crazyflie hovers near 60 % command
