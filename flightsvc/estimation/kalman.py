@@ -157,6 +157,36 @@ def _position_update_kernel(x: np.ndarray, P: np.ndarray, z: np.ndarray, r: floa
 
 
 @njit(cache=True)
+def _pose_kernel(x: np.ndarray, P: np.ndarray, q: np.ndarray, a: np.ndarray, gyro: np.ndarray, dt: float,
+                 sigma: float, rotate: bool, z: np.ndarray, r: float, q_meas: np.ndarray, k_att: float,
+                 gate: float, force: bool) -> bool:
+    """In place: predict by dt, gated position update (kept when d2 <= gate or ``force``), attitude pulled
+    toward the measured quaternion.  Returns whether the position was fused."""
+    if dt > 0.0:
+        _predict_kernel(x, P, q, a, gyro, dt, sigma, rotate)
+    xn = x.copy()
+    Pn = P.copy()
+    d2 = _position_update_kernel(xn, Pn, z, r)
+    ok = force or d2 <= gate
+    if ok:
+        x[:, :] = xn
+        P[:, :] = Pn
+    qn = _slerp_toward(q, q_meas, k_att)
+    for i in range(4):
+        q[i] = qn[i]
+    return ok
+
+
+@njit(cache=True)
+def _accel_ned_kernel(q: np.ndarray, f_frd: np.ndarray, g: float, out: np.ndarray) -> None:
+    """Specific force FRD -> acceleration NED (adds gravity)."""
+    v = R_frd2ned(q) @ f_frd
+    out[0] = v[0]
+    out[1] = v[1]
+    out[2] = v[2] + g
+
+
+@njit(cache=True)
 def _extrapolate_kernel(x: np.ndarray, q: np.ndarray, a: np.ndarray, gyro: np.ndarray, dt: float,
                         rotate: bool) -> np.ndarray:
     """[pos(3), vel(3), q(4)] predicted dt ahead without changing the filter."""
@@ -355,37 +385,52 @@ class KalmanEstimator:
 
     def _apply(self, ev: tuple) -> None:
         t_us, _seq, kind, data = ev
-        self._predict_to(t_us)
         if kind == "imu":
+            self._predict_to(t_us)
             f_frd, gyro = data
             self._last_gyro = gyro
-            self._last_accel_ned = R_frd2ned(self._q) @ f_frd + _G_NED
+            acc = np.empty(3)
+            _accel_ned_kernel(self._q, f_frd, GRAVITY_M_S2, acc)
+            self._last_accel_ned = acc
             self._have_imu = True
             self._n_imu += 1
-        else:
-            pos, q = data
-            kf = self.kf
-            if self.cfg.update == "filterpy":
-                x0, P0 = kf.x, kf.P  # filterpy's update rebinds x and P: keeping the references is the undo
-                kf.update(pos.reshape(3, 1))
-                d2 = float(kf.y[:, 0] @ (kf.SI @ kf.y[:, 0]))  # Mahalanobis distance of the innovation
-                rejected = d2 > self.cfg.gate_chi2 and self._pose_recent(t_us)
-                if rejected:
-                    kf.x, kf.P = x0, P0
-            else:
-                xn, Pn = kf.x.copy(), kf.P.copy()
-                d2 = _position_update_kernel(xn, Pn, pos, self.cfg.pos_noise_m**2)
-                rejected = d2 > self.cfg.gate_chi2 and self._pose_recent(t_us)
-                if not rejected:
-                    kf.x, kf.P = xn, Pn
-            if rejected:
-                self._n_rej += 1
-            else:
+            return
+        pos, q = data
+        if self.cfg.update == "compiled":
+            # prediction, gated update and the attitude pull in one compiled call (the hot path)
+            assert self._t_us is not None
+            dt = max(0.0, (t_us - self._t_us) * 1e-6)
+            hi = self._have_imu
+            accepted = _pose_kernel(
+                self.kf.x, self.kf.P, self._q, self._last_accel_ned if hi else _ZERO3,
+                self._last_gyro if hi else _ZERO3, dt,
+                self.cfg.accel_noise_m_s2 if hi else self.cfg.no_imu_accel_sigma_m_s2, hi, pos,
+                self.cfg.pos_noise_m**2, q, self.cfg.attitude_gain, self.cfg.gate_chi2,
+                not self._pose_recent(t_us))
+            self._t_us = max(self._t_us, t_us)
+            if accepted:
                 self._last_pose_t_us = t_us
                 self._n_pose += 1
-            self._q = _slerp_toward(self._q, q, self.cfg.attitude_gain)
+            else:
+                self._n_rej += 1
             if self.cfg.velocity == "finite_difference":
                 self._fd_update(t_us, pos)
+            return
+        self._predict_to(t_us)
+        # the reference path: filterpy's own KalmanFilter.update (tested equal to the compiled one)
+        kf = self.kf
+        x0, P0 = kf.x, kf.P  # filterpy's update rebinds x and P: keeping the references is the undo
+        kf.update(pos.reshape(3, 1))
+        d2 = float(kf.y[:, 0] @ (kf.SI @ kf.y[:, 0]))  # Mahalanobis distance of the innovation
+        if d2 > self.cfg.gate_chi2 and self._pose_recent(t_us):
+            kf.x, kf.P = x0, P0
+            self._n_rej += 1
+        else:
+            self._last_pose_t_us = t_us
+            self._n_pose += 1
+        self._q = _slerp_toward(self._q, q, self.cfg.attitude_gain)
+        if self.cfg.velocity == "finite_difference":
+            self._fd_update(t_us, pos)
 
     def _pose_recent(self, t_us: int) -> bool:
         # after a long gap the filter is uncertain anyway; do not gate out the measurement that re-anchors it
