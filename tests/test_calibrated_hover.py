@@ -3,8 +3,9 @@ an integrator.  Identify on simplant's thrust stand (lockstep), then fly LQR (no
 torques mapped to per-motor commands only through the calibration) and measure the steady altitude offset
 against simplant's truth channel.
 
-Measured (crazyflie21, seed 0): quadratic calibration r2 0.9998; hover mean altitude offset ~1-3 mm, max
-~1 cm over 6 s; the linear fit (r2 0.992, ~4 % off in thrust at hover) sags ~1 cm lower.
+Measured (crazyflie21, seed 0, 6 s of hover against truth): quadratic calibration (r2 0.9998) mean altitude
+offset -0.06 mm, max 3.3 mm; with the linear fit (r2 0.992, ~4 % off in thrust at hover) the vehicle sags
+7.6 mm (max 10.8 mm); with the profile's true curve 0.3 mm (max 3.4 mm).
 """
 
 from __future__ import annotations
