@@ -371,6 +371,12 @@ class ControlRunner:
                                "rates_frd_rad_s": _vec(state.rates_frd_rad_s)}
         if state.disturbance_acc_ned_m_s2 is not None:
             est["disturbance_acc_ned_m_s2"] = _vec(state.disturbance_acc_ned_m_s2)
+        if state.disturbance_ang_acc_frd_rad_s2 is not None:
+            est["disturbance_ang_acc_frd_rad_s2"] = _vec(state.disturbance_ang_acc_frd_rad_s2)
+        if self._wants_imu:  # a real estimator (not the pass-through): its health flag beside the estimate
+            h = self.estimator.health()
+            est["healthy"] = bool(h.ok)
+            est["pose_age_us"] = int(h.pose_age_us)
         log.write("/estimate", t_us, est)
         log.write("/loop", t_us, {"t_us": t_us, "period_us": period_us, "jitter_us": jitter_us,
                                   "step_us": step_us, "fallback": fallback})

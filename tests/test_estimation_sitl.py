@@ -116,6 +116,8 @@ def _eso_run(tmp_path: Path, disturbance: str, hover_s: float) -> tuple[np.ndarr
     L = _load(log)
     ts = sorted(L["est"])
     assert "disturbance_acc_ned_m_s2" in L["est"][ts[0]], "the ESO's disturbance estimate is logged in /estimate"
+    assert "disturbance_ang_acc_frd_rad_s2" in L["est"][ts[0]]  # and the attitude ESO's Delta_omega
+    assert np.mean([L["est"][t]["healthy"] for t in ts]) > 0.99  # the health flag is logged, and healthy
     t0 = L["events"]["trajectory_start"]["t_us"] * 1e-6
     assert t0 < START_S - 1.0  # the force starts during the hover, after the observer has converged
     D = np.array([L["est"][t]["disturbance_acc_ned_m_s2"] for t in ts])

@@ -102,6 +102,10 @@ ESTIMATE = _obj(
         "vel_ned_m_s": _vec(3, "velocity NED, m/s"),
         "q_frd2ned": _vec(4, "attitude [w, x, y, z]"),
         "rates_frd_rad_s": _vec(3, "body rates FRD, rad/s"),
+        "disturbance_acc_ned_m_s2": _vec(3, "ESO lumped disturbance Delta_v, NED, m/s^2"),
+        "disturbance_ang_acc_frd_rad_s2": _vec(3, "ESO lumped angular disturbance Delta_omega, FRD, rad/s^2"),
+        "healthy": {"type": "boolean", "description": "estimator health (False: prediction only)"},
+        "pose_age_us": {"type": "integer", "description": "vehicle time since the last fused position"},
     },
     ("t_us", "pos_ned_m"),
 )
