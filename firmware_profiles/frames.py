@@ -35,6 +35,7 @@ __all__ = [
     "euler_to_quat",
     "flu_to_frd",
     "frd_to_flu",
+    "ned_rows_to_enu",
     "ned_to_enu",
     "q_flu2enu_to_q_frd2ned",
     "q_frd2ned_to_q_flu2enu",
@@ -243,6 +244,11 @@ def enu_to_ned(v_enu: np.ndarray) -> np.ndarray:
     out[1] = v_enu[0]
     out[2] = -v_enu[2]
     return out
+
+
+def ned_rows_to_enu(p_ned: np.ndarray) -> np.ndarray:
+    """(n, 3) NED rows -> (n, 3) ENU rows (east, north, up), for arrays of samples (plots, logs)."""
+    return np.asarray(p_ned, dtype=float) @ R_enu2ned.T
 
 
 @njit(cache=True)

@@ -54,15 +54,19 @@ def _plot(path: Path, flights: dict[str, Any]) -> None:
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
+    from firmware_profiles.frames import ned_rows_to_enu
+
     fig = plt.figure(figsize=(8, 7))
     ax = fig.add_subplot(projection="3d")
     ref_drawn = False
     for name, fl in flights.items():
         pos, ref = _segment(fl)
-        if not ref_drawn:  # NED -> plotted as x = east, y = north, z = up
-            ax.plot(ref[:, 1], ref[:, 0], -ref[:, 2], "k--", lw=1.2, label="reference")
+        if not ref_drawn:  # plotted in ENU: x = east, y = north, z = up
+            r_enu = ned_rows_to_enu(ref)
+            ax.plot(r_enu[:, 0], r_enu[:, 1], r_enu[:, 2], "k--", lw=1.2, label="reference")
             ref_drawn = True
-        ax.plot(pos[:, 1], pos[:, 0], -pos[:, 2], lw=1.0, label=name)
+        p_enu = ned_rows_to_enu(pos)
+        ax.plot(p_enu[:, 0], p_enu[:, 1], p_enu[:, 2], lw=1.0, label=name)
     ax.set_xlabel("east [m]")
     ax.set_ylabel("north [m]")
     ax.set_zlabel("up [m]")

@@ -232,3 +232,13 @@ def test_wrap_pi_range_and_equivalence(a: float) -> None:
     w = fr.wrap_pi(a)
     assert -math.pi <= w < math.pi
     assert math.cos(w - a) == pytest.approx(1.0, abs=1e-9)
+
+
+def test_ned_rows_to_enu_matches_the_vector_conversion():
+    from firmware_profiles.frames import ned_rows_to_enu, ned_to_enu
+
+    rows = np.array([[1.0, 2.0, -3.0], [0.5, -0.25, 4.0]])
+    out = ned_rows_to_enu(rows)
+    for r, o in zip(rows, out):
+        np.testing.assert_allclose(o, ned_to_enu(r))
+    assert out[0, 2] == 3.0  # 3 m above ground is up = +3

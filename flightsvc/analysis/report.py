@@ -32,7 +32,7 @@ import orjson
 from matplotlib.backends.backend_agg import FigureCanvasAgg
 from matplotlib.figure import Figure
 
-from firmware_profiles.frames import quat_to_euler
+from firmware_profiles.frames import ned_rows_to_enu, quat_to_euler
 
 from . import analyze_log, load
 from .flightlog import FlightLog, FlightLogError, Series
@@ -202,8 +202,9 @@ def _own_reference(runs: list[Run], i: int, segment: str) -> bool:
 
 
 def _nea(pos_ned_m: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    """North, east, altitude (= -down)."""
-    return pos_ned_m[:, 0], pos_ned_m[:, 1], -pos_ned_m[:, 2]
+    """North, east, altitude (= up) columns for the plots (via frames.ned_rows_to_enu)."""
+    enu = ned_rows_to_enu(pos_ned_m)
+    return enu[:, 1], enu[:, 0], enu[:, 2]
 
 
 def _plot_paths_3d(runs: list[Run], segment: str, path: Path) -> None:
