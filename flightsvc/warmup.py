@@ -1,0 +1,58 @@
+"""Compile (or load from numba's on-disk cache) every compiled kernel once: the vehicle core and physics for
+both autopilot kinds, every controller, estimator and frame function.
+
+The first run after a fresh checkout compiles for tens of seconds; later runs load the cache.  `.ci/run`
+calls this before the tests so that no test (and no flight's heartbeat watchdog) waits on the compiler:
+
+    python -m flightsvc.warmup
+"""
+
+from __future__ import annotations
+
+import sys
+import time
+
+import numpy as np
+
+
+def warm_up(verbose: bool = True) -> float:
+    t0 = time.monotonic()
+    from firmware_profiles import load_profile
+    from flightsvc.control import CONTROLLERS, make_controller
+    from flightsvc.control.base import Reference, VehicleState
+    from flightsvc.estimation import ESTIMATORS, make_estimator
+    from flightsvc.trajectories import make_trajectory
+    from simplant.core import VehicleCore
+    from simplant.server import warm_up as warm_streams
+    from simplant.stand import ThrustStand
+
+    warm_streams()
+    for name in ("crazyflie21", "px4_sih_quadx"):
+        prof = load_profile(name)
+        core = VehicleCore(prof, seed=0, disturbance="paper_wind")
+        core.set_position_target([0.0, 0.0, -1.0], None, None, 0.0)
+        core.advance(20_000)
+        core.telemetry_flat() if hasattr(core, "telemetry_flat") else core.estimate()
+        state = VehicleState.hover_at([0.0, 0.0, -1.0])
+        ref = Reference.hold([0.1, 0.0, -1.0])
+        for c in CONTROLLERS:
+            ctrl = make_controller(c, prof)
+            ctrl.reset(state, ref)
+            ctrl.step(state, ref, 0.01)
+        for e in ESTIMATORS:
+            est = make_estimator(e, prof)
+            est.on_pose(0, np.zeros(3), np.array([1.0, 0.0, 0.0, 0.0]))
+            est.on_imu(1000, np.array([0.0, 0.0, -9.8]), np.zeros(3))
+            est.on_pose(2000, np.zeros(3), np.array([1.0, 0.0, 0.0, 0.0]))
+            est.estimate(3000)
+        make_trajectory("spiral", np.array([0.0, 0.0, -1.0])).sample(1.0)
+    ThrustStand(load_profile("crazyflie21")).measure(0.5)
+    dt = time.monotonic() - t0
+    if verbose:
+        print(f"warm-up: compiled kernels ready in {dt:.1f} s")
+    return dt
+
+
+if __name__ == "__main__":
+    warm_up()
+    sys.exit(0)
