@@ -139,7 +139,7 @@ def _position_update_kernel(x: np.ndarray, P: np.ndarray, z: np.ndarray, r: floa
     for i in range(3):
         for j in range(3):
             d2 += y[i] * SI[i, j] * y[j]
-    K = P[:, 0:3] @ SI  # (6, 3) = P H' S^-1
+    K = np.ascontiguousarray(P[:, 0:3]) @ SI  # (6, 3) = P H' S^-1
     for i in range(6):
         acc = 0.0
         for j in range(3):
