@@ -149,9 +149,24 @@ def build(cfg: ServeConfig, *, log_stream: TextIO | None = None) -> tuple[MavSer
     return server, ep
 
 
-def warm_up() -> None:
-    """Compile (or load from numba's cache) the frame functions the streams use, before the ready line."""
+def warm_up(profile: Any = None) -> None:
+    """Compile (or load from numba's cache) every kernel the vehicle will run -- the frame functions the
+    streams use and, on a throwaway core of the same profile, an armed offboard flight frame -- before the
+    ready line, so that no command waits on the compiler (a fresh checkout compiles for tens of seconds)."""
     import numpy as np
+
+    if profile is not None:
+        from simplant.core import VehicleCore
+
+        core = VehicleCore(profile, seed=0)
+        core.advance(2_100_000)  # past the preflight delay
+        core.set_position_target([0.0, 0.0, -1.0], None, None, 0.0)
+        core.set_mode(6, 0)
+        core.arm(force=True)
+        for _ in range(3):
+            core.set_position_target([0.0, 0.0, -1.0], None, None, 0.0)
+            core.advance(10_000)
+        core.telemetry_flat() if hasattr(core, "telemetry_flat") else core.estimate()
 
     from firmware_profiles.frames import (
         euler_to_quat,
@@ -184,7 +199,7 @@ def serve(cfg: ServeConfig, *, stop: Callable[[], bool] | None = None, out: Text
     from .clock import run_lockstep, run_realtime
 
     server, ep = build(cfg)
-    warm_up()
+    warm_up(server.core.profile if hasattr(server.core, "profile") else None)
     # the run loop allocates many short-lived objects and creates no reference cycles of note: move the
     # start-up objects (modules, numba, pymavlink tables) out of the collector's way and collect less often
     gc.collect()
