@@ -73,36 +73,34 @@ def _first(d: dict[str, np.ndarray], *options: list[str]) -> np.ndarray | None:
     return None
 
 
+def _setpoint_series(d: Any, pos: np.ndarray, vel: np.ndarray | None, acc: np.ndarray | None) -> Series:
+    """A reference Series from one ULog setpoint topic's columns (velocity, acceleration, yaw if present)."""
+    f: dict[str, np.ndarray] = {"pos_ned_m": pos}
+    if vel is not None:
+        f["vel_ned_m_s"] = vel
+    if acc is not None:
+        f["acc_ned_m_s2"] = acc
+    if "yaw" in d:
+        f["yaw_rad"] = np.asarray(d["yaw"], dtype=np.float64)
+    return Series(np.asarray(d["timestamp"], dtype=np.int64), f)
+
+
 def _reference(ulog: Any) -> tuple[Series | None, str]:
     d = _dataset(ulog, "trajectory_setpoint")
     candidates: list[tuple[str, Series]] = []
     if d is not None:
         pos = _first(d, [f"position[{i}]" for i in range(3)], ["x", "y", "z"])
         if pos is not None:
-            f: dict[str, np.ndarray] = {"pos_ned_m": pos}
             vel = _first(d, [f"velocity[{i}]" for i in range(3)], ["vx", "vy", "vz"])
             acc = _first(d, [f"acceleration[{i}]" for i in range(3)])
-            if vel is not None:
-                f["vel_ned_m_s"] = vel
-            if acc is not None:
-                f["acc_ned_m_s2"] = acc
-            if "yaw" in d:
-                f["yaw_rad"] = np.asarray(d["yaw"], dtype=np.float64)
-            candidates.append(("trajectory_setpoint", Series(np.asarray(d["timestamp"], dtype=np.int64), f)))
+            candidates.append(("trajectory_setpoint", _setpoint_series(d, pos, vel, acc)))
     d = _dataset(ulog, "vehicle_local_position_setpoint")
     if d is not None:
         pos = _cols(d, ["x", "y", "z"])
         if pos is not None:
-            f = {"pos_ned_m": pos}
             vel = _cols(d, ["vx", "vy", "vz"])
             acc = _cols(d, [f"acceleration[{i}]" for i in range(3)])
-            if vel is not None:
-                f["vel_ned_m_s"] = vel
-            if acc is not None:
-                f["acc_ned_m_s2"] = acc
-            if "yaw" in d:
-                f["yaw_rad"] = np.asarray(d["yaw"], dtype=np.float64)
-            candidates.append(("vehicle_local_position_setpoint", Series(np.asarray(d["timestamp"], dtype=np.int64), f)))
+            candidates.append(("vehicle_local_position_setpoint", _setpoint_series(d, pos, vel, acc)))
     for name, s in candidates:
         ok = np.all(np.isfinite(s["pos_ned_m"]), axis=1)
         if int(ok.sum()) >= _MIN_REFERENCE_SAMPLES:
