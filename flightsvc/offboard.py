@@ -28,6 +28,7 @@ from __future__ import annotations
 
 import asyncio
 import contextlib
+import gc
 import math
 import time
 from collections.abc import Mapping
@@ -50,6 +51,7 @@ from flightsvc.control.base import (
 )
 from flightsvc.errors import UnsupportedCommandKind
 from flightsvc.link import mavlink
+from flightsvc.link.codec import LEAN, LazyMessage
 from flightsvc.vehicle import (
     PX4_AUTO_LAND,
     PX4_AUTO_LOITER,
@@ -61,6 +63,17 @@ from flightsvc.vehicle import (
     px4_mode_name,
 )
 
+def _getter(msg_id: int, *names: str) -> Any:
+    """Wire-tuple positions of ``names`` in a lean message -> one ``itemgetter`` over a LazyMessage's values."""
+    from operator import itemgetter
+
+    return itemgetter(*(LEAN[msg_id].index[n] for n in names))
+
+
+_lp_values = _getter(mavlink.MAVLINK_MSG_ID_LOCAL_POSITION_NED, "time_boot_ms", "x", "y", "z", "vx", "vy", "vz")
+_aq_values = _getter(mavlink.MAVLINK_MSG_ID_ATTITUDE_QUATERNION, "q1", "q2", "q3", "q4", "rollspeed", "pitchspeed",
+                     "yawspeed")
+
 _POS_IGNORE = 1 | 2 | 4
 _VEL_IGNORE = 8 | 16 | 32
 _ACC_IGNORE = 64 | 128 | 256
@@ -68,6 +81,26 @@ _YAW_IGNORE = 1024
 _YAW_RATE_IGNORE = 2048
 _ATT_RATES_IGNORE = 1 | 2 | 4
 _ATT_IGNORE = 128
+
+
+GC_GEN0_THRESHOLD = 50_000
+"""Allocations between two young-generation collections while a trajectory is flown (CPython's default is
+700: at ~1000 short-lived objects per control tick that is a collection or two per tick, measured ~8 % of
+the service's time in lockstep).  The objects made per tick are acyclic and freed by reference counting;
+the collector still runs, just less often."""
+
+
+@contextlib.contextmanager
+def _gc_relaxed() -> Any:
+    """Raise the gen-0 threshold to :data:`GC_GEN0_THRESHOLD` for the flight, restore it after."""
+    before = gc.get_threshold()
+    if before[0] and before[0] < GC_GEN0_THRESHOLD:
+        gc.set_threshold(GC_GEN0_THRESHOLD, *before[1:])
+    try:
+        yield
+    finally:
+        if gc.get_threshold()[0] == GC_GEN0_THRESHOLD:  # nobody changed it meanwhile
+            gc.set_threshold(*before)
 
 
 @dataclass(frozen=True)
@@ -187,6 +220,7 @@ class ControlRunner:
         self._last_ctrl_log: Mapping[str, Any] = {}
         self._records: list[tuple[str, int, Any]] = []  # this tick's log records (see flush_log)
         self._ctrl_log: tuple[int, float] | None = None
+        self._on_pose_values = getattr(estimator, "on_pose_values", None)  # the pass-through's float entry
         if controller.command_kind == ThrustTorques.kind and not vehicle.is_simplant:
             raise UnsupportedCommandKind(
                 f"controller {controller.name!r} commands thrust + torques (direct motor commands), which "
@@ -230,6 +264,15 @@ class ControlRunner:
         if lp is None or aq is None:
             return
         m, a = lp.msg, aq.msg
+        if type(m) is LazyMessage and type(a) is LazyMessage:  # the lockstep path: the unpacked values
+            t, x, y, z, vx, vy, vz = _lp_values(m._values)
+            q0, q1, q2, q3, p, q, r = _aq_values(a._values)
+            if self._on_pose_values is not None:
+                self._on_pose_values(int(t) * 1000, (x, y, z), (q0, q1, q2, q3), (vx, vy, vz), (p, q, r))
+            else:
+                self.estimator.on_pose(int(t) * 1000, np.array((x, y, z)), np.array((q0, q1, q2, q3)),
+                                       np.array((vx, vy, vz)), np.array((p, q, r)))
+            return
         self.estimator.on_pose(int(m.time_boot_ms) * 1000, np.array((m.x, m.y, m.z)),
                                np.array((a.q1, a.q2, a.q3, a.q4)), np.array((m.vx, m.vy, m.vz)),
                                np.array((a.rollspeed, a.pitchspeed, a.yawspeed)))
@@ -437,6 +480,10 @@ class OffboardSession:
 
     # ------------------------------------------------------------------ public
     async def follow(self) -> FollowResult:
+        with _gc_relaxed():
+            return await self._follow()
+
+    async def _follow(self) -> FollowResult:
         v = self.vehicle
         loop = asyncio.get_running_loop()
         self._done = loop.create_future()
@@ -464,6 +511,7 @@ class OffboardSession:
         try:
             if v.clock == "lockstep":
                 v.set_priority(self.runner.needed_msg_ids)  # the step's inputs decoded first
+                v.set_drain(True)  # the next frames handled in the same callback
                 v.frame_handler = self._on_frame
                 pending = v.pending_marker
                 if pending is not None:  # the frame we stand on (else the marker still to come) is tick 0
@@ -477,6 +525,7 @@ class OffboardSession:
             return self._done.result()
         finally:
             v.set_priority(None)
+            v.set_drain(False)
             if v.frame_handler is self._on_frame:
                 v.frame_handler = None
             if task is not None:
@@ -713,6 +762,7 @@ class OffboardSession:
             self._mode_fut.cancel()  # now, not when the coroutine resumes: a pending wait lets time run
         if v.frame_handler is self._on_frame:
             v.frame_handler = None  # stop streaming at once
+        v.set_drain(False)  # back to the event loop: the follow coroutine resumes now
         t_us = self._last_t_us if self._last_t_us is not None else v.vehicle_t_us
         if self.log is not None and reason != "completed":
             kind = {"failsafe": "failsafe", "mode_change": "mode_change"}.get(reason, "error")

@@ -30,6 +30,7 @@ from __future__ import annotations
 import asyncio
 import contextlib
 import math
+import os
 import struct
 import time
 from collections import deque
@@ -48,6 +49,8 @@ from flightsvc.errors import (
     ParamError,
 )
 from flightsvc.link import Link, LinkSpec, MAVLinkMessage, make_link, mavlink
+from flightsvc.link.codec import LazyMessage
+from flightsvc.link.transport import UdpLink
 
 # PX4 custom modes (px4_custom_mode.h): main mode << 16 | sub mode << 24
 PX4_MAIN_MANUAL = 1
@@ -100,6 +103,24 @@ def _same_mode(custom_mode: int, main_mode: int, sub_mode: int) -> bool:
     return main == main_mode and (main_mode != PX4_MAIN_AUTO or sub == sub_mode)
 
 
+_monotonic = time.monotonic
+
+DRAIN_SPIN_S = 600e-6
+"""Lockstep: how long the service polls for the vehicle's next frame before it blocks in the event loop (the
+vehicle computes a 10 ms frame in ~0.15-0.3 ms here; a larger profile or a slower machine simply falls back
+to the loop's wake-up)."""
+
+
+def default_drain_spin_s() -> float:
+    """:data:`DRAIN_SPIN_S` when this process may use two CPUs or more (the vehicle runs on another one),
+    else 0 (polling would only keep the vehicle off the CPU)."""
+    try:
+        n_cpu = len(os.sched_getaffinity(0))
+    except (AttributeError, OSError):  # pragma: no cover - platforms without sched_getaffinity
+        n_cpu = os.cpu_count() or 1
+    return DRAIN_SPIN_S if n_cpu >= 2 else 0.0
+
+
 class Sample(NamedTuple):
     """A cached telemetry message with its times (immutable; a tuple: one is made per message)."""
 
@@ -149,6 +170,8 @@ _STAMP: dict[type, str | None] = {}
 def _message_time_us(msg: MAVLinkMessage) -> int | None:
     """:func:`message_time_us` with the stamp field looked up once per message class."""
     cls = type(msg)
+    if cls is LazyMessage:
+        return msg.stamp_us()
     try:
         field = _STAMP[cls]
     except KeyError:
@@ -376,11 +399,28 @@ class VehicleSession:
         """Lockstep fast path: decode and handle these message ids (plus the session's own: heartbeat,
         frame marker, acks, status text, parameters, landed state) first in each datagram, the rest after
         them -- so the frame handler (the control step, at the frame's marker) runs before the messages it
-        does not need are decoded; those are still delivered, in order, before the late taps.  ``None``
+        does not need are decoded; those are still delivered, in order, before the late taps, as
+        :class:`~flightsvc.link.codec.LazyMessage` (checked and unpacked; the pymavlink object is built when
+        something reads an attribute -- during a flight only the log reads them, from the values).  ``None``
         turns it off (UDP links only; a serial link delivers in arrival order)."""
         if self.link is None:
             return
         self.link.priority = None if msg_ids is None else frozenset(msg_ids) | _SESSION_MSG_IDS
+        self.link.lazy = msg_ids is not None
+        self.link.full = _SESSION_MSG_IDS - {mavlink.MAVLINK_MSG_ID_SYSTEM_TIME}
+
+    def set_drain(self, on: bool, *, frames: int = 16, spin_s: float | None = None) -> None:
+        """Lockstep fast path (UDP): after a frame, wait for the next one by polling the socket for up to
+        ``spin_s`` (default :func:`default_drain_spin_s`) inside the same callback and handle it there, up
+        to ``frames`` frames in a row before the event loop runs again -- instead of a poll and a scheduler
+        wake-up per frame.  The event loop's other work (tasks, timers) waits at most that many frames
+        (a few milliseconds), and never a frame longer than the spin: when nothing comes the loop resumes."""
+        link = self.link
+        if not isinstance(link, UdpLink):
+            return
+        spin = default_drain_spin_s() if spin_s is None else max(0.0, float(spin_s))
+        link.drain_spin_s = spin
+        link.drain_max = int(frames) if on else 0
 
     def add_tap(self, tap: MessageTap, *, after_frame: bool = False) -> None:
         """Call ``tap(msg, t_us)`` synchronously for every message from the vehicle (estimators, logging).
@@ -413,6 +453,18 @@ class VehicleSession:
             btap(late)
 
     def _on_message(self, msg: MAVLinkMessage) -> None:
+        if type(msg) is LazyMessage and self.target_system is not None:
+            # the lockstep path: telemetry and the frame marker (never a message the session reads itself,
+            # see set_priority), with the stamp from the unpacked values
+            if msg._src != self.target_system:
+                return
+            now = _monotonic()
+            t_us = msg.stamp_us()
+            if t_us is not None and t_us >= self.vehicle_t_us:
+                self.vehicle_t_us = t_us
+                self._vehicle_t_rx_s = now
+            self._publish(msg, msg._lean.name, t_us, now)
+            return
         name = msg.get_type()
         src = msg.get_srcSystem()
         if self.target_system is None:
@@ -428,9 +480,7 @@ class VehicleSession:
         elif src != self.target_system:
             return
         now = time.monotonic()
-        t_us = _message_time_us(msg)
-        if name == "SYSTEM_TIME":
-            t_us = int(msg.time_boot_ms) * 1000
+        t_us = _message_time_us(msg)  # SYSTEM_TIME: its time_boot_ms (the field looked at first)
         if t_us is not None and t_us >= self.vehicle_t_us:
             self.vehicle_t_us = t_us
             self._vehicle_t_rx_s = now
@@ -451,6 +501,10 @@ class VehicleSession:
             self.statustext.append((self.vehicle_t_us, int(msg.severity), str(msg.text)))
         elif name == "PARAM_VALUE":
             self._params[str(msg.param_id)] = (float(msg.param_value), int(msg.param_type))
+        self._publish(msg, name, t_us, now)
+
+    def _publish(self, msg: MAVLinkMessage, name: str, t_us: int | None, now: float) -> None:
+        """Cache, taps, subscribers, conditions, then the lockstep marker."""
         sample = Sample(msg, t_us, now)
         self.cache[name] = sample
         for tap in self._taps:
@@ -462,8 +516,8 @@ class VehicleSession:
                 q.put_nowait(sample)
         if self._conditions:
             self._check_conditions(msg)
-        if name == "SYSTEM_TIME" and self.clock == "lockstep":
-            self._on_marker(int(msg.time_boot_ms) * 1000)
+        if name == "SYSTEM_TIME" and self.clock == "lockstep" and t_us is not None:
+            self._on_marker(t_us)
 
     def _on_marker(self, t_k_us: int) -> None:
         if t_k_us <= self._last_granted:

@@ -30,6 +30,17 @@ def f64(a: Any) -> np.ndarray:
     return np.asarray(a, dtype=np.float64)
 
 
+def f64c(a: Any) -> np.ndarray:
+    """``a`` as a C-contiguous float64 array (no copy when it already is one): what the fixed-signature
+    entry kernels take (``F64``); the controllers convert with it only when a call with the raw argument
+    raised TypeError."""
+    return np.ascontiguousarray(a, dtype=np.float64)
+
+
+F64 = "float64[::1]"
+"""numba signature type of a C-contiguous float64 vector (the fixed-signature entry kernels' arrays)."""
+
+
 @njit(cache=True)
 def clip_keep_nan(x: float, lo: float, hi: float) -> float:
     """``x`` clipped to [lo, hi]; NaN passes through (so the runner's non-finite check still sees it)."""

@@ -33,7 +33,7 @@ from numba import njit
 
 from firmware_profiles.frames import GRAVITY_M_S2, flu_to_frd
 
-from ._util import clip_keep_nan, f64, jsonable
+from ._util import F64, clip_keep_nan, f64c, jsonable
 from .base import Reference, ThrustTorques, VehicleState
 from .model import (
     PAPER_VEHICLE,
@@ -162,6 +162,45 @@ def _lq_step_kernel(pos_ned_m, vel_ned_m_s, q_frd2ned, rates_frd_rad_s, ref_pos_
     return out
 
 
+# The entry point: one fixed-signature call per step (compiled or loaded from numba's cache at import, nothing
+# compiles during a flight).  Everything that persists lives in one float64 vector ``mem`` (fewer arguments to
+# dispatch): [params (8), xi (3), n = K's columns, K (4 x n, C order), last step: _lq_step_kernel's 23
+# outputs, all-finite flag (internals), xi after the step (3)].  The numbers are _lq_step_kernel's own.
+_LQ_XI = 8
+_LQ_N = 11
+_LQ_K = 12
+_LQ_OUT_LEN = 27
+
+
+@njit(f"float64({F64}, {F64}, {F64}, {F64}, {F64}, {F64}, {F64}, float64, float64, float64, {F64}, {F64})",
+      cache=True)
+def _lq_step_entry(pos_ned_m, vel_ned_m_s, q_frd2ned, rates_frd_rad_s, ref_pos_ned_m, ref_vel_ned_m_s,
+                   ref_acc_ned_m_s2, ref_yaw_ned_rad, ref_yaw_rate_ned_rad_s, dt_s, mem, torque_frd_out):
+    """:func:`_lq_step_kernel` on ``mem``'s K, xi and params; its outputs stored in ``mem``, the FRD torque
+    in ``torque_frd_out``; returns the thrust (N)."""
+    n = int(mem[_LQ_N])
+    params = mem[0:_LQ_XI]
+    xi = mem[_LQ_XI:_LQ_XI + 3]
+    K = mem[_LQ_K:_LQ_K + 4 * n].reshape((4, n))
+    out = _lq_step_kernel(pos_ned_m, vel_ned_m_s, q_frd2ned, rates_frd_rad_s, ref_pos_ned_m, ref_vel_ned_m_s,
+                          ref_acc_ned_m_s2, ref_yaw_ned_rad, ref_yaw_rate_ned_rad_s, dt_s, K, xi, params)
+    o = _LQ_K + 4 * n
+    finite = True
+    for i in range(23):
+        mem[o + i] = out[i]
+        if i < 20 and not math.isfinite(out[i]):
+            finite = False
+    for i in range(3):
+        mem[o + 24 + i] = xi[i]
+        if params[6] > 0.5 and not math.isfinite(xi[i]):
+            finite = False
+    mem[o + 23] = 1.0 if finite else 0.0
+    torque_frd_out[0] = out[20]
+    torque_frd_out[1] = out[21]
+    torque_frd_out[2] = out[22]
+    return out[0]
+
+
 class _LqBase:
     name = ""
     command_kind = ThrustTorques.kind
@@ -209,38 +248,50 @@ class _LqBase:
         self._m = self.vehicle.mass_kg
         self._tmax = self.vehicle.max_total_thrust_n
         self._taumax = tuple(float(t) for t in self.vehicle.max_torque_nm)
-        self._xi = np.zeros(3)  # world ENU integral of (ref - x), m s (updated in place by the kernel)
-        self._params = np.array([self._m, self._tmax, *self._taumax, self.integral_limit,
-                                 1.0 if self._integral else 0.0, 1.0 if self.acc_ff else 0.0])
-        self._last: np.ndarray | None = None
+        nk = self._K.shape[1]
+        o = _LQ_K + 4 * nk
+        self._mem = np.zeros(o + _LQ_OUT_LEN)  # see _lq_step_entry
+        self._mem[_LQ_N] = nk
+        self._mem[_LQ_K:o] = self._K.ravel()
+        self._params = self._mem[0:_LQ_XI]  # views into _mem: the kernel reads and updates them there
+        self._params[:] = [self._m, self._tmax, *self._taumax, self.integral_limit,
+                           1.0 if self._integral else 0.0, 1.0 if self.acc_ff else 0.0]
+        self._xi = self._mem[_LQ_XI:_LQ_XI + 3]  # world ENU integral of (ref - x), m s (updated in place)
+        self._out = self._mem[o:]  # the last step's outputs (valid while _stepped)
+        self._stepped = False
 
     def closed_loop_eigenvalues(self) -> np.ndarray:
         return np.linalg.eigvals(self.A_design - self.B_design @ self.K)
 
     def reset(self, state: VehicleState, reference: Reference) -> None:
         self._xi[:] = 0.0
-        self._last = None
+        self._stepped = False
 
     def step(self, state: VehicleState, reference: Reference, dt_s: float) -> ThrustTorques:
-        out = _lq_step_kernel(
-            f64(state.pos_ned_m), f64(state.vel_ned_m_s), f64(state.q_frd2ned), f64(state.rates_frd_rad_s),
-            f64(reference.pos_ned_m), f64(reference.vel_ned_m_s), f64(reference.acc_ned_m_s2),
-            float(reference.yaw_rad), float(reference.yaw_rate_rad_s), float(dt_s), self._K, self._xi,
-            self._params)
-        self._last = out
-        return ThrustTorques(float(out[0]), out[20:23].copy())
+        torque = np.empty(3)
+        try:  # the usual arguments (C-contiguous float64 vectors, float-like scalars) as they are
+            thrust = _lq_step_entry(state.pos_ned_m, state.vel_ned_m_s, state.q_frd2ned, state.rates_frd_rad_s,
+                                    reference.pos_ned_m, reference.vel_ned_m_s, reference.acc_ned_m_s2,
+                                    reference.yaw_rad, reference.yaw_rate_rad_s, dt_s, self._mem, torque)
+        except TypeError:  # anything else converted (raised before the kernel ran: nothing was updated)
+            thrust = _lq_step_entry(
+                f64c(state.pos_ned_m), f64c(state.vel_ned_m_s), f64c(state.q_frd2ned),
+                f64c(state.rates_frd_rad_s), f64c(reference.pos_ned_m), f64c(reference.vel_ned_m_s),
+                f64c(reference.acc_ned_m_s2), float(reference.yaw_rad), float(reference.yaw_rate_rad_s),
+                float(dt_s), self._mem, torque)
+        self._stepped = True
+        return ThrustTorques(thrust, torque)
 
     def internals(self) -> Mapping[str, Any]:
-        out = self._last
-        if out is None:
+        if not self._stepped:
             return {}
-        v = out.tolist()
-        d: dict[str, Any] = {"err_state_paper": v[8:20], "u_paper": v[0:4], "sat_thrust": bool(v[4]),
-                             "sat_torque": [bool(x) for x in v[5:8]]}
+        v = self._out.tolist()
+        d: dict[str, Any] = {"err_state_paper": v[8:20], "u_paper": v[0:4], "sat_thrust": v[4] != 0.0,
+                             "sat_torque": [v[5] != 0.0, v[6] != 0.0, v[7] != 0.0]}
         if self._integral:
-            d["integral_enu_m_s"] = self._xi.tolist()
-        if math.isfinite(math.fsum(v[0:20])) and (not self._integral or math.isfinite(math.fsum(d["integral_enu_m_s"]))):
-            return d  # all finite (the usual case): nothing to map to None
+            d["integral_enu_m_s"] = v[24:27]
+        if v[23] != 0.0:
+            return d  # all finite (the usual case, flagged by the kernel): nothing to map to None
         return jsonable(d)
 
     def config(self) -> Mapping[str, Any]:

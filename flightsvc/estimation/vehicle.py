@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 from collections.abc import Mapping
+from math import isfinite as _isfinite
 from typing import Any
 
 import numpy as np
@@ -50,6 +51,25 @@ class VehicleEstimator:
         # own copies, never changed afterwards
         self._state = make_state(t_us, np.array(pos_ned_m, float), vel, np.array(q_frd2ned, float), rates,
                                  np.zeros(3))
+        self._last_t_us = t_us
+        self._n_pose += 1
+
+    def on_pose_values(self, t_us: int, pos_ned_m: tuple[float, float, float],
+                       q_frd2ned: tuple[float, float, float, float], vel_ned_m_s: tuple[float, float, float],
+                       rates_frd_rad_s: tuple[float, float, float]) -> None:
+        """:meth:`on_pose` for plain float tuples (the runner's lockstep hot path: the values as unpacked
+        from LOCAL_POSITION_NED / ATTITUDE_QUATERNION); the same state, one array each."""
+        if not _isfinite(sum(pos_ned_m) + sum(q_frd2ned) + sum(vel_ned_m_s) + sum(rates_frd_rad_s)):
+            self._n_rej += 1  # NaN or inf somewhere (a sum of float32-range values cannot overflow)
+            return
+        t_us = int(t_us)
+        if t_us > self._now_us:
+            self._now_us = t_us
+        if t_us < self._last_t_us:
+            self._n_late += 1
+            return
+        self._state = make_state(t_us, np.array(pos_ned_m, float), np.array(vel_ned_m_s, float),
+                                 np.array(q_frd2ned, float), np.array(rates_frd_rad_s, float), np.zeros(3))
         self._last_t_us = t_us
         self._n_pose += 1
 

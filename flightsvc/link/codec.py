@@ -31,6 +31,7 @@ from pymavlink.dialects.v20 import common as mavlink
 MAVLinkMessage = mavlink.MAVLink_message
 
 _KNOWN = frozenset(mavlink.mavlink_map)
+_NONE: frozenset[int] = frozenset()
 _V2 = 0xFD
 _V1 = 0xFE
 _V2_HEADER = 10
@@ -51,7 +52,8 @@ def crc_mcrf4xx(data: bytes | bytearray) -> int:
 class LeanSpec:
     """Everything needed to decode / encode one message type without pymavlink's generic code."""
 
-    __slots__ = ("args", "cls", "extra", "flat", "group", "msgid", "name", "size", "st")
+    __slots__ = ("args", "cls", "extra", "flat", "group", "index", "msgid", "name", "record_dict", "size",
+                 "st", "stamp")
 
     def __init__(self, cls: Any) -> None:
         self.cls = cls
@@ -90,6 +92,21 @@ class LeanSpec:
         names = list(cls.fieldnames)
         if not any(keyword.iskeyword(n) or not n.isidentifier() for n in names):
             self.args = eval(f"lambda {', '.join(names)}: ({', '.join(x[2:] for x in flat)},)")
+        # the log record of a LazyMessage straight from the wire-order tuple (see :func:`lazy_record`)
+        starts: dict[str, int] = {}
+        pos = 0
+        for name in wire:
+            starts[name] = pos
+            pos += lengths[name] or 1
+        dict_parts = [f"{n!r}: list(f[{starts[n]}:{starts[n] + lengths[n]}])" if lengths[n]
+                      else f"{n!r}: f[{starts[n]}]" for n in names]
+        self.index: dict[str, int] = starts
+        """Field name -> position of its (first) value in the wire-order tuple."""
+        self.record_dict: Callable[[tuple, int], dict[str, Any]] = eval(
+            f"lambda f, t: {{'t_us': t, {', '.join(dict_parts)}}}")
+        stamp = "time_boot_ms" if "time_boot_ms" in names else "time_usec" if "time_usec" in names else None
+        self.stamp: tuple[int, bool] | None = None if stamp is None else (starts[stamp], stamp == "time_boot_ms")
+        """(index in the wire tuple, is milliseconds) of the boot-time stamp field."""
 
     def make(self, values: tuple, msgbuf: bytearray, payload: bytearray, crc: int, header: Any) -> MAVLinkMessage:
         """The pymavlink message object, as ``MAVLink.decode`` builds it (without calling ``__init__``),
@@ -97,6 +114,74 @@ class LeanSpec:
         m = _new(self.cls)
         m.__dict__ = self.group(values, header, msgbuf, payload, crc)
         return m
+
+
+class LazyMessage:
+    """A received message whose frame was checked (CRC, source) and its payload unpacked, but whose pymavlink
+    object is only built when somebody reads it: any attribute a pymavlink message has is there (decoded on
+    first access, then kept), so the session's cache, taps and predicates see a message; ``type()`` and
+    ``isinstance`` do not (:meth:`decoded` gives the pymavlink object).
+
+    The lockstep fast path delivers the telemetry the control step does not read this way
+    (:meth:`MavCodec.decode_lazy`): during a flight only the log reads it, from the unpacked values
+    (:func:`lazy_record`)."""
+
+    __slots__ = ("_lean", "_msg", "_msgbuf", "_src", "_values")
+
+    def __init__(self, lean: LeanSpec, values: tuple, msgbuf: bytes, src: int) -> None:
+        self._lean = lean
+        self._values = values
+        self._msgbuf = msgbuf
+        self._src = src
+        self._msg: MAVLinkMessage | None = None
+
+    def decoded(self) -> MAVLinkMessage:
+        """The pymavlink message (what the plain decoder gives for the same frame)."""
+        m = self._msg
+        if m is None:
+            out: list[MAVLinkMessage] = []
+            MavCodec()._decode_frames(self._msgbuf, out, keep_tail=False)
+            m = self._msg = out[0]
+        return m
+
+    def __getattr__(self, name: str) -> Any:
+        if name.startswith("__"):
+            raise AttributeError(name)
+        return getattr(self.decoded(), name)
+
+    @property
+    def _type(self) -> str:
+        return self._lean.name
+
+    def get_type(self) -> str:
+        return self._lean.name
+
+    def get_msgId(self) -> int:
+        return self._lean.msgid
+
+    def get_srcSystem(self) -> int:
+        return self._src
+
+    def get_msgbuf(self) -> bytes:
+        return self._msgbuf
+
+    def stamp_us(self) -> int | None:
+        """Boot-time stamp in microseconds, as :func:`flightsvc.vehicle.message_time_us` reads it."""
+        st = self._lean.stamp
+        if st is None:
+            return None
+        v = self._values[st[0]]
+        if st[1]:
+            return int(v) * 1000
+        return int(v) if 0 < v < 10**15 else None
+
+    def __repr__(self) -> str:
+        return f"LazyMessage({self._lean.name})"
+
+
+def lazy_record(msg: LazyMessage, t_us: int) -> dict[str, Any]:
+    """:func:`message_record` of a :class:`LazyMessage`, from its unpacked values (no object built)."""
+    return msg._lean.record_dict(msg._values, t_us)
 
 
 def _leanable(cls: Any) -> bool:
@@ -308,6 +393,53 @@ class MavCodec:
         for i, length in spans:
             self._decode_frames(data[i:i + length], out, keep_tail=False)
         return out
+
+    def decode_lazy(self, data: bytes | bytearray, spans: list[tuple[int, int]],
+                    full: frozenset[int] | None = None) -> list[Any]:
+        """:meth:`decode_spans` with the pymavlink objects left unbuilt: each unsigned MAVLink 2 frame of
+        a lean message whose id is not in ``full`` becomes a :class:`LazyMessage` (CRC checked, payload
+        unpacked), the others are decoded as usual.  Same messages, same order, same drops."""
+        return _decode_lazy(self, data, spans, full)
+
+    def split_spans(self, data: bytes | bytearray, first: frozenset[int]
+                    ) -> tuple[list[tuple[int, int]], list[tuple[int, int]]]:
+        """The complete frames of a datagram as ``(start, length)`` spans, those whose message id is in
+        ``first`` and the others, each in order (no CRC checked yet: :meth:`decode_lazy` does)."""
+        spans: list[tuple[int, int]] = []
+        self._decode_frames(data, [], keep_tail=False, hot=_NONE, defer=spans)
+        a: list[tuple[int, int]] = []
+        b: list[tuple[int, int]] = []
+        for sp in spans:
+            i = sp[0]
+            msgid = (data[i + 7] | (data[i + 8] << 8) | (data[i + 9] << 16)) if data[i] == _V2 else data[i + 5]
+            (a if msgid in first else b).append(sp)
+        return a, b
+
+
+def _decode_lazy(codec: MavCodec, data: bytes | bytearray, spans: list[tuple[int, int]],
+                 full: frozenset[int] | None = None) -> list[Any]:
+    out: list[Any] = []
+    lean = codec._lean
+    mv = memoryview(data)
+    for i, length in spans:
+        sp = lean.get(data[i + 7] | (data[i + 8] << 8) | (data[i + 9] << 16)) if data[i] == _V2 else None
+        if sp is None or data[i + 2] & _SIGNED or (full is not None and sp.msgid in full):
+            # MAVLink 1, signed, not lean or wanted whole: the plain decoder
+            codec._decode_frames(data[i:i + length], out, keep_tail=False)
+            continue
+        end = i + length
+        crc = data[end - 2] | (data[end - 1] << 8)
+        if _crc(sp.extra, _crc(mv[i + 1:end - 2], 0xFFFF)) != crc:
+            codec.rx_errors += 1
+            continue
+        plen = length - _V2_HEADER - 2
+        if plen >= sp.size:
+            values = sp.st.unpack_from(data, i + _V2_HEADER)
+        else:
+            values = sp.st.unpack(bytes(mv[i + _V2_HEADER:i + _V2_HEADER + plen]) + bytes(sp.size - plen))
+        out.append(LazyMessage(sp, values, bytes(mv[i:end]), data[i + 5]))
+        codec.rx_messages += 1
+    return out
 
 
 class StreamDecoder:

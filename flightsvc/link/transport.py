@@ -12,6 +12,7 @@ import contextlib
 import errno
 import os
 import socket
+import time
 from collections.abc import Callable
 from typing import Any
 
@@ -37,6 +38,10 @@ class Link:
         self.priority: frozenset[int] | None = None
         """Message ids delivered first (UDP): when set, the other messages of a datagram are decoded and
         delivered after these, still before ``batch_done`` (see :meth:`VehicleSession.set_priority`)."""
+        self.lazy = False
+        """With ``priority``: deliver messages as :class:`~flightsvc.link.codec.LazyMessage` (decoded when
+        read), except those in ``full``."""
+        self.full: frozenset[int] | None = None
 
     def set_receiver(self, receiver: Receiver | None, batch_done: BatchDone | None = None) -> None:
         """``receiver(msg)`` for every message, in order; then ``batch_done()`` once per datagram (UDP) or
@@ -92,9 +97,17 @@ class UdpLink(Link):
     def __init__(self, spec: LinkSpec, codec: MavCodec | None = None) -> None:
         super().__init__(spec, codec)
         self._transport: asyncio.DatagramTransport | None = None
+        self._sock: socket.socket | None = None
         self.peer: tuple[str, int] | None = None
         self.tx_errors = 0
         self.rx_datagrams = 0
+        self.drain_max = 0
+        """Lockstep fast path (:meth:`VehicleSession.set_drain`): after a datagram is handled, read up to this
+        many more straight from the socket in the same callback, polling up to ``drain_spin_s`` for each,
+        instead of going back to the event loop (its poll and wake-up) between frames; 0 turns it off."""
+        self.drain_spin_s = 0.0
+        self.drained = 0
+        """Datagrams read by the drain (counted in ``rx_datagrams`` too)."""
 
     async def open(self) -> None:
         loop = asyncio.get_running_loop()
@@ -118,9 +131,45 @@ class UdpLink(Link):
             raise LinkError(f"cannot resolve host {self.spec.host!r}: {e}") from None
         sock.setblocking(False)
         self._transport, _ = await loop.create_datagram_endpoint(lambda: _UdpProtocol(self), sock=sock)
+        self._sock = sock
         self.closed = False
 
     def _on_datagram(self, data: bytes, addr: tuple[str, int]) -> None:
+        self._handle_datagram(data, addr)
+        if self.drain_max > 0:
+            self._drain()
+
+    def _drain(self) -> None:
+        """Handle the datagrams that follow (see ``drain_max``); returns to the event loop when none comes
+        within ``drain_spin_s``, after ``drain_max`` of them, or as soon as the drain is turned off."""
+        sock = self._sock
+        if sock is None:
+            return
+        recv = sock.recvfrom
+        mono = time.monotonic
+        n = self.drain_max
+        while n > 0 and self.drain_max > 0 and self._sock is not None:
+            try:
+                data, addr = recv(65536)
+            except BlockingIOError:
+                until = mono() + self.drain_spin_s
+                while True:
+                    if mono() >= until:
+                        return
+                    try:
+                        data, addr = recv(65536)
+                        break
+                    except BlockingIOError:
+                        continue
+                    except OSError:
+                        return
+            except OSError:  # e.g. ICMP port unreachable reported on the socket: the loop's reader handles it
+                return
+            n -= 1
+            self.drained += 1
+            self._handle_datagram(data, addr)
+
+    def _handle_datagram(self, data: bytes, addr: tuple[str, int]) -> None:
         self.rx_datagrams += 1
         if self.spec.kind == "udpin":
             self.peer = addr
@@ -132,10 +181,17 @@ class UdpLink(Link):
             if msgs:
                 self._deliver(msgs)
             return
+        codec = self.codec
+        if self.lazy:
+            first, rest = codec.split_spans(data, hot)
+            msgs = codec.decode_lazy(data, first, self.full)
+            if msgs or rest:
+                self._deliver(msgs, (lambda: codec.decode_lazy(data, rest)) if rest else None)
+            return
         spans: list[tuple[int, int]] = []
-        msgs = self.codec.decode_datagram(data, hot, spans)
+        msgs = codec.decode_datagram(data, hot, spans)
         if msgs or spans:
-            self._deliver(msgs, (lambda: self.codec.decode_spans(data, spans)) if spans else None)
+            self._deliver(msgs, (lambda: codec.decode_spans(data, spans)) if spans else None)
 
     def send_bytes(self, data: bytes) -> None:
         if self._transport is None or self.peer is None:
@@ -149,6 +205,8 @@ class UdpLink(Link):
         return self._transport.get_extra_info("sockname")
 
     async def close(self) -> None:
+        self._sock = None
+        self.drain_max = 0
         if self._transport is not None:
             self._transport.close()
             self._transport = None

@@ -9,7 +9,7 @@ from __future__ import annotations
 from collections.abc import Iterable
 from typing import Any
 
-from flightsvc.link.codec import message_record
+from flightsvc.link.codec import LazyMessage, lazy_record, message_record
 
 TRUTH_TYPES = frozenset(("LOCAL_POSITION_NED_COV", "ATTITUDE_QUATERNION_COV"))
 _MAV_ESTIMATOR_TYPE_NAIVE = 1
@@ -25,10 +25,11 @@ class TelemetryRecorder:
 
     def records(self, batch: Iterable[tuple[Any, int]]) -> list[Record]:
         """``/mavlink/<TYPE>`` records (``t_us`` + the decoded fields) for a batch, in order, with a
-        ``/truth`` record after the second half of each truth pair."""
+        ``/truth`` record after the second half of each truth pair (a :class:`LazyMessage` from its unpacked
+        values: the same record)."""
         out: list[Record] = []
         for msg, t in batch:
-            d = message_record(msg, t)
+            d = lazy_record(msg, t) if type(msg) is LazyMessage else message_record(msg, t)
             typ = msg._type
             out.append(("/mavlink/" + typ, t, d))
             if typ in TRUTH_TYPES:
