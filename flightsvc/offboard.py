@@ -63,6 +63,7 @@ from flightsvc.vehicle import (
     px4_mode_name,
 )
 
+
 def _getter(msg_id: int, *names: str) -> Any:
     """Wire-tuple positions of ``names`` in a lean message -> one ``itemgetter`` over a LazyMessage's values."""
     from operator import itemgetter
