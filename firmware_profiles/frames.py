@@ -279,6 +279,16 @@ def q_frd2ned_to_q_flu2enu(q_frd2ned: np.ndarray) -> np.ndarray:
     return dcm_to_quat(R)
 
 
+@njit("UniTuple(float64, 7)(float64, float64, float64, float64, float64, float64, float64)", cache=True)
+def pose_ned_frd_to_enu_flu(north_m: float, east_m: float, down_m: float, qw: float, qx: float, qy: float,
+                            qz: float) -> tuple[float, float, float, float, float, float, float]:
+    """A NED position and ``q_frd2ned`` -> (east, north, up, w, x, y, z of ``q_flu2enu``) in one call from
+    scalars: :func:`ned_to_enu` and :func:`q_frd2ned_to_q_flu2enu`, the same numbers (the log's per-tick
+    Foxglove pose; array arguments cost more than the conversion)."""
+    q = q_frd2ned_to_q_flu2enu(np.array((qw, qx, qy, qz)))
+    return east_m, north_m, -down_m, q[0], q[1], q[2], q[3]
+
+
 @njit(cache=True)
 def q_flu2enu_to_q_frd2ned(q_flu2enu: np.ndarray) -> np.ndarray:
     R = R_enu2ned @ quat_to_dcm(q_flu2enu) @ R_flu2frd.T

@@ -242,3 +242,18 @@ def test_ned_rows_to_enu_matches_the_vector_conversion():
     for r, o in zip(rows, out):
         np.testing.assert_allclose(o, ned_to_enu(r))
     assert out[0, 2] == 3.0  # 3 m above ground is up = +3
+
+
+def test_pose_ned_frd_to_enu_flu_is_the_two_conversions_in_one_call() -> None:
+    """The log's per-tick Foxglove pose: the same numbers, bit for bit, as ned_to_enu + q_frd2ned_to_q_flu2enu."""
+    from firmware_profiles.frames import ned_to_enu, pose_ned_frd_to_enu_flu, q_frd2ned_to_q_flu2enu
+
+    rng = np.random.default_rng(3)
+    for _ in range(500):
+        p = rng.normal(0.0, 10.0, 3)
+        q = rng.normal(size=4)
+        q /= np.linalg.norm(q)
+        got = pose_ned_frd_to_enu_flu(*p.tolist(), *q.tolist())
+        assert list(got) == ned_to_enu(p).tolist() + q_frd2ned_to_q_flu2enu(q).tolist()
+    e, n, u, *_ = pose_ned_frd_to_enu_flu(1.0, 2.0, -3.0, 1.0, 0.0, 0.0, 0.0)
+    assert (e, n, u) == (2.0, 1.0, 3.0)  # 1 m north, 2 m east, 3 m up

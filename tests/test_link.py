@@ -234,3 +234,93 @@ def test_priority_decoding_defers_other_messages_but_loses_none() -> None:
         assert len(later) == n_cold
         got = {m.get_type(): m.to_dict() for m in first + later}
         assert got == {m.get_type(): m.to_dict() for m in plain}
+
+
+def test_lazy_messages_read_like_the_decoded_ones_and_log_the_same_record() -> None:
+    """The lockstep path's LazyMessage: for every lean message type, its attributes, stamp, log record and
+    decoded object equal a plain decode of the same frame; a bad CRC is dropped, a short payload zero-extended,
+    a full-decode id and a MAVLink 1 frame come back as pymavlink objects."""
+    import numpy as np
+    import orjson
+
+    from flightsvc.link.codec import LEAN, LazyMessage, lazy_record, message_record
+    from flightsvc.vehicle import message_time_us
+
+    rng = np.random.default_rng(7)
+    tx = MavCodec(3, 1)
+    for sp in LEAN.values():
+        for k in range(2):
+            msg = _random_message(sp.cls, rng)
+            if k == 1:  # all zero: the payload shrinks to one byte (zero-extended on receive)
+                lengths = dict(zip(sp.cls.ordered_fieldnames, sp.cls.array_lengths))
+                msg = sp.cls(*[[0] * lengths[f] if lengths[f] else 0 for f in sp.cls.fieldnames])
+            frame = tx.encode(msg)
+            (plain,) = MavCodec().decode_datagram(frame)
+            rx = MavCodec()
+            first, rest = rx.split_spans(frame, frozenset())
+            assert first == [] and rest == [(0, len(frame))]
+            (lazy,) = rx.decode_lazy(frame, rest)
+            assert type(lazy) is LazyMessage and rx.rx_messages == 1
+            assert lazy.get_type() == lazy._type == sp.name and lazy.get_srcSystem() == 3
+            assert lazy.get_msgId() == sp.msgid and lazy.get_msgbuf() == bytes(plain.get_msgbuf())
+            assert lazy.stamp_us() == message_time_us(plain), sp.name
+            assert orjson.dumps(lazy_record(lazy, 9)) == orjson.dumps(message_record(plain, 9)), sp.name
+            for f in sp.cls.fieldnames:  # attribute reads decode once, then agree with pymavlink
+                a, b = getattr(lazy, f), getattr(plain, f)
+                assert orjson.dumps(a) == orjson.dumps(b), (sp.name, f)
+            d = lazy.decoded()
+            assert type(d) is type(plain) and d.to_dict() == plain.to_dict() and lazy.decoded() is d
+            assert lazy.get_seq() == plain.get_seq()  # anything else pymavlink has: through the object
+    hb = tx.encode(mavlink.MAVLink_heartbeat_message(2, 12, 0, 0, 4, 3))
+    lp = tx.encode(mavlink.MAVLink_local_position_ned_message(100, 1.0, -2.0, -3.0, 0.1, 0.2, 0.3))
+    bad = bytearray(lp)
+    bad[12] ^= 0x40
+    v1 = bytes(mavlink.MAVLink_attitude_message(5, 0.1, 0.2, 0.3, 0, 0, 0).pack(mavlink.MAVLink(None, 1, 1),
+                                                                                 force_mavlink1=True))
+    data = hb + bytes(bad) + lp + v1
+    rx = MavCodec()
+    first, rest = rx.split_spans(data, frozenset((mavlink.MAVLINK_MSG_ID_LOCAL_POSITION_NED,)))
+    assert first == [(len(hb), len(bad)), (len(hb) + len(bad), len(lp))]  # both LOCAL_POSITION_NED frames
+    got = rx.decode_lazy(data, rest, full=frozenset((mavlink.MAVLINK_MSG_ID_HEARTBEAT,)))
+    assert [type(m).__name__ for m in got] == ["MAVLink_heartbeat_message", "MAVLink_attitude_message"]
+    got = rx.decode_lazy(data, first)
+    assert [m.get_type() for m in got] == ["LOCAL_POSITION_NED"] and rx.rx_errors == 1  # the flipped bit
+    assert got[0].z == -3.0 and got[0].stamp_us() == 100_000
+
+
+def test_udp_drain_handles_the_following_datagrams_in_the_same_callback() -> None:
+    """The lockstep drain: datagrams that are already there (or come within the spin) are handled inside
+    the first one's callback, in order; the loop gets control back when none comes."""
+    import socket
+
+    async def main() -> None:
+        got: list[tuple[int, int]] = []  # (time_boot_ms, datagrams drained so far)
+        link = await open_link("udp://127.0.0.1:0")
+        try:
+            arrived = asyncio.Event()
+
+            def receive(m: object) -> None:
+                got.append((m.time_boot_ms, link.drained))  # type: ignore[attr-defined]
+                if len(got) in (5, 6):
+                    arrived.set()
+
+            link.set_receiver(receive)
+            link.drain_max, link.drain_spin_s = 8, 0.002
+            port = link.local_address[1]
+            tx = MavCodec(1, 1)
+            with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as s:
+                for k in range(5):
+                    s.sendto(tx.encode(mavlink.MAVLink_system_time_message(0, k)), ("127.0.0.1", port))
+                await asyncio.wait_for(arrived.wait(), 2.0)
+            assert [t for t, _ in got] == [0, 1, 2, 3, 4]
+            assert link.drained == 4  # one wake-up of the loop, four read by the drain
+            link.drain_max = 0  # off: the next datagram is the loop's again
+            arrived.clear()
+            with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as s:
+                s.sendto(tx.encode(mavlink.MAVLink_system_time_message(0, 9)), ("127.0.0.1", port))
+                await asyncio.wait_for(arrived.wait(), 2.0)
+            assert got[-1] == (9, 4)
+        finally:
+            await link.close()
+
+    asyncio.run(main())

@@ -227,3 +227,59 @@ def test_logged_reference_is_the_trajectory_at_each_tick(tmp_path: Path) -> None
         want = traj.sample((r["t_us"] - t0) / 1e6)
         assert r["pos_ned_m"] == want.pos_ned_m.tolist(), r["t_us"]
         assert r["vel_ned_m_s"] == want.vel_ned_m_s.tolist() and r["acc_ned_m_s2"] == want.acc_ned_m_s2.tolist()
+
+
+def test_lockstep_fast_path_hands_every_message_to_taps_subscribers_and_the_log(tmp_path: Path) -> None:
+    """During a lockstep flight the telemetry the step does not read arrives as LazyMessage (decoded on
+    first read) and the next frames are drained inside one callback: a user's tap, a telemetry subscriber
+    and the log still see every message, with the values a plain decode gives; the GC threshold the flight
+    raises is restored after it."""
+    import gc
+
+    from flightsvc.link.codec import LazyMessage
+
+    log = tmp_path / "fast.mcap"
+    seen: list[tuple[int, float]] = []
+    kinds: set[str] = set()
+    checks: list[bool] = []  # (a tap must not raise: the receive path would swallow it)
+    sub: list[tuple[int, float]] = []
+
+    async def main() -> None:
+        async with FlightService.simulate(profile="crazyflie21", seed=3, log=log) as svc:
+            await svc.takeoff(1.0)
+            v = svc.vehicle
+            assert v is not None
+
+            def tap(msg: object, t_us: int | None) -> None:
+                if msg.get_type() == "ATTITUDE":  # type: ignore[attr-defined]
+                    kinds.add(type(msg).__name__)
+                    if type(msg) is LazyMessage:  # the cache holds it; it reads as the decoded message
+                        checks.append(v.cache["ATTITUDE"].msg is msg and msg.decoded().roll == msg.roll
+                                      and msg.decoded().to_dict() == msg.to_dict())
+                    seen.append((int(t_us or 0), float(msg.roll)))  # type: ignore[attr-defined]
+
+            async def listen() -> None:
+                async for s in v.messages("ATTITUDE"):
+                    sub.append((int(s.t_us or 0), float(s.msg.roll)))
+
+            v.add_tap(tap)
+            task = asyncio.create_task(listen())
+            before = gc.get_threshold()
+            result = await svc.follow("circle", controller="lqi", duration_s=1.0)
+            assert gc.get_threshold() == before
+            assert result.reason == "completed", result.text
+            await asyncio.sleep(0.05)
+            task.cancel()
+            v.remove_tap(tap)
+            assert v.link.drained > 50  # most frames came through the drain, not a loop wake-up
+            await svc.land()
+
+    asyncio.run(main())
+    assert "LazyMessage" in kinds and len(checks) > 50 and all(checks)  # the fast path was taken
+    raw = read_raw(str(log))
+    logged = [(d["t_us"], d["roll"]) for d in (orjson.loads(m.data) for m in raw.messages
+                                               if m.topic == "/mavlink/ATTITUDE")]
+    for got in (seen, sub):  # each an unbroken run of the logged messages: none lost, none changed
+        assert len(got) > 100
+        i = logged.index(got[0])
+        assert logged[i:i + len(got)] == got

@@ -33,7 +33,7 @@ from typing import IO, Any
 import numpy as np
 import orjson
 
-from firmware_profiles.frames import ned_to_enu, q_frd2ned_to_q_flu2enu
+from firmware_profiles.frames import pose_ned_frd_to_enu_flu as _pose_enu_flu
 
 from .schemas import EVENT_KINDS, schema_for_topic
 
@@ -436,8 +436,12 @@ class McapLogWriter:
     @staticmethod
     def pose_records(t_us: int, pos_ned_m: Any, q_frd2ned: Any) -> tuple[tuple[str, int, bytes], tuple[str, int, bytes]]:
         """The ``/pose`` and ``/tf`` records of :meth:`write_pose`, encoded, for :meth:`write_many`."""
-        p = ned_to_enu(np.asarray(pos_ned_m, dtype=np.float64)).tolist()
-        q = q_frd2ned_to_q_flu2enu(np.asarray(q_frd2ned, dtype=np.float64)).tolist()
+        n, e, d = (pos_ned_m.tolist() if type(pos_ned_m) is np.ndarray else pos_ned_m)
+        qw, qx, qy, qz = (q_frd2ned.tolist() if type(q_frd2ned) is np.ndarray else q_frd2ned)
+        x, y, z, w, i, j, k = _pose_enu_flu(float(n), float(e), float(d), float(qw), float(qx), float(qy),
+                                            float(qz))
+        p = (x, y, z)
+        q = (w, i, j, k)
         sec, usec = divmod(int(t_us), 1_000_000)
         # Foxglove messages exactly as the well-known schemas (no extra t_us: log_time carries it); the
         # shared parts are encoded once: the bytes equal orjson.dumps of the nested dicts
