@@ -47,7 +47,7 @@ from numba import njit
 
 from firmware_profiles.frames import GRAVITY_M_S2, flu_to_frd
 
-from ._util import clip_keep_nan, f64, jsonable
+from ._util import F64, clip_keep_nan, f64c, jsonable
 from .base import Reference, ThrustTorques, VehicleState
 from .model import (
     PAPER_VEHICLE,
@@ -196,6 +196,45 @@ def _pid_step_kernel(pos_ned_m, vel_ned_m_s, q_frd2ned, rates_frd_rad_s, ref_pos
     return out
 
 
+# The entry point: one fixed-signature call per step (compiled or loaded from numba's cache at import, nothing
+# compiles during a flight).  What persists lives in one float64 vector ``mem`` (fewer arguments to dispatch):
+# [gains (18), integrators (6), params (9), last step: _pid_step_kernel's 21 outputs, all-finite flag
+# (internals), integrators after the step (6)].  The numbers are _pid_step_kernel's own.
+_PID_I = 18
+_PID_P = 24
+_PID_OUT = 33
+_PID_MEM_LEN = _PID_OUT + 28
+
+
+@njit(f"float64({F64}, {F64}, {F64}, {F64}, {F64}, {F64}, {F64}, float64, float64, float64, {F64}, {F64})",
+      cache=True)
+def _pid_step_entry(pos_ned_m, vel_ned_m_s, q_frd2ned, rates_frd_rad_s, ref_pos_ned_m, ref_vel_ned_m_s,
+                    ref_acc_ned_m_s2, ref_yaw_ned_rad, ref_yaw_rate_ned_rad_s, dt_s, mem, torque_frd_out):
+    """:func:`_pid_step_kernel` on ``mem``'s gains, integrators and params; its outputs stored in ``mem``, the
+    FRD torque in ``torque_frd_out``; returns the thrust (N)."""
+    gains = mem[0:_PID_I]
+    integ = mem[_PID_I:_PID_P]
+    params = mem[_PID_P:_PID_OUT]
+    out = _pid_step_kernel(pos_ned_m, vel_ned_m_s, q_frd2ned, rates_frd_rad_s, ref_pos_ned_m, ref_vel_ned_m_s,
+                           ref_acc_ned_m_s2, ref_yaw_ned_rad, ref_yaw_rate_ned_rad_s, dt_s, gains, integ,
+                           params)
+    o = _PID_OUT
+    finite = True
+    for i in range(21):
+        mem[o + i] = out[i]
+        if (i < 4 or 9 <= i < 18) and not math.isfinite(out[i]):
+            finite = False
+    for i in range(6):
+        mem[o + 22 + i] = integ[i]
+        if not math.isfinite(integ[i]):
+            finite = False
+    mem[o + 21] = 1.0 if finite else 0.0
+    torque_frd_out[0] = out[18]
+    torque_frd_out[1] = out[19]
+    torque_frd_out[2] = out[20]
+    return out[0]
+
+
 class CascadedPid:
     name = "pid"
     command_kind = ThrustTorques.kind
@@ -240,39 +279,51 @@ class CascadedPid:
         self._m = self.vehicle.mass_kg
         self._tmax = self.vehicle.max_total_thrust_n
         self._taumax = tuple(float(t) for t in self.vehicle.max_torque_nm)
-        self._i = np.zeros(6)  # x, y, z (world ENU), roll, pitch, yaw; updated in place by the kernel
-        self._g = np.array([getattr(g, f.name) for f in dataclasses.fields(PidGains)])
-        self._params = np.array([self._m, self._tmax, *self._taumax, self.max_tilt_rad, self.min_cos_tilt,
-                                 self.integral_limit, 1.0 if self.z_acc_ff else 0.0])
-        self._last: np.ndarray | None = None
+        self._mem = np.zeros(_PID_MEM_LEN)  # see _pid_step_entry; the arrays below are views into it
+        self._g = self._mem[0:_PID_I]
+        self._g[:] = [getattr(g, f.name) for f in dataclasses.fields(PidGains)]
+        self._i = self._mem[_PID_I:_PID_P]  # x, y, z (world ENU), roll, pitch, yaw; updated in place
+        self._params = self._mem[_PID_P:_PID_OUT]
+        self._params[:] = [self._m, self._tmax, *self._taumax, self.max_tilt_rad, self.min_cos_tilt,
+                           self.integral_limit, 1.0 if self.z_acc_ff else 0.0]
+        self._out = self._mem[_PID_OUT:]  # the last step's outputs (valid while _stepped)
+        self._stepped = False
 
     def reset(self, state: VehicleState, reference: Reference) -> None:
         self._i[:] = 0.0
-        self._last = None
+        self._stepped = False
 
     def step(self, state: VehicleState, reference: Reference, dt_s: float) -> ThrustTorques:
-        out = _pid_step_kernel(
-            f64(state.pos_ned_m), f64(state.vel_ned_m_s), f64(state.q_frd2ned), f64(state.rates_frd_rad_s),
-            f64(reference.pos_ned_m), f64(reference.vel_ned_m_s), f64(reference.acc_ned_m_s2),
-            float(reference.yaw_rad), float(reference.yaw_rate_rad_s), float(dt_s), self._g, self._i,
-            self._params)
-        self._last = out
-        return ThrustTorques(float(out[0]), out[18:21].copy())
+        torque = np.empty(3)
+        try:  # the usual arguments (C-contiguous float64 vectors, float-like scalars) as they are
+            thrust = _pid_step_entry(state.pos_ned_m, state.vel_ned_m_s, state.q_frd2ned, state.rates_frd_rad_s,
+                                     reference.pos_ned_m, reference.vel_ned_m_s, reference.acc_ned_m_s2,
+                                     reference.yaw_rad, reference.yaw_rate_rad_s, dt_s, self._mem, torque)
+        except TypeError:  # anything else converted (raised before the kernel ran: nothing was updated)
+            thrust = _pid_step_entry(
+                f64c(state.pos_ned_m), f64c(state.vel_ned_m_s), f64c(state.q_frd2ned),
+                f64c(state.rates_frd_rad_s), f64c(reference.pos_ned_m), f64c(reference.vel_ned_m_s),
+                f64c(reference.acc_ned_m_s2), float(reference.yaw_rad), float(reference.yaw_rate_rad_s),
+                float(dt_s), self._mem, torque)
+        self._stepped = True
+        return ThrustTorques(thrust, torque)
 
     def internals(self) -> Mapping[str, Any]:
-        out = self._last
-        if out is None:
+        if not self._stepped:
             return {}
-        v = out.tolist()
-        return jsonable({
+        v = self._out.tolist()
+        d = {
             "err_pos_heading_m": v[9:12],
             "err_att_rad": v[12:15],
             "att_des_paper_rad": v[15:18],
-            "integrators": self._i.tolist(),
+            "integrators": v[22:28],
             "u_paper": v[0:4],
-            "sat_thrust": bool(v[4]), "sat_tilt": bool(v[5]),
-            "sat_torque": [bool(x) for x in v[6:9]],
-        })
+            "sat_thrust": v[4] != 0.0, "sat_tilt": v[5] != 0.0,
+            "sat_torque": [v[6] != 0.0, v[7] != 0.0, v[8] != 0.0],
+        }
+        if v[21] != 0.0:
+            return d  # all finite (the usual case, flagged by the kernel): nothing to map to None
+        return jsonable(d)
 
     def config(self) -> Mapping[str, Any]:
         return {"controller": self.name, "gain_set": self.gain_set, "gains": dataclasses.asdict(self.gains),
