@@ -372,12 +372,10 @@ class ControlRunner:
             rec = {"t_us": t_us, "kind": "rates", "rates_frd_rad_s": _vec(r), "thrust_n": float(cmd.thrust_n),
                    "thrust_norm": thr}
         elif isinstance(cmd, ThrustTorques):
-            _f, u = self.mapping.motors_for(cmd.thrust_n, cmd.torque_frd_nm)
-            controls = [0.0] * 8
-            controls[: len(u)] = u.tolist()
+            u, controls = self.mapping.motors_controls(cmd.thrust_n, cmd.torque_frd_nm)
             cls, args = mavlink.MAVLink_set_actuator_control_target_message, (t_us, 0, ts, tc, controls)
             rec = {"t_us": t_us, "kind": "actuators", "thrust_n": float(cmd.thrust_n),
-                   "torque_frd_nm": _vec(cmd.torque_frd_nm), "u_norm": controls[: len(u)]}
+                   "torque_frd_nm": _vec(cmd.torque_frd_nm), "u_norm": u}
         else:  # pragma: no cover - the Command kinds are closed
             raise TypeError(f"unknown command type {type(cmd).__name__}")
         v.send_args(cls, *args)

@@ -17,6 +17,10 @@ import numpy as np
 
 def warm_up(verbose: bool = True) -> float:
     t0 = time.monotonic()
+    # kernels with fixed signatures compile (or load from the cache) at import: the allocation, the lockstep
+    # frame scanner
+    import flightsvc.actuation
+    import flightsvc.link.codec  # noqa: F401
     from firmware_profiles import load_profile
     from flightsvc.control import CONTROLLERS, make_controller
     from flightsvc.control.base import Reference, VehicleState

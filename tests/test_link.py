@@ -257,9 +257,9 @@ def test_lazy_messages_read_like_the_decoded_ones_and_log_the_same_record() -> N
             frame = tx.encode(msg)
             (plain,) = MavCodec().decode_datagram(frame)
             rx = MavCodec()
-            first, rest = rx.split_spans(frame, frozenset())
-            assert first == [] and rest == [(0, len(frame))]
-            (lazy,) = rx.decode_lazy(frame, rest)
+            first, rest = rx.scan_lazy(frame, frozenset())
+            assert first == []
+            (lazy,) = rest
             assert type(lazy) is LazyMessage and rx.rx_messages == 1
             assert lazy.get_type() == lazy._type == sp.name and lazy.get_srcSystem() == 3
             assert lazy.get_msgId() == sp.msgid and lazy.get_msgbuf() == bytes(plain.get_msgbuf())
@@ -279,11 +279,9 @@ def test_lazy_messages_read_like_the_decoded_ones_and_log_the_same_record() -> N
                                                                                  force_mavlink1=True))
     data = hb + bytes(bad) + lp + v1
     rx = MavCodec()
-    first, rest = rx.split_spans(data, frozenset((mavlink.MAVLINK_MSG_ID_LOCAL_POSITION_NED,)))
-    assert first == [(len(hb), len(bad)), (len(hb) + len(bad), len(lp))]  # both LOCAL_POSITION_NED frames
-    got = rx.decode_lazy(data, rest, full=frozenset((mavlink.MAVLINK_MSG_ID_HEARTBEAT,)))
-    assert [type(m).__name__ for m in got] == ["MAVLink_heartbeat_message", "MAVLink_attitude_message"]
-    got = rx.decode_lazy(data, first)
+    got, rest = rx.scan_lazy(data, frozenset((mavlink.MAVLINK_MSG_ID_LOCAL_POSITION_NED,)),
+                             full=frozenset((mavlink.MAVLINK_MSG_ID_HEARTBEAT,)))
+    assert [type(m).__name__ for m in rest] == ["MAVLink_heartbeat_message", "MAVLink_attitude_message"]
     assert [m.get_type() for m in got] == ["LOCAL_POSITION_NED"] and rx.rx_errors == 1  # the flipped bit
     assert got[0].z == -3.0 and got[0].stamp_us() == 100_000
 
@@ -324,3 +322,48 @@ def test_udp_drain_handles_the_following_datagrams_in_the_same_callback() -> Non
             await link.close()
 
     asyncio.run(main())
+
+
+def test_lockstep_scanner_finds_the_same_messages_and_errors_as_the_plain_decoder() -> None:
+    """scan_lazy (one compiled pass: frames, CRCs) against decode_datagram on datagrams of random frames
+    (MAVLink 2 and 1, lean and char[] messages) with junk, bit flips, unknown ids and a truncated tail."""
+    import numpy as np
+
+    from flightsvc.link.codec import LazyMessage
+
+    rng = np.random.default_rng(11)
+    tx = MavCodec(1, 1)
+    mav1 = mavlink.MAVLink(None, 1, 1)
+    pool = [mavlink.MAVLink_attitude_message(10, 0.1, 0.2, 0.3, 0.0, 0.0, 0.0),
+            mavlink.MAVLink_local_position_ned_message(10, 1.0, -2.0, -3.0, 0.1, 0.2, 0.3),
+            mavlink.MAVLink_system_time_message(0, 10),
+            mavlink.MAVLink_heartbeat_message(2, 12, 0, 0, 4, 3),
+            mavlink.MAVLink_statustext_message(4, b"hello"),
+            mavlink.MAVLink_highres_imu_message(10_000, *([0.5] * 13), 0, 0)]
+    first = frozenset((mavlink.MAVLINK_MSG_ID_LOCAL_POSITION_NED, mavlink.MAVLINK_MSG_ID_SYSTEM_TIME,
+                       mavlink.MAVLINK_MSG_ID_HEARTBEAT))
+    full = frozenset((mavlink.MAVLINK_MSG_ID_HEARTBEAT,))
+    for trial in range(400):
+        parts = []
+        for _ in range(int(rng.integers(1, 8))):
+            m = pool[int(rng.integers(len(pool)))]
+            f = bytearray(bytes(m.pack(mav1, force_mavlink1=True)) if rng.random() < 0.15 else tx.encode(m))
+            r = rng.random()
+            if r < 0.1:
+                f[int(rng.integers(1, len(f)))] ^= 1 << int(rng.integers(8))  # a flipped bit
+            elif r < 0.15 and f[0] == 0xFD:
+                f[7] = 0xFF  # an unknown message id
+            elif r < 0.2:
+                parts.append(bytes(rng.integers(0, 256, int(rng.integers(1, 6)), dtype=np.uint8)))  # junk
+            parts.append(bytes(f))
+        data = b"".join(parts)
+        if trial % 5 == 0:
+            data = data[:-int(rng.integers(1, 10))]  # truncated at the end
+        ref, fast = MavCodec(), MavCodec()
+        plain = ref.decode_datagram(data)
+        a, b = fast.scan_lazy(data, first, full)
+        want = [m for m in plain if m.get_msgId() in first] + [m for m in plain if m.get_msgId() not in first]
+        got = [m.decoded() if type(m) is LazyMessage else m for m in a + b]
+        assert [m.to_dict() for m in got] == [m.to_dict() for m in want], trial
+        assert all(type(m) is not LazyMessage for m in a + b if m.get_msgId() in full)
+        assert (fast.rx_errors, fast.rx_messages) == (ref.rx_errors, ref.rx_messages), trial

@@ -25,13 +25,15 @@ import struct
 from collections.abc import Callable
 from typing import Any
 
+import numpy as np
 from fastcrc import crc16 as _crc16
+from numba import njit
+from numba import types as _nb_types
 from pymavlink.dialects.v20 import common as mavlink
 
 MAVLinkMessage = mavlink.MAVLink_message
 
 _KNOWN = frozenset(mavlink.mavlink_map)
-_NONE: frozenset[int] = frozenset()
 _V2 = 0xFD
 _V1 = 0xFE
 _V2_HEADER = 10
@@ -123,7 +125,7 @@ class LazyMessage:
     ``isinstance`` do not (:meth:`decoded` gives the pymavlink object).
 
     The lockstep fast path delivers the telemetry the control step does not read this way
-    (:meth:`MavCodec.decode_lazy`): during a flight only the log reads it, from the unpacked values
+    (:meth:`MavCodec.scan_lazy`): during a flight only the log reads it, from the unpacked values
     (:func:`lazy_record`)."""
 
     __slots__ = ("_lean", "_msg", "_msgbuf", "_src", "_values")
@@ -245,6 +247,7 @@ class MavCodec:
         self._mav = mavlink.MAVLink(None, srcSystem=src_system, srcComponent=src_component)
         self._lean = LEAN if lean else {}
         self._lean_enc = LEAN_BY_CLASS if lean else {}
+        self._rows = np.zeros((64, 4), np.int64)  # scan_lazy's frame table (a datagram holds < 64 frames)
         self.rx_errors = 0
         self.rx_messages = 0
         self.tx_messages = 0
@@ -394,52 +397,109 @@ class MavCodec:
             self._decode_frames(data[i:i + length], out, keep_tail=False)
         return out
 
-    def decode_lazy(self, data: bytes | bytearray, spans: list[tuple[int, int]],
-                    full: frozenset[int] | None = None) -> list[Any]:
-        """:meth:`decode_spans` with the pymavlink objects left unbuilt: each unsigned MAVLink 2 frame of
-        a lean message whose id is not in ``full`` becomes a :class:`LazyMessage` (CRC checked, payload
-        unpacked), the others are decoded as usual.  Same messages, same order, same drops."""
-        return _decode_lazy(self, data, spans, full)
-
-    def split_spans(self, data: bytes | bytearray, first: frozenset[int]
-                    ) -> tuple[list[tuple[int, int]], list[tuple[int, int]]]:
-        """The complete frames of a datagram as ``(start, length)`` spans, those whose message id is in
-        ``first`` and the others, each in order (no CRC checked yet: :meth:`decode_lazy` does)."""
-        spans: list[tuple[int, int]] = []
-        self._decode_frames(data, [], keep_tail=False, hot=_NONE, defer=spans)
-        a: list[tuple[int, int]] = []
-        b: list[tuple[int, int]] = []
-        for sp in spans:
-            i = sp[0]
-            msgid = (data[i + 7] | (data[i + 8] << 8) | (data[i + 9] << 16)) if data[i] == _V2 else data[i + 5]
-            (a if msgid in first else b).append(sp)
+    def scan_lazy(self, data: bytes, first: frozenset[int], full: frozenset[int] | None = None
+                  ) -> tuple[list[Any], list[Any]]:
+        """The lockstep decoder: one compiled pass finds and CRC-checks every frame of the datagram (the
+        plain decoder's rules), then the messages whose id is in ``first`` and the others, each in order:
+        unsigned MAVLink 2 frames of lean messages not in ``full`` as :class:`LazyMessage`, the rest decoded
+        as usual.  The same messages and drops as :meth:`decode_datagram`."""
+        buf = np.frombuffer(data, np.uint8)
+        rows = self._rows
+        r = _scan_frames(buf, _CRC_EXTRA, _KNOWN_ID, rows)
+        n = r % 1_000_000
+        self.rx_errors += r // 1_000_000
+        a: list[Any] = []
+        b: list[Any] = []
+        lean = self._lean
+        for i, length, msgid, flags in rows[:n].tolist():
+            sp = lean.get(msgid)
+            out = a if msgid in first else b
+            if sp is None or flags != 1 or (full is not None and msgid in full):
+                self._decode_frames(data[i:i + length], out, keep_tail=False)
+                continue
+            plen = length - 12
+            if plen >= sp.size:
+                values = sp.st.unpack_from(data, i + 10)
+            else:
+                values = sp.st.unpack(data[i + 10:i + 10 + plen] + bytes(sp.size - plen))
+            out.append(LazyMessage(sp, values, data[i:i + length], data[i + 5]))
+            self.rx_messages += 1
         return a, b
 
 
-def _decode_lazy(codec: MavCodec, data: bytes | bytearray, spans: list[tuple[int, int]],
-                 full: frozenset[int] | None = None) -> list[Any]:
-    out: list[Any] = []
-    lean = codec._lean
-    mv = memoryview(data)
-    for i, length in spans:
-        sp = lean.get(data[i + 7] | (data[i + 8] << 8) | (data[i + 9] << 16)) if data[i] == _V2 else None
-        if sp is None or data[i + 2] & _SIGNED or (full is not None and sp.msgid in full):
-            # MAVLink 1, signed, not lean or wanted whole: the plain decoder
-            codec._decode_frames(data[i:i + length], out, keep_tail=False)
+_CRC_EXTRA = np.zeros(65536, np.uint8)
+_KNOWN_ID = np.zeros(65536, np.uint8)
+for _i, _c in mavlink.mavlink_map.items():
+    if _i < 65536:
+        _CRC_EXTRA[_i] = _c.crc_extra
+        _KNOWN_ID[_i] = 1
+
+
+_RO_U8 = _nb_types.Array(_nb_types.uint8, 1, "C", readonly=True)  # np.frombuffer of a bytes datagram
+
+
+@njit(_nb_types.int64(_RO_U8, _nb_types.uint8[::1], _nb_types.uint8[::1], _nb_types.int64[:, ::1]), cache=True)
+def _scan_frames(buf: np.ndarray, crc_extra: np.ndarray, known: np.ndarray, rows: np.ndarray) -> int:
+    """Every complete, CRC-valid frame of a datagram as a row ``(start, length, msgid, flags)`` (flags: 1 =
+    MAVLink 2, 2 = signed), found by the plain decoder's rules (junk skipped to the next marker, a bad CRC or
+    an unknown id resyncs one byte on, a truncated frame ends the datagram).  Returns
+    ``n_rows + 1_000_000 * n_errors`` (rows beyond ``len(rows)`` are dropped and counted as errors)."""
+    n = buf.shape[0]
+    i = 0
+    k = 0
+    errors = 0
+    while i < n:
+        b = buf[i]
+        if b != 0xFD and b != 0xFE:
+            i += 1
             continue
-        end = i + length
-        crc = data[end - 2] | (data[end - 1] << 8)
-        if _crc(sp.extra, _crc(mv[i + 1:end - 2], 0xFFFF)) != crc:
-            codec.rx_errors += 1
-            continue
-        plen = length - _V2_HEADER - 2
-        if plen >= sp.size:
-            values = sp.st.unpack_from(data, i + _V2_HEADER)
+        if b == 0xFD:
+            if i + 10 > n:
+                errors += 1
+                break
+            plen = np.int64(buf[i + 1])
+            signed = (buf[i + 2] & 1) != 0
+            length = 12 + plen + (13 if signed else 0)
+            msgid = np.int64(buf[i + 7]) | (np.int64(buf[i + 8]) << 8) | (np.int64(buf[i + 9]) << 16)
+            crc_end = i + 10 + plen  # the CRC's two bytes start here
         else:
-            values = sp.st.unpack(bytes(mv[i + _V2_HEADER:i + _V2_HEADER + plen]) + bytes(sp.size - plen))
-        out.append(LazyMessage(sp, values, bytes(mv[i:end]), data[i + 5]))
-        codec.rx_messages += 1
-    return out
+            if i + 6 > n:
+                errors += 1
+                break
+            plen = np.int64(buf[i + 1])
+            signed = False
+            length = 8 + plen
+            msgid = np.int64(buf[i + 5])
+            crc_end = i + 6 + plen
+        if i + length > n:
+            errors += 1
+            break
+        if msgid >= 65536 or known[msgid] == 0:
+            errors += 1
+            i += 1
+            continue
+        crc = 0xFFFF
+        for j in range(i + 1, crc_end):
+            t = (np.int64(buf[j]) ^ (crc & 0xFF)) & 0xFF
+            t = (t ^ (t << 4)) & 0xFF
+            crc = ((crc >> 8) ^ (t << 8) ^ (t << 3) ^ (t >> 4)) & 0xFFFF
+        t = (np.int64(crc_extra[msgid]) ^ (crc & 0xFF)) & 0xFF
+        t = (t ^ (t << 4)) & 0xFF
+        crc = ((crc >> 8) ^ (t << 8) ^ (t << 3) ^ (t >> 4)) & 0xFFFF
+        if crc != (np.int64(buf[crc_end]) | (np.int64(buf[crc_end + 1]) << 8)):
+            errors += 1
+            i += 1
+            continue
+        if k < rows.shape[0]:
+            rows[k, 0] = i
+            rows[k, 1] = length
+            rows[k, 2] = msgid
+            rows[k, 3] = (1 if b == 0xFD else 0) | (2 if signed else 0)
+            k += 1
+        else:
+            errors += 1
+        i += length
+    return k + 1_000_000 * errors
 
 
 class StreamDecoder:

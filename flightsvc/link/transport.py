@@ -183,10 +183,9 @@ class UdpLink(Link):
             return
         codec = self.codec
         if self.lazy:
-            first, rest = codec.split_spans(data, hot)
-            msgs = codec.decode_lazy(data, first, self.full)
+            msgs, rest = codec.scan_lazy(data, hot, self.full)
             if msgs or rest:
-                self._deliver(msgs, (lambda: codec.decode_lazy(data, rest)) if rest else None)
+                self._deliver(msgs, (lambda: rest) if rest else None)
             return
         spans: list[tuple[int, int]] = []
         msgs = codec.decode_datagram(data, hot, spans)
