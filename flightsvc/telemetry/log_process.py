@@ -171,6 +171,9 @@ class ProcessLogWriter:
 
 
 # ------------------------------------------------------------------------------------------ the child
+_NO_IDS: frozenset[int] = frozenset()
+
+
 def _serve(sock: socket.socket, f: Any) -> None:
     from flightsvc.link.codec import MavCodec
 
@@ -194,7 +197,8 @@ def _serve(sock: socket.socket, f: Any) -> None:
                 w.write_many(marshal.loads(body))
             elif op == _TELEMETRY:
                 ts, blob = marshal.loads(body)  # frames the parent decoded: they decode here the same
-                w.write_many(recorder.records(zip(codec.decode_datagram(blob), ts)))
+                _, msgs = codec.scan_lazy(blob, _NO_IDS)  # as LazyMessages: the same records, cheaper
+                w.write_many(recorder.records(zip(msgs, ts)))
             elif op == _RECORDS_PICKLED:
                 w.write_many(pickle.loads(body))
             elif op == _EVENT:
