@@ -266,13 +266,13 @@ class ControlRunner:
             return
         m, a = lp.msg, aq.msg
         if type(m) is LazyMessage and type(a) is LazyMessage:  # the lockstep path: the unpacked values
-            t, x, y, z, vx, vy, vz = _lp_values(m._values)
-            q0, q1, q2, q3, p, q, r = _aq_values(a._values)
+            lv = _lp_values(m._values)  # time_boot_ms, pos (3), vel (3)
+            av = _aq_values(a._values)  # q (4), rates (3)
             if self._on_pose_values is not None:
-                self._on_pose_values(int(t) * 1000, (x, y, z), (q0, q1, q2, q3), (vx, vy, vz), (p, q, r))
+                self._on_pose_values(int(lv[0]) * 1000, lv[1:] + av)
             else:
-                self.estimator.on_pose(int(t) * 1000, np.array((x, y, z)), np.array((q0, q1, q2, q3)),
-                                       np.array((vx, vy, vz)), np.array((p, q, r)))
+                self.estimator.on_pose(int(lv[0]) * 1000, np.array(lv[1:4]), np.array(av[0:4]), np.array(lv[4:7]),
+                                       np.array(av[4:7]))
             return
         self.estimator.on_pose(int(m.time_boot_ms) * 1000, np.array((m.x, m.y, m.z)),
                                np.array((a.q1, a.q2, a.q3, a.q4)), np.array((m.vx, m.vy, m.vz)),

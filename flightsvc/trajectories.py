@@ -29,6 +29,7 @@ paper's ``line``, ``spiral`` and ``rose`` (the paper shows them only in figures)
 
 from __future__ import annotations
 
+import dataclasses
 import math
 from collections.abc import Callable, Mapping
 from dataclasses import dataclass
@@ -82,9 +83,14 @@ def _zeros43() -> list[list[float]]:
 
 
 _R_ENU2NED = [[float(x) for x in row] for row in R_enu2ned]
+_ENU2NED_SWAPS = _R_ENU2NED == [[0.0, 1.0, 0.0], [1.0, 0.0, 0.0], [0.0, 0.0, -1.0]]
+"""frames.R_enu2ned is the axis swap (north = y, east = x, down = -z): applied as one (the sample runs every
+control tick; the matrix product cost a third of it).  Only a zero's sign can differ from the product."""
 
 
 def _to_ned(v: list[float]) -> list[float]:
+    if _ENU2NED_SWAPS:
+        return [v[1], v[0], -v[2]]
     R = _R_ENU2NED
     return [R[0][0] * v[0] + R[0][1] * v[1] + R[0][2] * v[2], R[1][0] * v[0] + R[1][1] * v[1] + R[1][2] * v[2],
             R[2][0] * v[0] + R[2][1] * v[1] + R[2][2] * v[2]]
@@ -412,9 +418,11 @@ class Trajectory:
             p = _to_ned([c[0][0] - c0[0], c[0][1] - c0[1], c[0][2] - c0[2]])
             c1, c2, c3 = _to_ned(c[1]), _to_ned(c[2]), _to_ned(c[3])
             sd2 = sd * sd
-            v = [x * sd for x in c1]
-            a = [c2[i] * sd2 + c1[i] * sdd for i in range(3)]
-            j = [c3[i] * (sd2 * sd) + 3.0 * c2[i] * (sd * sdd) + c1[i] * sddd for i in range(3)]
+            sd3, sdsdd = sd2 * sd, sd * sdd
+            v = [c1[0] * sd, c1[1] * sd, c1[2] * sd]
+            a = [c2[0] * sd2 + c1[0] * sdd, c2[1] * sd2 + c1[1] * sdd, c2[2] * sd2 + c1[2] * sdd]
+            j = [c3[0] * sd3 + 3.0 * c2[0] * sdsdd + c1[0] * sddd, c3[1] * sd3 + 3.0 * c2[1] * sdsdd + c1[1] * sddd,
+                 c3[2] * sd3 + 3.0 * c2[2] * sdsdd + c1[2] * sddd]
             if self._yaw is not None:
                 psi, psid = self._yaw(s)
                 yaw = wrap_pi(self._yaw0 - (psi - self._psi0))  # ENU ccw -> NED cw
@@ -429,8 +437,25 @@ class Trajectory:
                 a[2] += self._dz * h2 / tb**2
                 j[2] += self._dz * h3 / tb**3
         st = self._start
-        return Reference(int(t0_us) + round(t * 1e6), np.array((st[0] + p[0], st[1] + p[1], st[2] + p[2])),
-                         np.array(v), np.array(a), float(yaw), float(yaw_rate), np.array(j))
+        return _reference(int(t0_us) + round(t * 1e6), np.array((st[0] + p[0], st[1] + p[1], st[2] + p[2])),
+                          np.array(v), np.array(a), float(yaw), float(yaw_rate), np.array(j))
+
+
+_REF_FIELDS = ("t_us", "pos_ned_m", "vel_ned_m_s", "acc_ned_m_s2", "yaw_rad", "yaw_rate_rad_s", "jerk_ned_m_s3")
+_FAST_REF = (tuple(f.name for f in dataclasses.fields(Reference)) == _REF_FIELDS
+             and not hasattr(Reference, "__post_init__") and not hasattr(Reference, "__slots__"))
+
+
+def _reference(t_us: int, pos: np.ndarray, vel: np.ndarray, acc: np.ndarray, yaw: float, yaw_rate: float,
+               jerk: np.ndarray) -> Reference:
+    """``Reference(...)``: a frozen dataclass sets each field through ``object.__setattr__``; when the class
+    is exactly the plain dataclass known here its instance dict is filled at once (the same object)."""
+    if not _FAST_REF:
+        return Reference(t_us, pos, vel, acc, yaw, yaw_rate, jerk)
+    r = object.__new__(Reference)
+    object.__setattr__(r, "__dict__", {"t_us": t_us, "pos_ned_m": pos, "vel_ned_m_s": vel, "acc_ned_m_s2": acc,
+                                       "yaw_rad": yaw, "yaw_rate_rad_s": yaw_rate, "jerk_ned_m_s3": jerk})
+    return r
 
 
 def make_trajectory(spec: str, start_pos_ned_m: Any, start_yaw_rad: float = 0.0,

@@ -343,3 +343,24 @@ def test_kalman_inputs_are_converted_or_refused():
     assert est.health().n_imu == 1
     with pytest.raises(ValueError):
         est.on_pose(2000, np.zeros(2), np.array([1.0, 0, 0, 0]))
+
+
+def test_vehicle_pass_through_float_entry_equals_on_pose() -> None:
+    """The runner's lockstep entry (plain floats) gives the state on_pose gives; NaN and late poses are
+    rejected the same way."""
+    from flightsvc.estimation.vehicle import VehicleEstimator
+
+    rng = np.random.default_rng(4)
+    a, b = VehicleEstimator(), VehicleEstimator()
+    for k in range(50):
+        vals = tuple(float(np.float32(x)) for x in rng.normal(size=13))
+        t = 10_000 * k if k != 30 else 10_000 * 28  # one late pose
+        if k == 40:
+            vals = (*vals[:5], float("nan"), *vals[6:])
+        a.on_pose(t, np.array(vals[0:3]), np.array(vals[6:10]), np.array(vals[3:6]), np.array(vals[10:13]))
+        b.on_pose_values(t, vals)
+        sa, sb = a.estimate(t), b.estimate(t)
+        for f in ("t_us", "pos_ned_m", "vel_ned_m_s", "q_frd2ned", "rates_frd_rad_s", "acc_ned_m_s2"):
+            assert np.array_equal(getattr(sa, f), getattr(sb, f)), (k, f)
+        assert a.health() == b.health()
+    assert b.health().n_late == 1 and b._n_rej == 1

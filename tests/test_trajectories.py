@@ -240,3 +240,19 @@ def test_t_us_stamps():
     tr = make_trajectory("circle", START)
     assert tr.sample(1.25, t0_us=5_000_000).t_us == 6_250_000
     assert tr.sample(0.0).t_us == 0
+
+
+def test_sample_builds_the_same_reference_the_constructor_does() -> None:
+    """sample() fills the frozen Reference's dict at once: same type, same fields, still frozen."""
+    import dataclasses
+
+    from flightsvc.control.base import Reference
+    from flightsvc.trajectories import make_trajectory
+
+    r = make_trajectory("circle", np.array([0.0, 0.0, -1.0])).sample(5.0)
+    want = Reference(r.t_us, r.pos_ned_m, r.vel_ned_m_s, r.acc_ned_m_s2, r.yaw_rad, r.yaw_rate_rad_s,
+                     r.jerk_ned_m_s3)
+    assert type(r) is Reference and vars(r).keys() == vars(want).keys()
+    assert all(getattr(r, k) is getattr(want, k) for k in vars(want))
+    with pytest.raises(dataclasses.FrozenInstanceError):
+        r.yaw_rad = 1.0  # type: ignore[misc]

@@ -12,6 +12,8 @@ from flightsvc.control.base import VehicleState
 
 from .base import EstimatorHealth, finite, make_state
 
+_ZERO3 = (0.0, 0.0, 0.0)
+
 
 class VehicleEstimator:
     """Pass-through of the newest pose (older arrivals are ignored, as they carry no new information)."""
@@ -54,13 +56,12 @@ class VehicleEstimator:
         self._last_t_us = t_us
         self._n_pose += 1
 
-    def on_pose_values(self, t_us: int, pos_ned_m: tuple[float, float, float],
-                       q_frd2ned: tuple[float, float, float, float], vel_ned_m_s: tuple[float, float, float],
-                       rates_frd_rad_s: tuple[float, float, float]) -> None:
-        """:meth:`on_pose` for plain float tuples (the runner's lockstep hot path: the values as unpacked
-        from LOCAL_POSITION_NED / ATTITUDE_QUATERNION); the same state, one array each."""
-        if not _isfinite(sum(pos_ned_m) + sum(q_frd2ned) + sum(vel_ned_m_s) + sum(rates_frd_rad_s)):
-            self._n_rej += 1  # NaN or inf somewhere (a sum of float32-range values cannot overflow)
+    def on_pose_values(self, t_us: int, values: tuple[float, ...]) -> None:
+        """:meth:`on_pose` for plain floats (the runner's lockstep hot path: the values as unpacked from
+        LOCAL_POSITION_NED / ATTITUDE_QUATERNION): ``values`` = pos_ned_m (3), vel_ned_m_s (3), q_frd2ned (4),
+        rates_frd_rad_s (3).  The same state; its arrays are views of one new array (never changed after)."""
+        if not _isfinite(sum(values)):  # NaN or inf somewhere (a sum of float32-range values cannot overflow)
+            self._n_rej += 1
             return
         t_us = int(t_us)
         if t_us > self._now_us:
@@ -68,8 +69,8 @@ class VehicleEstimator:
         if t_us < self._last_t_us:
             self._n_late += 1
             return
-        self._state = make_state(t_us, np.array(pos_ned_m, float), np.array(vel_ned_m_s, float),
-                                 np.array(q_frd2ned, float), np.array(rates_frd_rad_s, float), np.zeros(3))
+        a = np.array(values + _ZERO3)
+        self._state = make_state(t_us, a[0:3], a[3:6], a[6:10], a[10:13], a[13:16])
         self._last_t_us = t_us
         self._n_pose += 1
 
