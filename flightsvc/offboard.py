@@ -238,6 +238,11 @@ class ControlRunner:
             ids.add(mavlink.MAVLINK_MSG_ID_HIGHRES_IMU)
         return frozenset(ids)
 
+    @property
+    def needed_msg_names(self) -> frozenset[str]:
+        """:attr:`needed_msg_ids` by name (the types :meth:`on_message` reacts to)."""
+        return frozenset(mavlink.mavlink_map[i].msgname for i in self.needed_msg_ids)
+
     # -- estimator feed (a session tap: runs synchronously for every message) ---------------------
     def on_message(self, msg: Any, t_us: int | None) -> None:
         """Feed the estimator.  Pose source ``local_position``: LOCAL_POSITION_NED + ATTITUDE_QUATERNION
@@ -319,15 +324,18 @@ class ControlRunner:
         return PositionTarget(np.asarray(pos_ned_m, float).copy(), None, None, float(yaw_rad), None)
 
     def send(self, t_us: int, cmd: Command) -> None:
-        """Turn a command into its MAVLink setpoint stamped ``t_us``, send and log it."""
+        """Turn a command into its MAVLink setpoint stamped ``t_us``, send and log it (the log record is
+        built after the setpoint is out: in lockstep it is the grant)."""
         v = self.vehicle
         ts, tc = v.target_system or 1, v.target_component or 1
-        rec: dict[str, Any]
-        if isinstance(cmd, PositionTarget):
+        u: list[float] | None = None
+        thr = 0.0
+        if isinstance(cmd, ThrustTorques):  # the direct motor path first: the lockstep benchmark's
+            u, controls = self.mapping.motors_controls(cmd.thrust_n, cmd.torque_frd_nm)
+            v.send_args(mavlink.MAVLink_set_actuator_control_target_message, t_us, 0, ts, tc, controls)
+        elif isinstance(cmd, PositionTarget):
             mask = 0
-            pos = cmd.pos_ned_m if cmd.pos_ned_m is not None else None
-            vel = cmd.vel_ned_m_s
-            acc = cmd.acc_ned_m_s2
+            pos, vel, acc = cmd.pos_ned_m, cmd.vel_ned_m_s, cmd.acc_ned_m_s2
             if pos is None:
                 mask |= _POS_IGNORE
             if vel is None:
@@ -341,48 +349,46 @@ class ControlRunner:
             p = pos if pos is not None else (0.0, 0.0, 0.0)
             vv = vel if vel is not None else (0.0, 0.0, 0.0)
             aa = acc if acc is not None else (0.0, 0.0, 0.0)
-            args: tuple[Any, ...] = (
-                t_us // 1000, ts, tc, mavlink.MAV_FRAME_LOCAL_NED, mask,
-                float(p[0]), float(p[1]), float(p[2]), float(vv[0]), float(vv[1]), float(vv[2]),
-                float(aa[0]), float(aa[1]), float(aa[2]),
-                float(cmd.yaw_rad) if cmd.yaw_rad is not None else 0.0,
-                float(cmd.yaw_rate_rad_s) if cmd.yaw_rate_rad_s is not None else 0.0)
-            cls: type = mavlink.MAVLink_set_position_target_local_ned_message
-            rec = {"t_us": t_us, "kind": "position"}
-            if pos is not None:
-                rec["pos_ned_m"] = _vec(pos)
-            if vel is not None:
-                rec["vel_ned_m_s"] = _vec(vel)
-            if acc is not None:
-                rec["acc_ned_m_s2"] = _vec(acc)
-            rec["yaw_rad"] = cmd.yaw_rad
+            v.send_args(mavlink.MAVLink_set_position_target_local_ned_message,
+                        t_us // 1000, ts, tc, mavlink.MAV_FRAME_LOCAL_NED, mask,
+                        float(p[0]), float(p[1]), float(p[2]), float(vv[0]), float(vv[1]), float(vv[2]),
+                        float(aa[0]), float(aa[1]), float(aa[2]),
+                        float(cmd.yaw_rad) if cmd.yaw_rad is not None else 0.0,
+                        float(cmd.yaw_rate_rad_s) if cmd.yaw_rate_rad_s is not None else 0.0)
         elif isinstance(cmd, AttitudeThrust):
             thr = self.mapping.thrust_normalized(cmd.thrust_n)
-            q = cmd.q_frd2ned
-            cls, args = mavlink.MAVLink_set_attitude_target_message, (
-                t_us // 1000, ts, tc, _ATT_RATES_IGNORE, _vec(q), 0.0, 0.0, 0.0, thr)
-            rec = {"t_us": t_us, "kind": "attitude", "q_frd2ned": _vec(q), "thrust_n": float(cmd.thrust_n),
-                   "thrust_norm": thr}
+            v.send_args(mavlink.MAVLink_set_attitude_target_message, t_us // 1000, ts, tc, _ATT_RATES_IGNORE,
+                        _vec(cmd.q_frd2ned), 0.0, 0.0, 0.0, thr)
         elif isinstance(cmd, RatesThrust):
             thr = self.mapping.thrust_normalized(cmd.thrust_n)
             r = cmd.rates_frd_rad_s
-            cls, args = mavlink.MAVLink_set_attitude_target_message, (
-                t_us // 1000, ts, tc, _ATT_IGNORE, [1.0, 0.0, 0.0, 0.0], float(r[0]), float(r[1]), float(r[2]),
-                thr)
-            rec = {"t_us": t_us, "kind": "rates", "rates_frd_rad_s": _vec(r), "thrust_n": float(cmd.thrust_n),
-                   "thrust_norm": thr}
-        elif isinstance(cmd, ThrustTorques):
-            u, controls = self.mapping.motors_controls(cmd.thrust_n, cmd.torque_frd_nm)
-            cls, args = mavlink.MAVLink_set_actuator_control_target_message, (t_us, 0, ts, tc, controls)
-            rec = {"t_us": t_us, "kind": "actuators", "thrust_n": float(cmd.thrust_n),
-                   "torque_frd_nm": _vec(cmd.torque_frd_nm), "u_norm": u}
+            v.send_args(mavlink.MAVLink_set_attitude_target_message, t_us // 1000, ts, tc, _ATT_IGNORE,
+                        [1.0, 0.0, 0.0, 0.0], float(r[0]), float(r[1]), float(r[2]), thr)
         else:  # pragma: no cover - the Command kinds are closed
             raise TypeError(f"unknown command type {type(cmd).__name__}")
-        v.send_args(cls, *args)
         v.granted_setpoint(t_us)
         self.setpoints += 1
         self.last_setpoint_t_us = t_us
         if self.log is not None:
+            rec: dict[str, Any]
+            if u is not None:
+                rec = {"t_us": t_us, "kind": "actuators", "thrust_n": float(cmd.thrust_n),  # type: ignore[attr-defined]
+                       "torque_frd_nm": _vec(cmd.torque_frd_nm), "u_norm": u}  # type: ignore[attr-defined]
+            elif isinstance(cmd, PositionTarget):
+                rec = {"t_us": t_us, "kind": "position"}
+                if cmd.pos_ned_m is not None:
+                    rec["pos_ned_m"] = _vec(cmd.pos_ned_m)
+                if cmd.vel_ned_m_s is not None:
+                    rec["vel_ned_m_s"] = _vec(cmd.vel_ned_m_s)
+                if cmd.acc_ned_m_s2 is not None:
+                    rec["acc_ned_m_s2"] = _vec(cmd.acc_ned_m_s2)
+                rec["yaw_rad"] = cmd.yaw_rad
+            elif isinstance(cmd, AttitudeThrust):
+                rec = {"t_us": t_us, "kind": "attitude", "q_frd2ned": _vec(cmd.q_frd2ned),
+                       "thrust_n": float(cmd.thrust_n), "thrust_norm": thr}
+            else:
+                rec = {"t_us": t_us, "kind": "rates", "rates_frd_rad_s": _vec(cmd.rates_frd_rad_s),  # type: ignore[attr-defined]
+                       "thrust_n": float(cmd.thrust_n), "thrust_norm": thr}  # type: ignore[attr-defined]
             self._records.append(("/setpoint", t_us, rec))
         if self._wants_command:
             self._feed_command(t_us, cmd)
@@ -492,7 +498,7 @@ class OffboardSession:
             for msg_id in ids:
                 with contextlib.suppress(Exception):
                     await v.set_message_interval(msg_id, self.period_us)
-        v.add_tap(self.runner.on_message)
+        v.add_tap(self.runner.on_message, names=self.runner.needed_msg_names)
         state = self.runner.state(v.vehicle_t_us)
         if state is None:
             with contextlib.suppress(Exception):

@@ -104,6 +104,7 @@ def _same_mode(custom_mode: int, main_mode: int, sub_mode: int) -> bool:
 
 
 _monotonic = time.monotonic
+_tuple_new = tuple.__new__
 
 DRAIN_SPIN_S = 600e-6
 """Lockstep: how long the service polls for the vehicle's next frame before it blocks in the event loop (the
@@ -269,6 +270,7 @@ class VehicleSession:
         self._conditions: list[_Condition] = []
         self._subscribers: list[asyncio.Queue[Sample]] = []
         self._taps: list[MessageTap] = []
+        self._tap_names: list[frozenset[str] | None] = []  # per early tap: the message types it wants (None: all)
         self._late_taps: list[MessageTap] = []
         self._batch_taps: list[BatchTap] = []
         self._late: list[tuple[MAVLinkMessage, int | None]] = []
@@ -422,14 +424,22 @@ class VehicleSession:
         link.drain_spin_s = spin
         link.drain_max = int(frames) if on else 0
 
-    def add_tap(self, tap: MessageTap, *, after_frame: bool = False) -> None:
-        """Call ``tap(msg, t_us)`` synchronously for every message from the vehicle (estimators, logging).
+    def add_tap(self, tap: MessageTap, *, after_frame: bool = False, names: Iterable[str] | None = None) -> None:
+        """Call ``tap(msg, t_us)`` synchronously for every message from the vehicle (estimators, logging),
+        or only for the message types in ``names`` (the control runner's estimator feed: the lockstep path
+        skips the call for the other messages).
 
         ``after_frame=True`` (for taps that only record, like the flight log): the tap still sees every
         message, in order, from the same receive callback, but after the whole datagram has been handled --
         in lockstep after the frame handler has sent its setpoint (the grant), so the vehicle computes the
         next frame while the tap runs."""
-        (self._late_taps if after_frame else self._taps).append(tap)
+        if after_frame:
+            if names is not None:
+                raise ValueError("names filters the taps that run in the frame (after_frame=False) only")
+            self._late_taps.append(tap)
+            return
+        self._taps.append(tap)
+        self._tap_names.append(None if names is None else frozenset(names))
 
     def add_batch_tap(self, tap: BatchTap) -> None:
         """Like ``add_tap(after_frame=True)``, but ``tap(batch)`` is called once per datagram (serial: per
@@ -437,7 +447,10 @@ class VehicleSession:
         self._batch_taps.append(tap)
 
     def remove_tap(self, tap: MessageTap | BatchTap) -> None:
-        for taps in (self._taps, self._late_taps, self._batch_taps):
+        if tap in self._taps:
+            k = self._taps.index(tap)  # type: ignore[arg-type]
+            del self._taps[k], self._tap_names[k]
+        for taps in (self._late_taps, self._batch_taps):
             with contextlib.suppress(ValueError):
                 taps.remove(tap)  # type: ignore[arg-type]
 
@@ -505,10 +518,12 @@ class VehicleSession:
 
     def _publish(self, msg: MAVLinkMessage, name: str, t_us: int | None, now: float) -> None:
         """Cache, taps, subscribers, conditions, then the lockstep marker."""
-        sample = Sample(msg, t_us, now)
+        sample = _tuple_new(Sample, (msg, t_us, now))  # Sample(msg, t_us, now) without its Python __new__
         self.cache[name] = sample
-        for tap in self._taps:
-            tap(msg, t_us)
+        if self._taps:
+            for tap, names in zip(self._taps, self._tap_names):
+                if names is None or name in names:
+                    tap(msg, t_us)
         if self._late_taps or self._batch_taps:
             self._late.append((msg, t_us))
         for q in self._subscribers:

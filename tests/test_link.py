@@ -259,7 +259,7 @@ def test_lazy_messages_read_like_the_decoded_ones_and_log_the_same_record() -> N
             rx = MavCodec()
             first, rest = rx.scan_lazy(frame, frozenset())
             assert first == []
-            (lazy,) = rest
+            (lazy,) = rest()
             assert type(lazy) is LazyMessage and rx.rx_messages == 1
             assert lazy.get_type() == lazy._type == sp.name and lazy.get_srcSystem() == 3
             assert lazy.get_msgId() == sp.msgid and lazy.get_msgbuf() == bytes(plain.get_msgbuf())
@@ -279,8 +279,9 @@ def test_lazy_messages_read_like_the_decoded_ones_and_log_the_same_record() -> N
                                                                                  force_mavlink1=True))
     data = hb + bytes(bad) + lp + v1
     rx = MavCodec()
-    got, rest = rx.scan_lazy(data, frozenset((mavlink.MAVLINK_MSG_ID_LOCAL_POSITION_NED,)),
-                             full=frozenset((mavlink.MAVLINK_MSG_ID_HEARTBEAT,)))
+    got, later = rx.scan_lazy(data, frozenset((mavlink.MAVLINK_MSG_ID_LOCAL_POSITION_NED,)),
+                              full=frozenset((mavlink.MAVLINK_MSG_ID_HEARTBEAT,)))
+    rest = later()
     assert [type(m).__name__ for m in rest] == ["MAVLink_heartbeat_message", "MAVLink_attitude_message"]
     assert [m.get_type() for m in got] == ["LOCAL_POSITION_NED"] and rx.rx_errors == 1  # the flipped bit
     assert got[0].z == -3.0 and got[0].stamp_us() == 100_000
@@ -361,7 +362,8 @@ def test_lockstep_scanner_finds_the_same_messages_and_errors_as_the_plain_decode
             data = data[:-int(rng.integers(1, 10))]  # truncated at the end
         ref, fast = MavCodec(), MavCodec()
         plain = ref.decode_datagram(data)
-        a, b = fast.scan_lazy(data, first, full)
+        a, later = fast.scan_lazy(data, first, full)
+        b = later()
         want = [m for m in plain if m.get_msgId() in first] + [m for m in plain if m.get_msgId() not in first]
         got = [m.decoded() if type(m) is LazyMessage else m for m in a + b]
         assert [m.to_dict() for m in got] == [m.to_dict() for m in want], trial

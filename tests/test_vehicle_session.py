@@ -186,3 +186,11 @@ def test_after_frame_taps_see_every_message_in_order_after_the_grant() -> None:
 
     with SimplantProcess(profile="crazyflie21", clock="lockstep") as sp:
         asyncio.run(main(sp))
+
+
+def test_fast_sample_construction_is_a_sample() -> None:
+    """_publish builds the cache's Sample with tuple.__new__: the same NamedTuple, fields in place."""
+    from flightsvc.vehicle import Sample, _tuple_new
+
+    s = _tuple_new(Sample, ("m", 5, 1.5))
+    assert type(s) is Sample and s == Sample("m", 5, 1.5) and (s.msg, s.t_us, s.rx_monotonic_s) == ("m", 5, 1.5)

@@ -398,22 +398,34 @@ class MavCodec:
         return out
 
     def scan_lazy(self, data: bytes, first: frozenset[int], full: frozenset[int] | None = None
-                  ) -> tuple[list[Any], list[Any]]:
+                  ) -> tuple[list[Any], Callable[[], list[Any]]]:
         """The lockstep decoder: one compiled pass finds and CRC-checks every frame of the datagram (the
-        plain decoder's rules), then the messages whose id is in ``first`` and the others, each in order:
-        unsigned MAVLink 2 frames of lean messages not in ``full`` as :class:`LazyMessage`, the rest decoded
-        as usual.  The same messages and drops as :meth:`decode_datagram`."""
+        plain decoder's rules); returns the messages whose id is in ``first``, in order, and a function that
+        gives the others, in order (called after the first ones were handled: they are unpacked only then).
+        Unsigned MAVLink 2 frames of lean messages not in ``full`` become :class:`LazyMessage`, the rest is
+        decoded as usual.  The same messages and drops as :meth:`decode_datagram`."""
         buf = np.frombuffer(data, np.uint8)
         rows = self._rows
         r = _scan_frames(buf, _CRC_EXTRA, _KNOWN_ID, rows)
         n = r % 1_000_000
         self.rx_errors += r // 1_000_000
-        a: list[Any] = []
-        b: list[Any] = []
+        table = rows[:n].tolist()
+        rest: list[list[int]] = []
+        a = self._messages(data, table, first, full, rest)
+        return a, lambda: self._messages(data, rest, None, full, None)
+
+    def _messages(self, data: bytes, table: list[list[int]], first: frozenset[int] | None,
+                  full: frozenset[int] | None, rest: list[list[int]] | None) -> list[Any]:
+        """The messages of scanned frames (rows ``[start, length, msgid, flags]``); with ``first``, only those
+        ids, the other rows going to ``rest``."""
+        out: list[Any] = []
         lean = self._lean
-        for i, length, msgid, flags in rows[:n].tolist():
+        for row in table:
+            i, length, msgid, flags = row
+            if first is not None and msgid not in first:
+                rest.append(row)  # type: ignore[union-attr]
+                continue
             sp = lean.get(msgid)
-            out = a if msgid in first else b
             if sp is None or flags != 1 or (full is not None and msgid in full):
                 self._decode_frames(data[i:i + length], out, keep_tail=False)
                 continue
@@ -424,7 +436,7 @@ class MavCodec:
                 values = sp.st.unpack(data[i + 10:i + 10 + plen] + bytes(sp.size - plen))
             out.append(LazyMessage(sp, values, data[i:i + length], data[i + 5]))
             self.rx_messages += 1
-        return a, b
+        return out
 
 
 _CRC_EXTRA = np.zeros(65536, np.uint8)

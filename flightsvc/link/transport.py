@@ -183,9 +183,8 @@ class UdpLink(Link):
             return
         codec = self.codec
         if self.lazy:
-            msgs, rest = codec.scan_lazy(data, hot, self.full)
-            if msgs or rest:
-                self._deliver(msgs, (lambda: rest) if rest else None)
+            msgs, later = codec.scan_lazy(data, hot, self.full)
+            self._deliver(msgs, later)
             return
         spans: list[tuple[int, int]] = []
         msgs = codec.decode_datagram(data, hot, spans)

@@ -197,8 +197,8 @@ def _serve(sock: socket.socket, f: Any) -> None:
                 w.write_many(marshal.loads(body))
             elif op == _TELEMETRY:
                 ts, blob = marshal.loads(body)  # frames the parent decoded: they decode here the same
-                _, msgs = codec.scan_lazy(blob, _NO_IDS)  # as LazyMessages: the same records, cheaper
-                w.write_many(recorder.records(zip(msgs, ts)))
+                _, rest = codec.scan_lazy(blob, _NO_IDS)  # as LazyMessages: the same records, cheaper
+                w.write_many(recorder.records(zip(rest(), ts)))
             elif op == _RECORDS_PICKLED:
                 w.write_many(pickle.loads(body))
             elif op == _EVENT:

@@ -122,7 +122,7 @@ class _McapStream:
             self._compress = bytes
         self._chunk = bytearray()
         self.inline_overflow = True
-        """Finalize a chunk grown beyond ``chunk_size`` inside add_messages (off: the owner does it)."""
+        """Finalize a chunk grown beyond ``chunk_size`` as soon as a write makes it so (off: the owner does it)."""
         self._index: dict[int, list[int]] = {}  # channel -> flat [log_time, offset, ...] of the open chunk
         self._t0 = 0
         self._t1 = 0
@@ -153,30 +153,6 @@ class _McapStream:
         self._channels.append(r)
         self._counts[cid] = 0
         self._out(r)
-
-    def add_messages(self, items: list[tuple[int, int, bytes, int]], publish_time: int) -> None:
-        """Message records ``(cid, log_time, data, seq)`` into the open chunk, with their index entries;
-        the chunk is finalized when it outgrows ``chunk_size`` (unless ``inline_overflow`` is off)."""
-        ch = self._chunk
-        index = self._index
-        pack = _pack_msg_hdr
-        t0, t1 = (items[0][1], items[0][1]) if self.pending == 0 else (self._t0, self._t1)
-        for cid, log_time, data, seq in items:
-            off = len(ch)
-            ch += pack(_OP_MESSAGE, 22 + len(data), cid, seq, log_time, publish_time)
-            ch += data
-            idx = index.get(cid)
-            if idx is None:
-                idx = index[cid] = []
-            idx += (log_time, off)
-            if log_time < t0:
-                t0 = log_time
-            elif log_time > t1:
-                t1 = log_time
-        self._t0, self._t1 = t0, t1
-        self.pending += len(items)
-        if len(ch) >= self._chunk_size and self.inline_overflow:
-            self.finalize_chunk()
 
     def add_metadata(self, name: str, data: Mapping[str, str]) -> None:
         m = b"".join(_s(k) + _s(v) for k, v in data.items())
@@ -389,9 +365,12 @@ class McapLogWriter:
             if self._closed:
                 raise McapLogError("write on a closed McapLogWriter")
             chans, seqs = self._channels, self._seq
-            items: list[tuple[int, int, bytes, int]] = []
+            w = self._writer
+            # message records and their index entries straight into the open chunk (one loop: every record)
+            ch, index, pack = w._chunk, w._index, _pack_msg_hdr
+            t0, t1 = (int(records[0][1]) * 1000,) * 2 if w.pending == 0 else (w._t0, w._t1)
             for topic, t_us, payload in records:
-                if isinstance(payload, bytes):
+                if type(payload) is bytes:
                     data = payload
                 else:
                     data = dumps(payload, default=default, option=opts)
@@ -402,8 +381,22 @@ class McapLogWriter:
                 if cid is None:
                     cid = self._channel(topic, orjson.loads(data) if isinstance(payload, bytes) else payload)
                 seq = seqs[cid] = seqs[cid] + 1
-                items.append((cid, int(t_us) * 1000, data, seq))
-            self._writer.add_messages(items, now)
+                log_time = int(t_us) * 1000
+                off = len(ch)
+                ch += pack(_OP_MESSAGE, 22 + len(data), cid, seq, log_time, now)
+                ch += data
+                idx = index.get(cid)
+                if idx is None:
+                    idx = index[cid] = []
+                idx += (log_time, off)
+                if log_time < t0:
+                    t0 = log_time
+                elif log_time > t1:
+                    t1 = log_time
+            w._t0, w._t1 = t0, t1
+            w.pending += len(records)
+            if len(ch) >= w._chunk_size and w.inline_overflow:
+                w.finalize_chunk()
             self.message_count += len(records)
             if self._pending == 0:
                 self._first_pending_ns = now
