@@ -328,9 +328,9 @@ class ControlRunner:
         built after the setpoint is out: in lockstep it is the grant)."""
         v = self.vehicle
         ts, tc = v.target_system or 1, v.target_component or 1
-        u: list[float] | None = None
+        u: list[float] = []
         thr = 0.0
-        if isinstance(cmd, ThrustTorques):  # the direct motor path first: the lockstep benchmark's
+        if isinstance(cmd, ThrustTorques):  # tested first: the direct motor path is the lockstep hot path
             u, controls = self.mapping.motors_controls(cmd.thrust_n, cmd.torque_frd_nm)
             v.send_args(mavlink.MAVLink_set_actuator_control_target_message, t_us, 0, ts, tc, controls)
         elif isinstance(cmd, PositionTarget):
@@ -371,9 +371,9 @@ class ControlRunner:
         self.last_setpoint_t_us = t_us
         if self.log is not None:
             rec: dict[str, Any]
-            if u is not None:
-                rec = {"t_us": t_us, "kind": "actuators", "thrust_n": float(cmd.thrust_n),  # type: ignore[attr-defined]
-                       "torque_frd_nm": _vec(cmd.torque_frd_nm), "u_norm": u}  # type: ignore[attr-defined]
+            if isinstance(cmd, ThrustTorques):
+                rec = {"t_us": t_us, "kind": "actuators", "thrust_n": float(cmd.thrust_n),
+                       "torque_frd_nm": _vec(cmd.torque_frd_nm), "u_norm": u}
             elif isinstance(cmd, PositionTarget):
                 rec = {"t_us": t_us, "kind": "position"}
                 if cmd.pos_ned_m is not None:
@@ -387,8 +387,9 @@ class ControlRunner:
                 rec = {"t_us": t_us, "kind": "attitude", "q_frd2ned": _vec(cmd.q_frd2ned),
                        "thrust_n": float(cmd.thrust_n), "thrust_norm": thr}
             else:
-                rec = {"t_us": t_us, "kind": "rates", "rates_frd_rad_s": _vec(cmd.rates_frd_rad_s),  # type: ignore[attr-defined]
-                       "thrust_n": float(cmd.thrust_n), "thrust_norm": thr}  # type: ignore[attr-defined]
+                assert isinstance(cmd, RatesThrust)
+                rec = {"t_us": t_us, "kind": "rates", "rates_frd_rad_s": _vec(cmd.rates_frd_rad_s),
+                       "thrust_n": float(cmd.thrust_n), "thrust_norm": thr}
             self._records.append(("/setpoint", t_us, rec))
         if self._wants_command:
             self._feed_command(t_us, cmd)

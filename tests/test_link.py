@@ -369,3 +369,8 @@ def test_lockstep_scanner_finds_the_same_messages_and_errors_as_the_plain_decode
         assert [m.to_dict() for m in got] == [m.to_dict() for m in want], trial
         assert all(type(m) is not LazyMessage for m in a + b if m.get_msgId() in full)
         assert (fast.rx_errors, fast.rx_messages) == (ref.rx_errors, ref.rx_messages), trial
+    # more frames in one datagram than the scanner's table holds: it grows, nothing is dropped
+    many = b"".join(tx.encode(mavlink.MAVLink_system_time_message(0, k)) for k in range(200))
+    rx = MavCodec()
+    _, later = rx.scan_lazy(many, frozenset())
+    assert [m.stamp_us() for m in later()] == [k * 1000 for k in range(200)] and rx.rx_errors == 0

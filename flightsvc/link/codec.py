@@ -141,8 +141,11 @@ class LazyMessage:
         """The pymavlink message (what the plain decoder gives for the same frame)."""
         m = self._msg
         if m is None:
+            global _DECODER
+            if _DECODER is None:
+                _DECODER = MavCodec()
             out: list[MAVLinkMessage] = []
-            MavCodec()._decode_frames(self._msgbuf, out, keep_tail=False)
+            _DECODER._decode_frames(self._msgbuf, out, keep_tail=False)
             m = self._msg = out[0]
         return m
 
@@ -179,6 +182,9 @@ class LazyMessage:
 
     def __repr__(self) -> str:
         return f"LazyMessage({self._lean.name})"
+
+
+_DECODER: MavCodec | None = None  # LazyMessage.decoded's (its frame was checked already: never fails)
 
 
 def lazy_record(msg: LazyMessage, t_us: int) -> dict[str, Any]:
@@ -247,7 +253,7 @@ class MavCodec:
         self._mav = mavlink.MAVLink(None, srcSystem=src_system, srcComponent=src_component)
         self._lean = LEAN if lean else {}
         self._lean_enc = LEAN_BY_CLASS if lean else {}
-        self._rows = np.zeros((64, 4), np.int64)  # scan_lazy's frame table (a datagram holds < 64 frames)
+        self._rows = np.zeros((64, 4), np.int64)  # scan_lazy's frame table (grows when a datagram holds more)
         self.rx_errors = 0
         self.rx_messages = 0
         self.tx_messages = 0
@@ -407,6 +413,9 @@ class MavCodec:
         buf = np.frombuffer(data, np.uint8)
         rows = self._rows
         r = _scan_frames(buf, _CRC_EXTRA, _KNOWN_ID, rows)
+        while r < 0:  # more frames than rows: a bigger table, scan again
+            rows = self._rows = np.zeros((2 * len(rows), 4), np.int64)
+            r = _scan_frames(buf, _CRC_EXTRA, _KNOWN_ID, rows)
         n = r % 1_000_000
         self.rx_errors += r // 1_000_000
         table = rows[:n].tolist()
@@ -455,7 +464,7 @@ def _scan_frames(buf: np.ndarray, crc_extra: np.ndarray, known: np.ndarray, rows
     """Every complete, CRC-valid frame of a datagram as a row ``(start, length, msgid, flags)`` (flags: 1 =
     MAVLink 2, 2 = signed), found by the plain decoder's rules (junk skipped to the next marker, a bad CRC or
     an unknown id resyncs one byte on, a truncated frame ends the datagram).  Returns
-    ``n_rows + 1_000_000 * n_errors`` (rows beyond ``len(rows)`` are dropped and counted as errors)."""
+    ``n_rows + 1_000_000 * n_errors``, or -1 when ``rows`` is too short for the frames (scan again with more)."""
     n = buf.shape[0]
     i = 0
     k = 0
@@ -502,14 +511,13 @@ def _scan_frames(buf: np.ndarray, crc_extra: np.ndarray, known: np.ndarray, rows
             errors += 1
             i += 1
             continue
-        if k < rows.shape[0]:
-            rows[k, 0] = i
-            rows[k, 1] = length
-            rows[k, 2] = msgid
-            rows[k, 3] = (1 if b == 0xFD else 0) | (2 if signed else 0)
-            k += 1
-        else:
-            errors += 1
+        if k == rows.shape[0]:
+            return -1
+        rows[k, 0] = i
+        rows[k, 1] = length
+        rows[k, 2] = msgid
+        rows[k, 3] = (1 if b == 0xFD else 0) | (2 if signed else 0)
+        k += 1
         i += length
     return k + 1_000_000 * errors
 
