@@ -283,3 +283,64 @@ def test_lockstep_fast_path_hands_every_message_to_taps_subscribers_and_the_log(
         assert len(got) > 100
         i = logged.index(got[0])
         assert logged[i:i + len(got)] == got
+
+
+class _AltitudeHoldController:
+    """A plug-in commanding attitude + thrust or body rates + thrust (level, PD on altitude): the service's
+    SET_ATTITUDE_TARGET paths, flown for real."""
+
+    name = "alt_hold"
+
+    def __init__(self, kind: str, mass_kg: float) -> None:
+        self.command_kind = kind
+        self.mass_kg = mass_kg
+
+    def reset(self, state, reference) -> None:
+        return None
+
+    def step(self, state, reference, dt_s):
+        import numpy as np
+
+        from firmware_profiles.frames import GRAVITY_M_S2
+        from flightsvc.control.base import AttitudeThrust, RatesThrust
+
+        dz = float(state.pos_ned_m[2] - reference.pos_ned_m[2])  # > 0: below the reference (NED)
+        thrust = self.mass_kg * (GRAVITY_M_S2 + 4.0 * dz + 2.5 * float(state.vel_ned_m_s[2]))
+        if self.command_kind == "attitude":
+            return AttitudeThrust(np.array([1.0, 0.0, 0.0, 0.0]), thrust)
+        w, x, y, _z = (float(v) for v in state.q_frd2ned)
+        return RatesThrust(np.array([-8.0 * w * x, -8.0 * w * y, 0.0]), thrust)  # ~ -4 * (roll, pitch)
+
+    def internals(self) -> dict:
+        return {}
+
+    def config(self) -> dict:
+        return {"kind": self.command_kind}
+
+
+@pytest.mark.parametrize("kind", ["attitude", "rates"])
+def test_attitude_and_rate_setpoints_hold_altitude(tmp_path: Path, kind: str) -> None:
+    """SET_ATTITUDE_TARGET from the runner (thrust in newtons through the thrust mapping): a level PD
+    altitude hold keeps the hover point within 0.1 m for 2 s, and the log has the setpoints of that kind."""
+    from firmware_profiles import load_profile
+
+    log = tmp_path / f"{kind}.mcap"
+
+    async def main() -> None:
+        ctrl = _AltitudeHoldController(kind, load_profile("crazyflie21").vehicle.mass_kg)
+        async with FlightService.simulate(profile="crazyflie21", log=log, seed=4) as svc:
+            await svc.takeoff(1.0)
+            z0 = svc.vehicle.position().pos_ned_m[2]
+            result = await svc.follow("hover:time_s=2", controller=ctrl)
+            assert result.completed and result.fallbacks == 0, result
+            z1 = svc.vehicle.position().pos_ned_m[2]
+            assert abs(z1 - z0) < 0.1, (z0, z1)
+            await svc.land()
+
+    asyncio.run(main())
+    sps = [orjson.loads(m.data) for m in read_raw(str(log)).messages if m.topic == "/setpoint"]
+    mine = [s for s in sps if s["kind"] == kind]
+    assert len(mine) >= 190
+    field = "q_frd2ned" if kind == "attitude" else "rates_frd_rad_s"
+    assert all(len(s[field]) == (4 if kind == "attitude" else 3) and s["thrust_n"] > 0
+               and 0.0 < s["thrust_norm"] < 1.0 for s in mine)
