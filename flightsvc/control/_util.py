@@ -37,6 +37,22 @@ def f64c(a: Any) -> np.ndarray:
     return np.ascontiguousarray(a, dtype=np.float64)
 
 
+def call_thrust_torque_entry(entry: Any, state: Any, reference: Any, dt_s: float, mem: np.ndarray,
+                             torque: np.ndarray) -> float:
+    """``entry(state..., reference..., dt_s, mem, torque)`` -> thrust (the pid/lqr/lqi fixed-signature step
+    kernels): the usual arguments (C-contiguous float64 vectors, float-like scalars) as they are, anything
+    else converted -- a TypeError is raised before the kernel runs, so nothing was updated."""
+    try:
+        return entry(state.pos_ned_m, state.vel_ned_m_s, state.q_frd2ned, state.rates_frd_rad_s,
+                     reference.pos_ned_m, reference.vel_ned_m_s, reference.acc_ned_m_s2,
+                     reference.yaw_rad, reference.yaw_rate_rad_s, dt_s, mem, torque)
+    except TypeError:
+        return entry(f64c(state.pos_ned_m), f64c(state.vel_ned_m_s), f64c(state.q_frd2ned),
+                     f64c(state.rates_frd_rad_s), f64c(reference.pos_ned_m), f64c(reference.vel_ned_m_s),
+                     f64c(reference.acc_ned_m_s2), float(reference.yaw_rad), float(reference.yaw_rate_rad_s),
+                     float(dt_s), mem, torque)
+
+
 F64 = "float64[::1]"
 """numba signature type of a C-contiguous float64 vector (the fixed-signature entry kernels' arrays)."""
 

@@ -47,7 +47,7 @@ from numba import njit
 
 from firmware_profiles.frames import GRAVITY_M_S2, flu_to_frd
 
-from ._util import F64, clip_keep_nan, f64c, jsonable
+from ._util import F64, call_thrust_torque_entry, clip_keep_nan, jsonable
 from .base import Reference, ThrustTorques, VehicleState
 from .model import (
     PAPER_VEHICLE,
@@ -295,16 +295,7 @@ class CascadedPid:
 
     def step(self, state: VehicleState, reference: Reference, dt_s: float) -> ThrustTorques:
         torque = np.empty(3)
-        try:  # the usual arguments (C-contiguous float64 vectors, float-like scalars) as they are
-            thrust = _pid_step_entry(state.pos_ned_m, state.vel_ned_m_s, state.q_frd2ned, state.rates_frd_rad_s,
-                                     reference.pos_ned_m, reference.vel_ned_m_s, reference.acc_ned_m_s2,
-                                     reference.yaw_rad, reference.yaw_rate_rad_s, dt_s, self._mem, torque)
-        except TypeError:  # anything else converted (raised before the kernel ran: nothing was updated)
-            thrust = _pid_step_entry(
-                f64c(state.pos_ned_m), f64c(state.vel_ned_m_s), f64c(state.q_frd2ned),
-                f64c(state.rates_frd_rad_s), f64c(reference.pos_ned_m), f64c(reference.vel_ned_m_s),
-                f64c(reference.acc_ned_m_s2), float(reference.yaw_rad), float(reference.yaw_rate_rad_s),
-                float(dt_s), self._mem, torque)
+        thrust = call_thrust_torque_entry(_pid_step_entry, state, reference, dt_s, self._mem, torque)
         self._stepped = True
         return ThrustTorques(thrust, torque)
 

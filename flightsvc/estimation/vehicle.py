@@ -35,14 +35,8 @@ class VehicleEstimator:
 
     def on_pose(self, t_us: int, pos_ned_m: np.ndarray, q_frd2ned: np.ndarray,
                 vel_ned_m_s: np.ndarray | None = None, rates_frd_rad_s: np.ndarray | None = None) -> None:
-        if not finite(pos_ned_m, q_frd2ned, vel_ned_m_s, rates_frd_rad_s):
-            self._n_rej += 1
-            return
-        t_us = int(t_us)
-        if t_us > self._now_us:
-            self._now_us = t_us
-        if t_us < self._last_t_us:
-            self._n_late += 1
+        t_us = self._accept(t_us, finite(pos_ned_m, q_frd2ned, vel_ned_m_s, rates_frd_rad_s))
+        if t_us < 0:
             return
         prev = self._state
         vel = np.array(vel_ned_m_s, float) if vel_ned_m_s is not None else (
@@ -56,18 +50,26 @@ class VehicleEstimator:
         self._last_t_us = t_us
         self._n_pose += 1
 
-    def on_pose_values(self, t_us: int, values: tuple[float, ...]) -> None:
-        """:meth:`on_pose` for plain floats (the runner's lockstep hot path: the values as unpacked from
-        LOCAL_POSITION_NED / ATTITUDE_QUATERNION): ``values`` = pos_ned_m (3), vel_ned_m_s (3), q_frd2ned (4),
-        rates_frd_rad_s (3).  The same state; its arrays are views of one new array (never changed after)."""
-        if not _isfinite(sum(values)):  # NaN or inf somewhere (a sum of float32-range values cannot overflow)
+    def _accept(self, t_us: int, finite_values: bool) -> int:
+        """The pose's time if it is used, else -1 (non-finite: rejected; older than the last: late)."""
+        if not finite_values:
             self._n_rej += 1
-            return
+            return -1
         t_us = int(t_us)
         if t_us > self._now_us:
             self._now_us = t_us
         if t_us < self._last_t_us:
             self._n_late += 1
+            return -1
+        return t_us
+
+    def on_pose_values(self, t_us: int, values: tuple[float, ...]) -> None:
+        """:meth:`on_pose` for plain floats (the runner's lockstep hot path: the values as unpacked from
+        LOCAL_POSITION_NED / ATTITUDE_QUATERNION): ``values`` = pos_ned_m (3), vel_ned_m_s (3), q_frd2ned (4),
+        rates_frd_rad_s (3).  The same state; its arrays are views of one new array (never changed after)."""
+        # NaN or inf somewhere makes the sum non-finite (a sum of float32-range values cannot overflow)
+        t_us = self._accept(t_us, _isfinite(sum(values)))
+        if t_us < 0:
             return
         a = np.array(values + _ZERO3)
         self._state = make_state(t_us, a[0:3], a[3:6], a[6:10], a[10:13], a[13:16])
