@@ -194,3 +194,29 @@ def test_fast_sample_construction_is_a_sample() -> None:
 
     s = _tuple_new(Sample, ("m", 5, 1.5))
     assert type(s) is Sample and s == Sample("m", 5, 1.5) and (s.msg, s.t_us, s.rx_monotonic_s) == ("m", 5, 1.5)
+
+
+def test_a_tap_with_names_sees_only_those_messages_lazy_or_not() -> None:
+    """add_tap(names=...): the control runner's feed skips the rest, for pymavlink messages and for the
+    lockstep path's LazyMessages alike; the cache and an unfiltered tap still get everything."""
+    from flightsvc.link import MavCodec
+
+    tx = MavCodec(1, 1)
+    data = (tx.encode(mavlink.MAVLink_attitude_message(10, 0.1, 0.2, 0.3, 0.0, 0.0, 0.0))
+            + tx.encode(mavlink.MAVLink_local_position_ned_message(10, 1.0, -2.0, -3.0, 0.1, 0.2, 0.3)))
+    v = VehicleSession("udpout://127.0.0.1:9", target_system=1)
+    v.target_system = 1  # as after discovery
+    some: list[str] = []
+    every: list[str] = []
+    v.add_tap(lambda m, t: some.append(m.get_type()), names={"LOCAL_POSITION_NED"})
+    v.add_tap(lambda m, t: every.append(m.get_type()))
+    with pytest.raises(ValueError):
+        v.add_tap(lambda m, t: None, after_frame=True, names={"ATTITUDE"})
+    plain = MavCodec().decode_datagram(data)
+    _, later = MavCodec().scan_lazy(data, frozenset())
+    for msgs in (plain, later()):
+        for m in msgs:
+            v._on_message(m)
+    assert some == ["LOCAL_POSITION_NED"] * 2
+    assert every == ["ATTITUDE", "LOCAL_POSITION_NED"] * 2
+    assert v.cache["ATTITUDE"].msg.roll == pytest.approx(0.1) and v.cache["LOCAL_POSITION_NED"].t_us == 10_000
