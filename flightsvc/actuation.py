@@ -27,6 +27,7 @@ from numba import njit
 
 from firmware_profiles.allocation import allocate_kernel, allocation_pinv
 from firmware_profiles.schema import CommandCurve, Profile
+from flightsvc.control._util import clip_keep_nan
 
 
 class _Curve(Protocol):
@@ -83,16 +84,6 @@ def _interp_one(x: float, xp: np.ndarray, fp: np.ndarray) -> float:
 
 
 @njit(cache=True)
-def _clip_nan(x: float, lo: float, hi: float) -> float:
-    """``np.clip`` / ``np.minimum(np.maximum(x, lo), hi)`` for one value: NaN passes through."""
-    if x < lo:
-        return lo
-    if x > hi:
-        return hi
-    return x
-
-
-@njit(cache=True)
 def _poly_one(x: float, coeffs: np.ndarray, raw_min: float, raw_max: float) -> float:
     """``Calibration.u_for_thrust`` for one value: numpy's ``polyval`` (Horner from ``c[-1] + x * 0``),
     clipped to the raw range, normalized, clipped to [0, 1], 0 at or below zero thrust."""
@@ -100,8 +91,8 @@ def _poly_one(x: float, coeffs: np.ndarray, raw_min: float, raw_max: float) -> f
     c0 = coeffs[k - 1] + x * 0.0
     for i in range(2, k + 1):
         c0 = coeffs[k - i] + c0 * x
-    raw = _clip_nan(c0, raw_min, raw_max)
-    u = _clip_nan((raw - raw_min) / (raw_max - raw_min), 0.0, 1.0)
+    raw = clip_keep_nan(c0, raw_min, raw_max)
+    u = clip_keep_nan((raw - raw_min) / (raw_max - raw_min), 0.0, 1.0)
     if x <= 0.0:
         return 0.0
     return u
@@ -115,7 +106,7 @@ def _motor_u_one(x: float, curve_a: np.ndarray, curve_b: np.ndarray, kind: float
         u = _interp_one(x, curve_a, curve_b)
     else:
         u = _poly_one(x, curve_a, curve_b[0], curve_b[1])
-    return _clip_nan(u, 0.0, 1.0)
+    return clip_keep_nan(u, 0.0, 1.0)
 
 
 @njit(f"int64({_F2}, float64, {_F}, {_F}, {_F}, {_F}, {_F})", cache=True)
@@ -158,7 +149,7 @@ def _thrust_normalized_kernel(collective_thrust_n: float, curve_a: np.ndarray, c
     u = _motor_u_one(t / params[_P_N], curve_a, curve_b, params[_P_KIND])
     if params[_P_U16] != 0.0:
         lo = params[_P_RAW_MIN]
-        return (lo + _clip_nan(u, 0.0, 1.0) * (params[_P_RAW_MAX] - lo)) / 65535.0
+        return (lo + clip_keep_nan(u, 0.0, 1.0) * (params[_P_RAW_MAX] - lo)) / 65535.0
     return u
 
 

@@ -408,7 +408,6 @@ class VehicleSession:
         if self.link is None:
             return
         self.link.priority = None if msg_ids is None else frozenset(msg_ids) | _SESSION_MSG_IDS
-        self.link.lazy = msg_ids is not None
         self.link.full = _SESSION_MSG_IDS - {mavlink.MAVLINK_MSG_ID_SYSTEM_TIME}
 
     def set_drain(self, on: bool, *, frames: int = 16, spin_s: float | None = None) -> None:

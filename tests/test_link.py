@@ -227,10 +227,9 @@ def test_priority_decoding_defers_other_messages_but_loses_none() -> None:
         rx = MavCodec()
         plain = MavCodec().decode_datagram(data)
         hot = frozenset((mavlink.MAVLINK_MSG_ID_LOCAL_POSITION_NED, mavlink.MAVLINK_MSG_ID_SYSTEM_TIME))
-        spans: list[tuple[int, int]] = []
-        first = rx.decode_datagram(data, hot, spans)
+        first, rest = rx.scan_lazy(data, hot)
         assert [m.get_type() for m in first] == ["LOCAL_POSITION_NED", "SYSTEM_TIME"]
-        later = rx.decode_spans(data, spans)
+        later = rest()
         assert len(later) == n_cold
         got = {m.get_type(): m.to_dict() for m in first + later}
         assert got == {m.get_type(): m.to_dict() for m in plain}

@@ -237,11 +237,13 @@ def test_lockstep_fast_path_hands_every_message_to_taps_subscribers_and_the_log(
     import gc
 
     from flightsvc.link.codec import LazyMessage
+    from flightsvc.offboard import GC_GEN0_THRESHOLD
 
     log = tmp_path / "fast.mcap"
     seen: list[tuple[int, float]] = []
     kinds: set[str] = set()
     checks: list[bool] = []  # (a tap must not raise: the receive path would swallow it)
+    gen0: set[int] = set()  # the GC's young-generation threshold seen during the flight
     sub: list[tuple[int, float]] = []
 
     async def main() -> None:
@@ -253,6 +255,7 @@ def test_lockstep_fast_path_hands_every_message_to_taps_subscribers_and_the_log(
             def tap(msg: object, t_us: int | None) -> None:
                 if msg.get_type() == "ATTITUDE":  # type: ignore[attr-defined]
                     kinds.add(type(msg).__name__)
+                    gen0.add(gc.get_threshold()[0])
                     if type(msg) is LazyMessage:  # the cache holds it; it reads as the decoded message
                         checks.append(v.cache["ATTITUDE"].msg is msg and msg.decoded().roll == msg.roll
                                       and msg.decoded().to_dict() == msg.to_dict())
@@ -276,6 +279,7 @@ def test_lockstep_fast_path_hands_every_message_to_taps_subscribers_and_the_log(
 
     asyncio.run(main())
     assert "LazyMessage" in kinds and len(checks) > 50 and all(checks)  # the fast path was taken
+    assert GC_GEN0_THRESHOLD in gen0  # raised while the trajectory is flown (and restored after, above)
     raw = read_raw(str(log))
     logged = [(d["t_us"], d["roll"]) for d in (orjson.loads(m.data) for m in raw.messages
                                                if m.topic == "/mavlink/ATTITUDE")]

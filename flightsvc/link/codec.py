@@ -294,12 +294,9 @@ class MavCodec:
             return self.encode(cls(*args))
         return self._frame(sp, sp.args(*args))
 
-    def _decode_frames(self, data: bytes | bytearray, out: list[MAVLinkMessage], *, keep_tail: bool,
-                       hot: frozenset[int] | None = None, defer: list[tuple[int, int]] | None = None) -> int:
+    def _decode_frames(self, data: bytes | bytearray, out: list[MAVLinkMessage], *, keep_tail: bool) -> int:
         """Decode every complete frame in ``data``; returns the index where an incomplete tail starts
-        (``len(data)`` if none, or if ``keep_tail`` is false).  With ``hot`` and ``defer``: a complete frame
-        whose message id is not in ``hot`` is not decoded but its ``(start, length)`` appended to ``defer``
-        (for :meth:`decode_spans`; its CRC is checked then)."""
+        (``len(data)`` if none, or if ``keep_tail`` is false)."""
         n = len(data)
         i = 0
         decode = self._mav.decode
@@ -330,10 +327,6 @@ class MavCodec:
                 msgid = data[i + 7] | (data[i + 8] << 8) | (data[i + 9] << 16)
             else:
                 msgid = data[i + 5]
-            if hot is not None and msgid not in hot and defer is not None:
-                defer.append((i, length))
-                i += length
-                continue
             sp = lean.get(msgid)
             if sp is not None:
                 if mv is None:
@@ -386,21 +379,10 @@ class MavCodec:
             i += length
         return n
 
-    def decode_datagram(self, data: bytes | bytearray, hot: frozenset[int] | None = None,
-                        defer: list[tuple[int, int]] | None = None) -> list[MAVLinkMessage]:
-        """All valid frames in one datagram (no state carried to the next one).  With ``hot`` and
-        ``defer``, only the messages whose ids are in ``hot``; the others' frame spans go to ``defer``
-        for :meth:`decode_spans` (the lockstep runner decodes what the control step needs first)."""
+    def decode_datagram(self, data: bytes | bytearray) -> list[MAVLinkMessage]:
+        """All valid frames in one datagram (no state carried to the next one)."""
         out: list[MAVLinkMessage] = []
-        self._decode_frames(data, out, keep_tail=False, hot=hot, defer=defer)
-        return out
-
-    def decode_spans(self, data: bytes | bytearray, spans: list[tuple[int, int]]) -> list[MAVLinkMessage]:
-        """The messages of the frames ``decode_datagram`` deferred (same checks, same result as decoding
-        them in the first pass); a frame that fails its CRC here is dropped and counted."""
-        out: list[MAVLinkMessage] = []
-        for i, length in spans:
-            self._decode_frames(data[i:i + length], out, keep_tail=False)
+        self._decode_frames(data, out, keep_tail=False)
         return out
 
     def scan_lazy(self, data: bytes, first: frozenset[int], full: frozenset[int] | None = None

@@ -36,11 +36,10 @@ class Link:
         self._batch_done: BatchDone | None = None
         self.closed = True
         self.priority: frozenset[int] | None = None
-        """Message ids delivered first (UDP): when set, the other messages of a datagram are decoded and
-        delivered after these, still before ``batch_done`` (see :meth:`VehicleSession.set_priority`)."""
-        self.lazy = False
-        """With ``priority``: deliver messages as :class:`~flightsvc.link.codec.LazyMessage` (decoded when
-        read), except those in ``full``."""
+        """The lockstep path (UDP, :meth:`VehicleSession.set_priority`): when set, each datagram goes through
+        :meth:`MavCodec.scan_lazy` -- these ids are delivered first, the others after them, still before
+        ``batch_done`` -- as :class:`~flightsvc.link.codec.LazyMessage` (decoded when read), except the ids
+        in ``full``, decoded whole."""
         self.full: frozenset[int] | None = None
 
     def set_receiver(self, receiver: Receiver | None, batch_done: BatchDone | None = None) -> None:
@@ -181,15 +180,8 @@ class UdpLink(Link):
             if msgs:
                 self._deliver(msgs)
             return
-        codec = self.codec
-        if self.lazy:
-            msgs, later = codec.scan_lazy(data, hot, self.full)
-            self._deliver(msgs, later)
-            return
-        spans: list[tuple[int, int]] = []
-        msgs = codec.decode_datagram(data, hot, spans)
-        if msgs or spans:
-            self._deliver(msgs, (lambda: codec.decode_spans(data, spans)) if spans else None)
+        msgs, later = self.codec.scan_lazy(data, hot, self.full)
+        self._deliver(msgs, later)
 
     def send_bytes(self, data: bytes) -> None:
         if self._transport is None or self.peer is None:
