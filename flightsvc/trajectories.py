@@ -32,20 +32,21 @@ from __future__ import annotations
 import dataclasses
 import math
 from collections.abc import Callable, Mapping
-from dataclasses import dataclass
 from typing import Any
 
 import numpy as np
 
 from firmware_profiles.frames import R_enu2ned, wrap_pi
+from firmware_profiles.specs import Param, PluginInfo, Registry, RegistryView, SpecError
+from firmware_profiles.specs import parse_spec as parse_spec_text
 
 from .control.base import Reference
 
-__all__ = ["TRAJECTORIES", "Trajectory", "TrajectoryError", "list_trajectories", "make_trajectory",
-           "parse_spec"]
+__all__ = ["TRAJECTORIES", "TRAJECTORY_REGISTRY", "Trajectory", "TrajectoryError", "list_trajectories",
+           "make_trajectory", "parse_spec", "trajectory_params"]
 
 
-class TrajectoryError(ValueError):
+class TrajectoryError(SpecError):
     """Bad trajectory spec (unknown name or key, bad value); the message says which and what is valid."""
 
 
@@ -215,129 +216,116 @@ def _cbf_helix(radius_m: float, omega_rad_s: float, climb_m_s: float) -> tuple[C
 
 
 # --------------------------------------------------------------------------------------------- registry
-@dataclass(frozen=True)
-class _Def:
-    doc: str
-    defaults: Mapping[str, Any]
-    build: Callable[[Mapping[str, Any]], tuple[CurveFn | None, YawFn | None, float]]
-    """params -> (curve or None for hover, yaw or None, curve time s)."""
+# A trajectory plug-in's factory is ``build(params) -> (curve or None for hover, yaw or None, curve time s)``
+# (curves as above); its declared parameters come on top of the common ones (ramp_s, duration_s).
+TRAJECTORY_REGISTRY = Registry("trajectory", "flightsvc.trajectories")
 
-
-_COMMON = {"ramp_s": 3.0, "duration_s": None}
-_POSITIVE = {"radius_m", "a_m", "period_s", "time_s", "laps", "amp_m", "duration_s", "omega_rad_s"}
+_COMMON = (
+    Param("ramp_s", float, 3.0, "s", "speed ramp at each end (quintic time warp)", low=0.0, low_inclusive=True),
+    Param("duration_s", float, None, "s", "total time (default: curve time + ramp_s)", optional=True, low=0.0),
+)
+_KEYS: dict[str, tuple[str, str]] = {
+    "time_s": ("s", "curve time"), "altitude_m": ("m", "blend to this altitude above the origin"),
+    "radius_m": ("m", "radius"), "period_s": ("s", "one turn"), "climb_m_s": ("m/s", "climb rate"),
+    "laps": ("", "turns flown"), "north_m": ("m", "north travel"), "east_m": ("m", "east travel"),
+    "up_m": ("m", "climb"), "k": ("", "rose parameter"), "z_amp_m": ("m", "z amplitude"),
+    "z_cycles": ("", "z periods per curve period"), "omega_rad_s": ("rad/s", "angular rate"),
+    "paper_yaw": ("", "fly the paper's yaw"), "amp_m": ("m", "petal amplitude A"), "petals": ("", "petals p"),
+    "a_m": ("m", "width"),
+}
+_POSITIVE = {"radius_m", "a_m", "period_s", "time_s", "laps", "amp_m", "omega_rad_s", "altitude_m"}
 _INTEGER = {"k", "petals"}
-_BOOL = {"paper_yaw"}
+
+
+def trajectory_params(defaults: Mapping[str, Any]) -> tuple[Param, ...]:
+    """Declared parameters from ``{key: default}`` (type from the default, unit/help from the key)."""
+    out = []
+    for key, d in defaults.items():
+        unit, text = _KEYS.get(key, ("", ""))
+        typ = bool if isinstance(d, bool) else int if key in _INTEGER else float
+        low = 0.0 if key in _POSITIVE or key in _INTEGER else None
+        if key == "ramp_s":
+            out.append(dataclasses.replace(_COMMON[0], default=d))
+            continue
+        out.append(Param(key, typ, d, unit, text, optional=d is None, low=low))
+    return tuple(out)
+
+
+def _register(name: str, summary: str, defaults: Mapping[str, Any],
+              build: Callable[[Mapping[str, Any]], tuple[CurveFn | None, YawFn | None, float]]) -> None:
+    TRAJECTORY_REGISTRY.register(name, build, params=trajectory_params(defaults), summary=summary)
 
 
 def _w(period_s: float) -> float:
     return 2.0 * math.pi / period_s
 
 
-TRAJECTORIES: dict[str, _Def] = {
-    "hover": _Def("hold the hover point (optionally move to altitude_m)",
-                  {"time_s": 10.0, "altitude_m": None, "ramp_s": 0.0},
-                  lambda p: (None, None, p["time_s"])),
-    "line": _Def("comparison paper's 3D line: a straight climb-and-translate over time_s",
-                 {"north_m": 3.0, "east_m": 2.0, "up_m": 1.0, "time_s": 10.0},
-                 lambda p: (_line((p["east_m"], p["north_m"], p["up_m"]), p["time_s"]), None, p["time_s"])),
-    "spiral": _Def("comparison paper's upwards spiral (helix radius_m, one turn per period_s, climbing)",
-                   {"radius_m": 2.0, "period_s": 15.0, "climb_m_s": 0.1, "time_s": 30.0},
-                   lambda p: (_helix(p["radius_m"], _w(p["period_s"]), p["climb_m_s"]), None, p["time_s"])),
-    "rose": _Def("comparison paper's rose petal curve r = R cos(k theta) (2k petals for even k) in one period, "
-                 "with sinusoidal z",
-                 {"radius_m": 2.0, "k": 2, "period_s": 30.0, "z_amp_m": 0.5, "z_cycles": 2.0},
-                 lambda p: (_rose(p["radius_m"], p["k"], p["period_s"], p["z_amp_m"], p["z_cycles"]), None,
-                            p["period_s"] * (1.0 if p["k"] % 2 == 0 else 0.5))),
-    "ssa_spiral": _Def("SSA-MPC-SMC paper's spiral x = 20 sin(0.2t), y = 20 - 20 cos(0.2t), z = t, psi = 0.2t",
-                       {"radius_m": 20.0, "omega_rad_s": 0.2, "climb_m_s": 1.0, "time_s": 70.0,
-                        "paper_yaw": True, "ramp_s": 6.0},
-                       lambda p: (*_ssa_spiral(p["radius_m"], p["omega_rad_s"], p["climb_m_s"]), p["time_s"])),
-    "cbf_helix": _Def("CBF paper's helix p = [2 cos t + 1, 2 sin t + 1, 0.2 t + 0.1], psi = sin(cos 0.5t)",
-                      {"radius_m": 2.0, "omega_rad_s": 1.0, "climb_m_s": 0.2, "time_s": 20.0,
-                       "paper_yaw": True, "ramp_s": 4.0},
-                      lambda p: (*_cbf_helix(p["radius_m"], p["omega_rad_s"], p["climb_m_s"]), p["time_s"])),
-    "flower": _Def("ESO paper eq. 73 four-petal flower, r = 0.3 (1 - cos 0.08 pi t), angle 0.02 pi t",
-                   {"amp_m": 0.3, "period_s": 100.0, "petals": 4},
-                   lambda p: (_flower(p["amp_m"], p["period_s"], p["petals"]), None, p["period_s"])),
-    "eso_circle": _Def("ESO paper's circle of diameter 0.12 m (period not given in the paper: chosen 10 s)",
-                       {"radius_m": 0.06, "period_s": 10.0, "laps": 2.0},
-                       lambda p: (_helix(p["radius_m"], _w(p["period_s"]), 0.0), None,
-                                  p["laps"] * p["period_s"])),
-    "circle": _Def("horizontal circle (defaults sized for the Crazyflie)",
-                   {"radius_m": 0.5, "period_s": 8.0, "laps": 2.0, "altitude_m": None},
-                   lambda p: (_helix(p["radius_m"], _w(p["period_s"]), 0.0), None, p["laps"] * p["period_s"])),
-    "helix": _Def("climbing circle (defaults sized for the Crazyflie)",
-                  {"radius_m": 0.5, "period_s": 8.0, "climb_m_s": 0.05, "laps": 2.0, "altitude_m": None},
-                  lambda p: (_helix(p["radius_m"], _w(p["period_s"]), p["climb_m_s"]), None,
-                             p["laps"] * p["period_s"])),
-    "lemniscate": _Def("figure eight (lemniscate of Gerono, a_m wide; defaults sized for the Crazyflie)",
-                       {"a_m": 0.5, "period_s": 10.0, "laps": 2.0, "altitude_m": None},
-                       lambda p: (_lemniscate(p["a_m"], p["period_s"]), None, p["laps"] * p["period_s"])),
-}
+_register("hover", "hold the hover point (optionally move to altitude_m)",
+          {"time_s": 10.0, "altitude_m": None, "ramp_s": 0.0},
+          lambda p: (None, None, p["time_s"]))
+_register("line", "comparison paper's 3D line: a straight climb-and-translate over time_s",
+          {"north_m": 3.0, "east_m": 2.0, "up_m": 1.0, "time_s": 10.0},
+          lambda p: (_line((p["east_m"], p["north_m"], p["up_m"]), p["time_s"]), None, p["time_s"]))
+_register("spiral", "comparison paper's upwards spiral (helix radius_m, one turn per period_s, climbing)",
+          {"radius_m": 2.0, "period_s": 15.0, "climb_m_s": 0.1, "time_s": 30.0},
+          lambda p: (_helix(p["radius_m"], _w(p["period_s"]), p["climb_m_s"]), None, p["time_s"]))
+_register("rose", "comparison paper's rose petal curve r = R cos(k theta) (2k petals for even k) in one period, "
+          "with sinusoidal z",
+          {"radius_m": 2.0, "k": 2, "period_s": 30.0, "z_amp_m": 0.5, "z_cycles": 2.0},
+          lambda p: (_rose(p["radius_m"], p["k"], p["period_s"], p["z_amp_m"], p["z_cycles"]), None,
+                     p["period_s"] * (1.0 if p["k"] % 2 == 0 else 0.5)))
+_register("ssa_spiral", "SSA-MPC-SMC paper's spiral x = 20 sin(0.2t), y = 20 - 20 cos(0.2t), z = t, psi = 0.2t",
+          {"radius_m": 20.0, "omega_rad_s": 0.2, "climb_m_s": 1.0, "time_s": 70.0, "paper_yaw": True,
+           "ramp_s": 6.0},
+          lambda p: (*_ssa_spiral(p["radius_m"], p["omega_rad_s"], p["climb_m_s"]), p["time_s"]))
+_register("cbf_helix", "CBF paper's helix p = [2 cos t + 1, 2 sin t + 1, 0.2 t + 0.1], psi = sin(cos 0.5t)",
+          {"radius_m": 2.0, "omega_rad_s": 1.0, "climb_m_s": 0.2, "time_s": 20.0, "paper_yaw": True,
+           "ramp_s": 4.0},
+          lambda p: (*_cbf_helix(p["radius_m"], p["omega_rad_s"], p["climb_m_s"]), p["time_s"]))
+_register("flower", "ESO paper eq. 73 four-petal flower, r = 0.3 (1 - cos 0.08 pi t), angle 0.02 pi t",
+          {"amp_m": 0.3, "period_s": 100.0, "petals": 4},
+          lambda p: (_flower(p["amp_m"], p["period_s"], p["petals"]), None, p["period_s"]))
+_register("eso_circle", "ESO paper's circle of diameter 0.12 m (period not given in the paper: chosen 10 s)",
+          {"radius_m": 0.06, "period_s": 10.0, "laps": 2.0},
+          lambda p: (_helix(p["radius_m"], _w(p["period_s"]), 0.0), None, p["laps"] * p["period_s"]))
+_register("circle", "horizontal circle (defaults sized for the Crazyflie)",
+          {"radius_m": 0.5, "period_s": 8.0, "laps": 2.0, "altitude_m": None},
+          lambda p: (_helix(p["radius_m"], _w(p["period_s"]), 0.0), None, p["laps"] * p["period_s"]))
+_register("helix", "climbing circle (defaults sized for the Crazyflie)",
+          {"radius_m": 0.5, "period_s": 8.0, "climb_m_s": 0.05, "laps": 2.0, "altitude_m": None},
+          lambda p: (_helix(p["radius_m"], _w(p["period_s"]), p["climb_m_s"]), None, p["laps"] * p["period_s"]))
+_register("lemniscate", "figure eight (lemniscate of Gerono, a_m wide; defaults sized for the Crazyflie)",
+          {"a_m": 0.5, "period_s": 10.0, "laps": 2.0, "altitude_m": None},
+          lambda p: (_lemniscate(p["a_m"], p["period_s"]), None, p["laps"] * p["period_s"]))
+
+TRAJECTORIES = RegistryView(TRAJECTORY_REGISTRY)
+"""name -> PluginInfo of every listed trajectory (built-in and entry points)."""
+
+
+def all_params(info: PluginInfo) -> tuple[Param, ...]:
+    """A trajectory's parameters: the common ones (in front, overridden by a declaration of the same key),
+    then its own."""
+    own = info.param_map()
+    return tuple(own.get(c.name, c) for c in _COMMON) + tuple(p for p in info.params if p.name not in
+                                                               {c.name for c in _COMMON})
 
 
 def list_trajectories() -> dict[str, dict[str, Any]]:
     """name -> {"doc": ..., "keys": {key: default}} (for CLI help)."""
-    return {n: {"doc": d.doc, "keys": {**_COMMON, **d.defaults}} for n, d in TRAJECTORIES.items()}
-
-
-def _parse_value(name: str, key: str, raw: str) -> Any:
-    raw = raw.strip()
-    if key in _BOOL:
-        low = raw.lower()
-        if low in ("1", "true", "yes", "on"):
-            return True
-        if low in ("0", "false", "no", "off"):
-            return False
-        raise TrajectoryError(f"trajectory {name!r}: {key}={raw!r} is not a boolean (true/false)")
-    if raw.lower() in ("none", "") and key in ("altitude_m", "duration_s"):
-        return None
-    try:
-        v = float(raw)
-    except ValueError:
-        raise TrajectoryError(f"trajectory {name!r}: {key}={raw!r} is not a number") from None
-    if not math.isfinite(v):
-        raise TrajectoryError(f"trajectory {name!r}: {key}={raw!r} must be finite")
-    if key in _INTEGER:
-        if v != int(v) or v < 1:
-            raise TrajectoryError(f"trajectory {name!r}: {key}={raw!r} must be a positive integer")
-        return int(v)
-    return v
-
-
-def _validate(name: str, p: dict[str, Any]) -> None:
-    for k, v in p.items():
-        if v is None or isinstance(v, bool):
-            continue
-        if k in _POSITIVE and not v > 0.0:
-            raise TrajectoryError(f"trajectory {name!r}: {k}={v} must be > 0")
-        if k == "ramp_s" and v < 0.0:
-            raise TrajectoryError(f"trajectory {name!r}: ramp_s={v} must be >= 0")
-        if k == "altitude_m" and not v > 0.0:
-            raise TrajectoryError(f"trajectory {name!r}: altitude_m={v} must be > 0 (above the origin)")
+    return {i.name: {"doc": i.summary, "keys": {p.name: p.default for p in all_params(i)}}
+            for i in TRAJECTORY_REGISTRY.infos()}
 
 
 def parse_spec(spec: str) -> tuple[str, dict[str, Any]]:
     """``"NAME:k=v,..."`` -> (name, full parameter dict with defaults); raises :class:`TrajectoryError`."""
-    if not isinstance(spec, str) or not spec.strip():
-        raise TrajectoryError(f"empty trajectory spec {spec!r}; known: {', '.join(TRAJECTORIES)}")
-    name, _, rest = spec.strip().partition(":")
-    name = name.strip()
-    if name not in TRAJECTORIES:
-        raise TrajectoryError(f"unknown trajectory {name!r} (known: {', '.join(TRAJECTORIES)})")
-    d = TRAJECTORIES[name]
-    params: dict[str, Any] = {**_COMMON, **d.defaults}
-    if rest.strip():
-        for item in rest.split(","):
-            key, eq, raw = item.partition("=")
-            key = key.strip()
-            if not eq or not key:
-                raise TrajectoryError(f"trajectory {name!r}: {item!r} is not key=value")
-            if key not in params:
-                raise TrajectoryError(f"trajectory {name!r}: unknown key {key!r} "
-                                      f"(valid: {', '.join(sorted(params))})")
-            params[key] = _parse_value(name, key, raw)
-    _validate(name, params)
+    try:
+        name, raw = parse_spec_text(spec, "trajectory")
+        info = TRAJECTORY_REGISTRY.get(name)
+        full = PluginInfo(info.kind, name, info.factory, all_params(info))
+        params: dict[str, Any] = full.defaults()
+        params.update(full.parse_params(raw))
+    except SpecError as e:
+        raise TrajectoryError(str(e)) from None
     return name, params
 
 
@@ -349,8 +337,7 @@ class Trajectory:
                  duration_s: float | None = None) -> None:
         self.name = name
         p = dict(params)
-        d = TRAJECTORIES[name]
-        curve, yaw, curve_time_s = d.build(p)
+        curve, yaw, curve_time_s = TRAJECTORY_REGISTRY.get(name).factory(p)
         if yaw is not None and not p.get("paper_yaw", True):
             yaw = None
         self._curve = curve

@@ -182,11 +182,11 @@ def test_cbf_in_plant_produces_the_papers_accelerations():
 def test_registry_errors_are_clear():
     with pytest.raises(DisturbanceError, match=r"unknown disturbance 'gale'.*paper_wind"):
         make_disturbance("gale")
-    with pytest.raises(DisturbanceError, match=r"paper_wind: unknown parameter.*speed.*mean_m_s"):
+    with pytest.raises(DisturbanceError, match=r"paper_wind'?: unknown key 'speed'.*mean_m_s"):
         make_disturbance("paper_wind:speed=3")
-    with pytest.raises(DisturbanceError, match="seed='x': expected int"):
+    with pytest.raises(DisturbanceError, match="seed='x' is not an integer"):
         make_disturbance("paper_wind:seed=x")
-    with pytest.raises(DisturbanceError, match="expected key=value"):
+    with pytest.raises(DisturbanceError, match="is not key=value"):
         make_disturbance("paper_wind:seed")
     with pytest.raises(DisturbanceError, match="needs the plant's mass_kg"):
         make_disturbance("cbf")

@@ -32,9 +32,12 @@ import numpy as np
 from numba import njit
 
 from firmware_profiles.frames import enu_to_ned, flu_to_frd
+from firmware_profiles.specs import Registry, RegistryView, SpecError, params_from_signature
+from firmware_profiles.specs import parse_spec as parse_spec_text
 
 __all__ = [
     "DISTURBANCES",
+    "DISTURBANCE_REGISTRY",
     "CbfDisturbance",
     "ConstantWind",
     "Disturbance",
@@ -52,7 +55,7 @@ __all__ = [
 AIR_DENSITY_KG_M3 = 1.225
 
 
-class DisturbanceError(ValueError):
+class DisturbanceError(SpecError):
     """Bad disturbance name, key or value."""
 
 
@@ -456,55 +459,32 @@ class ForceSine:
         return np.outer(s, self.amp_ned_n), z, z.copy()
 
 
-DISTURBANCES: dict[str, type] = {
-    "none": NoDisturbance,
-    "paper_wind": PaperWind,
-    "ssa_schedule": SsaSchedule,
-    "cbf": CbfDisturbance,
-    "constant_wind": ConstantWind,
-    "force_step": ForceStep,
-    "force_sine": ForceSine,
-}
-"""Registered disturbances by name."""
-
+DISTURBANCE_REGISTRY = Registry("disturbance", "flightsvc.disturbances")
+"""Registered disturbances: a class per name; its keyword parameters (read off its constructor, the plant's
+``mass_kg`` / ``inertia_kg_m2`` excepted: the registry passes those) are its spec keys."""
 _CONTEXT_KEYS = ("mass_kg", "inertia_kg_m2")
+
+for _cls in (NoDisturbance, PaperWind, SsaSchedule, CbfDisturbance, ConstantWind, ForceStep, ForceSine):
+    DISTURBANCE_REGISTRY.register(_cls.name, _cls, params=params_from_signature(_cls.__init__, _CONTEXT_KEYS),
+                                  summary=(_cls.__doc__ or "").strip().splitlines()[0])
+
+DISTURBANCES = RegistryView(DISTURBANCE_REGISTRY, lambda info: info.factory)
+"""Registered disturbances by name (name -> class)."""
 
 
 def _parse_kv(text: str, what: str) -> dict[str, str]:
-    out: dict[str, str] = {}
-    for item in filter(None, (s.strip() for s in text.split(","))):
-        key, sep, value = item.partition("=")
-        if not sep or not key.strip():
-            raise DisturbanceError(f"{what}: expected key=value, got {item!r}")
-        out[key.strip()] = value.strip()
-    return out
+    try:
+        return parse_spec_text(f"{what}:{text}", what)[1]
+    except SpecError as e:
+        raise DisturbanceError(str(e)) from None
 
 
 def parse_spec(spec: str) -> tuple[str, dict[str, str]]:
     """``"paper_wind:seed=3,mean_m_s=5"`` -> ``("paper_wind", {"seed": "3", "mean_m_s": "5"})``."""
-    name, _, rest = spec.partition(":")
-    name = name.strip()
-    return name, _parse_kv(rest, name or "disturbance")
-
-
-def _convert(name: str, key: str, value: Any, annotation: Any) -> Any:
-    if not isinstance(value, str):
-        return value
-    ann = str(annotation)
     try:
-        if ann == "int":
-            return int(value)
-        if ann == "float":
-            return float(value)
-        if ann == "bool":
-            if value.lower() in ("1", "true", "yes", "on"):
-                return True
-            if value.lower() in ("0", "false", "no", "off"):
-                return False
-            raise ValueError(f"not a boolean: {value!r}")
-    except ValueError as e:
-        raise DisturbanceError(f"{name}: {key}={value!r}: expected {ann} ({e})") from None
-    return value
+        return parse_spec_text(spec, "disturbance")
+    except SpecError as e:
+        raise DisturbanceError(str(e)) from None
 
 
 def make_disturbance(
@@ -528,26 +508,22 @@ def make_disturbance(
         if isinstance(spec, Disturbance):
             return spec
         raise DisturbanceError(f"expected a disturbance name, spec string or Disturbance, got {spec!r}")
-    name, kv = parse_spec(spec)
-    cls = DISTURBANCES.get(name)
-    if cls is None:
-        raise DisturbanceError(f"unknown disturbance {name!r}; known: {', '.join(sorted(DISTURBANCES))}")
-    merged: dict[str, Any] = {**kv, **params}
-    sig = inspect.signature(cls.__init__)
-    accepted = {n: p for n, p in sig.parameters.items() if n != "self"}
-    user_keys = [k for k in accepted if k not in _CONTEXT_KEYS]
-    unknown = [k for k in merged if k not in user_keys]
-    if unknown:
-        raise DisturbanceError(
-            f"{name}: unknown parameter(s) {unknown}; known: {', '.join(user_keys) or '(none)'}"
-        )
-    kwargs = {k: _convert(name, k, v, accepted[k].annotation) for k, v in merged.items()}
+    try:
+        info, kwargs = DISTURBANCE_REGISTRY.resolve(spec)
+        declared = info.param_map()
+        unknown = [k for k in params if k not in declared]
+        if unknown:
+            raise SpecError(f"{info.where}: unknown key(s) {unknown} (known: {', '.join(declared) or 'none'})")
+        kwargs.update(info.coerce_params(params))
+    except SpecError as e:
+        raise DisturbanceError(str(e)) from None
+    accepted = inspect.signature(info.factory).parameters
     if default_seed is not None and "seed" in accepted and "seed" not in kwargs:
         kwargs["seed"] = int(default_seed)
     if "mass_kg" in accepted:
         if mass_kg is None:
-            raise DisturbanceError(f"{name}: needs the plant's mass_kg (pass mass_kg=...)")
+            raise DisturbanceError(f"{info.name}: needs the plant's mass_kg (pass mass_kg=...)")
         kwargs["mass_kg"] = mass_kg
     if "inertia_kg_m2" in accepted:
         kwargs["inertia_kg_m2"] = inertia_kg_m2
-    return cls(**kwargs)
+    return info.factory(**kwargs)
