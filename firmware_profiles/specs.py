@@ -27,7 +27,8 @@ from dataclasses import dataclass, field
 from importlib import metadata
 from typing import Any
 
-__all__ = ["Param", "PluginInfo", "Registry", "RegistryView", "SpecError", "format_spec", "parse_spec"]
+__all__ = ["Param", "PluginInfo", "Registry", "RegistryView", "SpecError", "UnknownPluginError", "format_spec",
+           "params_from_signature", "parse_spec", "unit_of"]
 
 _TRUE = ("1", "true", "yes", "on")
 _FALSE = ("0", "false", "no", "off")
@@ -36,6 +37,10 @@ _TYPES = (float, int, bool, str, tuple)
 
 class SpecError(ValueError):
     """A bad plug-in spec: unknown name or key, or a value that does not parse (one line, says which)."""
+
+
+class UnknownPluginError(SpecError):
+    """No plug-in of that name (the message lists the known ones)."""
 
 
 def parse_spec(spec: str, kind: str = "plug-in") -> tuple[str, dict[str, str]]:
@@ -204,7 +209,19 @@ class PluginInfo:
         """Keyword values: declared ones parsed from strings, undeclared ones passed on (the factory
         checks them: a Python API caller may pass objects no spec string can carry)."""
         pm = self.param_map()
+        extra = [k for k in values if k not in pm]
+        if extra and not self._takes_any_keyword(extra):
+            raise SpecError(f"{self.where}: unknown key(s) {extra} (known: {', '.join(pm) or 'none'})")
         return {k: (pm[k].coerce(v, self.where) if k in pm else v) for k, v in values.items()}
+
+    def _takes_any_keyword(self, keys: list[str]) -> bool:
+        import inspect
+
+        try:
+            ps = inspect.signature(self.factory).parameters
+        except (TypeError, ValueError):
+            return True
+        return any(p.kind is p.VAR_KEYWORD for p in ps.values()) or all(k in ps for k in keys)
 
     def help_line(self) -> str:
         keys = ", ".join(p.name for p in self.params)
@@ -238,6 +255,9 @@ class Registry:
         self._infos: dict[str, PluginInfo] = {}
         self._entry_points: dict[str, Any] | None = None  # name -> EntryPoint, found on first lookup
         self._failed: dict[str, str] = {}
+        self.discover: Callable[[], None] | None = None
+        """Called once before the first lookup (registers built-ins that live in their own modules)."""
+        self._discovered = False
 
     # -- registration -----------------------------------------------------------------------------
     def register(self, name: str, factory: Callable[..., Any], *, params: tuple[Param, ...] = (),
@@ -267,6 +287,9 @@ class Registry:
 
     # -- lookup -----------------------------------------------------------------------------------
     def _eps(self) -> dict[str, Any]:
+        if not self._discovered and self.discover is not None:
+            self._discovered = True
+            self.discover()
         if self._entry_points is None:
             found: dict[str, Any] = {}
             for ep in metadata.entry_points(group=self.group):
@@ -289,17 +312,19 @@ class Registry:
 
     def names(self, include_hidden: bool = False) -> list[str]:
         """Sorted names: built-ins and every entry point of the group (not loaded)."""
+        eps = self._eps()
         names = {n for n, i in self._infos.items() if include_hidden or not i.hidden}
-        names.update(self._eps())
+        names.update(eps)
         return sorted(names)
 
     def get(self, name: str) -> PluginInfo:
+        self._eps()
         info = self._infos.get(name)
         if info is not None:
             return info
         if name in self._eps():
             return self._load(name)
-        raise SpecError(f"unknown {self.kind} {name!r} (known: {', '.join(self.names())})")
+        raise UnknownPluginError(f"unknown {self.kind} {name!r} (known: {', '.join(self.names())})")
 
     def __contains__(self, name: object) -> bool:
         return isinstance(name, str) and (name in self._infos or name in self._eps())
@@ -317,7 +342,7 @@ class Registry:
                 line = self.get(n).help_line()
             except SpecError as e:
                 line = f"(failed to load: {e})"
-            out.append(f"{n:<14} {line}")
+            out.append(f"{n:<19} {line}")
         return out
 
     def resolve(self, spec: str, overrides: Mapping[str, Any] | None = None) -> tuple[PluginInfo, dict[str, Any]]:

@@ -40,7 +40,7 @@ from firmware_profiles.frames import R_enu2ned, wrap_pi
 from firmware_profiles.specs import Param, PluginInfo, Registry, RegistryView, SpecError
 from firmware_profiles.specs import parse_spec as parse_spec_text
 
-from .control.base import Reference
+from .control.base import Reference, ReferencePreview
 
 __all__ = ["TRAJECTORIES", "TRAJECTORY_REGISTRY", "Trajectory", "TrajectoryError", "list_trajectories",
            "make_trajectory", "parse_spec", "trajectory_params"]
@@ -427,6 +427,11 @@ class Trajectory:
         return _reference(int(t0_us) + round(t * 1e6), np.array((st[0] + p[0], st[1] + p[1], st[2] + p[2])),
                           np.array(v), np.array(a), float(yaw), float(yaw_rate), np.array(j))
 
+    def preview(self, times_s: Any) -> ReferencePreview:
+        """The reference at each of ``times_s`` (s after the start), stacked: row ``i`` is
+        ``sample(times_s[i])``."""
+        return ReferencePreview.stack([self.sample(float(t)) for t in np.asarray(times_s, dtype=float).ravel()])
+
 
 _REF_FIELDS = ("t_us", "pos_ned_m", "vel_ned_m_s", "acc_ned_m_s2", "yaw_rad", "yaw_rate_rad_s", "jerk_ned_m_s3")
 _FAST_REF = (tuple(f.name for f in dataclasses.fields(Reference)) == _REF_FIELDS
@@ -454,3 +459,4 @@ def make_trajectory(spec: str, start_pos_ned_m: Any, start_yaw_rad: float = 0.0,
                                        and math.isfinite(duration_s)):
         raise TrajectoryError(f"duration_s={duration_s!r} must be a positive number")
     return Trajectory(name, params, start_pos_ned_m, float(start_yaw_rad), duration_s)
+

@@ -1,4 +1,5 @@
-"""The Controller contract, run over every registered controller (flightsvc.control.CONTROLLERS)."""
+"""The Controller contract, run over every registered controller (flightsvc.control.CONTROLLER_REGISTRY:
+built-ins, the hidden template and any entry-point plug-in installed)."""
 
 from __future__ import annotations
 
@@ -8,11 +9,11 @@ import math
 import numpy as np
 import pytest
 
-from flightsvc.control import CONTROLLERS, UnknownControllerError, make_controller
+from flightsvc.control import CONTROLLER_REGISTRY, UnknownControllerError, make_controller
 from flightsvc.control.base import Command, Controller, Reference, VehicleState
 from flightsvc.control.model import PAPER_VEHICLE, NominalVehicle
 
-NAMES = sorted(CONTROLLERS)
+NAMES = CONTROLLER_REGISTRY.names(include_hidden=True)  # built-ins, entry points, the template
 
 
 def _profiles():
@@ -145,7 +146,7 @@ def test_nan_input_gives_non_finite_command_not_exception(name, where):
 
 
 def test_unknown_controller_and_parameter_errors():
-    with pytest.raises(UnknownControllerError, match="known: lqi, lqr, pid, px4"):
+    with pytest.raises(UnknownControllerError, match=f"known: {', '.join(CONTROLLER_REGISTRY.names())}"):
         make_controller("mpcx", PAPER_VEHICLE)
     for name in NAMES:
         with pytest.raises(ValueError, match="unknown"):

@@ -1,12 +1,12 @@
 """Pure controllers (no I/O, no clock) and their registry.
 
-``make_controller(name, profile, **params)`` builds one; ``CONTROLLERS`` maps names to classes.  Every
+``make_controller("lqi:weights=paper", profile, **params)`` builds one from a spec string;
+``CONTROLLER_REGISTRY`` holds the declarations (built-ins and ``flightsvc.controllers`` entry points),
+``CONTROLLERS`` maps names to classes.  Every
 controller implements :class:`flightsvc.control.base.Controller`.
 """
 
 from __future__ import annotations
-
-from typing import Any
 
 from .base import (
     AttitudeThrust,
@@ -22,31 +22,20 @@ from .lqr import Lqi, Lqr
 from .model import PAPER_VEHICLE, NominalVehicle
 from .pid import CascadedPid
 from .px4 import Px4Baseline
-
-CONTROLLERS: dict[str, type] = {
-    "px4": Px4Baseline,
-    "pid": CascadedPid,
-    "lqr": Lqr,
-    "lqi": Lqi,
-}
-
-
-class UnknownControllerError(ValueError):
-    """Unknown controller name (the message lists the known ones)."""
-
-
-def make_controller(name: str, profile: Any = None, **params: Any) -> Controller:
-    try:
-        cls = CONTROLLERS[name]
-    except KeyError:
-        raise UnknownControllerError(
-            f"unknown controller {name!r} (known: {', '.join(sorted(CONTROLLERS))})") from None
-    return cls(profile, **params)
-
+from .registry import (
+    CONTROLLER_REGISTRY,
+    CONTROLLERS,
+    SAFETY_FILTER_REGISTRY,
+    UnknownControllerError,
+    make_controller,
+    make_safety_filter,
+)
 
 __all__ = [
     "CONTROLLERS",
+    "CONTROLLER_REGISTRY",
     "PAPER_VEHICLE",
+    "SAFETY_FILTER_REGISTRY",
     "AttitudeThrust",
     "CascadedPid",
     "Command",
@@ -62,4 +51,5 @@ __all__ = [
     "UnknownControllerError",
     "VehicleState",
     "make_controller",
+    "make_safety_filter",
 ]

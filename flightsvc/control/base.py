@@ -4,6 +4,15 @@
 ``PositionControl`` is the model).  A command with any non-finite number is invalid: the runner falls back
 to a position-hold setpoint and logs the event (``Command.is_finite``).
 
+Optional declarations a controller class may make (the runner reads them; none is a special case):
+
+* ``rate_hz``: the rate it must be stepped at (the service then runs the loop at that rate, or refuses one
+  it cannot keep); absent or None: the caller's rate.
+* ``preview``: a :class:`PreviewRequest`; the runner then calls ``step(state, reference, dt_s,
+  preview=ReferencePreview)`` with the trajectory sampled over that horizon (its analytic form, the same
+  frames and units as :class:`Reference`; the first row is ``reference`` itself when the horizon starts at 0).
+* ``command_kind``: the :class:`Command` kind ``step`` returns (required; :data:`COMMAND_KINDS`).
+
 Frames and units are in the names: world NED, body FRD, quaternions ``[w, x, y, z]`` FRD -> NED, SI units,
 ``t_us`` in the vehicle's microseconds since boot.
 """
@@ -59,6 +68,77 @@ class Reference:
     @staticmethod
     def hold(pos_ned_m: Any, t_us: int = 0, yaw_rad: float = 0.0) -> Reference:
         return Reference(t_us, _f(pos_ned_m), np.zeros(3), np.zeros(3), yaw_rad, 0.0)
+
+
+@dataclass(frozen=True)
+class PreviewRequest:
+    """The reference horizon a controller asks for: ``count`` points ``step_s`` apart starting at the
+    current tick (``step_s=0.1, count=20``: now .. now + 1.9 s), or explicit offsets ``times_s`` (s from
+    now, non-decreasing)."""
+
+    step_s: float = 0.0
+    count: int = 0
+    times_s: tuple[float, ...] | None = None
+
+    def __post_init__(self) -> None:
+        if self.times_s is not None:
+            t = tuple(float(x) for x in self.times_s)
+            if not t or not all(np.isfinite(t)) or bool(np.any(np.diff(t) < 0.0)) or t[0] < 0.0:
+                raise ValueError(f"preview times_s must be finite, >= 0 and non-decreasing, got {self.times_s!r}")
+            object.__setattr__(self, "times_s", t)
+        elif not (int(self.count) == self.count and self.count >= 1 and np.isfinite(self.step_s)
+                  and self.step_s > 0.0):
+            raise ValueError(f"preview needs count >= 1 and step_s > 0 (or times_s), got {self}")
+
+    def offsets_s(self) -> np.ndarray:
+        """Offsets from the current trajectory time, s."""
+        if self.times_s is not None:
+            return np.array(self.times_s, dtype=float)
+        return np.arange(int(self.count), dtype=float) * float(self.step_s)
+
+
+@dataclass(frozen=True)
+class ReferencePreview:
+    """The reference over a horizon: row ``i`` is the trajectory at ``t_us[i]`` (what ``Reference`` gives at
+    that instant, stacked)."""
+
+    t_us: np.ndarray
+    """(N,) int64, the same clock as ``Reference.t_us``."""
+    pos_ned_m: np.ndarray
+    """(N, 3)"""
+    vel_ned_m_s: np.ndarray
+    acc_ned_m_s2: np.ndarray
+    yaw_rad: np.ndarray
+    """(N,)"""
+    yaw_rate_rad_s: np.ndarray
+    jerk_ned_m_s3: np.ndarray
+
+    @staticmethod
+    def stack(refs: list[Reference]) -> ReferencePreview:
+        return ReferencePreview(
+            np.array([r.t_us for r in refs], dtype=np.int64), np.array([r.pos_ned_m for r in refs], dtype=float),
+            np.array([r.vel_ned_m_s for r in refs], dtype=float), np.array([r.acc_ned_m_s2 for r in refs], dtype=float),
+            np.array([r.yaw_rad for r in refs], dtype=float), np.array([r.yaw_rate_rad_s for r in refs], dtype=float),
+            np.array([r.jerk_ned_m_s3 for r in refs], dtype=float))
+
+    def __len__(self) -> int:
+        return int(self.t_us.shape[0])
+
+    def at(self, i: int) -> Reference:
+        """Row ``i`` as a :class:`Reference`."""
+        return Reference(int(self.t_us[i]), self.pos_ned_m[i].copy(), self.vel_ned_m_s[i].copy(),
+                         self.acc_ned_m_s2[i].copy(), float(self.yaw_rad[i]), float(self.yaw_rate_rad_s[i]),
+                         self.jerk_ned_m_s3[i].copy())
+
+
+def sample_preview(trajectory: Any, t_s: float, request: PreviewRequest) -> ReferencePreview:
+    """The preview of ``trajectory`` at trajectory time ``t_s``: its ``preview(times_s)`` when it has one,
+    else its ``sample`` at each time."""
+    times = float(t_s) + request.offsets_s()
+    fn = getattr(trajectory, "preview", None)
+    if fn is not None:
+        return fn(times)
+    return ReferencePreview.stack([trajectory.sample(float(t)) for t in times])
 
 
 class Command:
@@ -128,6 +208,10 @@ class ThrustTorques(Command):
 
     def arrays(self) -> tuple[Any, ...]:
         return (self.thrust_n, self.torque_frd_nm)
+
+
+COMMAND_KINDS = (PositionTarget.kind, AttitudeThrust.kind, RatesThrust.kind, ThrustTorques.kind)
+"""Every command kind (the MAVLink paths the runner has)."""
 
 
 @runtime_checkable
