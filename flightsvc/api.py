@@ -21,6 +21,7 @@ from __future__ import annotations
 
 import asyncio
 import contextlib
+import dataclasses
 import os
 import signal
 import subprocess
@@ -85,13 +86,21 @@ def make_trajectory_or_error(spec: Any, start_pos_ned_m: Any, duration_s: float 
         raise ConfigError(f"trajectory {spec!r}: {e}") from None
 
 
-def make_controller_or_error(name: str, profile: Any, params: Mapping[str, Any] | None = None) -> Any:
-    from flightsvc.control import make_controller
+def make_controller_or_error(name: str, profile: Any, params: Mapping[str, Any] | None = None,
+                             safety: Any = None) -> Any:
+    """A controller from a spec ``NAME[:key=value,...]`` (or a controller object), wrapped by the safety
+    filter ``safety`` (a spec or a filter object) when given."""
+    from flightsvc.control import make_controller, make_safety_filter
+    from flightsvc.control.safety import with_safety
 
-    if hasattr(name, "step") and hasattr(name, "command_kind"):
-        return name
     try:
-        return make_controller(str(name), profile, **dict(params or {}))
+        ctrl = name if hasattr(name, "step") and hasattr(name, "command_kind") else \
+            make_controller(str(name), profile, **dict(params or {}))
+        filt = None
+        if safety is not None:
+            filt = safety if hasattr(safety, "filter") and hasattr(safety, "command_kinds") else \
+                make_safety_filter(str(safety), profile)
+        return with_safety(ctrl, filt)
     except (ValueError, KeyError, TypeError) as e:
         raise ConfigError(str(e)) from None
 
@@ -109,6 +118,18 @@ def make_estimator_or_error(name: Any, profile: Any) -> Any:
         return make_estimator(str(name), profile)
     except (ValueError, KeyError, TypeError) as e:
         raise ConfigError(str(e)) from None
+
+
+def control_rate_hz(controller: Any, rate_hz: float | None) -> float:
+    """The loop rate: the controller's declared ``rate_hz`` if it has one (a different explicit ``rate_hz``
+    is an error), else ``rate_hz``, else 100 Hz."""
+    declared = getattr(controller, "rate_hz", None)
+    if declared is not None:
+        if rate_hz is not None and float(rate_hz) != float(declared):
+            raise ConfigError(f"controller {controller.name!r} runs at its declared {float(declared):g} Hz; "
+                              f"rate {float(rate_hz):g} Hz asked")
+        return float(declared)
+    return 100.0 if rate_hz is None else float(rate_hz)
 
 
 def _set_pdeathsig() -> None:  # pragma: no cover - runs in the child
@@ -388,15 +409,17 @@ class FlightService:
         await self._require().hold()
 
     async def follow(self, trajectory: Any, controller: Any = "lqi", *, duration_s: float | None = None,
-                     rate_hz: float = 100.0, estimator: Any = "vehicle",
+                     rate_hz: float | None = None, estimator: Any = "vehicle",
                      controller_params: Mapping[str, Any] | None = None,
-                     config: RunnerConfig | None = None) -> FollowResult:
+                     config: RunnerConfig | None = None, safety: Any = None) -> FollowResult:
         """Fly ``trajectory`` (a spec ``NAME:key=value,...`` or a trajectory object, started at the current
-        position) with ``controller`` in OFFBOARD, then hold; returns why it ended."""
+        position) with ``controller`` (a spec ``lqi:weights=paper`` or an object) in OFFBOARD, then hold;
+        returns why it ended.  ``safety``: a safety filter spec (``altitude_band:max_alt_m=1.5``) wrapping
+        the controller.  The loop runs at the controller's declared ``rate_hz``, else ``rate_hz`` (100 Hz)."""
         v = self._require()
         from flightsvc.actuation import ThrustMapping
 
-        ctrl = make_controller_or_error(controller, self.profile, controller_params)
+        ctrl = make_controller_or_error(controller, self.profile, controller_params, safety)
         est = make_estimator_or_error(estimator, self.profile)
         pos = v.position()
         if pos is None:
@@ -409,7 +432,10 @@ class FlightService:
 
         yaw0 = float(yaw_from_quat(pos.q_frd2ned)) if pos.q_frd2ned is not None else 0.0
         traj = make_trajectory_or_error(trajectory, pos.pos_ned_m, duration_s, yaw0)
-        cfg = config or RunnerConfig(rate_hz=rate_hz, duration_s=duration_s)
+        rate = control_rate_hz(ctrl, rate_hz if config is None else None)
+        cfg = config or RunnerConfig(rate_hz=rate, duration_s=duration_s)
+        if cfg.rate_hz != rate and getattr(ctrl, "rate_hz", None) is not None:
+            cfg = dataclasses.replace(cfg, rate_hz=rate)
         runner = ControlRunner(v, ctrl, ThrustMapping(self.profile, self.calibration), est, self.log, cfg.rate_hz,
                                cfg.pose_source)
         if self.log is not None:

@@ -1,8 +1,9 @@
 """The ``flightsvc`` command line.
 
-* ``flightsvc fly --profile P --controller C --trajectory T [--duration S] [--wind W] [--seed N]
-  [--clock lockstep|realtime] [--log run.mcap] [--connect URL] [--estimator vehicle|kalman|eso]
-  [--disturbance SPEC] [--calibration FILE]``: without ``--connect`` it starts simplant
+* ``flightsvc fly --profile P --controller SPEC --trajectory SPEC [--duration S] [--wind W] [--seed N]
+  [--clock lockstep|realtime] [--log run.mcap] [--connect URL] [--estimator SPEC] [--safety SPEC]
+  [--disturbance SPEC] [--calibration FILE]``: every SPEC is ``NAME[:key=value,...]`` (``fly --help`` lists
+  the registered plug-ins and their keys, from the registries); without ``--connect`` it starts simplant
   as a companion process (and stops it after); takes off, flies the trajectory in OFFBOARD, holds, lands,
   and prints a summary computed from the log (flightsvc.analysis).
 * ``flightsvc analyze`` / ``flightsvc compare``: flightsvc.analysis.cli.
@@ -68,12 +69,32 @@ def run_async(main: Callable[[], Coroutine[Any, Any, int]]) -> int:
 
 def _validate_fly(args: argparse.Namespace) -> Any:
     """Check profile, controller, trajectory and URL before any process or socket is started."""
-    from flightsvc.api import load_profile_or_error, make_controller_or_error, make_trajectory_or_error
+    from flightsvc.api import (
+        control_rate_hz,
+        load_profile_or_error,
+        make_controller_or_error,
+        make_estimator_or_error,
+        make_trajectory_or_error,
+    )
     from flightsvc.link import parse_url
+    from flightsvc.offboard import check_rate_hz
 
     profile = load_profile_or_error(args.profile)
-    make_controller_or_error(args.controller, profile)
+    ctrl = make_controller_or_error(args.controller, profile, safety=args.safety)
+    try:
+        check_rate_hz(ctrl, control_rate_hz(ctrl, args.rate))
+    except ValueError as e:
+        raise ConfigError(str(e)) from None
+    make_estimator_or_error(args.estimator, profile)
     make_trajectory_or_error(args.trajectory, (0.0, 0.0, -1.0), args.duration)
+    disturbance = args.wind or args.disturbance
+    if disturbance and not args.connect:
+        from simplant.physics.disturbances import make_disturbance
+
+        try:
+            make_disturbance(disturbance, mass_kg=profile.vehicle.mass_kg, inertia_kg_m2=profile.vehicle.inertia)
+        except ValueError as e:
+            raise ConfigError(str(e)) from None
     if args.connect:
         parse_url(args.connect)
     if args.duration is not None and not args.duration > 0:
@@ -88,9 +109,9 @@ def _validate_fly(args: argparse.Namespace) -> Any:
 async def fly_once(*, profile: str, controller: str, trajectory: str, log: str | os.PathLike[str],
                    duration_s: float | None = None, wind: str | None = None, seed: int = 0,
                    clock: str = "lockstep", connect: str | None = None, altitude_m: float = 1.0,
-                   rate_hz: float = 100.0, estimator: str = "vehicle", connect_timeout_s: float = 60.0,
+                   rate_hz: float | None = None, estimator: str = "vehicle", connect_timeout_s: float = 60.0,
                    land: bool = True, metadata: dict[str, Any] | None = None, disturbance: str | None = None,
-                   calibration: str | os.PathLike[str] | None = None) -> Any:
+                   calibration: str | os.PathLike[str] | None = None, safety: str | None = None) -> Any:
     """One full mission (takeoff, follow, hold, land) into ``log``; returns the FollowResult."""
     from flightsvc.api import FlightService
 
@@ -114,7 +135,7 @@ async def fly_once(*, profile: str, controller: str, trajectory: str, log: str |
     async with svc:
         await svc.takeoff(altitude_m)
         result = await svc.follow(trajectory, controller, duration_s=duration_s, rate_hz=rate_hz,
-                                  estimator=estimator)
+                                  estimator=estimator, safety=safety)
         if land and result.reason != "heartbeat_lost":
             await svc.land()
     return result
@@ -150,7 +171,7 @@ def cmd_fly(args: argparse.Namespace) -> int:
             duration_s=args.duration, wind=args.wind, seed=args.seed, clock=args.clock, connect=args.connect,
             altitude_m=args.altitude, rate_hz=args.rate, estimator=args.estimator,
             connect_timeout_s=args.timeout or (15.0 if args.connect else 60.0), disturbance=args.disturbance,
-            calibration=args.calibration))
+            calibration=args.calibration, safety=args.safety))
         from flightsvc.analysis import analyze
 
         try:
@@ -187,17 +208,54 @@ def cmd_identify(args: argparse.Namespace) -> int:
     return identify_main(args.identify_args)
 
 
+def plugin_help() -> str:
+    """The registered plug-ins of every kind, one line each (from the registries: built-ins and entry
+    points), for ``fly --help``."""
+    from flightsvc.control import CONTROLLER_REGISTRY, SAFETY_FILTER_REGISTRY
+    from flightsvc.estimation import ESTIMATOR_REGISTRY
+    from flightsvc.trajectories import TRAJECTORY_REGISTRY
+    from simplant.physics.disturbances import DISTURBANCE_REGISTRY
+
+    parts = []
+    for title, reg in (("controllers (--controller)", CONTROLLER_REGISTRY),
+                       ("estimators (--estimator)", ESTIMATOR_REGISTRY),
+                       ("trajectories (--trajectory; every one also takes ramp_s, duration_s)", TRAJECTORY_REGISTRY),
+                       ("disturbances (--disturbance, companion only)", DISTURBANCE_REGISTRY),
+                       ("safety filters (--safety)", SAFETY_FILTER_REGISTRY)):
+        parts.append(f"{title}:\n" + "\n".join(f"  {line}" for line in reg.help_lines()))
+    return "\n\n".join(parts)
+
+
+def _with_plugin_epilog(parser: argparse.ArgumentParser) -> Callable[[], str]:
+    """``format_help`` that fills the epilog from the registries when help is asked for (so building the
+    parser imports no plug-in)."""
+    fmt = parser.format_help
+
+    def format_help() -> str:
+        if parser.epilog is None:
+            parser.epilog = plugin_help()
+        return fmt()
+
+    return format_help
+
+
 def build_parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(prog="flightsvc", description="MAVLink offboard flight-control service")
     sub = p.add_subparsers(dest="command", required=True)
-    f = sub.add_parser("fly", help="take off, fly a trajectory with a controller, hold, land; print a summary")
+    f = sub.add_parser("fly", help="take off, fly a trajectory with a controller, hold, land; print a summary",
+                       formatter_class=argparse.RawDescriptionHelpFormatter,
+                       description="Every plug-in option takes a spec NAME[:key=value,...], e.g. "
+                                   "--controller lqi:weights=paper --trajectory helix:radius_m=1.")
+    f.format_help = _with_plugin_epilog(f)  # type: ignore[method-assign]
     f.add_argument("--profile", default="crazyflie21", help="vehicle profile (default crazyflie21)")
-    f.add_argument("--controller", default="lqi", help="px4, pid, lqr, lqi, ... (default lqi)")
-    f.add_argument("--trajectory", default="hover", help="NAME[:key=value,...] (default hover)")
+    f.add_argument("--controller", default="lqi", help="controller spec (default lqi; list below)")
+    f.add_argument("--trajectory", default="hover", help="trajectory spec (default hover; list below)")
     f.add_argument("--duration", type=float, default=None, help="trajectory seconds (default: its own)")
-    f.add_argument("--wind", default=None, help="simplant disturbance name (companion only)")
+    f.add_argument("--wind", default=None, help="simplant disturbance spec (companion only; same as --disturbance)")
     f.add_argument("--disturbance", default=None,
                    help="simplant disturbance spec, e.g. force_step:north_n=0.5,start_s=10 (companion only)")
+    f.add_argument("--safety", default=None,
+                   help="safety filter spec wrapping the controller, e.g. altitude_band:max_alt_m=1.5")
     f.add_argument("--calibration", default=None,
                    help="thrust calibration JSON from `flightsvc identify` (default: the profile's curve)")
     f.add_argument("--seed", type=int, default=0, help="simplant seed (companion only)")
@@ -206,8 +264,9 @@ def build_parser() -> argparse.ArgumentParser:
     f.add_argument("--log", default=None, help="MCAP log file to write (default: a temporary file)")
     f.add_argument("--connect", default=None, help="vehicle URL, e.g. udp://:14540 (default: start simplant)")
     f.add_argument("--altitude", type=float, default=1.0, help="takeoff altitude in m (default 1.0)")
-    f.add_argument("--rate", type=float, default=100.0, help="control rate in Hz (default 100)")
-    f.add_argument("--estimator", default="vehicle", help="vehicle, kalman, eso (default vehicle)")
+    f.add_argument("--rate", type=float, default=None,
+                   help="control rate in Hz (default: the controller's declared rate, else 100)")
+    f.add_argument("--estimator", default="vehicle", help="estimator spec (default vehicle; list below)")
     f.add_argument("--timeout", type=float, default=None,
                    help="seconds to wait for the vehicle (default 15 with --connect, 60 for the companion)")
     f.set_defaults(func=cmd_fly)

@@ -44,10 +44,12 @@ from flightsvc.control.base import (
     Command,
     Controller,
     PositionTarget,
+    PreviewRequest,
     RatesThrust,
     Reference,
     ThrustTorques,
     VehicleState,
+    sample_preview,
 )
 from flightsvc.errors import UnsupportedCommandKind
 from flightsvc.link import mavlink
@@ -192,6 +194,26 @@ def _command_finite(cmd: Command) -> bool:
     return True
 
 
+MAX_RATE_HZ = 1000.0
+"""Above PX4's rate loop an offboard setpoint stream means nothing."""
+
+
+def check_rate_hz(controller: Any, rate_hz: float) -> None:
+    """A control rate the runner can keep: finite, in (0, MAX_RATE_HZ], a whole number of microseconds per
+    period; and the controller's declared ``rate_hz`` if it has one."""
+    name = getattr(controller, "name", "?")
+    if not (isinstance(rate_hz, int | float) and math.isfinite(rate_hz) and 0.0 < rate_hz <= MAX_RATE_HZ):
+        raise ValueError(f"controller {name!r}: control rate {rate_hz!r} Hz must be in (0, {MAX_RATE_HZ:g}]")
+    period_us = 1e6 / rate_hz
+    if abs(period_us - round(period_us)) > 1e-6 * period_us:
+        raise ValueError(f"controller {name!r}: control rate {rate_hz:g} Hz is not a whole number of "
+                         f"microseconds per period ({period_us:.3f} us)")
+    declared = getattr(controller, "rate_hz", None)
+    if declared is not None and float(declared) != float(rate_hz):
+        raise ValueError(f"controller {name!r} declares rate_hz={float(declared):g}; the runner was asked "
+                         f"for {rate_hz:g} Hz")
+
+
 class ControlRunner:
     """One control step at a time; owns the estimator feed, the controller call and the setpoint."""
 
@@ -205,6 +227,7 @@ class ControlRunner:
         self.mapping = mapping
         self.estimator = estimator
         self.log = log
+        check_rate_hz(controller, rate_hz)
         self.dt_s = 1.0 / rate_hz
         self.profile = mapping.profile
         self.mass_kg = float(self.profile.vehicle.mass_kg)
@@ -222,6 +245,11 @@ class ControlRunner:
         self._records: list[tuple[str, int, Any]] = []  # this tick's log records (see flush_log)
         self._ctrl_log: tuple[int, float] | None = None
         self._on_pose_values = getattr(estimator, "on_pose_values", None)  # the pass-through's float entry
+        self.trajectory: Any = None  # set by the OffboardSession flying it (the source of the preview)
+        self._preview = getattr(controller, "preview", None)
+        if self._preview is not None and not isinstance(self._preview, PreviewRequest):
+            raise ValueError(f"controller {controller.name!r}: preview must be a PreviewRequest, got "
+                             f"{self._preview!r}")
         if controller.command_kind == ThrustTorques.kind and not vehicle.is_simplant:
             raise UnsupportedCommandKind(
                 f"controller {controller.name!r} commands thrust + torques (direct motor commands), which "
@@ -295,13 +323,20 @@ class ControlRunner:
                             p.rates_frd_rad_s if p.rates_frd_rad_s is not None else np.zeros(3))
 
     # -- one step ----------------------------------------------------------------------------------
-    def step(self, t_us: int, state: VehicleState, ref: Reference) -> tuple[Command, bool, float]:
+    def step(self, t_us: int, state: VehicleState, ref: Reference,
+             t_s: float | None = None) -> tuple[Command, bool, float]:
         """controller.step timed (the call alone: the validity check and the logging are outside the
-        timer, in the tick time); returns (command, fallback, step_us)."""
+        timer, in the tick time); returns (command, fallback, step_us).  A controller that declares a
+        ``preview`` gets the trajectory over that horizon from trajectory time ``t_s``."""
         clock = time.perf_counter_ns
         try:
-            t0 = clock()
-            cmd = self.controller.step(state, ref, self.dt_s)
+            if self._preview is not None:
+                preview = sample_preview(self.trajectory, 0.0 if t_s is None else t_s, self._preview)
+                t0 = clock()
+                cmd = self.controller.step(state, ref, self.dt_s, preview=preview)
+            else:
+                t0 = clock()
+                cmd = self.controller.step(state, ref, self.dt_s)
             t1 = clock()
             ok = isinstance(cmd, Command) and _command_finite(cmd)
             err = "" if ok else f"non-finite or invalid command {cmd!r}"
@@ -462,6 +497,7 @@ class OffboardSession:
         self.vehicle = vehicle
         self.runner = runner
         self.trajectory = trajectory
+        runner.trajectory = trajectory
         self.config = config or RunnerConfig(rate_hz=1.0 / runner.dt_s)
         self.log = log
         self.duration_s = float(self.config.duration_s if self.config.duration_s is not None
@@ -481,6 +517,8 @@ class OffboardSession:
         self._next_tick_us = 0
         self._fallback_since_us: int | None = None
         self._ref_next: tuple[int, Reference] | None = None  # lockstep: the next tick's reference, prefetched
+        self._first_frame_us: int | None = None  # lockstep: the first frame seen (for the frame gap check)
+        self._frame_gap_ok = False
         self._ending_since_s = 0.0
         self.error: BaseException | None = None
 
@@ -544,6 +582,8 @@ class OffboardSession:
 
     # ------------------------------------------------------------------ drivers
     def _on_frame(self, t_k_us: int) -> None:
+        if not self._frame_gap_ok and not self._check_frame_gap(t_k_us):
+            return
         if self._next_tick_us and t_k_us < self._next_tick_us:
             self.vehicle._grant(t_k_us)  # a frame between control ticks (rate below the frame rate)
             return
@@ -573,6 +613,23 @@ class OffboardSession:
             if t_s < self.duration_s - 1e-9:
                 with contextlib.suppress(Exception):  # a failing trajectory fails in the tick, as before
                     self._ref_next = (t_next, self.trajectory.sample(t_s))
+
+    def _check_frame_gap(self, t_k_us: int) -> bool:
+        """At the second lockstep frame: frames further apart than the control period cannot carry the
+        controller's rate (each tick is one frame) -- end with an error instead of stepping with the wrong
+        dt.  False when the flight was ended."""
+        prev = self._first_frame_us
+        if prev is None:
+            self._first_frame_us = t_k_us
+            return True
+        self._frame_gap_ok = True
+        gap = t_k_us - prev
+        if gap > self.period_us:
+            self.vehicle._grant(t_k_us)
+            self._finish("error", f"control rate {self.config.rate_hz:g} Hz is faster than the vehicle's lockstep "
+                         f"frames (every {gap} us); run the vehicle with a shorter lockstep period")
+            return False
+        return True
 
     async def _realtime_loop(self) -> None:
         period_s = 1.0 / self.config.rate_hz
@@ -724,7 +781,7 @@ class OffboardSession:
                     r.send(t_us, cmd)
                     r.log_tick(t_us, state, ref, period_us, jitter_us, 0.0, True)
                     return True
-            cmd, fallback, step_us = r.step(t_us, state, ref)
+            cmd, fallback, step_us = r.step(t_us, state, ref, t_s)
             if fallback:
                 self._fallback_since_us = t_us
                 self._hold_pos = np.asarray(state.pos_ned_m, float).copy()

@@ -464,9 +464,16 @@ DISTURBANCE_REGISTRY = Registry("disturbance", "flightsvc.disturbances")
 ``mass_kg`` / ``inertia_kg_m2`` excepted: the registry passes those) are its spec keys."""
 _CONTEXT_KEYS = ("mass_kg", "inertia_kg_m2")
 
-for _cls in (NoDisturbance, PaperWind, SsaSchedule, CbfDisturbance, ConstantWind, ForceStep, ForceSine):
+for _cls, _summary in (
+        (NoDisturbance, "no external force, torque or wind"),
+        (PaperWind, "comparison paper's gusting side wind (AR(1) speed and direction; force or air velocity)"),
+        (SsaSchedule, "SSA-MPC-SMC paper's scheduled force and torque F_d(t), 10 s <= t < 60 s"),
+        (CbfDisturbance, "CBF-QP paper's bounded sinusoidal accelerations (uses the plant's mass and inertia)"),
+        (ConstantWind, "constant air velocity (NED) through the drag model"),
+        (ForceStep, "external force step (NED) from start_s to end_s"),
+        (ForceSine, "sinusoidal external force (NED) from start_s")):
     DISTURBANCE_REGISTRY.register(_cls.name, _cls, params=params_from_signature(_cls.__init__, _CONTEXT_KEYS),
-                                  summary=(_cls.__doc__ or "").strip().splitlines()[0])
+                                  summary=_summary)
 
 DISTURBANCES = RegistryView(DISTURBANCE_REGISTRY, lambda info: info.factory)
 """Registered disturbances by name (name -> class)."""
