@@ -208,24 +208,6 @@ def cmd_identify(args: argparse.Namespace) -> int:
     return identify_main(args.identify_args)
 
 
-def plugin_help() -> str:
-    """The registered plug-ins of every kind, one line each (from the registries: built-ins and entry
-    points), for ``fly --help``."""
-    from flightsvc.control import CONTROLLER_REGISTRY, SAFETY_FILTER_REGISTRY
-    from flightsvc.estimation import ESTIMATOR_REGISTRY
-    from flightsvc.trajectories import TRAJECTORY_REGISTRY
-    from simplant.physics.disturbances import DISTURBANCE_REGISTRY
-
-    parts = []
-    for title, reg in (("controllers (--controller)", CONTROLLER_REGISTRY),
-                       ("estimators (--estimator)", ESTIMATOR_REGISTRY),
-                       ("trajectories (--trajectory; every one also takes ramp_s, duration_s)", TRAJECTORY_REGISTRY),
-                       ("disturbances (--disturbance, companion only)", DISTURBANCE_REGISTRY),
-                       ("safety filters (--safety)", SAFETY_FILTER_REGISTRY)):
-        parts.append(f"{title}:\n" + "\n".join(f"  {line}" for line in reg.help_lines()))
-    return "\n\n".join(parts)
-
-
 def _with_plugin_epilog(parser: argparse.ArgumentParser) -> Callable[[], str]:
     """``format_help`` that fills the epilog from the registries when help is asked for (so building the
     parser imports no plug-in)."""
@@ -233,7 +215,9 @@ def _with_plugin_epilog(parser: argparse.ArgumentParser) -> Callable[[], str]:
 
     def format_help() -> str:
         if parser.epilog is None:
-            parser.epilog = plugin_help()
+            from flightsvc.plugins import help_text
+
+            parser.epilog = help_text()
         return fmt()
 
     return format_help

@@ -460,3 +460,12 @@ def make_trajectory(spec: str, start_pos_ned_m: Any, start_yaw_rad: float = 0.0,
         raise TrajectoryError(f"duration_s={duration_s!r} must be a positive number")
     return Trajectory(name, params, start_pos_ned_m, float(start_yaw_rad), duration_s)
 
+
+
+def _register_template() -> None:
+    from .trajectory_template import PLUGIN
+
+    TRAJECTORY_REGISTRY.add(PLUGIN)
+
+
+_register_template()

@@ -12,7 +12,7 @@ from firmware_profiles import load_profile
 from firmware_profiles.frames import GRAVITY_M_S2
 from firmware_profiles.schema import Drag
 from simplant.physics.disturbances import (
-    DISTURBANCES,
+    DISTURBANCE_REGISTRY,
     CbfDisturbance,
     Disturbance,
     DisturbanceError,
@@ -39,7 +39,7 @@ def collect(d: Disturbance, t_end_s: float, frame: int = 10):
 
 
 # ------------------------------------------------------------------------------------------------- contract
-@pytest.mark.parametrize("name", sorted(DISTURBANCES))
+@pytest.mark.parametrize("name", DISTURBANCE_REGISTRY.names(include_hidden=True))
 def test_every_registered_disturbance_honours_the_contract(name):
     d = make_disturbance(name, mass_kg=1.0)
     assert isinstance(d, Disturbance)

@@ -9,8 +9,10 @@ import numpy as np
 import pytest
 
 from firmware_profiles.frames import GRAVITY_M_S2
-from flightsvc.estimation import ESTIMATORS, Estimator, LinearESO, make_estimator
+from flightsvc.estimation import ESTIMATOR_REGISTRY, Estimator, LinearESO, make_estimator
 from flightsvc.estimation.synthetic import helix_flight
+
+ESTIMATORS = ESTIMATOR_REGISTRY.names(include_hidden=True)  # built-ins, entry points, the template
 
 
 def run_filter(est: Estimator, drop: float = 0.0, seed: int = 1, duration_s: float = 12.0):

@@ -13,13 +13,14 @@ from hypothesis import strategies as st
 from flightsvc.control.base import Reference
 from flightsvc.trajectories import (
     TRAJECTORIES,
+    TRAJECTORY_REGISTRY,
     TrajectoryError,
     list_trajectories,
     make_trajectory,
     parse_spec,
 )
 
-NAMES = sorted(TRAJECTORIES)
+NAMES = TRAJECTORY_REGISTRY.names(include_hidden=True)  # built-ins, entry points, the template
 START = np.array([1.5, -2.0, -1.2])
 
 finite = st.floats(-50.0, 50.0, allow_nan=False)
@@ -84,13 +85,14 @@ def test_ends_at_rest_and_holds(name):
 # the curve's own time + one ramp (half a ramp of curve time lost at each end)
 EXPECTED_DURATION_S = {"hover": 10.0, "line": 13.0, "spiral": 33.0, "rose": 33.0, "ssa_spiral": 76.0,
                        "cbf_helix": 24.0, "flower": 103.0, "eso_circle": 23.0, "circle": 19.0, "helix": 19.0,
-                       "lemniscate": 23.0}
+                       "lemniscate": 23.0, "trajectory_template": 11.0}
 
 
 @pytest.mark.parametrize("name", NAMES)
 def test_durations(name):
     tr = make_trajectory(name, START)
-    assert tr.duration_s == pytest.approx(EXPECTED_DURATION_S[name])
+    if name in EXPECTED_DURATION_S:  # the built-ins' own figures; for any plug-in the rule below
+        assert tr.duration_s == pytest.approx(EXPECTED_DURATION_S[name])
     assert tr.params["curve_time_s"] + tr.params["ramp_s"] == pytest.approx(tr.duration_s)
     assert make_trajectory(name, START, duration_s=7.5).duration_s == 7.5
     assert make_trajectory(f"{name}:duration_s=12", START).duration_s == 12.0
@@ -204,7 +206,7 @@ def test_parse_spec_values_and_units():
     assert all(tr.sample(t).yaw_rad == 0.4 for t in (0.0, 5.0, 10.0))
     _, p = parse_spec("rose:k=3")
     assert p["k"] == 3
-    assert set(list_trajectories()) == set(NAMES)
+    assert set(list_trajectories()) == set(TRAJECTORIES) == set(TRAJECTORY_REGISTRY.names())
 
 
 @pytest.mark.parametrize("spec,msg", [

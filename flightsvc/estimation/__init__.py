@@ -13,6 +13,7 @@ from firmware_profiles.specs import Param, Registry, RegistryView, unit_of
 
 from .base import Estimator, EstimatorHealth
 from .eso import LinearESO, PositionESO
+from .estimator_template import AlphaBeta
 from .kalman import KalmanConfig, KalmanEstimator
 from .vehicle import VehicleEstimator
 
@@ -58,6 +59,9 @@ ESTIMATOR_REGISTRY.register(
     params=(Param("pos_bandwidth_rad_s", float, 15.0, "rad/s", "translational observer bandwidth", low=0.0),
             Param("att_bandwidth_rad_s", float, 40.0, "rad/s", "rotational observer bandwidth", low=0.0),
             Param("stale_after_us", int, 200_000, "us", "pose age counted stale", low=0)))
+
+ESTIMATOR_REGISTRY.register("estimator_template", AlphaBeta, params=AlphaBeta.PARAMS, hidden=True,
+                            summary="alpha-beta position filter (the estimator template)")
 
 ESTIMATORS = RegistryView(ESTIMATOR_REGISTRY, lambda info: info.factory)
 """name -> factory of every listed estimator."""

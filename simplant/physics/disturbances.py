@@ -534,3 +534,13 @@ def make_disturbance(
     if "inertia_kg_m2" in accepted:
         kwargs["inertia_kg_m2"] = inertia_kg_m2
     return info.factory(**kwargs)
+
+
+def _register_template() -> None:
+    from .disturbance_template import HalfSineGust
+
+    DISTURBANCE_REGISTRY.register(HalfSineGust.name, HalfSineGust, params=params_from_signature(HalfSineGust.__init__),
+                                  summary="half-sine gust along north (the disturbance template)", hidden=True)
+
+
+_register_template()
