@@ -24,9 +24,8 @@ import numpy as np
 
 from firmware_profiles.frames import GRAVITY_M_S2, quat_to_euler, wrap_pi
 from firmware_profiles.specs import Param, PluginInfo
-
-from .base import Reference, ThrustTorques, VehicleState
-from .model import nominal_vehicle
+from flightsvc.control.base import Reference, ThrustTorques, VehicleState  # absolute: the copy works anywhere
+from flightsvc.control.model import nominal_vehicle
 
 
 class TemplateController:
