@@ -10,6 +10,7 @@ px4        0.020 / 0.042 m             0.040 / 0.073 m
 pid        0.017 / 0.042 m             0.019 / 0.042 m
 lqr        0.016 / 0.041 m             0.055 / 0.090 m
 lqi        0.017 / 0.042 m             0.035 / 0.072 m
+geometric  0.031 / 0.074 m             0.021 / 0.074 m    (geometric_position; cascade the same)
 =========  =========================  ==================================
 
 Hover bound 0.04 m (2x the worst, and 4x the 1 cm sensor noise floor: a controller that drifts or
@@ -28,6 +29,7 @@ import pytest
 
 from flightsvc.analysis import analyze
 from flightsvc.api import FlightService
+from flightsvc.control import CONTROLLER_REGISTRY
 from flightsvc.errors import UnsupportedCommandKind
 from flightsvc.offboard import RunnerConfig
 from flightsvc.telemetry.reader import read_raw
@@ -52,7 +54,7 @@ async def _mission(log: Path, controller: str, trajectory: str, duration_s: floa
         return result
 
 
-@pytest.mark.parametrize("controller", ["px4", "pid", "lqr", "lqi"])
+@pytest.mark.parametrize("controller", CONTROLLER_REGISTRY.names())  # every listed controller
 def test_controller_hover_and_spiral(tmp_path: Path, controller: str) -> None:
     async def main() -> None:
         for traj, dur, bound in (("hover:time_s=3", None, HOVER_RMSE_BOUND_M), ("spiral", 8.0, SPIRAL_RMSE_BOUND_M)):
