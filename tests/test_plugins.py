@@ -386,3 +386,28 @@ def test_plugin_table_lists_every_registered_plugin():
             assert f"| {kind} | `{name}` |" in table
         for name in set(reg.names(include_hidden=True)) - set(reg.names()):
             assert f"`{name}`" not in table  # hidden: the templates
+
+
+# ------------------------------------------------------------------------------------------ the CLI
+@pytest.mark.parametrize("args,needles", [
+    (("--controller", "lqi:weights=nope"), ("controller 'lqi'", "weights='nope'", "paper, retuned")),
+    (("--controller", "lqi:gain=1"), ("controller 'lqi'", "unknown key 'gain'", "weights")),
+    (("--estimator", "kalman:bogus=1"), ("estimator 'kalman'", "unknown key 'bogus'", "fd_gate_sigma")),
+    (("--trajectory", "helix:radius_m=x"), ("trajectory 'helix'", "radius_m='x'", "not a number")),
+    (("--disturbance", "paper_wind:speed=1"), ("disturbance 'paper_wind'", "unknown key 'speed'", "mean_m_s")),
+    (("--safety", "altitude_band:max_alt_m=x"), ("safety filter 'altitude_band'", "max_alt_m='x'")),
+    (("--controller", "px4", "--safety", "altitude_band:max_alt_m=2"), ("understands", "'position'")),
+    (("--controller", "cascade", "--rate", "50"), ("declared 100 Hz",)),
+    (("--rate", "300"), ("whole number of microseconds",)),
+])
+def test_fly_rejects_bad_specs_in_one_line_before_starting(args, needles):
+    import subprocess
+    import sys
+    from pathlib import Path
+
+    p = subprocess.run([sys.executable, "-m", "flightsvc", "fly", *args], capture_output=True, text=True,
+                       timeout=120, cwd=Path(__file__).resolve().parents[1])
+    assert p.returncode == 2, (p.stdout, p.stderr)
+    assert p.stderr.count("\n") == 1 and p.stderr.startswith("flightsvc fly: error: "), p.stderr
+    for n in needles:
+        assert n in p.stderr, (n, p.stderr)
