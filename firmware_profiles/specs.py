@@ -21,6 +21,7 @@ a :class:`PluginInfo` or a class/factory; a class declares its parameters in ``P
 
 from __future__ import annotations
 
+import functools
 import math
 from collections.abc import Callable, Iterator, Mapping
 from dataclasses import dataclass, field
@@ -246,6 +247,12 @@ def plugin_info_from(obj: Any, kind: str, name: str, source: str) -> PluginInfo:
     return PluginInfo(kind, name, obj, params, summary, False, source)
 
 
+@functools.lru_cache(maxsize=1)
+def _entry_points() -> Any:
+    """Every installed entry point, read once (one scan of the installed distributions for all kinds)."""
+    return metadata.entry_points()
+
+
 class Registry:
     """The plug-ins of one kind: built-ins registered in code, third-party ones by entry point."""
 
@@ -280,6 +287,7 @@ class Registry:
 
     def refresh(self) -> None:
         """Forget the entry points found so far (after ``sys.path`` changed)."""
+        _entry_points.cache_clear()
         self._entry_points = None
         self._failed.clear()
         for n in [n for n, i in self._infos.items() if i.source != "built-in"]:
@@ -292,7 +300,7 @@ class Registry:
             self.discover()
         if self._entry_points is None:
             found: dict[str, Any] = {}
-            for ep in metadata.entry_points(group=self.group):
+            for ep in _entry_points().select(group=self.group):
                 found.setdefault(ep.name, ep)
             self._entry_points = found
         return self._entry_points

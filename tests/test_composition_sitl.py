@@ -1,7 +1,7 @@
 """Composition and the runner's declared rate / preview, flown for real: simplant over UDP in lockstep
 (crazyflie21, seed 1, 1 m takeoff), positions from simplant's exact ``/truth``.
 
-Measured (this machine): lqi on ``hover:altitude_m=1.6`` climbs to 1.606 m; with
+Measured (lockstep, so the same on any machine): lqi on ``hover:altitude_m=1.6`` climbs to 1.606 m; with
 ``altitude_band:max_alt_m=1.3`` it stops at 1.301 m (cascade under the same filter: 1.300 m); the cascade
 on the helix (8 s): rmse_3d 0.021 m, max 0.074 m.  Bounds: the ceiling + 2 cm (the barrier holds it to
 millimetres; 2 cm is the position noise the loop sees), the unfiltered climb at least 20 cm past the ceiling,

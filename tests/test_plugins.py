@@ -226,23 +226,15 @@ def test_docs_plugin_table_is_the_registries():
     assert table == plugin_table(), "regenerate with: python -m flightsvc.plugins --write-docs"
 
 
-def test_registry_refuses_a_duplicate_and_a_broken_entry_point():
+def test_registry_refuses_a_duplicate_and_lists_hidden_only_on_request():
+    """(A broken entry point: tests/test_entry_points.py installs one.)"""
     reg = Registry("thing", "flightsvc.no_such_group_for_tests")
     reg.register("a", dict)
+    reg.register("b", dict, hidden=True)
     with pytest.raises(ValueError, match="already registered"):
         reg.register("a", dict)
-
-    class BrokenEp:
-        name, value = "bad", "no_such_module_xyz:Thing"
-
-        def load(self):
-            raise ImportError("No module named 'no_such_module_xyz'")
-
-    reg._entry_points = {"bad": BrokenEp()}
-    assert reg.names() == ["a", "bad"]
-    with pytest.raises(SpecError, match=r"thing plug-in 'bad' failed to load \(entry point .*no_such_module_xyz"):
-        reg.get("bad")
-    assert "failed to load" in "\n".join(reg.help_lines())
+    assert reg.names() == ["a"] and reg.names(include_hidden=True) == ["a", "b"]
+    assert reg.get("b").hidden and "b" in reg
 
 
 # ------------------------------------------------------------------------------------------ preview
