@@ -21,6 +21,7 @@ from __future__ import annotations
 
 import asyncio
 import contextlib
+import math
 import os
 import signal
 import subprocess
@@ -212,7 +213,13 @@ class FlightService:
         self.companion = companion
         self.calibration = calibration
         # a companion may stall for seconds while numba compiles its kernels on first use (no heartbeat)
-        self.heartbeat_timeout_s = heartbeat_timeout_s or (3.0 if url is not None else 15.0)
+        if heartbeat_timeout_s is None:
+            from flightsvc.vehicle import DEFAULT_HEARTBEAT_TIMEOUT_S
+
+            heartbeat_timeout_s = DEFAULT_HEARTBEAT_TIMEOUT_S if url is not None else 15.0
+        elif not (math.isfinite(heartbeat_timeout_s) and heartbeat_timeout_s > 0):
+            raise ConfigError(f"heartbeat timeout must be a positive number of seconds, got {heartbeat_timeout_s}")
+        self.heartbeat_timeout_s = float(heartbeat_timeout_s)
         self._recorder = TelemetryRecorder()
         self.vehicle: VehicleSession | None = None
         self.log: Any = None

@@ -19,6 +19,7 @@ from __future__ import annotations
 import argparse
 import asyncio
 import contextlib
+import math
 import os
 import signal
 import sys
@@ -28,7 +29,7 @@ from collections.abc import Callable, Coroutine, Sequence
 from pathlib import Path
 from typing import Any
 
-from flightsvc.errors import ConfigError, FlightServiceError
+from flightsvc.errors import ConfigError, FlightServiceError, HeartbeatLost
 
 EXIT_FLIGHT_INCOMPLETE = 1
 EXIT_USAGE = 2
@@ -78,6 +79,8 @@ def _validate_fly(args: argparse.Namespace) -> Any:
         parse_url(args.connect)
     if args.duration is not None and not args.duration > 0:
         raise ConfigError(f"--duration must be positive, got {args.duration}")
+    if args.heartbeat_timeout is not None and not (math.isfinite(args.heartbeat_timeout) and args.heartbeat_timeout > 0):
+        raise ConfigError(f"--heartbeat-timeout must be a positive number of seconds, got {args.heartbeat_timeout}")
     if args.log:
         d = Path(args.log).resolve().parent
         if not d.exists():
@@ -90,8 +93,11 @@ async def fly_once(*, profile: str, controller: str, trajectory: str, log: str |
                    clock: str = "lockstep", connect: str | None = None, altitude_m: float = 1.0,
                    rate_hz: float = 100.0, estimator: str = "vehicle", connect_timeout_s: float = 60.0,
                    land: bool = True, metadata: dict[str, Any] | None = None, disturbance: str | None = None,
-                   calibration: str | os.PathLike[str] | None = None) -> Any:
-    """One full mission (takeoff, follow, hold, land) into ``log``; returns the FollowResult."""
+                   calibration: str | os.PathLike[str] | None = None,
+                   heartbeat_timeout_s: float | None = None) -> Any:
+    """One full mission (takeoff, follow, hold, land) into ``log``; returns the FollowResult.  If the
+    takeoff or the trajectory fails while the vehicle still answers, it is landed before the error is
+    raised (a vehicle is never left hovering by an aborted mission)."""
     from flightsvc.api import FlightService
 
     cal = None
@@ -106,15 +112,22 @@ async def fly_once(*, profile: str, controller: str, trajectory: str, log: str |
           "seed": seed, "calibration": str(calibration) if calibration else "profile curve", **(metadata or {})}
     if connect:
         svc = FlightService.connect(connect, profile, clock=clock, log=log, metadata=md,
-                                    connect_timeout_s=connect_timeout_s, calibration=cal)
+                                    connect_timeout_s=connect_timeout_s, calibration=cal,
+                                    heartbeat_timeout_s=heartbeat_timeout_s)
     else:
         svc = FlightService.simulate(profile, clock=clock, wind=wind, seed=seed, log=log, metadata=md,
                                      connect_timeout_s=connect_timeout_s, disturbance=disturbance,
-                                     calibration=cal)
+                                     calibration=cal, heartbeat_timeout_s=heartbeat_timeout_s)
     async with svc:
-        await svc.takeoff(altitude_m)
-        result = await svc.follow(trajectory, controller, duration_s=duration_s, rate_hz=rate_hz,
-                                  estimator=estimator)
+        try:
+            await svc.takeoff(altitude_m)
+            result = await svc.follow(trajectory, controller, duration_s=duration_s, rate_hz=rate_hz,
+                                      estimator=estimator)
+        except FlightServiceError as e:
+            if land and not isinstance(e, HeartbeatLost) and svc.vehicle is not None and svc.vehicle.armed:
+                with contextlib.suppress(FlightServiceError):
+                    await svc.land()
+            raise
         if land and result.reason != "heartbeat_lost":
             await svc.land()
     return result
@@ -150,7 +163,7 @@ def cmd_fly(args: argparse.Namespace) -> int:
             duration_s=args.duration, wind=args.wind, seed=args.seed, clock=args.clock, connect=args.connect,
             altitude_m=args.altitude, rate_hz=args.rate, estimator=args.estimator,
             connect_timeout_s=args.timeout or (15.0 if args.connect else 60.0), disturbance=args.disturbance,
-            calibration=args.calibration))
+            calibration=args.calibration, heartbeat_timeout_s=args.heartbeat_timeout))
         from flightsvc.analysis import analyze
 
         try:
@@ -210,6 +223,9 @@ def build_parser() -> argparse.ArgumentParser:
     f.add_argument("--estimator", default="vehicle", help="vehicle, kalman, eso (default vehicle)")
     f.add_argument("--timeout", type=float, default=None,
                    help="seconds to wait for the vehicle (default 15 with --connect, 60 for the companion)")
+    f.add_argument("--heartbeat-timeout", type=float, default=None, metavar="S",
+                   help="seconds of silence (while this process runs) before the vehicle counts as lost "
+                        "(default 5 with --connect, 15 for the companion)")
     f.set_defaults(func=cmd_fly)
     d = sub.add_parser("demo", help="rose petal on quad_1p25kg with LQI and PX4: logs, plot, table")
     d.add_argument("--out", default=".", help="output directory (default: current directory)")

@@ -1,7 +1,10 @@
 """VehicleSession: one MAVLink vehicle over one link (asyncio).
 
 * Discovery by heartbeat (the first autopilot heartbeat fixes ``target_system`` / ``target_component``),
-  heartbeat-loss detection on ``time.monotonic()``.
+  heartbeat-loss detection judged on evidence (:mod:`flightsvc.liveness`): silence is counted only while this
+  process ran (the watchdog notices its own oversleep), every queued datagram is read before a loss is
+  declared, and where the vehicle's clock is known the loss also needs that much vehicle time.  Every wait's
+  timeout runs on the same awake time.
 * A telemetry cache: the newest message of every type with its vehicle time (``t_us``, when the message
   carries a boot-time stamp) and the monotonic time it arrived.
 * Typed async requests -- :meth:`arm`, :meth:`disarm`, :meth:`set_mode`, :meth:`takeoff`, :meth:`land`,
@@ -51,6 +54,7 @@ from flightsvc.errors import (
 from flightsvc.link import Link, LinkSpec, MAVLinkMessage, make_link, mavlink
 from flightsvc.link.codec import LazyMessage
 from flightsvc.link.transport import UdpLink
+from flightsvc.liveness import AwakeClock, heartbeat_lost
 
 # PX4 custom modes (px4_custom_mode.h): main mode << 16 | sub mode << 24
 PX4_MAIN_MANUAL = 1
@@ -110,6 +114,15 @@ DRAIN_SPIN_S = 600e-6
 """Lockstep: how long the service polls for the vehicle's next frame before it blocks in the event loop (the
 vehicle computes a 10 ms frame in ~0.15-0.3 ms here; a larger profile or a slower machine simply falls back
 to the loop's wake-up)."""
+
+
+WATCHDOG_PERIOD_S = 0.25
+"""How often the watchdog ticks the awake clock and checks the heartbeat (the GCS heartbeat goes out every
+second tick, 2 Hz).  A real loss is reported within the timeout plus one period."""
+
+DEFAULT_HEARTBEAT_TIMEOUT_S = 5.0
+"""Heartbeat timeout for a real link: five of PX4's 1 Hz heartbeats (a radio link drops a few in a row;
+MAVSDK uses 3 s, QGroundControl about 3.5 s, PX4's own GCS-loss failsafe COM_DL_LOSS_T 10 s)."""
 
 
 def default_drain_spin_s() -> float:
@@ -228,7 +241,7 @@ class VehicleSession:
     """One vehicle over one MAVLink link.  ``async with VehicleSession("udp://:14540") as v: ...``"""
 
     def __init__(self, url: str | LinkSpec | Link, *, clock: str = "realtime",
-                 connect_timeout_s: float = 10.0, heartbeat_timeout_s: float = 3.0,
+                 connect_timeout_s: float = 10.0, heartbeat_timeout_s: float = DEFAULT_HEARTBEAT_TIMEOUT_S,
                  target_system: int | None = None, src_system: int = 255, src_component: int = 190) -> None:
         if clock not in ("realtime", "lockstep"):
             from flightsvc.errors import ConfigError
@@ -237,6 +250,10 @@ class VehicleSession:
         self._url = url
         self.clock = clock
         self.connect_timeout_s = float(connect_timeout_s)
+        if not (math.isfinite(heartbeat_timeout_s) and heartbeat_timeout_s > 0):
+            from flightsvc.errors import ConfigError
+
+            raise ConfigError(f"heartbeat timeout must be a positive number of seconds, got {heartbeat_timeout_s}")
         self.heartbeat_timeout_s = float(heartbeat_timeout_s)
         self._want_system = target_system
         self._src = (src_system, src_component)
@@ -254,10 +271,15 @@ class VehicleSession:
         self.system_status: int | None = None
         self.landed_state = LANDED_UNDEFINED
         self.last_heartbeat_s: float | None = None
+        """``time.monotonic()`` of the last heartbeat."""
         self.heartbeats = 0
         self.heartbeat_lost = False
         self.vehicle_t_us = 0
-        self._vehicle_t_rx_s = 0.0
+        self._vehicle_t_rx_s = 0.0  # monotonic arrival of the newest stamp (0: no stamped message yet)
+        self._last_rx_s = 0.0  # monotonic arrival of the vehicle's last message
+        self._hb_vehicle_us: int | None = None  # vehicle time when the last heartbeat came (None: unknown)
+        self.awake: AwakeClock | None = None
+        """The session's awake clock (monotonic minus its own pauses), ticked by the watchdog task once open."""
         self.cache: dict[str, Sample] = {}
         self.statustext: deque[tuple[int, int, str]] = deque(maxlen=200)
         # lockstep
@@ -292,6 +314,8 @@ class VehicleSession:
         from flightsvc.link import MavCodec
 
         self._loop = asyncio.get_running_loop()
+        self.awake = AwakeClock(time.monotonic(), period_s=WATCHDOG_PERIOD_S)
+        self._tasks.append(asyncio.create_task(self._heartbeat_task(), name="gcs-heartbeat"))
         if isinstance(self._url, Link):
             self.link = self._url
             self.link.set_receiver(self._on_message, self._run_late_taps)
@@ -309,7 +333,6 @@ class VehicleSession:
             await self.link.close()
             raise ConnectionTimeout(f"no vehicle answered on {where} within {self.connect_timeout_s:.0f} s "
                                     "(no MAVLink heartbeat)") from None
-        self._tasks.append(asyncio.create_task(self._heartbeat_task(), name="gcs-heartbeat"))
         if self.clock == "lockstep" and self._pending_marker is None:
             # we may have missed the end-of-frame marker the vehicle waits on: ask for the time
             self.send(mavlink.MAVLink_command_long_message(
@@ -470,11 +493,13 @@ class VehicleSession:
             # see set_priority), with the stamp from the unpacked values
             if msg._src != self.target_system:
                 return
-            now = _monotonic()
+            now = self._last_rx_s = _monotonic()
             t_us = msg.stamp_us()
             if t_us is not None and t_us >= self.vehicle_t_us:
                 self.vehicle_t_us = t_us
                 self._vehicle_t_rx_s = now
+                if self._hb_vehicle_us is None:  # first stamp after a heartbeat that came before any
+                    self._hb_vehicle_us = t_us
             self._publish(msg, msg._lean.name, t_us, now)
             return
         name = msg.get_type()
@@ -491,15 +516,18 @@ class VehicleSession:
             self.vehicle_type = msg.type
         elif src != self.target_system:
             return
-        now = time.monotonic()
+        now = self._last_rx_s = time.monotonic()
         t_us = _message_time_us(msg)  # SYSTEM_TIME: its time_boot_ms (the field looked at first)
         if t_us is not None and t_us >= self.vehicle_t_us:
             self.vehicle_t_us = t_us
             self._vehicle_t_rx_s = now
+            if self._hb_vehicle_us is None:  # first stamp after a heartbeat that came before any
+                self._hb_vehicle_us = t_us
         if name == "HEARTBEAT":
             if msg.get_srcComponent() != self.target_component:
                 return
             self.last_heartbeat_s = now
+            self._hb_vehicle_us = self.vehicle_t_us if self._vehicle_t_rx_s > 0 else None
             self.heartbeat_lost = False
             self.heartbeats += 1
             self.armed = bool(msg.base_mode & mavlink.MAV_MODE_FLAG_SAFETY_ARMED)
@@ -591,15 +619,26 @@ class VehicleSession:
             self._grant(self._pending_marker)
         return fut
 
+    def awake_now(self) -> float:
+        """The session's awake time (s): ``time.monotonic()`` less the pauses this process noticed."""
+        now = time.monotonic()
+        return self.awake.awake(now) if self.awake is not None else now
+
     async def wait_for(self, check: Callable[[MAVLinkMessage | None], bool], timeout_s: float,
                        what: str = "condition", *, grant: bool = True) -> Any:
         """Wait until ``check`` holds (checked on each message); raises FlightError after ``timeout_s``
-        of wall time, HeartbeatLost if the vehicle goes silent."""
+        of awake time (this process's own pauses do not count), HeartbeatLost if the vehicle goes silent."""
         fut = self.condition(check, grant=grant)
         try:
-            return await asyncio.wait_for(asyncio.shield(fut), timeout_s)
-        except TimeoutError:
-            raise FlightError(f"timed out after {timeout_s:.1f} s waiting for {what}") from None
+            start = self.awake_now()
+            remaining = timeout_s
+            while True:
+                try:
+                    return await asyncio.wait_for(asyncio.shield(fut), remaining)
+                except TimeoutError:
+                    remaining = timeout_s - (self.awake_now() - start)
+                    if remaining <= 1e-3:
+                        raise FlightError(f"timed out after {timeout_s:.1f} s waiting for {what}") from None
         finally:
             if not fut.done():
                 fut.cancel()
@@ -662,20 +701,40 @@ class VehicleSession:
         return self.custom_mode is not None and _same_mode(self.custom_mode, main_mode, sub_mode)
 
     async def _heartbeat_task(self) -> None:
+        """Tick the awake clock, send the GCS heartbeat (2 Hz) and judge the vehicle's (flightsvc.liveness)."""
         hb = mavlink.MAVLink_heartbeat_message(mavlink.MAV_TYPE_GCS, mavlink.MAV_AUTOPILOT_INVALID, 0, 0,
                                                mavlink.MAV_STATE_ACTIVE, 3)
+        assert self.awake is not None
+        n = 0
         while True:
-            self.send(hb)
-            await asyncio.sleep(0.5)
-            now = time.monotonic()
-            if self.last_heartbeat_s is not None and not self.heartbeat_lost and \
-                    now - self.last_heartbeat_s > self.heartbeat_timeout_s:
+            if self.target_system is not None and n % 2 == 0:
+                self.send(hb)
+            n += 1
+            await asyncio.sleep(WATCHDOG_PERIOD_S)
+            self.awake.tick(time.monotonic())
+            if self.heartbeat_lost or not self._silent():
+                continue
+            if self.link is not None:
+                self.link.read_pending()  # heartbeats may still wait in the socket after a pause
+            if self._silent():
                 self.heartbeat_lost = True
-                err = HeartbeatLost(f"vehicle heartbeat lost (none for {self.heartbeat_timeout_s:.1f} s)")
+                aw = self.awake
+                last = aw.awake_at(self.last_heartbeat_s or 0.0)
+                err = HeartbeatLost(f"vehicle heartbeat lost (none for {aw.awake(time.monotonic()) - last:.1f} s "
+                                    f"of running time; timeout {self.heartbeat_timeout_s:.1f} s)")
                 for c in self._conditions:
                     if not c.future.done():
                         c.future.set_exception(err)
                 self._conditions = []
+
+    def _silent(self) -> bool:
+        """:func:`flightsvc.liveness.heartbeat_lost` on this session's evidence, now."""
+        aw = self.awake
+        if aw is None or self.last_heartbeat_s is None:
+            return False
+        return heartbeat_lost(self.heartbeat_timeout_s, aw.awake(time.monotonic()), aw.awake_at(self.last_heartbeat_s),
+                              aw.awake_at(self._last_rx_s), self._hb_vehicle_us,
+                              self.vehicle_t_us if self._vehicle_t_rx_s > 0 else None)
 
     def abort(self, err: BaseException) -> None:
         """Fail every pending wait with ``err`` (e.g. the companion simulator died)."""

@@ -65,6 +65,11 @@ class Link:
     async def open(self) -> None:
         raise NotImplementedError
 
+    def read_pending(self) -> int:
+        """Read and deliver, now, whatever already waits to be read (the event loop reads one datagram per
+        pass, so after a pause several can be queued); returns how many reads were handled."""
+        return 0
+
     def send(self, msg: MAVLinkMessage) -> None:
         self.send_bytes(self.codec.encode(msg))
 
@@ -168,6 +173,21 @@ class UdpLink(Link):
             self.drained += 1
             self._handle_datagram(data, addr)
 
+    def read_pending(self, limit: int = 100_000) -> int:
+        sock = self._sock
+        n = 0
+        while sock is not None and n < limit:
+            try:
+                data, addr = sock.recvfrom(65536)
+            except (BlockingIOError, InterruptedError):
+                break
+            except OSError:  # e.g. ICMP port unreachable reported on the socket
+                break
+            n += 1
+            self._handle_datagram(data, addr)
+            sock = self._sock
+        return n
+
     def _handle_datagram(self, data: bytes, addr: tuple[str, int]) -> None:
         self.rx_datagrams += 1
         if self.spec.kind == "udpin":
@@ -229,18 +249,25 @@ class SerialLink(Link):
         self._loop.add_reader(self._fd, self._on_readable)
         self.closed = False
 
-    def _on_readable(self) -> None:
+    def _on_readable(self) -> int:
         try:
             data = os.read(self._fd, 4096)
         except BlockingIOError:
-            return
+            return 0
         except OSError:
             data = b""
         if not data:
-            return
+            return 0
         msgs = self._stream.feed(data)
         if msgs:
             self._deliver(msgs)
+        return len(data)
+
+    def read_pending(self, limit: int = 10_000) -> int:
+        n = 0
+        while self._fd >= 0 and n < limit and self._on_readable():
+            n += 1
+        return n
 
     def send_bytes(self, data: bytes) -> None:
         if self._fd < 0:
