@@ -150,6 +150,12 @@ class FollowResult:
     tick_us_p99: float = float("nan")
     """Whole control tick of the active phase (state, reference, step, setpoint, logging): the loop's own
     overhead is ``tick - step``."""
+    missed_deadlines: int = 0
+    """Realtime loop, active phase: deadlines of the fixed grid that passed without a step (the process or
+    its event loop was paused, or a tick overran a whole period); ``steps + missed_deadlines`` deadlines were
+    due.  0 in lockstep (every frame is stepped)."""
+    longest_gap_us: float = float("nan")
+    """Realtime loop, active phase: the longest interval between two consecutive steps (monotonic us)."""
 
     @property
     def completed(self) -> bool:
@@ -211,6 +217,8 @@ class ControlRunner:
         self.step_us: list[float] = []
         self.tick_us: list[float] = []
         self.jitter_us: list[float] = []
+        self.missed_deadlines = 0
+        self.longest_gap_us = float("nan")
         self.setpoints = 0
         self.last_setpoint_t_us: int | None = None
         self.fallbacks = 0
@@ -599,15 +607,20 @@ class OffboardSession:
                     r.tick_us.append((time.perf_counter_ns() - t0) / 1000.0)
                 r.flush_log()
                 if self.phase == "active":
-                    self.runner.jitter_us.append(jitter_us)
+                    r.jitter_us.append(jitter_us)
+                    # (the first active step's period started before the phase did)
+                    if len(r.jitter_us) > 1 and (math.isnan(r.longest_gap_us) or period_us > r.longest_gap_us):
+                        r.longest_gap_us = period_us
             except Exception as e:
                 self.error = e
                 self._finish("error", f"{type(e).__name__}: {e}")
                 return
             deadline += period_s
-            if deadline < mono():  # overran a whole period: skip, keep the grid
+            if deadline < mono():  # overran a whole period (or was paused): skip, keep the grid
                 missed = math.ceil((mono() - deadline) / period_s)
                 deadline += missed * period_s
+                if self.phase == "active":
+                    self.runner.missed_deadlines += missed
             await asyncio.sleep(0)
 
     # ------------------------------------------------------------------ the phase machine
@@ -783,4 +796,4 @@ class OffboardSession:
                             len(r.step_us), r.fallbacks, _pct(r.step_us, 50), _pct(r.step_us, 99),
                             _pct(r.jitter_us, 99), r.setpoints,
                             time.monotonic() - self._t_entry_s if self._t0_us is not None else float("nan"),
-                            _pct(r.tick_us, 50), _pct(r.tick_us, 99))
+                            _pct(r.tick_us, 50), _pct(r.tick_us, 99), r.missed_deadlines, r.longest_gap_us)

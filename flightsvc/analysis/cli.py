@@ -32,6 +32,7 @@ _UNITS = {
     "step_p50_us": "us",
     "step_p99_us": "us",
     "jitter_p99_us": "us",
+    "longest_gap_us": "us",
     "curvature_threshold_1_m": "1/m",
     "duration_s": "s",
 }

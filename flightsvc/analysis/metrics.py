@@ -27,6 +27,9 @@ Definitions (the PID/LQR/LQI/MPC comparison paper's, made precise):
   ``curvature_peaks_ref`` (extra key) counts the reference's own peaks with the same threshold.
 * **Timing**: ``step_p50_us`` / ``step_p99_us`` = percentiles of the controller compute time per step;
   ``jitter_p99_us`` = p99 of ``|jitter|`` of the control loop period.  ``None`` when the source has none.
+  Extra keys for what the jitter of the steps that ran cannot show: ``missed_deadlines`` (deadlines of the
+  loop's fixed grid that passed without a step: a tick whose period is k nominal periods long missed k - 1;
+  the nominal period is the median) and ``longest_gap_us`` (the longest period between two steps).
 """
 
 from __future__ import annotations
@@ -336,6 +339,19 @@ def _loop_jitter(log: FlightLog, t0: int, t1: int) -> np.ndarray | None:
     return None
 
 
+def loop_gaps(period_us: np.ndarray) -> tuple[int, float]:
+    """(missed deadlines, longest period) of a fixed-rate loop from its step-to-step periods: a period of k
+    nominal periods (the median, rounded) missed k - 1 deadlines."""
+    per = period_us[np.isfinite(period_us)]
+    if len(per) == 0:
+        return 0, float("nan")
+    nominal = float(np.median(per))
+    if not nominal > 0:
+        return 0, float(per.max())
+    k = np.rint(per / nominal)
+    return int(np.maximum(k - 1, 0).sum()), float(per.max())
+
+
 def _step_times(log: FlightLog, t0: int, t1: int) -> np.ndarray | None:
     for s in (log.controller, log.loop):
         if s is not None and "step_us" in s:
@@ -367,6 +383,11 @@ def compute_metrics(log: FlightLog, segment: str = "trajectory") -> dict[str, An
     out["step_p99_us"] = percentile_or_none(steps, 99)
     out["jitter_p99_us"] = percentile_or_none(_loop_jitter(log, t0, t1), 99)
     out["completed"] = bool(log.completed)
+    if log.loop is not None and "period_us" in log.loop:
+        win = log.loop.window(t0, t1)["period_us"]
+        out["missed_deadlines"], out["longest_gap_us"] = loop_gaps(np.asarray(win[1:], dtype=float))
+    else:
+        out["missed_deadlines"], out["longest_gap_us"] = None, None
     # extras
     out["curvature_threshold_1_m"] = float(thr)
     out["curvature_window_s"] = float(_c.window_s)
