@@ -55,6 +55,7 @@ from flightsvc.link import Link, LinkSpec, MAVLinkMessage, make_link, mavlink
 from flightsvc.link.codec import LazyMessage
 from flightsvc.link.transport import UdpLink
 from flightsvc.liveness import AwakeClock, heartbeat_lost
+from flightsvc.px4_events import VehicleEvent, decode_event
 
 # PX4 custom modes (px4_custom_mode.h): main mode << 16 | sub mode << 24
 PX4_MAIN_MANUAL = 1
@@ -282,6 +283,10 @@ class VehicleSession:
         """The session's awake clock (monotonic minus its own pauses), ticked by the watchdog task once open."""
         self.cache: dict[str, Sample] = {}
         self.statustext: deque[tuple[int, int, str]] = deque(maxlen=200)
+        self.vehicle_events: deque[VehicleEvent] = deque(maxlen=200)
+        """PX4 EVENT messages as they came (flightsvc.px4_events), newest last."""
+        self.intended_custom_mode: int | None = None
+        """CURRENT_MODE's intended mode (PX4: the mode asked for, when the vehicle could not enter it)."""
         # lockstep
         self._pending_marker: int | None = None
         self._last_granted: int = -1
@@ -541,6 +546,10 @@ class VehicleSession:
             self.statustext.append((self.vehicle_t_us, int(msg.severity), str(msg.text)))
         elif name == "PARAM_VALUE":
             self._params[str(msg.param_id)] = (float(msg.param_value), int(msg.param_type))
+        elif name == "EVENT":
+            self.vehicle_events.append(decode_event(msg))
+        elif name == "CURRENT_MODE":
+            self.intended_custom_mode = int(msg.intended_custom_mode)
         self._publish(msg, name, t_us, now)
 
     def _publish(self, msg: MAVLinkMessage, name: str, t_us: int | None, now: float) -> None:
@@ -624,21 +633,28 @@ class VehicleSession:
         now = time.monotonic()
         return self.awake.awake(now) if self.awake is not None else now
 
+    async def wait_awake(self, aws: set[asyncio.Future[Any]], timeout_s: float) -> set[asyncio.Future[Any]]:
+        """``asyncio.wait(aws, FIRST_COMPLETED)`` whose timeout runs on awake time (:meth:`awake_now`);
+        returns the done set (empty on timeout; nothing is cancelled)."""
+        start = self.awake_now()
+        remaining = timeout_s
+        while True:
+            done, _ = await asyncio.wait(aws, timeout=max(remaining, 0.0), return_when=asyncio.FIRST_COMPLETED)
+            if done:
+                return done
+            remaining = timeout_s - (self.awake_now() - start)
+            if remaining <= 1e-3:
+                return done
+
     async def wait_for(self, check: Callable[[MAVLinkMessage | None], bool], timeout_s: float,
                        what: str = "condition", *, grant: bool = True) -> Any:
         """Wait until ``check`` holds (checked on each message); raises FlightError after ``timeout_s``
         of awake time (this process's own pauses do not count), HeartbeatLost if the vehicle goes silent."""
         fut = self.condition(check, grant=grant)
         try:
-            start = self.awake_now()
-            remaining = timeout_s
-            while True:
-                try:
-                    return await asyncio.wait_for(asyncio.shield(fut), remaining)
-                except TimeoutError:
-                    remaining = timeout_s - (self.awake_now() - start)
-                    if remaining <= 1e-3:
-                        raise FlightError(f"timed out after {timeout_s:.1f} s waiting for {what}") from None
+            if not await self.wait_awake({fut}, timeout_s):
+                raise FlightError(f"timed out after {timeout_s:.1f} s waiting for {what}")
+            return fut.result()
         finally:
             if not fut.done():
                 fut.cancel()
@@ -779,10 +795,10 @@ class VehicleSession:
         params = tuple(params)
         for attempt in range(retries):
             fut = self.start_command(command, params, confirmation=attempt)
-            try:
-                ack = await asyncio.wait_for(fut, timeout_s)
-            except TimeoutError:
+            if not await self.wait_awake({fut}, timeout_s):
+                fut.cancel()
                 continue
+            ack = fut.result()
             if check and ack.result != ACCEPTED:
                 raise CommandDenied(command, ack.result)
             return int(ack.result)
@@ -829,8 +845,7 @@ class VehicleSession:
             fut = self.start_set_mode(main_mode, sub_mode)
             hb = self.condition(lambda m: self.in_mode(main_mode, sub_mode))
             try:
-                done, _ = await asyncio.wait({fut, hb}, timeout=timeout_s,
-                                             return_when=asyncio.FIRST_COMPLETED)
+                done = await self.wait_awake({fut, hb}, timeout_s)
             finally:
                 hb.cancel()
             if hb in done or (fut in done and fut.result().result == ACCEPTED):
@@ -947,10 +962,19 @@ class VehicleSession:
             return got
         raise ParamError(f"parameter {name}: no PARAM_VALUE echo after {retries} attempts")
 
-    def _last_text(self) -> str:
-        if not self.statustext:
-            return ""
-        return f" ({self.statustext[-1][2]})"
+    def _last_text(self, window_s: float = 3.0) -> str:
+        """What the vehicle said about a refusal just now: its last STATUSTEXT, the warning-or-worse PX4
+        events of the last ``window_s`` of vehicle time, and the mode it meant to be in (CURRENT_MODE) when
+        that differs from the one it is in."""
+        parts: list[str] = []
+        if self.statustext:
+            parts.append(self.statustext[-1][2].strip())
+        since = self.vehicle_t_us - int(window_s * 1e6)
+        parts += [e.text for e in self.vehicle_events if e.severe and e.t_us >= since][-3:]
+        im = self.intended_custom_mode
+        if im is not None and self.custom_mode is not None and im != self.custom_mode:
+            parts.append(f"vehicle in {px4_mode_name(self.custom_mode)}, intended {px4_mode_name(im)}")
+        return f" ({'; '.join(parts)})" if parts else ""
 
 
 def _result(result: int | None) -> str:
