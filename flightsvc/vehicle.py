@@ -862,9 +862,14 @@ class VehicleSession:
     async def set_message_interval(self, msg_id: int, interval_us: int) -> None:
         await self.command(mavlink.MAV_CMD_SET_MESSAGE_INTERVAL, (msg_id, interval_us))
 
-    async def takeoff(self, alt_m: float, *, tolerance_m: float = 0.1, timeout_s: float = 30.0) -> None:
-        """Arm and take off to ``alt_m`` above the current ground position, wait until there (within
-        ``tolerance_m``) and the vehicle holds (AUTO_LOITER)."""
+    async def takeoff(self, alt_m: float, *, tolerance_m: float = 0.1, timeout_s: float = 30.0,
+                      settle_tolerance_m: float = 0.5, settle_after_s: float = 5.0) -> None:
+        """Arm and take off to ``alt_m`` above the current ground position; done when there (within
+        ``tolerance_m``, below 0.2 m/s) and out of AUTO_TAKEOFF -- or, once the vehicle has finished its own
+        takeoff (AUTO_TAKEOFF, then AUTO_LOITER), when it has held for ``settle_after_s`` of vehicle time
+        and is within ``settle_tolerance_m``.  The second rule is for a vehicle whose altitude hold wanders
+        more than ``tolerance_m`` (PX4 SIH on a VM that freezes: its height estimate resets in flight and
+        the hold bobs by +-0.5 m, so the tight rule may never hold at one instant)."""
         if not math.isfinite(alt_m) or alt_m <= 0:
             from flightsvc.errors import ConfigError
 
@@ -877,16 +882,8 @@ class VehicleSession:
             await self.arm()
         nan = float("nan")
         await self.command(mavlink.MAV_CMD_NAV_TAKEOFF, (nan, 0, 0, nan, nan, nan, nan), timeout_s=1.0)
-        target_z = z0 - alt_m
-
-        def there(m: MAVLinkMessage | None) -> bool:
-            p = self.position()
-            if p is None:
-                return False
-            return abs(float(p.pos_ned_m[2]) - target_z) < tolerance_m and \
-                float(np.linalg.norm(p.vel_ned_m_s)) < 0.2 and not self.in_mode(PX4_MAIN_AUTO, PX4_AUTO_TAKEOFF)
-
-        await self.wait_for(there, timeout_s, what=f"takeoff to {alt_m:.2f} m")
+        done = TakeoffDone(self, z0 - alt_m, tolerance_m, settle_tolerance_m, settle_after_s)
+        await self.wait_for(done, timeout_s, what=f"takeoff to {alt_m:.2f} m")
 
     async def land(self, *, timeout_s: float = 60.0, wait_disarm: bool = True) -> None:
         """Land (AUTO_LAND) and wait until on the ground (EXTENDED_SYS_STATE landed_state, or disarmed) and,
@@ -975,6 +972,37 @@ class VehicleSession:
         if im is not None and self.custom_mode is not None and im != self.custom_mode:
             parts.append(f"vehicle in {px4_mode_name(self.custom_mode)}, intended {px4_mode_name(im)}")
         return f" ({'; '.join(parts)})" if parts else ""
+
+
+class TakeoffDone:
+    """The takeoff's end, checked on each message (see :meth:`VehicleSession.takeoff`)."""
+
+    def __init__(self, vehicle: VehicleSession, target_z_m: float, tolerance_m: float, settle_tolerance_m: float,
+                 settle_after_s: float) -> None:
+        self.v = vehicle
+        self.target_z_m = target_z_m
+        self.tolerance_m = tolerance_m
+        self.settle_tolerance_m = settle_tolerance_m
+        self.settle_after_us = settle_after_s * 1e6
+        self.seen_takeoff = False
+        self.loiter_since_us: int | None = None
+
+    def __call__(self, m: MAVLinkMessage | None) -> bool:
+        v = self.v
+        p = v.position()
+        if p is None:
+            return False
+        in_takeoff = v.in_mode(PX4_MAIN_AUTO, PX4_AUTO_TAKEOFF)
+        dz = abs(float(p.pos_ned_m[2]) - self.target_z_m)
+        if dz < self.tolerance_m and float(np.linalg.norm(p.vel_ned_m_s)) < 0.2 and not in_takeoff:
+            return True
+        self.seen_takeoff = self.seen_takeoff or in_takeoff
+        if not (self.seen_takeoff and v.in_mode(PX4_MAIN_AUTO, PX4_AUTO_LOITER)):
+            self.loiter_since_us = None
+            return False
+        if self.loiter_since_us is None:
+            self.loiter_since_us = v.vehicle_t_us
+        return v.vehicle_t_us - self.loiter_since_us >= self.settle_after_us and dz < self.settle_tolerance_m
 
 
 def _result(result: int | None) -> str:
