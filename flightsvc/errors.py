@@ -76,3 +76,15 @@ class UnsupportedCommandKind(FlightServiceError):
 
 class FlightError(FlightServiceError):
     """A flight phase (takeoff, landing) did not reach its goal in time."""
+
+
+class FlightLogError(Exception):
+    """Base of the errors a user can get from reading / analysing a log (one clear line each)."""
+
+
+class LogFormatError(FlightLogError):
+    """The file is not a readable MCAP / ULog flight log."""
+
+
+class MissingDataError(FlightLogError):
+    """The log lacks what an analysis needs (no reference, no position, empty segment, ...)."""

@@ -10,10 +10,13 @@ from pathlib import Path
 import orjson
 import pytest
 
+from flightsvc.analysis import FlightLog
+from flightsvc.analysis.mcap import read_log
 from flightsvc.api import FlightService
+from flightsvc.errors import LogFormatError
 from flightsvc.telemetry.log_process import ProcessLogWriter
 from flightsvc.telemetry.mcap_log import McapLogError
-from flightsvc.telemetry.reader import read_log, read_raw
+from flightsvc.telemetry.reader import read_raw
 
 pytestmark = pytest.mark.sitl
 
@@ -144,9 +147,17 @@ def test_log_process_finishes_the_file_when_its_parent_is_sigkilled(tmp_path: Pa
         if p.poll() is None:
             p.kill()
     deadline = time.monotonic() + 20
-    log = read_log(str(path))
-    while log.truncated and time.monotonic() < deadline:  # the orphaned writer finishes on its own
+
+    def read() -> FlightLog | None:
+        try:
+            return read_log(str(path))
+        except LogFormatError:  # a loaded machine: the child has not written the header yet
+            return None
+
+    log = read()
+    while (log is None or log.truncated) and time.monotonic() < deadline:  # the orphan finishes on its own
         time.sleep(0.2)
-        log = read_log(str(path))
+        log = read()
+    assert log is not None
     assert not log.truncated and log.metadata["profile"] == "kill-test"
     assert len(log.reference) > 300  # ~1.5 s of writes at up to 1 kHz, all sent before the kill

@@ -18,9 +18,10 @@ from mcap.reader import make_reader
 
 from firmware_profiles.frames import euler_to_quat
 from flightsvc.analysis.flightlog import LogFormatError
+from flightsvc.analysis.mcap import read_log
 from flightsvc.telemetry import McapLogError, McapLogWriter
 from flightsvc.telemetry.mcap_log import write_synthetic_log
-from flightsvc.telemetry.reader import read_log, read_raw
+from flightsvc.telemetry.reader import read_raw
 
 REPO = Path(__file__).resolve().parents[1]
 

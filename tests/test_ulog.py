@@ -8,7 +8,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from flightsvc.analysis import analyze, load_flight_log
+from flightsvc.analysis import analyze, load
 from flightsvc.analysis.cli import main
 from flightsvc.analysis.flightlog import LogFormatError, MissingDataError
 from flightsvc.analysis.report import compare
@@ -56,7 +56,7 @@ def test_ulog_metrics_finite_and_plausible() -> None:
 
 
 def test_ulog_without_setpoints_gives_clear_message(capsys: pytest.CaptureFixture[str]) -> None:
-    log = load_flight_log(WITHOUT_SETPOINTS)
+    log = load(WITHOUT_SETPOINTS)
     assert log.reference is None and log.position is not None
     with pytest.raises(MissingDataError, match=r"no position reference.*trajectory_setpoint"):
         analyze(WITHOUT_SETPOINTS)

@@ -9,13 +9,14 @@ import os
 from typing import IO, Any
 
 from .flightlog import (
+    MCAP_MAGIC,
+    ULOG_MAGIC,
     Event,
     FlightLog,
     FlightLogError,
     LogFormatError,
     MissingDataError,
     Series,
-    load_flight_log,
 )
 from .metrics import METRIC_KEYS, compute_metrics, ordered
 
@@ -30,18 +31,23 @@ __all__ = [
     "analyze",
     "analyze_log",
     "load",
-    "load_flight_log",
 ]
 
 
 def load(src: str | os.PathLike[str] | IO[bytes], position_source: str = "auto", all_topics: bool = False) -> FlightLog:
-    """Read an MCAP or ULog file for analysis; ``position_source`` applies to MCAP logs (see
-    telemetry.reader.read_log), ``all_topics`` too (default: only the topics analysis needs)."""
-    if _head(src).startswith(b"\x89MCAP"):
-        from flightsvc.telemetry.reader import read_log
+    """Read a flight log for analysis, whatever it is: one of our MCAP logs (``position_source`` and
+    ``all_topics`` apply, see :func:`flightsvc.analysis.mcap.read_log`; default: only the topics analysis
+    needs) or a PX4 ULog.  The one log loader: everything that reads a log for analysis goes through it."""
+    head = _head(src)
+    if head.startswith(MCAP_MAGIC[:6]):
+        from .mcap import read_log
 
         return read_log(src, position_source=position_source, all_topics=all_topics)
-    return load_flight_log(src)
+    if head.startswith(ULOG_MAGIC[:4]):
+        from .ulog import read_ulog
+
+        return read_ulog(src)
+    raise LogFormatError(f"{src}: not a flight log (neither MCAP nor PX4 ULog)")
 
 
 def _head(src: str | os.PathLike[str] | IO[bytes]) -> bytes:

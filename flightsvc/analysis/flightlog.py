@@ -1,7 +1,8 @@
 """A source-independent, in-memory flight record.
 
 :class:`FlightLog` is what every analysis works on, whatever the log came from (our MCAP logs via
-:func:`flightsvc.telemetry.reader.read_log`, PX4 ULog files via :func:`flightsvc.analysis.ulog.read_ulog`).
+:func:`flightsvc.analysis.mcap.read_log`, PX4 ULog files via :func:`flightsvc.analysis.ulog.read_ulog`;
+:func:`flightsvc.analysis.load` tells them apart).
 Time series are :class:`Series`: a sorted ``t_us`` (int64, vehicle microseconds) and named numpy fields,
 ``(N,)`` or ``(N, k)``, missing numbers as NaN.  Frames and units as everywhere: NED world, FRD body,
 ``q_frd2ned = [w, x, y, z]``.
@@ -23,13 +24,14 @@ truth         simulator truth (``pos_ned_m``, ...)
 
 from __future__ import annotations
 
-import os
 from collections.abc import Iterable, Mapping
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import IO, Any
+from typing import Any
 
 import numpy as np
+
+from flightsvc.errors import FlightLogError, LogFormatError, MissingDataError
 
 __all__ = [
     "Event",
@@ -38,7 +40,6 @@ __all__ = [
     "LogFormatError",
     "MissingDataError",
     "Series",
-    "load_flight_log",
 ]
 
 ULOG_MAGIC = b"ULog\x01\x12\x35"
@@ -46,18 +47,6 @@ MCAP_MAGIC = b"\x89MCAP0\r\n"
 
 # events that end the trajectory segment when no trajectory_end was logged
 _SEGMENT_END_KINDS = ("trajectory_end", "completed", "failsafe", "error", "land_start", "landed")
-
-
-class FlightLogError(Exception):
-    """Base of the errors a user can get from reading / analysing a log (one clear line each)."""
-
-
-class LogFormatError(FlightLogError):
-    """The file is not a readable MCAP / ULog flight log."""
-
-
-class MissingDataError(FlightLogError):
-    """The log lacks what an analysis needs (no reference, no position, empty segment, ...)."""
 
 
 @dataclass(frozen=True)
@@ -225,28 +214,3 @@ class FlightLog:
         if self.default_segment is not None:
             return self.default_segment
         return self.span()
-
-
-def load_flight_log(src: str | os.PathLike[str] | IO[bytes]) -> FlightLog:
-    """Read an MCAP (ours) or PX4 ULog file, recognised by its magic bytes."""
-    if isinstance(src, str | os.PathLike):
-        p = Path(src)
-        if not p.exists():
-            raise LogFormatError(f"{p}: no such file")
-        if p.is_dir():
-            raise LogFormatError(f"{p}: is a directory, not a log file")
-        with open(p, "rb") as f:
-            head = f.read(8)
-    else:
-        pos = src.tell()
-        head = src.read(8)
-        src.seek(pos)
-    if head.startswith(MCAP_MAGIC[:6]):
-        from flightsvc.telemetry.reader import read_log
-
-        return read_log(src)
-    if head.startswith(ULOG_MAGIC[:4]):
-        from .ulog import read_ulog
-
-        return read_ulog(src)
-    raise LogFormatError(f"{src}: not a flight log (neither MCAP nor PX4 ULog)")

@@ -7,7 +7,7 @@
 * Chunked (zstd); the open chunk is closed, written to the IO and ``os.fsync``'d (when the IO is a real
   file) at least once per ``flush_interval_s`` of wall time (monotonic), checked on every write and, when
   ``background_flush`` is on, by a small watchdog thread for idle periods -- so a run killed mid-flight
-  leaves a file that :func:`flightsvc.telemetry.reader.read_log` opens with everything up to the last
+  leaves a file that :func:`flightsvc.analysis.mcap.read_log` opens with everything up to the last
   flushed chunk.  ``close()`` writes the summary and footer.
 
 Usage::
