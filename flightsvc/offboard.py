@@ -86,8 +86,8 @@ _ATT_IGNORE = 128
 
 GC_GEN0_THRESHOLD = 50_000
 """Allocations between two young-generation collections while a trajectory is flown (CPython's default is
-700: at ~1000 short-lived objects per control tick that is a collection or two per tick, measured ~8 % of
-the service's time in lockstep).  The objects made per tick are acyclic and freed by reference counting;
+700: at about a thousand short-lived objects per control tick that is a collection or two per tick, a
+noticeable share of the service's time in lockstep; docs/architecture.md).  The objects made per tick are acyclic and freed by reference counting;
 the collector still runs, just less often."""
 
 

@@ -112,9 +112,9 @@ _monotonic = time.monotonic
 _tuple_new = tuple.__new__
 
 DRAIN_SPIN_S = 600e-6
-"""Lockstep: how long the service polls for the vehicle's next frame before it blocks in the event loop (the
-vehicle computes a 10 ms frame in ~0.15-0.3 ms here; a larger profile or a slower machine simply falls back
-to the loop's wake-up)."""
+"""Lockstep: how long the service polls for the vehicle's next frame before it blocks in the event loop (a
+few times what the vehicle needs for a 10 ms frame; a larger profile or a slower machine simply falls back to
+the loop's wake-up).  Figures: docs/architecture.md, "Service lockstep rule"."""
 
 
 WATCHDOG_PERIOD_S = 0.25

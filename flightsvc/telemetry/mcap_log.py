@@ -112,7 +112,7 @@ class _McapStream:
         if compression == "zstd":
             import zstandard
 
-            # flight-log JSON: level 1 is ~1.9x faster than 3 and compresses as well (5.6x vs 4.9x measured)
+            # level 1: faster than the default 3 on flight-log JSON and about as small (bench/mcap_write.py)
             self._compress = zstandard.ZstdCompressor(level=1).compress
         elif compression == "lz4":
             import lz4.frame
