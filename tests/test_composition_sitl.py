@@ -18,7 +18,7 @@ import orjson
 import pytest
 
 from flightsvc.analysis import analyze
-from flightsvc.analysis.flightlog import load_flight_log
+from flightsvc.analysis import load as load_flight_log
 from flightsvc.api import FlightService
 from flightsvc.control import make_controller
 from flightsvc.control.base import PreviewRequest

@@ -7,7 +7,7 @@
 * Chunked (zstd); the open chunk is closed, written to the IO and ``os.fsync``'d (when the IO is a real
   file) at least once per ``flush_interval_s`` of wall time (monotonic), checked on every write and, when
   ``background_flush`` is on, by a small watchdog thread for idle periods -- so a run killed mid-flight
-  leaves a file that :func:`flightsvc.telemetry.reader.read_log` opens with everything up to the last
+  leaves a file that :func:`flightsvc.analysis.mcap.read_log` opens with everything up to the last
   flushed chunk.  ``close()`` writes the summary and footer.
 
 Usage::
@@ -112,7 +112,7 @@ class _McapStream:
         if compression == "zstd":
             import zstandard
 
-            # flight-log JSON: level 1 is ~1.9x faster than 3 and compresses as well (5.6x vs 4.9x measured)
+            # level 1: faster than the default 3 on flight-log JSON and about as small (bench/mcap_write.py)
             self._compress = zstandard.ZstdCompressor(level=1).compress
         elif compression == "lz4":
             import lz4.frame
