@@ -6,7 +6,7 @@ call them directly.  Why numba: one RK4 step of this model costs ~70-140 us with
 of many tiny array operations), ~25 us as plain-Python math and ~1 us compiled; the project needs
 >= 50,000 steps/s for one vehicle, which only the compiled form reaches with margin.
 
-State vector ``x`` (float64, length ``N_BASE + n_rotors``)::
+State vector ``x`` (float64, :data:`STATE_LAYOUT`, length ``N_BASE + n_rotors``)::
 
     x[0:3]   pos_ned_m          position of the centre of mass, world NED (ground at z = 0, z down)
     x[3:6]   vel_ned_m_s        velocity, world NED
@@ -44,6 +44,7 @@ import numpy as np
 from numba import njit
 
 from firmware_profiles.frames import GRAVITY_M_S2, R_frd2ned, euler_to_quat, quat_to_dcm_into, yaw_from_quat
+from simplant.layout import Field, Layout
 
 if TYPE_CHECKING:
     from firmware_profiles.schema import Profile
@@ -58,6 +59,7 @@ __all__ = [
     "IX_VEL",
     "MAX_POLY",
     "N_BASE",
+    "PARAM_LAYOUT",
     "P_ANG_DAMP",
     "P_G",
     "P_J",
@@ -76,6 +78,7 @@ __all__ = [
     "P_U_IDLE",
     "ROTOR_STRIDE",
     "STATE",
+    "STATE_LAYOUT",
     "advance",
     "advance_batch",
     "command_for_thrust",
@@ -91,44 +94,69 @@ __all__ = [
 ]
 
 # ---------------------------------------------------------------------------------------------------------
-# State layout
+# State layout (a model part adds its states with STATE_LAYOUT.extend: they follow the rotor speeds)
 # ---------------------------------------------------------------------------------------------------------
-IX_POS = 0
-IX_VEL = 3
-IX_Q = 6
-IX_RATES = 10
-IX_ROTOR = 13
-N_BASE = 13
+STATE_LAYOUT = Layout("state", [
+    Field("pos_ned_m", 3, "position of the centre of mass, world NED"),
+    Field("vel_ned_m_s", 3, "velocity, world NED"),
+    Field("q_frd2ned", 4, "attitude quaternion [w, x, y, z]"),
+    Field("rates_frd_rad_s", 3, "body angular rates, FRD"),
+    Field("rotor_speed_rad_s", "n_rotors", "one per rotor, in the profile's rotor order"),
+])
+IX_POS = STATE_LAYOUT.offset("pos_ned_m")
+IX_VEL = STATE_LAYOUT.offset("vel_ned_m_s")
+IX_Q = STATE_LAYOUT.offset("q_frd2ned")
+IX_RATES = STATE_LAYOUT.offset("rates_frd_rad_s")
+IX_ROTOR = STATE_LAYOUT.offset("rotor_speed_rad_s")
+N_BASE = IX_ROTOR
 STATE = {
-    "pos_ned_m": slice(0, 3),
-    "vel_ned_m_s": slice(3, 6),
-    "q_frd2ned": slice(6, 10),
-    "rates_frd_rad_s": slice(10, 13),
-    "rotor_speed_rad_s": slice(13, None),
+    "pos_ned_m": STATE_LAYOUT.slice("pos_ned_m"),
+    "vel_ned_m_s": STATE_LAYOUT.slice("vel_ned_m_s"),
+    "q_frd2ned": STATE_LAYOUT.slice("q_frd2ned"),
+    "rates_frd_rad_s": STATE_LAYOUT.slice("rates_frd_rad_s"),
+    "rotor_speed_rad_s": slice(IX_ROTOR, None),
 }
 """Names -> slices of the state vector (the rotor slice runs to the end)."""
 
 # ---------------------------------------------------------------------------------------------------------
 # Parameter vector layout (float64, see pack_params)
 # ---------------------------------------------------------------------------------------------------------
-P_MASS = 0  # true mass, kg
-P_J = 1  # 9: true inertia, row-major 3x3, kg m^2 (FRD)
-P_JINV = 10  # 9: its inverse, row-major
-P_G = 19  # gravity, m/s^2 (acts along +z NED)
-P_LIN_DRAG = 20  # 3: linear drag per body axis, N/(m/s)
-P_QUAD_DRAG = 23  # 3: quadratic drag per body axis, N/(m/s)^2
-P_ANG_DAMP = 26  # 3: angular damping per body axis, N m/(rad/s)
-P_KF = 29  # thrust coefficient k_f, N/(rad/s)^2
-P_MOMENT_RATIO = 30  # yaw reaction moment per newton of thrust, m
-P_TAU = 31  # motor time constant, s
-P_MAX_SPEED = 32  # rotor speed limit, rad/s
-P_U_IDLE = 33  # normalized command at or below which the motor stops
-P_N_ROTORS = 34  # number of rotors (stored as float)
-P_N_POLY = 35  # number of curve coefficients used (<= MAX_POLY)
-P_POLY = 36  # MAX_POLY: per-rotor static thrust N as polynomial in normalized u, ascending powers
 MAX_POLY = 8
-P_ROTOR0 = P_POLY + MAX_POLY  # 44: first rotor block
 ROTOR_STRIDE = 7  # per rotor: pos_frd_m(3), axis_frd(3), yaw_sign(1)
+PARAM_LAYOUT = Layout("plant_params", [
+    Field("mass_kg", 1, "true mass"),
+    Field("inertia_frd_kg_m2", 9, "true inertia, row-major 3x3"),
+    Field("inertia_inv_frd", 9, "its inverse, row-major"),
+    Field("gravity_m_s2", 1, "acts along +z NED"),
+    Field("lin_drag_frd_n_s_m", 3, "linear drag per body axis, N/(m/s)"),
+    Field("quad_drag_frd_n_s2_m2", 3, "quadratic drag per body axis, N/(m/s)^2"),
+    Field("ang_damp_frd_nm_s_rad", 3, "angular damping per body axis, N m/(rad/s)"),
+    Field("thrust_coeff_n_s2", 1, "thrust coefficient k_f, N/(rad/s)^2"),
+    Field("moment_ratio_m", 1, "yaw reaction moment per newton of thrust"),
+    Field("motor_tau_s", 1, "motor time constant"),
+    Field("max_speed_rad_s", 1, "rotor speed limit"),
+    Field("u_idle", 1, "normalized command at or below which the motor stops"),
+    Field("n_rotors", 1, "number of rotors (stored as float)"),
+    Field("n_poly", 1, "number of curve coefficients used (<= MAX_POLY)"),
+    Field("thrust_poly_n", MAX_POLY, "per-rotor static thrust N as polynomial in normalized u, ascending powers"),
+    Field("rotors", f"{ROTOR_STRIDE}*n_rotors", "per rotor: pos_frd_m (3), axis_frd (3), yaw_sign (1)"),
+])
+P_MASS = PARAM_LAYOUT.offset("mass_kg")
+P_J = PARAM_LAYOUT.offset("inertia_frd_kg_m2")
+P_JINV = PARAM_LAYOUT.offset("inertia_inv_frd")
+P_G = PARAM_LAYOUT.offset("gravity_m_s2")
+P_LIN_DRAG = PARAM_LAYOUT.offset("lin_drag_frd_n_s_m")
+P_QUAD_DRAG = PARAM_LAYOUT.offset("quad_drag_frd_n_s2_m2")
+P_ANG_DAMP = PARAM_LAYOUT.offset("ang_damp_frd_nm_s_rad")
+P_KF = PARAM_LAYOUT.offset("thrust_coeff_n_s2")
+P_MOMENT_RATIO = PARAM_LAYOUT.offset("moment_ratio_m")
+P_TAU = PARAM_LAYOUT.offset("motor_tau_s")
+P_MAX_SPEED = PARAM_LAYOUT.offset("max_speed_rad_s")
+P_U_IDLE = PARAM_LAYOUT.offset("u_idle")
+P_N_ROTORS = PARAM_LAYOUT.offset("n_rotors")
+P_N_POLY = PARAM_LAYOUT.offset("n_poly")
+P_POLY = PARAM_LAYOUT.offset("thrust_poly_n")
+P_ROTOR0 = PARAM_LAYOUT.offset("rotors")
 
 
 def _raw_poly_to_normalized(raw_min: float, raw_max: float, coeffs_raw: tuple[float, ...]) -> np.ndarray:
@@ -173,7 +201,7 @@ def pack_params(profile: Profile, uncertainty: Uncertainty | None = None) -> np.
     if len(poly) > MAX_POLY:
         raise ValueError(f"command curve has degree {len(poly) - 1}, at most {MAX_POLY - 1} supported")
     n = profile.geometry.n_rotors
-    p = np.zeros(P_ROTOR0 + ROTOR_STRIDE * n)
+    p = np.zeros(PARAM_LAYOUT.size(n_rotors=n))
     p[P_MASS] = mass
     p[P_J : P_J + 9] = J.ravel()
     p[P_JINV : P_JINV + 9] = Jinv.ravel()
@@ -203,7 +231,7 @@ def pack_params(profile: Profile, uncertainty: Uncertainty | None = None) -> np.
 
 def initial_state(n_rotors: int) -> np.ndarray:
     """At rest on the ground at the origin, level, facing north, motors stopped."""
-    x = np.zeros(N_BASE + n_rotors)
+    x = np.zeros(STATE_LAYOUT.size(n_rotors=n_rotors))
     x[IX_Q] = 1.0
     return x
 
