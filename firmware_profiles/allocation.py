@@ -20,7 +20,7 @@ from functools import lru_cache
 import numpy as np
 from numba import njit
 
-from .schema import Geometry, Profile
+from .schema import Geometry, Profile, effectiveness_of
 
 __all__ = [
     "allocate",
@@ -32,20 +32,7 @@ __all__ = [
 ]
 
 
-@lru_cache(maxsize=64)
-def _effectiveness_cached(geometry: Geometry) -> np.ndarray:
-    n = geometry.n_rotors
-    B = np.zeros((4, n))
-    for i, rotor in enumerate(geometry.rotors):
-        r = np.asarray(rotor.pos_frd_m, dtype=float)
-        a = np.asarray(rotor.axis_frd, dtype=float)
-        a = a / np.linalg.norm(a)
-        km = rotor.yaw_sign * geometry.moment_ratio_m
-        moment = np.cross(r, a) - km * a
-        B[0, i] = -a[2]
-        B[1:, i] = moment
-    B.setflags(write=False)
-    return B
+_effectiveness_cached = effectiveness_of
 
 
 def effectiveness_matrix(geometry: Geometry | Profile) -> np.ndarray:

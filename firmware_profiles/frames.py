@@ -22,8 +22,7 @@ import math
 import numpy as np
 from numba import njit
 
-GRAVITY_M_S2 = 9.80665
-"""Standard gravity (PX4's CONSTANTS_ONE_G)."""
+from .schema import GRAVITY_M_S2  # defined with the profiles (which load without numba)
 
 __all__ = [
     "GRAVITY_M_S2",

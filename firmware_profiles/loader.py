@@ -68,6 +68,7 @@ from typing import Any
 import numpy as np
 
 from .schema import (
+    GRAVITY_M_S2,
     Autopilot,
     CommandCurve,
     CrazyflieGains,
@@ -599,9 +600,7 @@ def _crazyflie(t: _Table) -> CrazyflieGains:
 
 
 def _check_allocation(file: str, geometry: Geometry) -> None:
-    from .allocation import effectiveness_matrix
-
-    B = effectiveness_matrix(geometry)
+    B = geometry.effectiveness
     rank = int(np.linalg.matrix_rank(B))
     if rank < 4:
         raise ProfileError(
@@ -612,8 +611,6 @@ def _check_allocation(file: str, geometry: Geometry) -> None:
 
 
 def _check_hover(file: str, vehicle: VehicleInfo, geometry: Geometry, command: CommandCurve) -> None:
-    from .frames import GRAVITY_M_S2
-
     weight = vehicle.mass_kg * GRAVITY_M_S2
     if not vehicle.max_total_thrust_n > weight:
         raise ProfileError(

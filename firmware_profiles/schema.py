@@ -17,10 +17,13 @@ from __future__ import annotations
 
 from collections.abc import Mapping
 from dataclasses import dataclass, field
-from functools import cached_property
+from functools import cached_property, lru_cache
 from typing import Literal
 
 import numpy as np
+
+GRAVITY_M_S2 = 9.80665
+"""Standard gravity (PX4's CONSTANTS_ONE_G)."""
 
 Vec3 = tuple[float, float, float]
 
@@ -58,10 +61,28 @@ class Geometry:
 
     @property
     def effectiveness(self) -> np.ndarray:
-        """(4, n) allocation matrix of this geometry (see :func:`firmware_profiles.allocation.effectiveness_matrix`)."""
-        from .allocation import effectiveness_matrix
+        """(4, n) read-only allocation matrix of this geometry (:func:`effectiveness_of`)."""
+        return effectiveness_of(self)
 
-        return effectiveness_matrix(self)
+
+@lru_cache(maxsize=64)
+def effectiveness_of(geometry: Geometry) -> np.ndarray:
+    """(4, n) read-only effectiveness matrix: per-rotor thrust (N) -> ``[thrust_n up, tau_x, tau_y, tau_z]``
+    (FRD), conventions in :mod:`firmware_profiles.allocation` (which re-exports it as
+    ``effectiveness_matrix``).  Computed once per geometry, with NumPy only, so a profile loads and
+    validates without the compiled kernels."""
+    n = geometry.n_rotors
+    B = np.zeros((4, n))
+    for i, rotor in enumerate(geometry.rotors):
+        r = np.asarray(rotor.pos_frd_m, dtype=float)
+        a = np.asarray(rotor.axis_frd, dtype=float)
+        a = a / np.linalg.norm(a)
+        km = rotor.yaw_sign * geometry.moment_ratio_m
+        moment = np.cross(r, a) - km * a
+        B[0, i] = -a[2]
+        B[1:, i] = moment
+    B.setflags(write=False)
+    return B
 
 
 @dataclass(frozen=True)
@@ -255,6 +276,4 @@ class Profile:
 
     @property
     def hover_thrust_n(self) -> float:
-        from .frames import GRAVITY_M_S2
-
         return self.vehicle.mass_kg * GRAVITY_M_S2

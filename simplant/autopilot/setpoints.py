@@ -25,6 +25,7 @@ __all__ = [
     "check_position_local",
     "check_rates",
     "check_vec",
+    "wire_quaternion",
 ]
 
 
@@ -185,3 +186,15 @@ def check_actuator(u_norm: object, n: int) -> np.ndarray:
     if not np.all(np.isfinite(u)) or np.any(u < 0.0) or np.any(u > 1.0):
         raise SetpointError(f"u_norm {u.tolist()} outside 0..1")
     return u.copy()
+
+
+def wire_quaternion(q: tuple[float, float, float, float], lim: SetpointLimits = LIMITS) -> np.ndarray:
+    """A MAVLink quaternion (float32 values) normalized to float64, after the same finiteness and norm
+    check as :func:`check_attitude` (which the core then applies to the result)."""
+    a, b, c, d = q
+    if not (math.isfinite(a) and math.isfinite(b) and math.isfinite(c) and math.isfinite(d)):
+        raise SetpointError(f"q_frd2ned {[a, b, c, d]} not finite")
+    n = math.sqrt(a * a + b * b + c * c + d * d)
+    if abs(n - 1.0) > lim.quat_norm_tol:
+        raise SetpointError(f"q_frd2ned norm {n:.3f} not within {lim.quat_norm_tol:g} of 1")
+    return np.array(q, dtype=np.float64) / n

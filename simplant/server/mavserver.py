@@ -21,8 +21,10 @@ PX4-style behaviour (MAVLink 2, common dialect):
     (attitude ignored); thrust normalized 0..1.
   - SET_ACTUATOR_CONTROL_TARGET (simplant extension; PX4 no longer accepts it): group_mlx 0, controls[i]
     = normalized command of motor i (0..1) in the profile's motor order for i < n_rotors; the rest ignored.
-  Bounds: finite, |pos| <= 10 km, |vel| <= 100 m/s, |acc| <= 100 m/s^2, |rates| <= 50 rad/s, quaternion
-  norm within 10 % of 1.  Anything else is refused (counted, logged at a limited rate), never applied.
+  The message and its type_mask are checked here, the values by the core with the shared checks and limits
+  of :mod:`simplant.autopilot.setpoints` (finite, |pos| <= 10 km, |vel| <= 100 m/s, |acc| <= 100 m/s^2,
+  |rates| <= 50 rad/s, |yaw| <= 4 pi, quaternion norm within 10 % of 1).  Anything else is refused (counted,
+  logged at a limited rate with the reason), never applied.
 * Messages whose target system/component is another one are ignored (0 = broadcast accepted).
 * Core events become STATUSTEXT (chunked beyond 50 characters).
 * Debug options of ``simplant serve`` (see ``streams.py``): ``--truth`` adds the exact-state channel
@@ -44,6 +46,8 @@ from typing import Any, TextIO
 
 import numpy as np
 
+from simplant.autopilot import setpoints as spv
+
 from .codec import Encoder, FrameBatch, MessageSpec, Rx, RxStats, cstr, mavlink2, parse_datagram, spec
 from .endpoint import UdpEndpoint
 from .streams import HOME_ALT_AMSL_M, Streams
@@ -51,11 +55,6 @@ from .streams import HOME_ALT_AMSL_M, Streams
 M = mavlink2
 
 FORCE_MAGIC = 21196.0
-MAX_POS_M = 1.0e4
-MAX_VEL_M_S = 100.0
-MAX_ACC_M_S2 = 100.0
-MAX_RATE_RAD_S = 50.0
-MAX_YAW_ABS_RAD = 100.0
 
 # SET_POSITION_TARGET type_mask bits (POSITION_TARGET_TYPEMASK)
 _PT_POS = 0x007
@@ -110,11 +109,6 @@ def _finite_int(x: float, lo: int, hi: int) -> int | None:
     if not math.isfinite(x) or x != math.floor(x) or not lo <= x <= hi:
         return None
     return int(x)
-
-
-def _vec_ok(v: tuple, bound: float) -> bool:
-    """Every component finite and within +-bound (the comparison is False for NaN)."""
-    return all(-bound <= x <= bound for x in v)
 
 
 class MavServer:
@@ -329,6 +323,9 @@ class MavServer:
         self.log("setpoint", f"rejected setpoint: {what}")
         return False
 
+    def _core_reason(self) -> str:
+        return getattr(self.core, "last_setpoint_error", "") or "refused by the core"
+
     def _on_set_position_target(self, rx: Rx, addr: tuple[str, int]) -> bool:
         f = rx.f
         # a repeat of the last accepted LOCAL_NED target (every field but the stamp equal, floats bit for bit):
@@ -348,40 +345,25 @@ class MavServer:
         frame = f.coordinate_frame
         if frame not in (M.MAV_FRAME_LOCAL_NED, M.MAV_FRAME_BODY_NED):
             return self._reject_sp(f"SET_POSITION_TARGET_LOCAL_NED frame {frame} unsupported")
-        # each axis group: all ignored (None) or all given and in range; partial masks are refused
+        # each axis group: all ignored (None) or all given (the core checks the values); partial masks refused
         pos = vel = acc = None
         m = mask & _PT_POS
         if m == 0:
             pos = (f.x, f.y, f.z)
-            if not (-MAX_POS_M <= pos[0] <= MAX_POS_M and -MAX_POS_M <= pos[1] <= MAX_POS_M
-                    and -MAX_POS_M <= pos[2] <= MAX_POS_M):  # also False for NaN
-                return self._reject_sp(f"SET_POSITION_TARGET_LOCAL_NED out of range {pos}")
         elif m != _PT_POS:
             return self._reject_sp(f"SET_POSITION_TARGET_LOCAL_NED partial axis mask 0x{f.type_mask:x}")
         m = mask & _PT_VEL
         if m == 0:
             vel = (f.vx, f.vy, f.vz)
-            if not (-MAX_VEL_M_S <= vel[0] <= MAX_VEL_M_S and -MAX_VEL_M_S <= vel[1] <= MAX_VEL_M_S
-                    and -MAX_VEL_M_S <= vel[2] <= MAX_VEL_M_S):
-                return self._reject_sp(f"SET_POSITION_TARGET_LOCAL_NED out of range {vel}")
         elif m != _PT_VEL:
             return self._reject_sp(f"SET_POSITION_TARGET_LOCAL_NED partial axis mask 0x{f.type_mask:x}")
         m = mask & _PT_ACC
         if m == 0:
             acc = (f.afx, f.afy, f.afz)
-            if not (-MAX_ACC_M_S2 <= acc[0] <= MAX_ACC_M_S2 and -MAX_ACC_M_S2 <= acc[1] <= MAX_ACC_M_S2
-                    and -MAX_ACC_M_S2 <= acc[2] <= MAX_ACC_M_S2):
-                return self._reject_sp(f"SET_POSITION_TARGET_LOCAL_NED out of range {acc}")
         elif m != _PT_ACC:
             return self._reject_sp(f"SET_POSITION_TARGET_LOCAL_NED partial axis mask 0x{f.type_mask:x}")
-        if pos is None and vel is None and acc is None:
-            return self._reject_sp("SET_POSITION_TARGET_LOCAL_NED with every field ignored")
         yaw = None if mask & _PT_YAW else f.yaw
         yaw_rate = None if mask & _PT_YAW_RATE else f.yaw_rate
-        if yaw is not None and not -MAX_YAW_ABS_RAD <= yaw <= MAX_YAW_ABS_RAD:
-            return self._reject_sp(f"yaw {yaw}")
-        if yaw_rate is not None and not -MAX_RATE_RAD_S <= yaw_rate <= MAX_RATE_RAD_S:
-            return self._reject_sp(f"yaw_rate {yaw_rate}")
         if frame == M.MAV_FRAME_LOCAL_NED and self._set_pos_local is not None:
             ok = self._set_pos_local(pos, vel, acc, yaw, yaw_rate)
             if ok:
@@ -390,7 +372,7 @@ class MavServer:
             kind = "body_ned" if frame == M.MAV_FRAME_BODY_NED else "local_ned"
             ok = self.core.set_position_target(pos, vel, acc, yaw, yaw_rate, frame=kind)
         if not ok:
-            return self._reject_sp("core refused SET_POSITION_TARGET_LOCAL_NED")
+            return self._reject_sp(f"SET_POSITION_TARGET_LOCAL_NED: {self._core_reason()}")
         self.counters["setpoints"] += 1
         self._stamp(f.time_boot_ms * 1000, addr)
         return True
@@ -404,32 +386,24 @@ class MavServer:
         if mask & _AT_THRUST:
             return self._reject_sp("SET_ATTITUDE_TARGET without thrust")
         thrust = f.thrust
-        if not (math.isfinite(thrust) and 0.0 <= thrust <= 1.0):
-            return self._reject_sp(f"SET_ATTITUDE_TARGET thrust {thrust} outside 0..1")
         rbits = mask & _AT_RATES
         if rbits not in (0, _AT_RATES):
             return self._reject_sp(f"SET_ATTITUDE_TARGET partial rate mask 0x{mask:x}")
         rates = None
         if rbits == 0:
-            r = (f.body_roll_rate, f.body_pitch_rate, f.body_yaw_rate)
-            if not _vec_ok(r, MAX_RATE_RAD_S):
-                return self._reject_sp(f"SET_ATTITUDE_TARGET rates {r}")
-            rates = r
+            rates = (f.body_roll_rate, f.body_pitch_rate, f.body_yaw_rate)
         if mask & _AT_ATTITUDE:
             if rates is None:
                 return self._reject_sp("SET_ATTITUDE_TARGET with neither attitude nor rates")
             ok = self.core.set_rates_target(rates, float(thrust))
         else:
-            q = f.q
-            if not _vec_ok(q, 2.0):
-                return self._reject_sp(f"SET_ATTITUDE_TARGET quaternion {q}")
-            n = math.sqrt(sum(x * x for x in q))
-            if not 0.9 <= n <= 1.1:
-                return self._reject_sp(f"SET_ATTITUDE_TARGET quaternion norm {n:.3f}")
-            qa = np.array(q, dtype=np.float64) / n
+            try:
+                qa = spv.wire_quaternion(f.q)
+            except spv.SetpointError as e:
+                return self._reject_sp(f"SET_ATTITUDE_TARGET: {e}")
             ok = self.core.set_attitude_target(qa, float(thrust), None if rates is None else np.array(rates))
         if not ok:
-            return self._reject_sp("core refused SET_ATTITUDE_TARGET")
+            return self._reject_sp(f"SET_ATTITUDE_TARGET: {self._core_reason()}")
         self.counters["setpoints"] += 1
         self._stamp(f.time_boot_ms * 1000, addr)
         return True
@@ -444,13 +418,9 @@ class MavServer:
             return False
         if f.group_mlx != 0:
             return self._reject_sp(f"SET_ACTUATOR_CONTROL_TARGET group {f.group_mlx} (only 0)")
-        u = f.controls[: self._n_motors]
-        for x in u:
-            if not 0.0 <= x <= 1.0:  # also False for NaN
-                return self._reject_sp(f"SET_ACTUATOR_CONTROL_TARGET controls {u} outside 0..1")
-        ok = self.core.set_actuator_target(u)
+        ok = self.core.set_actuator_target(f.controls[: self._n_motors])
         if not ok:
-            return self._reject_sp("core refused SET_ACTUATOR_CONTROL_TARGET")
+            return self._reject_sp(f"SET_ACTUATOR_CONTROL_TARGET: {self._core_reason()}")
         self.counters["setpoints"] += 1
         self._stamp(int(f.time_usec), addr)
         return True
