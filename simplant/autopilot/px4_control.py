@@ -3,7 +3,7 @@
 Written after PX4's own libraries (``mc_pos_control/PositionControl``, ``ControlMath``,
 ``mc_att_control/AttitudeControl``, ``lib/rate_control``, ``control_allocator`` with
 ``ControlAllocationSequentialDesaturation``), on float64 arrays so that each piece is unit-testable from
-Python and callable from the compiled frame loop of :mod:`simplant.core`.
+Python and callable from the compiled frame loop of :mod:`simplant.core.kernels`.
 
 Frames and signs as PX4: world NED, body FRD; the thrust setpoint ``thr_sp`` is a normalized vector in NED
 (hover is about ``(0, 0, -MPC_THR_HOVER)``: up is negative z); torques are normalized (1.0 = the
@@ -12,9 +12,9 @@ allocation's full authority), collective thrust is normalized in [0, 1].
 Kernel state that PX4 keeps in member variables (integrators, saturation flags) is passed in as arrays
 and updated in place, so the caller owns it.
 
-Parameter packing (float64 arrays, built by :func:`pack_position_params` etc. in :mod:`simplant.core`):
+Parameter packing (float64 arrays, filled from PX4's parameters by :mod:`simplant.core.px4_params`):
 
-* position controller ``pc``: indices ``PC_*`` below;
+* position controller ``pc``: :data:`PC_LAYOUT` (indices ``PC_*``);
 * attitude controller ``ac``: ``[roll_p, pitch_p, yaw_p, yaw_weight, rollrate_max, pitchrate_max,
   yawrate_max]`` (rad/s);
 * rate controller ``rc`` (3, 6): per axis ``[P, I, D, FF, int_lim, k]`` with PX4's ``MC_*RATE_K`` already
@@ -29,9 +29,11 @@ import numpy as np
 from numba import njit
 
 from firmware_profiles.frames import GRAVITY_M_S2, dcm_to_quat, quat_mul, quat_to_dcm
+from simplant.layout import Field, Layout
 
 __all__ = [
     "PC_HOVER",
+    "PC_LAYOUT",
     "PC_N",
     "PC_THR_MAX",
     "PC_THR_MIN",
@@ -64,23 +66,42 @@ __all__ = [
 
 FLT_EPSILON = 1.1920929e-07
 
-PC_XY_P = 0
-PC_Z_P = 1
-PC_XY_VEL_P = 2
-PC_XY_VEL_I = 3
-PC_XY_VEL_D = 4
-PC_Z_VEL_P = 5
-PC_Z_VEL_I = 6
-PC_Z_VEL_D = 7
-PC_VEL_MAX_XY = 8
-PC_VEL_MAX_UP = 9
-PC_VEL_MAX_DN = 10
-PC_HOVER = 11
-PC_THR_MIN = 12
-PC_THR_MAX = 13
-PC_TILT = 14
-PC_XY_MARGIN = 15
-PC_N = 16
+PC_LAYOUT = Layout("position_control_params", [
+    Field("xy_p_1_s", 1, "MPC_XY_P"),
+    Field("z_p_1_s", 1, "MPC_Z_P"),
+    Field("xy_vel_p_acc", 1, "MPC_XY_VEL_P_ACC"),
+    Field("xy_vel_i_acc", 1, "MPC_XY_VEL_I_ACC"),
+    Field("xy_vel_d_acc", 1, "MPC_XY_VEL_D_ACC"),
+    Field("z_vel_p_acc", 1, "MPC_Z_VEL_P_ACC"),
+    Field("z_vel_i_acc", 1, "MPC_Z_VEL_I_ACC"),
+    Field("z_vel_d_acc", 1, "MPC_Z_VEL_D_ACC"),
+    Field("vel_max_xy_m_s", 1, "MPC_XY_VEL_MAX"),
+    Field("vel_max_up_m_s", 1, "MPC_Z_VEL_MAX_UP"),
+    Field("vel_max_dn_m_s", 1, "MPC_Z_VEL_MAX_DN"),
+    Field("thr_hover_norm", 1, "MPC_THR_HOVER"),
+    Field("thr_min_norm", 1, "MPC_THR_MIN"),
+    Field("thr_max_norm", 1, "MPC_THR_MAX"),
+    Field("tilt_max_rad", 1, "MPC_TILTMAX_AIR in rad"),
+    Field("thr_xy_margin_norm", 1, "MPC_THR_XY_MARG"),
+])
+"""The position controller's parameter vector ``pc`` (PX4 parameter in each field's doc)."""
+PC_XY_P = PC_LAYOUT.offset("xy_p_1_s")
+PC_Z_P = PC_LAYOUT.offset("z_p_1_s")
+PC_XY_VEL_P = PC_LAYOUT.offset("xy_vel_p_acc")
+PC_XY_VEL_I = PC_LAYOUT.offset("xy_vel_i_acc")
+PC_XY_VEL_D = PC_LAYOUT.offset("xy_vel_d_acc")
+PC_Z_VEL_P = PC_LAYOUT.offset("z_vel_p_acc")
+PC_Z_VEL_I = PC_LAYOUT.offset("z_vel_i_acc")
+PC_Z_VEL_D = PC_LAYOUT.offset("z_vel_d_acc")
+PC_VEL_MAX_XY = PC_LAYOUT.offset("vel_max_xy_m_s")
+PC_VEL_MAX_UP = PC_LAYOUT.offset("vel_max_up_m_s")
+PC_VEL_MAX_DN = PC_LAYOUT.offset("vel_max_dn_m_s")
+PC_HOVER = PC_LAYOUT.offset("thr_hover_norm")
+PC_THR_MIN = PC_LAYOUT.offset("thr_min_norm")
+PC_THR_MAX = PC_LAYOUT.offset("thr_max_norm")
+PC_TILT = PC_LAYOUT.offset("tilt_max_rad")
+PC_XY_MARGIN = PC_LAYOUT.offset("thr_xy_margin_norm")
+PC_N = PC_LAYOUT.size()
 
 
 # --------------------------------------------------------------------------------------------- ControlMath
