@@ -15,10 +15,10 @@ and updated in place, so the caller owns it.
 Parameter packing (float64 arrays, filled from PX4's parameters by :mod:`simplant.core.px4_params`):
 
 * position controller ``pc``: :data:`PC_LAYOUT` (indices ``PC_*``);
-* attitude controller ``ac``: ``[roll_p, pitch_p, yaw_p, yaw_weight, rollrate_max, pitchrate_max,
-  yawrate_max]`` (rad/s);
-* rate controller ``rc`` (3, 6): per axis ``[P, I, D, FF, int_lim, k]`` with PX4's ``MC_*RATE_K`` already
-  multiplied into P, I and D.
+* attitude controller ``ac``: :data:`AC_LAYOUT` (``[roll_p, pitch_p, yaw_p, yaw_weight, rollrate_max,
+  pitchrate_max, yawrate_max]``, rad/s);
+* rate controller ``rc`` (3, 6): per axis :data:`RC_LAYOUT` (``[P, I, D, FF, int_lim, k]`` with PX4's
+  ``MC_*RATE_K`` already multiplied into P, I and D).
 """
 
 from __future__ import annotations
@@ -32,6 +32,7 @@ from firmware_profiles.frames import GRAVITY_M_S2, dcm_to_quat, quat_mul, quat_t
 from simplant.layout import Field, Layout
 
 __all__ = [
+    "AC_LAYOUT",
     "PC_HOVER",
     "PC_LAYOUT",
     "PC_N",
@@ -50,6 +51,7 @@ __all__ = [
     "PC_Z_VEL_D",
     "PC_Z_VEL_I",
     "PC_Z_VEL_P",
+    "RC_LAYOUT",
     "allocation_mix",
     "attitude_control",
     "bodyz_to_attitude",
@@ -102,6 +104,29 @@ PC_THR_MAX = PC_LAYOUT.offset("thr_max_norm")
 PC_TILT = PC_LAYOUT.offset("tilt_max_rad")
 PC_XY_MARGIN = PC_LAYOUT.offset("thr_xy_margin_norm")
 PC_N = PC_LAYOUT.size()
+
+AC_LAYOUT = Layout("attitude_control_params", [
+    Field("roll_p_1_s", 1, "MC_ROLL_P"), Field("pitch_p_1_s", 1, "MC_PITCH_P"), Field("yaw_p_1_s", 1, "MC_YAW_P"),
+    Field("yaw_weight", 1, "MC_YAW_WEIGHT"), Field("rollrate_max_rad_s", 1, "MC_ROLLRATE_MAX in rad/s"),
+    Field("pitchrate_max_rad_s", 1, "MC_PITCHRATE_MAX in rad/s"), Field("yawrate_max_rad_s", 1, "MC_YAWRATE_MAX in rad/s"),
+])
+"""The attitude controller's parameter vector ``ac``."""
+AC_P = AC_LAYOUT.offset("roll_p_1_s")  # 3: roll, pitch, yaw
+AC_YAW_WEIGHT = AC_LAYOUT.offset("yaw_weight")
+AC_RATE_MAX = AC_LAYOUT.offset("rollrate_max_rad_s")  # 3: roll, pitch, yaw
+AC_N = AC_LAYOUT.size()
+RC_LAYOUT = Layout("rate_control_axis_params", [
+    Field("p", 1, "K * MC_*RATE_P"), Field("i", 1, "K * MC_*RATE_I"), Field("d", 1, "K * MC_*RATE_D"),
+    Field("ff", 1, "MC_*RATE_FF"), Field("int_lim", 1, "MC_*_INT_LIM"), Field("k", 1, "MC_*RATE_K"),
+])
+"""One row (axis) of the rate controller's parameter matrix ``rc`` (3, RC_N)."""
+RC_P = RC_LAYOUT.offset("p")
+RC_I = RC_LAYOUT.offset("i")
+RC_D = RC_LAYOUT.offset("d")
+RC_FF = RC_LAYOUT.offset("ff")
+RC_INT_LIM = RC_LAYOUT.offset("int_lim")
+RC_K = RC_LAYOUT.offset("k")
+RC_N = RC_LAYOUT.size()
 
 
 # --------------------------------------------------------------------------------------------- ControlMath
@@ -344,8 +369,8 @@ def attitude_control(q_frd2ned: np.ndarray, q_sp_frd2ned: np.ndarray, yawspeed_f
     compensated by the weight as PX4's ``setProportionalGain``; ``yawspeed_ff_rad_s`` (world z, NaN = none)
     is fed forward; each axis is limited to ``MC_*RATE_MAX``.
     """
-    yaw_w = min(max(ac[3], 0.0), 1.0)
-    kp = np.array([ac[0], ac[1], ac[2]])
+    yaw_w = min(max(ac[AC_YAW_WEIGHT], 0.0), 1.0)
+    kp = np.array([ac[AC_P], ac[AC_P + 1], ac[AC_P + 2]])
     if yaw_w > 1e-4:
         kp[2] = kp[2] / yaw_w
     q = q_frd2ned
@@ -378,7 +403,7 @@ def attitude_control(q_frd2ned: np.ndarray, q_sp_frd2ned: np.ndarray, yawspeed_f
         for i in range(3):
             rates[i] += R[2, i] * yawspeed_ff_rad_s
     for i in range(3):
-        lim = ac[4 + i]
+        lim = ac[AC_RATE_MAX + i]
         rates[i] = min(max(rates[i], -lim), lim)
     return rates
 
@@ -405,7 +430,7 @@ def rate_control(
     (less integration for large errors, zero at 400 deg/s) and is clamped to ``MC_*_INT_LIM``."""
     for i in range(3):
         e = rates_sp_frd_rad_s[i] - rates_frd_rad_s[i]
-        out_torque[i] = rc[i, 0] * e + rate_int[i] - rc[i, 2] * ang_accel_frd_rad_s2[i] + rc[i, 3] * rates_sp_frd_rad_s[i]
+        out_torque[i] = rc[i, RC_P] * e + rate_int[i] - rc[i, RC_D] * ang_accel_frd_rad_s2[i] + rc[i, RC_FF] * rates_sp_frd_rad_s[i]
         if not landed:
             if sat_pos[i]:
                 e = min(e, 0.0)
@@ -413,9 +438,9 @@ def rate_control(
                 e = max(e, 0.0)
             f = e / math.radians(400.0)
             f = max(0.0, 1.0 - f * f)
-            ri = rate_int[i] + f * rc[i, 1] * e * dt_s
+            ri = rate_int[i] + f * rc[i, RC_I] * e * dt_s
             if math.isfinite(ri):
-                rate_int[i] = min(max(ri, -rc[i, 4]), rc[i, 4])
+                rate_int[i] = min(max(ri, -rc[i, RC_INT_LIM]), rc[i, RC_INT_LIM])
 
 
 # ------------------------------------------------------------------------------------------- allocation

@@ -25,7 +25,8 @@ def load_gains(
     v: Callable[[str], float], kind: int, dt_s: float, k_rate: int, k_pos: int,
     pc: np.ndarray, ac: np.ndarray, rc: np.ndarray, sc: np.ndarray,
 ) -> float:
-    """Fill the position-control ``pc`` (``px4.PC_LAYOUT``), attitude ``ac`` (7) and rate ``rc`` (3, 6)
+    """Fill the position-control ``pc`` (``px4.PC_LAYOUT``), attitude ``ac`` (``AC_LAYOUT``) and rate ``rc``
+    (3, ``RC_LAYOUT``)
     gains and the config vector's parameter-derived entries from ``v(name)``; returns the velocity
     derivative's low-pass coefficient (MPC_VELD_LP, per position-control period)."""
     pc[px4.PC_XY_P] = v("MPC_XY_P")
@@ -44,25 +45,20 @@ def load_gains(
     pc[px4.PC_THR_MAX] = v("MPC_THR_MAX")
     pc[px4.PC_TILT] = math.radians(v("MPC_TILTMAX_AIR"))
     pc[px4.PC_XY_MARGIN] = v("MPC_THR_XY_MARG")
-    ac[:] = [
-        v("MC_ROLL_P"),
-        v("MC_PITCH_P"),
-        v("MC_YAW_P"),
-        v("MC_YAW_WEIGHT"),
-        math.radians(v("MC_ROLLRATE_MAX")),
-        math.radians(v("MC_PITCHRATE_MAX")),
-        math.radians(v("MC_YAWRATE_MAX")),
+    ac[px4.AC_P : px4.AC_P + 3] = [v("MC_ROLL_P"), v("MC_PITCH_P"), v("MC_YAW_P")]
+    ac[px4.AC_YAW_WEIGHT] = v("MC_YAW_WEIGHT")
+    ac[px4.AC_RATE_MAX : px4.AC_RATE_MAX + 3] = [
+        math.radians(v("MC_ROLLRATE_MAX")), math.radians(v("MC_PITCHRATE_MAX")), math.radians(v("MC_YAWRATE_MAX"))
     ]
     for i, (ax, lim) in enumerate((("ROLLRATE", "RR"), ("PITCHRATE", "PR"), ("YAWRATE", "YR"))):
         k = v(f"MC_{ax}_K")
-        rc[i] = [
-            k * v(f"MC_{ax}_P"),
-            k * v(f"MC_{ax}_I"),
-            k * v(f"MC_{ax}_D"),
-            v(f"MC_{ax}_FF"),
-            v(f"MC_{lim}_INT_LIM"),
-            k,
-        ]
+        r = rc[i]
+        r[px4.RC_P] = k * v(f"MC_{ax}_P")
+        r[px4.RC_I] = k * v(f"MC_{ax}_I")
+        r[px4.RC_D] = k * v(f"MC_{ax}_D")
+        r[px4.RC_FF] = v(f"MC_{ax}_FF")
+        r[px4.RC_INT_LIM] = v(f"MC_{lim}_INT_LIM")
+        r[px4.RC_K] = k
     sc[SC_THR_FAC] = min(max(v("THR_MDL_FAC"), 0.0), 1.0)
     fc_g = CRAZYFLIE_GYRO_LPF_HZ if kind == KIND_CRAZYFLIE else v("IMU_GYRO_CUTOFF")
     sc[SC_ALPHA_G] = lowpass_alpha(dt_s, fc_g)

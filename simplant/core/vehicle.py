@@ -250,8 +250,8 @@ class VehicleCore:
         self._work = np.empty(rb.work_size(self._x.shape[0]))
         self._pc = np.zeros(px4.PC_N)
         self._pc_base = np.zeros(px4.PC_N)
-        self._ac = np.zeros(7)
-        self._rc = np.zeros((3, 6))
+        self._ac = np.zeros(px4.AC_N)
+        self._rc = np.zeros((3, px4.RC_N))
         self._reload_gains()
 
         # outer-loop state
