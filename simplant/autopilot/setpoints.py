@@ -104,16 +104,35 @@ def check_position_local(
     lim: SetpointLimits = LIMITS,
 ) -> tuple[float, float]:
     """:func:`check_position` for 3-tuples of Python floats (or None), as the MAVLink server has them: the
-    same checks without conversions; returns (yaw, yaw rate), NaN where not given."""
-    for v, b, what in ((pos_ned_m, lim.pos_m, "pos_ned_m"), (vel_ned_m_s, lim.vel_m_s, "vel_ned_m_s"),
-                       (acc_ned_m_s2, lim.acc_m_s2, "acc_ned_m_s2")):
-        if v is not None:
-            a, b_, c = v
-            if not (-b <= a <= b and -b <= b_ <= b and -b <= c <= b):
-                raise SetpointError(f"{what} {tuple(v)} not finite within +-{b:g}")
-    if pos_ned_m is None and vel_ned_m_s is None and acc_ned_m_s2 is None:
+    same checks without conversions (written out: it runs for every new LOCAL_NED setpoint); returns
+    (yaw, yaw rate), NaN where not given."""
+    if pos_ned_m is not None:
+        b = lim.pos_m
+        x, y, z = pos_ned_m
+        if not (-b <= x <= b and -b <= y <= b and -b <= z <= b):
+            raise SetpointError(f"pos_ned_m {tuple(pos_ned_m)} not finite within +-{b:g}")
+    if vel_ned_m_s is not None:
+        b = lim.vel_m_s
+        x, y, z = vel_ned_m_s
+        if not (-b <= x <= b and -b <= y <= b and -b <= z <= b):
+            raise SetpointError(f"vel_ned_m_s {tuple(vel_ned_m_s)} not finite within +-{b:g}")
+    if acc_ned_m_s2 is not None:
+        b = lim.acc_m_s2
+        x, y, z = acc_ned_m_s2
+        if not (-b <= x <= b and -b <= y <= b and -b <= z <= b):
+            raise SetpointError(f"acc_ned_m_s2 {tuple(acc_ned_m_s2)} not finite within +-{b:g}")
+    elif pos_ned_m is None and vel_ned_m_s is None:
         raise SetpointError("position setpoint with no position, velocity or acceleration")
-    return _yaw_pair(yaw_rad, yaw_rate_rad_s, lim)
+    yaw = yr = math.nan
+    if yaw_rad is not None:
+        yaw = float(yaw_rad)
+        if not abs(yaw) <= lim.yaw_rad:  # also True for NaN / Inf
+            raise SetpointError(f"yaw_rad {yaw} not finite within +-{lim.yaw_rad:g}")
+    if yaw_rate_rad_s is not None:
+        yr = float(yaw_rate_rad_s)
+        if not abs(yr) <= lim.rate_rad_s:
+            raise SetpointError(f"yaw_rate_rad_s {yr} not finite within +-{lim.rate_rad_s:g}")
+    return yaw, yr
 
 
 def check_attitude(
