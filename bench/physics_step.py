@@ -34,7 +34,7 @@ def _flying(sim: PlantSim) -> None:
 def bench_kernel(profile, steps: int) -> float:
     params = rb.pack_params(profile)
     x = rb.initial_state(profile.geometry.n_rotors)
-    x[2] = -50.0
+    x[rb.IX_POS + 2] = -50.0
     u = np.full(profile.geometry.n_rotors, 0.5)
     z = np.zeros((steps, 3))
     rb.advance(x, u, params, z, z, z, 1e-3, 10)  # compile / load cache
@@ -47,7 +47,7 @@ def bench_rk4_call(profile, steps: int) -> float:
     """One rk4_step + ground_contact call per step from Python (call overhead included)."""
     params = rb.pack_params(profile)
     x = rb.initial_state(profile.geometry.n_rotors)
-    x[2] = -50.0
+    x[rb.IX_POS + 2] = -50.0
     u = np.full(profile.geometry.n_rotors, 0.5)
     z3 = np.zeros(3)
     rb.rk4_step(x, u, params, z3, z3, z3, 1e-3)
@@ -78,7 +78,7 @@ def bench_batch(profile, n_vehicles: int, steps: int) -> float:
     params = rb.pack_params(profile)
     nx = rb.N_BASE + profile.geometry.n_rotors
     X = np.tile(rb.initial_state(profile.geometry.n_rotors), (n_vehicles, 1))
-    X[:, 2] = -50.0
+    X[:, rb.IX_POS + 2] = -50.0
     U = np.full((n_vehicles, profile.geometry.n_rotors), 0.5)
     P = np.tile(params, (n_vehicles, 1))
     z = np.zeros((n_vehicles, FRAME_STEPS, 3))
@@ -99,7 +99,7 @@ def bench_nojit(profile_name: str) -> float | None:
         "from firmware_profiles import load_profile;"
         "from simplant.physics import rigid_body as rb;"
         f"p = load_profile({profile_name!r}); params = rb.pack_params(p);"
-        "x = rb.initial_state(p.geometry.n_rotors); x[2] = -50.0; u = np.full(p.geometry.n_rotors, 0.5);"
+        "x = rb.initial_state(p.geometry.n_rotors); x[rb.IX_POS + 2] = -50.0; u = np.full(p.geometry.n_rotors, 0.5);"
         "n = 2000; z = np.zeros((n, 3)); t0 = time.perf_counter();"
         "rb.advance(x, u, params, z, z, z, 1e-3, n); print(n / (time.perf_counter() - t0))"
     )

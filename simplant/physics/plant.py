@@ -15,6 +15,12 @@ if TYPE_CHECKING:
 __all__ = ["PlantSim"]
 
 
+_POS = rb.STATE["pos_ned_m"]
+_VEL = rb.STATE["vel_ned_m_s"]
+_Q = rb.STATE["q_frd2ned"]
+_RATES = rb.STATE["rates_frd_rad_s"]
+_ROTORS = rb.STATE["rotor_speed_rad_s"]
+
 def _physics_dt_us(profile: Profile) -> int:
     rate = float(profile.sim.physics_rate_hz)
     if not rate > 0.0:
@@ -95,43 +101,43 @@ class PlantSim:
     ) -> None:
         """Overwrite parts of the true state (test set-ups, e.g. start airborne at hover)."""
         for sl, v in (
-            (slice(0, 3), pos_ned_m),
-            (slice(3, 6), vel_ned_m_s),
-            (slice(6, 10), q_frd2ned),
-            (slice(10, 13), rates_frd_rad_s),
-            (slice(13, None), rotor_speed_rad_s),
+            (_POS, pos_ned_m),
+            (_VEL, vel_ned_m_s),
+            (_Q, q_frd2ned),
+            (_RATES, rates_frd_rad_s),
+            (_ROTORS, rotor_speed_rad_s),
         ):
             if v is not None:
                 a = np.asarray(v, dtype=float)
                 if a.shape != self._x[sl].shape or not np.all(np.isfinite(a)):
                     raise ValueError(f"state part must be finite with shape {self._x[sl].shape}, got {a!r}")
                 self._x[sl] = a
-        qn = np.linalg.norm(self._x[6:10])
+        qn = np.linalg.norm(self._x[_Q])
         if not qn > 0.0:
             raise ValueError("q_frd2ned must be non-zero")
-        self._x[6:10] /= qn
-        self._x[13:] = np.maximum(self._x[13:], 0.0)
-        self._landed = self._x[2] >= 0.0 and bool(rb.ground_contact(self._x, self.params))
+        self._x[_Q] /= qn
+        self._x[_ROTORS] = np.maximum(self._x[_ROTORS], 0.0)
+        self._landed = self._x[rb.IX_POS + 2] >= 0.0 and bool(rb.ground_contact(self._x, self.params))
 
     @property
     def pos_ned_m(self) -> np.ndarray:
-        return self._x[0:3].copy()
+        return self._x[_POS].copy()
 
     @property
     def vel_ned_m_s(self) -> np.ndarray:
-        return self._x[3:6].copy()
+        return self._x[_VEL].copy()
 
     @property
     def q_frd2ned(self) -> np.ndarray:
-        return self._x[6:10].copy()
+        return self._x[_Q].copy()
 
     @property
     def rates_frd_rad_s(self) -> np.ndarray:
-        return self._x[10:13].copy()
+        return self._x[_RATES].copy()
 
     @property
     def rotor_speed_rad_s(self) -> np.ndarray:
-        return self._x[13:].copy()
+        return self._x[_ROTORS].copy()
 
     @property
     def landed(self) -> bool:
