@@ -1,4 +1,4 @@
-"""MAVLink 2 codec (pymavlink's common dialect, with a lean fast path).
+"""MAVLink 2 codec (the dialect PX4 speaks, :mod:`firmware_profiles.mavlink_wire`, with a lean fast path).
 
 On UDP every datagram is parsed on its own (:meth:`MavCodec.decode_datagram`): a frame truncated at the end
 of a datagram is dropped, never completed by the next datagram's bytes (PX4's parser keeps state across
@@ -14,8 +14,12 @@ a pymavlink dependency), one ``struct.unpack`` and the construction of *the same
 (same class, same instance attributes, header included) without running its ``__init__``.  Messages with
 ``char[]`` fields (STATUSTEXT, PARAM_VALUE, ...) go through pymavlink.  The result is identical to
 pymavlink's (tests/test_link.py checks every lean message type against it), including its acceptance rules:
-a MAVLink 2 payload shorter than the message is zero-extended, a longer one is cut, a bad CRC or an unknown
-message id is dropped and the scan resumes at the next byte.
+a MAVLink 2 payload shorter than the message is zero-extended, a longer one is cut.
+
+Resynchronization follows the wire module's rules (:mod:`firmware_profiles.mavlink_wire.framing`): a bad or
+truncated frame costs one byte (the scan resumes at the next one, so a false header never ends a datagram),
+a frame of an id the dialect lacks is counted in ``rx_unknown`` (not ``rx_errors``) and skipped whole only
+where no valid frame can start inside it.
 """
 
 from __future__ import annotations
@@ -26,29 +30,36 @@ from collections.abc import Callable
 from typing import Any
 
 import numpy as np
-from fastcrc import crc16 as _crc16
 from numba import njit
 from numba import types as _nb_types
-from pymavlink.dialects.v20 import common as mavlink
+
+from firmware_profiles.mavlink_wire import (
+    CRC_EXTRA_TABLE,
+    KNOWN_ID_TABLE,
+    KNOWN_IDS,
+    crc_mcrf4xx,
+    crc_raw,
+    unknown_frame_skippable,
+)
+from firmware_profiles.mavlink_wire import dialect as mavlink
 
 MAVLinkMessage = mavlink.MAVLink_message
 
-_KNOWN = frozenset(mavlink.mavlink_map)
+_KNOWN = KNOWN_IDS
 _V2 = 0xFD
 _V1 = 0xFE
 _V2_HEADER = 10
 _V1_HEADER = 6
 _SIGNATURE = 13
 _SIGNED = 0x01
-_crc = _crc16.mcrf4xx
+_crc = crc_raw
 _HDR_V2 = struct.Struct("<BBBBBBBHB")
 _new = object.__new__
 _Header = mavlink.MAVLink_header
 
 
-def crc_mcrf4xx(data: bytes | bytearray) -> int:
-    """CRC-16/MCRF4XX (MAVLink's X.25 checksum) of ``data``, init 0xFFFF."""
-    return _crc(data, 0xFFFF)
+__all__ = ["LEAN", "LEAN_BY_CLASS", "LazyMessage", "LeanSpec", "MAVLinkMessage", "MavCodec", "StreamDecoder",
+           "crc_mcrf4xx", "lazy_record", "mavlink", "message_fields", "message_record"]
 
 
 class LeanSpec:
@@ -230,20 +241,6 @@ def message_record(msg: MAVLinkMessage, t_us: int) -> dict[str, Any]:
     return fn(msg.__dict__, t_us)
 
 
-def _frame_length(buf: bytes | bytearray | memoryview, i: int, n: int) -> int:
-    """Length of the frame starting at ``buf[i]`` (a marker byte), or 0 if its header is incomplete."""
-    if buf[i] == _V2:
-        if i + 3 > n:
-            return 0
-        length = _V2_HEADER + buf[i + 1] + 2
-        if buf[i + 2] & 0x01:
-            length += _SIGNATURE
-        return length
-    if i + 2 > n:
-        return 0
-    return _V1_HEADER + buf[i + 1] + 2
-
-
 class MavCodec:
     """Encoder (our system/component id, sequence numbers) and frame decoder.
 
@@ -254,7 +251,11 @@ class MavCodec:
         self._lean = LEAN if lean else {}
         self._lean_enc = LEAN_BY_CLASS if lean else {}
         self._rows = np.zeros((64, 4), np.int64)  # scan_lazy's frame table (grows when a datagram holds more)
+        self._counts = np.zeros(2, np.int64)  # scan_lazy's (errors, unknown) of one datagram
         self.rx_errors = 0
+        """Frames dropped as corrupt or truncated (and false headers that looked like them)."""
+        self.rx_unknown = 0
+        """Frames of ids the dialect does not define (their CRC cannot be checked), never in ``rx_errors``."""
         self.rx_messages = 0
         self.tx_messages = 0
 
@@ -295,8 +296,8 @@ class MavCodec:
         return self._frame(sp, sp.args(*args))
 
     def _decode_frames(self, data: bytes | bytearray, out: list[MAVLinkMessage], *, keep_tail: bool) -> int:
-        """Decode every complete frame in ``data``; returns the index where an incomplete tail starts
-        (``len(data)`` if none, or if ``keep_tail`` is false)."""
+        """Decode every complete frame in ``data`` (the wire module's resynchronization rules); returns the
+        index where an incomplete tail starts (``len(data)`` if none, or if ``keep_tail`` is false)."""
         n = len(data)
         i = 0
         decode = self._mav.decode
@@ -313,7 +314,7 @@ class MavCodec:
                     return n
                 i = j
                 b = data[i]
-            if b == _V2:  # frame length (inline _frame_length)
+            if b == _V2:  # frame length (inline framing.frame_length)
                 length = 0 if i + 3 > n else _V2_HEADER + data[i + 1] + 2 + (_SIGNATURE if data[i + 2] & _SIGNED
                                                                               else 0)
             else:
@@ -321,8 +322,9 @@ class MavCodec:
             if length == 0 or i + length > n:
                 if keep_tail:
                     return i
-                self.rx_errors += 1
-                return n
+                self.rx_errors += 1  # truncated, or a false header: not the end of the datagram
+                i += 1
+                continue
             if b == _V2:
                 msgid = data[i + 7] | (data[i + 8] << 8) | (data[i + 9] << 16)
             else:
@@ -364,13 +366,13 @@ class MavCodec:
                 self.rx_messages += 1
                 i += length
                 continue
+            if msgid not in _KNOWN:  # its CRC cannot be checked: skipped whole only where that is safe
+                self.rx_unknown += 1
+                i += length if unknown_frame_skippable(data, i, length, n, stream=keep_tail) else 1
+                continue
             try:
                 msg = decode(bytearray(data[i:i + length]))
-            except Exception:  # bad CRC, unknown id, bad payload: resync on the next marker
-                self.rx_errors += 1
-                i += 1
-                continue
-            if msg.get_msgId() not in _KNOWN:  # unknown id: its CRC cannot be checked, drop it
+            except Exception:  # bad CRC, bad payload: resync on the next byte
                 self.rx_errors += 1
                 i += 1
                 continue
@@ -394,12 +396,13 @@ class MavCodec:
         decoded as usual.  The same messages and drops as :meth:`decode_datagram`."""
         buf = np.frombuffer(data, np.uint8)
         rows = self._rows
-        r = _scan_frames(buf, _CRC_EXTRA, _KNOWN_ID, rows)
-        while r < 0:  # more frames than rows: a bigger table, scan again
+        counts = self._counts
+        n = _scan_frames(buf, _CRC_EXTRA, _KNOWN_ID, rows, counts)
+        while n < 0:  # more frames than rows: a bigger table, scan again
             rows = self._rows = np.zeros((2 * len(rows), 4), np.int64)
-            r = _scan_frames(buf, _CRC_EXTRA, _KNOWN_ID, rows)
-        n = r % 1_000_000
-        self.rx_errors += r // 1_000_000
+            n = _scan_frames(buf, _CRC_EXTRA, _KNOWN_ID, rows, counts)
+        self.rx_errors += int(counts[0])
+        self.rx_unknown += int(counts[1])
         table = rows[:n].tolist()
         rest: list[list[int]] = []
         a = self._messages(data, table, first, full, rest)
@@ -430,66 +433,108 @@ class MavCodec:
         return out
 
 
-_CRC_EXTRA = np.zeros(65536, np.uint8)
-_KNOWN_ID = np.zeros(65536, np.uint8)
-for _i, _c in mavlink.mavlink_map.items():
-    if _i < 65536:
-        _CRC_EXTRA[_i] = _c.crc_extra
-        _KNOWN_ID[_i] = 1
+_CRC_EXTRA = CRC_EXTRA_TABLE
+_KNOWN_ID = KNOWN_ID_TABLE
+
+_RO_U8 = _nb_types.Array(_nb_types.uint8, 1, "C", readonly=True)  # np.frombuffer of a bytes datagram, tables
 
 
-_RO_U8 = _nb_types.Array(_nb_types.uint8, 1, "C", readonly=True)  # np.frombuffer of a bytes datagram
+@njit(_nb_types.int64(_RO_U8, _nb_types.int64, _nb_types.int64, _RO_U8), cache=True)
+def _frame_crc_ok(buf: np.ndarray, i: int, length: int, crc_extra: np.ndarray) -> bool:
+    """Whether the complete frame ``buf[i:i + length]`` of a known id passes its CRC."""
+    if buf[i] == 0xFD:
+        msgid = np.int64(buf[i + 7]) | (np.int64(buf[i + 8]) << 8) | (np.int64(buf[i + 9]) << 16)
+        crc_end = i + length - 2 - (13 if (buf[i + 2] & 1) != 0 else 0)  # the CRC's two bytes start here
+    else:
+        msgid = np.int64(buf[i + 5])
+        crc_end = i + length - 2
+    crc = 0xFFFF
+    for j in range(i + 1, crc_end):
+        t = (np.int64(buf[j]) ^ (crc & 0xFF)) & 0xFF
+        t = (t ^ (t << 4)) & 0xFF
+        crc = ((crc >> 8) ^ (t << 8) ^ (t << 3) ^ (t >> 4)) & 0xFFFF
+    t = (np.int64(crc_extra[msgid]) ^ (crc & 0xFF)) & 0xFF
+    t = (t ^ (t << 4)) & 0xFF
+    crc = ((crc >> 8) ^ (t << 8) ^ (t << 3) ^ (t >> 4)) & 0xFFFF
+    return 1 if crc == (np.int64(buf[crc_end]) | (np.int64(buf[crc_end + 1]) << 8)) else 0
 
 
-@njit(_nb_types.int64(_RO_U8, _nb_types.uint8[::1], _nb_types.uint8[::1], _nb_types.int64[:, ::1]), cache=True)
-def _scan_frames(buf: np.ndarray, crc_extra: np.ndarray, known: np.ndarray, rows: np.ndarray) -> int:
+@njit(_nb_types.int64(_RO_U8, _nb_types.int64, _nb_types.int64, _RO_U8, _RO_U8), cache=True)
+def _valid_length(buf: np.ndarray, i: int, n: int, crc_extra: np.ndarray, known: np.ndarray) -> int:
+    """framing.valid_frame_length: the length of a complete, known, CRC-valid frame at ``buf[i]``, 0 if
+    none, -1 if it runs past ``n``."""
+    b = buf[i]
+    if b == 0xFD:
+        if i + 10 > n:
+            return -1
+        length = 12 + np.int64(buf[i + 1]) + (13 if (buf[i + 2] & 1) != 0 else 0)
+        msgid = np.int64(buf[i + 7]) | (np.int64(buf[i + 8]) << 8) | (np.int64(buf[i + 9]) << 16)
+    elif b == 0xFE:
+        if i + 6 > n:
+            return -1
+        length = 8 + np.int64(buf[i + 1])
+        msgid = np.int64(buf[i + 5])
+    else:
+        return 0
+    if i + length > n:
+        return -1
+    if msgid >= 65536 or known[msgid] == 0:
+        return 0
+    return length if _frame_crc_ok(buf, i, length, crc_extra) else 0
+
+
+@njit(_nb_types.int64(_RO_U8, _RO_U8, _RO_U8, _nb_types.int64[:, ::1], _nb_types.int64[::1]), cache=True)
+def _scan_frames(buf: np.ndarray, crc_extra: np.ndarray, known: np.ndarray, rows: np.ndarray,
+                 counts: np.ndarray) -> int:
     """Every complete, CRC-valid frame of a datagram as a row ``(start, length, msgid, flags)`` (flags: 1 =
-    MAVLink 2, 2 = signed), found by the plain decoder's rules (junk skipped to the next marker, a bad CRC or
-    an unknown id resyncs one byte on, a truncated frame ends the datagram).  Returns
-    ``n_rows + 1_000_000 * n_errors``, or -1 when ``rows`` is too short for the frames (scan again with more)."""
+    MAVLink 2, 2 = signed), found by the plain decoder's rules (the wire module's resynchronization: junk
+    skipped to the next marker, a bad CRC or a truncated frame resyncs one byte on, an unknown id is skipped
+    whole only where no valid frame starts inside it and a marker or the end follows).  Returns the number
+    of rows, ``counts`` = (errors, unknown frames); -1 when ``rows`` is too short (scan again with more)."""
     n = buf.shape[0]
     i = 0
     k = 0
     errors = 0
+    unknown = 0
     while i < n:
         b = buf[i]
         if b != 0xFD and b != 0xFE:
             i += 1
             continue
         if b == 0xFD:
-            if i + 10 > n:
+            if i + 3 > n:
                 errors += 1
-                break
-            plen = np.int64(buf[i + 1])
+                i += 1
+                continue
             signed = (buf[i + 2] & 1) != 0
-            length = 12 + plen + (13 if signed else 0)
-            msgid = np.int64(buf[i + 7]) | (np.int64(buf[i + 8]) << 8) | (np.int64(buf[i + 9]) << 16)
-            crc_end = i + 10 + plen  # the CRC's two bytes start here
+            length = 12 + np.int64(buf[i + 1]) + (13 if signed else 0)
         else:
-            if i + 6 > n:
+            if i + 2 > n:
                 errors += 1
-                break
-            plen = np.int64(buf[i + 1])
+                i += 1
+                continue
             signed = False
-            length = 8 + plen
-            msgid = np.int64(buf[i + 5])
-            crc_end = i + 6 + plen
+            length = 8 + np.int64(buf[i + 1])
         if i + length > n:
-            errors += 1
-            break
-        if msgid >= 65536 or known[msgid] == 0:
             errors += 1
             i += 1
             continue
-        crc = 0xFFFF
-        for j in range(i + 1, crc_end):
-            t = (np.int64(buf[j]) ^ (crc & 0xFF)) & 0xFF
-            t = (t ^ (t << 4)) & 0xFF
-            crc = ((crc >> 8) ^ (t << 8) ^ (t << 3) ^ (t >> 4)) & 0xFFFF
-        t = (np.int64(crc_extra[msgid]) ^ (crc & 0xFF)) & 0xFF
-        t = (t ^ (t << 4)) & 0xFF
-        crc = ((crc >> 8) ^ (t << 8) ^ (t << 3) ^ (t >> 4)) & 0xFFFF
-        if crc != (np.int64(buf[crc_end]) | (np.int64(buf[crc_end + 1]) << 8)):
+        if b == 0xFD:
+            msgid = np.int64(buf[i + 7]) | (np.int64(buf[i + 8]) << 8) | (np.int64(buf[i + 9]) << 16)
+        else:
+            msgid = np.int64(buf[i + 5])
+        if msgid >= 65536 or known[msgid] == 0:
+            unknown += 1
+            e = i + length
+            skip = e == n or buf[e] == 0xFD or buf[e] == 0xFE
+            j = i + 1
+            while skip and j < e:
+                if (buf[j] == 0xFD or buf[j] == 0xFE) and _valid_length(buf, j, n, crc_extra, known) > 0:
+                    skip = False
+                j += 1
+            i = e if skip else i + 1
+            continue
+        if not _frame_crc_ok(buf, i, length, crc_extra):
             errors += 1
             i += 1
             continue
@@ -501,7 +546,9 @@ def _scan_frames(buf: np.ndarray, crc_extra: np.ndarray, known: np.ndarray, rows
         rows[k, 3] = (1 if b == 0xFD else 0) | (2 if signed else 0)
         k += 1
         i += length
-    return k + 1_000_000 * errors
+    counts[0] = errors
+    counts[1] = unknown
+    return k
 
 
 class StreamDecoder:
