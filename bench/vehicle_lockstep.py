@@ -129,9 +129,9 @@ def main() -> int:
     stats = RxStats()
     mav = None
     if args.client == "pymavlink":
-        from pymavlink.dialects.v20 import common
+        from firmware_profiles.mavlink_wire import dialect
 
-        mav = common.MAVLink(None, 255, 190)
+        mav = dialect.MAVLink(None, 255, 190)
         mav.robust_parsing = True
 
     command = None

@@ -7,7 +7,7 @@ non-zero.  Refusals by the vehicle carry the ``MAV_RESULT`` it answered.
 
 from __future__ import annotations
 
-from pymavlink.dialects.v20 import common as mavlink
+from firmware_profiles.mavlink_wire import dialect as mavlink
 
 
 def mav_result_name(result: int | None) -> str:

@@ -40,6 +40,8 @@ from typing import Any, NamedTuple
 
 import numpy as np
 
+from firmware_profiles.mavlink_wire import px4_modes
+from firmware_profiles.mavlink_wire.px4_modes import px4_custom_mode, px4_mode_name, px4_mode_parts  # noqa: F401
 from flightsvc.errors import (
     CommandDenied,
     CommandTimeout,
@@ -52,25 +54,21 @@ from flightsvc.link import Link, LinkSpec, MAVLinkMessage, make_link, mavlink
 from flightsvc.link.codec import LazyMessage
 from flightsvc.link.transport import UdpLink
 
-# PX4 custom modes (px4_custom_mode.h): main mode << 16 | sub mode << 24
-PX4_MAIN_MANUAL = 1
-PX4_MAIN_ALTCTL = 2
-PX4_MAIN_POSCTL = 3
-PX4_MAIN_AUTO = 4
-PX4_MAIN_ACRO = 5
-PX4_MAIN_OFFBOARD = 6
-PX4_MAIN_STABILIZED = 7
-PX4_AUTO_READY = 1
-PX4_AUTO_TAKEOFF = 2
-PX4_AUTO_LOITER = 3
-PX4_AUTO_MISSION = 4
-PX4_AUTO_RTL = 5
-PX4_AUTO_LAND = 6
-
-_MAIN_NAMES = {1: "MANUAL", 2: "ALTCTL", 3: "POSCTL", 4: "AUTO", 5: "ACRO", 6: "OFFBOARD", 7: "STABILIZED",
-               8: "RATTITUDE"}
-_AUTO_NAMES = {1: "READY", 2: "TAKEOFF", 3: "LOITER", 4: "MISSION", 5: "RTL", 6: "LAND", 7: "RTGS",
-               8: "FOLLOW_TARGET", 9: "PRECLAND"}
+# PX4 custom modes (main mode << 16 | sub mode << 24): the wire module's table under this module's names
+PX4_MAIN_MANUAL = px4_modes.MAIN_MANUAL
+PX4_MAIN_ALTCTL = px4_modes.MAIN_ALTCTL
+PX4_MAIN_POSCTL = px4_modes.MAIN_POSCTL
+PX4_MAIN_AUTO = px4_modes.MAIN_AUTO
+PX4_MAIN_ACRO = px4_modes.MAIN_ACRO
+PX4_MAIN_OFFBOARD = px4_modes.MAIN_OFFBOARD
+PX4_MAIN_STABILIZED = px4_modes.MAIN_STABILIZED
+PX4_AUTO_READY = px4_modes.SUB_AUTO_READY
+PX4_AUTO_TAKEOFF = px4_modes.SUB_AUTO_TAKEOFF
+PX4_AUTO_LOITER = px4_modes.SUB_AUTO_LOITER
+PX4_AUTO_MISSION = px4_modes.SUB_AUTO_MISSION
+PX4_AUTO_RTL = px4_modes.SUB_AUTO_RTL
+PX4_AUTO_LAND = px4_modes.SUB_AUTO_LAND
+_same_mode = px4_modes.px4_same_mode
 
 LANDED_UNDEFINED = mavlink.MAV_LANDED_STATE_UNDEFINED
 LANDED_ON_GROUND = mavlink.MAV_LANDED_STATE_ON_GROUND
@@ -78,29 +76,6 @@ LANDED_IN_AIR = mavlink.MAV_LANDED_STATE_IN_AIR
 
 ACCEPTED = mavlink.MAV_RESULT_ACCEPTED
 IN_PROGRESS = mavlink.MAV_RESULT_IN_PROGRESS
-
-
-def px4_custom_mode(main_mode: int, sub_mode: int = 0) -> int:
-    return (int(main_mode) << 16) | (int(sub_mode) << 24)
-
-
-def px4_mode_parts(custom_mode: int) -> tuple[int, int]:
-    return (custom_mode >> 16) & 0xFF, (custom_mode >> 24) & 0xFF
-
-
-def px4_mode_name(custom_mode: int | None) -> str:
-    if custom_mode is None:
-        return "UNKNOWN"
-    main, sub = px4_mode_parts(custom_mode)
-    name = _MAIN_NAMES.get(main, f"MAIN{main}")
-    if main == PX4_MAIN_AUTO:
-        name += "_" + _AUTO_NAMES.get(sub, f"SUB{sub}")
-    return name
-
-
-def _same_mode(custom_mode: int, main_mode: int, sub_mode: int) -> bool:
-    main, sub = px4_mode_parts(custom_mode)
-    return main == main_mode and (main_mode != PX4_MAIN_AUTO or sub == sub_mode)
 
 
 _monotonic = time.monotonic

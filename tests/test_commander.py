@@ -7,9 +7,9 @@ import math
 
 import numpy as np
 import pytest
-from pymavlink.dialects.v20 import common as mav
 
 from firmware_profiles import load_profile
+from firmware_profiles.mavlink_wire import dialect as mav
 from simplant.autopilot.commander import (
     AUTO_LAND,
     AUTO_LOITER,

@@ -8,10 +8,10 @@ import math
 
 import numpy as np
 import pytest
-from pymavlink.dialects.v20 import common as mav
 
 from firmware_profiles import load_profile
 from firmware_profiles.frames import quat_to_euler
+from firmware_profiles.mavlink_wire import dialect as mav
 from simplant.autopilot.commander import PREFLIGHT_DELAY_US
 from simplant.core import VehicleCore
 

@@ -13,9 +13,9 @@ import numpy as np
 import pytest
 from pymavlink import mavutil
 from pymavlink.dialects.v10 import common as mav1
-from pymavlink.dialects.v20 import common as mav2
 
 from firmware_profiles.loader import load_profile
+from firmware_profiles.mavlink_wire import dialect as mav2
 from simplant.core import VehicleCore
 from simplant.server.codec import Encoder, FrameBatch, RxStats, crc_mcrf4xx, parse_datagram, spec
 from simplant.server.streams import Streams

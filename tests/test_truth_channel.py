@@ -8,9 +8,9 @@ import math
 
 import numpy as np
 import pytest
-from pymavlink.dialects.v20 import common as mavlink
 
 from firmware_profiles import load_profile
+from firmware_profiles.mavlink_wire import dialect as mavlink
 from simplant.server import ServeConfig, build
 from tests.sitl import (
     LockstepDriver,

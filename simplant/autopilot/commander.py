@@ -44,7 +44,25 @@ from collections.abc import Sequence
 from dataclasses import dataclass
 
 import numpy as np
-from pymavlink.dialects.v20 import common as mavcommon
+
+from firmware_profiles.mavlink_wire import dialect as mavcommon
+from firmware_profiles.mavlink_wire.px4_modes import (
+    MAIN_ACRO,
+    MAIN_ALTCTL,
+    MAIN_AUTO,
+    MAIN_MANUAL,
+    MAIN_OFFBOARD,
+    MAIN_POSCTL,
+    MAIN_STABILIZED,
+    SUB_AUTO_LAND,
+    SUB_AUTO_LOITER,
+    SUB_AUTO_MISSION,
+    SUB_AUTO_READY,
+    SUB_AUTO_RTL,
+    SUB_AUTO_TAKEOFF,
+    px4_custom_mode,
+    px4_mode_label,
+)
 
 from .params import ParamStore
 
@@ -78,21 +96,6 @@ MAV_STATE_STANDBY = mavcommon.MAV_STATE_STANDBY
 MAV_STATE_ACTIVE = mavcommon.MAV_STATE_ACTIVE
 MAV_STATE_CRITICAL = mavcommon.MAV_STATE_CRITICAL
 
-MAIN_MANUAL = 1
-MAIN_ALTCTL = 2
-MAIN_POSCTL = 3
-MAIN_AUTO = 4
-MAIN_ACRO = 5
-MAIN_OFFBOARD = 6
-MAIN_STABILIZED = 7
-
-SUB_AUTO_READY = 1
-SUB_AUTO_TAKEOFF = 2
-SUB_AUTO_LOITER = 3
-SUB_AUTO_MISSION = 4
-SUB_AUTO_RTL = 5
-SUB_AUTO_LAND = 6
-
 AUTO_TAKEOFF = (MAIN_AUTO, SUB_AUTO_TAKEOFF)
 AUTO_LOITER = (MAIN_AUTO, SUB_AUTO_LOITER)
 AUTO_MISSION = (MAIN_AUTO, SUB_AUTO_MISSION)
@@ -106,30 +109,11 @@ _VALID_AUTO_SUBS = {SUB_AUTO_READY, SUB_AUTO_TAKEOFF, SUB_AUTO_LOITER, SUB_AUTO_
 PREFLIGHT_DELAY_US = 2_000_000
 """Arming is refused for this long after boot (sim time), as real PX4 SITL does while its checks settle."""
 
-_NAMES = {
-    (MAIN_MANUAL, 0): "MANUAL",
-    (MAIN_ALTCTL, 0): "ALTCTL",
-    (MAIN_POSCTL, 0): "POSCTL",
-    (MAIN_POSCTL, 1): "POSCTL_ORBIT",
-    AUTO_TAKEOFF: "AUTO_TAKEOFF",
-    AUTO_LOITER: "AUTO_LOITER",
-    AUTO_MISSION: "AUTO_MISSION",
-    AUTO_RTL: "AUTO_RTL",
-    AUTO_LAND: "AUTO_LAND",
-    (MAIN_AUTO, SUB_AUTO_READY): "AUTO_READY",
-    (MAIN_ACRO, 0): "ACRO",
-    OFFBOARD: "OFFBOARD",
-    (MAIN_STABILIZED, 0): "STABILIZED",
-}
+custom_mode = px4_custom_mode
+"""PX4's custom_mode encoding (main << 16 | sub << 24), from the wire module."""
 
-
-def custom_mode(main_mode: int, sub_mode: int) -> int:
-    """PX4's custom_mode encoding (main << 16 | sub << 24)."""
-    return (int(main_mode) << 16) | (int(sub_mode) << 24)
-
-
-def mode_name(main_mode: int, sub_mode: int) -> str:
-    return _NAMES.get((main_mode, sub_mode), f"MODE({main_mode},{sub_mode})")
+mode_name = px4_mode_label
+"""PX4's name of a main / sub mode (``AUTO_LOITER``), from the wire module."""
 
 
 def mean_as_numpy(u: np.ndarray) -> float:

@@ -1,4 +1,5 @@
-"""Lean MAVLink 2 codec for simplant (common dialect): pre-compiled encoders, per-datagram parsing.
+"""Lean MAVLink 2 codec for simplant (the dialect PX4 speaks, :mod:`firmware_profiles.mavlink_wire`):
+pre-compiled encoders, per-datagram parsing.
 
 Why not ``pymavlink``'s ``MAVLink.send``/``parse_char``: packing costs ~5-8 us and parsing ~10 us per
 message in pymavlink, and its parser keeps state across datagrams (as PX4's does), so a frame truncated by
@@ -8,8 +9,10 @@ one byte is completed by the first byte of the next datagram.  Here:
   wire-order ``struct`` format); :meth:`Encoder.encode` packs a payload, strips MAVLink 2 trailing zeros,
   adds the header and the CRC (``fastcrc``, a pymavlink dependency) in ~1.5 us.
 * :func:`parse_datagram` parses **one datagram on its own**: a frame must start, end and pass its CRC
-  inside the datagram; anything else is counted in :class:`RxStats` and skipped (the scan resumes at the
-  next magic byte, so a good frame after junk in the same datagram is still found).  MAVLink 1 frames are
+  inside the datagram; anything else is counted in :class:`RxStats` and skipped by the wire module's
+  resynchronization rules (:mod:`firmware_profiles.mavlink_wire.framing`: a bad or truncated frame costs one
+  byte, an unknown id is counted apart and skipped whole only where no valid frame starts inside it, so a
+  good frame after junk or a false header in the same datagram is still found).  MAVLink 1 frames are
   accepted (pymavlink clients start in v1) only with their exact v1 payload length; MAVLink 2 frames with
   unknown incompatibility flags are dropped; signed frames are accepted with the signature ignored.
 
@@ -28,31 +31,19 @@ from typing import Any
 import numpy as np
 from numba import njit
 from pymavlink.dialects.v10 import common as _v10
-from pymavlink.dialects.v20 import common as mavlink2
 
-try:  # pymavlink depends on fastcrc; keep a pure-stdlib fallback anyway
-    from fastcrc import crc16 as _fastcrc16
-
-    _mcrf4xx = _fastcrc16.mcrf4xx
-
-    def crc_mcrf4xx(data: bytes) -> int:
-        """CRC-16/MCRF4XX (MAVLink's X.25 checksum) of ``data``, init 0xFFFF."""
-        return _mcrf4xx(data, 0xFFFF)
-
-    _crc_raw = _mcrf4xx
-
-except ImportError:  # pragma: no cover - fallback via binascii on bit-reversed bytes
-    import binascii
-
-    _REV = bytes(int(f"{i:08b}"[::-1], 2) for i in range(256))
-
-    def crc_mcrf4xx(data: bytes) -> int:
-        c = binascii.crc_hqx(data.translate(_REV), 0xFFFF)
-        return _REV[c >> 8] | (_REV[c & 0xFF] << 8)
-
-    def _crc_raw(data: bytes, initial: int = 0xFFFF) -> int:  # initial is always 0xFFFF here
-        return crc_mcrf4xx(data)
-
+from firmware_profiles.mavlink_wire import (
+    HEADER_V1,
+    HEADER_V2,
+    IFLAG_SIGNED,
+    MAGIC_V1,
+    MAGIC_V2,
+    SIGNATURE_LEN,
+    crc_mcrf4xx,
+    unknown_frame_skippable,
+)
+from firmware_profiles.mavlink_wire import crc_raw as _crc_raw
+from firmware_profiles.mavlink_wire import dialect as mavlink2
 
 __all__ = [
     "SPECS",
@@ -68,13 +59,6 @@ __all__ = [
     "parse_datagram",
     "spec",
 ]
-
-MAGIC_V2 = 0xFD
-MAGIC_V1 = 0xFE
-HEADER_V2 = 10
-HEADER_V1 = 6
-SIGNATURE_LEN = 13
-IFLAG_SIGNED = 0x01
 
 _HDR_V2 = struct.Struct("<BBBBBBBHB")
 _CRC_LE = struct.Struct("<H")
@@ -330,7 +314,8 @@ class Rx:
 
 @dataclass(slots=True)
 class RxStats:
-    """Counters of what the parser dropped (cumulative)."""
+    """Counters of what the parser dropped (cumulative).  ``unknown_id`` (frames of ids the dialect lacks,
+    whose CRC cannot be checked) is apart from the errors that make up :attr:`dropped`."""
 
     datagrams: int = 0
     frames_ok: int = 0
@@ -343,7 +328,7 @@ class RxStats:
 
     @property
     def dropped(self) -> int:
-        return self.truncated + self.bad_crc + self.unknown_id + self.bad_length + self.bad_flags
+        return self.truncated + self.bad_crc + self.bad_length + self.bad_flags
 
 
 def _next_magic(data: bytes, i: int) -> int:
@@ -388,9 +373,10 @@ def parse_datagram(data: bytes, stats: RxStats) -> list[Rx]:
             i = j
             c = data[i]
         if c == MAGIC_V2:
-            if n - i < HEADER_V2 + 2:
+            if n - i < HEADER_V2 + 2:  # truncated or a false header: resume at the next byte
                 stats.truncated += 1
-                break
+                i += 1
+                continue
             plen, iflags, _compat, seq, sysid, compid, mid_lo, mid_hi = hdr_from(data, i + 1)
             if iflags & ~IFLAG_SIGNED:
                 stats.bad_flags += 1
@@ -404,9 +390,9 @@ def parse_datagram(data: bytes, stats: RxStats) -> list[Rx]:
                 continue
             msgid = mid_lo | (mid_hi << 16)
             sp = specs.get(msgid)
-            if sp is None:
+            if sp is None:  # its CRC cannot be checked: skipped whole only where that is safe
                 stats.unknown_id += 1
-                i += 1
+                i = total_end if unknown_frame_skippable(data, i, total_end - i, n) else i + 1
                 continue
             if plen == 0 or plen > sp.size:
                 stats.bad_length += 1
@@ -426,7 +412,8 @@ def parse_datagram(data: bytes, stats: RxStats) -> list[Rx]:
         else:  # MAVLink 1
             if n - i < HEADER_V1 + 2:
                 stats.truncated += 1
-                break
+                i += 1
+                continue
             plen = data[i + 1]
             end = i + HEADER_V1 + plen + 2
             if end > n:
@@ -437,14 +424,13 @@ def parse_datagram(data: bytes, stats: RxStats) -> list[Rx]:
             sp = specs.get(msgid)
             if sp is None or sp.v1_size is None:
                 stats.unknown_id += 1
-                i += 1
+                i = end if unknown_frame_skippable(data, i, end - i, n) else i + 1
                 continue
             if plen != sp.v1_size:
                 stats.bad_length += 1
                 i += 1
                 continue
-            crc = data[end - 2] | (data[end - 1] << 8)
-            if crc_mcrf4xx(data[i + 1 : end - 2] + sp.extra) != crc:
+            if crc(data[i + 1 : end - 2] + sp.extra, 0xFFFF) != data[end - 2] | (data[end - 1] << 8):
                 stats.bad_crc += 1
                 i += 1
                 continue
