@@ -326,7 +326,9 @@ def test_udp_drain_handles_the_following_datagrams_in_the_same_callback() -> Non
 
 def test_lockstep_scanner_finds_the_same_messages_and_errors_as_the_plain_decoder() -> None:
     """scan_lazy (one compiled pass: frames, CRCs) against decode_datagram on datagrams of random frames
-    (MAVLink 2 and 1, lean and char[] messages) with junk, bit flips, unknown ids and a truncated tail."""
+    (MAVLink 2 and 1, lean and char[] messages, PX4's EVENT) with junk, bit flips, unknown ids (a known frame's
+    id changed, and whole frames of ids the dialect lacks), false headers with long lengths and a truncated
+    tail: the same messages, the same errors and the same unknown counts."""
     import numpy as np
 
     from flightsvc.link.codec import LazyMessage
@@ -339,15 +341,18 @@ def test_lockstep_scanner_finds_the_same_messages_and_errors_as_the_plain_decode
             mavlink.MAVLink_system_time_message(0, 10),
             mavlink.MAVLink_heartbeat_message(2, 12, 0, 0, 4, 3),
             mavlink.MAVLink_statustext_message(4, b"hello"),
-            mavlink.MAVLink_highres_imu_message(10_000, *([0.5] * 13), 0, 0)]
+            mavlink.MAVLink_highres_imu_message(10_000, *([0.5] * 13), 0, 0),
+            mavlink.MAVLink_event_message(0, 0, 7, 99, 3, 0x66, [0xFD, 0xFF] * 20)]
     first = frozenset((mavlink.MAVLINK_MSG_ID_LOCAL_POSITION_NED, mavlink.MAVLINK_MSG_ID_SYSTEM_TIME,
                        mavlink.MAVLINK_MSG_ID_HEARTBEAT))
     full = frozenset((mavlink.MAVLINK_MSG_ID_HEARTBEAT,))
+    unknown = 0
     for trial in range(400):
         parts = []
         for _ in range(int(rng.integers(1, 8))):
             m = pool[int(rng.integers(len(pool)))]
-            f = bytearray(bytes(m.pack(mav1, force_mavlink1=True)) if rng.random() < 0.15 else tx.encode(m))
+            v1 = rng.random() < 0.15 and type(m).id < 256
+            f = bytearray(bytes(m.pack(mav1, force_mavlink1=True)) if v1 else tx.encode(m))
             r = rng.random()
             if r < 0.1:
                 f[int(rng.integers(1, len(f)))] ^= 1 << int(rng.integers(8))  # a flipped bit
@@ -355,6 +360,12 @@ def test_lockstep_scanner_finds_the_same_messages_and_errors_as_the_plain_decode
                 f[7] = 0xFF  # an unknown message id
             elif r < 0.2:
                 parts.append(bytes(rng.integers(0, 256, int(rng.integers(1, 6)), dtype=np.uint8)))  # junk
+            elif r < 0.25:  # a false header: a marker and a long length
+                parts.append(bytes((int(rng.choice([0xFD, 0xFE])), int(rng.integers(100, 256)))))
+            elif r < 0.35:  # a whole frame of an id the dialect lacks (0xEE00 + k)
+                body = bytes(rng.integers(0, 256, int(rng.integers(1, 40)), dtype=np.uint8))
+                parts.append(bytes((0xFD, len(body), 0, 0, 0, 9, 9, int(rng.integers(0, 256)), 0xEE, 0)) + body
+                             + b"\x00\x00")
             parts.append(bytes(f))
         data = b"".join(parts)
         if trial % 5 == 0:
@@ -367,7 +378,10 @@ def test_lockstep_scanner_finds_the_same_messages_and_errors_as_the_plain_decode
         got = [m.decoded() if type(m) is LazyMessage else m for m in a + b]
         assert [m.to_dict() for m in got] == [m.to_dict() for m in want], trial
         assert all(type(m) is not LazyMessage for m in a + b if m.get_msgId() in full)
-        assert (fast.rx_errors, fast.rx_messages) == (ref.rx_errors, ref.rx_messages), trial
+        assert (fast.rx_errors, fast.rx_unknown, fast.rx_messages) == (ref.rx_errors, ref.rx_unknown,
+                                                                        ref.rx_messages), trial
+        unknown += ref.rx_unknown
+    assert unknown > 100
     # more frames in one datagram than the scanner's table holds: it grows, nothing is dropped
     many = b"".join(tx.encode(mavlink.MAVLink_system_time_message(0, k)) for k in range(200))
     rx = MavCodec()
