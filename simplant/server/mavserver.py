@@ -1,6 +1,6 @@
 """The MAVLink side of simplant: commands, parameters, setpoints and streams around a VehicleCore.
 
-PX4-style behaviour (MAVLink 2, common dialect):
+PX4-style behaviour (MAVLink 2, the dialect PX4 speaks: firmware_profiles.mavlink_wire):
 
 * Commands (COMMAND_LONG and COMMAND_INT, answered with COMMAND_ACK): COMPONENT_ARM_DISARM (param1 exactly
   0 or 1, force with param2 = 21196), DO_SET_MODE (param1 with MAV_MODE_FLAG_CUSTOM_MODE_ENABLED, param2 PX4
