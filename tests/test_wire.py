@@ -271,3 +271,17 @@ def test_px4_mode_encoding_is_one_table_for_both_sides() -> None:
     for main, sub in ((6, 0), (4, 2), (4, 6), (3, 1), (7, 0)):
         assert commander.mode_name(main, sub) == px4_mode_name(px4_custom_mode(main, sub))
     assert px4_mode_name(px4_custom_mode(3, 1)) == "POSCTL_ORBIT" and px4_mode_name(None) == "UNKNOWN"
+
+
+def test_the_committed_generated_module_is_what_mavgen_makes_of_the_xml(tmp_path) -> None:
+    """_px4_extra.py is mavgen's output for px4_extra.xml, unedited (regenerated here and compared)."""
+    import shutil
+    import subprocess
+    import sys
+    from pathlib import Path
+
+    src = Path(dialect.__file__).parent
+    shutil.copy(src / "px4_extra.xml", tmp_path / "px4_extra.xml")
+    subprocess.run([sys.executable, "-m", "pymavlink.tools.mavgen", "--lang=Python3", "--wire-protocol=2.0",
+                    "--output=_px4_extra.py", "px4_extra.xml"], cwd=tmp_path, check=True, capture_output=True)
+    assert (tmp_path / "_px4_extra.py").read_text() == (src / "_px4_extra.py").read_text()
