@@ -205,7 +205,8 @@ class _Condition:
 _SESSION_MSG_IDS = frozenset((
     mavlink.MAVLINK_MSG_ID_HEARTBEAT, mavlink.MAVLINK_MSG_ID_SYSTEM_TIME, mavlink.MAVLINK_MSG_ID_COMMAND_ACK,
     mavlink.MAVLINK_MSG_ID_STATUSTEXT, mavlink.MAVLINK_MSG_ID_PARAM_VALUE,
-    mavlink.MAVLINK_MSG_ID_AUTOPILOT_VERSION, mavlink.MAVLINK_MSG_ID_EXTENDED_SYS_STATE))
+    mavlink.MAVLINK_MSG_ID_AUTOPILOT_VERSION, mavlink.MAVLINK_MSG_ID_EXTENDED_SYS_STATE,
+    mavlink.MAVLINK_MSG_ID_EVENT, mavlink.MAVLINK_MSG_ID_CURRENT_MODE))
 """What the session itself reads (state, lockstep marker, requests): never deferred by ``set_priority``."""
 
 FrameHandler = Callable[[int], None]
