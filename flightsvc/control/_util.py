@@ -63,3 +63,15 @@ def clip_keep_nan(x: float, lo: float, hi: float) -> float:
     if x != x:
         return x
     return lo if x < lo else hi if x > hi else x
+
+
+IMPLS = ("compiled", "reference")
+"""A control law's implementations: ``compiled`` (the ``_kernels`` twin, the default) or ``reference`` (the
+readable NumPy law it is tested equal to)."""
+
+
+def check_impl(name: str, impl: str) -> str:
+    """``impl`` if it is one of :data:`IMPLS`, else a one-line ValueError naming the controller."""
+    if impl not in IMPLS:
+        raise ValueError(f"{name}: impl must be one of {', '.join(IMPLS)}, not {impl!r}")
+    return impl

@@ -29,11 +29,11 @@ from collections.abc import Mapping, Sequence
 from typing import Any
 
 import numpy as np
-from numba import njit
 
 from firmware_profiles.frames import GRAVITY_M_S2, flu_to_frd
 
-from ._util import F64, call_thrust_torque_entry, clip_keep_nan, jsonable
+from ._kernels.lqr import CompiledLq
+from ._util import check_impl, clip_keep_nan, jsonable
 from .base import Reference, ThrustTorques, VehicleState
 from .model import (
     PAPER_VEHICLE,
@@ -42,7 +42,10 @@ from .model import (
     hover_linear_model,
     lqr_gain,
     nominal_vehicle,
-    paper_inputs_kernel,
+    paper_reference,
+    paper_state,
+    to_heading_frame,
+    wrap_pi,
 )
 
 PAPER_LQR_Q_DIAG: tuple[float, ...] = (449.0, 161.0, 392.0, 94.6, 486.0, 58.2, 13.1, 1.91, 310.0, 2.2, 297.0,
@@ -93,113 +96,95 @@ def _diag(values: Sequence[float], n: int, what: str) -> np.ndarray:
     return np.diag(v)
 
 
-@njit(cache=True)
-def _lq_step_kernel(pos_ned_m, vel_ned_m_s, q_frd2ned, rates_frd_rad_s, ref_pos_ned_m, ref_vel_ned_m_s,
-                    ref_acc_ned_m_s2, ref_yaw_ned_rad, ref_yaw_rate_ned_rad_s, dt_s, K, xi, params):
-    """One LQR/LQI step, compiled.  ``xi`` (world-ENU integral) is updated in place.  ``params``:
-    [m, max thrust, max torque x/y/z (3), integral limit, integral on, acc_ff on].  Returns
-    [u1..u4 (paper, FLU), sat flags (4), error state (12), torque FRD (3)]."""
-    st = paper_inputs_kernel(pos_ned_m, vel_ned_m_s, q_frd2ned, rates_frd_rad_s, ref_pos_ned_m,
-                             ref_vel_ned_m_s, ref_acc_ned_m_s2)
-    m, tmax = params[0], params[1]
-    lim = params[5]
-    integral = params[6] > 0.5
-    psi = st[8]
-    c, s = math.cos(psi), math.sin(psi)
-    ex_w, ey_w, ez = st[0] - st[12], st[1] - st[13], st[2] - st[14]
-    evx_w, evy_w, evz = st[3] - st[15], st[4] - st[16], st[5] - st[17]
-    u1_des = m * GRAVITY_M_S2
-    phi_des = 0.0
-    theta_des = 0.0
-    if params[7] > 0.5:
-        rax, ray, raz = st[18], st[19], st[20]
-        u1_des = m * (GRAVITY_M_S2 + raz)
-        theta_des = (c * rax + s * ray) / GRAVITY_M_S2
-        phi_des = -(-s * rax + c * ray) / GRAVITY_M_S2
-    ryaw = 0.5 * math.pi - ref_yaw_ned_rad  # ENU yaw of the reference
-    dpsi = psi - ryaw
-    dpsi = dpsi - 2.0 * math.pi * math.floor((dpsi + math.pi) / (2.0 * math.pi))
-    n = K.shape[1]
-    e = np.zeros(n)
-    e[0] = c * ex_w + s * ey_w
-    e[1] = c * evx_w + s * evy_w
-    e[2] = -s * ex_w + c * ey_w
-    e[3] = -s * evx_w + c * evy_w
-    e[4] = ez
-    e[5] = evz
-    e[6] = st[6] - phi_des
-    e[7] = st[9]
-    e[8] = st[7] - theta_des
-    e[9] = st[10]
-    e[10] = dpsi
-    e[11] = st[11] + ref_yaw_rate_ned_rad_s  # ENU yaw rate of the reference is minus the NED one
-    if integral:
-        e[12] = c * xi[0] + s * xi[1]
-        e[13] = -s * xi[0] + c * xi[1]
-        e[14] = xi[2]
-    out = np.empty(23)
-    sat_any = False
-    for i in range(4):
-        du = 0.0
-        for j in range(n):
-            du += K[i, j] * e[j]
-        raw = (u1_des - du) if i == 0 else -du
-        lo = 0.0 if i == 0 else -params[1 + i]
-        hi = tmax if i == 0 else params[1 + i]
-        u = clip_keep_nan(raw, lo, hi)
-        out[i] = u
-        sat = u != raw
-        out[4 + i] = 1.0 if sat else 0.0
-        sat_any = sat_any or sat
-    for j in range(12):
-        out[8 + j] = e[j]
-    out[20:23] = flu_to_frd(out[1:4].copy())
-    if (integral and dt_s > 0.0 and not sat_any and math.isfinite(ex_w) and math.isfinite(ey_w)
-            and math.isfinite(ez) and math.isfinite(dt_s)):
-        xi[0] = clip_keep_nan(xi[0] - ex_w * dt_s, -lim, lim)
-        xi[1] = clip_keep_nan(xi[1] - ey_w * dt_s, -lim, lim)
-        xi[2] = clip_keep_nan(xi[2] - ez * dt_s, -lim, lim)
-    return out
+class ReferenceLq:
+    """The LQR / LQI law as the paper writes it, in plain NumPy: the reference implementation
+    (``impl="reference"``), which :class:`._kernels.lqr.CompiledLq` (the default) is tested equal to (within
+    1e-12 of the command's scale: ``K @ X`` is summed in BLAS's order here, left to right there).
 
+    The paper's equations (sections "LQR", "LQI"; the paper does not number them):
 
-# The entry point: one fixed-signature call per step (compiled or loaded from numba's cache at import, nothing
-# compiles during a flight).  Everything that persists lives in one float64 vector ``mem`` (fewer arguments to
-# dispatch): [params (8), xi (3), n = K's columns, K (4 x n, C order), last step: _lq_step_kernel's 23
-# outputs, all-finite flag (internals), xi after the step (3)].  The numbers are _lq_step_kernel's own.
-_LQ_XI = 8
-_LQ_N = 11
-_LQ_K = 12
-_LQ_OUT_LEN = 27
+    * ``X~ = X - X_des``,  ``U = U_des - K X~``                           (LQR)
+    * ``X_I = int X~_{x,y,z} dt`` with ``X_I' = -C X~`` (the sign of ``A_bar = [[A, 0], [-C, 0]]``),
+      ``X_bar = [X~; X_I]``,  ``U = U_des - K X~ - K_I X_I = U_des - K_bar X_bar``   (LQI)
 
+    with the module doc's heading frame, feed-forward, saturation and anti-windup."""
 
-@njit(f"float64({F64}, {F64}, {F64}, {F64}, {F64}, {F64}, {F64}, float64, float64, float64, {F64}, {F64})",
-      cache=True)
-def _lq_step_entry(pos_ned_m, vel_ned_m_s, q_frd2ned, rates_frd_rad_s, ref_pos_ned_m, ref_vel_ned_m_s,
-                   ref_acc_ned_m_s2, ref_yaw_ned_rad, ref_yaw_rate_ned_rad_s, dt_s, mem, torque_frd_out):
-    """:func:`_lq_step_kernel` on ``mem``'s K, xi and params; its outputs stored in ``mem``, the FRD torque
-    in ``torque_frd_out``; returns the thrust (N)."""
-    n = int(mem[_LQ_N])
-    params = mem[0:_LQ_XI]
-    xi = mem[_LQ_XI:_LQ_XI + 3]
-    K = mem[_LQ_K:_LQ_K + 4 * n].reshape((4, n))
-    out = _lq_step_kernel(pos_ned_m, vel_ned_m_s, q_frd2ned, rates_frd_rad_s, ref_pos_ned_m, ref_vel_ned_m_s,
-                          ref_acc_ned_m_s2, ref_yaw_ned_rad, ref_yaw_rate_ned_rad_s, dt_s, K, xi, params)
-    o = _LQ_K + 4 * n
-    finite = True
-    for i in range(23):
-        mem[o + i] = out[i]
-        if i < 20 and not math.isfinite(out[i]):
-            finite = False
-    for i in range(3):
-        mem[o + 24 + i] = xi[i]
-        if params[6] > 0.5 and not math.isfinite(xi[i]):
-            finite = False
-    mem[o + 23] = 1.0 if finite else 0.0
-    torque_frd_out[0] = out[20]
-    torque_frd_out[1] = out[21]
-    torque_frd_out[2] = out[22]
-    return out[0]
+    def __init__(self, K: np.ndarray, *, integral: bool, mass_kg: float, max_total_thrust_n: float,
+                 max_torque_nm: Sequence[float], integral_limit: float, acc_ff: bool) -> None:
+        self.K = np.array(K, dtype=np.float64)
+        n = 15 if integral else 12
+        if self.K.shape != (4, n):
+            raise ValueError(f"ReferenceLq: K must be 4 x {n}, got {self.K.shape}")
+        self.integral = bool(integral)
+        self.m_kg = float(mass_kg)
+        self.U_min = np.array([0.0, *(-float(t) for t in max_torque_nm)])
+        self.U_max = np.array([float(max_total_thrust_n), *(float(t) for t in max_torque_nm)])
+        self.integral_limit = float(integral_limit)
+        self.acc_ff = bool(acc_ff)
+        self.X_I_enu_m_s = np.zeros(3)
+        """``X_I``: the integral of (reference - position) on x, y, z, kept in the world ENU frame."""
+        self._internals: dict[str, Any] = {}
 
+    @property
+    def integral_enu_m_s(self) -> np.ndarray:
+        """The world-ENU integral X_I of (reference - position), m s (a copy; zeros for LQR)."""
+        return self.X_I_enu_m_s.copy()
+
+    def reset(self) -> None:
+        self.X_I_enu_m_s[:] = 0.0
+        self._internals = {}
+
+    def step(self, state: VehicleState, reference: Reference, dt_s: float) -> ThrustTorques:
+        g, m = GRAVITY_M_S2, self.m_kg
+        X = paper_state(state)  # ENU world, FLU body, ZYX Euler angles (model.py)
+        r = paper_reference(reference)
+        dt_s = float(dt_s)
+        psi = X.yaw_rad
+        c, s = math.cos(psi), math.sin(psi)
+
+        # the equilibrium along the reference: U_des, and the desired angles (acc_ff; else hover, zero angles)
+        U_des = np.array([m * g, 0.0, 0.0, 0.0])
+        phi_des = theta_des = 0.0
+        if self.acc_ff:
+            a_x, a_y = to_heading_frame(c, s, r.acc_enu_m_s2[0], r.acc_enu_m_s2[1])
+            U_des[0] = m * (g + r.acc_enu_m_s2[2])
+            theta_des, phi_des = a_x / g, -a_y / g  # xdd = g theta, ydd = -g phi (hover model)
+
+        # X~ = X - X_des in the paper's order [x, xd, y, yd, z, zd, phi, phid, theta, thetad, psi, psid],
+        # horizontal parts in the heading frame
+        dp = X.pos_enu_m - r.pos_enu_m
+        dv = X.vel_enu_m_s - r.vel_enu_m_s
+        x_h, y_h = to_heading_frame(c, s, dp[0], dp[1])
+        xd_h, yd_h = to_heading_frame(c, s, dv[0], dv[1])
+        p, q, r_rate = X.rates_flu_rad_s
+        X_tilde = np.array([x_h, xd_h, y_h, yd_h, dp[2], dv[2], X.roll_rad - phi_des, p,
+                            X.pitch_rad - theta_des, q, wrap_pi(psi - r.yaw_rad), r_rate - r.yaw_rate_rad_s])
+        X_bar = X_tilde
+        if self.integral:
+            X_I_x, X_I_y = to_heading_frame(c, s, self.X_I_enu_m_s[0], self.X_I_enu_m_s[1])
+            X_bar = np.concatenate([X_tilde, [X_I_x, X_I_y, self.X_I_enu_m_s[2]]])
+
+        # U = U_des - K_bar X_bar, saturated (NaN passes: the runner sees a non-finite command)
+        with np.errstate(invalid="ignore"):  # NaN in X: NaN in U (no warning)
+            U_raw = U_des - self.K @ X_bar
+        U = np.array([clip_keep_nan(U_raw[i], self.U_min[i], self.U_max[i]) for i in range(4)])
+        sat = U_raw != U  # (a NaN counts as saturated: the integral stops)
+
+        # X_I' = -C X~ (world frame), frozen while anything saturates (anti-windup) or on non-finite input
+        if (self.integral and dt_s > 0.0 and not sat.any() and np.all(np.isfinite(dp))
+                and math.isfinite(dt_s)):
+            lim = self.integral_limit
+            self.X_I_enu_m_s[:] = np.clip(self.X_I_enu_m_s - dp * dt_s, -lim, lim)
+
+        d: dict[str, Any] = {"err_state_paper": X_tilde.tolist(), "u_paper": U.tolist(),
+                             "sat_thrust": bool(sat[0]), "sat_torque": [bool(b) for b in sat[1:]]}
+        if self.integral:
+            d["integral_enu_m_s"] = self.X_I_enu_m_s.tolist()
+        self._internals = jsonable(d)
+        return ThrustTorques(float(U[0]), flu_to_frd(U[1:4].copy()))
+
+    def internals(self) -> Mapping[str, Any]:
+        return self._internals
 
 class _LqBase:
     name = ""
@@ -208,11 +193,13 @@ class _LqBase:
 
     def __init__(self, profile: Any = None, *, weights: str = "retuned", q_diag: Sequence[float] | None = None,
                  r_diag: Sequence[float] | None = None, acc_ff: bool = True, integral_limit: float = 5.0,
-                 scale_to_vehicle: bool = True, **vehicle: Any) -> None:
+                 scale_to_vehicle: bool = True, impl: str = "compiled", **vehicle: Any) -> None:
         """``weights``: ``"retuned"`` (default) or ``"paper"``; ``q_diag`` / ``r_diag`` override them.
         Weights are specified for :data:`.model.PAPER_VEHICLE`; with ``scale_to_vehicle`` R is rescaled
         by ``(m_paper/m)^2`` (thrust) and ``(I_paper/I)^2`` (torques), which leaves the closed loop in
-        accelerations unchanged on another vehicle (identity on the paper's vehicle)."""
+        accelerations unchanged on another vehicle (identity on the paper's vehicle).  ``impl``:
+        ``"compiled"`` (default, :class:`._kernels.lqr.CompiledLq`) or ``"reference"`` (:class:`ReferenceLq`,
+        the readable law, tested equal)."""
         bad = set(vehicle) - _VEH_KEYS
         if bad:
             raise ValueError(f"{self.name}: unknown parameter(s) {sorted(bad)}")
@@ -244,49 +231,34 @@ class _LqBase:
         self.K, self.P = lqr_gain(self.A_design, self.B_design, self.Q, self.R)
         self.acc_ff = bool(acc_ff)
         self.integral_limit = float(integral_limit)
-        self._K = np.ascontiguousarray(self.K)
-        self._m = self.vehicle.mass_kg
-        self._tmax = self.vehicle.max_total_thrust_n
-        self._taumax = tuple(float(t) for t in self.vehicle.max_torque_nm)
-        nk = self._K.shape[1]
-        o = _LQ_K + 4 * nk
-        self._mem = np.zeros(o + _LQ_OUT_LEN)  # see _lq_step_entry
-        self._mem[_LQ_N] = nk
-        self._mem[_LQ_K:o] = self._K.ravel()
-        self._params = self._mem[0:_LQ_XI]  # views into _mem: the kernel reads and updates them there
-        self._params[:] = [self._m, self._tmax, *self._taumax, self.integral_limit,
-                           1.0 if self._integral else 0.0, 1.0 if self.acc_ff else 0.0]
-        self._xi = self._mem[_LQ_XI:_LQ_XI + 3]  # world ENU integral of (ref - x), m s (updated in place)
-        self._out = self._mem[o:]  # the last step's outputs (valid while _stepped)
-        self._stepped = False
+        self.impl = check_impl(self.name, impl)
+        law = CompiledLq if self.impl == "compiled" else ReferenceLq
+        self.law: CompiledLq | ReferenceLq = law(
+            self.K, integral=self._integral, mass_kg=self.vehicle.mass_kg,
+            max_total_thrust_n=self.vehicle.max_total_thrust_n,
+            max_torque_nm=tuple(float(t) for t in self.vehicle.max_torque_nm),
+            integral_limit=self.integral_limit, acc_ff=self.acc_ff)
 
     def closed_loop_eigenvalues(self) -> np.ndarray:
         return np.linalg.eigvals(self.A_design - self.B_design @ self.K)
 
+    @property
+    def integral_enu_m_s(self) -> np.ndarray:
+        """The world-ENU integral X_I of (reference - position), m s (a copy; zeros for LQR)."""
+        return self.law.integral_enu_m_s
+
     def reset(self, state: VehicleState, reference: Reference) -> None:
-        self._xi[:] = 0.0
-        self._stepped = False
+        self.law.reset()
 
     def step(self, state: VehicleState, reference: Reference, dt_s: float) -> ThrustTorques:
-        torque = np.empty(3)
-        thrust = call_thrust_torque_entry(_lq_step_entry, state, reference, dt_s, self._mem, torque)
-        self._stepped = True
-        return ThrustTorques(thrust, torque)
+        return self.law.step(state, reference, dt_s)
 
     def internals(self) -> Mapping[str, Any]:
-        if not self._stepped:
-            return {}
-        v = self._out.tolist()
-        d: dict[str, Any] = {"err_state_paper": v[8:20], "u_paper": v[0:4], "sat_thrust": v[4] != 0.0,
-                             "sat_torque": [v[5] != 0.0, v[6] != 0.0, v[7] != 0.0]}
-        if self._integral:
-            d["integral_enu_m_s"] = v[24:27]
-        if v[23] != 0.0:
-            return d  # all finite (the usual case, flagged by the kernel): nothing to map to None
-        return jsonable(d)
+        return self.law.internals()
 
     def config(self) -> Mapping[str, Any]:
-        return {"controller": self.name, "weight_set": self.weight_set,
+        impl = {} if self.impl == "compiled" else {"impl": self.impl}  # the default's record as it was
+        return {"controller": self.name, **impl, "weight_set": self.weight_set,
                 "scale_to_vehicle": self.scale_to_vehicle,
                 "r_diag_paper_vehicle": [float(x) for x in np.diag(self.R_paper_vehicle)],
                 "q_diag": [float(x) for x in np.diag(self.Q)],

@@ -63,7 +63,9 @@ __all__ = [
     "paper_reference_list",
     "paper_state",
     "paper_state_list",
+    "to_heading_frame",
     "torque_flu_to_frd",
+    "wrap_pi",
 ]
 
 N_STATES = 12
@@ -295,3 +297,14 @@ def paper_reference(ref: Reference) -> PaperReference:
 def torque_flu_to_frd(torque_flu_nm: np.ndarray) -> np.ndarray:
     return flu_to_frd(np.asarray(torque_flu_nm, dtype=float))
 
+
+
+def to_heading_frame(cos_psi: float, sin_psi: float, v_x: float, v_y: float) -> tuple[float, float]:
+    """A horizontal world-ENU vector in the heading frame (the world rotated by the yaw psi):
+    ``Rz(psi)^T [v_x, v_y]``, given ``cos psi`` and ``sin psi``."""
+    return cos_psi * v_x + sin_psi * v_y, -sin_psi * v_x + cos_psi * v_y
+
+
+def wrap_pi(a: float) -> float:
+    """``a`` wrapped to [-pi, pi) (NaN stays NaN)."""
+    return a - 2.0 * math.pi * np.floor((a + math.pi) / (2.0 * math.pi))

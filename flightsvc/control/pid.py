@@ -38,22 +38,25 @@ from __future__ import annotations
 
 import dataclasses
 import math
-from collections.abc import Mapping
+from collections.abc import Mapping, Sequence
 from dataclasses import dataclass
 from typing import Any
 
 import numpy as np
-from numba import njit
 
 from firmware_profiles.frames import GRAVITY_M_S2, flu_to_frd
 
-from ._util import F64, call_thrust_torque_entry, clip_keep_nan, jsonable
+from ._kernels.pid import CompiledPid
+from ._util import check_impl, clip_keep_nan, jsonable
 from .base import Reference, ThrustTorques, VehicleState
 from .model import (
     PAPER_VEHICLE,
     NominalVehicle,
     nominal_vehicle,
-    paper_inputs_kernel,
+    paper_reference,
+    paper_state,
+    to_heading_frame,
+    wrap_pi,
 )
 
 
@@ -110,129 +113,123 @@ vehicle (see the module doc for why)."""
 GAIN_SETS: dict[str, PidGains] = {"paper": PAPER_PID_GAINS, "retuned": RETUNED_PID_GAINS}
 
 
-@njit(cache=True)
-def _pid_step_kernel(pos_ned_m, vel_ned_m_s, q_frd2ned, rates_frd_rad_s, ref_pos_ned_m, ref_vel_ned_m_s,
-                     ref_acc_ned_m_s2, ref_yaw_ned_rad, ref_yaw_rate_ned_rad_s, dt_s, gains, integ, params):
-    """One cascaded-PID step, compiled.  ``gains`` in :class:`PidGains` field order; ``integ`` [x, y, z
-    (world ENU), roll, pitch, yaw] updated in place; ``params`` [m, max thrust, max torque (3), max tilt,
-    min cos tilt, integral limit, z_acc_ff].  Returns [u1..u4 (paper, FLU), sat thrust, sat tilt,
-    sat torque (3), pos error heading frame (3), attitude error (3), desired attitude (3), torque FRD (3)]."""
-    st = paper_inputs_kernel(pos_ned_m, vel_ned_m_s, q_frd2ned, rates_frd_rad_s, ref_pos_ned_m,
-                             ref_vel_ned_m_s, ref_acc_ned_m_s2)
-    (kp_x, ki_x, kd_x, kp_y, ki_y, kd_y, kp_z, ki_z, kd_z, kp_r, ki_r, kd_r, kp_p, ki_p, kd_p, kp_w, ki_w,
-     kd_w) = (gains[0], gains[1], gains[2], gains[3], gains[4], gains[5], gains[6], gains[7], gains[8],
-              gains[9], gains[10], gains[11], gains[12], gains[13], gains[14], gains[15], gains[16], gains[17])
-    m, tmax = params[0], params[1]
-    tilt, min_cos, lim = params[5], params[6], params[7]
-    roll, pitch, psi = st[6], st[7], st[8]
-    p, q, r = st[9], st[10], st[11]
-    c, s = math.cos(psi), math.sin(psi)
-    ex_w, ey_w, ez = st[12] - st[0], st[13] - st[1], st[14] - st[2]  # e = r - X (paper)
-    evx_w, evy_w, evz = st[15] - st[3], st[16] - st[4], st[17] - st[5]
-    ax_w, ay_w, az = st[18], st[19], st[20]
-    ex, ey = c * ex_w + s * ey_w, -s * ex_w + c * ey_w  # heading frame
-    evx, evy = c * evx_w + s * evy_w, -s * evx_w + c * evy_w
-    ax, ay = c * ax_w + s * ay_w, -s * ax_w + c * ay_w
-    ix, iy = c * integ[0] + s * integ[1], -s * integ[0] + c * integ[1]
-    # altitude -> U1 (paper: m / (cos phi cos theta) (g + PID_z))
-    cc = math.cos(roll) * math.cos(pitch)
-    if cc < min_cos:
-        cc = min_cos
-    acc_z = kp_z * ez + ki_z * integ[2] + kd_z * evz
-    if params[8] > 0.5:
-        acc_z += az
-    u1_raw = m / cc * (GRAVITY_M_S2 + acc_z)
-    u1 = clip_keep_nan(u1_raw, 0.0, tmax)
-    floor = 0.1 * m * GRAVITY_M_S2
-    u1_div = u1 if (u1 != u1 or u1 > floor) else floor
-    # x, y -> desired pitch / roll (paper; physical sign on roll: ydd = -U1/m sin(phi))
-    fx = m * ax + kp_x * ex + ki_x * ix + kd_x * evx
-    fy = m * ay + kp_y * ey + ki_y * iy + kd_y * evy
-    theta_des_raw = fx / u1_div
-    phi_des_raw = -fy / u1_div
-    theta_des = clip_keep_nan(theta_des_raw, -tilt, tilt)
-    phi_des = clip_keep_nan(phi_des_raw, -tilt, tilt)
-    psi_des = 0.5 * math.pi - ref_yaw_ned_rad  # ENU yaw of the reference
-    psi_rate_des = -ref_yaw_rate_ned_rad_s
-    # attitude -> torques (FLU); derivative on measurement for roll/pitch
-    ephi = phi_des - roll
-    etheta = theta_des - pitch
-    epsi = psi_des - psi
-    epsi = epsi - 2.0 * math.pi * math.floor((epsi + math.pi) / (2.0 * math.pi))
-    u2_raw = kp_r * ephi + ki_r * integ[3] - kd_r * p
-    u3_raw = kp_p * etheta + ki_p * integ[4] - kd_p * q
-    u4_raw = kp_w * epsi + ki_w * integ[5] + kd_w * (psi_rate_des - r)
-    u2 = clip_keep_nan(u2_raw, -params[2], params[2])
-    u3 = clip_keep_nan(u3_raw, -params[3], params[3])
-    u4 = clip_keep_nan(u4_raw, -params[4], params[4])
-    sat_thrust = u1 != u1_raw
-    sat_tilt = theta_des != theta_des_raw or phi_des != phi_des_raw
-    sat2, sat3, sat4 = u2 != u2_raw, u3 != u3_raw, u4 != u4_raw
-    # integrators: frozen while the output they drive saturates, or on non-finite input
-    if (dt_s > 0.0 and math.isfinite(dt_s) and math.isfinite(ex_w) and math.isfinite(ey_w)
-            and math.isfinite(ez) and math.isfinite(ephi) and math.isfinite(etheta) and math.isfinite(epsi)):
-        if not (sat_thrust or sat_tilt):
-            integ[0] = clip_keep_nan(integ[0] + ex_w * dt_s, -lim, lim)
-            integ[1] = clip_keep_nan(integ[1] + ey_w * dt_s, -lim, lim)
-        if not sat_thrust:
-            integ[2] = clip_keep_nan(integ[2] + ez * dt_s, -lim, lim)
-        if not sat2:
-            integ[3] = clip_keep_nan(integ[3] + ephi * dt_s, -lim, lim)
-        if not sat3:
-            integ[4] = clip_keep_nan(integ[4] + etheta * dt_s, -lim, lim)
-        if not sat4:
-            integ[5] = clip_keep_nan(integ[5] + epsi * dt_s, -lim, lim)
-    out = np.empty(21)
-    out[0], out[1], out[2], out[3] = u1, u2, u3, u4
-    out[4] = 1.0 if sat_thrust else 0.0
-    out[5] = 1.0 if sat_tilt else 0.0
-    out[6] = 1.0 if sat2 else 0.0
-    out[7] = 1.0 if sat3 else 0.0
-    out[8] = 1.0 if sat4 else 0.0
-    out[9], out[10], out[11] = ex, ey, ez
-    out[12], out[13], out[14] = ephi, etheta, epsi
-    out[15], out[16], out[17] = phi_des, theta_des, psi_des
-    out[18:21] = flu_to_frd(out[1:4].copy())
-    return out
+class ReferencePid:
+    """The cascaded PID law as the paper writes it, in plain NumPy: the reference implementation
+    (``impl="reference"``), which :class:`._kernels.pid.CompiledPid` (the default) is tested equal to, bit
+    for bit (``tests/test_control_step_identity.py``).
 
+    The paper's equations (section "PID"; the paper does not number them), with ``e = r - X``:
 
-# The entry point: one fixed-signature call per step (compiled or loaded from numba's cache at import, nothing
-# compiles during a flight).  What persists lives in one float64 vector ``mem`` (fewer arguments to dispatch):
-# [gains (18), integrators (6), params (9), last step: _pid_step_kernel's 21 outputs, all-finite flag
-# (internals), integrators after the step (6)].  The numbers are _pid_step_kernel's own.
-_PID_I = 18
-_PID_P = 24
-_PID_OUT = 33
-_PID_MEM_LEN = _PID_OUT + 28
+    * (PID)       ``U = K_p e + K_i int e dt + K_d de/dt``
+    * (altitude)  ``U1 = m / (cos phi cos theta) [g + K_p,z e_z + K_i,z int e_z + K_d,z de_z/dt]``
+    * (x, y)      ``theta_des = [m xdd_des + PID_x(e_x)] / U1``,  ``phi_des = -[m ydd_des + PID_y(e_y)] / U1``
+    * (attitude)  ``U2 = PID_phi(phi_des - phi)``, ``U3 = PID_theta(theta_des - theta)``,
+      ``U4 = PID_psi(psi_des - psi)``
 
+    with the module doc's deviations (heading frame, derivative on measurement, limits, anti-windup)."""
 
-@njit(f"float64({F64}, {F64}, {F64}, {F64}, {F64}, {F64}, {F64}, float64, float64, float64, {F64}, {F64})",
-      cache=True)
-def _pid_step_entry(pos_ned_m, vel_ned_m_s, q_frd2ned, rates_frd_rad_s, ref_pos_ned_m, ref_vel_ned_m_s,
-                    ref_acc_ned_m_s2, ref_yaw_ned_rad, ref_yaw_rate_ned_rad_s, dt_s, mem, torque_frd_out):
-    """:func:`_pid_step_kernel` on ``mem``'s gains, integrators and params; its outputs stored in ``mem``, the
-    FRD torque in ``torque_frd_out``; returns the thrust (N)."""
-    gains = mem[0:_PID_I]
-    integ = mem[_PID_I:_PID_P]
-    params = mem[_PID_P:_PID_OUT]
-    out = _pid_step_kernel(pos_ned_m, vel_ned_m_s, q_frd2ned, rates_frd_rad_s, ref_pos_ned_m, ref_vel_ned_m_s,
-                           ref_acc_ned_m_s2, ref_yaw_ned_rad, ref_yaw_rate_ned_rad_s, dt_s, gains, integ,
-                           params)
-    o = _PID_OUT
-    finite = True
-    for i in range(21):
-        mem[o + i] = out[i]
-        if (i < 4 or 9 <= i < 18) and not math.isfinite(out[i]):
-            finite = False
-    for i in range(6):
-        mem[o + 22 + i] = integ[i]
-        if not math.isfinite(integ[i]):
-            finite = False
-    mem[o + 21] = 1.0 if finite else 0.0
-    torque_frd_out[0] = out[18]
-    torque_frd_out[1] = out[19]
-    torque_frd_out[2] = out[20]
-    return out[0]
+    def __init__(self, gains: PidGains, *, mass_kg: float, max_total_thrust_n: float,
+                 max_torque_nm: Sequence[float], max_tilt_rad: float, min_cos_tilt: float,
+                 integral_limit: float, z_acc_ff: bool) -> None:
+        self.gains = gains
+        self.m_kg = float(mass_kg)
+        self.max_thrust_n = float(max_total_thrust_n)
+        self.max_torque_nm = tuple(float(t) for t in max_torque_nm)
+        self.max_tilt_rad = float(max_tilt_rad)
+        self.min_cos_tilt = float(min_cos_tilt)
+        self.integral_limit = float(integral_limit)
+        self.z_acc_ff = bool(z_acc_ff)
+        self.int_e_pos_enu_m_s = np.zeros(3)
+        """``int e_x, e_y, e_z dt`` in the world ENU frame (rotated into the heading frame at use)."""
+        self.int_e_att_rad_s = np.zeros(3)
+        """``int e_phi, e_theta, e_psi dt``."""
+        self._internals: dict[str, Any] = {}
+
+    @property
+    def integrators(self) -> np.ndarray:
+        """[x, y, z (world ENU, m s), roll, pitch, yaw (rad s)] (a copy)."""
+        return np.concatenate([self.int_e_pos_enu_m_s, self.int_e_att_rad_s])
+
+    def reset(self) -> None:
+        self.int_e_pos_enu_m_s[:] = 0.0
+        self.int_e_att_rad_s[:] = 0.0
+        self._internals = {}
+
+    def step(self, state: VehicleState, reference: Reference, dt_s: float) -> ThrustTorques:
+        k = self.gains
+        m, g = self.m_kg, GRAVITY_M_S2
+        X = paper_state(state)  # ENU world, FLU body, ZYX Euler angles (model.py)
+        r = paper_reference(reference)
+        phi, theta, psi = X.roll_rad, X.pitch_rad, X.yaw_rad
+        p, q, r_rate = X.rates_flu_rad_s
+        I_pos, I_att = self.int_e_pos_enu_m_s, self.int_e_att_rad_s
+        dt_s = float(dt_s)
+
+        # e(t) = r(t) - X(t); de/dt = v_r - v (analytic); horizontal parts in the heading frame
+        e_w = r.pos_enu_m - X.pos_enu_m
+        de_w = r.vel_enu_m_s - X.vel_enu_m_s
+        c, s = math.cos(psi), math.sin(psi)
+        e_x, e_y = to_heading_frame(c, s, e_w[0], e_w[1])
+        de_x, de_y = to_heading_frame(c, s, de_w[0], de_w[1])
+        xdd_des, ydd_des = to_heading_frame(c, s, r.acc_enu_m_s2[0], r.acc_enu_m_s2[1])
+        int_e_x, int_e_y = to_heading_frame(c, s, I_pos[0], I_pos[1])
+        e_z, de_z, int_e_z = e_w[2], de_w[2], I_pos[2]
+
+        # altitude: U1 = m / (cos phi cos theta) [g + PID_z(e_z)]  (+ zdd_des with z_acc_ff)
+        cos_tilt = max(math.cos(phi) * math.cos(theta), self.min_cos_tilt)
+        pid_z = k.kp_z * e_z + k.ki_z * int_e_z + k.kd_z * de_z
+        if self.z_acc_ff:
+            pid_z += r.acc_enu_m_s2[2]
+        U1_raw = m / cos_tilt * (g + pid_z)
+        U1 = clip_keep_nan(U1_raw, 0.0, self.max_thrust_n)
+        U1_div = U1 if U1 != U1 else max(U1, 0.1 * m * g)  # no division by ~0 thrust (NaN passes)
+
+        # x, y: theta_des = [m xdd_des + PID_x(e_x)] / U1, phi_des = -[m ydd_des + PID_y(e_y)] / U1
+        theta_des_raw = (m * xdd_des + k.kp_x * e_x + k.ki_x * int_e_x + k.kd_x * de_x) / U1_div
+        phi_des_raw = -(m * ydd_des + k.kp_y * e_y + k.ki_y * int_e_y + k.kd_y * de_y) / U1_div
+        theta_des = clip_keep_nan(theta_des_raw, -self.max_tilt_rad, self.max_tilt_rad)
+        phi_des = clip_keep_nan(phi_des_raw, -self.max_tilt_rad, self.max_tilt_rad)
+
+        # attitude: U2..U4 = PID of the angle errors; d/dt e = -rate for roll/pitch (derivative on measurement)
+        psi_des, psid_des = r.yaw_rad, r.yaw_rate_rad_s
+        e_phi = phi_des - phi
+        e_theta = theta_des - theta
+        e_psi = wrap_pi(psi_des - psi)
+        U2_raw = k.kp_roll * e_phi + k.ki_roll * I_att[0] - k.kd_roll * p
+        U3_raw = k.kp_pitch * e_theta + k.ki_pitch * I_att[1] - k.kd_pitch * q
+        U4_raw = k.kp_yaw * e_psi + k.ki_yaw * I_att[2] + k.kd_yaw * (psid_des - r_rate)
+        tau_max = self.max_torque_nm
+        U2 = clip_keep_nan(U2_raw, -tau_max[0], tau_max[0])
+        U3 = clip_keep_nan(U3_raw, -tau_max[1], tau_max[1])
+        U4 = clip_keep_nan(U4_raw, -tau_max[2], tau_max[2])
+        sat_thrust = U1_raw != U1
+        sat_tilt = theta_des_raw != theta_des or phi_des_raw != phi_des
+        sat_torque = [U2_raw != U2, U3_raw != U3, U4_raw != U4]
+
+        # integrators (anti-windup): frozen while the output they drive saturates, or on non-finite input
+        lim = self.integral_limit
+        if dt_s > 0.0 and all(math.isfinite(v) for v in (dt_s, e_w[0], e_w[1], e_z, e_phi, e_theta, e_psi)):
+            if not (sat_thrust or sat_tilt):
+                I_pos[0] = clip_keep_nan(I_pos[0] + e_w[0] * dt_s, -lim, lim)
+                I_pos[1] = clip_keep_nan(I_pos[1] + e_w[1] * dt_s, -lim, lim)
+            if not sat_thrust:
+                I_pos[2] = clip_keep_nan(I_pos[2] + e_z * dt_s, -lim, lim)
+            for i, e_i in enumerate((e_phi, e_theta, e_psi)):
+                if not sat_torque[i]:
+                    I_att[i] = clip_keep_nan(I_att[i] + e_i * dt_s, -lim, lim)
+
+        self._internals = jsonable({
+            "err_pos_heading_m": [float(e_x), float(e_y), float(e_z)],
+            "err_att_rad": [float(e_phi), float(e_theta), float(e_psi)],
+            "att_des_paper_rad": [float(phi_des), float(theta_des), float(psi_des)],
+            "integrators": self.integrators.tolist(),
+            "u_paper": [float(U1), float(U2), float(U3), float(U4)],
+            "sat_thrust": bool(sat_thrust), "sat_tilt": bool(sat_tilt), "sat_torque": [bool(b) for b in sat_torque],
+        })
+        return ThrustTorques(float(U1), flu_to_frd(np.array([U2, U3, U4], dtype=np.float64)))
+
+    def internals(self) -> Mapping[str, Any]:
+        return self._internals
 
 
 class CascadedPid:
@@ -242,10 +239,12 @@ class CascadedPid:
     def __init__(self, profile: Any = None, *, gains: str | PidGains | Mapping[str, float] = "retuned",
                  z_acc_ff: bool = False, max_tilt_rad: float = math.radians(35.0),
                  min_cos_tilt: float = 0.5, integral_limit: float = 2.0, scale_to_vehicle: bool = True,
-                 **overrides: Any) -> None:
+                 impl: str = "compiled", **overrides: Any) -> None:
         """``gains``: ``"paper"``, ``"retuned"`` (default), a :class:`PidGains`, or a mapping of gain names;
         further keyword gain names (``kp_x=...``) override single gains.  ``z_acc_ff`` adds the reference's
-        vertical acceleration to U1 (the paper does not).  Vehicle keywords (``mass_kg=...``) are accepted
+        vertical acceleration to U1 (the paper does not).  ``impl``: ``"compiled"`` (default,
+        :class:`._kernels.pid.CompiledPid`) or ``"reference"`` (:class:`ReferencePid`, the readable law; the same
+        numbers bit for bit, several times the cost).  Vehicle keywords (``mass_kg=...``) are accepted
         when no profile is given."""
         veh_keys = {"mass_kg", "inertia_diag_kg_m2", "max_total_thrust_n", "max_torque_nm"}
         self.vehicle: NominalVehicle = nominal_vehicle(profile, **{k: v for k, v in overrides.items()
@@ -276,48 +275,34 @@ class CascadedPid:
         self.max_tilt_rad = float(max_tilt_rad)
         self.min_cos_tilt = float(min_cos_tilt)
         self.integral_limit = float(integral_limit)
-        self._m = self.vehicle.mass_kg
-        self._tmax = self.vehicle.max_total_thrust_n
-        self._taumax = tuple(float(t) for t in self.vehicle.max_torque_nm)
-        self._mem = np.zeros(_PID_MEM_LEN)  # see _pid_step_entry; the arrays below are views into it
-        self._g = self._mem[0:_PID_I]
-        self._g[:] = [getattr(g, f.name) for f in dataclasses.fields(PidGains)]
-        self._i = self._mem[_PID_I:_PID_P]  # x, y, z (world ENU), roll, pitch, yaw; updated in place
-        self._params = self._mem[_PID_P:_PID_OUT]
-        self._params[:] = [self._m, self._tmax, *self._taumax, self.max_tilt_rad, self.min_cos_tilt,
-                           self.integral_limit, 1.0 if self.z_acc_ff else 0.0]
-        self._out = self._mem[_PID_OUT:]  # the last step's outputs (valid while _stepped)
-        self._stepped = False
+        limits = {"mass_kg": self.vehicle.mass_kg, "max_total_thrust_n": self.vehicle.max_total_thrust_n,
+                  "max_torque_nm": tuple(float(t) for t in self.vehicle.max_torque_nm),
+                  "max_tilt_rad": self.max_tilt_rad, "min_cos_tilt": self.min_cos_tilt,
+                  "integral_limit": self.integral_limit, "z_acc_ff": self.z_acc_ff}
+        self.impl = check_impl("pid", impl)
+        if self.impl == "compiled":
+            self.law: CompiledPid | ReferencePid = CompiledPid(
+                [getattr(g, f.name) for f in dataclasses.fields(PidGains)], **limits)
+        else:
+            self.law = ReferencePid(g, **limits)
+
+    @property
+    def integrators(self) -> np.ndarray:
+        """[x, y, z (world ENU, m s), roll, pitch, yaw (rad s)] (a copy)."""
+        return self.law.integrators
 
     def reset(self, state: VehicleState, reference: Reference) -> None:
-        self._i[:] = 0.0
-        self._stepped = False
+        self.law.reset()
 
     def step(self, state: VehicleState, reference: Reference, dt_s: float) -> ThrustTorques:
-        torque = np.empty(3)
-        thrust = call_thrust_torque_entry(_pid_step_entry, state, reference, dt_s, self._mem, torque)
-        self._stepped = True
-        return ThrustTorques(thrust, torque)
+        return self.law.step(state, reference, dt_s)
 
     def internals(self) -> Mapping[str, Any]:
-        if not self._stepped:
-            return {}
-        v = self._out.tolist()
-        d = {
-            "err_pos_heading_m": v[9:12],
-            "err_att_rad": v[12:15],
-            "att_des_paper_rad": v[15:18],
-            "integrators": v[22:28],
-            "u_paper": v[0:4],
-            "sat_thrust": v[4] != 0.0, "sat_tilt": v[5] != 0.0,
-            "sat_torque": [v[6] != 0.0, v[7] != 0.0, v[8] != 0.0],
-        }
-        if v[21] != 0.0:
-            return d  # all finite (the usual case, flagged by the kernel): nothing to map to None
-        return jsonable(d)
+        return self.law.internals()
 
     def config(self) -> Mapping[str, Any]:
-        return {"controller": self.name, "gain_set": self.gain_set, "gains": dataclasses.asdict(self.gains),
+        impl = {} if self.impl == "compiled" else {"impl": self.impl}  # the default's record as it was
+        return {"controller": self.name, **impl, "gain_set": self.gain_set, "gains": dataclasses.asdict(self.gains),
                 "scale_to_vehicle": self.scale_to_vehicle,
                 "gains_paper_vehicle": dataclasses.asdict(self.gains_paper_vehicle),
                 "z_acc_ff": self.z_acc_ff, "max_tilt_rad": self.max_tilt_rad,
