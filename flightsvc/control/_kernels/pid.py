@@ -18,7 +18,7 @@ from firmware_profiles.frames import GRAVITY_M_S2, flu_to_frd
 
 from .._util import F64, call_thrust_torque_entry, clip_keep_nan, jsonable
 from ..base import Reference, ThrustTorques, VehicleState
-from ..model import paper_inputs_kernel
+from .paper_frames import paper_inputs_kernel
 
 N_GAINS = 18
 """Gains in :class:`flightsvc.control.pid.PidGains` field order."""
