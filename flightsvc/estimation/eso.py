@@ -31,11 +31,11 @@ from math import comb
 from typing import Any
 
 import numpy as np
-from numba import njit
 
 from firmware_profiles.frames import quat_normalize
 from flightsvc.control.base import VehicleState
 
+from ._kernels.eso import CompiledEsoOps
 from .base import EstimatorHealth, as_vec, finite, make_state
 
 
@@ -46,7 +46,12 @@ class LinearESO:
     observer by ``dt_s`` holding ``y_meas`` and ``u`` constant (exact ZOH) and returns the state (m, n+1).
     """
 
-    def __init__(self, order: int, bandwidth_rad_s: Any, x0: np.ndarray | None = None) -> None:
+    def __init__(self, order: int, bandwidth_rad_s: Any, x0: np.ndarray | None = None,
+                 impl: str = "compiled") -> None:
+        if impl not in _OPS:
+            raise ValueError(f"LinearESO: impl must be one of {', '.join(_OPS)}, not {impl!r}")
+        self.impl = impl
+        self.ops = _OPS[impl]
         if order < 1:
             raise ValueError("LinearESO: order n must be >= 1")
         w = np.atleast_1d(np.asarray(bandwidth_rad_s, dtype=float))
@@ -103,121 +108,91 @@ class LinearESO:
         if dt_s <= 0.0:
             return self.x
         Phi, Gamma, L = self._discrete(dt_s)
-        _eso_update_kernel(self.x, Phi, Gamma, L, self._vec(y_meas), self._vec(u))
+        self.ops.update(self.x, Phi, Gamma, L, self._vec(y_meas), self._vec(u))
         return self.x
 
     def predict(self, u: np.ndarray, dt_s: float) -> np.ndarray:
         """Open-loop prediction (no measurement) through the chain of integrators, state unchanged."""
         if dt_s <= 0.0:
             return self.x.copy()
-        return _eso_predict_kernel(self.x, self._vec(u), dt_s)
+        return self.ops.predict(self.x, self._vec(u), dt_s)
 
 
-_FACT = (1.0, 1.0, 2.0, 6.0, 24.0, 120.0, 720.0, 5040.0, 40320.0)
+def eso_update(x: np.ndarray, Phi: np.ndarray, Gamma: np.ndarray, L: np.ndarray, y: np.ndarray,
+               u: np.ndarray) -> None:
+    """One step of the discrete ESO (current-estimator form), in place, every channel at once:
+
+        x_bar_k = Phi x_{k-1} + Gamma u_{k-1}          (predict: the chain of integrators over dt)
+        x_k     = x_bar_k + L (y_k - C x_bar_k)        (correct; C picks y_1)
+
+    -- the discrete image of eq. (9)'s ``x_i' = x_{i+1} + a_i (y - x_1)``."""
+    x_bar = x @ Phi.T + np.outer(u, Gamma)
+    x[:] = x_bar + L * (y - x_bar[:, 0])[:, None]
 
 
-@njit(cache=True)
-def _eso_update_kernel(x: np.ndarray, Phi: np.ndarray, Gamma: np.ndarray, L: np.ndarray, y: np.ndarray,
-                       u: np.ndarray) -> None:
-    """In place, per channel k: xbar = Phi x_k + Gamma u_k; x_k = xbar + L_k (y_k - xbar_0)."""
-    m, n1 = x.shape
-    xbar = np.empty(n1)
-    for k in range(m):
-        for i in range(n1):
-            acc = Gamma[i] * u[k]
-            for j in range(n1):
-                acc += Phi[i, j] * x[k, j]
-            xbar[i] = acc
-        e = y[k] - xbar[0]
-        for i in range(n1):
-            x[k, i] = xbar[i] + L[k, i] * e
-
-
-@njit(cache=True)
-def _eso_predict_kernel(x: np.ndarray, u: np.ndarray, dt: float) -> np.ndarray:
-    """The chain of integrators y_i' = y_{i+1}, y_n' = Delta + u advanced exactly by dt (Delta held)."""
-    m, n1 = x.shape
-    n = n1 - 1
+def eso_predict(x: np.ndarray, u: np.ndarray, dt_s: float) -> np.ndarray:
+    """The chain of integrators ``y_i' = y_{i+1}``, ``y_n' = Delta + u`` advanced exactly by dt (Delta
+    held): ``y_i(dt) = sum_{j >= i} y_j dt^(j-i) / (j-i)! + (Delta + u) dt^(n+1-i) / (n+1-i)!``."""
+    n = x.shape[1] - 1
     out = x.copy()
-    for k in range(m):
-        for i in range(n):
-            acc = 0.0
-            f = 1.0
-            for j in range(i, n):
-                acc += x[k, j] * dt ** (j - i) / f
-                f *= j - i + 1
-            acc += (x[k, n] + u[k]) * dt ** (n - i) / f
-            out[k, i] = acc
+    for i in range(n):
+        out[:, i] = sum(x[:, j] * dt_s ** (j - i) / math.factorial(j - i) for j in range(i, n))
+        out[:, i] += (x[:, n] + u) * dt_s ** (n - i) / math.factorial(n - i)
     return out
 
 
-# entry points with fixed signatures (C-contiguous float64): nothing compiles at run time, other argument
-# types raise TypeError and are converted by the caller
-_F, _F2 = "float64[::1]", "float64[:, ::1]"
+class ReferenceEsoOps:
+    """The ESO's arithmetic in plain NumPy (``impl="reference"``); :class:`._kernels.eso.CompiledEsoOps` is
+    the compiled twin with the same interface, tested equal (within 1e-12 relative: the matrix products sum
+    in another order)."""
 
+    update = staticmethod(eso_update)
+    predict = staticmethod(eso_predict)
 
-@njit(f"boolean({_F2}, {_F2}, {_F}, {_F2}, {_F}, {_F})", cache=True)
-def _eso_measure_kernel(x: np.ndarray, Phi: np.ndarray, Gamma: np.ndarray, L: np.ndarray, y: np.ndarray,
-                        u: np.ndarray) -> bool:
-    """``_eso_update_kernel`` after checking that every measured value is finite (False: nothing done)."""
-    m = x.shape[0]
-    if y.shape[0] != m:
-        return False
-    for k in range(m):
-        if not math.isfinite(y[k]):
+    @staticmethod
+    def measure(x: np.ndarray, Phi: np.ndarray, Gamma: np.ndarray, L: np.ndarray, y: Any, u: np.ndarray) -> bool:
+        """:func:`eso_update` if ``y`` is a finite vector of one value per channel (else False, unchanged)."""
+        y = np.asarray(y, dtype=np.float64)
+        if y.shape != (x.shape[0],) or not np.all(np.isfinite(y)):
             return False
-    _eso_update_kernel(x, Phi, Gamma, L, y, u)
-    return True
+        eso_update(x, Phi, Gamma, L, y, u)
+        return True
 
-
-@njit(f"boolean({_F2}, {_F2}, {_F}, {_F2}, {_F}, {_F}, {_F}, {_F})", cache=True)
-def _eso_pose_kernel(x: np.ndarray, Phi: np.ndarray, Gamma: np.ndarray, L: np.ndarray, pos: np.ndarray,
-                     u: np.ndarray, q: np.ndarray, q_out: np.ndarray) -> bool:
-    """A pose for the position ESO: both checked finite (False: nothing done), the observer updated with
-    the position, q_out = the normalized attitude."""
-    if q.shape[0] != 4:
-        return False
-    for i in range(4):
-        if not math.isfinite(q[i]):
+    @staticmethod
+    def quat_into(q: Any, out: np.ndarray) -> bool:
+        """out = the normalized attitude when ``q`` is a finite 4-vector (else False, out unchanged)."""
+        q = np.asarray(q, dtype=np.float64)
+        if q.shape != (4,) or not np.all(np.isfinite(q)):
             return False
-    if not _eso_measure_kernel(x, Phi, Gamma, L, pos, u):
-        return False
-    qn = quat_normalize(q)
-    for i in range(4):
-        q_out[i] = qn[i]
-    return True
+        out[:] = quat_normalize(q)
+        return True
 
-
-@njit(f"void({_F2}, {_F2}, {_F}, {_F}, float64, {_F})", cache=True)
-def _eso_estimate_kernel(xp: np.ndarray, xw: np.ndarray, u: np.ndarray, q: np.ndarray, dt: float,
-                         out: np.ndarray) -> None:
-    """out = [pos(3), vel(3), q(4), rates(3), acc(3), Delta_v(3), Delta_omega(3)]: the position ESO's chain
-    of integrators advanced exactly by dt (Delta_v and u_v held), the attitude ESO as it is."""
-    h = 0.5 * dt * dt
-    for i in range(3):
-        a = xp[i, 2] + u[i]
-        out[i] = xp[i, 0] + dt * xp[i, 1] + h * a
-        out[3 + i] = xp[i, 1] + dt * a
-        out[10 + i] = xw[i, 0]
-        out[13 + i] = a
-        out[16 + i] = xp[i, 2]
-        out[19 + i] = xw[i, 1]
-    for i in range(4):
-        out[6 + i] = q[i]
-
-
-@njit(cache=True)
-def _quat_into(q: np.ndarray, out: np.ndarray) -> bool:
-    """out = quat_normalize(q) when q is a finite 4-vector (else False, out unchanged)."""
-    if q.shape[0] != 4:
-        return False
-    for i in range(4):
-        if not math.isfinite(q[i]):
+    @staticmethod
+    def pose(x: np.ndarray, Phi: np.ndarray, Gamma: np.ndarray, L: np.ndarray, pos: Any, u: np.ndarray,
+             q: Any, q_out: np.ndarray) -> bool:
+        """A pose for the position ESO: both finite (else False, nothing done), the observer updated with
+        the position, ``q_out`` = the normalized attitude."""
+        q = np.asarray(q, dtype=np.float64)
+        if q.shape != (4,) or not np.all(np.isfinite(q)):
             return False
-    qn = quat_normalize(q)
-    for i in range(4):
-        out[i] = qn[i]
-    return True
+        if not ReferenceEsoOps.measure(x, Phi, Gamma, L, pos, u):
+            return False
+        q_out[:] = quat_normalize(q)
+        return True
+
+    @staticmethod
+    def estimate(t_us: int, xp: np.ndarray, xw: np.ndarray, u_v: np.ndarray, q: np.ndarray,
+                 dt_s: float) -> VehicleState:
+        """Eq. (15)'s chain of integrators advanced by dt from the last update (Delta_v and u_v held):
+        ``p + dt v + dt^2/2 (Delta_v + u_v)``, ``v + dt (Delta_v + u_v)``; the attitude ESO (eq. 33) as it
+        is: ``omega`` and ``Delta_omega``."""
+        acc = xp[:, 2] + u_v
+        pos = xp[:, 0] + dt_s * xp[:, 1] + 0.5 * dt_s * dt_s * acc
+        vel = xp[:, 1] + dt_s * acc
+        return make_state(t_us, pos, vel, q.copy(), xw[:, 0].copy(), acc, xp[:, 2].copy(), xw[:, 1].copy())
+
+
+_OPS = {"compiled": CompiledEsoOps, "reference": ReferenceEsoOps}
 
 
 def _fact(k: int) -> float:
@@ -233,7 +208,13 @@ class PositionESO:
     name = "eso"
 
     def __init__(self, mass_kg: float = 1.0, inertia_kg_m2: Any = None, pos_bandwidth_rad_s: Any = 15.0,
-                 att_bandwidth_rad_s: Any = 40.0, stale_after_us: int = 200_000) -> None:
+                 att_bandwidth_rad_s: Any = 40.0, stale_after_us: int = 200_000, impl: str = "compiled") -> None:
+        """``impl``: ``"compiled"`` (default, :class:`._kernels.eso.CompiledEsoOps`) or ``"reference"``
+        (:class:`ReferenceEsoOps`, the readable updates, tested equal)."""
+        if impl not in _OPS:
+            raise ValueError(f"eso: impl must be one of {', '.join(_OPS)}, not {impl!r}")
+        self.impl = impl
+        self._ops = _OPS[impl]
         self.mass_kg = float(mass_kg)
         J = np.eye(3) if inertia_kg_m2 is None else np.asarray(inertia_kg_m2, float)
         self.J = J if J.shape == (3, 3) else np.diag(J)
@@ -243,8 +224,8 @@ class PositionESO:
         self.reset()
 
     def reset(self) -> None:
-        self.pos = LinearESO(2, self.pos_w)
-        self.att = LinearESO(1, self.att_w)
+        self.pos = LinearESO(2, self.pos_w, impl=self.impl)
+        self.att = LinearESO(1, self.att_w, impl=self.impl)
         self._t_pos: int | None = None
         self._t_att: int | None = None
         self._q = np.array([1.0, 0.0, 0.0, 0.0])
@@ -262,9 +243,9 @@ class PositionESO:
             # the hot path: finiteness checked, the observer updated and the attitude kept, compiled
             Phi, Gamma, L = self.pos._discrete((t_us - self._t_pos) * 1e-6)
             try:
-                ok = _eso_pose_kernel(self.pos.x, Phi, Gamma, L, pos_ned_m, self._u_v, q_frd2ned, self._q)
+                ok = self._ops.pose(self.pos.x, Phi, Gamma, L, pos_ned_m, self._u_v, q_frd2ned, self._q)
             except TypeError:  # not C-contiguous float64 vectors
-                ok = _eso_pose_kernel(self.pos.x, Phi, Gamma, L, as_vec(pos_ned_m), self._u_v,
+                ok = self._ops.pose(self.pos.x, Phi, Gamma, L, as_vec(pos_ned_m), self._u_v,
                                       as_vec(q_frd2ned), self._q)
             self._n_in += 1
             if not ok:
@@ -287,7 +268,7 @@ class PositionESO:
         if vel_ned_m_s is not None and finite(vel_ned_m_s):
             self.pos.x[:, 1] = vel_ned_m_s
         self._t_pos = t_us
-        _quat_into(q, self._q)
+        self._ops.quat_into(q, self._q)
         self._n_pose += 1
         if rates_frd_rad_s is not None and finite(rates_frd_rad_s) and self._t_att is None:
             self.att.reset(rates_frd_rad_s)
@@ -298,9 +279,9 @@ class PositionESO:
         if self._t_att is not None and t_us > self._t_att:
             Phi, Gamma, L = self.att._discrete((t_us - self._t_att) * 1e-6)
             try:
-                ok = _eso_measure_kernel(self.att.x, Phi, Gamma, L, gyro_frd_rad_s, self._u_w)
+                ok = self._ops.measure(self.att.x, Phi, Gamma, L, gyro_frd_rad_s, self._u_w)
             except TypeError:
-                ok = _eso_measure_kernel(self.att.x, Phi, Gamma, L, as_vec(gyro_frd_rad_s), self._u_w)
+                ok = self._ops.measure(self.att.x, Phi, Gamma, L, as_vec(gyro_frd_rad_s), self._u_w)
             if not ok:
                 self._n_rej += 1
                 return
@@ -336,9 +317,7 @@ class PositionESO:
         if last is not None and last[0] == t_us and last[1] == self._n_in:
             return last[2]  # asked again for the same instant with no new input (the runner does)
         dt = (t_us - self._t_pos) * 1e-6
-        out = np.empty(22)
-        _eso_estimate_kernel(self.pos.x, self.att.x, self._u_v, self._q, dt if dt > 0.0 else 0.0, out)
-        s = make_state(t_us, out[0:3], out[3:6], out[6:10], out[10:13], out[13:16], out[16:19], out[19:22])
+        s = self._ops.estimate(t_us, self.pos.x, self.att.x, self._u_v, self._q, dt if dt > 0.0 else 0.0)
         self._last = (t_us, self._n_in, s)
         return s
 
@@ -362,5 +341,6 @@ class PositionESO:
                 "u_v_ned_m_s2": self._u_v.tolist()}
 
     def config(self) -> Mapping[str, Any]:
+        impl = {} if self.impl == "compiled" else {"impl": self.impl}  # the default's record as it was
         return {"name": self.name, "pos_bandwidth_rad_s": self.pos_w.tolist(),
-                "att_bandwidth_rad_s": self.att_w.tolist(), "mass_kg": self.mass_kg}
+                "att_bandwidth_rad_s": self.att_w.tolist(), "mass_kg": self.mass_kg, **impl}
