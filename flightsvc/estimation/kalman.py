@@ -59,16 +59,27 @@ from dataclasses import dataclass
 from typing import Any
 
 import numpy as np
-from numba import njit, objmode
 
 from firmware_profiles.frames import GRAVITY_M_S2, R_frd2ned, quat_mul, quat_normalize
 from flightsvc.control.base import VehicleState
 
+from ._kernels.kalman import (
+    BAD_SHAPE,
+    FD_CAP,
+    FD_MAX_WINDOW_S,
+    GATED,
+    IGNORED,
+    LATE,
+    OK,
+    REJECTED,
+    SNAPSHOT_EVERY_US,
+    CompiledKalman,
+)
+from ._kernels.kalman import IMU_EVENT as _IMU
+from ._kernels.kalman import POSE_EVENT as _POSE
 from .base import EstimatorHealth, as_vec, make_state
 
 _CHI2_3DOF_999 = 16.266
-SNAPSHOT_EVERY_US = 50_000
-FD_MAX_WINDOW_S = 1.0
 
 
 @dataclass(frozen=True)
@@ -91,6 +102,9 @@ class KalmanConfig:
     update: str = "compiled"
     """``compiled``: the position update as compiled code (the same Joseph-form arithmetic as filterpy's,
     tested equal); ``filterpy``: ``KalmanFilter.update`` itself (the reference, several times the cost)."""
+    impl: str = "compiled"
+    """``compiled``: the whole filter as compiled calls (:class:`._kernels.kalman.CompiledKalman`);
+    ``reference``: the readable NumPy filter (:class:`ReferenceKalman`), tested equal."""
 
     def __post_init__(self) -> None:
         if self.velocity not in ("filter", "finite_difference"):
@@ -102,6 +116,8 @@ class KalmanConfig:
                 raise ValueError(f"kalman: {name} must be a positive number, got {v!r}")
         if not 0.0 < self.attitude_gain <= 1.0:
             raise ValueError(f"kalman: attitude_gain must be in (0, 1], got {self.attitude_gain!r}")
+        if self.impl not in ("compiled", "reference"):
+            raise ValueError(f"kalman: impl must be 'compiled' or 'reference', not {self.impl!r}")
         if self.update not in ("compiled", "filterpy"):
             raise ValueError(f"kalman: update must be 'compiled' or 'filterpy', not {self.update!r}")
         if self.fd_window_s is not None and not (np.isfinite(self.fd_window_s)
@@ -112,577 +128,379 @@ class KalmanConfig:
             raise ValueError("kalman: history_us must be >= 0 and stale_after_us > 0")
 
 
-# --- the compiled filter -----------------------------------------------------------------------------------
-# W (float64): the filter state [0, STATE_LEN) -- what a snapshot saves -- then the pose's own rates and the
-# configuration.  M (int64): counters and buffer lengths.  E: the event log, rows [t_us, seq, kind, d0..d6]
-# sorted by (t_us, seq).  SN: snapshots, rows [t_us, seq, W[0:STATE_LEN]].  FD: mocap positions for the
-# finite difference, rows [t_us, x, y, z, outlier], sorted by t_us.
-_X, _P, _Q, _ACC, _GYR = 0, 6, 42, 46, 49
-_HAVE_IMU, _T, _LAST_POSE, _HAVE_POSE = 52, 53, 54, 55
-STATE_LEN = 56
-_RATES, _HAVE_RATES = 56, 59
-_C_R, _C_SIG_A, _C_SIG_0, _C_KATT, _C_GATE, _C_HIST, _C_STALE, _C_SNAP = 60, 61, 62, 63, 64, 65, 66, 67
-_C_FD, _C_FD_WIN, _C_FD_GATE, _C_POS_NOISE, _C_FILTERPY, _C_G, _C_FD_AUTO, _C_FD_ACC = 68, 69, 70, 71, 72, 73, 74, 75
-_FD_DT = 76  # running mean of the pose interval (us), for the automatic window
-W_LEN = 77
-_M_INIT, _M_NE, _M_NSN, _M_SEQ, _M_NOW, _M_NPOSE, _M_NIMU, _M_NLATE, _M_NREJ, _M_NFD, _M_FDFALL = range(11)
-M_LEN = 11
-E_COLS = 10
-_IMU, _POSE = 0, 1
-# codes returned by the input kernels
-OK, LATE, REJECTED, GATED, IGNORED, BAD_SHAPE = 0, 1, 2, 3, 4, 5
-
-E_CAP = 4096
-SN_CAP = 64
-FD_CAP = 512
+# --- the readable filter (the reference) -------------------------------------------------------------------
 
 
-@njit(cache=True)
-def _predict(W: np.ndarray, dt: float) -> None:
-    """In place: constant-acceleration prediction of x and P over dt (the last IMU acceleration as the
-    input), and the attitude by the last gyro; without IMU a constant-velocity model."""
-    have_imu = W[_HAVE_IMU] != 0.0
-    sigma = W[_C_SIG_A] if have_imu else W[_C_SIG_0]
-    h = 0.5 * dt * dt
-    for i in range(3):
-        a = W[_ACC + i] if have_imu else 0.0
-        W[_X + i] += dt * W[_X + i + 3] + h * a
-        W[_X + i + 3] += dt * a
-    # P <- F P F' with F = [[I, dt I], [0, I]]
-    for i in range(3):  # rows: top block gets dt * bottom rows
-        for j in range(6):
-            W[_P + 6 * i + j] += dt * W[_P + 6 * (i + 3) + j]
-    for j in range(3):  # columns: left block gets dt * right columns
-        for i in range(6):
-            W[_P + 6 * i + j] += dt * W[_P + 6 * i + j + 3]
-    s2 = sigma * sigma
-    for i in range(3):
-        W[_P + 7 * i] += s2 * h * h
-        W[_P + 6 * i + i + 3] += s2 * h * dt
-        W[_P + 6 * (i + 3) + i] += s2 * h * dt
-        W[_P + 7 * (i + 3)] += s2 * dt * dt
-    if have_imu:
-        qn = quat_normalize(quat_mul(W[_Q:_Q + 4], _small_rotation(W[_GYR] * dt, W[_GYR + 1] * dt,
-                                                                   W[_GYR + 2] * dt)))
-        for i in range(4):
-            W[_Q + i] = qn[i]
+@dataclass
+class FilterState:
+    """What the filter carries from one measurement to the next (and a snapshot saves)."""
+
+    x: np.ndarray
+    """[pos_ned_m (3), vel_ned_m_s (3)]."""
+    P: np.ndarray
+    """(6, 6) covariance of x."""
+    q_frd2ned: np.ndarray
+    acc_ned_m_s2: np.ndarray
+    """The last IMU sample as an NED acceleration (specific force rotated, gravity added): the input u."""
+    gyro_frd_rad_s: np.ndarray
+    have_imu: bool
+    t_us: float
+    """The filter time (float, as the compiled filter keeps it)."""
+    last_pose_us: float
+    have_pose: bool
+
+    def copy(self) -> FilterState:
+        return FilterState(self.x.copy(), self.P.copy(), self.q_frd2ned.copy(), self.acc_ned_m_s2.copy(),
+                           self.gyro_frd_rad_s.copy(), self.have_imu, self.t_us, self.last_pose_us, self.have_pose)
 
 
-@njit(cache=True)
-def _small_rotation(x: float, y: float, z: float) -> np.ndarray:
-    out = np.empty(4)
+@dataclass
+class _Event:
+    t_us: float
+    seq: int
+    kind: int  # _IMU or _POSE
+    a: np.ndarray  # IMU: specific force FRD; pose: pos_ned_m
+    b: np.ndarray  # IMU: gyro FRD; pose: the normalized q_frd2ned
+
+
+@dataclass
+class _FdRow:
+    t_us: float
+    pos_ned_m: np.ndarray
+    outlier: bool = False
+
+
+_I3 = np.eye(3)
+_H = np.hstack([_I3, np.zeros((3, 3))])
+"""The measurement matrix of a position: ``z = H x``."""
+
+
+def rotation_quat(rotvec: np.ndarray) -> np.ndarray:
+    """The unit quaternion of the rotation vector ``rotvec`` (rad), ``[cos(|r|/2), sin(|r|/2) r/|r|]``
+    (first order below 1e-12 rad)."""
+    x, y, z = rotvec
     ang = math.sqrt(x * x + y * y + z * z)
     if ang < 1e-12:
-        out[0] = 1.0
-        out[1] = 0.5 * x
-        out[2] = 0.5 * y
-        out[3] = 0.5 * z
-        return out
+        return np.array([1.0, 0.5 * x, 0.5 * y, 0.5 * z])
     s = math.sin(0.5 * ang) / ang
-    out[0] = math.cos(0.5 * ang)
-    out[1] = x * s
-    out[2] = y * s
-    out[3] = z * s
-    return out
+    return np.array([math.cos(0.5 * ang), x * s, y * s, z * s])
 
 
-@njit(cache=True)
-def _position_update(W: np.ndarray, z0: float, z1: float, z2: float, gate: float, force: bool) -> bool:
-    """The gated Kalman update with a position measurement (H = [I 0], R = r I), Joseph form -- the
-    arithmetic of filterpy's KalmanFilter.update for this H.  Kept when the innovation's Mahalanobis
-    distance is within ``gate`` (or ``force``); returns whether it was."""
-    r = W[_C_R]
-    # S = H P H' + R and its inverse (adjugate / determinant of the 3x3)
-    a, b, c = W[_P + 0] + r, W[_P + 1], W[_P + 2]
-    d, e, f = W[_P + 6], W[_P + 7] + r, W[_P + 8]
-    g, h, k = W[_P + 12], W[_P + 13], W[_P + 14] + r
-    A, B, C = e * k - f * h, f * g - d * k, d * h - e * g
-    det = a * A + b * B + c * C
-    if not det > 0.0:
+def kf_predict(f: FilterState, dt_s: float, sigma_a_m_s2: float) -> None:
+    """Prediction over dt with the last IMU acceleration as the known input (none: constant velocity):
+
+        x <- F x + G u,   P <- F P F' + sigma_a^2 G G',   F = [[I, dt I], [0, I]],  G = [dt^2/2 I; dt I]
+
+    and the attitude by the last gyro: ``q <- q (x) exp(omega dt / 2)``."""
+    u = f.acc_ned_m_s2 if f.have_imu else np.zeros(3)
+    h = 0.5 * dt_s * dt_s
+    F = np.block([[_I3, dt_s * _I3], [np.zeros((3, 3)), _I3]])
+    G = np.vstack([h * _I3, dt_s * _I3])
+    f.x[:3] += dt_s * f.x[3:] + h * u
+    f.x[3:] += dt_s * u
+    f.P = F @ f.P @ F.T + sigma_a_m_s2**2 * (G @ G.T)
+    if f.have_imu:
+        f.q_frd2ned = quat_normalize(quat_mul(f.q_frd2ned, rotation_quat(f.gyro_frd_rad_s * dt_s)))
+
+
+def kf_update_position(f: FilterState, z_ned_m: np.ndarray, r_m2: float, gate_chi2: float, force: bool) -> bool:
+    """The gated Kalman update with a position (``H = [I 0]``, ``R = r I``), Joseph form:
+
+        y = z - H x,  S = H P H' + R,  d^2 = y' S^-1 y  (kept if d^2 <= gate, or ``force``)
+        K = P H' S^-1,  x <- x + K y,  P <- (I - K H) P (I - K H)' + K R K'
+
+    Returns whether it was kept."""
+    R = r_m2 * _I3
+    S = _H @ f.P @ _H.T + R
+    if not np.linalg.det(S) > 0.0:
         return False
-    idet = 1.0 / det
-    SI = np.empty((3, 3))
-    SI[0, 0], SI[0, 1], SI[0, 2] = A * idet, (c * h - b * k) * idet, (b * f - c * e) * idet
-    SI[1, 0], SI[1, 1], SI[1, 2] = B * idet, (a * k - c * g) * idet, (c * d - a * f) * idet
-    SI[2, 0], SI[2, 1], SI[2, 2] = C * idet, (b * g - a * h) * idet, (a * e - b * d) * idet
-    y = np.empty(3)
-    y[0], y[1], y[2] = z0 - W[_X], z1 - W[_X + 1], z2 - W[_X + 2]
-    d2 = 0.0
-    for i in range(3):
-        for j in range(3):
-            d2 += y[i] * SI[i, j] * y[j]
-    if not (force or d2 <= gate):
+    S_inv = np.linalg.inv(S)
+    y = z_ned_m - _H @ f.x
+    if not (force or y @ S_inv @ y <= gate_chi2):
         return False
-    K = np.empty((6, 3))  # P H' S^-1
-    for i in range(6):
-        for j in range(3):
-            acc = 0.0
-            for m in range(3):
-                acc += W[_P + 6 * i + m] * SI[m, j]
-            K[i, j] = acc
-    for i in range(6):
-        W[_X + i] += K[i, 0] * y[0] + K[i, 1] * y[1] + K[i, 2] * y[2]
-    # P <- (I - K H) P (I - K H)' + r K K'
-    IKH = np.eye(6)
-    for i in range(6):
-        for j in range(3):
-            IKH[i, j] -= K[i, j]
-    T = np.empty((6, 6))
-    for i in range(6):
-        for j in range(6):
-            acc = 0.0
-            for m in range(6):
-                acc += IKH[i, m] * W[_P + 6 * m + j]
-            T[i, j] = acc
-    Pn = np.empty((6, 6))
-    for i in range(6):
-        for j in range(6):
-            acc = 0.0
-            for m in range(6):
-                acc += T[i, m] * IKH[j, m]
-            Pn[i, j] = acc + r * (K[i, 0] * K[j, 0] + K[i, 1] * K[j, 1] + K[i, 2] * K[j, 2])
-    for i in range(6):
-        for j in range(6):
-            W[_P + 6 * i + j] = 0.5 * (Pn[i, j] + Pn[j, i])
+    K = f.P @ _H.T @ S_inv
+    f.x = f.x + K @ y
+    IKH = np.eye(6) - K @ _H
+    P = IKH @ f.P @ IKH.T + K @ R @ K.T
+    f.P = 0.5 * (P + P.T)
     return True
 
 
-_KF: Any = None
+def filterpy_update_position(f: FilterState, z_ned_m: np.ndarray, r_m2: float, gate_chi2: float,
+                             force: bool) -> bool:
+    """:func:`kf_update_position` done by filterpy's ``KalmanFilter.update`` (``update="filterpy"``)."""
+    from filterpy.kalman import KalmanFilter  # imported when used (filterpy -> scipy.stats is slow)
 
-
-def _filterpy_update(W: np.ndarray, z: np.ndarray, gate: float, force: bool) -> bool:
-    """The reference update: filterpy's KalmanFilter.update on the state in W (in place)."""
-    global _KF
-    if _KF is None:
-        from filterpy.kalman import KalmanFilter  # imported when used (filterpy -> scipy.stats is slow)
-
-        _KF = KalmanFilter(dim_x=6, dim_z=3)
-        _KF.H = np.hstack([np.eye(3), np.zeros((3, 3))])
-    kf = _KF  # one filter object for every estimator: x, P and R are set on each call
-    kf.R = np.eye(3) * W[_C_R]
-    kf.x = W[_X:_X + 6].copy().reshape(6, 1)
-    kf.P = W[_P:_P + 36].copy().reshape(6, 6)
-    kf.update(z.reshape(3, 1))
-    d2 = float(kf.y[:, 0] @ (kf.SI @ kf.y[:, 0]))  # Mahalanobis distance of the innovation
-    if not (force or d2 <= gate):
+    kf = KalmanFilter(dim_x=6, dim_z=3)
+    kf.H, kf.R = _H.copy(), r_m2 * _I3
+    kf.x, kf.P = f.x.copy().reshape(6, 1), f.P.copy()
+    kf.update(z_ned_m.reshape(3, 1))
+    if not (force or float(kf.y[:, 0] @ (kf.SI @ kf.y[:, 0])) <= gate_chi2):
         return False
-    W[_X:_X + 6] = kf.x[:, 0]
-    W[_P:_P + 36] = kf.P.reshape(36)
+    f.x, f.P = kf.x[:, 0].copy(), kf.P.copy()
     return True
 
 
-@njit(cache=True)
-def _apply(W: np.ndarray, ev: np.ndarray) -> bool:
-    """Apply one logged event (row of E) to the filter; returns False for a pose the gate rejected."""
-    t = ev[0]
-    if ev[2] == _IMU:
-        dt = (t - W[_T]) * 1e-6
-        if dt > 0.0:
-            _predict(W, dt)
-            W[_T] = t
-        W[_GYR], W[_GYR + 1], W[_GYR + 2] = ev[6], ev[7], ev[8]
-        R = R_frd2ned(W[_Q:_Q + 4])  # specific force FRD -> acceleration NED (adds gravity)
-        for i in range(3):
-            W[_ACC + i] = R[i, 0] * ev[3] + R[i, 1] * ev[4] + R[i, 2] * ev[5]
-        W[_ACC + 2] += W[_C_G]
-        W[_HAVE_IMU] = 1.0
-        return True
-    dt = (t - W[_T]) * 1e-6
-    if dt > 0.0:
-        _predict(W, dt)
-        W[_T] = t
-    # after a long gap the filter is uncertain anyway: the measurement that re-anchors it is not gated
-    force = not (W[_HAVE_POSE] != 0.0 and t - W[_LAST_POSE] < W[_C_STALE])
-    if W[_C_FILTERPY] != 0.0:
-        z = ev[3:6].copy()
-        gate = W[_C_GATE]
-        with objmode(ok="boolean"):
-            ok = _filterpy_update(W, z, gate, force)
-    else:
-        ok = _position_update(W, ev[3], ev[4], ev[5], W[_C_GATE], force)
-    if ok:
-        W[_LAST_POSE] = t
-        W[_HAVE_POSE] = 1.0
-    # attitude: normalized linear interpolation toward the measurement by the complementary gain (equals
-    # slerp to first order for these small steps), the shorter way
-    k = W[_C_KATT]
-    dq = W[_Q] * ev[6] + W[_Q + 1] * ev[7] + W[_Q + 2] * ev[8] + W[_Q + 3] * ev[9]
-    sgn = -1.0 if dq < 0.0 else 1.0
-    qi = np.empty(4)
-    for i in range(4):
-        qi[i] = (1.0 - k) * W[_Q + i] + k * sgn * ev[6 + i]
-    qn = quat_normalize(qi)
-    for i in range(4):
-        W[_Q + i] = qn[i]
-    return ok
+def attitude_pull(f: FilterState, q_meas: np.ndarray, gain: float) -> None:
+    """The complementary attitude correction: normalized linear interpolation toward the measured attitude
+    by ``gain`` (slerp to first order for these small steps), the shorter way round."""
+    sgn = -1.0 if float(f.q_frd2ned @ q_meas) < 0.0 else 1.0
+    f.q_frd2ned = quat_normalize((1.0 - gain) * f.q_frd2ned + gain * sgn * q_meas)
 
 
-@njit(cache=True)
-def _move_rows(A: np.ndarray, dst: int, src: int, n: int) -> None:
-    """A[dst:dst + n] = A[src:src + n] for rows of a 2-D array, overlapping allowed (explicit loops: they
-    compile in a fraction of the time of numba's general slice assignment)."""
-    m = A.shape[1]
-    if dst < src:
-        for r in range(n):
-            for c in range(m):
-                A[dst + r, c] = A[src + r, c]
-    elif dst > src:
-        for r in range(n - 1, -1, -1):
-            for c in range(m):
-                A[dst + r, c] = A[src + r, c]
+class ReferenceKalman:
+    """The filter of the module doc in plain NumPy (``impl="reference"``): the equations above, with the
+    event log, snapshots and rewind-and-replay as Python lists.  :class:`._kernels.kalman.CompiledKalman`
+    (the default) is its compiled twin, tested equal (within 1e-9 relative: its matrix products sum in
+    another order).  ``cfg`` is a :class:`KalmanConfig`."""
 
+    def __init__(self, cfg: KalmanConfig) -> None:
+        self.cfg = cfg
+        self.f = FilterState(np.zeros(6), np.zeros((6, 6)), np.array([1.0, 0.0, 0.0, 0.0]), np.zeros(3),
+                             np.zeros(3), False, 0.0, 0.0, False)
+        self.initialized = False
+        self.events: list[_Event] = []  # sorted by (t_us, seq)
+        self.snapshots: list[tuple[float, int, FilterState]] = []  # (t_us, seq, state after that event)
+        self.fd_rows: list[_FdRow] = []  # sorted by t_us
+        self.fd_dt_us = 0.0  # running mean of the pose interval (for the automatic window)
+        self.rates_frd_rad_s: np.ndarray | None = None  # the vehicle's own rates, used without IMU
+        self.seq = 0
+        self.n_pose = self.n_imu = self.n_late = self.n_rej = 0
+        self.now_us = 0
+        self.fd_fallbacks = 0
 
-@njit(cache=True)
-def _copy(dst: np.ndarray, d0: int, src: np.ndarray, s0: int, n: int) -> None:
-    """dst[d0:d0 + n] = src[s0:s0 + n] for 1-D arrays."""
-    for i in range(n):
-        dst[d0 + i] = src[s0 + i]
-
-
-@njit(cache=True)
-def _before(ta: float, sa: float, tb: float, sb: float) -> bool:
-    return ta < tb or (ta == tb and sa < sb)
-
-
-@njit(cache=True)
-def _snapshot(W: np.ndarray, M: np.ndarray, SN: np.ndarray, t: float, seq: float) -> None:
-    # one snapshot per snapshot interval is enough: a late measurement rewinds to the one before it and
-    # replays at most that much of the event log
-    n = M[_M_NSN]
-    if n > 0 and t - SN[n - 1, 0] < W[_C_SNAP]:
-        return
-    if n == SN.shape[0]:  # full (a history far longer than the buffer): forget the oldest
-        _move_rows(SN, 0, 1, n - 1)
-        n -= 1
-    SN[n, 0] = t
-    SN[n, 1] = seq
-    for i in range(STATE_LEN):
-        SN[n, 2 + i] = W[i]
-    M[_M_NSN] = n + 1
-
-
-@njit(cache=True)
-def _prune(W: np.ndarray, M: np.ndarray, E: np.ndarray, SN: np.ndarray, drop_events: int) -> None:
-    """Forget what is older than the history (keeping the newest snapshot at or before the horizon and the
-    events after it); ``drop_events`` > 0 also forgets that many oldest events (a full log)."""
-    horizon = W[_T] - W[_C_HIST]
-    nsn = M[_M_NSN]
-    k = -1
-    for i in range(nsn):
-        if SN[i, 0] <= horizon:
-            k = i
-    ne = M[_M_NE]
-    cut = 0
-    if k > 0:
-        ct, cs = SN[k, 0], SN[k, 1]
-        _move_rows(SN, 0, k, nsn - k)
-        nsn -= k
-        while cut < ne and not _before(ct, cs, E[cut, 0], E[cut, 1]):
-            cut += 1
-    if drop_events > cut:
-        cut = min(drop_events, ne)
-        # snapshots before the last forgotten event can no longer be replayed from
-        if cut > 0:
-            lt, ls = E[cut - 1, 0], E[cut - 1, 1]
-            j = 0
-            while j < nsn and _before(SN[j, 0], SN[j, 1], lt, ls):
-                j += 1
-            if j > 0:
-                _move_rows(SN, 0, j, nsn - j)
-                nsn -= j
-    if cut > 0:
-        _move_rows(E, 0, cut, ne - cut)
-        ne -= cut
-    M[_M_NE] = ne
-    M[_M_NSN] = nsn
-
-
-@njit(cache=True)
-def _fd_window_us(W: np.ndarray) -> float:
-    """The differencing window: fixed, or the span minimizing the expected error of a least-squares slope
-    over positions of noise sigma arriving every dt against a constant acceleration a: per axis the noise
-    variance is 12 sigma^2 dt / T^3 and the lag error a T / 2, so T^5 = 72 sigma^2 dt / a^2."""
-    if W[_C_FD_AUTO] == 0.0:
-        return W[_C_FD_WIN]
-    dt = W[_FD_DT] * 1e-6
-    if not dt > 0.0:
-        return 0.0
-    T = (72.0 * W[_C_POS_NOISE] ** 2 * dt / W[_C_FD_ACC] ** 2) ** 0.2
-    return min(T, FD_MAX_WINDOW_S) * 1e6
-
-
-@njit(cache=True)
-def _fd_insert(W: np.ndarray, M: np.ndarray, FD: np.ndarray, t: float, ev: np.ndarray) -> int:
-    """Insert a mocap position into the (time-sorted) finite-difference buffer; returns its row."""
-    n = M[_M_NFD]
-    win = _fd_window_us(W)
-    if n >= 2 and t < FD[n - 1, 0] - win and t < FD[n - 2, 0]:
-        return -1  # older than the window: no use
-    if n >= 1 and t > FD[n - 1, 0]:  # the pose interval, averaged (in order only)
-        dt = t - FD[n - 1, 0]
-        W[_FD_DT] = dt if W[_FD_DT] <= 0.0 else W[_FD_DT] + 0.05 * (dt - W[_FD_DT])
-    if n == FD.shape[0]:
-        _move_rows(FD, 0, 1, n - 1)
-        n -= 1
-    i = n
-    while i > 0 and FD[i - 1, 0] > t:
-        i -= 1
-    if i < n:
-        _move_rows(FD, i + 1, i, n - i)
-    FD[i, 0] = t
-    FD[i, 1], FD[i, 2], FD[i, 3] = ev[3], ev[4], ev[5]
-    FD[i, 4] = 0.0
-    n += 1
-    # keep only what a window can need (at least the two newest)
-    lo = 0
-    newest = FD[n - 1, 0]
-    keep = win if W[_C_FD_AUTO] == 0.0 else 2.0 * win  # the automatic window changes slowly
-    while lo < n - 2 and FD[lo, 0] < newest - keep:
-        lo += 1
-    if lo > 0:
-        _move_rows(FD, 0, lo, n - lo)
-        n -= lo
-        i -= lo
-    M[_M_NFD] = n
-    return i if i >= 0 else -1
-
-
-@njit(cache=True)
-def _ingest(W: np.ndarray, M: np.ndarray, E: np.ndarray, SN: np.ndarray, FD: np.ndarray, t_us: int,
-            kind: int, ev: np.ndarray) -> int:
-    """One measurement in (ev: a filled E row without t/seq): log, fuse (or rewind and replay), snapshot,
-    prune.  Returns OK, LATE (fused by replay), REJECTED (too old) or GATED (an outlier)."""
-    t = float(t_us)
-    if not M[_M_INIT]:
-        if kind != _POSE:
-            return IGNORED  # nothing to propagate yet
-        _copy(W, _X, ev, 3, 3)
-        for i in range(3):
-            W[_X + 3 + i] = 0.0
-        for i in range(36):
-            W[_P + i] = 0.0
-        for i in range(3):
-            W[_P + 7 * i] = W[_C_POS_NOISE] ** 2
-            W[_P + 7 * (i + 3)] = 0.5**2
-        _copy(W, _Q, ev, 6, 4)
-        W[_T] = t
-        W[_LAST_POSE] = t
-        W[_HAVE_POSE] = 1.0
-        M[_M_INIT] = 1
-        M[_M_NPOSE] += 1
-        M[_M_SEQ] += 1
-        ev[0], ev[1], ev[2] = t, M[_M_SEQ], kind
-        _copy(E[0], 0, ev, 0, E_COLS)
-        M[_M_NE] = 1
-        M[_M_NSN] = 0
-        M[_M_NFD] = 0
-        if W[_C_FD] != 0.0:
-            _fd_insert(W, M, FD, t, ev)
-        _snapshot(W, M, SN, t, ev[1])
-        return OK
-    if t < W[_T] - W[_C_HIST]:
-        M[_M_NREJ] += 1
-        return REJECTED
-    M[_M_SEQ] += 1
-    seq = float(M[_M_SEQ])
-    ev[0], ev[1], ev[2] = t, seq, kind
-    fd_row = -1
-    if kind == _POSE and W[_C_FD] != 0.0:
-        fd_row = _fd_insert(W, M, FD, t, ev)
-    if M[_M_NE] == E.shape[0]:
-        _prune(W, M, E, SN, E.shape[0] // 4)
-    ne = M[_M_NE]
-    code = OK
-    if t >= W[_T]:
-        _copy(E[ne], 0, ev, 0, E_COLS)
-        M[_M_NE] = ne + 1
-        ok = _apply(W, ev)
-        if kind == _POSE:
-            _snapshot(W, M, SN, t, seq)
-    else:
-        M[_M_NLATE] += 1
-        code = LATE
-        # the newest snapshot strictly before the late event
-        s = M[_M_NSN] - 1
-        while s >= 0 and SN[s, 0] >= t:
-            s -= 1
-        if s < 0:
-            M[_M_NREJ] += 1
-            if fd_row >= 0:  # keep the buffers consistent: not fused, not differenced
-                n = M[_M_NFD]
-                _move_rows(FD, fd_row, fd_row + 1, n - 1 - fd_row)
-                M[_M_NFD] = n - 1
+    # --- inputs ---------------------------------------------------------------------------------------
+    def on_pose(self, t_us: int, pos_ned_m: Any, q_frd2ned: Any, rates_frd_rad_s: Any | None) -> int:
+        pos, q = as_vec(pos_ned_m), as_vec(q_frd2ned)
+        rates = np.empty(0) if rates_frd_rad_s is None else as_vec(rates_frd_rad_s)
+        if pos.shape != (3,) or q.shape != (4,) or rates.shape not in ((0,), (3,)):
+            return BAD_SHAPE
+        self.now_us = max(self.now_us, t_us)
+        if not (np.all(np.isfinite(pos)) and np.all(np.isfinite(q))):
+            self.n_rej += 1
             return REJECTED
-        i = ne
-        while i > 0 and _before(t, seq, E[i - 1, 0], E[i - 1, 1]):
+        if rates.shape == (3,) and np.all(np.isfinite(rates)):
+            self.rates_frd_rad_s = rates.copy()
+        return self._ingest(float(t_us), _POSE, pos.copy(), quat_normalize(q))
+
+    def on_imu(self, t_us: int, accel_frd_m_s2: Any, gyro_frd_rad_s: Any) -> int:
+        accel, gyro = as_vec(accel_frd_m_s2), as_vec(gyro_frd_rad_s)
+        if accel.shape != (3,) or gyro.shape != (3,):
+            return BAD_SHAPE
+        self.now_us = max(self.now_us, t_us)
+        if not (np.all(np.isfinite(accel)) and np.all(np.isfinite(gyro))):
+            self.n_rej += 1
+            return REJECTED
+        return self._ingest(float(t_us), _IMU, accel.copy(), gyro.copy())
+
+    # --- the filter -----------------------------------------------------------------------------------
+    def _apply(self, ev: _Event) -> bool:
+        """One event into the filter: predict to its time, then the IMU sample becomes the input, or the
+        position updates (gated) and the attitude is pulled.  False for a position the gate rejected."""
+        f, c = self.f, self.cfg
+        dt_s = (ev.t_us - f.t_us) * 1e-6
+        if dt_s > 0.0:
+            kf_predict(f, dt_s, c.accel_noise_m_s2 if f.have_imu else c.no_imu_accel_sigma_m_s2)
+            f.t_us = ev.t_us
+        if ev.kind == _IMU:
+            f.gyro_frd_rad_s = ev.b.copy()
+            f.acc_ned_m_s2 = R_frd2ned(f.q_frd2ned) @ ev.a + np.array([0.0, 0.0, GRAVITY_M_S2])
+            f.have_imu = True
+            return True
+        # after a long gap the filter is uncertain anyway: the measurement that re-anchors it is not gated
+        force = not (f.have_pose and ev.t_us - f.last_pose_us < c.stale_after_us)
+        update = filterpy_update_position if c.update == "filterpy" else kf_update_position
+        ok = update(f, ev.a, c.pos_noise_m**2, c.gate_chi2, force)
+        if ok:
+            f.last_pose_us, f.have_pose = ev.t_us, True
+        attitude_pull(f, ev.b, c.attitude_gain)
+        return ok
+
+    def _snapshot(self, t_us: float, seq: int) -> None:
+        # one per snapshot interval: a late measurement replays at most that much of the log
+        if self.snapshots and t_us - self.snapshots[-1][0] < SNAPSHOT_EVERY_US:
+            return
+        self.snapshots.append((t_us, seq, self.f.copy()))
+
+    def _ingest(self, t_us: float, kind: int, a: np.ndarray, b: np.ndarray) -> int:
+        if not self.initialized:
+            if kind != _POSE:
+                return IGNORED  # nothing to propagate yet
+            sig_p2 = self.cfg.pos_noise_m**2
+            self.f = FilterState(np.r_[a, 0.0, 0.0, 0.0], np.diag([sig_p2] * 3 + [0.5**2] * 3), b.copy(),
+                                 np.zeros(3), np.zeros(3), False, t_us, t_us, True)
+            self.initialized = True
+            self.n_pose += 1
+            self.seq += 1
+            self.events = [_Event(t_us, self.seq, kind, a, b)]
+            self.snapshots, self.fd_rows = [], []
+            if self.cfg.velocity == "finite_difference":
+                self._fd_insert(t_us, a)
+            self._snapshot(t_us, self.seq)
+            return OK
+        if t_us < self.f.t_us - self.cfg.history_us:
+            self.n_rej += 1
+            return REJECTED
+        self.seq += 1
+        ev = _Event(t_us, self.seq, kind, a, b)
+        fd_row = self._fd_insert(t_us, a) if kind == _POSE and self.cfg.velocity == "finite_difference" else None
+        code = OK
+        if t_us >= self.f.t_us:
+            self.events.append(ev)
+            ok = self._apply(ev)
+            if kind == _POSE:
+                self._snapshot(t_us, ev.seq)
+        else:  # late: rewind to the newest snapshot before it, replay the log from there
+            self.n_late += 1
+            code = LATE
+            before = [i for i, s in enumerate(self.snapshots) if s[0] < t_us]
+            if not before:
+                self.n_rej += 1
+                if fd_row is not None:
+                    self.fd_rows.remove(fd_row)  # not fused, not differenced
+                return REJECTED
+            s = before[-1]
+            i = len(self.events)
+            while i > 0 and (t_us, ev.seq) < (self.events[i - 1].t_us, self.events[i - 1].seq):
+                i -= 1
+            self.events.insert(i, ev)
+            s_t, s_seq, state = self.snapshots[s]
+            self.f = state.copy()
+            del self.snapshots[s + 1:]
+            ok = True
+            for e in self.events:
+                if (e.t_us, e.seq) <= (s_t, s_seq):
+                    continue
+                res = self._apply(e)
+                if e.seq == ev.seq:
+                    ok = res
+                if e.kind == _POSE:
+                    self._snapshot(e.t_us, e.seq)
+        if kind == _IMU:
+            self.n_imu += 1
+        elif ok:
+            self.n_pose += 1
+        else:
+            self.n_rej += 1
+            if fd_row is not None:
+                fd_row.outlier = True  # an outlier reading: the finite difference through it is anomalous
+            code = GATED
+        self._prune()
+        return code
+
+    def _prune(self) -> None:
+        """Forget what is older than the history: keep the newest snapshot at or before the horizon and the
+        events after it."""
+        horizon = self.f.t_us - self.cfg.history_us
+        old = [i for i, s in enumerate(self.snapshots) if s[0] <= horizon]
+        if old and old[-1] > 0:
+            del self.snapshots[:old[-1]]
+            t0, seq0, _ = self.snapshots[0]
+            self.events = [e for e in self.events if (e.t_us, e.seq) > (t0, seq0)]
+
+    # --- finite-difference velocity -------------------------------------------------------------------
+    def fd_window_us(self) -> float:
+        """Fixed, or the span T minimizing a least-squares slope's error: ``T^5 = 72 sigma^2 dt / a^2``."""
+        c = self.cfg
+        if c.fd_window_s is not None:
+            return c.fd_window_s * 1e6
+        dt_s = self.fd_dt_us * 1e-6
+        if not dt_s > 0.0:
+            return 0.0
+        T = (72.0 * c.pos_noise_m**2 * dt_s / c.fd_accel_m_s2**2) ** 0.2
+        return min(T, FD_MAX_WINDOW_S) * 1e6
+
+    def _fd_insert(self, t_us: float, pos: np.ndarray) -> _FdRow | None:
+        """Insert a position into the time-sorted buffer (None: older than any window can use)."""
+        rows, win = self.fd_rows, self.fd_window_us()
+        if len(rows) >= 2 and t_us < rows[-1].t_us - win and t_us < rows[-2].t_us:
+            return None
+        if rows and t_us > rows[-1].t_us:  # the pose interval, averaged (in order only)
+            dt = t_us - rows[-1].t_us
+            self.fd_dt_us = dt if self.fd_dt_us <= 0.0 else self.fd_dt_us + 0.05 * (dt - self.fd_dt_us)
+        if len(rows) == FD_CAP:
+            del rows[0]
+        i = len(rows)
+        while i > 0 and rows[i - 1].t_us > t_us:
             i -= 1
-        _move_rows(E, i + 1, i, ne - i)
-        _copy(E[i], 0, ev, 0, E_COLS)
-        ne += 1
-        M[_M_NE] = ne
-        st, ss = SN[s, 0], SN[s, 1]
-        _copy(W, 0, SN[s], 2, STATE_LEN)
-        M[_M_NSN] = s + 1
-        j = 0
-        while j < ne and not _before(st, ss, E[j, 0], E[j, 1]):
-            j += 1
-        ok = True
-        for r in range(j, ne):
-            res = _apply(W, E[r])
-            if E[r, 1] == seq:
-                ok = res
-            if E[r, 2] == _POSE:
-                _snapshot(W, M, SN, E[r, 0], E[r, 1])
-    if kind == _IMU:
-        M[_M_NIMU] += 1
-    elif ok:
-        M[_M_NPOSE] += 1
-    else:
-        M[_M_NREJ] += 1
-        if fd_row >= 0:
-            FD[fd_row, 4] = 1.0  # an outlier reading: the finite difference through it is anomalous
-        code = GATED
-    if M[_M_NE] > 64 and M[_M_SEQ] % 16 == 0:
-        _prune(W, M, E, SN, 0)
-    return code
+        row = _FdRow(t_us, pos.copy())
+        rows.insert(i, row)
+        # keep only what a window can need (at least the two newest)
+        keep = win if self.cfg.fd_window_s is not None else 2.0 * win  # the automatic window changes slowly
+        lo = 0
+        while lo < len(rows) - 2 and rows[lo].t_us < rows[-1].t_us - keep:
+            lo += 1
+        del rows[:lo]
+        return row if i >= lo else None
 
-
-# The entry points (_on_pose_kernel, _on_imu_kernel, _estimate_kernel) get fixed signatures (C-contiguous
-# float64 vectors) when the first filter is made (``_entry_kernels``; not at import, so that importing the
-# package stays cheap on a cold cache): numba then compiles nothing at run time, and any other argument
-# type raises TypeError, which the caller answers by converting (``as_vec``).
-_F = "float64[::1]"
-_F2 = "float64[:, ::1]"
-_ENTRY_ARGS = f"{_F}, int64[::1], {_F2}, {_F2}, {_F2}, int64"
-_SIGNATURES = {
-    "_on_pose_kernel": f"int64({_ENTRY_ARGS}, {_F}, {_F}, {_F})",
-    "_on_imu_kernel": f"int64({_ENTRY_ARGS}, {_F}, {_F})",
-    "_estimate_kernel": f"void({_F}, int64[::1], {_F2}, int64, {_F})",
-}
-_ENTRY: dict[str, Any] = {}
-
-
-def _entry_kernels() -> dict[str, Any]:
-    if not _ENTRY:
-        for name, sig in _SIGNATURES.items():
-            _ENTRY[name] = njit(sig, cache=True)(globals()[name])
-    return _ENTRY
-
-
-def _on_pose_kernel(W: np.ndarray, M: np.ndarray, E: np.ndarray, SN: np.ndarray, FD: np.ndarray, t_us: int,
-                    pos: np.ndarray, q: np.ndarray, rates: np.ndarray) -> int:
-    if pos.shape[0] != 3 or q.shape[0] != 4 or (rates.shape[0] != 0 and rates.shape[0] != 3):
-        return BAD_SHAPE
-    if t_us > M[_M_NOW]:
-        M[_M_NOW] = t_us
-    fin = True
-    for i in range(3):
-        fin = fin and math.isfinite(pos[i])
-    for i in range(4):
-        fin = fin and math.isfinite(q[i])
-    if not fin:
-        M[_M_NREJ] += 1
-        return REJECTED
-    if rates.shape[0] == 3 and math.isfinite(rates[0]) and math.isfinite(rates[1]) and math.isfinite(rates[2]):
-        W[_RATES], W[_RATES + 1], W[_RATES + 2] = rates[0], rates[1], rates[2]
-        W[_HAVE_RATES] = 1.0
-    ev = np.empty(E_COLS)
-    ev[3], ev[4], ev[5] = pos[0], pos[1], pos[2]
-    qn = quat_normalize(q)
-    for i in range(4):
-        ev[6 + i] = qn[i]
-    return _ingest(W, M, E, SN, FD, t_us, _POSE, ev)
-
-
-def _on_imu_kernel(W: np.ndarray, M: np.ndarray, E: np.ndarray, SN: np.ndarray, FD: np.ndarray, t_us: int,
-                   accel: np.ndarray, gyro: np.ndarray) -> int:
-    if accel.shape[0] != 3 or gyro.shape[0] != 3:
-        return BAD_SHAPE
-    if t_us > M[_M_NOW]:
-        M[_M_NOW] = t_us
-    ev = np.empty(E_COLS)
-    for i in range(3):
-        if not (math.isfinite(accel[i]) and math.isfinite(gyro[i])):
-            M[_M_NREJ] += 1
-            return REJECTED
-        ev[3 + i] = accel[i]
-        ev[6 + i] = gyro[i]
-    ev[9] = 0.0
-    return _ingest(W, M, E, SN, FD, t_us, _IMU, ev)
-
-
-@njit(cache=True)
-def _fd_velocity(W: np.ndarray, M: np.ndarray, FD: np.ndarray, t: float, v: np.ndarray, a_ned: np.ndarray) -> bool:
-    """The finite-difference velocity into v (the filter's velocity at t), or False (v untouched) when the
-    reading is anomalous and the filter's velocity stands.  The slope is the mean velocity of the window,
-    i.e. the velocity at its mean time t_c: the gate compares it with the filter's velocity carried back to
-    t_c by the filter's acceleration, so that it catches outliers, not the window's lag."""
-    n = M[_M_NFD]
-    if n < 2:
-        return False
-    newest = FD[n - 1, 0]
-    if t - newest > W[_C_STALE]:
-        return False
-    lo = n - 2
-    win = _fd_window_us(W)
-    while lo > 0 and FD[lo - 1, 0] >= newest - win:
-        lo -= 1
-    m = n - lo
-    tm = 0.0
-    for i in range(lo, n):
-        if FD[i, 4] != 0.0:
-            return False  # an outlier in the window
-        tm += FD[i, 0]
-    tm /= m
-    denom = 0.0
-    for i in range(lo, n):
-        dt = (FD[i, 0] - tm) * 1e-6
-        denom += dt * dt
-    if not denom > 0.0:
-        return False
-    sig2_fd = W[_C_POS_NOISE] ** 2 / denom
-    vf = np.empty(3)
-    for a in range(3):
-        pm = 0.0
-        for i in range(lo, n):
-            pm += FD[i, 1 + a]
-        pm /= m
-        acc = 0.0
-        for i in range(lo, n):
-            acc += (FD[i, 0] - tm) * 1e-6 * (FD[i, 1 + a] - pm)
-        vf[a] = acc / denom
-        v_c = v[a] - a_ned[a] * (t - tm) * 1e-6
-        gate = W[_C_FD_GATE] * math.sqrt(sig2_fd + max(W[_P + 7 * (a + 3)], 0.0))
-        if abs(vf[a] - v_c) > gate:
+    def _fd_velocity(self, t_us: float, vel: np.ndarray, acc: np.ndarray) -> bool:
+        """The least-squares slope of the window's positions into ``vel``, or False (``vel`` untouched) when
+        the reading is anomalous: too few or stale positions, an outlier in the window, or a slope off the
+        filter's velocity (carried back to the window's mean time) by more than the gate."""
+        rows, c = self.fd_rows, self.cfg
+        if len(rows) < 2 or t_us - rows[-1].t_us > c.stale_after_us:
             return False
-    v[0], v[1], v[2] = vf[0], vf[1], vf[2]
-    return True
+        win = self.fd_window_us()
+        lo = len(rows) - 2
+        while lo > 0 and rows[lo - 1].t_us >= rows[-1].t_us - win:
+            lo -= 1
+        w = rows[lo:]
+        if any(r.outlier for r in w):
+            return False
+        t_c = sum(r.t_us for r in w) / len(w)
+        tau_s = np.array([(r.t_us - t_c) * 1e-6 for r in w])
+        denom = float(tau_s @ tau_s)
+        if not denom > 0.0:
+            return False
+        p = np.array([r.pos_ned_m for r in w])
+        slope = tau_s @ (p - p.mean(axis=0)) / denom
+        v_c = vel - acc * (t_us - t_c) * 1e-6
+        gate = c.fd_gate_sigma * np.sqrt(c.pos_noise_m**2 / denom + np.maximum(np.diag(self.f.P)[3:], 0.0))
+        if np.any(np.abs(slope - v_c) > gate):
+            return False
+        vel[:] = slope
+        return True
 
+    # --- outputs --------------------------------------------------------------------------------------
+    def estimate(self, t_us: int) -> VehicleState:
+        """The state predicted to ``t_us`` (the filter unchanged)."""
+        self.now_us = max(self.now_us, t_us)
+        f = self.f
+        dt_s = max(0.0, (float(t_us) - f.t_us) * 1e-6)
+        acc = f.acc_ned_m_s2.copy() if f.have_imu else np.zeros(3)
+        pos = f.x[:3] + dt_s * f.x[3:] + 0.5 * dt_s * dt_s * acc
+        vel = f.x[3:] + dt_s * acc
+        q = f.q_frd2ned.copy()
+        if f.have_imu and dt_s > 0.0:
+            q = quat_normalize(quat_mul(q, rotation_quat(f.gyro_frd_rad_s * dt_s)))
+        if f.have_imu:
+            rates = f.gyro_frd_rad_s.copy()
+        else:
+            rates = self.rates_frd_rad_s.copy() if self.rates_frd_rad_s is not None else np.zeros(3)
+        if self.cfg.velocity == "finite_difference" and not self._fd_velocity(float(t_us), vel, acc):
+            self.fd_fallbacks += 1
+        return make_state(t_us, pos, vel, q, rates, acc)
 
-def _estimate_kernel(W: np.ndarray, M: np.ndarray, FD: np.ndarray, t_us: int, out: np.ndarray) -> None:
-    """out = [pos(3), vel(3), q(4), rates(3), acc(3)] predicted to t_us without changing the filter."""
-    if t_us > M[_M_NOW]:
-        M[_M_NOW] = t_us
-    t = float(t_us)
-    dt = max(0.0, (t - W[_T]) * 1e-6)
-    have_imu = W[_HAVE_IMU] != 0.0
-    h = 0.5 * dt * dt
-    for i in range(3):
-        a = W[_ACC + i] if have_imu else 0.0
-        out[i] = W[_X + i] + dt * W[_X + i + 3] + h * a
-        out[3 + i] = W[_X + i + 3] + dt * a
-        out[13 + i] = a
-        out[10 + i] = W[_GYR + i] if have_imu else (W[_RATES + i] if W[_HAVE_RATES] != 0.0 else 0.0)
-    if have_imu and dt > 0.0:
-        qn = quat_normalize(quat_mul(W[_Q:_Q + 4], _small_rotation(W[_GYR] * dt, W[_GYR + 1] * dt,
-                                                                   W[_GYR + 2] * dt)))
-        for i in range(4):
-            out[6 + i] = qn[i]
-    else:
-        for i in range(4):
-            out[6 + i] = W[_Q + i]
-    if W[_C_FD] != 0.0 and not _fd_velocity(W, M, FD, t, out[3:6], out[13:16]):
-        M[_M_FDFALL] += 1
+    @property
+    def x(self) -> np.ndarray:
+        return self.f.x.copy()
+
+    @property
+    def P(self) -> np.ndarray:
+        return self.f.P.copy()
+
+    @property
+    def counts(self) -> tuple[int, int, int, int]:
+        """(poses fused, IMU samples, late measurements, rejected measurements)."""
+        return self.n_pose, self.n_imu, self.n_late, self.n_rej
+
+    @property
+    def last_pose_us(self) -> int:
+        return int(self.f.last_pose_us)
+
+    @property
+    def fd_window_s(self) -> float:
+        return self.fd_window_us() * 1e-6
 
 
 class KalmanEstimator:
@@ -701,32 +519,8 @@ class KalmanEstimator:
 
     # --- lifecycle -------------------------------------------------------------------------------------
     def reset(self) -> None:
-        c = self.cfg
-        W = np.zeros(W_LEN)
-        W[_Q] = 1.0
-        W[_C_R] = c.pos_noise_m**2
-        W[_C_SIG_A] = c.accel_noise_m_s2
-        W[_C_SIG_0] = c.no_imu_accel_sigma_m_s2
-        W[_C_KATT] = c.attitude_gain
-        W[_C_GATE] = c.gate_chi2
-        W[_C_HIST] = c.history_us
-        W[_C_STALE] = c.stale_after_us
-        W[_C_SNAP] = SNAPSHOT_EVERY_US
-        W[_C_FD] = 1.0 if c.velocity == "finite_difference" else 0.0
-        W[_C_FD_WIN] = 0.0 if c.fd_window_s is None else c.fd_window_s * 1e6
-        W[_C_FD_AUTO] = 1.0 if c.fd_window_s is None else 0.0
-        W[_C_FD_ACC] = c.fd_accel_m_s2
-        W[_C_FD_GATE] = c.fd_gate_sigma
-        W[_C_POS_NOISE] = c.pos_noise_m
-        W[_C_FILTERPY] = 1.0 if c.update == "filterpy" else 0.0
-        W[_C_G] = GRAVITY_M_S2
-        self._W = W
-        k = _entry_kernels()
-        self._k_pose, self._k_imu, self._k_est = k["_on_pose_kernel"], k["_on_imu_kernel"], k["_estimate_kernel"]
-        self._M = np.zeros(M_LEN, np.int64)
-        self._E = np.zeros((E_CAP, E_COLS))
-        self._SN = np.zeros((SN_CAP, 2 + STATE_LEN))
-        self._FD = np.zeros((FD_CAP, 5))
+        self.filter: CompiledKalman | ReferenceKalman = (
+            CompiledKalman(self.cfg) if self.cfg.impl == "compiled" else ReferenceKalman(self.cfg))
         self._ready = False  # a first pose has initialized the filter
         self._n_in = 0  # inputs so far (the estimate cache's key)
         self._last: tuple[int, int, VehicleState] | None = None
@@ -734,14 +528,8 @@ class KalmanEstimator:
     # --- inputs ----------------------------------------------------------------------------------------
     def on_pose(self, t_us: int, pos_ned_m: np.ndarray, q_frd2ned: np.ndarray,
                 vel_ned_m_s: np.ndarray | None = None, rates_frd_rad_s: np.ndarray | None = None) -> None:
-        rates = _NO_RATES if rates_frd_rad_s is None else rates_frd_rad_s
         self._n_in += 1
-        try:
-            code = self._k_pose(self._W, self._M, self._E, self._SN, self._FD, int(t_us), pos_ned_m,
-                                   q_frd2ned, rates)
-        except TypeError:  # not C-contiguous float64 vectors: convert (an error if that is impossible)
-            code = self._k_pose(self._W, self._M, self._E, self._SN, self._FD, int(t_us), as_vec(pos_ned_m),
-                                   as_vec(q_frd2ned), as_vec(rates))
+        code = self.filter.on_pose(int(t_us), pos_ned_m, q_frd2ned, rates_frd_rad_s)
         if code == OK:
             self._ready = True
         elif code == BAD_SHAPE:
@@ -749,13 +537,7 @@ class KalmanEstimator:
 
     def on_imu(self, t_us: int, accel_frd_m_s2: np.ndarray, gyro_frd_rad_s: np.ndarray) -> None:
         self._n_in += 1
-        try:
-            code = self._k_imu(self._W, self._M, self._E, self._SN, self._FD, int(t_us), accel_frd_m_s2,
-                                  gyro_frd_rad_s)
-        except TypeError:
-            code = self._k_imu(self._W, self._M, self._E, self._SN, self._FD, int(t_us),
-                                  as_vec(accel_frd_m_s2), as_vec(gyro_frd_rad_s))
-        if code == BAD_SHAPE:
+        if self.filter.on_imu(int(t_us), accel_frd_m_s2, gyro_frd_rad_s) == BAD_SHAPE:
             raise ValueError("kalman.on_imu: accel_frd_m_s2 and gyro_frd_rad_s must have 3 elements")
 
     def on_command(self, t_us: int, acc_cmd_ned_m_s2: np.ndarray | None,
@@ -770,28 +552,26 @@ class KalmanEstimator:
         last = self._last
         if last is not None and last[0] == t_us and last[1] == self._n_in:
             return last[2]  # asked again for the same instant with no new input (the runner does)
-        out = np.empty(16)
-        self._k_est(self._W, self._M, self._FD, t_us, out)
-        s = make_state(t_us, out[0:3], out[3:6], out[6:10], out[10:13], out[13:16])
+        s = self.filter.estimate(t_us)
         self._last = (t_us, self._n_in, s)
         return s
 
     @property
     def x(self) -> np.ndarray:
         """The filter state [pos_ned_m, vel_ned_m_s] at the filter time (a copy)."""
-        return self._W[_X:_X + 6].copy()
+        return self.filter.x
 
     @property
     def P(self) -> np.ndarray:
         """The state covariance (6, 6) at the filter time (a copy)."""
-        return self._W[_P:_P + 36].reshape(6, 6).copy()
+        return self.filter.P
 
     def health(self) -> EstimatorHealth:
-        M = self._M
-        n_pose, n_imu, n_late, n_rej = int(M[_M_NPOSE]), int(M[_M_NIMU]), int(M[_M_NLATE]), int(M[_M_NREJ])
-        if not M[_M_INIT]:
+        f = self.filter
+        n_pose, n_imu, n_late, n_rej = f.counts
+        if not f.initialized:
             return EstimatorHealth(False, 0, n_pose, n_imu, n_late, n_rej, "no pose yet")
-        age = max(0, int(M[_M_NOW]) - int(self._W[_LAST_POSE]))
+        age = max(0, f.now_us - f.last_pose_us)
         ok = age <= self.cfg.stale_after_us
         return EstimatorHealth(ok, age, n_pose, n_imu, n_late, n_rej,
                                "" if ok else f"prediction only for {age / 1e3:.0f} ms")
@@ -801,10 +581,10 @@ class KalmanEstimator:
         h = self.health()
         return {"pos_sigma_m": np.sqrt(P[:3]).tolist(), "vel_sigma_m_s": np.sqrt(P[3:]).tolist(),
                 "healthy": h.ok, "pose_age_us": h.pose_age_us, "n_late": h.n_late, "n_rejected": h.n_rejected,
-                "fd_fallbacks": int(self._M[_M_FDFALL]), "fd_window_s": _fd_window_us(self._W) * 1e-6}
+                "fd_fallbacks": self.filter.fd_fallbacks, "fd_window_s": self.filter.fd_window_s}
 
     def config(self) -> Mapping[str, Any]:
-        return {"name": self.name, **self.cfg.__dict__}
-
-
-_NO_RATES = np.empty(0)
+        d = dict(self.cfg.__dict__)
+        if d["impl"] == "compiled":
+            del d["impl"]  # the default's record as it was
+        return {"name": self.name, **d}
