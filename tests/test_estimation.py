@@ -321,13 +321,14 @@ def test_kalman_finite_difference_falls_back_to_the_filter_on_an_outlier_reading
     assert worst < 0.5  # the slope through the outlier would be off by ~1 m/s
 
 
-def test_kalman_long_flight_with_fast_imu_keeps_its_buffers_bounded():
+@pytest.mark.parametrize("impl", ["compiled", "reference"])
+def test_kalman_long_flight_with_fast_imu_keeps_its_buffers_bounded(impl):
     """1 kHz IMU and 100 Hz poses for 30 s: the event log and snapshots are pruned to the history, a late
     pose is still replayed at the end, and the estimate stays on the truth."""
-    est = make_estimator("kalman")
+    est = make_estimator("kalman", impl=impl)
     evs = list(helix_flight(duration_s=30.0, seed=5, imu_hz=1000.0, pose_hz=100.0))
     _feed(est, evs)
-    assert est._M[1] < 1200 and est._M[2] < 20  # events, snapshots: ~0.55 s of history
+    assert est.filter.n_events < 1200 and est.filter.n_snapshots < 20  # ~0.55 s of history
     last = evs[-1]
     est.on_pose(last.t_us - 100_000, *[e for e in evs if e.kind == "pose"][-11].data)
     h = est.health()
@@ -364,3 +365,168 @@ def test_vehicle_pass_through_float_entry_equals_on_pose() -> None:
             assert np.array_equal(getattr(sa, f), getattr(sb, f)), (k, f)
         assert a.health() == b.health()
     assert b.health().n_late == 1 and b._n_rej == 1
+
+
+# --- the compiled estimators against their readable references (impl="reference") --------------------------
+
+
+def _messy_events(seed: int, late: bool, outliers: bool, drop: float, duration_s: float = 6.0):
+    """A seeded helix flight as (t_us, kind, a, b) tuples; with ``outliers`` ~3 % of the poses moved by 2 m
+    (sigma) and ~1 % with a NaN; with ``late`` ~5 % of the events delivered up to 7 events late and every
+    97th one 60 events late (beyond the history for some)."""
+    fl = list(helix_flight(duration_s=duration_s, seed=seed, drop=drop, imu_hz=50.0, pose_hz=100.0))
+    rng = np.random.default_rng(seed + 100)
+    ev = [(e.t_us, e.kind, np.array(e.data[0], float), np.array(e.data[1], float)) for e in fl]
+    if outliers:
+        for i in range(len(ev)):
+            if ev[i][1] != "imu" and rng.random() < 0.03:
+                ev[i] = (ev[i][0], ev[i][1], ev[i][2] + rng.normal(0, 2.0, 3), ev[i][3])
+            if ev[i][1] != "imu" and rng.random() < 0.01:
+                p = ev[i][2].copy()
+                p[1] = np.nan
+                ev[i] = (ev[i][0], ev[i][1], p, ev[i][3])
+    if late:
+        for i in range(len(ev) - 8):
+            if rng.random() < 0.05:
+                j = i + int(rng.integers(1, 8))
+                ev[i], ev[j] = ev[j], ev[i]
+        for i in range(0, len(ev), 97):  # some very late
+            if i + 60 < len(ev):
+                ev.insert(i + 60, ev.pop(i))
+    return ev
+
+
+_STATE_FIELDS = ("pos_ned_m", "vel_ned_m_s", "q_frd2ned", "rates_frd_rad_s", "acc_ned_m_s2",
+                 "disturbance_acc_ned_m_s2", "disturbance_ang_acc_frd_rad_s2")
+_ESO_COMMAND = (np.array([0.1, -0.2, -9.7]), np.array([0.01, 0.0, -0.02]))
+
+
+def _assert_states_close(sa, sb, rtol: float) -> None:
+    assert (sa is None) == (sb is None)
+    if sa is None:
+        return
+    assert sa.t_us == sb.t_us
+    for f in _STATE_FIELDS:
+        va, vb = getattr(sa, f), getattr(sb, f)
+        assert (va is None) == (vb is None), f
+        if va is not None:
+            np.testing.assert_allclose(va, vb, rtol=0, atol=rtol * max(1.0, float(np.max(np.abs(va)))), err_msg=f)
+
+
+KALMAN_VARIANTS = [{}, {"velocity": "finite_difference"}, {"velocity": "finite_difference", "fd_window_s": 0.0},
+                   {"history_us": 100_000}, {"update": "filterpy"}]
+
+
+@pytest.mark.parametrize("messy", [False, True], ids=["in_order", "late_outliers_nan_drops"])
+@pytest.mark.parametrize("params", KALMAN_VARIANTS, ids=lambda p: ",".join(f"{k}={v}" for k, v in p.items()) or "default")
+def test_kalman_compiled_equals_the_readable_reference(params, messy):
+    """CompiledKalman == ReferenceKalman within 1e-12 (relative to max(1, |value|); the matrix products sum in
+    another order), after every measurement: the estimate, x, P, the counters (fused, late, rejected), the
+    finite-difference fallbacks -- through late poses, rewind-and-replay, poses older than the history, gated
+    outliers, NaN poses and dropped poses."""
+    a = make_estimator("kalman", **params)
+    b = make_estimator("kalman", impl="reference", **params)
+    assert type(a.filter).__name__ == "CompiledKalman" and type(b.filter).__name__ == "ReferenceKalman"
+    for n, (t, kind, x, y) in enumerate(_messy_events(3, messy, messy, 0.2 if messy else 0.0)):
+        for e in (a, b):
+            (e.on_imu if kind == "imu" else e.on_pose)(t, x, y)
+        _assert_states_close(a.estimate(t + 3000), b.estimate(t + 3000), 1e-12)
+        assert a.health() == b.health(), n
+        assert a.internals()["fd_fallbacks"] == b.internals()["fd_fallbacks"], n
+        np.testing.assert_allclose(a.x, b.x, rtol=0, atol=1e-12 * max(1.0, float(np.max(np.abs(a.x)))))
+        np.testing.assert_allclose(a.P, b.P, rtol=0, atol=1e-12 * float(np.max(np.abs(a.P))))
+    h = a.health()
+    if messy:  # the sequence exercised what it is meant to
+        assert h.n_late > 100 and h.n_rejected > 10
+        if params.get("velocity") == "finite_difference":
+            assert a.internals()["fd_fallbacks"] > 10
+
+
+@pytest.mark.parametrize("messy", [False, True], ids=["in_order", "late_outliers_nan_drops"])
+@pytest.mark.parametrize("params", [{}, {"pos_bandwidth_rad_s": 25.0, "att_bandwidth_rad_s": 60.0}])
+def test_eso_compiled_equals_the_readable_reference(params, messy):
+    """The ESO's compiled kernels == its NumPy updates (eso_update, eso_predict, ReferenceEsoOps) within 1e-12
+    (relative to max(1, |value|)) after every input, with late, NaN and dropped poses."""
+    a = make_estimator("eso", **params)
+    b = make_estimator("eso", impl="reference", **params)
+    for t, kind, x, y in _messy_events(3, messy, messy, 0.2 if messy else 0.0):
+        for e in (a, b):
+            (e.on_imu if kind == "imu" else e.on_pose)(t, x, y)
+            if kind != "imu":
+                e.on_command(t, *_ESO_COMMAND)
+        _assert_states_close(a.estimate(t + 3000), b.estimate(t + 3000), 1e-12)
+        assert a.health() == b.health()
+    if messy:
+        assert a.health().n_late > 10 and a.health().n_rejected > 0
+    eso_a, eso_b = LinearESO(3, [5.0, 9.0]), LinearESO(3, [5.0, 9.0], impl="reference")
+    rng = np.random.default_rng(0)
+    for _ in range(200):
+        y, u, dt = rng.normal(size=2), rng.normal(size=2), float(rng.choice([0.004, 0.01, 0.03]))
+        np.testing.assert_allclose(eso_a.predict(u, dt), eso_b.predict(u, dt), rtol=1e-12, atol=1e-12)
+        np.testing.assert_allclose(eso_a.update(y, u, dt), eso_b.update(y, u, dt), rtol=1e-12, atol=1e-12)
+
+
+def test_estimator_impl_is_checked():
+    with pytest.raises(ValueError, match="impl must be"):
+        make_estimator("kalman", impl="fast")
+    with pytest.raises(ValueError, match="impl must be"):
+        make_estimator("eso", impl="fast")
+
+
+# sha256 (first 16 hex digits) of the estimates, health and internals over the sequences of
+# _estimator_digest, recorded from the code before the readable filters were split from the kernels
+ESTIMATOR_PINNED = {
+    "0-0": "f2523c50bc472637",
+    "0-1": "744800fe1e49602d",
+    "1-0": "6c0fb726ac3a8958",
+    "1-1": "a4fa252728bfe329",
+    "2-0": "104a125f81f510e7",
+    "2-1": "6e148e19eebc467b",
+    "3-0": "43bc719e88a5b32b",
+    "3-1": "3ae2cdc421fa1d0d",
+    "4-0": "0fec22d061028b15",
+    "4-1": "2249b6d844a7529c",
+    "5-0": "d5826df0f4d99b09",
+    "5-1": "07a6c30839fede41",
+    "6-0": "bbc2334d46a9c988",
+    "6-1": "8ee84d246bb4c8b4",
+}
+_PINNED_CASES = [("vehicle", {}), ("kalman", {}), ("kalman", {"velocity": "finite_difference"}),
+                 ("kalman", {"velocity": "finite_difference", "fd_window_s": 0.0}), ("eso", {}),
+                 ("kalman", {"history_us": 100_000}),
+                 ("eso", {"pos_bandwidth_rad_s": 25.0, "att_bandwidth_rad_s": 60.0})]
+
+
+def _estimator_digest(kind, params, seed, late, outliers, drop):
+    import hashlib
+
+    est = make_estimator(kind, **params)
+    h = hashlib.sha256()
+    t_step = 10_000
+    ev = _messy_events(seed, late, outliers, drop)
+    i = 0
+    while i < len(ev):
+        while i < len(ev) and (ev[i][0] <= t_step or (late and i % 5 == 0)):
+            t, k, a, b = ev[i]
+            (est.on_imu if k == "imu" else est.on_pose)(t, a, b)
+            if kind == "eso" and k != "imu":
+                est.on_command(t, *_ESO_COMMAND)
+            i += 1
+        s = est.estimate(t_step)
+        if s is not None:
+            for f in _STATE_FIELDS:
+                v = getattr(s, f)
+                if v is not None:
+                    h.update(np.asarray(v, np.float64).tobytes())
+        hh = est.health()
+        h.update(repr((hh.ok, hh.pose_age_us, hh.n_pose, hh.n_imu, hh.n_late, hh.n_rejected)).encode())
+        h.update(json.dumps(est.internals()).encode())
+        t_step += 10_000
+    return h.hexdigest()[:16]
+
+
+@pytest.mark.parametrize("case", range(len(_PINNED_CASES)))
+def test_estimators_compiled_path_is_bit_identical_to_before(case):
+    kind, params = _PINNED_CASES[case]
+    for late, outliers, drop in ((False, False, 0.0), (True, True, 0.2)):
+        assert _estimator_digest(kind, params, 7 + case, late, outliers, drop) == ESTIMATOR_PINNED[f"{case}-{int(late)}"]

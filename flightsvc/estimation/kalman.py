@@ -499,6 +499,15 @@ class ReferenceKalman:
         return int(self.f.last_pose_us)
 
     @property
+    def n_events(self) -> int:
+        """Measurements kept in the event log (for replay)."""
+        return len(self.events)
+
+    @property
+    def n_snapshots(self) -> int:
+        return len(self.snapshots)
+
+    @property
     def fd_window_s(self) -> float:
         return self.fd_window_us() * 1e-6
 

@@ -688,5 +688,14 @@ class CompiledKalman:
         return int(self._M[_M_FDFALL])
 
     @property
+    def n_events(self) -> int:
+        """Measurements kept in the event log (for replay)."""
+        return int(self._M[_M_NE])
+
+    @property
+    def n_snapshots(self) -> int:
+        return int(self._M[_M_NSN])
+
+    @property
     def fd_window_s(self) -> float:
         return float(_fd_window_us(self._W)) * 1e-6
