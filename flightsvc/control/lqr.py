@@ -19,6 +19,10 @@ reference, not only at hover -- ``U1_des = m (g + a_z)`` and desired angles ``th
 feed-forward the feedback alone must produce every trajectory acceleration, which lags (stack, rose:
 LQI 0.044 m without, ~0.01 m with).  Saturation: ``0 <= U1 <= max thrust``, ``|U2..4| <= max torque``; the LQI
 integral is clamped to ``integral_limit`` and frozen while the thrust or torques saturate (anti-windup).
+
+Implementation: :class:`ReferenceLq` below is the law in plain NumPy (the reference); the controllers run
+its compiled twin :class:`._kernels.lqr.CompiledLq` by default (``impl="compiled"``; ``impl="reference"``
+runs this one), tested equal to it within 1e-12 of the command's scale.
 """
 
 from __future__ import annotations

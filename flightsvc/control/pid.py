@@ -32,6 +32,10 @@ command path behind a 50 ms motor lag; see :data:`RETUNED_PID_GAINS`.
 Gains are specified for the paper's vehicle (:data:`.model.PAPER_VEHICLE`); with ``scale_to_vehicle``
 (default) position gains scale with ``m / m_paper`` and attitude gains with ``I / I_paper`` per axis, so the
 same closed loop flies a 30 g Crazyflie.
+
+Implementation: :class:`ReferencePid` below is the law as written above, in plain NumPy (the reference);
+the controller runs its compiled twin :class:`._kernels.pid.CompiledPid` by default (``impl="compiled"``;
+``impl="reference"`` runs this one), tested bit-identical to it.
 """
 
 from __future__ import annotations

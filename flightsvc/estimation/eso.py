@@ -21,6 +21,10 @@ Bandwidths: the paper gives no numbers.  With a third-order observer the disturb
 sinusoid of angular frequency ``w`` by ``3 atan(w / w_o)``; the paper's ~0.18 s delay at 0.5 Hz matches
 ``w_o`` of about 16 rad/s, so the position ESO defaults to 15 rad/s (a 1 cm position noise then gives a
 disturbance noise of a few 0.1 m/s^2).  The attitude ESO defaults to 40 rad/s.
+
+Implementation: :func:`eso_update`, :func:`eso_predict` and :class:`ReferenceEsoOps` are the updates in plain
+NumPy (``impl="reference"``); the default runs their compiled twins (:class:`._kernels.eso.CompiledEsoOps`),
+tested equal within 1e-12 relative.
 """
 
 from __future__ import annotations

@@ -18,12 +18,14 @@ Model (NED, SI units):
 * Missing measurements: prediction only; the covariance grows and ``health().ok`` turns False once the
   last fused position is older than ``stale_after_us``.
 
-Implementation: the whole input path (checks, event log, prediction, gated update, attitude pull,
-snapshots, rewind-and-replay, pruning) is one compiled call per measurement on preallocated arrays, and
-``estimate`` is one more (``update="compiled"``, the default).  ``update="filterpy"`` runs the same
-machinery but does every position update with filterpy's ``KalmanFilter.update`` (through numba's object
-mode): the reference the compiled arithmetic is tested equal to, at ~10x the cost (its object-mode block
-is compiled once per process on first use, ~1 s with the filterpy import).
+Implementation: the functions and :class:`ReferenceKalman` below are the filter as written here, in plain
+NumPy (``impl="reference"``).  The default (``impl="compiled"``) is its compiled twin
+:class:`._kernels.kalman.CompiledKalman`: the whole input path (checks, event log, prediction, gated update,
+attitude pull, snapshots, rewind-and-replay, pruning) is one compiled call per measurement on preallocated
+arrays, and ``estimate`` one more; tested equal to the reference (1e-12 relative).  ``update="filterpy"``
+does every position update with filterpy's ``KalmanFilter.update`` instead (in either implementation; in
+the compiled one through numba's object mode, its block compiled once per process on first use, ~1 s with
+the filterpy import): the check that the update arithmetic is filterpy's, at ~10x the cost.
 
 Velocity source (``velocity=``): ``filter`` (the KF velocity, the default) or ``finite_difference`` as in
 the Crazyflie MPC paper ("velocity estimated via finite differences on the MoCap position signal, with the
