@@ -1,9 +1,12 @@
 """Per-controller step time (the pure ``controller.step`` call) and trajectory sampling time.
 
-Run: ``python bench/controller_step.py [--profile quad_1p25kg] [--steps 20000] [--trajectory spiral]``.
+Run: ``python bench/controller_step.py [--profile quad_1p25kg] [--steps 20000] [--trajectory spiral]
+[--reference]``.
 States are the reference plus seeded noise (position 5 cm, velocity 5 cm/s, attitude 0.05 rad, rates
 0.1 rad/s), so every branch of the controllers runs with realistic numbers.  Prints ``name: value unit``
-lines; the headline (last line) is the worst p99 of pid/lqr/lqi (target <= 50 us).
+lines; the headline (last line) is the worst p99 of pid/lqr/lqi (target <= 50 us).  ``--reference`` also times
+the readable laws (``impl="reference"``, what the compiled kernels are tested equal to): not a target, not in
+the headline.
 Timing uses ``time.perf_counter_ns`` (benchmark only; the controllers never read a clock).
 """
 
@@ -45,14 +48,18 @@ def main() -> None:
     ap.add_argument("--profile", default="quad_1p25kg")
     ap.add_argument("--steps", type=int, default=20000)
     ap.add_argument("--trajectory", default="spiral")
+    ap.add_argument("--reference", action="store_true", help="also time impl=reference (not a target)")
     args = ap.parse_args()
     profile = load_profile(args.profile)
     traj = make_trajectory(args.trajectory, [0.0, 0.0, -1.0])
     inputs = _inputs(traj, args.steps)
     dt_s = 0.01
     worst = 0.0
-    for name in CONTROLLERS:
-        c = make_controller(name, profile)
+    cases = [(name, {}) for name in CONTROLLERS]
+    if args.reference:
+        cases += [(name, {"impl": "reference"}) for name in ("pid", "lqr", "lqi")]
+    for name, params in cases:
+        c = make_controller(name, profile, **params)
         c.reset(*inputs[0])
         for st, ref in inputs[:500]:  # warm-up (numba dispatch, caches)
             c.step(st, ref, dt_s)
@@ -64,9 +71,10 @@ def main() -> None:
             c.step(st, ref, dt_s)
             ns.append(clock() - t0)
         p50, p99 = _percentiles(ns)
-        print(f"{name}_step_p50_us: {p50:.1f} us")
-        print(f"{name}_step_p99_us: {p99:.1f} us")
-        if name in ("pid", "lqr", "lqi"):
+        label = name + ("_reference" if params else "")
+        print(f"{label}_step_p50_us: {p50:.1f} us")
+        print(f"{label}_step_p99_us: {p99:.1f} us")
+        if name in ("pid", "lqr", "lqi") and not params:
             worst = max(worst, p99)
     ns = []
     clock = time.perf_counter_ns

@@ -1,7 +1,8 @@
 """Estimator update cost and accuracy on a fixed seeded synthetic helix flight.
 
 Prints a table, then `name: value unit` lines; the headline (worst p99 update cost over every case) last.
-Run: python bench/estimators.py [--repeat N] [--reference]
+Run: python bench/estimators.py [--repeat N] [--reference]  (--reference: also filterpy's update and the
+readable impl="reference" filters; not targets)
 
 Each case is flown N times (default 3) on a fresh estimator; the table gives the median of the runs' p50
 and p99 and the best run's p99 (the machine is shared: the best run is the least disturbed one).  The
@@ -28,9 +29,11 @@ CASES: list[tuple[str, str, dict[str, Any], float]] = [
     ("eso", "eso", {}, 0.0),
     ("kalman_drop30", "kalman", {}, 0.3),
 ]
-# --reference adds filterpy's own update (the tested-equal reference of the compiled one): not a target,
-# not in the headline
-REFERENCE = ("kalman_filterpy", "kalman", {"update": "filterpy"}, 0.0)
+# --reference adds filterpy's own update and the readable filters (impl="reference"; what the compiled ones are
+# tested equal to): not targets, not in the headline
+REFERENCES = [("kalman_filterpy", "kalman", {"update": "filterpy"}, 0.0),
+              ("kalman_reference", "kalman", {"impl": "reference"}, 0.0),
+              ("eso_reference", "eso", {"impl": "reference"}, 0.0)]
 
 STEP_US = 10_000  # the service's 100 Hz control step
 
@@ -75,9 +78,10 @@ def run(kind: str, params: dict[str, Any], drop: float = 0.0) -> dict[str, float
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--repeat", type=int, default=3, help="runs per case (median and best reported)")
-    ap.add_argument("--reference", action="store_true", help="also time kalman update=filterpy (not a target)")
+    ap.add_argument("--reference", action="store_true",
+                    help="also time kalman update=filterpy and the impl=reference filters (not targets)")
     args = ap.parse_args()
-    cases = CASES + ([REFERENCE] if args.reference else [])
+    cases = CASES + (REFERENCES if args.reference else [])
     runs: dict[str, list[dict[str, float]]] = {name: [] for name, *_ in cases}
     for _ in range(max(1, args.repeat)):  # interleaved, so that a noisy spell hits every case alike
         for name, kind, params, drop in cases:
@@ -102,7 +106,7 @@ def main() -> None:
         print(f"{name}_step_p99_us: {r['p99_us']:.1f} us")
         print(f"{name}_pos_rmse_m: {r['pos_rmse_m']:.4f} m")
         print(f"{name}_vel_rmse_m_s: {r['vel_rmse_m_s']:.4f} m/s")
-    worst = max(r["p99_us"] for n, r in rows.items() if n != REFERENCE[0])
+    worst = max(r["p99_us"] for n, r in rows.items() if n not in {c[0] for c in REFERENCES})
     print(f"estimator_step_p99_us: {worst:.1f} us")
 
 
