@@ -253,7 +253,7 @@ def attitude_pull(f: FilterState, q_meas: np.ndarray, gain: float) -> None:
 class ReferenceKalman:
     """The filter of the module doc in plain NumPy (``impl="reference"``): the equations above, with the
     event log, snapshots and rewind-and-replay as Python lists.  :class:`._kernels.kalman.CompiledKalman`
-    (the default) is its compiled twin, tested equal (within 1e-9 relative: its matrix products sum in
+    (the default) is its compiled twin, tested equal (within 1e-12 relative: its matrix products sum in
     another order).  ``cfg`` is a :class:`KalmanConfig`."""
 
     def __init__(self, cfg: KalmanConfig) -> None:
