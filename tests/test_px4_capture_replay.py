@@ -18,10 +18,10 @@ import threading
 import time
 
 import pytest
-from tests.px4_capture import PX4_PORT, captures, datagrams
 
 from flightsvc.errors import HeartbeatLost
 from flightsvc.vehicle import TakeoffDone, VehicleSession
+from tests.px4_capture import PX4_PORT, captures, datagrams
 from tests.sitl import free_udp_port
 
 CAPTURE = next((p for p in captures() if p.name == "false_heartbeat_loss.pcap.gz"), None)
