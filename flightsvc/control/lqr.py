@@ -35,6 +35,7 @@ from typing import Any
 import numpy as np
 
 from firmware_profiles.frames import GRAVITY_M_S2, flu_to_frd
+from firmware_profiles.specs import Param, PluginInfo
 
 from ._kernels.lqr import CompiledLq
 from ._util import check_impl, clip_keep_nan, jsonable
@@ -284,3 +285,24 @@ class Lqi(_LqBase):
 
     name = "lqi"
     _integral = True
+
+
+def _lq_params(name: str) -> tuple[Param, ...]:
+    n = 15 if name == "lqi" else 12
+    return (
+        Param("weights", str, "retuned", "", "weight set", choices=tuple(WEIGHT_SETS[name])),
+        Param("q_diag", tuple, None, "", f"Q diagonal override ({n} numbers a/b/...)", optional=True),
+        Param("r_diag", tuple, None, "", "R diagonal override (4 numbers)", optional=True),
+        Param("acc_ff", bool, True, "", "reference acceleration feed-forward"),
+        Param("integral_limit", float, 5.0, "m s", "integrator clamp", low=0.0, low_inclusive=True),
+        Param("scale_to_vehicle", bool, True, "", "rescale R from the paper's vehicle to the profile's"),
+        Param("impl", str, "compiled", "", "compiled kernels or the readable NumPy law (reference)", choices=("compiled", "reference")),
+    )
+
+
+PLUGINS = (
+    PluginInfo("controller", "lqr", Lqr, _lq_params("lqr"),
+               "LQR on the hover linearization (comparison paper), thrust + torques"),
+    PluginInfo("controller", "lqi", Lqi, _lq_params("lqi"),
+               "LQR + position integral (comparison paper), thrust + torques"),
+)

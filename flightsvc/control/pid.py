@@ -49,6 +49,7 @@ from typing import Any
 import numpy as np
 
 from firmware_profiles.frames import GRAVITY_M_S2, flu_to_frd
+from firmware_profiles.specs import Param, PluginInfo
 
 from ._kernels.pid import CompiledPid
 from ._util import check_impl, clip_keep_nan, jsonable
@@ -327,3 +328,17 @@ def _scale_gains(g: PidGains, v: NominalVehicle) -> PidGains:
         for k in ("kp", "ki", "kd"):
             d[f"{k}_{axis}"] *= si[i]
     return PidGains(**d)
+
+
+PLUGINS = (
+    PluginInfo("controller", "pid", CascadedPid, (
+        Param("gains", str, "retuned", "", "gain set", choices=("paper", "retuned")),
+        Param("z_acc_ff", bool, False, "", "add the reference's vertical acceleration to U1"),
+        Param("max_tilt_rad", float, math.radians(35.0), "rad", "tilt limit", low=0.0),
+        Param("min_cos_tilt", float, 0.5, "", "thrust tilt compensation floor", low=0.0),
+        Param("integral_limit", float, 2.0, "", "integrator clamp", low=0.0, low_inclusive=True),
+        Param("scale_to_vehicle", bool, True, "", "rescale gains from the paper's vehicle"),
+        Param("impl", str, "compiled", "", "compiled kernels or the readable NumPy law (reference)", choices=("compiled", "reference")),
+        *(Param(f.name, float, None, "", "single gain override", optional=True) for f in dataclasses.fields(PidGains)),
+    ), "cascaded PID (comparison paper), thrust + torques"),
+)

@@ -8,6 +8,8 @@ from typing import Any
 
 import numpy as np
 
+from firmware_profiles.specs import Param, PluginInfo
+
 from ._util import jsonable
 from .base import PositionTarget, Reference, VehicleState
 
@@ -48,3 +50,12 @@ class Px4Baseline:
     def config(self) -> Mapping[str, Any]:
         return {"controller": self.name, "velocity_ff": self.velocity_ff,
                 "acceleration_ff": self.acceleration_ff, "yaw_rate_ff": self.yaw_rate_ff}
+
+
+PLUGINS = (
+    PluginInfo("controller", "px4", Px4Baseline, (
+        Param("velocity_ff", bool, True, "", "send the reference velocity"),
+        Param("acceleration_ff", bool, True, "", "send the reference acceleration"),
+        Param("yaw_rate_ff", bool, True, "", "send the reference yaw rate"),
+    ), "PX4 baseline: streams the reference as a position target (onboard cascade)"),
+)

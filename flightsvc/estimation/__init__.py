@@ -19,7 +19,8 @@ from .vehicle import VehicleEstimator
 
 ESTIMATOR_REGISTRY = Registry("estimator", "flightsvc.estimators")
 
-_CHOICES = {"velocity": ("filter", "finite_difference"), "update": ("compiled", "filterpy")}
+_CHOICES = {"velocity": ("filter", "finite_difference"), "update": ("compiled", "filterpy"),
+            "impl": ("compiled", "reference")}
 _TYPES = {"float": float, "int": int, "str": str, "bool": bool}
 
 
@@ -58,7 +59,9 @@ ESTIMATOR_REGISTRY.register(
     "eso", _eso, summary="extended state observer (ESO paper): state + lumped disturbance (mass from the profile)",
     params=(Param("pos_bandwidth_rad_s", float, 15.0, "rad/s", "translational observer bandwidth", low=0.0),
             Param("att_bandwidth_rad_s", float, 40.0, "rad/s", "rotational observer bandwidth", low=0.0),
-            Param("stale_after_us", int, 200_000, "us", "pose age counted stale", low=0)))
+            Param("stale_after_us", int, 200_000, "us", "pose age counted stale", low=0),
+            Param("impl", str, "compiled", "", "compiled kernels or the readable NumPy observer (reference)",
+                  choices=("compiled", "reference"))))
 
 ESTIMATOR_REGISTRY.register("estimator_template", AlphaBeta, params=AlphaBeta.PARAMS, hidden=True,
                             summary="alpha-beta position filter (the estimator template)")
