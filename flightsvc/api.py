@@ -219,6 +219,8 @@ class FlightService:
         self.results: list[FollowResult] = []
         self._run_md: dict[str, Any] = {}
         self._watch: asyncio.Task[None] | None = None
+        self.sim: Any = None
+        """``simulate(link="memory")``: the in-process vehicle (``simplant.server.memory.MemoryVehicle``)."""
 
     # ------------------------------------------------------------------ constructors
     @classmethod
@@ -231,10 +233,17 @@ class FlightService:
     def simulate(cls, profile: Any = "crazyflie21", *, clock: str = "lockstep", wind: str | None = None,
                  seed: int = 0, speed: float | None = None, log: str | os.PathLike[str] | None = None,
                  simplant_args: tuple[str, ...] = (), truth: bool = True, disturbance: str | None = None,
-                 **kw: Any) -> FlightService:
-        """A service flying a simplant companion process it starts (and stops after).  ``truth`` asks
-        simplant for its exact-state debug channel, logged as ``/truth`` (the analysis then measures the
-        path really flown, not the noisy estimate); ``disturbance`` is a simplant disturbance spec."""
+                 link: str = "udp", **kw: Any) -> FlightService:
+        """A service flying a simulated simplant vehicle.  ``link="udp"``: a companion process it starts
+        (and stops after); ``link="memory"``: the same vehicle (server, core, lockstep rule, options) in this
+        process, the same MAVLink datagrams over an in-memory link (lockstep only).  ``truth`` asks simplant
+        for its exact-state debug channel, logged as ``/truth`` (the analysis then measures the path really
+        flown, not the noisy estimate); ``disturbance`` is a simplant disturbance spec; ``simplant_args``
+        more ``simplant serve`` options."""
+        if link not in ("udp", "memory"):
+            raise ConfigError(f"link must be 'udp' or 'memory', got {link!r}")
+        if link == "memory" and clock != "lockstep":
+            raise ConfigError(f"the memory link runs the lockstep clock only, not {clock!r} (use link='udp')")
         kw.setdefault("connect_timeout_s", 60.0)  # the first start compiles numba kernels (tens of s)
         extra = tuple(simplant_args)
         if truth and "--truth" not in extra:
@@ -243,7 +252,7 @@ class FlightService:
             extra += ("--disturbance", str(disturbance))
         svc = cls(None, profile, clock=clock, log=log,
                   sim_options={"wind": wind, "seed": seed, "speed": speed, "extra_args": extra,
-                               "disturbance": disturbance},
+                               "disturbance": disturbance, "link": link},
                   **kw)
         return svc
 
@@ -260,8 +269,9 @@ class FlightService:
         await self._close()
 
     async def _open(self) -> None:
+        memory = self.url is None and self._sim_options.get("link") == "memory"
         md = {"profile": self.profile.name, "clock": self.clock, "versions": versions(),
-              "connect": self.url or "simplant companion"}
+              "connect": self.url or ("simplant in-process (memory link)" if memory else "simplant companion")}
         if self.url is None:
             md["disturbance"] = self._sim_options.get("wind") or self._sim_options.get("disturbance") or "none"
             md["seed"] = self._sim_options.get("seed", 0)
@@ -276,15 +286,14 @@ class FlightService:
                 self.log = opener.open(self.log_path, md)
             except OSError as e:
                 raise ConfigError(f"cannot write log {self.log_path}: {e.strerror or e}") from None
-        if self.url is None:
+        if memory:
+            await self._open_memory()
+        elif self.url is None:
             link = UdpLink(parse_url("udpin://127.0.0.1:0"), MavCodec())
             await link.open()
             addr = link.local_address
             assert addr is not None
-            o = self._sim_options
-            self.companion = CompanionSimplant(self.profile.path or self.profile.name, addr[1], clock=self.clock,
-                                               wind=o.get("wind"), seed=int(o.get("seed") or 0),
-                                               speed=o.get("speed"), extra_args=tuple(o.get("extra_args", ())))
+            self.companion = self._companion(addr[1])
             self.companion.start()
             self.vehicle = VehicleSession(link, clock=self.clock, connect_timeout_s=self.connect_timeout_s,
                                           heartbeat_timeout_s=self.heartbeat_timeout_s)
@@ -315,6 +324,31 @@ class FlightService:
             self._watch = asyncio.create_task(self._watch_companion(), name="companion-watch")
         md["vehicle"] = {"sysid": self.vehicle.target_system, "compid": self.vehicle.target_component,
                          "autopilot": self.vehicle.autopilot, "simplant": self.vehicle.is_simplant}
+
+    def _companion(self, port: int) -> CompanionSimplant:
+        o = self._sim_options
+        return CompanionSimplant(self.profile.path or self.profile.name, port, clock=self.clock,
+                                 wind=o.get("wind"), seed=int(o.get("seed") or 0),
+                                 speed=o.get("speed"), extra_args=tuple(o.get("extra_args", ())))
+
+    async def _open_memory(self) -> None:
+        """The vehicle ``simplant serve`` would run with the companion's arguments, in this process."""
+        from flightsvc.link.memory import MemoryLink
+        from simplant.server import ServeError
+        from simplant.server.memory import MemoryVehicle
+
+        args = self._companion(0).args
+        try:
+            self.sim = MemoryVehicle.from_args(args[1:])  # without "serve"
+        except ServeError as e:
+            raise ConfigError(f"simplant: {e}") from None
+        link = MemoryLink(self.sim, MavCodec())
+        self.vehicle = VehicleSession(link, clock=self.clock, connect_timeout_s=self.connect_timeout_s,
+                                      heartbeat_timeout_s=self.heartbeat_timeout_s)
+        try:
+            await self.vehicle.open()
+        except ServeError as e:
+            raise ConfigError(f"simplant: {e}") from None
 
     async def _watch_companion(self) -> None:
         assert self.companion is not None

@@ -14,7 +14,7 @@ from __future__ import annotations
 import argparse
 import sys
 from collections.abc import Sequence
-from typing import NoReturn
+from typing import Any, NoReturn
 
 
 class _Parser(argparse.ArgumentParser):
@@ -23,9 +23,16 @@ class _Parser(argparse.ArgumentParser):
         raise SystemExit(2)
 
 
-def _parser() -> argparse.ArgumentParser:
-    p = _Parser(prog="simplant", description="simulated PX4-like vehicle on MAVLink 2")
-    sub = p.add_subparsers(dest="command", required=True, parser_class=_Parser)
+class _RaisingParser(_Parser):
+    def error(self, message: str) -> NoReturn:
+        from simplant.server import ServeError
+
+        raise ServeError(f"{message} (see simplant {self.prog.split()[-1]} --help)")
+
+
+def _parser(parser_class: type[argparse.ArgumentParser] = _Parser) -> argparse.ArgumentParser:
+    p = parser_class(prog="simplant", description="simulated PX4-like vehicle on MAVLink 2")
+    sub = p.add_subparsers(dest="command", required=True, parser_class=parser_class)
     s = sub.add_parser("serve", help="run a vehicle on MAVLink/UDP", description="run a vehicle on MAVLink/UDP")
     s.add_argument("--profile", default="crazyflie21", help="vehicle profile name or TOML path")
     s.add_argument("--mavlink", default="udp://127.0.0.1:14540",
@@ -51,17 +58,30 @@ def _parser() -> argparse.ArgumentParser:
     return p
 
 
+def _serve_config(args: argparse.Namespace) -> Any:
+    from simplant.server import ServeConfig
+
+    return ServeConfig(
+        profile=args.profile, mavlink=args.mavlink, bind=args.bind, sysid=args.sysid, clock=args.clock,
+        speed=args.speed, wind=args.wind, disturbance=args.disturbance, seed=args.seed,
+        lockstep_period_ms=args.lockstep_period_ms, sensors=not args.no_sensors, truth=args.truth,
+        thrust_stand=args.thrust_stand, pose_loss=args.pose_loss, as_px4=args.as_px4,
+    )
+
+
+def serve_config(argv: Sequence[str]) -> Any:
+    """The :class:`~simplant.server.ServeConfig` that ``simplant serve ARGV...`` would run (the in-memory
+    vehicle takes its options so); a bad argument raises :class:`~simplant.server.ServeError`."""
+    args = _parser(_RaisingParser).parse_args(["serve", *argv])
+    return _serve_config(args)
+
+
 def main(argv: Sequence[str] | None = None) -> int:
     args = _parser().parse_args(argv)
     if args.command == "serve":
-        from simplant.server import ServeConfig, ServeError, serve
+        from simplant.server import ServeError, serve
 
-        cfg = ServeConfig(
-            profile=args.profile, mavlink=args.mavlink, bind=args.bind, sysid=args.sysid, clock=args.clock,
-            speed=args.speed, wind=args.wind, disturbance=args.disturbance, seed=args.seed,
-            lockstep_period_ms=args.lockstep_period_ms, sensors=not args.no_sensors, truth=args.truth,
-            thrust_stand=args.thrust_stand, pose_loss=args.pose_loss, as_px4=args.as_px4,
-        )
+        cfg = _serve_config(args)
         try:
             return serve(cfg)
         except ServeError as e:

@@ -62,6 +62,17 @@ class Link:
         if self._batch_done is not None:
             self._batch_done()
 
+    def _decode_deliver(self, data: bytes) -> None:
+        """One datagram: decoded whole, or through the lockstep scanner when ``priority`` is set."""
+        hot = self.priority
+        if hot is None:
+            msgs = self.codec.decode_datagram(data)
+            if msgs:
+                self._deliver(msgs)
+            return
+        msgs, later = self.codec.scan_lazy(data, hot, self.full)
+        self._deliver(msgs, later)
+
     async def open(self) -> None:
         raise NotImplementedError
 
@@ -174,14 +185,7 @@ class UdpLink(Link):
             self.peer = addr
         elif addr != self.peer:
             return
-        hot = self.priority
-        if hot is None:
-            msgs = self.codec.decode_datagram(data)
-            if msgs:
-                self._deliver(msgs)
-            return
-        msgs, later = self.codec.scan_lazy(data, hot, self.full)
-        self._deliver(msgs, later)
+        self._decode_deliver(data)
 
     def send_bytes(self, data: bytes) -> None:
         if self._transport is None or self.peer is None:

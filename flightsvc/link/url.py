@@ -18,7 +18,8 @@ DEFAULT_BAUD = 57600
 
 @dataclass(frozen=True)
 class LinkSpec:
-    kind: Literal["udpin", "udpout", "serial"]
+    kind: Literal["udpin", "udpout", "serial", "memory"]
+    """``memory``: an in-process link (``flightsvc.link.memory``), never parsed from a URL."""
     host: str = ""
     port: int = 0
     device: str = ""
@@ -28,6 +29,8 @@ class LinkSpec:
     def url(self) -> str:
         if self.kind == "serial":
             return f"serial://{self.device}:{self.baud}"
+        if self.kind == "memory":
+            return "memory://"
         return f"{self.kind}://{self.host}:{self.port}"
 
 

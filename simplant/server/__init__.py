@@ -100,8 +100,9 @@ def _validate(cfg: ServeConfig) -> None:
         raise ServeError("--thrust-stand holds the vehicle on a load cell: no --wind or --disturbance with it")
 
 
-def build(cfg: ServeConfig, *, log_stream: TextIO | None = None) -> tuple[MavServer, UdpEndpoint]:
-    """Load the profile, build the core, open the socket.  Raises :class:`ServeError`."""
+def build(cfg: ServeConfig, *, log_stream: TextIO | None = None, endpoint: Any = None) -> tuple[MavServer, Any]:
+    """Load the profile, build the core, open the socket (or use ``endpoint``: the in-memory one of
+    ``simplant.server.memory``, which ignores ``cfg.mavlink`` and ``cfg.bind``).  Raises :class:`ServeError`."""
     _validate(cfg)
     from firmware_profiles.loader import ProfileError, list_profiles, load_profile
 
@@ -141,10 +142,13 @@ def build(cfg: ServeConfig, *, log_stream: TextIO | None = None) -> tuple[MavSer
             core.params.set("COM_DISARM_PRFLT", 0.0)
     except (ValueError, TypeError) as e:
         raise ServeError(f"cannot build the vehicle: {e}") from None
-    try:
-        ep = UdpEndpoint(bind, target)
-    except EndpointError as e:
-        raise ServeError(str(e)) from None
+    if endpoint is not None:
+        ep = endpoint
+    else:
+        try:
+            ep = UdpEndpoint(bind, target)
+        except EndpointError as e:
+            raise ServeError(str(e)) from None
     server = MavServer(
         core, profile, ep, sysid=cfg.sysid, compid=cfg.compid, lockstep=cfg.clock == "lockstep",
         log=RateLimitedLog(log_stream), truth=cfg.truth, load_cell=load_cell, pose_loss=cfg.pose_loss, seed=cfg.seed,

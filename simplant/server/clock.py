@@ -97,52 +97,99 @@ once, so such a client costs at most ``SPIN_S / SPIN_BACKOFF_FRAMES`` of CPU per
 SPIN_BACKOFF_FRAMES = 64
 
 
+class LockstepFrames:
+    """The lockstep frame rule, call-driven: the one place it lives (``run_lockstep`` over UDP and the
+    in-memory vehicle, ``simplant.server.memory``, both drive it).
+
+    ``start()`` sends the first frame's streams and marker; ``on_datagram(data, addr)`` applies what arrived
+    (in order, up to the grant) and, when a message granted the frame, advances ``period_us`` and sends the
+    next frame -- again while the messages left over from that datagram grant it.  Nothing here waits."""
+
+    __slots__ = ("_advance", "_begin", "_core", "_pump", "_receive", "frames", "period_us", "server", "t_k_us")
+
+    def __init__(self, server: MavServer, period_us: int) -> None:
+        self.server = server
+        self.period_us = int(period_us)
+        self.frames = 0
+        """Frames advanced (granted)."""
+        self.t_k_us = 0
+        """The frame waiting for its grant."""
+        self._core = server.core
+        self._receive = server.receive_datagram
+        self._pump = server.pump
+        self._advance = server.advance
+        self._begin = server.begin_frame
+
+    def start(self) -> None:
+        """Begin the current frame (its streams + marker) and apply what is already pending."""
+        self._begin()
+        self.t_k_us = self._core.t_us
+        self._settle()
+
+    def _settle(self) -> None:
+        server = self.server
+        pump = self._pump
+        while server.pending and pump(self.t_k_us):
+            self._next_frame()
+
+    def _next_frame(self) -> None:
+        self._advance(self.period_us)
+        self.frames += 1
+        self._begin()
+        self.t_k_us = self._core.t_us
+
+    def on_datagram(self, data: bytes, addr: tuple[str, int]) -> bool:
+        """Hand one datagram to the server; True if it granted at least one frame."""
+        n = self.frames
+        self._receive(data, addr)
+        if self._pump(self.t_k_us):
+            self._next_frame()
+            self._settle()
+        return self.frames != n
+
+
 def run_lockstep(server: MavServer, stop: Callable[[], bool], *, period_us: int = 10000,
                  presence_interval_s: float = 1.0, spin_s: float | None = None) -> ClockStats:
-    """``spin_s``: poll that long for the grant before blocking (None: :func:`default_spin_s`)."""
+    """:class:`LockstepFrames` over the UDP endpoint.  ``spin_s``: poll that long for the grant before
+    blocking (None: :func:`default_spin_s`)."""
     ep = server.ep
     ep.set_blocking_timeout(0.2)  # one recvfrom per wait; wakes up at least every 0.2 s for stop/presence
     spin = default_spin_s() if spin_s is None else max(0.0, float(spin_s))
     st = ClockStats()
     t_start = time.monotonic()
-    core = server.core
     monotonic = time.monotonic
     recv_nowait = ep.recv_nowait
+    recv_wait = ep.recv_wait
+    lockstep = LockstepFrames(server, period_us)
+    on_datagram = lockstep.on_datagram
     backoff = 0  # frames left that block at once (the last poll timed out)
+    if not stop():
+        lockstep.start()
+    last_presence = monotonic()  # since the current frame began
     while not stop():
-        server.begin_frame()
-        t_k = core.t_us
-        last_presence = monotonic()
-        granted = server.pump(t_k) if server.pending else False
-        while not granted:
-            got = None
-            if spin and not backoff:
-                until = monotonic() + spin
+        got = None
+        if spin and not backoff:
+            until = monotonic() + spin
+            got = recv_nowait()
+            while got is None and monotonic() < until:
                 got = recv_nowait()
-                while got is None and monotonic() < until:
-                    got = recv_nowait()
-                if got is None:  # a slower client: block at once for the next SPIN_BACKOFF_FRAMES frames
-                    backoff = SPIN_BACKOFF_FRAMES
-            if got is None:
-                got = ep.recv_wait()
-            if got is not None:
-                server.receive_datagram(*got)
-                granted = server.pump(t_k)
-                if granted:
-                    break
-            now = monotonic()
-            if now - last_presence >= presence_interval_s:
-                server.resend_presence()
-                last_presence = now
-            if stop():
-                st.wall_s = monotonic() - t_start
-                return st
-        server.advance(period_us)
-        st.frames += 1
-        if backoff:
-            backoff -= 1
+            if got is None:  # a slower client: block at once for the next SPIN_BACKOFF_FRAMES frames
+                backoff = SPIN_BACKOFF_FRAMES
+        if got is None:
+            got = recv_wait()
+        if got is not None:
+            n = lockstep.frames
+            if on_datagram(*got):
+                backoff = max(0, backoff - (lockstep.frames - n))
+                last_presence = monotonic()
+                continue
+        now = monotonic()
+        if now - last_presence >= presence_interval_s:
+            server.resend_presence()
+            last_presence = now
+    st.frames = lockstep.frames
     st.wall_s = monotonic() - t_start
     return st
 
 
-__all__ = ["SPIN_BACKOFF_FRAMES", "SPIN_S", "ClockStats", "default_spin_s", "realtime_frame_us", "run_lockstep", "run_realtime"]
+__all__ = ["SPIN_BACKOFF_FRAMES", "SPIN_S", "ClockStats", "LockstepFrames", "default_spin_s", "realtime_frame_us", "run_lockstep", "run_realtime"]

@@ -52,7 +52,57 @@ def parse_host_port(text: str, *, default_host: str = "127.0.0.1") -> UdpAddress
     return UdpAddress(host or default_host, p)
 
 
-class UdpEndpoint:
+class DatagramQueue:
+    """Outgoing MAVLink frames queued and flushed as datagrams of at most ``mtu`` bytes (several frames per
+    datagram, as PX4 does on UDP); a subclass's ``_emit(data)`` sends one datagram."""
+
+    def __init__(self, mtu: int = 1400) -> None:
+        self.mtu = mtu
+        self._tx: list[bytes] = []
+        self._tx_len = 0
+
+    def _emit(self, data: bytes) -> None:  # pragma: no cover - abstract
+        raise NotImplementedError
+
+    def queue(self, frame: bytes) -> None:
+        if self._tx_len + len(frame) > self.mtu and self._tx:
+            self.flush()
+        self._tx.append(frame)
+        self._tx_len += len(frame)
+
+    def queue_all(self, frames: list[bytes]) -> None:
+        """``queue`` each frame (one length check when they all fit the current datagram)."""
+        n = self._tx_len + sum(map(len, frames))
+        if n <= self.mtu:
+            self._tx.extend(frames)
+            self._tx_len = n
+        else:
+            for f in frames:
+                self.queue(f)
+
+    def queue_frames(self, data: bytes, ends: Callable[[], list[int]]) -> None:
+        """``queue`` each of the consecutive frames in ``data`` (``ends()``: where each ends, asked only when
+        they do not all fit the current datagram)."""
+        n = self._tx_len + len(data)
+        if n <= self.mtu:
+            self._tx.append(data)
+            self._tx_len = n
+            return
+        a = 0
+        for b in ends():
+            self.queue(data[a:b])
+            a = b
+
+    def flush(self) -> None:
+        if not self._tx:
+            return
+        data = b"".join(self._tx) if len(self._tx) > 1 else self._tx[0]
+        self._tx.clear()
+        self._tx_len = 0
+        self._emit(data)
+
+
+class UdpEndpoint(DatagramQueue):
     """One UDP socket: ``recv_all()`` drains datagrams, ``queue()``/``flush()`` send to the peer."""
 
     def __init__(self, bind: UdpAddress, target: UdpAddress, *, mtu: int = 1400, peer_timeout_s: float = 5.0) -> None:
@@ -60,6 +110,7 @@ class UdpEndpoint:
             self.sock = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
         except OSError as e:  # pragma: no cover
             raise EndpointError(f"cannot create UDP socket: {e}") from None
+        super().__init__(mtu)
         try:
             self.sock.setsockopt(socket.SOL_SOCKET, socket.SO_RCVBUF, 1 << 20)
             self.sock.setsockopt(socket.SOL_SOCKET, socket.SO_SNDBUF, 1 << 20)
@@ -78,9 +129,6 @@ class UdpEndpoint:
         self._target_heard = False
         self._peer_seen = 0.0
         self.peer_timeout_s = peer_timeout_s
-        self.mtu = mtu
-        self._tx: list[bytes] = []
-        self._tx_len = 0
         self.sel = selectors.DefaultSelector()
         self.sel.register(self.sock, selectors.EVENT_READ)
         self.send_errors = 0
@@ -158,42 +206,7 @@ class UdpEndpoint:
             self._peer_latched = True
             self._peer_seen = now
 
-    # ------------------------------------------------------------ send
-    def queue(self, frame: bytes) -> None:
-        if self._tx_len + len(frame) > self.mtu and self._tx:
-            self.flush()
-        self._tx.append(frame)
-        self._tx_len += len(frame)
-
-    def queue_all(self, frames: list[bytes]) -> None:
-        """``queue`` each frame (one length check when they all fit the current datagram)."""
-        n = self._tx_len + sum(map(len, frames))
-        if n <= self.mtu:
-            self._tx.extend(frames)
-            self._tx_len = n
-        else:
-            for f in frames:
-                self.queue(f)
-
-    def queue_frames(self, data: bytes, ends: Callable[[], list[int]]) -> None:
-        """``queue`` each of the consecutive frames in ``data`` (``ends()``: where each ends, asked only when
-        they do not all fit the current datagram)."""
-        n = self._tx_len + len(data)
-        if n <= self.mtu:
-            self._tx.append(data)
-            self._tx_len = n
-            return
-        a = 0
-        for b in ends():
-            self.queue(data[a:b])
-            a = b
-
-    def flush(self) -> None:
-        if not self._tx:
-            return
-        data = b"".join(self._tx) if len(self._tx) > 1 else self._tx[0]
-        self._tx.clear()
-        self._tx_len = 0
+    def _emit(self, data: bytes) -> None:
         try:
             self._sendto(data, self.peer)
             self.datagrams_out += 1
@@ -207,4 +220,4 @@ class UdpEndpoint:
             self.sock.close()
 
 
-__all__ = ["EndpointError", "UdpAddress", "UdpEndpoint", "parse_host_port"]
+__all__ = ["DatagramQueue", "EndpointError", "UdpAddress", "UdpEndpoint", "parse_host_port"]
