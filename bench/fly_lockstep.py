@@ -1,11 +1,14 @@
 #!/usr/bin/env python3
 """The whole stack in lockstep: simplant process + service + MCAP log, LQI at 100 Hz on crazyflie21.
 
-Prints the controller step time (``controller.step`` only), the runner's tick (state, reference, step,
+Flies ``--runs`` missions (default 3) of ``--duration`` seconds (default 60) of trajectory each and prints,
+per run, the controller step time (``controller.step`` only), the runner's tick (state, reference, step,
 setpoint sent, log records built; writing them and the frame's telemetry to the log follows the grant, while
 the vehicle computes the next frame), the service's and the vehicle's CPU time per lockstep frame during
-``follow()`` and, last, ``stack_lockstep_rtf`` (simulated seconds of the trajectory per wall second,
-measured over the OFFBOARD trajectory segment only).
+``follow()`` and the run's real-time factor (simulated seconds of the trajectory per wall second, measured
+over the OFFBOARD trajectory segment only); last, ``stack_lockstep_rtf``: the median of the runs.
+
+``bench/fly_memory.py`` flies the same missions over the in-memory link (one process).
 """
 
 from __future__ import annotations
@@ -14,8 +17,10 @@ import argparse
 import asyncio
 import os
 import resource
+import statistics
 import tempfile
 import time
+from typing import Any
 
 
 def _proc_cpu_s(pid: int) -> float:
@@ -28,17 +33,35 @@ def _proc_cpu_s(pid: int) -> float:
         return float("nan")
 
 
-async def main(args: argparse.Namespace) -> None:
+class _VehicleTimer:
+    """In-process vehicle (memory link): the wall time spent inside its ``receive`` (grant -> next frame)."""
+
+    def __init__(self, sim: Any) -> None:
+        self.total_s = 0.0
+        inner = sim.receive
+        clock = time.perf_counter
+
+        def receive(data: bytes) -> None:
+            t0 = clock()
+            inner(data)
+            self.total_s += clock() - t0
+
+        sim.receive = receive  # the link looks the method up at every send
+
+
+async def fly(args: argparse.Namespace, *, link: str, log_on: bool) -> dict[str, float | str]:
+    """One mission (takeoff, ``--duration`` s of trajectory, land); the figures of its trajectory segment."""
     import flightsvc.estimation
     import flightsvc.trajectories  # noqa: F401
     from flightsvc.api import FlightService
 
     with tempfile.TemporaryDirectory() as d:
-        log = os.path.join(d, "bench.mcap") if not args.no_log else None
-        async with FlightService.simulate(profile=args.profile, clock="lockstep", log=log) as svc:
+        log = os.path.join(d, "bench.mcap") if log_on else None
+        async with FlightService.simulate(profile=args.profile, clock="lockstep", log=log, link=link) as svc:
             await svc.takeoff(1.0)
             comp = getattr(svc, "companion", None)
             pid = comp.proc.pid if comp is not None and comp.proc is not None else None
+            timer = _VehicleTimer(svc.sim) if svc.sim is not None else None
             frames0 = svc.vehicle.frames
             ru0 = resource.getrusage(resource.RUSAGE_SELF)
             cpu0, veh0, wall0 = time.process_time(), _proc_cpu_s(pid) if pid else float("nan"), time.monotonic()
@@ -47,29 +70,62 @@ async def main(args: argparse.Namespace) -> None:
             cpu1, veh1, wall1 = time.process_time(), _proc_cpu_s(pid) if pid else float("nan"), time.monotonic()
             frames = max(svc.vehicle.frames - frames0, 1)
             await svc.land()
-        sim_s = (result.t_end_us - result.t_start_us) / 1e6 if result.t_end_us and result.t_start_us else 0.0
-        wall = result.wall_s  # wall time of the same segment (trajectory start to the end)
-        print(f"result: {result.reason}")
-        print(f"steps: {result.steps}")
-        print(f"step_p50_us: {result.step_us_p50:.1f} us")
-        print(f"step_p99_us: {result.step_us_p99:.1f} us")
-        print(f"tick_p50_us: {getattr(result, 'tick_us_p50', float('nan')):.1f} us")
-        print(f"tick_p99_us: {getattr(result, 'tick_us_p99', float('nan')):.1f} us")
-        print(f"frame_wall_us: {(wall1 - wall0) / frames * 1e6:.1f} us")
-        print(f"service_cpu_per_frame_us: {(cpu1 - cpu0) / frames * 1e6:.1f} us")
-        print(f"service_user_per_frame_us: {(ru1.ru_utime - ru0.ru_utime) / frames * 1e6:.1f} us")
-        print(f"service_sys_per_frame_us: {(ru1.ru_stime - ru0.ru_stime) / frames * 1e6:.1f} us")
-        print(f"service_ctx_switches_per_frame: {(ru1.ru_nvcsw + ru1.ru_nivcsw - ru0.ru_nvcsw - ru0.ru_nivcsw) / frames:.2f}")
-        print(f"vehicle_cpu_per_frame_us: {(veh1 - veh0) / frames * 1e6:.1f} us")
-        print(f"wall_s: {wall:.3f} s")
-        print(f"stack_lockstep_rtf: {sim_s / wall:.1f}")
+    sim_s = (result.t_end_us - result.t_start_us) / 1e6 if result.t_end_us and result.t_start_us else 0.0
+    wall = result.wall_s  # wall time of the same segment (trajectory start to the end)
+    out: dict[str, float | str] = {
+        "result": result.reason,
+        "steps": result.steps,
+        "step_p50_us": result.step_us_p50,
+        "step_p99_us": result.step_us_p99,
+        "tick_p50_us": result.tick_us_p50,
+        "tick_p99_us": result.tick_us_p99,
+        "frame_wall_us": (wall1 - wall0) / frames * 1e6,
+        "service_cpu_per_frame_us": (cpu1 - cpu0) / frames * 1e6,
+        "service_user_per_frame_us": (ru1.ru_utime - ru0.ru_utime) / frames * 1e6,
+        "service_sys_per_frame_us": (ru1.ru_stime - ru0.ru_stime) / frames * 1e6,
+        "service_ctx_switches_per_frame": (ru1.ru_nvcsw + ru1.ru_nivcsw - ru0.ru_nvcsw - ru0.ru_nivcsw) / frames,
+    }
+    if timer is not None:  # one process: the vehicle's share of it
+        out["vehicle_wall_per_frame_us"] = timer.total_s / frames * 1e6
+    else:
+        out["vehicle_cpu_per_frame_us"] = (veh1 - veh0) / frames * 1e6
+    out["wall_s"] = wall
+    out["rtf"] = sim_s / wall if wall > 0 else float("nan")
+    return out
 
 
-if __name__ == "__main__":
-    p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+def _unit(key: str) -> str:
+    return " us" if key.endswith("_us") else (" s" if key.endswith("_s") else "")
+
+
+async def runs(args: argparse.Namespace, *, link: str, log_on: bool, label: str) -> float:
+    """``args.runs`` missions; prints each run's figures (``label`` in front) and returns the median RTF."""
+    rtfs = []
+    for i in range(args.runs):
+        r = await fly(args, link=link, log_on=log_on)
+        for k, v in r.items():
+            text = f"{v:.1f}" if isinstance(v, float) else str(v)
+            print(f"{label}run{i + 1}_{k}: {text}{_unit(k)}", flush=True)
+        rtfs.append(float(r["rtf"]))
+    return statistics.median(rtfs)
+
+
+def parser(doc: str) -> argparse.ArgumentParser:
+    p = argparse.ArgumentParser(description=doc.splitlines()[0])
     p.add_argument("--profile", default="crazyflie21")
     p.add_argument("--controller", default="lqi")
     p.add_argument("--trajectory", default="circle")
-    p.add_argument("--duration", type=float, default=30.0)
+    p.add_argument("--duration", type=float, default=60.0, help="trajectory seconds per run (default 60)")
+    p.add_argument("--runs", type=int, default=3, help="missions flown; the headline is their median (default 3)")
+    return p
+
+
+async def main(args: argparse.Namespace) -> None:
+    rtf = await runs(args, link="udp", log_on=not args.no_log, label="")
+    print(f"stack_lockstep_rtf: {rtf:.1f}")
+
+
+if __name__ == "__main__":
+    p = parser(__doc__)
     p.add_argument("--no-log", action="store_true")
     asyncio.run(main(p.parse_args()))

@@ -76,6 +76,11 @@ def _validate_fly(args: argparse.Namespace) -> Any:
     make_trajectory_or_error(args.trajectory, (0.0, 0.0, -1.0), args.duration)
     if args.connect:
         parse_url(args.connect)
+    if args.link == "memory":
+        if args.connect:
+            raise ConfigError("--link memory flies simplant in this process: not with --connect")
+        if args.clock != "lockstep":
+            raise ConfigError(f"--link memory runs the lockstep clock only, not --clock {args.clock}")
     if args.duration is not None and not args.duration > 0:
         raise ConfigError(f"--duration must be positive, got {args.duration}")
     if args.log:
@@ -90,7 +95,7 @@ async def fly_once(*, profile: str, controller: str, trajectory: str, log: str |
                    clock: str = "lockstep", connect: str | None = None, altitude_m: float = 1.0,
                    rate_hz: float = 100.0, estimator: str = "vehicle", connect_timeout_s: float = 60.0,
                    land: bool = True, metadata: dict[str, Any] | None = None, disturbance: str | None = None,
-                   calibration: str | os.PathLike[str] | None = None) -> Any:
+                   calibration: str | os.PathLike[str] | None = None, link: str = "udp") -> Any:
     """One full mission (takeoff, follow, hold, land) into ``log``; returns the FollowResult."""
     from flightsvc.api import FlightService
 
@@ -110,7 +115,7 @@ async def fly_once(*, profile: str, controller: str, trajectory: str, log: str |
     else:
         svc = FlightService.simulate(profile, clock=clock, wind=wind, seed=seed, log=log, metadata=md,
                                      connect_timeout_s=connect_timeout_s, disturbance=disturbance,
-                                     calibration=cal)
+                                     calibration=cal, link=link)
     async with svc:
         await svc.takeoff(altitude_m)
         result = await svc.follow(trajectory, controller, duration_s=duration_s, rate_hz=rate_hz,
@@ -150,7 +155,7 @@ def cmd_fly(args: argparse.Namespace) -> int:
             duration_s=args.duration, wind=args.wind, seed=args.seed, clock=args.clock, connect=args.connect,
             altitude_m=args.altitude, rate_hz=args.rate, estimator=args.estimator,
             connect_timeout_s=args.timeout or (15.0 if args.connect else 60.0), disturbance=args.disturbance,
-            calibration=args.calibration))
+            calibration=args.calibration, link=args.link))
         from flightsvc.analysis import analyze
 
         try:
@@ -203,6 +208,9 @@ def build_parser() -> argparse.ArgumentParser:
     f.add_argument("--seed", type=int, default=0, help="simplant seed (companion only)")
     f.add_argument("--clock", choices=["lockstep", "realtime"], default=None,
                    help="lockstep (default with the companion) or realtime (default with --connect)")
+    f.add_argument("--link", choices=["udp", "memory"], default="udp",
+                   help="companion simplant: its own process over UDP (default) or in this process over an "
+                        "in-memory link (lockstep only; the same vehicle and bytes)")
     f.add_argument("--log", default=None, help="MCAP log file to write (default: a temporary file)")
     f.add_argument("--connect", default=None, help="vehicle URL, e.g. udp://:14540 (default: start simplant)")
     f.add_argument("--altitude", type=float, default=1.0, help="takeoff altitude in m (default 1.0)")

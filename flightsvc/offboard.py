@@ -532,7 +532,7 @@ class OffboardSession:
         finally:
             v.set_priority(None)
             v.set_drain(False)
-            if v.frame_handler is self._on_frame:
+            if v.frame_handler == self._on_frame:  # bound methods: equal, never the same object
                 v.frame_handler = None
             if task is not None:
                 task.cancel()
@@ -766,7 +766,7 @@ class OffboardSession:
         v = self.vehicle
         if self._mode_fut is not None and not self._mode_fut.done():
             self._mode_fut.cancel()  # now, not when the coroutine resumes: a pending wait lets time run
-        if v.frame_handler is self._on_frame:
+        if v.frame_handler == self._on_frame:  # bound methods: equal, never the same object
             v.frame_handler = None  # stop streaming at once
         v.set_drain(False)  # back to the event loop: the follow coroutine resumes now
         t_us = self._last_t_us if self._last_t_us is not None else v.vehicle_t_us
