@@ -57,7 +57,8 @@ async def fly(args: argparse.Namespace, *, link: str, log_on: bool) -> dict[str,
 
     with tempfile.TemporaryDirectory() as d:
         log = os.path.join(d, "bench.mcap") if log_on else None
-        async with FlightService.simulate(profile=args.profile, clock="lockstep", log=log, link=link) as svc:
+        async with FlightService.simulate(profile=args.profile, clock="lockstep", log=log, link=link,
+                                          log_writer=args.log_writer) as svc:
             await svc.takeoff(1.0)
             comp = getattr(svc, "companion", None)
             pid = comp.proc.pid if comp is not None and comp.proc is not None else None
@@ -117,6 +118,8 @@ def parser(doc: str) -> argparse.ArgumentParser:
     p.add_argument("--trajectory", default="circle")
     p.add_argument("--duration", type=float, default=60.0, help="trajectory seconds per run (default 60)")
     p.add_argument("--runs", type=int, default=3, help="missions flown; the headline is their median (default 3)")
+    p.add_argument("--log-writer", choices=("auto", "inline", "process"), default="auto",
+                   help="FlightService(log_writer=...): auto = inline below 4 CPUs (default auto)")
     return p
 
 

@@ -36,7 +36,7 @@ from flightsvc.offboard import ControlRunner, FollowResult, OffboardSession, Run
 from flightsvc.telemetry.recorder import TelemetryRecorder
 from flightsvc.vehicle import VehicleSession
 
-__all__ = ["CompanionSimplant", "FlightService", "FollowResult", "RunnerConfig", "load_profile_or_error",
+__all__ = ["CompanionSimplant", "FlightService", "FollowResult", "RunnerConfig", "fly_once", "load_profile_or_error",
            "make_trajectory_or_error"]
 
 
@@ -466,11 +466,41 @@ class FlightService:
         return result
 
 
-
-
 def _safe(f: Any) -> Any:
     try:
         return dict(f()) if callable(f) else f
     except Exception:
         return None
 
+
+async def fly_once(*, profile: str, controller: str, trajectory: str, log: str | os.PathLike[str],
+                   duration_s: float | None = None, wind: str | None = None, seed: int = 0,
+                   clock: str = "lockstep", connect: str | None = None, altitude_m: float = 1.0,
+                   rate_hz: float = 100.0, estimator: str = "vehicle", connect_timeout_s: float = 60.0,
+                   land: bool = True, metadata: dict[str, Any] | None = None, disturbance: str | None = None,
+                   calibration: str | os.PathLike[str] | None = None, link: str = "udp") -> Any:
+    """One full mission (takeoff, follow, hold, land) into ``log``; returns the FollowResult."""
+    cal = None
+    if calibration is not None:
+        from flightsvc.calibration import Calibration, CalibrationError
+
+        try:
+            cal = Calibration.load(calibration)
+        except CalibrationError as e:
+            raise ConfigError(str(e)) from None
+    md = {"trajectory": trajectory, "controller": controller, "disturbance": wind or disturbance or "none",
+          "seed": seed, "calibration": str(calibration) if calibration else "profile curve", **(metadata or {})}
+    if connect:
+        svc = FlightService.connect(connect, profile, clock=clock, log=log, metadata=md,
+                                    connect_timeout_s=connect_timeout_s, calibration=cal)
+    else:
+        svc = FlightService.simulate(profile, clock=clock, wind=wind, seed=seed, log=log, metadata=md,
+                                     connect_timeout_s=connect_timeout_s, disturbance=disturbance,
+                                     calibration=cal, link=link)
+    async with svc:
+        await svc.takeoff(altitude_m)
+        result = await svc.follow(trajectory, controller, duration_s=duration_s, rate_hz=rate_hz,
+                                  estimator=estimator)
+        if land and result.reason != "heartbeat_lost":
+            await svc.land()
+    return result

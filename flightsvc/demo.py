@@ -20,7 +20,7 @@ TABLE_KEYS = ("rmse_x_m", "rmse_y_m", "rmse_z_m", "rmse_3d_m", "mean_err_m", "ma
 
 async def run_demo(out: Path, duration_s: float | None = None, seed: int = 0) -> list[Path]:
     from flightsvc.analysis import analyze, load
-    from flightsvc.cli import fly_once
+    from flightsvc.api import fly_once
 
     files: list[Path] = []
     metrics: dict[str, dict[str, Any]] = {}

@@ -18,8 +18,8 @@ import numpy as np
 import pytest
 
 from flightsvc.analysis import load
+from flightsvc.api import fly_once
 from flightsvc.calibration import Calibration
-from flightsvc.cli import fly_once
 from flightsvc.identify import main as identify_main
 
 pytestmark = pytest.mark.sitl
