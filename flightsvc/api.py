@@ -21,6 +21,7 @@ from __future__ import annotations
 
 import asyncio
 import contextlib
+import math
 import os
 import signal
 import subprocess
@@ -30,7 +31,7 @@ from collections.abc import Mapping
 from pathlib import Path
 from typing import Any
 
-from flightsvc.errors import ConfigError, ConnectionTimeout, FlightServiceError
+from flightsvc.errors import ConfigError, ConnectionTimeout, FlightServiceError, HeartbeatLost
 from flightsvc.link import MavCodec, UdpLink, make_link, parse_url
 from flightsvc.offboard import ControlRunner, FollowResult, OffboardSession, RunnerConfig
 from flightsvc.telemetry.recorder import TelemetryRecorder
@@ -212,7 +213,13 @@ class FlightService:
         self.companion = companion
         self.calibration = calibration
         # a companion may stall for seconds while numba compiles its kernels on first use (no heartbeat)
-        self.heartbeat_timeout_s = heartbeat_timeout_s or (3.0 if url is not None else 15.0)
+        if heartbeat_timeout_s is None:
+            from flightsvc.vehicle import DEFAULT_HEARTBEAT_TIMEOUT_S
+
+            heartbeat_timeout_s = DEFAULT_HEARTBEAT_TIMEOUT_S if url is not None else 15.0
+        elif not (math.isfinite(heartbeat_timeout_s) and heartbeat_timeout_s > 0):
+            raise ConfigError(f"heartbeat timeout must be a positive number of seconds, got {heartbeat_timeout_s}")
+        self.heartbeat_timeout_s = float(heartbeat_timeout_s)
         self._recorder = TelemetryRecorder()
         self.vehicle: VehicleSession | None = None
         self.log: Any = None
@@ -478,8 +485,11 @@ async def fly_once(*, profile: str, controller: str, trajectory: str, log: str |
                    clock: str = "lockstep", connect: str | None = None, altitude_m: float = 1.0,
                    rate_hz: float = 100.0, estimator: str = "vehicle", connect_timeout_s: float = 60.0,
                    land: bool = True, metadata: dict[str, Any] | None = None, disturbance: str | None = None,
-                   calibration: str | os.PathLike[str] | None = None, link: str = "udp") -> Any:
-    """One full mission (takeoff, follow, hold, land) into ``log``; returns the FollowResult."""
+                   calibration: str | os.PathLike[str] | None = None,
+                   heartbeat_timeout_s: float | None = None, link: str = "udp") -> Any:
+    """One full mission (takeoff, follow, hold, land) into ``log``; returns the FollowResult.  If the
+    takeoff or the trajectory fails while the vehicle still answers, it is landed before the error is
+    raised (a vehicle is never left hovering by an aborted mission)."""
     cal = None
     if calibration is not None:
         from flightsvc.calibration import Calibration, CalibrationError
@@ -492,15 +502,22 @@ async def fly_once(*, profile: str, controller: str, trajectory: str, log: str |
           "seed": seed, "calibration": str(calibration) if calibration else "profile curve", **(metadata or {})}
     if connect:
         svc = FlightService.connect(connect, profile, clock=clock, log=log, metadata=md,
-                                    connect_timeout_s=connect_timeout_s, calibration=cal)
+                                    connect_timeout_s=connect_timeout_s, calibration=cal,
+                                    heartbeat_timeout_s=heartbeat_timeout_s)
     else:
         svc = FlightService.simulate(profile, clock=clock, wind=wind, seed=seed, log=log, metadata=md,
                                      connect_timeout_s=connect_timeout_s, disturbance=disturbance,
-                                     calibration=cal, link=link)
+                                     calibration=cal, heartbeat_timeout_s=heartbeat_timeout_s, link=link)
     async with svc:
-        await svc.takeoff(altitude_m)
-        result = await svc.follow(trajectory, controller, duration_s=duration_s, rate_hz=rate_hz,
-                                  estimator=estimator)
+        try:
+            await svc.takeoff(altitude_m)
+            result = await svc.follow(trajectory, controller, duration_s=duration_s, rate_hz=rate_hz,
+                                      estimator=estimator)
+        except FlightServiceError as e:
+            if land and not isinstance(e, HeartbeatLost) and svc.vehicle is not None and svc.vehicle.armed:
+                with contextlib.suppress(FlightServiceError):
+                    await svc.land()
+            raise
         if land and result.reason != "heartbeat_lost":
             await svc.land()
     return result

@@ -19,6 +19,7 @@ from __future__ import annotations
 import argparse
 import asyncio
 import contextlib
+import math
 import os
 import signal
 import sys
@@ -83,6 +84,8 @@ def _validate_fly(args: argparse.Namespace) -> Any:
             raise ConfigError(f"--link memory runs the lockstep clock only, not --clock {args.clock}")
     if args.duration is not None and not args.duration > 0:
         raise ConfigError(f"--duration must be positive, got {args.duration}")
+    if args.heartbeat_timeout is not None and not (math.isfinite(args.heartbeat_timeout) and args.heartbeat_timeout > 0):
+        raise ConfigError(f"--heartbeat-timeout must be a positive number of seconds, got {args.heartbeat_timeout}")
     if args.log:
         d = Path(args.log).resolve().parent
         if not d.exists():
@@ -122,7 +125,7 @@ def cmd_fly(args: argparse.Namespace) -> int:
             duration_s=args.duration, wind=args.wind, seed=args.seed, clock=args.clock, connect=args.connect,
             altitude_m=args.altitude, rate_hz=args.rate, estimator=args.estimator,
             connect_timeout_s=args.timeout or (15.0 if args.connect else 60.0), disturbance=args.disturbance,
-            calibration=args.calibration, link=args.link))
+            calibration=args.calibration, heartbeat_timeout_s=args.heartbeat_timeout, link=args.link))
         from flightsvc.analysis import analyze
 
         try:
@@ -185,6 +188,9 @@ def build_parser() -> argparse.ArgumentParser:
     f.add_argument("--estimator", default="vehicle", help="vehicle, kalman, eso (default vehicle)")
     f.add_argument("--timeout", type=float, default=None,
                    help="seconds to wait for the vehicle (default 15 with --connect, 60 for the companion)")
+    f.add_argument("--heartbeat-timeout", type=float, default=None, metavar="S",
+                   help="seconds of silence (while this process runs) before the vehicle counts as lost "
+                        "(default 5 with --connect, 15 for the companion)")
     f.set_defaults(func=cmd_fly)
     d = sub.add_parser("demo", help="rose petal on quad_1p25kg with LQI and PX4: logs, plot, table")
     d.add_argument("--out", default=".", help="output directory (default: current directory)")

@@ -1,7 +1,10 @@
 """VehicleSession: one MAVLink vehicle over one link (asyncio).
 
 * Discovery by heartbeat (the first autopilot heartbeat fixes ``target_system`` / ``target_component``),
-  heartbeat-loss detection on ``time.monotonic()``.
+  heartbeat-loss detection judged on evidence (:mod:`flightsvc.liveness`): silence is counted only while this
+  process ran (the watchdog notices its own oversleep), every queued datagram is read before a loss is
+  declared, and where the vehicle's clock is known the loss also needs that much vehicle time.  Every wait's
+  timeout runs on the same awake time.
 * A telemetry cache: the newest message of every type with its vehicle time (``t_us``, when the message
   carries a boot-time stamp) and the monotonic time it arrived.
 * Typed async requests -- :meth:`arm`, :meth:`disarm`, :meth:`set_mode`, :meth:`takeoff`, :meth:`land`,
@@ -51,6 +54,8 @@ from flightsvc.errors import (
 from flightsvc.link import Link, LinkSpec, MAVLinkMessage, make_link, mavlink
 from flightsvc.link.codec import LazyMessage
 from flightsvc.link.transport import UdpLink
+from flightsvc.liveness import AwakeClock, heartbeat_lost
+from flightsvc.px4_events import VehicleEvent, decode_event
 
 # PX4 custom modes (px4_custom_mode.h): main mode << 16 | sub mode << 24
 PX4_MAIN_MANUAL = 1
@@ -107,9 +112,18 @@ _monotonic = time.monotonic
 _tuple_new = tuple.__new__
 
 DRAIN_SPIN_S = 600e-6
-"""Lockstep: how long the service polls for the vehicle's next frame before it blocks in the event loop (the
-vehicle computes a 10 ms frame in ~0.15-0.3 ms here; a larger profile or a slower machine simply falls back
-to the loop's wake-up)."""
+"""Lockstep: how long the service polls for the vehicle's next frame before it blocks in the event loop (a
+few times what the vehicle needs for a 10 ms frame; a larger profile or a slower machine simply falls back to
+the loop's wake-up).  Figures: docs/architecture.md, "Service lockstep rule"."""
+
+
+WATCHDOG_PERIOD_S = 0.25
+"""How often the watchdog ticks the awake clock and checks the heartbeat (the GCS heartbeat goes out every
+second tick, 2 Hz).  A real loss is reported within the timeout plus one period."""
+
+DEFAULT_HEARTBEAT_TIMEOUT_S = 5.0
+"""Heartbeat timeout for a real link: five of PX4's 1 Hz heartbeats (a radio link drops a few in a row;
+MAVSDK uses 3 s, QGroundControl about 3.5 s, PX4's own GCS-loss failsafe COM_DL_LOSS_T 10 s)."""
 
 
 def default_drain_spin_s() -> float:
@@ -228,7 +242,7 @@ class VehicleSession:
     """One vehicle over one MAVLink link.  ``async with VehicleSession("udp://:14540") as v: ...``"""
 
     def __init__(self, url: str | LinkSpec | Link, *, clock: str = "realtime",
-                 connect_timeout_s: float = 10.0, heartbeat_timeout_s: float = 3.0,
+                 connect_timeout_s: float = 10.0, heartbeat_timeout_s: float = DEFAULT_HEARTBEAT_TIMEOUT_S,
                  target_system: int | None = None, src_system: int = 255, src_component: int = 190) -> None:
         if clock not in ("realtime", "lockstep"):
             from flightsvc.errors import ConfigError
@@ -237,6 +251,10 @@ class VehicleSession:
         self._url = url
         self.clock = clock
         self.connect_timeout_s = float(connect_timeout_s)
+        if not (math.isfinite(heartbeat_timeout_s) and heartbeat_timeout_s > 0):
+            from flightsvc.errors import ConfigError
+
+            raise ConfigError(f"heartbeat timeout must be a positive number of seconds, got {heartbeat_timeout_s}")
         self.heartbeat_timeout_s = float(heartbeat_timeout_s)
         self._want_system = target_system
         self._src = (src_system, src_component)
@@ -254,12 +272,21 @@ class VehicleSession:
         self.system_status: int | None = None
         self.landed_state = LANDED_UNDEFINED
         self.last_heartbeat_s: float | None = None
+        """``time.monotonic()`` of the last heartbeat."""
         self.heartbeats = 0
         self.heartbeat_lost = False
         self.vehicle_t_us = 0
-        self._vehicle_t_rx_s = 0.0
+        self._vehicle_t_rx_s = 0.0  # monotonic arrival of the newest stamp (0: no stamped message yet)
+        self._last_rx_s = 0.0  # monotonic arrival of the vehicle's last message
+        self._hb_vehicle_us: int | None = None  # vehicle time when the last heartbeat came (None: unknown)
+        self.awake: AwakeClock | None = None
+        """The session's awake clock (monotonic minus its own pauses), ticked by the watchdog task once open."""
         self.cache: dict[str, Sample] = {}
         self.statustext: deque[tuple[int, int, str]] = deque(maxlen=200)
+        self.vehicle_events: deque[VehicleEvent] = deque(maxlen=200)
+        """PX4 EVENT messages as they came (flightsvc.px4_events), newest last."""
+        self.intended_custom_mode: int | None = None
+        """CURRENT_MODE's intended mode (PX4: the mode asked for, when the vehicle could not enter it)."""
         # lockstep
         self._pending_marker: int | None = None
         self._last_granted: int = -1
@@ -292,6 +319,8 @@ class VehicleSession:
         from flightsvc.link import MavCodec
 
         self._loop = asyncio.get_running_loop()
+        self.awake = AwakeClock(time.monotonic(), period_s=WATCHDOG_PERIOD_S)
+        self._tasks.append(asyncio.create_task(self._heartbeat_task(), name="gcs-heartbeat"))
         if isinstance(self._url, Link):
             self.link = self._url
             self.link.set_receiver(self._on_message, self._run_late_taps)
@@ -309,7 +338,6 @@ class VehicleSession:
             await self.link.close()
             raise ConnectionTimeout(f"no vehicle answered on {where} within {self.connect_timeout_s:.0f} s "
                                     "(no MAVLink heartbeat)") from None
-        self._tasks.append(asyncio.create_task(self._heartbeat_task(), name="gcs-heartbeat"))
         if self.clock == "lockstep" and self._pending_marker is None:
             # we may have missed the end-of-frame marker the vehicle waits on: ask for the time
             self.send(mavlink.MAVLink_command_long_message(
@@ -470,11 +498,13 @@ class VehicleSession:
             # see set_priority), with the stamp from the unpacked values
             if msg._src != self.target_system:
                 return
-            now = _monotonic()
+            now = self._last_rx_s = _monotonic()
             t_us = msg.stamp_us()
             if t_us is not None and t_us >= self.vehicle_t_us:
                 self.vehicle_t_us = t_us
                 self._vehicle_t_rx_s = now
+                if self._hb_vehicle_us is None:  # first stamp after a heartbeat that came before any
+                    self._hb_vehicle_us = t_us
             self._publish(msg, msg._lean.name, t_us, now)
             return
         name = msg.get_type()
@@ -491,15 +521,18 @@ class VehicleSession:
             self.vehicle_type = msg.type
         elif src != self.target_system:
             return
-        now = time.monotonic()
+        now = self._last_rx_s = time.monotonic()
         t_us = _message_time_us(msg)  # SYSTEM_TIME: its time_boot_ms (the field looked at first)
         if t_us is not None and t_us >= self.vehicle_t_us:
             self.vehicle_t_us = t_us
             self._vehicle_t_rx_s = now
+            if self._hb_vehicle_us is None:  # first stamp after a heartbeat that came before any
+                self._hb_vehicle_us = t_us
         if name == "HEARTBEAT":
             if msg.get_srcComponent() != self.target_component:
                 return
             self.last_heartbeat_s = now
+            self._hb_vehicle_us = self.vehicle_t_us if self._vehicle_t_rx_s > 0 else None
             self.heartbeat_lost = False
             self.heartbeats += 1
             self.armed = bool(msg.base_mode & mavlink.MAV_MODE_FLAG_SAFETY_ARMED)
@@ -513,6 +546,10 @@ class VehicleSession:
             self.statustext.append((self.vehicle_t_us, int(msg.severity), str(msg.text)))
         elif name == "PARAM_VALUE":
             self._params[str(msg.param_id)] = (float(msg.param_value), int(msg.param_type))
+        elif name == "EVENT":
+            self.vehicle_events.append(decode_event(msg))
+        elif name == "CURRENT_MODE":
+            self.intended_custom_mode = int(msg.intended_custom_mode)
         self._publish(msg, name, t_us, now)
 
     def _publish(self, msg: MAVLinkMessage, name: str, t_us: int | None, now: float) -> None:
@@ -591,15 +628,33 @@ class VehicleSession:
             self._grant(self._pending_marker)
         return fut
 
+    def awake_now(self) -> float:
+        """The session's awake time (s): ``time.monotonic()`` less the pauses this process noticed."""
+        now = time.monotonic()
+        return self.awake.awake(now) if self.awake is not None else now
+
+    async def wait_awake(self, aws: set[asyncio.Future[Any]], timeout_s: float) -> set[asyncio.Future[Any]]:
+        """``asyncio.wait(aws, FIRST_COMPLETED)`` whose timeout runs on awake time (:meth:`awake_now`);
+        returns the done set (empty on timeout; nothing is cancelled)."""
+        start = self.awake_now()
+        remaining = timeout_s
+        while True:
+            done, _ = await asyncio.wait(aws, timeout=max(remaining, 0.0), return_when=asyncio.FIRST_COMPLETED)
+            if done:
+                return done
+            remaining = timeout_s - (self.awake_now() - start)
+            if remaining <= 1e-3:
+                return done
+
     async def wait_for(self, check: Callable[[MAVLinkMessage | None], bool], timeout_s: float,
                        what: str = "condition", *, grant: bool = True) -> Any:
         """Wait until ``check`` holds (checked on each message); raises FlightError after ``timeout_s``
-        of wall time, HeartbeatLost if the vehicle goes silent."""
+        of awake time (this process's own pauses do not count), HeartbeatLost if the vehicle goes silent."""
         fut = self.condition(check, grant=grant)
         try:
-            return await asyncio.wait_for(asyncio.shield(fut), timeout_s)
-        except TimeoutError:
-            raise FlightError(f"timed out after {timeout_s:.1f} s waiting for {what}") from None
+            if not await self.wait_awake({fut}, timeout_s):
+                raise FlightError(f"timed out after {timeout_s:.1f} s waiting for {what}")
+            return fut.result()
         finally:
             if not fut.done():
                 fut.cancel()
@@ -662,20 +717,40 @@ class VehicleSession:
         return self.custom_mode is not None and _same_mode(self.custom_mode, main_mode, sub_mode)
 
     async def _heartbeat_task(self) -> None:
+        """Tick the awake clock, send the GCS heartbeat (2 Hz) and judge the vehicle's (flightsvc.liveness)."""
         hb = mavlink.MAVLink_heartbeat_message(mavlink.MAV_TYPE_GCS, mavlink.MAV_AUTOPILOT_INVALID, 0, 0,
                                                mavlink.MAV_STATE_ACTIVE, 3)
+        assert self.awake is not None
+        n = 0
         while True:
-            self.send(hb)
-            await asyncio.sleep(0.5)
-            now = time.monotonic()
-            if self.last_heartbeat_s is not None and not self.heartbeat_lost and \
-                    now - self.last_heartbeat_s > self.heartbeat_timeout_s:
+            if self.target_system is not None and n % 2 == 0:
+                self.send(hb)
+            n += 1
+            await asyncio.sleep(WATCHDOG_PERIOD_S)
+            self.awake.tick(time.monotonic())
+            if self.heartbeat_lost or not self._silent():
+                continue
+            if self.link is not None:
+                self.link.read_pending()  # heartbeats may still wait in the socket after a pause
+            if self._silent():
                 self.heartbeat_lost = True
-                err = HeartbeatLost(f"vehicle heartbeat lost (none for {self.heartbeat_timeout_s:.1f} s)")
+                aw = self.awake
+                last = aw.awake_at(self.last_heartbeat_s or 0.0)
+                err = HeartbeatLost(f"vehicle heartbeat lost (none for {aw.awake(time.monotonic()) - last:.1f} s "
+                                    f"of running time; timeout {self.heartbeat_timeout_s:.1f} s)")
                 for c in self._conditions:
                     if not c.future.done():
                         c.future.set_exception(err)
                 self._conditions = []
+
+    def _silent(self) -> bool:
+        """:func:`flightsvc.liveness.heartbeat_lost` on this session's evidence, now."""
+        aw = self.awake
+        if aw is None or self.last_heartbeat_s is None:
+            return False
+        return heartbeat_lost(self.heartbeat_timeout_s, aw.awake(time.monotonic()), aw.awake_at(self.last_heartbeat_s),
+                              aw.awake_at(self._last_rx_s), self._hb_vehicle_us,
+                              self.vehicle_t_us if self._vehicle_t_rx_s > 0 else None)
 
     def abort(self, err: BaseException) -> None:
         """Fail every pending wait with ``err`` (e.g. the companion simulator died)."""
@@ -720,10 +795,10 @@ class VehicleSession:
         params = tuple(params)
         for attempt in range(retries):
             fut = self.start_command(command, params, confirmation=attempt)
-            try:
-                ack = await asyncio.wait_for(fut, timeout_s)
-            except TimeoutError:
+            if not await self.wait_awake({fut}, timeout_s):
+                fut.cancel()
                 continue
+            ack = fut.result()
             if check and ack.result != ACCEPTED:
                 raise CommandDenied(command, ack.result)
             return int(ack.result)
@@ -770,8 +845,7 @@ class VehicleSession:
             fut = self.start_set_mode(main_mode, sub_mode)
             hb = self.condition(lambda m: self.in_mode(main_mode, sub_mode))
             try:
-                done, _ = await asyncio.wait({fut, hb}, timeout=timeout_s,
-                                             return_when=asyncio.FIRST_COMPLETED)
+                done = await self.wait_awake({fut, hb}, timeout_s)
             finally:
                 hb.cancel()
             if hb in done or (fut in done and fut.result().result == ACCEPTED):
@@ -788,9 +862,14 @@ class VehicleSession:
     async def set_message_interval(self, msg_id: int, interval_us: int) -> None:
         await self.command(mavlink.MAV_CMD_SET_MESSAGE_INTERVAL, (msg_id, interval_us))
 
-    async def takeoff(self, alt_m: float, *, tolerance_m: float = 0.1, timeout_s: float = 30.0) -> None:
-        """Arm and take off to ``alt_m`` above the current ground position, wait until there (within
-        ``tolerance_m``) and the vehicle holds (AUTO_LOITER)."""
+    async def takeoff(self, alt_m: float, *, tolerance_m: float = 0.1, timeout_s: float = 30.0,
+                      settle_tolerance_m: float = 0.5, settle_after_s: float = 5.0) -> None:
+        """Arm and take off to ``alt_m`` above the current ground position; done when there (within
+        ``tolerance_m``, below 0.2 m/s) and out of AUTO_TAKEOFF -- or, once the vehicle has finished its own
+        takeoff (AUTO_TAKEOFF, then AUTO_LOITER), when it has held for ``settle_after_s`` of vehicle time
+        and is within ``settle_tolerance_m``.  The second rule is for a vehicle whose altitude hold wanders
+        more than ``tolerance_m`` (PX4 SIH on a VM that freezes: its height estimate resets in flight and
+        the hold bobs by +-0.5 m, so the tight rule may never hold at one instant)."""
         if not math.isfinite(alt_m) or alt_m <= 0:
             from flightsvc.errors import ConfigError
 
@@ -803,16 +882,8 @@ class VehicleSession:
             await self.arm()
         nan = float("nan")
         await self.command(mavlink.MAV_CMD_NAV_TAKEOFF, (nan, 0, 0, nan, nan, nan, nan), timeout_s=1.0)
-        target_z = z0 - alt_m
-
-        def there(m: MAVLinkMessage | None) -> bool:
-            p = self.position()
-            if p is None:
-                return False
-            return abs(float(p.pos_ned_m[2]) - target_z) < tolerance_m and \
-                float(np.linalg.norm(p.vel_ned_m_s)) < 0.2 and not self.in_mode(PX4_MAIN_AUTO, PX4_AUTO_TAKEOFF)
-
-        await self.wait_for(there, timeout_s, what=f"takeoff to {alt_m:.2f} m")
+        done = TakeoffDone(self, z0 - alt_m, tolerance_m, settle_tolerance_m, settle_after_s)
+        await self.wait_for(done, timeout_s, what=f"takeoff to {alt_m:.2f} m")
 
     async def land(self, *, timeout_s: float = 60.0, wait_disarm: bool = True) -> None:
         """Land (AUTO_LAND) and wait until on the ground (EXTENDED_SYS_STATE landed_state, or disarmed) and,
@@ -888,10 +959,50 @@ class VehicleSession:
             return got
         raise ParamError(f"parameter {name}: no PARAM_VALUE echo after {retries} attempts")
 
-    def _last_text(self) -> str:
-        if not self.statustext:
-            return ""
-        return f" ({self.statustext[-1][2]})"
+    def _last_text(self, window_s: float = 3.0) -> str:
+        """What the vehicle said about a refusal just now: its last STATUSTEXT, the warning-or-worse PX4
+        events of the last ``window_s`` of vehicle time, and the mode it meant to be in (CURRENT_MODE) when
+        that differs from the one it is in."""
+        parts: list[str] = []
+        if self.statustext:
+            parts.append(self.statustext[-1][2].strip())
+        since = self.vehicle_t_us - int(window_s * 1e6)
+        parts += [e.text for e in self.vehicle_events if e.severe and e.t_us >= since][-3:]
+        im = self.intended_custom_mode
+        if im is not None and self.custom_mode is not None and im != self.custom_mode:
+            parts.append(f"vehicle in {px4_mode_name(self.custom_mode)}, intended {px4_mode_name(im)}")
+        return f" ({'; '.join(parts)})" if parts else ""
+
+
+class TakeoffDone:
+    """The takeoff's end, checked on each message (see :meth:`VehicleSession.takeoff`)."""
+
+    def __init__(self, vehicle: VehicleSession, target_z_m: float, tolerance_m: float, settle_tolerance_m: float,
+                 settle_after_s: float) -> None:
+        self.v = vehicle
+        self.target_z_m = target_z_m
+        self.tolerance_m = tolerance_m
+        self.settle_tolerance_m = settle_tolerance_m
+        self.settle_after_us = settle_after_s * 1e6
+        self.seen_takeoff = False
+        self.loiter_since_us: int | None = None
+
+    def __call__(self, m: MAVLinkMessage | None) -> bool:
+        v = self.v
+        p = v.position()
+        if p is None:
+            return False
+        in_takeoff = v.in_mode(PX4_MAIN_AUTO, PX4_AUTO_TAKEOFF)
+        dz = abs(float(p.pos_ned_m[2]) - self.target_z_m)
+        if dz < self.tolerance_m and float(np.linalg.norm(p.vel_ned_m_s)) < 0.2 and not in_takeoff:
+            return True
+        self.seen_takeoff = self.seen_takeoff or in_takeoff
+        if not (self.seen_takeoff and v.in_mode(PX4_MAIN_AUTO, PX4_AUTO_LOITER)):
+            self.loiter_since_us = None
+            return False
+        if self.loiter_since_us is None:
+            self.loiter_since_us = v.vehicle_t_us
+        return v.vehicle_t_us - self.loiter_since_us >= self.settle_after_us and dz < self.settle_tolerance_m
 
 
 def _result(result: int | None) -> str:

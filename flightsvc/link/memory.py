@@ -80,18 +80,25 @@ class MemoryLink(Link):
             self._loop.call_soon(self._pump)
 
     def _pump(self) -> None:
-        """Handle up to ``batch`` queued datagrams, including those the handling itself makes the peer send."""
+        """The event loop's callback: up to ``batch`` datagrams (the next frames among them)."""
         self._scheduled = False
+        self._handle(self.batch)
+
+    def _handle(self, limit: int) -> int:
+        """Handle up to ``limit`` queued datagrams, including those the handling itself makes the peer send;
+        the rest is left to the event loop."""
         inbox = self._inbox
         if self.closed:
             inbox.clear()
-            return
+            return 0
+        if self._delivering:  # called from inside a delivery: the running one goes on with the queue
+            return 0
         self._delivering = True
+        n = 0
         try:
-            n = self.batch
             handle = self._decode_deliver
-            while inbox and n:
-                n -= 1
+            while inbox and n < limit:
+                n += 1
                 self.rx_datagrams += 1
                 handle(inbox.popleft())
         finally:
@@ -99,6 +106,11 @@ class MemoryLink(Link):
             if inbox and not self.closed and not self._scheduled and self._loop is not None:
                 self._scheduled = True
                 self._loop.call_soon(self._pump)
+        return n
+
+    def read_pending(self) -> int:
+        """Deliver now what the peer has already sent (not what it sends meanwhile: time may be running)."""
+        return self._handle(len(self._inbox))
 
     def _on_presence(self) -> None:
         if self.closed or self._loop is None:
