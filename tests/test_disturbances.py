@@ -12,7 +12,7 @@ from firmware_profiles import load_profile
 from firmware_profiles.frames import GRAVITY_M_S2
 from firmware_profiles.schema import Drag
 from simplant.physics.disturbances import (
-    DISTURBANCES,
+    DISTURBANCE_REGISTRY,
     CbfDisturbance,
     Disturbance,
     DisturbanceError,
@@ -39,7 +39,7 @@ def collect(d: Disturbance, t_end_s: float, frame: int = 10):
 
 
 # ------------------------------------------------------------------------------------------------- contract
-@pytest.mark.parametrize("name", sorted(DISTURBANCES))
+@pytest.mark.parametrize("name", DISTURBANCE_REGISTRY.names(include_hidden=True))
 def test_every_registered_disturbance_honours_the_contract(name):
     d = make_disturbance(name, mass_kg=1.0)
     assert isinstance(d, Disturbance)
@@ -182,11 +182,11 @@ def test_cbf_in_plant_produces_the_papers_accelerations():
 def test_registry_errors_are_clear():
     with pytest.raises(DisturbanceError, match=r"unknown disturbance 'gale'.*paper_wind"):
         make_disturbance("gale")
-    with pytest.raises(DisturbanceError, match=r"paper_wind: unknown parameter.*speed.*mean_m_s"):
+    with pytest.raises(DisturbanceError, match=r"paper_wind'?: unknown key 'speed'.*mean_m_s"):
         make_disturbance("paper_wind:speed=3")
-    with pytest.raises(DisturbanceError, match="seed='x': expected int"):
+    with pytest.raises(DisturbanceError, match="seed='x' is not an integer"):
         make_disturbance("paper_wind:seed=x")
-    with pytest.raises(DisturbanceError, match="expected key=value"):
+    with pytest.raises(DisturbanceError, match="is not key=value"):
         make_disturbance("paper_wind:seed")
     with pytest.raises(DisturbanceError, match="needs the plant's mass_kg"):
         make_disturbance("cbf")

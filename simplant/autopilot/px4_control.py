@@ -3,7 +3,7 @@
 Written after PX4's own libraries (``mc_pos_control/PositionControl``, ``ControlMath``,
 ``mc_att_control/AttitudeControl``, ``lib/rate_control``, ``control_allocator`` with
 ``ControlAllocationSequentialDesaturation``), on float64 arrays so that each piece is unit-testable from
-Python and callable from the compiled frame loop of :mod:`simplant.core`.
+Python and callable from the compiled frame loop of :mod:`simplant.core.kernels`.
 
 Frames and signs as PX4: world NED, body FRD; the thrust setpoint ``thr_sp`` is a normalized vector in NED
 (hover is about ``(0, 0, -MPC_THR_HOVER)``: up is negative z); torques are normalized (1.0 = the
@@ -12,13 +12,13 @@ allocation's full authority), collective thrust is normalized in [0, 1].
 Kernel state that PX4 keeps in member variables (integrators, saturation flags) is passed in as arrays
 and updated in place, so the caller owns it.
 
-Parameter packing (float64 arrays, built by :func:`pack_position_params` etc. in :mod:`simplant.core`):
+Parameter packing (float64 arrays, filled from PX4's parameters by :mod:`simplant.core.px4_params`):
 
-* position controller ``pc``: indices ``PC_*`` below;
-* attitude controller ``ac``: ``[roll_p, pitch_p, yaw_p, yaw_weight, rollrate_max, pitchrate_max,
-  yawrate_max]`` (rad/s);
-* rate controller ``rc`` (3, 6): per axis ``[P, I, D, FF, int_lim, k]`` with PX4's ``MC_*RATE_K`` already
-  multiplied into P, I and D.
+* position controller ``pc``: :data:`PC_LAYOUT` (indices ``PC_*``);
+* attitude controller ``ac``: :data:`AC_LAYOUT` (``[roll_p, pitch_p, yaw_p, yaw_weight, rollrate_max,
+  pitchrate_max, yawrate_max]``, rad/s);
+* rate controller ``rc`` (3, 6): per axis :data:`RC_LAYOUT` (``[P, I, D, FF, int_lim, k]`` with PX4's
+  ``MC_*RATE_K`` already multiplied into P, I and D).
 """
 
 from __future__ import annotations
@@ -29,9 +29,12 @@ import numpy as np
 from numba import njit
 
 from firmware_profiles.frames import GRAVITY_M_S2, dcm_to_quat, quat_mul, quat_to_dcm
+from simplant.layout import Field, Layout
 
 __all__ = [
+    "AC_LAYOUT",
     "PC_HOVER",
+    "PC_LAYOUT",
     "PC_N",
     "PC_THR_MAX",
     "PC_THR_MIN",
@@ -48,6 +51,7 @@ __all__ = [
     "PC_Z_VEL_D",
     "PC_Z_VEL_I",
     "PC_Z_VEL_P",
+    "RC_LAYOUT",
     "allocation_mix",
     "attitude_control",
     "bodyz_to_attitude",
@@ -64,23 +68,65 @@ __all__ = [
 
 FLT_EPSILON = 1.1920929e-07
 
-PC_XY_P = 0
-PC_Z_P = 1
-PC_XY_VEL_P = 2
-PC_XY_VEL_I = 3
-PC_XY_VEL_D = 4
-PC_Z_VEL_P = 5
-PC_Z_VEL_I = 6
-PC_Z_VEL_D = 7
-PC_VEL_MAX_XY = 8
-PC_VEL_MAX_UP = 9
-PC_VEL_MAX_DN = 10
-PC_HOVER = 11
-PC_THR_MIN = 12
-PC_THR_MAX = 13
-PC_TILT = 14
-PC_XY_MARGIN = 15
-PC_N = 16
+PC_LAYOUT = Layout("position_control_params", [
+    Field("xy_p_1_s", 1, "MPC_XY_P"),
+    Field("z_p_1_s", 1, "MPC_Z_P"),
+    Field("xy_vel_p_acc", 1, "MPC_XY_VEL_P_ACC"),
+    Field("xy_vel_i_acc", 1, "MPC_XY_VEL_I_ACC"),
+    Field("xy_vel_d_acc", 1, "MPC_XY_VEL_D_ACC"),
+    Field("z_vel_p_acc", 1, "MPC_Z_VEL_P_ACC"),
+    Field("z_vel_i_acc", 1, "MPC_Z_VEL_I_ACC"),
+    Field("z_vel_d_acc", 1, "MPC_Z_VEL_D_ACC"),
+    Field("vel_max_xy_m_s", 1, "MPC_XY_VEL_MAX"),
+    Field("vel_max_up_m_s", 1, "MPC_Z_VEL_MAX_UP"),
+    Field("vel_max_dn_m_s", 1, "MPC_Z_VEL_MAX_DN"),
+    Field("thr_hover_norm", 1, "MPC_THR_HOVER"),
+    Field("thr_min_norm", 1, "MPC_THR_MIN"),
+    Field("thr_max_norm", 1, "MPC_THR_MAX"),
+    Field("tilt_max_rad", 1, "MPC_TILTMAX_AIR in rad"),
+    Field("thr_xy_margin_norm", 1, "MPC_THR_XY_MARG"),
+])
+"""The position controller's parameter vector ``pc`` (PX4 parameter in each field's doc)."""
+PC_XY_P = PC_LAYOUT.offset("xy_p_1_s")
+PC_Z_P = PC_LAYOUT.offset("z_p_1_s")
+PC_XY_VEL_P = PC_LAYOUT.offset("xy_vel_p_acc")
+PC_XY_VEL_I = PC_LAYOUT.offset("xy_vel_i_acc")
+PC_XY_VEL_D = PC_LAYOUT.offset("xy_vel_d_acc")
+PC_Z_VEL_P = PC_LAYOUT.offset("z_vel_p_acc")
+PC_Z_VEL_I = PC_LAYOUT.offset("z_vel_i_acc")
+PC_Z_VEL_D = PC_LAYOUT.offset("z_vel_d_acc")
+PC_VEL_MAX_XY = PC_LAYOUT.offset("vel_max_xy_m_s")
+PC_VEL_MAX_UP = PC_LAYOUT.offset("vel_max_up_m_s")
+PC_VEL_MAX_DN = PC_LAYOUT.offset("vel_max_dn_m_s")
+PC_HOVER = PC_LAYOUT.offset("thr_hover_norm")
+PC_THR_MIN = PC_LAYOUT.offset("thr_min_norm")
+PC_THR_MAX = PC_LAYOUT.offset("thr_max_norm")
+PC_TILT = PC_LAYOUT.offset("tilt_max_rad")
+PC_XY_MARGIN = PC_LAYOUT.offset("thr_xy_margin_norm")
+PC_N = PC_LAYOUT.size()
+
+AC_LAYOUT = Layout("attitude_control_params", [
+    Field("roll_p_1_s", 1, "MC_ROLL_P"), Field("pitch_p_1_s", 1, "MC_PITCH_P"), Field("yaw_p_1_s", 1, "MC_YAW_P"),
+    Field("yaw_weight", 1, "MC_YAW_WEIGHT"), Field("rollrate_max_rad_s", 1, "MC_ROLLRATE_MAX in rad/s"),
+    Field("pitchrate_max_rad_s", 1, "MC_PITCHRATE_MAX in rad/s"), Field("yawrate_max_rad_s", 1, "MC_YAWRATE_MAX in rad/s"),
+])
+"""The attitude controller's parameter vector ``ac``."""
+AC_P = AC_LAYOUT.offset("roll_p_1_s")  # 3: roll, pitch, yaw
+AC_YAW_WEIGHT = AC_LAYOUT.offset("yaw_weight")
+AC_RATE_MAX = AC_LAYOUT.offset("rollrate_max_rad_s")  # 3: roll, pitch, yaw
+AC_N = AC_LAYOUT.size()
+RC_LAYOUT = Layout("rate_control_axis_params", [
+    Field("p", 1, "K * MC_*RATE_P"), Field("i", 1, "K * MC_*RATE_I"), Field("d", 1, "K * MC_*RATE_D"),
+    Field("ff", 1, "MC_*RATE_FF"), Field("int_lim", 1, "MC_*_INT_LIM"), Field("k", 1, "MC_*RATE_K"),
+])
+"""One row (axis) of the rate controller's parameter matrix ``rc`` (3, RC_N)."""
+RC_P = RC_LAYOUT.offset("p")
+RC_I = RC_LAYOUT.offset("i")
+RC_D = RC_LAYOUT.offset("d")
+RC_FF = RC_LAYOUT.offset("ff")
+RC_INT_LIM = RC_LAYOUT.offset("int_lim")
+RC_K = RC_LAYOUT.offset("k")
+RC_N = RC_LAYOUT.size()
 
 
 # --------------------------------------------------------------------------------------------- ControlMath
@@ -323,8 +369,8 @@ def attitude_control(q_frd2ned: np.ndarray, q_sp_frd2ned: np.ndarray, yawspeed_f
     compensated by the weight as PX4's ``setProportionalGain``; ``yawspeed_ff_rad_s`` (world z, NaN = none)
     is fed forward; each axis is limited to ``MC_*RATE_MAX``.
     """
-    yaw_w = min(max(ac[3], 0.0), 1.0)
-    kp = np.array([ac[0], ac[1], ac[2]])
+    yaw_w = min(max(ac[AC_YAW_WEIGHT], 0.0), 1.0)
+    kp = np.array([ac[AC_P], ac[AC_P + 1], ac[AC_P + 2]])
     if yaw_w > 1e-4:
         kp[2] = kp[2] / yaw_w
     q = q_frd2ned
@@ -357,7 +403,7 @@ def attitude_control(q_frd2ned: np.ndarray, q_sp_frd2ned: np.ndarray, yawspeed_f
         for i in range(3):
             rates[i] += R[2, i] * yawspeed_ff_rad_s
     for i in range(3):
-        lim = ac[4 + i]
+        lim = ac[AC_RATE_MAX + i]
         rates[i] = min(max(rates[i], -lim), lim)
     return rates
 
@@ -384,7 +430,7 @@ def rate_control(
     (less integration for large errors, zero at 400 deg/s) and is clamped to ``MC_*_INT_LIM``."""
     for i in range(3):
         e = rates_sp_frd_rad_s[i] - rates_frd_rad_s[i]
-        out_torque[i] = rc[i, 0] * e + rate_int[i] - rc[i, 2] * ang_accel_frd_rad_s2[i] + rc[i, 3] * rates_sp_frd_rad_s[i]
+        out_torque[i] = rc[i, RC_P] * e + rate_int[i] - rc[i, RC_D] * ang_accel_frd_rad_s2[i] + rc[i, RC_FF] * rates_sp_frd_rad_s[i]
         if not landed:
             if sat_pos[i]:
                 e = min(e, 0.0)
@@ -392,9 +438,9 @@ def rate_control(
                 e = max(e, 0.0)
             f = e / math.radians(400.0)
             f = max(0.0, 1.0 - f * f)
-            ri = rate_int[i] + f * rc[i, 1] * e * dt_s
+            ri = rate_int[i] + f * rc[i, RC_I] * e * dt_s
             if math.isfinite(ri):
-                rate_int[i] = min(max(ri, -rc[i, 4]), rc[i, 4])
+                rate_int[i] = min(max(ri, -rc[i, RC_INT_LIM]), rc[i, RC_INT_LIM])
 
 
 # ------------------------------------------------------------------------------------------- allocation
