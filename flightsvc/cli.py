@@ -30,7 +30,7 @@ from collections.abc import Callable, Coroutine, Sequence
 from pathlib import Path
 from typing import Any
 
-from flightsvc.errors import ConfigError, FlightServiceError, HeartbeatLost
+from flightsvc.errors import ConfigError, FlightServiceError
 
 EXIT_FLIGHT_INCOMPLETE = 1
 EXIT_USAGE = 2
@@ -98,6 +98,11 @@ def _validate_fly(args: argparse.Namespace) -> Any:
             raise ConfigError(str(e)) from None
     if args.connect:
         parse_url(args.connect)
+    if args.link == "memory":
+        if args.connect:
+            raise ConfigError("--link memory flies simplant in this process: not with --connect")
+        if args.clock != "lockstep":
+            raise ConfigError(f"--link memory runs the lockstep clock only, not --clock {args.clock}")
     if args.duration is not None and not args.duration > 0:
         raise ConfigError(f"--duration must be positive, got {args.duration}")
     if args.heartbeat_timeout is not None and not (math.isfinite(args.heartbeat_timeout) and args.heartbeat_timeout > 0):
@@ -107,51 +112,6 @@ def _validate_fly(args: argparse.Namespace) -> Any:
         if not d.exists():
             raise ConfigError(f"log directory does not exist: {d}")
     return profile
-
-
-async def fly_once(*, profile: str, controller: str, trajectory: str, log: str | os.PathLike[str],
-                   duration_s: float | None = None, wind: str | None = None, seed: int = 0,
-                   clock: str = "lockstep", connect: str | None = None, altitude_m: float = 1.0,
-                   rate_hz: float | None = None, estimator: str = "vehicle", connect_timeout_s: float = 60.0,
-                   land: bool = True, metadata: dict[str, Any] | None = None, disturbance: str | None = None,
-                   calibration: str | os.PathLike[str] | None = None,
-                   heartbeat_timeout_s: float | None = None, safety: str | None = None) -> Any:
-    """One full mission (takeoff, follow, hold, land) into ``log``; returns the FollowResult.  If the
-    takeoff or the trajectory fails while the vehicle still answers, it is landed before the error is
-    raised (a vehicle is never left hovering by an aborted mission)."""
-    from flightsvc.api import FlightService
-
-    cal = None
-    if calibration is not None:
-        from flightsvc.calibration import Calibration, CalibrationError
-
-        try:
-            cal = Calibration.load(calibration)
-        except CalibrationError as e:
-            raise ConfigError(str(e)) from None
-    md = {"trajectory": trajectory, "controller": controller, "disturbance": wind or disturbance or "none",
-          "seed": seed, "calibration": str(calibration) if calibration else "profile curve", **(metadata or {})}
-    if connect:
-        svc = FlightService.connect(connect, profile, clock=clock, log=log, metadata=md,
-                                    connect_timeout_s=connect_timeout_s, calibration=cal,
-                                    heartbeat_timeout_s=heartbeat_timeout_s)
-    else:
-        svc = FlightService.simulate(profile, clock=clock, wind=wind, seed=seed, log=log, metadata=md,
-                                     connect_timeout_s=connect_timeout_s, disturbance=disturbance,
-                                     calibration=cal, heartbeat_timeout_s=heartbeat_timeout_s)
-    async with svc:
-        try:
-            await svc.takeoff(altitude_m)
-            result = await svc.follow(trajectory, controller, duration_s=duration_s, rate_hz=rate_hz,
-                                      estimator=estimator, safety=safety)
-        except FlightServiceError as e:
-            if land and not isinstance(e, HeartbeatLost) and svc.vehicle is not None and svc.vehicle.armed:
-                with contextlib.suppress(FlightServiceError):
-                    await svc.land()
-            raise
-        if land and result.reason != "heartbeat_lost":
-            await svc.land()
-    return result
 
 
 def _summary(metrics: dict[str, Any], result: Any) -> str:
@@ -179,12 +139,15 @@ def cmd_fly(args: argparse.Namespace) -> int:
         os.close(fd)
         log = tmp
     try:
+        from flightsvc.api import fly_once
+
         result = run_async(lambda: fly_once(
             profile=args.profile, controller=args.controller, trajectory=args.trajectory, log=log,
             duration_s=args.duration, wind=args.wind, seed=args.seed, clock=args.clock, connect=args.connect,
             altitude_m=args.altitude, rate_hz=args.rate, estimator=args.estimator,
             connect_timeout_s=args.timeout or (15.0 if args.connect else 60.0), disturbance=args.disturbance,
-            calibration=args.calibration, heartbeat_timeout_s=args.heartbeat_timeout, safety=args.safety))
+            calibration=args.calibration, heartbeat_timeout_s=args.heartbeat_timeout, safety=args.safety,
+            link=args.link))
         from flightsvc.analysis import analyze
 
         try:
@@ -258,6 +221,9 @@ def build_parser() -> argparse.ArgumentParser:
     f.add_argument("--seed", type=int, default=0, help="simplant seed (companion only)")
     f.add_argument("--clock", choices=["lockstep", "realtime"], default=None,
                    help="lockstep (default with the companion) or realtime (default with --connect)")
+    f.add_argument("--link", choices=["udp", "memory"], default="udp",
+                   help="companion simplant: its own process over UDP (default) or in this process over an "
+                        "in-memory link (lockstep only; the same vehicle and bytes)")
     f.add_argument("--log", default=None, help="MCAP log file to write (default: a temporary file)")
     f.add_argument("--connect", default=None, help="vehicle URL, e.g. udp://:14540 (default: start simplant)")
     f.add_argument("--altitude", type=float, default=1.0, help="takeoff altitude in m (default 1.0)")
