@@ -22,8 +22,8 @@ async def main(args: argparse.Namespace) -> None:
     print(f"deadlines_due: {result.steps + result.missed_deadlines}")
     print(f"missed_deadlines: {result.missed_deadlines}")
     print(f"longest_gap_us: {result.longest_gap_us:.0f} us")
-    print(f"step_p99_us: {result.step_us_p99:.1f} us")
-    print(f"jitter_p99_us: {result.jitter_us_p99:.1f} us")
+    print(f"step_p99_us: {result.step_p99_us:.1f} us")
+    print(f"jitter_p99_us: {result.jitter_p99_us:.1f} us")
 
 
 if __name__ == "__main__":

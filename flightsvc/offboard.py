@@ -142,14 +142,14 @@ class FollowResult:
     t_end_us: int | None
     steps: int
     fallbacks: int
-    step_us_p50: float
-    step_us_p99: float
-    jitter_us_p99: float
+    step_p50_us: float
+    step_p99_us: float
+    jitter_p99_us: float
     setpoints: int
     wall_s: float = float("nan")
     """Wall (monotonic) seconds from the trajectory start to the end."""
-    tick_us_p50: float = float("nan")
-    tick_us_p99: float = float("nan")
+    tick_p50_us: float = float("nan")
+    tick_p99_us: float = float("nan")
     """Whole control tick of the active phase (state, reference, step, setpoint, logging): the loop's own
     overhead is ``tick - step``."""
     missed_deadlines: int = 0

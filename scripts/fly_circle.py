@@ -25,7 +25,7 @@ async def main(args: argparse.Namespace) -> int:
         result = await svc.follow(f"circle:radius_m={args.radius},period_s=8,laps={args.laps}",
                                   controller=args.controller)
         print(f"follow: {result.reason} ({result.text}); {result.steps} steps, step p99 "
-              f"{result.step_us_p99:.0f} us")
+              f"{result.step_p99_us:.0f} us")
         await svc.land()
         print("landed")
     return 0 if result.completed else 1
