@@ -39,8 +39,22 @@ import numpy as np
 from numba import njit
 
 from firmware_profiles.frames import quat_to_euler, rotate_ned2frd
+from simplant.core import layouts as _L
 
 from .codec import Encoder, MessageSpec, mavlink2, spec
+
+# positions in the core's telemetry list (simplant.core.TELEMETRY), named once here
+_POS, _VEL, _Q, _RATES = _L.TEL_POS, _L.TEL_VEL, _L.TEL_Q, _L.TEL_RATES
+_RPY, _VEL_FRD, _ACC, _GYRO = _L.TEL_RPY, _L.TEL_VEL_FRD, _L.TEL_ACC, _L.TEL_GYRO
+_PX, _PY, _PZ = _POS, _POS + 1, _POS + 2
+_VX, _VY, _VZ = _VEL, _VEL + 1, _VEL + 2
+_QW, _QX, _QY, _QZ = _Q, _Q + 1, _Q + 2, _Q + 3
+_WX, _WY, _WZ = _RATES, _RATES + 1, _RATES + 2
+_ROLL, _PITCH, _YAW = _RPY, _RPY + 1, _RPY + 2
+_MAG = _L.TEL_MAG
+_UX, _UY, _UZ = _VEL_FRD, _VEL_FRD + 1, _VEL_FRD + 2
+_AX, _AY, _AZ = _ACC, _ACC + 1, _ACC + 2
+_GX, _GY, _GZ = _GYRO, _GYRO + 1, _GYRO + 2
 
 M = mavlink2
 
@@ -303,12 +317,11 @@ class Streams:
         """(pos, vel, q, rates) of the core's estimate as Python lists (fast element access)."""
         if self._est is None:
             e = self._flat()
-            self._est = (e[0:3], e[3:6], e[6:10], e[10:13])
+            self._est = (e[_POS:_POS + 3], e[_VEL:_VEL + 3], e[_Q:_Q + 4], e[_RATES:_RATES + 3])
         return self._est
 
     def _flat(self) -> list:
-        """The frame's telemetry values as one flat list (layout of ``simplant.core.TEL_N``: estimate pos,
-        vel, q, rates, then roll/pitch/yaw, mag_frd, vel_frd, IMU accel, gyro), cached per frame."""
+        """The frame's telemetry values as one flat list (``simplant.core.TELEMETRY``), cached per frame."""
         e = self._tel
         if e is None:
             fast = self._telemetry_flat
@@ -326,7 +339,7 @@ class Streams:
         return p.tolist() + v.tolist() + q.tolist() + w.tolist() + d.tolist() + acc.tolist() + gyro.tolist()
 
     def _rpy(self) -> list:
-        return self._flat()[13:16]
+        return self._flat()[_RPY:_RPY + 3]
 
     def _truth(self) -> list:
         """The exact [pos_ned_m (3), vel_ned_m_s (3), q_frd2ned (4), rates_frd_rad_s (3)] now."""
@@ -356,33 +369,35 @@ class Streams:
         e = self._tel
         if e is None:
             e = self._flat()
-        return (t_us // 1000, e[13], e[14], e[15], e[10], e[11], e[12])
+        return (t_us // 1000, e[_ROLL], e[_PITCH], e[_YAW], e[_WX], e[_WY], e[_WZ])
 
     def _v_attitude_quaternion(self, t_us: int) -> tuple:
         e = self._tel
         if e is None:
             e = self._flat()
-        return (t_us // 1000, e[6], e[7], e[8], e[9], e[10], e[11], e[12], 0.0, 0.0, 0.0, 0.0)
+        return (t_us // 1000, e[_QW], e[_QX], e[_QY], e[_QZ], e[_WX], e[_WY], e[_WZ], 0.0, 0.0, 0.0, 0.0)
 
     def _v_highres_imu(self, t_us: int) -> tuple:
         e = self._tel
         if e is None:
             e = self._flat()
-        alt = HOME_ALT_AMSL_M - e[2]
+        alt = HOME_ALT_AMSL_M - e[_PZ]
         p_hpa = 1013.25 * (1.0 - 2.25577e-5 * alt) ** 5.25588
-        return (t_us, e[22], e[23], e[24], e[25], e[26], e[27], e[16], e[17], e[18], p_hpa, 0.0, alt, 25.0, 0x1BFF, 0)
+        return (t_us, e[_AX], e[_AY], e[_AZ], e[_GX], e[_GY], e[_GZ], e[_MAG], e[_MAG + 1], e[_MAG + 2], p_hpa, 0.0,
+                alt, 25.0, 0x1BFF, 0)
 
     def _v_local_position_ned(self, t_us: int) -> tuple:
         e = self._tel
         if e is None:
             e = self._flat()
-        return (t_us // 1000, e[0], e[1], e[2], e[3], e[4], e[5])
+        return (t_us // 1000, e[_PX], e[_PY], e[_PZ], e[_VX], e[_VY], e[_VZ])
 
     def _v_odometry(self, t_us: int) -> tuple:
         e = self._tel
         if e is None:
             e = self._flat()
-        return (t_us, e[0], e[1], e[2], e[6], e[7], e[8], e[9], e[19], e[20], e[21], e[10], e[11], e[12],
+        return (t_us, e[_PX], e[_PY], e[_PZ], e[_QW], e[_QX], e[_QY], e[_QZ], e[_UX], e[_UY], e[_UZ], e[_WX], e[_WY],
+                e[_WZ],
                 *self._nan21, *self._nan21, M.MAV_FRAME_LOCAL_NED, M.MAV_FRAME_BODY_FRD, 0,
                 M.MAV_ESTIMATOR_TYPE_VIO, 100)
 
