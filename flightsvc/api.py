@@ -362,12 +362,12 @@ class FlightService:
     async def _open_memory(self) -> None:
         """The vehicle ``simplant serve`` would run with the companion's arguments, in this process."""
         from flightsvc.link.memory import MemoryLink
+        from simplant.cli import memory_vehicle
         from simplant.server import ServeError
-        from simplant.server.memory import MemoryVehicle
 
         args = self._companion(0).args
         try:
-            self.sim = MemoryVehicle.from_args(args[1:])  # without "serve"
+            self.sim = memory_vehicle(args[1:])  # without "serve"
         except ServeError as e:
             raise ConfigError(f"simplant: {e}") from None
         link = MemoryLink(self.sim, MavCodec())

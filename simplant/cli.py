@@ -76,6 +76,14 @@ def serve_config(argv: Sequence[str]) -> Any:
     return _serve_config(args)
 
 
+def memory_vehicle(argv: Sequence[str]) -> Any:
+    """The in-process :class:`~simplant.server.memory.MemoryVehicle` that ``simplant serve ARGV...`` would run
+    over UDP (``--clock lockstep`` required; nothing built or sent yet)."""
+    from simplant.server.memory import MemoryVehicle
+
+    return MemoryVehicle(serve_config(argv))
+
+
 def main(argv: Sequence[str] | None = None) -> int:
     args = _parser().parse_args(argv)
     if args.command == "serve":

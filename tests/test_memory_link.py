@@ -107,10 +107,10 @@ def test_memory_vehicle_enters_its_failsafe_on_offboard_loss(tmp_path: Path) -> 
 def test_memory_vehicle_obeys_the_lockstep_grant_rule() -> None:
     """Time in the in-process vehicle moves only on a grant for the frame it waits on, one frame each."""
     from flightsvc.link import MavCodec
-    from simplant.server.memory import MemoryVehicle
+    from simplant.cli import memory_vehicle
 
     got: list[bytes] = []
-    sim = MemoryVehicle.from_args(["--clock", "lockstep", "--seed", "1"])
+    sim = memory_vehicle(["--clock", "lockstep", "--seed", "1"])
     sim.start(got.append)
     codec = MavCodec(255, 190)
     core = sim.server.core

@@ -14,7 +14,7 @@ Lockstep only: a realtime clock needs a wall-clock pacer, which this call-driven
 from __future__ import annotations
 
 import collections
-from collections.abc import Callable, Sequence
+from collections.abc import Callable
 from typing import Any
 
 from .clock import LockstepFrames
@@ -81,13 +81,6 @@ class MemoryVehicle:
         self.log = _Lines()
         self._receive: Callable[[bytes, tuple[str, int]], bool] | None = None
         self._presence_frames = -1
-
-    @classmethod
-    def from_args(cls, argv: Sequence[str]) -> MemoryVehicle:
-        """The vehicle ``simplant serve ARGV...`` would run (``--clock lockstep`` required)."""
-        from simplant.cli import serve_config
-
-        return cls(serve_config(argv))
 
     def prepare(self) -> None:
         """Build the vehicle: profile, core, server; its kernels compiled (or loaded from numba's cache).
