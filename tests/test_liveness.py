@@ -8,6 +8,8 @@ import asyncio
 import socket
 import threading
 import time
+from collections.abc import Callable, Coroutine
+from typing import Any
 
 import pytest
 from hypothesis import given
@@ -120,6 +122,16 @@ class StandInVehicle(threading.Thread):
         self._sock.close()
 
 
+def run_with(vehicle: threading.Thread, main: Callable[[], Coroutine[Any, Any, None]]) -> None:
+    """Run ``main`` with the stand-in ``vehicle`` sending; stop and join it after, whatever happened."""
+    vehicle.start()
+    try:
+        asyncio.run(main())
+    finally:
+        vehicle.stop.set()  # type: ignore[attr-defined]
+        vehicle.join()
+
+
 async def _session(port: int, timeout_s: float) -> VehicleSession:
     v = VehicleSession(f"udpin://127.0.0.1:{port}", heartbeat_timeout_s=timeout_s, connect_timeout_s=5.0)
     await v.open()
@@ -140,7 +152,6 @@ def test_no_false_loss_while_the_service_is_frozen(vehicle_clock: str) -> None:
     of every queued datagram saves it."""
     port = free_udp_port()
     veh = StandInVehicle(port, stamped=vehicle_clock != "runs_pause_unnoticed")
-    veh.start()
 
     async def main() -> None:
         v = await _session(port, timeout_s=2.0)
@@ -165,11 +176,7 @@ def test_no_false_loss_while_the_service_is_frozen(vehicle_clock: str) -> None:
         finally:
             await v.close()
 
-    try:
-        asyncio.run(main())
-    finally:
-        veh.stop.set()
-        veh.join()
+    run_with(veh, main)
 
 
 def test_slow_vehicle_clock_is_not_a_loss() -> None:
@@ -178,7 +185,6 @@ def test_slow_vehicle_clock_is_not_a_loss() -> None:
     alive."""
     port = free_udp_port()
     veh = StandInVehicle(port, clock_rate=0.4)
-    veh.start()
 
     async def main() -> None:
         v = await _session(port, timeout_s=2.0)
@@ -189,11 +195,7 @@ def test_slow_vehicle_clock_is_not_a_loss() -> None:
         finally:
             await v.close()
 
-    try:
-        asyncio.run(main())
-    finally:
-        veh.stop.set()
-        veh.join()
+    run_with(veh, main)
 
 
 @pytest.mark.parametrize("how", ["silent", "heartbeats_stop"])
@@ -202,7 +204,6 @@ def test_real_loss_is_reported_within_the_timeout(how: str) -> None:
     is reported lost within the timeout plus one watchdog period (plus the VM's pauses, which do not count)."""
     port = free_udp_port()
     veh = StandInVehicle(port)
-    veh.start()
 
     async def main() -> None:
         v = await _session(port, timeout_s=1.5)
@@ -224,11 +225,7 @@ def test_real_loss_is_reported_within_the_timeout(how: str) -> None:
         finally:
             await v.close()
 
-    try:
-        asyncio.run(main())
-    finally:
-        veh.stop.set()
-        veh.join()
+    run_with(veh, main)
 
 
 def test_udp_read_pending_delivers_every_queued_datagram_in_order() -> None:
