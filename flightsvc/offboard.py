@@ -593,7 +593,7 @@ class OffboardSession:
         if not self._frame_gap_ok and not self._check_frame_gap(t_k_us):
             return
         if self._next_tick_us and t_k_us < self._next_tick_us:
-            self.vehicle._grant(t_k_us)  # a frame between control ticks (rate below the frame rate)
+            self.vehicle.grant(t_k_us)  # a frame between control ticks (rate below the frame rate)
             return
         self._next_tick_us = t_k_us + self.period_us
         period = float(t_k_us - self._last_t_us) if self._last_t_us is not None else float(self.period_us)
@@ -610,7 +610,7 @@ class OffboardSession:
             self._finish("error", f"{type(e).__name__}: {e}")
             sent = False
         if not sent:
-            self.vehicle._grant(t_k_us)
+            self.vehicle.grant(t_k_us)
         r.flush_log()
         if self.phase == "active" and self._t0_us is not None:
             # the vehicle computes the next frame now: sample the next tick's reference (a pure function of
@@ -633,7 +633,7 @@ class OffboardSession:
         self._frame_gap_ok = True
         gap = t_k_us - prev
         if gap > self.period_us:
-            self.vehicle._grant(t_k_us)
+            self.vehicle.grant(t_k_us)
             self._finish("error", f"control rate {self.config.rate_hz:g} Hz is faster than the vehicle's lockstep "
                          f"frames (every {gap} us); run the vehicle with a shorter lockstep period")
             return False
