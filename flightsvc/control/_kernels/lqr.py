@@ -16,8 +16,8 @@ from numba import njit
 
 from firmware_profiles.frames import GRAVITY_M_S2, flu_to_frd
 
-from .._util import F64, call_thrust_torque_entry, clip_keep_nan, jsonable
-from ..base import Reference, ThrustTorques, VehicleState
+from .._util import F64, clip_keep_nan, jsonable
+from .packed import PackedThrustTorqueLaw
 from .paper_frames import paper_inputs_kernel
 
 
@@ -129,7 +129,7 @@ def _lq_step_entry(pos_ned_m, vel_ned_m_s, q_frd2ned, rates_frd_rad_s, ref_pos_n
     return out[0]
 
 
-class CompiledLq:
+class CompiledLq(PackedThrustTorqueLaw):
     """The compiled LQR (``integral=False``, K 4 x 12) or LQI (``integral=True``, K 4 x 15): owns ``mem``
     (limits, the integral, K, the last step's outputs).  The same interface as
     :class:`flightsvc.control.lqr.ReferenceLq`."""
@@ -147,7 +147,8 @@ class CompiledLq:
         self._mem[_LQ_K:o] = K.ravel()
         self._mem[0:_LQ_XI] = [mass_kg, max_total_thrust_n, *max_torque_nm, integral_limit,
                                1.0 if integral else 0.0, 1.0 if acc_ff else 0.0]
-        self._xi = self._mem[_LQ_XI:_LQ_XI + 3]  # a view: the kernel updates it in place
+        self._entry = _lq_step_entry
+        self._xi = self._memory = self._mem[_LQ_XI:_LQ_XI + 3]  # a view: the kernel updates it in place
         self._out = self._mem[o:]  # the last step's outputs (valid while _stepped)
         self._stepped = False
 
@@ -155,16 +156,6 @@ class CompiledLq:
     def integral_enu_m_s(self) -> np.ndarray:
         """The world-ENU integral X_I of (reference - position), m s (a copy; zeros for LQR)."""
         return self._xi.copy()
-
-    def reset(self) -> None:
-        self._xi[:] = 0.0
-        self._stepped = False
-
-    def step(self, state: VehicleState, reference: Reference, dt_s: float) -> ThrustTorques:
-        torque = np.empty(3)
-        thrust = call_thrust_torque_entry(_lq_step_entry, state, reference, dt_s, self._mem, torque)
-        self._stepped = True
-        return ThrustTorques(thrust, torque)
 
     def internals(self) -> Mapping[str, Any]:
         if not self._stepped:

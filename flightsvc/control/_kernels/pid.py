@@ -16,8 +16,8 @@ from numba import njit
 
 from firmware_profiles.frames import GRAVITY_M_S2, flu_to_frd
 
-from .._util import F64, call_thrust_torque_entry, clip_keep_nan, jsonable
-from ..base import Reference, ThrustTorques, VehicleState
+from .._util import F64, clip_keep_nan, jsonable
+from .packed import PackedThrustTorqueLaw
 from .paper_frames import paper_inputs_kernel
 
 N_GAINS = 18
@@ -149,7 +149,7 @@ def _pid_step_entry(pos_ned_m, vel_ned_m_s, q_frd2ned, rates_frd_rad_s, ref_pos_
     return out[0]
 
 
-class CompiledPid:
+class CompiledPid(PackedThrustTorqueLaw):
     """The compiled cascaded PID: owns ``mem`` (gains, integrators, limits, the last step's outputs) and
     steps it with one call.  The same interface as :class:`flightsvc.control.pid.ReferencePid`."""
 
@@ -162,7 +162,8 @@ class CompiledPid:
         self._mem[0:_PID_I] = gains
         self._mem[_PID_P:_PID_OUT] = [mass_kg, max_total_thrust_n, *max_torque_nm, max_tilt_rad, min_cos_tilt,
                                       integral_limit, 1.0 if z_acc_ff else 0.0]
-        self._integ = self._mem[_PID_I:_PID_P]  # a view: the kernel updates it in place
+        self._entry = _pid_step_entry
+        self._integ = self._memory = self._mem[_PID_I:_PID_P]  # a view: the kernel updates it in place
         self._out = self._mem[_PID_OUT:]  # the last step's outputs (valid while _stepped)
         self._stepped = False
 
@@ -170,16 +171,6 @@ class CompiledPid:
     def integrators(self) -> np.ndarray:
         """[x, y, z (world ENU, m s), roll, pitch, yaw (rad s)] (a copy)."""
         return self._integ.copy()
-
-    def reset(self) -> None:
-        self._integ[:] = 0.0
-        self._stepped = False
-
-    def step(self, state: VehicleState, reference: Reference, dt_s: float) -> ThrustTorques:
-        torque = np.empty(3)
-        thrust = call_thrust_torque_entry(_pid_step_entry, state, reference, dt_s, self._mem, torque)
-        self._stepped = True
-        return ThrustTorques(thrust, torque)
 
     def internals(self) -> Mapping[str, Any]:
         if not self._stepped:
