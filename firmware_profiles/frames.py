@@ -31,11 +31,15 @@ __all__ = [
     "R_frd2ned",
     "dcm_to_quat",
     "enu_to_ned",
+    "euler_flu_nwu_to_frd_ned",
+    "euler_frd_ned_to_flu_nwu",
     "euler_to_quat",
     "flu_to_frd",
     "frd_to_flu",
     "ned_rows_to_enu",
+    "ned_rows_to_nwu",
     "ned_to_enu",
+    "nwu_rows_to_ned",
     "q_flu2enu_to_q_frd2ned",
     "q_frd2ned_to_q_flu2enu",
     "quat_conj",
@@ -292,3 +296,28 @@ def pose_ned_frd_to_enu_flu(north_m: float, east_m: float, down_m: float, qw: fl
 def q_flu2enu_to_q_frd2ned(q_flu2enu: np.ndarray) -> np.ndarray:
     R = R_enu2ned @ quat_to_dcm(q_flu2enu) @ R_flu2frd.T
     return dcm_to_quat(R)
+
+
+# The papers' z-up worlds read as north-west-up (x north, y west, z up) with an FLU body: the same flip
+# S = diag(1, -1, -1) maps NWU <-> NED and FLU <-> FRD (flu_to_frd), and for ZYX Euler angles
+# S Rz(psi) Ry(theta) Rx(phi) S = Rz(-psi) Ry(-theta) Rx(phi): roll stays, pitch and yaw change sign.
+
+def ned_rows_to_nwu(p_ned: np.ndarray) -> np.ndarray:
+    """(n, 3) NED rows -> (n, 3) NWU rows (north, west, up): ``flu_to_frd`` on every row."""
+    return np.asarray(p_ned, dtype=float) * np.array([1.0, -1.0, -1.0])
+
+
+def nwu_rows_to_ned(p_nwu: np.ndarray) -> np.ndarray:
+    """(n, 3) NWU rows -> (n, 3) NED rows (the flip is its own inverse)."""
+    return ned_rows_to_nwu(p_nwu)
+
+
+def euler_frd_ned_to_flu_nwu(roll_rad: float, pitch_rad: float, yaw_rad: float) -> tuple[float, float, float]:
+    """ZYX Euler angles of FRD -> NED as the ZYX angles of the same attitude FLU -> NWU:
+    ``(roll, -pitch, -yaw)``."""
+    return float(roll_rad), -float(pitch_rad), -float(yaw_rad)
+
+
+def euler_flu_nwu_to_frd_ned(roll_rad: float, pitch_rad: float, yaw_rad: float) -> tuple[float, float, float]:
+    """The inverse of :func:`euler_frd_ned_to_flu_nwu` (the same flip)."""
+    return euler_frd_ned_to_flu_nwu(roll_rad, pitch_rad, yaw_rad)
