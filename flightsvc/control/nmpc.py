@@ -46,6 +46,12 @@ Where the paper is vague or says two things, what is done here (and why):
   cannot follow does not wind it up), thrust ``dT + m g`` N (the runner maps newtons to the vehicle's
   command through the thrust mapping or the identified ``--calibration`` fit: the paper's PWM fit) and
   the yaw-rate command as ``yaw_rate_ff_rad_s``.  The Crazyflie itself takes yaw as a rate.
+* Attitude feedback: the paper feeds the measured roll/pitch into x0 (the Crazyflie's 500 Hz PID answers
+  like the first-order model).  PX4's attitude loop answers later (an S-shaped response, ~60 % at 0.2 s on
+  px4_sih_quadx): fed the measured angles, the RTI oscillates at ~3 Hz and diverges within seconds (with
+  any T_phi); ``attitude_state=predicted`` uses the model's own response to the commands already sent
+  (the usual SGC choice when the inner loop is slower than modelled), and ``auto`` (default) picks measured
+  on a Crazyflie autopilot (the paper), predicted otherwise.
 * A solver failure or non-finite solution raises (the runner falls back and logs it); ``time_budget_ms`` > 0
   also raises when a step took longer (off by default: in lockstep the wall clock is not the vehicle's, and
   this VM pauses 1-2 s every ~13 s).  A non-finite state or reference gives a non-finite command (the runner's
@@ -90,6 +96,8 @@ PAPER_R = (2.0, 2.0, 2.0, 5.0)
 MAX_YAW_RATE_RAD_S = math.radians(200.0)
 YAW_SP_LEAD_RAD = 0.5
 """The integrated yaw setpoint is kept within this of the measured yaw."""
+HPIPM_OPTIONS = {"iter_max": 50, "mode": "speed_abs"}
+"""hpipm's settings (the generated C carries them, so they are part of the cache key)."""
 # finite boxes for the free variables (hpipm bounds every variable): far from any flight
 _POS_BOX_M, _VEL_BOX_M_S, _YAW_BOX_RAD = 100.0, 50.0, 50.0
 
@@ -161,7 +169,7 @@ class _Ocp:
         H = ca.diag(WD)
         if qp == "hpipm":
             opts: dict[str, Any] = {"N": n, "nx": [NX] * (n + 1), "nu": [NU] * n + [0], "ng": [0] * (n + 1),
-                                    "hpipm": {"iter_max": 50, "mode": "speed_abs"}}
+                                    "hpipm": dict(HPIPM_OPTIONS)}
         elif qp == "qrqp":
             opts = {"print_iter": False, "print_header": False, "max_iter": 200}
         else:  # pragma: no cover - the Param's choices
@@ -216,13 +224,37 @@ def cache_dir() -> Path:
     return Path(base) / "flightsvc" / "nmpc"
 
 
+_HPIPM_UNSET = ("  p.hpipm_options.dual_gap_max = 1e15;\n  p.hpipm_options.t_min = 1e-16;\n"
+                "  p.hpipm_options.tau_min = 1e-16;\n  p.hpipm_options.lam0_min = 1.0;\n"
+                "  p.hpipm_options.t0_min = 1.0;\n  p.hpipm_options.t0_init = 2;\n"
+                "  p.hpipm_options.update_fact_exit = 0;\n")
+
+
+def _patch_hpipm_options(src: str) -> str:
+    """CasADi 3.8's generated hpipm call fills ``struct d_ocp_qp_ipm_arg`` field by field but leaves
+    ``dual_gap_max``, ``t_min``, ``tau_min``, ``lam0_min``, ``t0_min``, ``t0_init`` and ``update_fact_exit``
+    uninitialized (stack garbage: the QP failed or not depending on the heap, e.g. with
+    ``MALLOC_PERTURB_=165``).  Zero the struct where it is declared and set those after CasADi's own
+    assignments: hpipm's minima (1e-16), no duality-gap exit, ``t0_init=2`` (slacks from primal
+    feasibility; the sqrt(mu0) start, 0, failed on a 7 m step in 50 iterations).  A source without the
+    known lines is returned unchanged."""
+    decl = "  struct casadi_hpipm_prob p;\n"
+    i = src.find(decl)
+    j = src.find("  p.hpipm_options.lam_min = ")
+    if i < 0 or j < i:
+        return src
+    k = src.index("\n", j) + 1
+    return (src[:i + len(decl)] + "  memset(&p, 0, sizeof(p));\n" + src[i + len(decl):k] + _HPIPM_UNSET
+            + src[k:])
+
+
 def _compile(fun: Any, qp: str) -> tuple[Any, str]:
     """``fun`` generated as C, compiled with gcc into the cache (or loaded from it): (external, path)."""
     import casadi as ca
 
     cg = ca.CodeGenerator("nmpc_rti.c", {"with_header": False})
     cg.add(fun)
-    src = cg.dump()
+    src = _patch_hpipm_options(cg.dump()) if qp == "hpipm" else cg.dump()
     inc = os.path.dirname(ca.__file__)
     flags = ["-O2", "-fPIC", "-shared"]
     libs = (["-I" + os.path.join(inc, "include"), "-L" + inc, "-lhpipm", "-lblasfeo", "-Wl,-rpath," + inc]
@@ -285,6 +317,9 @@ class Nmpc:
         Param("r_diag", tuple, PAPER_R, "", "input weights dT,phi_cmd,theta_cmd,psi_dot_cmd"),
         Param("max_tilt_rad", float, math.radians(30.0), "rad", "roll/pitch bound (states and commands)",
               low=0.0),
+        Param("attitude_state", str, "auto", "", "roll/pitch of x0: measured (the paper), predicted (the "
+              "model's response to the last commands) or auto (measured on a Crazyflie autopilot, else predicted)",
+              choices=("auto", "measured", "predicted")),
         Param("time_budget_ms", float, 0.0, "ms", "raise when a step takes longer (0: no budget)", low=0.0,
               low_inclusive=True),
     )
@@ -292,7 +327,7 @@ class Nmpc:
     def __init__(self, profile: Any = None, *, solver: str = "rti", qp: str = "hpipm", compile: bool = True,
                  horizon_s: float = 1.5, nodes: int = 50, t_phi_s: float = 0.08, t_theta_s: float = 0.08,
                  q_diag: Any = PAPER_Q, r_diag: Any = PAPER_R, max_tilt_rad: float = math.radians(30.0),
-                 time_budget_ms: float = 0.0) -> None:
+                 attitude_state: str = "auto", time_budget_ms: float = 0.0) -> None:
         self.vehicle = nominal_vehicle(profile)
         if solver not in ("rti", "ipopt") or qp not in ("hpipm", "qrqp"):
             raise ValueError(f"nmpc: solver must be rti or ipopt and qp hpipm or qrqp, got {solver!r}, {qp!r}")
@@ -310,6 +345,12 @@ class Nmpc:
         self.q_diag, self.r_diag = q, r
         self.max_tilt_rad = float(max_tilt_rad)
         self.time_budget_ms = float(time_budget_ms)
+        if attitude_state not in ("auto", "measured", "predicted"):
+            raise ValueError(f"nmpc: attitude_state must be auto, measured or predicted, got {attitude_state!r}")
+        if attitude_state == "auto":
+            kind = getattr(getattr(profile, "autopilot", None), "kind", "crazyflie")
+            attitude_state = "measured" if kind == "crazyflie" else "predicted"
+        self.attitude_state = str(attitude_state)
         self.preview = PreviewRequest(step_s=self.h_s, count=self.n + 1)
         m = self.vehicle.mass_kg
         self.p = np.array([m, self.t_phi_s, self.t_theta_s])
@@ -408,6 +449,8 @@ class Nmpc:
             nan = float("nan")
             return AttitudeThrust(np.full(4, nan), nan, nan)
         w = self._warm_start(x0, dt_s)
+        if self.attitude_state == "predicted" and self._w is not None:
+            x0[IPHI:IPSI] = w[self._xi[0, IPHI:IPSI]]  # roll/pitch from the model's own response
         wref = np.zeros(len(self._wd))
         wref[self._xi] = ref
         lbw, ubw = self._lbw.copy(), self._ubw.copy()
@@ -481,7 +524,7 @@ class Nmpc:
         return {"controller": self.name, "solver": self.solver, "qp": self.qp, "compile": self.compiled,
                 "horizon_s": self.horizon_s, "nodes": self.n, "t_phi_s": self.t_phi_s, "t_theta_s": self.t_theta_s,
                 "q_diag": self.q_diag.tolist(), "r_diag": self.r_diag.tolist(), "max_tilt_rad": self.max_tilt_rad,
-                "time_budget_ms": self.time_budget_ms, "mass_kg": self.vehicle.mass_kg,
+                "time_budget_ms": self.time_budget_ms, "attitude_state": self.attitude_state, "mass_kg": self.vehicle.mass_kg,
                 "max_total_thrust_n": self.vehicle.max_total_thrust_n, "solver_build": self._where}
 
 
