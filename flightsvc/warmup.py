@@ -63,6 +63,12 @@ def warm_up(verbose: bool = True) -> float:
             est.on_pose(k * 10_000, np.zeros(3), np.array([1.0, 0.0, 0.0, 0.0]))
         est.estimate(30_000)
     ThrustStand(load_profile("crazyflie21")).measure(0.5)
+    # the NMPC's RTI as C compiled by gcc into the user cache (a few s once, then loaded): hpipm (the
+    # default, also prepared by the controller loop above) and qrqp (the tests' exact-QP oracle path)
+    from flightsvc.control.nmpc import prepare_solver
+
+    for qp in ("hpipm", "qrqp"):
+        prepare_solver(qp=qp)
     dt = time.monotonic() - t0
     if verbose:
         print(f"warm-up: compiled kernels ready in {dt:.1f} s")

@@ -176,6 +176,7 @@ class _Ocp:
             raise ValueError(f"nmpc: qp must be hpipm or qrqp, got {qp!r}")
         opts["error_on_fail"] = True
         solver = ca.conic("nmpc_qp", qp, {"h": H.sparsity(), "a": A.sparsity()}, opts)
+        self.qp_solver = solver
         z = ca.DM.zeros
         # every output requested (casadi's hpipm writes them all)
         sol = solver(h=H, g=WD * (W - WR), a=A, lba=-gap, uba=-gap, lbx=LB - W, ubx=UB - W,
@@ -355,6 +356,8 @@ class Nmpc:
         m = self.vehicle.mass_kg
         self.p = np.array([m, self.t_phi_s, self.t_theta_s])
         self._xi, self._ui = _stage_slices(self.n)
+        self._xi_tilt = self._xi[1:, IPHI:IPSI].ravel()
+        self._box = np.array([_POS_BOX_M] * 3 + [_VEL_BOX_M_S] * 3 + [self.max_tilt_rad] * 2 + [_YAW_BOX_RAD])
         # the cost's diagonal over w: h (Q, R) per stage, Q on the last node
         self._wd = np.concatenate([np.tile(np.concatenate([q * self.h_s, r * self.h_s]), self.n), q])
         lbu = np.array([-m * GRAVITY_M_S2, -self.max_tilt_rad, -self.max_tilt_rad, -MAX_YAW_RATE_RAD_S])
@@ -402,9 +405,12 @@ class Nmpc:
     @staticmethod
     def paper_state(state: VehicleState) -> np.ndarray:
         """The measured state in the paper's frames (NWU position/velocity, FLU -> NWU ZYX angles)."""
-        pv = ned_rows_to_nwu(np.array([state.pos_ned_m, state.vel_ned_m_s], dtype=float))
-        roll, pitch, yaw = quat_to_euler(np.asarray(state.q_frd2ned, float))
-        return np.concatenate([pv[0], pv[1], euler_frd_ned_to_flu_nwu(roll, pitch, yaw)])
+        x = np.empty(NX)
+        x[0:3] = state.pos_ned_m
+        x[3:6] = state.vel_ned_m_s
+        x[0:6] = ned_rows_to_nwu(x[0:6].reshape(2, 3)).ravel()
+        x[6:9] = euler_frd_ned_to_flu_nwu(*quat_to_euler(np.asarray(state.q_frd2ned, float)))
+        return x
 
     def _reference_rows(self, reference: Reference, preview: ReferencePreview | None, psi0: float) -> np.ndarray:
         """x_ref over the n + 1 nodes (9 columns, paper frames), yaw unwrapped around ``psi0``."""
@@ -417,8 +423,9 @@ class Nmpc:
             pos = np.asarray(reference.pos_ned_m, float) + t * vel
             yaw = np.full(n1, float(reference.yaw_rad)) + t[:, 0] * float(reference.yaw_rate_rad_s)
         ref = np.zeros((n1, NX))
-        ref[:, 0:3] = ned_rows_to_nwu(pos)
-        ref[:, 3:6] = ned_rows_to_nwu(vel)
+        ref[:, 0:3] = pos
+        ref[:, 3:6] = vel
+        ref[:, 0:6] = ned_rows_to_nwu(ref[:, 0:6].reshape(2 * n1, 3)).reshape(n1, 6)
         psi = -yaw  # NWU yaw (euler_frd_ned_to_flu_nwu on yaw alone)
         ref[:, IPSI] = psi0 + np.remainder(psi - psi0 + math.pi, 2.0 * math.pi) - math.pi
         return ref
@@ -444,7 +451,8 @@ class Nmpc:
         self.prepare()
         x0 = self.paper_state(state)
         ref = self._reference_rows(reference, preview, x0[IPSI] if math.isfinite(x0[IPSI]) else 0.0)
-        if not (np.all(np.isfinite(x0)) and np.all(np.isfinite(ref)) and np.all(np.isfinite(state.rates_frd_rad_s))):
+        # one sum: a NaN or inf anywhere propagates
+        if not math.isfinite(float(x0.sum() + ref.sum() + np.sum(state.rates_frd_rad_s))):
             self._last = {"solver_status": "bad_input", "solver_iterations": 0, "solve_us": 0.0}
             nan = float("nan")
             return AttitudeThrust(np.full(4, nan), nan, nan)
@@ -453,21 +461,21 @@ class Nmpc:
             x0[IPHI:IPSI] = w[self._xi[0, IPHI:IPSI]]  # roll/pitch from the model's own response
         wref = np.zeros(len(self._wd))
         wref[self._xi] = ref
+        # boxes: the free states within a far box around x0, roll/pitch within the bound, x0 fixed
         lbw, ubw = self._lbw.copy(), self._ubw.copy()
-        box = np.array([_POS_BOX_M] * 3 + [_VEL_BOX_M_S] * 3 + [self.max_tilt_rad] * 2 + [_YAW_BOX_RAD])
-        lbw[self._xi] = x0 - box
-        ubw[self._xi] = x0 + box
-        lbw[self._xi[1:, IPHI:IPSI]] = -self.max_tilt_rad
-        ubw[self._xi[1:, IPHI:IPSI]] = self.max_tilt_rad
-        lbw[self._xi[0]] = x0
-        ubw[self._xi[0]] = x0
+        lbw[self._xi] = x0 - self._box
+        ubw[self._xi] = x0 + self._box
+        lbw[self._xi_tilt] = -self.max_tilt_rad
+        ubw[self._xi_tilt] = self.max_tilt_rad
+        lbw[0:NX] = x0  # node 0 comes first in w
+        ubw[0:NX] = x0
         # the guess inside the box (a measured tilt above the bound stays only on node 0)
         w = np.minimum(np.maximum(w, lbw), ubw)
         t0 = time.perf_counter()
         try:
             if self.solver == "rti":
                 for a, v in zip(self._args, (w, self.p, self._wd, wref, lbw, ubw), strict=True):
-                    a[:] = v
+                    a[:] = v  # in place: CasADi holds these buffers
                 self._ev()
                 if self._buf.ret() != 0:
                     raise RuntimeError(f"{self.qp} returned {self._buf.ret()} (QP not solved)")
@@ -485,7 +493,7 @@ class Nmpc:
             raise RuntimeError(f"nmpc: {self.solver}/{self.qp} solver failed: "
                                f"{str(exc).strip().splitlines()[-1][:200]}") from None
         solve_us = (time.perf_counter() - t0) * 1e6
-        if not np.all(np.isfinite(w_new)):
+        if not math.isfinite(float(w_new.sum())):
             self._w = None
             raise RuntimeError(f"nmpc: {self.solver}/{self.qp} solver returned a non-finite solution")
         self._w = w_new
