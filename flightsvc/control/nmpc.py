@@ -165,10 +165,12 @@ class _Ocp:
         eye = -ca.DM.eye(NX)
         rows = [ca.horzcat(ca.MX(NX, k * ns), Ak[:, k * NX:(k + 1) * NX], Bk[:, k * NU:(k + 1) * NU], eye,
                            ca.MX(NX, self.nw - k * ns - ns - NX)) for k in range(n)]
-        A = ca.vertcat(*rows)
-        H = ca.diag(WD)
+        # x0 is the measured state (the guess is clipped to it), so its step is 0: the QP's variables are
+        # [u0 x1 u1 ... xN] (hpipm with nx[0] = 0; an equality kept as lb = ub bounds slows an interior point)
+        A = ca.vertcat(*rows)[:, NX:]
+        H = ca.diag(WD[NX:])
         if qp == "hpipm":
-            opts: dict[str, Any] = {"N": n, "nx": [NX] * (n + 1), "nu": [NU] * n + [0], "ng": [0] * (n + 1),
+            opts: dict[str, Any] = {"N": n, "nx": [0] + [NX] * n, "nu": [NU] * n + [0], "ng": [0] * (n + 1),
                                     "hpipm": dict(HPIPM_OPTIONS)}
         elif qp == "qrqp":
             opts = {"print_iter": False, "print_header": False, "max_iter": 200}
@@ -176,13 +178,15 @@ class _Ocp:
             raise ValueError(f"nmpc: qp must be hpipm or qrqp, got {qp!r}")
         opts["error_on_fail"] = True
         solver = ca.conic("nmpc_qp", qp, {"h": H.sparsity(), "a": A.sparsity()}, opts)
-        self.qp_solver = solver
         z = ca.DM.zeros
+        nq = self.nw - NX
+        Wq = W[NX:]
         # every output requested (casadi's hpipm writes them all)
-        sol = solver(h=H, g=WD * (W - WR), a=A, lba=-gap, uba=-gap, lbx=LB - W, ubx=UB - W,
-                     x0=z(self.nw), lam_x0=z(self.nw), lam_a0=z(n * NX))
+        sol = solver(h=H, g=(WD * (W - WR))[NX:], a=A, lba=-gap, uba=-gap, lbx=LB[NX:] - Wq, ubx=UB[NX:] - Wq,
+                     x0=z(nq), lam_x0=z(nq), lam_a0=z(n * NX))
         self.rti = ca.Function("nmpc_rti", [W, P, WD, WR, LB, UB],
-                               [W + sol["x"], sol["cost"], sol["lam_a"], sol["lam_x"]])
+                               [W + ca.vertcat(ca.DM.zeros(NX), sol["x"]), sol["cost"], sol["lam_a"],
+                                sol["lam_x"]])
         self._ca = ca
         self._nlp: Any = None
 
