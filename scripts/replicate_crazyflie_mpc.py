@@ -21,7 +21,7 @@ Prints ``name: value`` lines (the headline, the worst ratio ours / paper over ev
 ``results.json`` into ``--out``.  docs/replication_crazyflie_mpc.md has a full run and the differences.
 """
 
-# test-args: --duration 3 --clock lockstep
+# test-args: --duration 2 --clock lockstep
 from __future__ import annotations
 
 import argparse

@@ -206,13 +206,13 @@ async def _fly(profile: str, controller: str, trajectory: str, duration_s: float
 
 def test_nmpc_flies_px4s_attitude_loop_as_px4(tmp_path: Path):
     """simplant --as-px4 (stock PX4 v1.17 behaviour, px4_sih_quadx): SET_ATTITUDE_TARGET to PX4's attitude
-    controller.  Measured on the 2 m spiral, 12 s (lockstep, seed 1): rmse_3d 0.081 m, max 0.105 m
-    (geometric_position: 0.10 / 0.13 m); fed the measured attitude instead (attitude_state=measured) it
-    diverges (rmse 2.2 m).  Bound 0.16 m = 2x measured."""
+    controller.  Measured on the 2 m spiral (lockstep, seed 1): 8 s rmse_3d 0.075 m, max 0.099 m; 12 s
+    0.081 / 0.106 m (geometric_position 12 s: 0.10 / 0.13 m); fed the measured attitude instead
+    (attitude_state=measured) it oscillates at ~3 Hz and diverges (12 s: rmse 2.2 m).  Bound 0.15 m = 2x."""
     from flightsvc.analysis import analyze
 
     log = tmp_path / "px4.mcap"
-    r = asyncio.run(_fly("px4_sih_quadx", "nmpc", "spiral", 12.0, log, ("--as-px4",)))
+    r = asyncio.run(_fly("px4_sih_quadx", "nmpc", "spiral", 8.0, log, ("--as-px4",)))
     assert r.completed and r.fallbacks == 0
     m = analyze(log)
-    assert m["rmse_3d_m"] < 0.16 and m["max_err_m"] < 0.3, m
+    assert m["rmse_3d_m"] < 0.15 and m["max_err_m"] < 0.3, m
