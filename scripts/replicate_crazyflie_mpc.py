@@ -16,12 +16,13 @@ lemniscate, in REALTIME at 100 Hz (a simplant process over UDP), with motion-cap
   paper's figures beside them, ``missed_deadlines`` of the realtime loop, and the step time.
 
     python scripts/replicate_crazyflie_mpc.py [--out DIR] [--duration S] [--clock realtime|lockstep]
+                                              [--trajectories helix,lemniscate]
 
 Prints ``name: value`` lines (the headline, the worst ratio ours / paper over every axis, last) and writes
 ``results.json`` into ``--out``.  docs/replication_crazyflie_mpc.md has a full run and the differences.
 """
 
-# test-args: --duration 2 --clock lockstep
+# test-args: --duration 2 --clock lockstep --trajectories helix
 from __future__ import annotations
 
 import argparse
@@ -109,7 +110,10 @@ async def main_async(args: argparse.Namespace) -> int:
     print(f"clock: {args.clock}")
     results: dict[str, Any] = {}
     worst = 0.0
-    for name in TRAJECTORIES:
+    for name in args.trajectories.split(","):
+        if name not in TRAJECTORIES:
+            print(f"unknown trajectory {name!r} (known: {', '.join(TRAJECTORIES)})")
+            return 2
         r = await fly(prof, name, args.duration, out / f"{name}.mcap", args.clock)
         results[name] = r
         paper = PAPER_RMSE_CM[name]
@@ -143,6 +147,7 @@ def main() -> int:
     ap.add_argument("--duration", type=float, default=None, help="trajectory seconds (default: the whole curve)")
     ap.add_argument("--clock", default="realtime", choices=("realtime", "lockstep"),
                     help="realtime (the paper's 100 Hz against the vehicle's clock) or lockstep (deterministic)")
+    ap.add_argument("--trajectories", default="helix,lemniscate", help="which of helix,lemniscate to fly")
     ap.add_argument("--pos-noise-m", type=float, default=0.001, help="mocap position noise (1 sigma, m)")
     ap.add_argument("--att-noise-deg", type=float, default=0.5, help="mocap attitude noise (1 sigma, deg)")
     return asyncio.run(main_async(ap.parse_args()))
