@@ -31,6 +31,7 @@ __all__ = [
     "R_frd2ned",
     "dcm_to_quat",
     "enu_to_ned",
+    "euler_enu_to_ned",
     "euler_to_quat",
     "flu_to_frd",
     "frd_to_flu",
@@ -49,6 +50,7 @@ __all__ = [
     "rotate_frd2ned",
     "rotate_ned2frd",
     "wrap_pi",
+    "yaw_enu_to_ned",
     "yaw_from_quat",
 ]
 
@@ -292,3 +294,18 @@ def pose_ned_frd_to_enu_flu(north_m: float, east_m: float, down_m: float, qw: fl
 def q_flu2enu_to_q_frd2ned(q_flu2enu: np.ndarray) -> np.ndarray:
     R = R_enu2ned @ quat_to_dcm(q_flu2enu) @ R_flu2frd.T
     return dcm_to_quat(R)
+
+
+
+def yaw_enu_to_ned(yaw_enu_rad: float) -> float:
+    """Heading counter-clockwise from east (ENU, FLU body) -> clockwise from north (NED, FRD body)."""
+    return wrap_pi(0.5 * math.pi - float(yaw_enu_rad))
+
+
+def euler_enu_to_ned(euler_rad: tuple[float, float, float]) -> tuple[float, float, float]:
+    """ZYX Euler angles (roll, pitch, yaw) of an FLU body in ENU (the papers' z-up world as trajectories.py
+    reads it: x east, y north, z up) -> the same attitude's ZYX angles of the FRD body in NED.
+    ``R_enu2ned = Rz(pi/2) Rx(pi)`` and ``R_flu2frd = Rx(pi)``, so ``R_frd2ned = Rz(pi/2 - yaw) Ry(-pitch)
+    Rx(roll)``: (roll, -pitch, pi/2 - yaw) (tested against the quaternion conversion)."""
+    r, p, y = (float(a) for a in euler_rad)
+    return r, -p, yaw_enu_to_ned(y)

@@ -87,6 +87,16 @@ def make_trajectory_or_error(spec: Any, start_pos_ned_m: Any, duration_s: float 
         raise ConfigError(f"trajectory {spec!r}: {e}") from None
 
 
+def initial_state_or_error(spec: Any) -> Any:
+    from firmware_profiles.scenario import parse_initial_state
+    from firmware_profiles.specs import SpecError
+
+    try:
+        return parse_initial_state(spec)
+    except SpecError as e:
+        raise ConfigError(str(e)) from None
+
+
 def make_controller_or_error(name: str, profile: Any, params: Mapping[str, Any] | None = None,
                              safety: Any = None) -> Any:
     """A controller from a spec ``NAME[:key=value,...]`` (or a controller object), wrapped by the safety
@@ -261,13 +271,17 @@ class FlightService:
     def simulate(cls, profile: Any = "crazyflie21", *, clock: str = "lockstep", wind: str | None = None,
                  seed: int = 0, speed: float | None = None, log: str | os.PathLike[str] | None = None,
                  simplant_args: tuple[str, ...] = (), truth: bool = True, disturbance: str | None = None,
-                 link: str = "udp", **kw: Any) -> FlightService:
+                 link: str = "udp", initial_state: Any = None, uncertainty: str | None = None,
+                 **kw: Any) -> FlightService:
         """A service flying a simulated simplant vehicle.  ``link="udp"``: a companion process it starts
         (and stops after); ``link="memory"``: the same vehicle (server, core, lockstep rule, options) in this
         process, the same MAVLink datagrams over an in-memory link (lockstep only).  ``truth`` asks simplant
         for its exact-state debug channel, logged as ``/truth`` (the analysis then measures the path really
         flown, not the noisy estimate); ``disturbance`` is a simplant disturbance spec; ``simplant_args``
-        more ``simplant serve`` options."""
+        more ``simplant serve`` options.  ``initial_state`` (a ``firmware_profiles.scenario`` spec or
+        ``InitialState``): the vehicle boots armed in flight, held at that state until OFFBOARD (then no
+        takeoff: :meth:`follow` starts from it); ``uncertainty`` (``mass=1.1,inertia=0.9/1.1/1``): the true
+        plant's mass and inertia are the profile's times these factors (the controllers keep the profile's)."""
         if link not in ("udp", "memory"):
             raise ConfigError(f"link must be 'udp' or 'memory', got {link!r}")
         if link == "memory" and clock != "lockstep":
@@ -278,6 +292,17 @@ class FlightService:
             extra += ("--truth",)
         if disturbance:
             extra += ("--disturbance", str(disturbance))
+        init = initial_state_or_error(initial_state)
+        if init is not None:
+            extra += ("--initial-state", init.spec())
+        if uncertainty:
+            from simplant.physics.disturbances import DisturbanceError, Uncertainty
+
+            try:
+                Uncertainty.parse(str(uncertainty))
+            except DisturbanceError as e:
+                raise ConfigError(f"uncertainty: {e}") from None
+            extra += ("--uncertainty", str(uncertainty))
         svc = cls(None, profile, clock=clock, log=log,
                   sim_options={"wind": wind, "seed": seed, "speed": speed, "extra_args": extra,
                                "disturbance": disturbance, "link": link},
@@ -513,10 +538,11 @@ async def fly_once(*, profile: str, controller: str, trajectory: str, log: str |
                    land: bool = True, metadata: dict[str, Any] | None = None, disturbance: str | None = None,
                    calibration: str | os.PathLike[str] | None = None,
                    heartbeat_timeout_s: float | None = None, safety: str | None = None,
-                   link: str = "udp") -> Any:
+                   link: str = "udp", initial_state: Any = None, uncertainty: str | None = None) -> Any:
     """One full mission (takeoff, follow, hold, land) into ``log``; returns the FollowResult.  If the
     takeoff or the trajectory fails while the vehicle still answers, it is landed before the error is
-    raised (a vehicle is never left hovering by an aborted mission)."""
+    raised (a vehicle is never left hovering by an aborted mission).  With ``initial_state`` the simulated
+    vehicle starts in flight at that state and there is no takeoff (``FlightService.simulate``)."""
     cal = None
     if calibration is not None:
         from flightsvc.calibration import Calibration, CalibrationError
@@ -527,6 +553,11 @@ async def fly_once(*, profile: str, controller: str, trajectory: str, log: str |
             raise ConfigError(str(e)) from None
     md = {"trajectory": trajectory, "controller": controller, "disturbance": wind or disturbance or "none",
           "seed": seed, "calibration": str(calibration) if calibration else "profile curve", **(metadata or {})}
+    init = initial_state_or_error(initial_state)
+    if init is not None or uncertainty:
+        if connect:
+            raise ConfigError("initial_state and uncertainty are simulator options: not with connect")
+        md.update({"initial_state": init.spec() if init is not None else None, "uncertainty": uncertainty})
     if connect:
         svc = FlightService.connect(connect, profile, clock=clock, log=log, metadata=md,
                                     connect_timeout_s=connect_timeout_s, calibration=cal,
@@ -534,10 +565,12 @@ async def fly_once(*, profile: str, controller: str, trajectory: str, log: str |
     else:
         svc = FlightService.simulate(profile, clock=clock, wind=wind, seed=seed, log=log, metadata=md,
                                      connect_timeout_s=connect_timeout_s, disturbance=disturbance,
-                                     calibration=cal, heartbeat_timeout_s=heartbeat_timeout_s, link=link)
+                                     calibration=cal, heartbeat_timeout_s=heartbeat_timeout_s, link=link,
+                                     initial_state=init, uncertainty=uncertainty)
     async with svc:
         try:
-            await svc.takeoff(altitude_m)
+            if init is None:
+                await svc.takeoff(altitude_m)
             result = await svc.follow(trajectory, controller, duration_s=duration_s, rate_hz=rate_hz,
                                       estimator=estimator, safety=safety)
         except FlightServiceError as e:

@@ -98,6 +98,19 @@ def _validate_fly(args: argparse.Namespace) -> Any:
             raise ConfigError(str(e)) from None
     if args.connect:
         parse_url(args.connect)
+        if args.initial_state or args.uncertainty:
+            raise ConfigError("--initial-state and --uncertainty are simulator options: not with --connect")
+    if args.initial_state:
+        from flightsvc.api import initial_state_or_error
+
+        initial_state_or_error(args.initial_state)
+    if args.uncertainty:
+        from simplant.physics.disturbances import DisturbanceError, Uncertainty
+
+        try:
+            Uncertainty.parse(args.uncertainty)
+        except DisturbanceError as e:
+            raise ConfigError(f"--uncertainty: {e}") from None
     if args.link == "memory":
         if args.connect:
             raise ConfigError("--link memory flies simplant in this process: not with --connect")
@@ -147,7 +160,7 @@ def cmd_fly(args: argparse.Namespace) -> int:
             altitude_m=args.altitude, rate_hz=args.rate, estimator=args.estimator,
             connect_timeout_s=args.timeout or (15.0 if args.connect else 60.0), disturbance=args.disturbance,
             calibration=args.calibration, heartbeat_timeout_s=args.heartbeat_timeout, safety=args.safety,
-            link=args.link))
+            link=args.link, initial_state=args.initial_state, uncertainty=args.uncertainty))
         from flightsvc.analysis import analyze
 
         try:
@@ -219,6 +232,11 @@ def build_parser() -> argparse.ArgumentParser:
     f.add_argument("--calibration", default=None,
                    help="thrust calibration JSON from `flightsvc identify` (default: the profile's curve)")
     f.add_argument("--seed", type=int, default=0, help="simplant seed (companion only)")
+    f.add_argument("--initial-state", default=None, metavar="SPEC",
+                   help="start in flight (no takeoff), held at this state until OFFBOARD, e.g. "
+                        "pos_ned_m=0/5/-2,euler_rad=0/0/0 (companion only)")
+    f.add_argument("--uncertainty", default=None, metavar="SPEC",
+                   help="true plant = nominal x factors, e.g. mass=1.1,inertia=0.9 (companion only)")
     f.add_argument("--clock", choices=["lockstep", "realtime"], default=None,
                    help="lockstep (default with the companion) or realtime (default with --connect)")
     f.add_argument("--link", choices=["udp", "memory"], default="udp",

@@ -9,7 +9,10 @@ How every trajectory starts and ends (no jump in position or velocity):
 * The curve ``c(s)`` is defined in the papers' z-up frame, taken as ENU, and converted to NED with
   ``firmware_profiles.frames.R_enu2ned``; it is **translated** so that ``c(0)`` is the vehicle's hover point
   ``start_pos_ned_m`` (curves are not rotated; the yaw of the paper curves that have one is applied relative
-  to ``start_yaw_rad``).
+  to ``start_yaw_rad``).  With the common key ``origin_ned_m=N/E/D`` the curve keeps the paper's own
+  placement instead: ``c(s)`` is drawn at ``origin_ned_m + c(s)`` (so the reference may start away from the
+  vehicle, as the papers' initial offsets need) and a paper yaw is absolute (``frames.yaw_enu_to_ned``);
+  the papers' initial states map the same way (``firmware_profiles.scenario.InitialState.from_paper``).
 * The curve parameter is **time-warped**: ``s(t)`` has rate ``s'(t)`` rising from 0 to 1 over ``ramp_s``
   with the quintic smoothstep ``10 x^3 - 15 x^4 + 6 x^5`` (so ``s'``, ``s''`` are continuous and
   ``s''' `` bounded), runs at 1, and falls back to 0 over the last ``ramp_s``; the derivatives of the warp
@@ -36,7 +39,7 @@ from typing import Any
 
 import numpy as np
 
-from firmware_profiles.frames import R_enu2ned, wrap_pi
+from firmware_profiles.frames import R_enu2ned, wrap_pi, yaw_enu_to_ned
 from firmware_profiles.specs import Param, PluginInfo, Registry, RegistryView, SpecError
 from firmware_profiles.specs import parse_spec as parse_spec_text
 
@@ -208,11 +211,18 @@ def _cbf_helix(radius_m: float, omega_rad_s: float, climb_m_s: float) -> tuple[C
     """CBF paper: p_d = [2 cos t + 1, 2 sin t + 1, 0.2 t + 0.1], psi_d = sin(cos 0.5 t)."""
     helix = _helix(radius_m, omega_rad_s, climb_m_s)
 
+    def c(s: float) -> Vec4x3:  # the paper's offsets (+1, +1, +0.1): they matter with origin_ned_m
+        out = helix(s)
+        out[0][0] += 1.0
+        out[0][1] += 1.0
+        out[0][2] += 0.1
+        return out
+
     def yaw(s: float) -> tuple[float, float]:
         u = math.cos(0.5 * s)
         return math.sin(u), math.cos(u) * (-0.5 * math.sin(0.5 * s))
 
-    return helix, yaw
+    return c, yaw
 
 
 # --------------------------------------------------------------------------------------------- registry
@@ -223,6 +233,8 @@ TRAJECTORY_REGISTRY = Registry("trajectory", "flightsvc.trajectories")
 _COMMON = (
     Param("ramp_s", float, 3.0, "s", "speed ramp at each end (quintic time warp)", low=0.0, low_inclusive=True),
     Param("duration_s", float, None, "s", "total time (default: curve time + ramp_s)", optional=True, low=0.0),
+    Param("origin_ned_m", tuple, None, "m", "place the curve's own origin here (N/E/D; yaw absolute) instead of "
+          "starting it at the vehicle", optional=True),
 )
 _KEYS: dict[str, tuple[str, str]] = {
     "time_s": ("s", "curve time"), "altitude_m": ("m", "blend to this altitude above the origin"),
@@ -345,8 +357,17 @@ class Trajectory:
         start = np.asarray(start_pos_ned_m, dtype=float).reshape(3)
         if not np.all(np.isfinite(start)) or not math.isfinite(start_yaw_rad):
             raise TrajectoryError(f"trajectory {name!r}: start pose must be finite, got {start}, {start_yaw_rad}")
-        self._start = start
         self._yaw0 = float(start_yaw_rad)
+        self._c0 = list(curve(0.0)[0]) if curve is not None else [0.0, 0.0, 0.0]
+        self._psi0 = yaw(0.0)[0] if yaw is not None else 0.0
+        origin = p.get("origin_ned_m")
+        if origin is not None:  # the paper's own placement: c(s) at origin + c(s), its yaw absolute
+            if len(origin) != 3:
+                raise TrajectoryError(f"trajectory {name!r}: origin_ned_m needs 3 numbers N/E/D, got {origin!r}")
+            start = np.asarray(origin, dtype=float) + np.asarray(_to_ned(self._c0))
+            if yaw is not None:
+                self._yaw0 = yaw_enu_to_ned(self._psi0)
+        self._start = start
         ramp = float(p["ramp_s"]) if curve is not None else 0.0
         total = duration_s if duration_s is not None else p.get("duration_s")
         if total is None:
@@ -357,8 +378,6 @@ class Trajectory:
         self._ramp = min(ramp, 0.5 * total)
         self.duration_s = total
         self._s_end = total - self._ramp
-        self._c0 = list(curve(0.0)[0]) if curve is not None else [0.0, 0.0, 0.0]
-        self._psi0 = yaw(0.0)[0] if yaw is not None else 0.0
         alt = p.get("altitude_m")
         self._dz = 0.0 if alt is None else (-float(alt) - float(start[2]))
         self._t_blend = min(max(float(p["ramp_s"]), 3.0 * abs(self._dz), 2.0), total) if self._dz != 0.0 else 0.0

@@ -52,6 +52,12 @@ def _parser(parser_class: type[argparse.ArgumentParser] = _Parser) -> argparse.A
                    help="fault injection: drop each frame's position messages with probability P (seeded)")
     s.add_argument("--thrust-stand", action="store_true",
                    help="clamp the vehicle on a load cell: SET_ACTUATOR_CONTROL_TARGET in, NAMED_VALUE_FLOAT STAND_N out")
+    s.add_argument("--initial-state", default=None, metavar="SPEC",
+                   help="start in flight, armed and held at this state until OFFBOARD, e.g. "
+                        "pos_ned_m=3/-1/-2,vel_ned_m_s=0/0/0,euler_rad=0/0/0,rates_frd_rad_s=0/0/0")
+    s.add_argument("--uncertainty", default=None, metavar="SPEC",
+                   help="true plant = nominal x factors, e.g. mass=1.1,inertia=0.9/1.1/1.0 (controllers keep the "
+                        "profile's nominal values)")
     s.add_argument("--as-px4", action="store_true",
                    help="answer as stock PX4 SITL: no simplant identity in AUTOPILOT_VERSION, "
                         "SET_ACTUATOR_CONTROL_TARGET ignored (to test a client's PX4 path)")
@@ -66,6 +72,7 @@ def _serve_config(args: argparse.Namespace) -> Any:
         speed=args.speed, wind=args.wind, disturbance=args.disturbance, seed=args.seed,
         lockstep_period_ms=args.lockstep_period_ms, sensors=not args.no_sensors, truth=args.truth,
         thrust_stand=args.thrust_stand, pose_loss=args.pose_loss, as_px4=args.as_px4,
+        initial_state=args.initial_state, uncertainty=args.uncertainty,
     )
 
 

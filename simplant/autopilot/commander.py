@@ -340,6 +340,20 @@ class Commander:
         self._event("Armed by external command" if not force else "Armed by external command (forced)")
         return MAV_RESULT_ACCEPTED
 
+    def start_airborne(self, t_us: int) -> None:
+        """A scenario that starts in flight (``VehicleCore(initial_state=...)``): armed, taken off and flying
+        in HOLD, as if it had flown there (no preflight auto-disarm, no takeoff ramp)."""
+        self.t_us = t_us
+        self.armed = True
+        self._arm_t_us = t_us
+        self._taken_off = True
+        self._flying = True
+        self._landed_since_us = None
+        self.land_detector.landed = False
+        self.user_mode = AUTO_LOITER
+        self._mode_entry = None
+        self._event("Armed in flight at the scenario's initial state (held until it leaves Hold)")
+
     def _arming_check(self, t_us: int) -> str:
         if t_us < PREFLIGHT_DELAY_US:
             return "system not ready (preflight checks)"

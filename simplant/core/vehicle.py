@@ -46,7 +46,7 @@ from firmware_profiles.frames import euler_to_quat, rotate_frd2ned, rotate_ned2f
 from simplant.autopilot import crazyflie_pid as cf
 from simplant.autopilot import px4_control as px4
 from simplant.autopilot import setpoints as spv
-from simplant.autopilot.commander import Commander, Directive, OffboardSetpoint
+from simplant.autopilot.commander import AUTO_LOITER, Commander, Directive, OffboardSetpoint
 from simplant.autopilot.params import ParamStore
 from simplant.autopilot.setpoints import SetpointError
 from simplant.physics import rigid_body as rb
@@ -129,6 +129,7 @@ from .layouts import (
 from .px4_params import load_gains
 
 if TYPE_CHECKING:
+    from firmware_profiles.scenario import InitialState
     from firmware_profiles.schema import ParamValue, Profile
 
 __all__ = ["ATT_ESTIMATOR_GAIN_1_S", "MAG_NED_GAUSS", "SetpointError", "VehicleCore"]
@@ -160,6 +161,7 @@ class VehicleCore:
         uncertainty: Uncertainty | None = None,
         sensors: bool = True,
         speed: float = 1.0,
+        initial_state: InitialState | None = None,
     ) -> None:
         self.profile = profile
         self.seed = int(seed)
@@ -295,12 +297,45 @@ class VehicleCore:
         tp[TP_ACC_BIAS : TP_ACC_BIAS + 3] = self._acc_bias
         tp[TP_GYRO_BIAS : TP_GYRO_BIAS + 3] = self._gyro_bias
         tp[TP_MAG : TP_MAG + 3] = MAG_NED_GAUSS
+        self.initial_state = initial_state
+        self.held = False
+        """True while a scenario's initial state holds the vehicle (see :meth:`_hold_at`)."""
+        if initial_state is not None:
+            self._hold_at(initial_state)
         self._ob_estimate_from_truth()
         self._next_tel_row()
         # the kernel's fixed arrays become views of one buffer (in place updates keep working)
         self._arena, self._arena_lay, views = pack_arena([getattr(self, "_" + n) for n in ARENA_SLOTS])
         for name, v in zip(ARENA_SLOTS, views, strict=True):
             setattr(self, "_" + name, v)
+
+    # ----------------------------------------------------------------------------------------- scenario
+
+    def _hold_at(self, init: InitialState) -> None:
+        """Boot armed and airborne at exactly ``init`` (rotors at the true hover speed, commander flying in
+        HOLD) and hold there: :meth:`advance` moves time and runs the commander but not the physics until
+        the vehicle leaves HOLD (OFFBOARD, or any other mode, or a disarm); then it is released and the
+        physics runs from that state (firmware_profiles.scenario)."""
+        x = self._x
+        x[rb.STATE["pos_ned_m"]] = init.pos_ned_m
+        x[rb.STATE["vel_ned_m_s"]] = init.vel_ned_m_s
+        x[rb.STATE["q_frd2ned"]] = init.q_frd2ned()
+        x[rb.STATE["rates_frd_rad_s"]] = init.rates_frd_rad_s
+        pp = self._pp
+        u_hover = float(rb.command_for_thrust(float(pp[rb.P_MASS]) * float(pp[rb.P_G]) / self.n_rotors, pp))
+        x[rb.STATE["rotor_speed_rad_s"]] = rb.rotor_speed_for_command(u_hover, pp)
+        self._u_out[:] = u_hover
+        self._st[ST_LANDED] = 0.0
+        self._phys_landed = False
+        self.commander.start_airborne(self.t_us)
+        self.held = True
+
+    def _release_if_leaving_hold(self) -> None:
+        com = self.commander
+        if com.armed and com.nav_mode == AUTO_LOITER:
+            return
+        self.held = False
+        com.events.append((self.t_us, "Scenario released: the vehicle flies from its initial state"))
 
     # ------------------------------------------------------------------------------------------ params
 
@@ -505,6 +540,11 @@ class VehicleCore:
             if do_outer:
                 self._commander_tick()
             n = min(target_steps - self._steps, k_pos - phase)
+            if self.held:
+                self._release_if_leaving_hold()
+                if self.held:  # held on the rig: time passes, the state does not change
+                    self._steps += n
+                    continue
             tel = self._steps + n == target_steps  # the last period: its call also computes the telemetry
             if tel:
                 self._next_tel_row()

@@ -62,6 +62,11 @@ class ServeConfig:
     """Clamp the vehicle on a load cell and stream NAMED_VALUE_FLOAT STAND_N."""
     pose_loss: float = 0.0
     """Fault injection: probability that one frame's position messages are dropped (seeded)."""
+    initial_state: str | None = None
+    """A scenario's initial state in flight (``firmware_profiles.scenario`` spec): boot armed, held there
+    until OFFBOARD."""
+    uncertainty: str | None = None
+    """True plant = the profile's nominal mass/inertia x these factors (``Uncertainty.parse`` spec)."""
     as_px4: bool = False
     """Answer as stock PX4 SITL (no simplant identity, SET_ACTUATOR_CONTROL_TARGET ignored): to test clients'
     PX4 paths."""
@@ -81,6 +86,25 @@ def _make_disturbance(cfg: ServeConfig, profile: Any) -> Any:
         )
     except DisturbanceError as e:
         raise ServeError(str(e)) from None
+
+
+def _scenario(cfg: ServeConfig, profile: Any) -> tuple[Any, Any]:
+    """The parsed ``--initial-state`` and ``--uncertainty`` (one-line ServeError on a bad spec)."""
+    from firmware_profiles.scenario import parse_initial_state
+    from firmware_profiles.specs import SpecError
+    from simplant.physics.disturbances import DisturbanceError, Uncertainty
+
+    try:
+        init = parse_initial_state(cfg.initial_state) if cfg.initial_state else None
+    except SpecError as e:
+        raise ServeError(f"--initial-state: {e}") from None
+    try:
+        unc = Uncertainty.parse(cfg.uncertainty) if cfg.uncertainty else None
+    except DisturbanceError as e:
+        raise ServeError(f"--uncertainty: {e}") from None
+    if init is not None and cfg.thrust_stand:
+        raise ServeError("--thrust-stand holds the vehicle on a load cell: no --initial-state with it")
+    return init, unc
 
 
 def _validate(cfg: ServeConfig) -> None:
@@ -125,6 +149,7 @@ def build(cfg: ServeConfig, *, log_stream: TextIO | None = None, endpoint: Any =
     except EndpointError as e:
         raise ServeError(str(e)) from None
     disturbance = _make_disturbance(cfg, profile)
+    initial_state, uncertainty = _scenario(cfg, profile)
 
     from simplant.core import VehicleCore
 
@@ -134,7 +159,8 @@ def build(cfg: ServeConfig, *, log_stream: TextIO | None = None, endpoint: Any =
     try:
         if cfg.thrust_stand:
             disturbance = StandClamp(float(profile.vehicle.max_total_thrust_n))
-        core = VehicleCore(profile, seed=cfg.seed, disturbance=disturbance, sensors=cfg.sensors, speed=cfg.speed)
+        core = VehicleCore(profile, seed=cfg.seed, disturbance=disturbance, sensors=cfg.sensors, speed=cfg.speed,
+                           initial_state=initial_state, uncertainty=uncertainty)
         if cfg.thrust_stand:
             load_cell = LoadCell(core, profile, seed=cfg.seed)
             # a clamped vehicle is "landed" at low thrust and never takes off: no auto-disarm on the stand
