@@ -42,6 +42,12 @@ __all__ = ["CompanionSimplant", "FlightService", "FollowResult", "RunnerConfig",
            "make_trajectory_or_error"]
 
 
+MOTOR_TELEMETRY_HZ = 50.0
+"""A simulated flight with the truth channel asks simplant for its motor outputs (SERVO_OUTPUT_RAW) at this
+rate (SET_MESSAGE_INTERVAL; default 10 Hz), so that the control-effort metrics see every controller's motors
+alike (``analysis.effort``)."""
+
+
 def versions() -> dict[str, str]:
     out: dict[str, str] = {"python": sys.version.split()[0]}
     for mod in ("flightsvc", "numpy", "scipy", "pymavlink", "mcap", "numba"):
@@ -277,7 +283,8 @@ class FlightService:
         (and stops after); ``link="memory"``: the same vehicle (server, core, lockstep rule, options) in this
         process, the same MAVLink datagrams over an in-memory link (lockstep only).  ``truth`` asks simplant
         for its exact-state debug channel, logged as ``/truth`` (the analysis then measures the path really
-        flown, not the noisy estimate); ``disturbance`` is a simplant disturbance spec; ``simplant_args``
+        flown, not the noisy estimate), and for the motor outputs at :data:`MOTOR_TELEMETRY_HZ`;
+        ``disturbance`` is a simplant disturbance spec; ``simplant_args``
         more ``simplant serve`` options.  ``initial_state`` (a ``firmware_profiles.scenario`` spec or
         ``InitialState``): the vehicle boots armed in flight, held at that state until OFFBOARD (then no
         takeoff: :meth:`follow` starts from it); ``uncertainty`` (``mass=1.1,inertia=0.9/1.1/1``): the true
@@ -305,7 +312,8 @@ class FlightService:
             extra += ("--uncertainty", str(uncertainty))
         svc = cls(None, profile, clock=clock, log=log,
                   sim_options={"wind": wind, "seed": seed, "speed": speed, "extra_args": extra,
-                               "disturbance": disturbance, "link": link},
+                               "disturbance": disturbance, "link": link,
+                               "motor_telemetry_hz": MOTOR_TELEMETRY_HZ if truth else None},
                   **kw)
         return svc
 
@@ -373,6 +381,11 @@ class FlightService:
         if self.log is not None:
             tap = self._forward_messages if self.log_writer == "process" else self._log_messages
             self.vehicle.add_batch_tap(tap)  # logged after the frame's setpoint
+        hz = self._sim_options.get("motor_telemetry_hz") if self.url is None else None
+        if hz:  # the motor outputs at a rate the control-effort metrics can use (analysis.effort)
+            from flightsvc.link import mavlink
+
+            await self.vehicle.set_message_interval(mavlink.MAVLINK_MSG_ID_SERVO_OUTPUT_RAW, round(1e6 / hz))
         if self.companion is not None:
             self._watch = asyncio.create_task(self._watch_companion(), name="companion-watch")
         md["vehicle"] = {"sysid": self.vehicle.target_system, "compid": self.vehicle.target_component,

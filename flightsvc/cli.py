@@ -139,6 +139,9 @@ def _summary(metrics: dict[str, Any], result: Any) -> str:
         f"step_us: p50 {f('step_p50_us', fmt='{:.1f}')}  p99 {f('step_p99_us', fmt='{:.1f}')}   "
         f"jitter_p99_us: {f('jitter_p99_us', fmt='{:.1f}')}   curvature_peaks: {f('curvature_peaks', fmt='{:.0f}')}"
         f"   (position: {metrics.get('position_source', '-')})",
+        f"effort: thrust rate {f('thrust_rate_rms_n_s', fmt='{:.2f}')} N/s  torque rate "
+        f"{f('torque_rate_rms_nm_s', fmt='{:.3f}')} N m/s  motor HF {f('motor_hf_share', 100.0, '{:.2f}')} %"
+        f"   (from: {metrics.get('effort_source') or '-'})",
     ]
     return "\n".join(lines)
 

@@ -25,6 +25,8 @@ Definitions (the PID/LQR/LQI/MPC comparison paper's, made precise):
   smooth flight on a circle gives 0, every wobble of an oscillating controller gives one or two peaks,
   and bends that the reference itself has (rose petal tips) count as they do in the paper.
   ``curvature_peaks_ref`` (extra key) counts the reference's own peaks with the same threshold.
+* **Control effort** (``thrust_rate_rms_n_s``, ``torque_rate_rms_nm_s``, ``motor_hf_share``, and
+  ``effort_source``): from the motor outputs on a 50 Hz grid, see :mod:`.effort`.
 * **Timing**: ``step_p50_us`` / ``step_p99_us`` = percentiles of the controller compute time per step;
   ``jitter_p99_us`` = p99 of ``|jitter|`` of the control loop period.  ``None`` when the source has none.
   Extra keys for what the jitter of the steps that ran cannot show: ``missed_deadlines`` (deadlines of the
@@ -42,6 +44,7 @@ from typing import Any
 import numpy as np
 from scipy.signal import find_peaks, savgol_coeffs, savgol_filter
 
+from .effort import effort_metrics
 from .flightlog import FlightLog, MissingDataError, Series
 
 __all__ = [
@@ -80,9 +83,12 @@ METRIC_KEYS: tuple[str, ...] = (
     "step_p50_us",
     "step_p99_us",
     "jitter_p99_us",
+    "thrust_rate_rms_n_s",
+    "torque_rate_rms_nm_s",
+    "motor_hf_share",
     "completed",
 )
-"""The JSON keys of ``flightsvc analyze`` (issue 4), in order."""
+"""The JSON keys of ``flightsvc analyze`` (issue 4; the control effort of :mod:`.effort`, issue 12), in order."""
 
 CURVATURE_WINDOW_S = 0.6
 """Savitzky-Golay window of the path derivatives, seconds (quintic fit: a wobble's curvature passes at
@@ -382,6 +388,7 @@ def compute_metrics(log: FlightLog, segment: str = "trajectory") -> dict[str, An
     out["step_p50_us"] = percentile_or_none(steps, 50)
     out["step_p99_us"] = percentile_or_none(steps, 99)
     out["jitter_p99_us"] = percentile_or_none(_loop_jitter(log, t0, t1), 99)
+    out.update(effort_metrics(log, t0, t1))
     out["completed"] = bool(log.completed)
     if log.loop is not None and "period_us" in log.loop:
         win = log.loop.window(t0, t1)["period_us"]
