@@ -43,9 +43,10 @@ __all__ = ["CompanionSimplant", "FlightService", "FollowResult", "RunnerConfig",
 
 
 MOTOR_TELEMETRY_HZ = 50.0
-"""A simulated flight with the truth channel asks simplant for its motor outputs (SERVO_OUTPUT_RAW) at this
-rate (SET_MESSAGE_INTERVAL; default 10 Hz), so that the control-effort metrics see every controller's motors
-alike (``analysis.effort``)."""
+"""A simulated flight with the truth channel of a controller that does not command the motors itself (the
+PX4 baseline, attitude and rates laws) asks simplant for its motor outputs (SERVO_OUTPUT_RAW) at this rate
+(SET_MESSAGE_INTERVAL; default 10 Hz) before following, so that the control-effort metrics see every
+controller's motors alike (``analysis.effort``)."""
 
 
 def versions() -> dict[str, str]:
@@ -261,6 +262,7 @@ class FlightService:
         self.vehicle: VehicleSession | None = None
         self.log: Any = None
         self.results: list[FollowResult] = []
+        self._motor_rate_set = False
         self._run_md: dict[str, Any] = {}
         self._watch: asyncio.Task[None] | None = None
         self.sim: Any = None
@@ -283,7 +285,7 @@ class FlightService:
         (and stops after); ``link="memory"``: the same vehicle (server, core, lockstep rule, options) in this
         process, the same MAVLink datagrams over an in-memory link (lockstep only).  ``truth`` asks simplant
         for its exact-state debug channel, logged as ``/truth`` (the analysis then measures the path really
-        flown, not the noisy estimate), and for the motor outputs at :data:`MOTOR_TELEMETRY_HZ`;
+        flown, not the noisy estimate) and, if needed, for the motor outputs at :data:`MOTOR_TELEMETRY_HZ`;
         ``disturbance`` is a simplant disturbance spec; ``simplant_args``
         more ``simplant serve`` options.  ``initial_state`` (a ``firmware_profiles.scenario`` spec or
         ``InitialState``): the vehicle boots armed in flight, held at that state until OFFBOARD (then no
@@ -381,11 +383,6 @@ class FlightService:
         if self.log is not None:
             tap = self._forward_messages if self.log_writer == "process" else self._log_messages
             self.vehicle.add_batch_tap(tap)  # logged after the frame's setpoint
-        hz = self._sim_options.get("motor_telemetry_hz") if self.url is None else None
-        if hz:  # the motor outputs at a rate the control-effort metrics can use (analysis.effort)
-            from flightsvc.link import mavlink
-
-            await self.vehicle.set_message_interval(mavlink.MAVLINK_MSG_ID_SERVO_OUTPUT_RAW, round(1e6 / hz))
         if self.companion is not None:
             self._watch = asyncio.create_task(self._watch_companion(), name="companion-watch")
         md["vehicle"] = {"sysid": self.vehicle.target_system, "compid": self.vehicle.target_component,
@@ -529,6 +526,14 @@ class FlightService:
             md.update(self.metadata)
             self._run_md = md
             self.log.add_metadata("run", md)
+        hz = self._sim_options.get("motor_telemetry_hz") if self.url is None else None
+        if hz and getattr(ctrl, "command_kind", "") != "thrust_torques" and not self._motor_rate_set:
+            # the motor outputs at a rate the control-effort metrics can use (analysis.effort); a thrust +
+            # torques law's own /setpoint u_norm are the motor commands already
+            from flightsvc.link import mavlink
+
+            await v.set_message_interval(mavlink.MAVLINK_MSG_ID_SERVO_OUTPUT_RAW, round(1e6 / hz))
+            self._motor_rate_set = True
         session = OffboardSession(v, runner, traj, cfg, self.log)
         result = await session.follow()
         self.results.append(result)

@@ -71,8 +71,9 @@ def test_px4_baseline_works_its_motors_more_gently_than_lqi(tmp_path: Path) -> N
                              log=log, link="memory"))
         out[ctrl] = analyze(str(log))
     lqi, px4 = out["lqi"], out["px4"]
-    assert lqi["effort_source"] == px4["effort_source"] == "motors"  # both from the vehicle's outputs
-    # measured (rose, this profile): thrust rate 35 vs 4.9 N/s, HF share 3.0 % vs 0.5 %
+    # LQI's own motor commands (what simplant applies), the PX4 baseline's motor outputs (50 Hz telemetry)
+    assert (lqi["effort_source"], px4["effort_source"]) == ("setpoint", "motors")
+    # measured (rose, this profile): thrust rate 35 vs 4.9 N/s, HF share 3.0 % vs 0.5 % (docs/architecture.md)
     assert lqi["thrust_rate_rms_n_s"] > 3.0 * px4["thrust_rate_rms_n_s"], (lqi, px4)
     assert lqi["motor_hf_share"] > 2.0 * px4["motor_hf_share"], (lqi, px4)
     assert 0.0 < px4["motor_hf_share"] < 0.02

@@ -7,11 +7,12 @@ gets -- the motor outputs -- so a thrust + torques law, an attitude law over the
 baseline compare on one footing:
 
 * **Source** (``effort_source``): the vehicle's motor outputs when the log has them at
-  >= :data:`EFFORT_GRID_HZ` (``SERVO_OUTPUT_RAW`` / ``ACTUATOR_OUTPUT_STATUS``; a simulated flight asks
-  simplant for them at 50 Hz), else the service's direct motor commands (``/setpoint`` ``u_norm``, thrust +
-  torques controllers), else none (the keys are None).
-* **Grid**: the normalized outputs ``u`` are averaged into bins of ``1 / EFFORT_GRID_HZ`` (20 ms) over the
-  segment, so a 100 Hz command and a 50 Hz telemetry stream are filtered alike.
+  >= :data:`EFFORT_GRID_HZ` (``SERVO_OUTPUT_RAW`` / ``ACTUATOR_OUTPUT_STATUS``; a simulated flight of a
+  controller that does not command the motors itself asks simplant for them at 50 Hz), else the service's
+  direct motor commands (``/setpoint`` ``u_norm`` of thrust + torques controllers: what simplant applies to
+  the motors), else none (the keys are None).
+* **Grid**: the normalized outputs ``u`` are held and sampled every ``1 / EFFORT_GRID_HZ`` (20 ms) over the
+  segment, as a motor-output telemetry stream samples them, so a 100 Hz command and a 50 Hz stream read alike.
 * **Wrench**: per-rotor thrust ``f_i = curve.thrust_n(u_i)`` (the profile's command curve) and
   ``[T, tau_x, tau_y, tau_z] = B f`` (the profile's effectiveness matrix, :mod:`firmware_profiles.allocation`).
 * ``thrust_rate_rms_n_s`` = RMS of ``dT/dt`` (first differences on the grid), ``torque_rate_rms_nm_s`` =
@@ -86,28 +87,17 @@ def _u_matrix(u: Any) -> np.ndarray | None:
     return out
 
 
-def _binned(t_us: np.ndarray, u: np.ndarray, t0: int, t1: int) -> np.ndarray:
-    """Bin means of ``u`` rows on the ``EFFORT_GRID_HZ`` grid over [t0, t1); empty bins are filled from the
-    previous one (a telemetry gap holds the last value)."""
+def _sampled(t_us: np.ndarray, u: np.ndarray, t0: int, t1: int) -> np.ndarray:
+    """The rows of ``u`` held (zero-order) and sampled on the ``EFFORT_GRID_HZ`` grid over [t0, t1]: what a
+    motor-output telemetry stream at that rate samples, so a 100 Hz command and a 50 Hz stream are read alike."""
     dt_us = 1e6 / EFFORT_GRID_HZ
-    nb = int((t1 - t0) // dt_us)
-    if nb < 2:
+    keep = np.all(np.isfinite(u), axis=1)
+    t, u = np.asarray(t_us, dtype=np.float64)[keep], u[keep]
+    if len(t) == 0:
         return np.zeros((0, u.shape[1]))
-    idx = ((np.asarray(t_us, dtype=np.float64) - t0) // dt_us).astype(np.int64)
-    keep = (idx >= 0) & (idx < nb) & np.all(np.isfinite(u), axis=1)
-    idx, u = idx[keep], u[keep]
-    sums = np.zeros((nb, u.shape[1]))
-    np.add.at(sums, idx, u)
-    counts = np.bincount(idx, minlength=nb).astype(np.float64)
-    out = np.full((nb, u.shape[1]), np.nan)
-    have = counts > 0
-    out[have] = sums[have] / counts[have, None]
-    first = int(np.argmax(have)) if have.any() else nb
-    out = out[first:]
-    for i in range(1, len(out)):  # hold across empty bins
-        if not np.isfinite(out[i, 0]):
-            out[i] = out[i - 1]
-    return out
+    grid = np.arange(max(float(t0), t[0]), float(t1), dt_us)
+    idx = np.searchsorted(t, grid, side="right") - 1
+    return u[idx[idx >= 0]]
 
 
 def wrench_from_motors(u_norm: np.ndarray, profile: Any) -> np.ndarray:
@@ -155,7 +145,7 @@ def effort_metrics(log: FlightLog, t0: int, t1: int, profile: Any = None) -> dic
     u = _u_matrix(s["u_norm"])
     if u is None:
         return out
-    grid = _binned(s.t_us, u, t0, t1)
+    grid = _sampled(s.t_us, u, t0, t1)
     if len(grid) < 3:
         return out
     out["effort_source"] = name
