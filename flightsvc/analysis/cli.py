@@ -35,7 +35,19 @@ _UNITS = {
     "longest_gap_us": "us",
     "curvature_threshold_1_m": "1/m",
     "duration_s": "s",
+    "thrust_rate_rms_n_s": "N/s",
+    "torque_rate_rms_nm_s": "N m/s",
+    "att_err_rms_deg": "deg",
+    "att_err_max_deg": "deg",
+    "roll_err_rms_deg": "deg",
+    "pitch_err_rms_deg": "deg",
+    "yaw_err_rms_deg": "deg",
+    "roll_rate_err_rms_deg_s": "deg/s",
+    "pitch_rate_err_rms_deg_s": "deg/s",
+    "yaw_rate_err_rms_deg_s": "deg/s",
 }
+_TEXT_WIDTH = 24
+"""Longer text values (notes) are printed after the column instead of widening it."""
 
 
 def _fmt(v: Any) -> str:
@@ -54,7 +66,7 @@ def format_metrics_table(metrics: dict[str, Any]) -> str:
     """An aligned ``metric  value  unit`` table."""
     w = max(len(k) for k in metrics)
     vals = {k: _fmt(v) for k, v in metrics.items()}
-    vw = max(len(v) for v in vals.values())
+    vw = max((len(v) for v in vals.values() if len(v) <= _TEXT_WIDTH), default=1)
     return "\n".join(f"{k:<{w}}  {vals[k]:>{vw}}  {_UNITS.get(k, '')}".rstrip() for k in metrics)
 
 

@@ -19,6 +19,7 @@ actuators     motor outputs ``u_norm`` (N, n) in [0, 1]
 controller    ``step_us`` per controller step (+ internals)
 loop          ``period_us``, ``jitter_us``, ``step_us``, ``fallback``
 truth         simulator truth (``pos_ned_m``, ...)
+attitude_setpoint / rates / rates_setpoint   the inner loops' setpoints and body rates (attitude tracking)
 ============  ==================================================================================
 """
 
@@ -156,6 +157,12 @@ class FlightLog:
     controller: Series | None = None
     loop: Series | None = None
     truth: Series | None = None
+    attitude_setpoint: Series | None = None
+    """The inner loop's attitude setpoint ``q_frd2ned`` (ULog vehicle_attitude_setpoint)."""
+    rates: Series | None = None
+    """Body rates ``rates_frd_rad_s`` (ULog vehicle_angular_velocity)."""
+    rates_setpoint: Series | None = None
+    """The rate loop's setpoint ``rates_frd_rad_s`` (ULog vehicle_rates_setpoint)."""
     events: tuple[Event, ...] = ()
     topics: Mapping[str, Series] = field(default_factory=dict)
     truncated: bool = False
@@ -182,7 +189,7 @@ class FlightLog:
 
     def span(self) -> tuple[int, int]:
         """Time span covered by the reference (else the position)."""
-        for s in (self.reference, self.position):
+        for s in (self.reference, self.position, self.attitude):
             if s is not None and len(s):
                 return int(s.t_us[0]), int(s.t_us[-1])
         raise MissingDataError(f"{self.path or self.source}: log has neither a reference nor a position")

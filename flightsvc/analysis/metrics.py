@@ -27,6 +27,9 @@ Definitions (the PID/LQR/LQI/MPC comparison paper's, made precise):
   ``curvature_peaks_ref`` (extra key) counts the reference's own peaks with the same threshold.
 * **Control effort** (``thrust_rate_rms_n_s``, ``torque_rate_rms_nm_s``, ``motor_hf_share``, and
   ``effort_source``): from the motor outputs on a 50 Hz grid, see :mod:`.effort`.
+* **Attitude and rate tracking** (``att_err_rms_deg``, per-axis angle and rate errors, :mod:`.attitude`): when
+  the log has the inner loops' setpoints (PX4 ULog); a flight with no position reference (manual) gets only
+  these (``tracking = "attitude"``, the position keys None) instead of an error.
 * **Timing**: ``step_p50_us`` / ``step_p99_us`` = percentiles of the controller compute time per step;
   ``jitter_p99_us`` = p99 of ``|jitter|`` of the control loop period.  ``None`` when the source has none.
   Extra keys for what the jitter of the steps that ran cannot show: ``missed_deadlines`` (deadlines of the
@@ -44,6 +47,7 @@ from typing import Any
 import numpy as np
 from scipy.signal import find_peaks, savgol_coeffs, savgol_filter
 
+from .attitude import ATTITUDE_KEYS, attitude_metrics
 from .effort import effort_metrics
 from .flightlog import FlightLog, MissingDataError, Series
 
@@ -370,7 +374,11 @@ def compute_metrics(log: FlightLog, segment: str = "trajectory") -> dict[str, An
     where = log.path or log.source
     if log.reference is None or len(log.reference) == 0 or "pos_ned_m" not in log.reference:
         why = log.segment_note or "no /reference messages"
-        raise MissingDataError(f"{where}: log has no position reference to compare the flight with ({why})")
+        att = _attitude_only(log, segment)
+        if att is not None:
+            return att
+        raise MissingDataError(f"{where}: log has no position reference to compare the flight with ({why}), "
+                               "nor attitude / rate setpoints to judge the inner loops on")
     if log.position is None or len(log.position) == 0:
         raise MissingDataError(f"{where}: log has no flown position")
     t0, t1 = log.segment(segment)
@@ -408,6 +416,32 @@ def compute_metrics(log: FlightLog, segment: str = "trajectory") -> dict[str, An
     if log.loop is not None and "fallback" in log.loop:
         fb = log.loop.window(t0, t1)["fallback"]
         out["fallback_steps"] = int(np.sum(fb.astype(bool))) if fb.dtype != object else 0
+    out["tracking"] = "position"
+    out.update(attitude_metrics(log, t0, t1))
+    return out
+
+
+def _attitude_only(log: FlightLog, segment: str) -> dict[str, Any] | None:
+    """The metrics of a flight without a position reference (a manual flight): the position keys None, the
+    attitude and rate tracking of :mod:`.attitude` over the segment (None if there is none either)."""
+    if log.attitude is None or (log.attitude_setpoint is None and log.rates_setpoint is None):
+        return None
+    t0, t1 = log.segment(segment) if log.default_segment is not None or segment == "all" else log.span()
+    att = attitude_metrics(log, t0, t1)
+    if all(att[k] is None for k in ATTITUDE_KEYS):
+        return None
+    out: dict[str, Any] = dict.fromkeys(METRIC_KEYS)
+    steps = _step_times(log, t0, t1)
+    out["step_p50_us"] = percentile_or_none(steps, 50)
+    out["step_p99_us"] = percentile_or_none(steps, 99)
+    out.update(effort_metrics(log, t0, t1))
+    out["completed"] = bool(log.completed)
+    out["tracking"] = "attitude"
+    out.update(att)
+    out["duration_s"] = (t1 - t0) * 1e-6
+    out["segment"] = segment
+    out["segment_note"] = log.segment_note
+    out["truncated"] = bool(log.truncated)
     return out
 
 

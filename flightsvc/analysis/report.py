@@ -418,8 +418,10 @@ PLOTS = (
 
 
 def plot_all(runs: Sequence[Run], out_dir: str | os.PathLike[str], segment: str = "trajectory") -> list[tuple[Path, str]]:
-    """Write every plot of the runs that analysed without error; returns (path, caption)."""
-    ok = [r for r in runs if r.log is not None and not r.error]
+    """Write every plot of the runs that analysed without error and have a position reference (a run judged
+    on attitude tracking only is in the table, not in the position plots); returns (path, caption)."""
+    ok = [r for r in runs if r.log is not None and not r.error and r.log.reference is not None
+          and r.log.position is not None]
     out = Path(out_dir)
     files = []
     if not ok:

@@ -8,7 +8,10 @@ position       ``vehicle_local_position`` x, y, z (the EKF estimate; ``position_
 reference      ``trajectory_setpoint`` position/velocity/acceleration/yaw where its position is finite;
                if it has fewer than 10 such samples, ``vehicle_local_position_setpoint`` x, y, z, ...
 attitude       ``vehicle_attitude`` q
-setpoints      ``vehicle_attitude_setpoint`` q_d -> ``q_frd2ned``, -thrust_body[2] -> ``thrust_norm``
+setpoints      ``vehicle_attitude_setpoint`` q_d -> ``q_frd2ned``, -thrust_body[2] -> ``thrust_norm`` (also
+               ``attitude_setpoint``)
+rates          ``vehicle_angular_velocity`` xyz -> ``rates_frd_rad_s``; ``vehicle_rates_setpoint`` roll, pitch,
+               yaw -> ``rates_setpoint``
 actuators      ``actuator_motors`` control[i] (PX4 >= 1.13), else ``actuator_outputs`` PWM mapped 1000-2000 us -> 0-1
 events         ``vehicle_status``: nav_state changes -> ``mode_change``, failsafe rising -> ``failsafe``;
                ``vehicle_land_detected`` landed -> ``landed``; disarmed at the end after flying with no failsafe
@@ -18,7 +21,8 @@ events         ``vehicle_status``: nav_state changes -> ``mode_change``, failsaf
 **Segment**: a ULog has no trajectory_start / trajectory_end events.  The "trajectory" segment is the
 time in OFFBOARD mode (``nav_state`` 14, first entry to last exit) when the flight used it; otherwise
 *while a position setpoint exists* -- from the first to the last reference sample -- restricted to the
-armed time.  For an auto mission / takeoff-land flight this includes takeoff and landing (PX4 tracks
+armed time.  A flight with no position setpoint at all (a manual flight) is judged on attitude and rate
+tracking only (:mod:`.attitude`), over the armed time.  For an auto mission / takeoff-land flight this includes takeoff and landing (PX4 tracks
 setpoints there too).  ``segment="all"`` is always the whole reference.  No controller step time or
 loop jitter exists in a ULog: those metrics are ``None``.
 """
@@ -47,6 +51,8 @@ _TOPICS = [
     "actuator_outputs",
     "vehicle_status",
     "vehicle_land_detected",
+    "vehicle_angular_velocity",
+    "vehicle_rates_setpoint",
 ]
 _MIN_REFERENCE_SAMPLES = 10
 
@@ -213,6 +219,13 @@ def read_ulog(src: str | os.PathLike[str] | IO[bytes]) -> FlightLog:
             f["kind"] = np.array(["attitude"] * len(t), dtype=object)
             setpoints = Series(t, f)
     events, offboard, armed = _events(ulog)
+    rates = rates_sp = None
+    d = _dataset(ulog, "vehicle_angular_velocity")
+    if d is not None and (w := _cols(d, [f"xyz[{i}]" for i in range(3)])) is not None:
+        rates = Series(np.asarray(d["timestamp"], dtype=np.int64), {"rates_frd_rad_s": w})
+    d = _dataset(ulog, "vehicle_rates_setpoint")
+    if d is not None and (w := _cols(d, ["roll", "pitch", "yaw"])) is not None:
+        rates_sp = Series(np.asarray(d["timestamp"], dtype=np.int64), {"rates_frd_rad_s": w})
 
     default_segment = None
     note = ""
@@ -228,6 +241,9 @@ def read_ulog(src: str | os.PathLike[str] | IO[bytes]) -> FlightLog:
             note = f"while a {ref_topic} position exists (armed)"
     else:
         note = "no trajectory_setpoint / vehicle_local_position_setpoint with a position in this ULog"
+        if armed:  # attitude and rate tracking only (analysis.attitude): the armed time
+            default_segment = (armed[0][0], armed[-1][1])
+            note += "; attitude and rate tracking while armed"
 
     info = dict(ulog.msg_info_dict)
     md: dict[str, Any] = {k: info[k] for k in ("sys_name", "ver_hw", "ver_sw", "ver_sw_branch", "sys_os_name") if k in info}
@@ -242,6 +258,9 @@ def read_ulog(src: str | os.PathLike[str] | IO[bytes]) -> FlightLog:
         reference=reference,
         attitude=attitude,
         setpoints=setpoints,
+        attitude_setpoint=setpoints,
+        rates=rates,
+        rates_setpoint=rates_sp,
         actuators=_actuators(ulog),
         events=tuple(events),
         topics={},
