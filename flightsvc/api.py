@@ -226,7 +226,7 @@ class FlightService:
                  None = None, metadata: Mapping[str, Any] | None = None, connect_timeout_s: float = 10.0,
                  companion: CompanionSimplant | None = None, sim_options: Mapping[str, Any] | None = None,
                  calibration: Any = None, heartbeat_timeout_s: float | None = None,
-                 log_writer: str = "auto") -> None:
+                 log_writer: str = "auto", live: str | None = None) -> None:
         if clock not in ("realtime", "lockstep"):
             raise ConfigError(f"clock must be 'realtime' or 'lockstep', got {clock!r}")
         self.profile = load_profile_or_error(profile)
@@ -240,7 +240,17 @@ class FlightService:
         if log_writer not in ("auto", "process", "inline"):
             raise ConfigError(f"log_writer must be 'auto', 'process' or 'inline', got {log_writer!r}")
         if log_writer == "auto":  # measured on 2 CPUs: inline 18.4-19.5x lockstep, process 14.0-15.6x
-            log_writer = "process" if (os.cpu_count() or 1) >= 4 else "inline"
+            log_writer = "process" if (os.cpu_count() or 1) >= 4 and live is None else "inline"
+        if live is not None:
+            if self.log_path is None:
+                raise ConfigError("the live view serves the flight log's messages: give a log path too")
+            if log_writer == "process":
+                raise ConfigError("the live view mirrors the in-process log writer: use log_writer='inline'")
+            from flightsvc.telemetry.live import LiveView
+
+            self.live: LiveView | None = LiveView(live)  # no I/O yet: the server starts in __aenter__
+        else:
+            self.live = None
         self.log_writer = log_writer
         """``process``: the MCAP log is encoded and written by a child process, off the control loop (the
         choice of ``auto`` with 4 CPUs or more); ``inline``: in this process, after each lockstep grant
@@ -349,6 +359,9 @@ class FlightService:
                 self.log = opener.open(self.log_path, md)
             except OSError as e:
                 raise ConfigError(f"cannot write log {self.log_path}: {e.strerror or e}") from None
+            if self.live is not None:
+                self.live.start()
+                self.log.add_sink(self.live.publish)
         if memory:
             await self._open_memory()
         elif self.url is None:
@@ -440,6 +453,9 @@ class FlightService:
                 if self.log is not None:
                     with contextlib.suppress(Exception):
                         self.log.close()
+                if self.live is not None:
+                    with contextlib.suppress(Exception):
+                        self.live.stop()
 
     def _log_messages(self, batch: list[tuple[Any, int | None]]) -> None:
         """The in-process log's batch tap: every telemetry message of a datagram (a lockstep frame) as
@@ -556,7 +572,8 @@ async def fly_once(*, profile: str, controller: str, trajectory: str, log: str |
                    land: bool = True, metadata: dict[str, Any] | None = None, disturbance: str | None = None,
                    calibration: str | os.PathLike[str] | None = None,
                    heartbeat_timeout_s: float | None = None, safety: str | None = None,
-                   link: str = "udp", initial_state: Any = None, uncertainty: str | None = None) -> Any:
+                   link: str = "udp", initial_state: Any = None, uncertainty: str | None = None,
+                   live: str | None = None) -> Any:
     """One full mission (takeoff, follow, hold, land) into ``log``; returns the FollowResult.  If the
     takeoff or the trajectory fails while the vehicle still answers, it is landed before the error is
     raised (a vehicle is never left hovering by an aborted mission).  With ``initial_state`` the simulated
@@ -579,13 +596,15 @@ async def fly_once(*, profile: str, controller: str, trajectory: str, log: str |
     if connect:
         svc = FlightService.connect(connect, profile, clock=clock, log=log, metadata=md,
                                     connect_timeout_s=connect_timeout_s, calibration=cal,
-                                    heartbeat_timeout_s=heartbeat_timeout_s)
+                                    heartbeat_timeout_s=heartbeat_timeout_s, live=live)
     else:
         svc = FlightService.simulate(profile, clock=clock, wind=wind, seed=seed, log=log, metadata=md,
                                      connect_timeout_s=connect_timeout_s, disturbance=disturbance,
                                      calibration=cal, heartbeat_timeout_s=heartbeat_timeout_s, link=link,
-                                     initial_state=init, uncertainty=uncertainty)
+                                     initial_state=init, uncertainty=uncertainty, live=live)
     async with svc:
+        if svc.live is not None:
+            print(f"live view: {svc.live.url} (Foxglove: Open connection)", file=sys.stderr, flush=True)
         try:
             if init is None:
                 await svc.takeoff(altitude_m)

@@ -120,6 +120,10 @@ def _validate_fly(args: argparse.Namespace) -> Any:
         raise ConfigError(f"--duration must be positive, got {args.duration}")
     if args.heartbeat_timeout is not None and not (math.isfinite(args.heartbeat_timeout) and args.heartbeat_timeout > 0):
         raise ConfigError(f"--heartbeat-timeout must be a positive number of seconds, got {args.heartbeat_timeout}")
+    if args.live is not None:
+        from flightsvc.telemetry.live import parse_live_address
+
+        parse_live_address(args.live)
     if args.log:
         d = Path(args.log).resolve().parent
         if not d.exists():
@@ -163,7 +167,7 @@ def cmd_fly(args: argparse.Namespace) -> int:
             altitude_m=args.altitude, rate_hz=args.rate, estimator=args.estimator,
             connect_timeout_s=args.timeout or (15.0 if args.connect else 60.0), disturbance=args.disturbance,
             calibration=args.calibration, heartbeat_timeout_s=args.heartbeat_timeout, safety=args.safety,
-            link=args.link, initial_state=args.initial_state, uncertainty=args.uncertainty))
+            link=args.link, initial_state=args.initial_state, uncertainty=args.uncertainty, live=args.live))
         from flightsvc.analysis import analyze
 
         try:
@@ -246,6 +250,9 @@ def build_parser() -> argparse.ArgumentParser:
                    help="companion simplant: its own process over UDP (default) or in this process over an "
                         "in-memory link (lockstep only; the same vehicle and bytes)")
     f.add_argument("--log", default=None, help="MCAP log file to write (default: a temporary file)")
+    f.add_argument("--live", nargs="?", const="127.0.0.1:8765", default=None, metavar="HOST:PORT",
+                   help="serve the flight live to Foxglove over WebSocket (default 127.0.0.1:8765, loopback; "
+                        "0.0.0.0:8765 for the network), the same channels and schemas as the log")
     f.add_argument("--connect", default=None, help="vehicle URL, e.g. udp://:14540 (default: start simplant)")
     f.add_argument("--altitude", type=float, default=1.0, help="takeoff altitude in m (default 1.0)")
     f.add_argument("--rate", type=float, default=None,

@@ -23,6 +23,7 @@ from __future__ import annotations
 import contextlib
 import os
 import struct
+import sys
 import threading
 import time
 import zlib
@@ -299,6 +300,8 @@ class McapLogWriter:
         self._pending = 0  # messages in the open chunk
         self._first_pending_ns = 0  # monotonic time of the oldest unflushed message
         self._closed = False
+        self._sinks: list[Any] = []
+        self._schemas: dict[str, tuple[str, bytes]] = {}
         self.message_count = 0
         self.flush_count = 0
         if metadata is not None:
@@ -342,7 +345,8 @@ class McapLogWriter:
     def _channel(self, topic: str, payload: Mapping[str, Any]) -> int:
         name, schema = schema_for_topic(topic, payload)
         cid = len(self._channels) + 1
-        self._writer.add_schema(cid, name, "jsonschema", orjson.dumps(schema))
+        self._schemas[topic] = (name, orjson.dumps(schema))
+        self._writer.add_schema(cid, name, "jsonschema", self._schemas[topic][1])
         self._writer.add_channel(cid, cid, topic, "json")
         self._channels[topic] = cid
         self._seq[cid] = 0
@@ -361,6 +365,7 @@ class McapLogWriter:
             return
         dumps, default, opts = _dumps, _default, _OPTS
         now = _monotonic_ns()
+        mirror: list[tuple[str, bytes, int]] | None = [] if self._sinks else None
         with self._lock:
             if self._closed:
                 raise McapLogError("write on a closed McapLogWriter")
@@ -382,6 +387,8 @@ class McapLogWriter:
                     cid = self._channel(topic, orjson.loads(data) if isinstance(payload, bytes) else payload)
                 seq = seqs[cid] = seqs[cid] + 1
                 log_time = int(t_us) * 1000
+                if mirror is not None:
+                    mirror.append((topic, data, log_time))
                 off = len(ch)
                 ch += pack(_OP_MESSAGE, 22 + len(data), cid, seq, log_time, now)
                 ch += data
@@ -401,14 +408,33 @@ class McapLogWriter:
             if self._pending == 0:
                 self._first_pending_ns = now
             self._pending += len(records)
-            if now - self._first_pending_ns < self._interval_ns and len(self._writer._chunk) < self._chunk_size:
-                return
-            if self._thread is not None:  # the watchdog closes the chunk, compressing off this thread
+            flush = not (now - self._first_pending_ns < self._interval_ns
+                         and len(self._writer._chunk) < self._chunk_size)
+            if flush and self._thread is not None:  # the watchdog closes the chunk, compressing off this thread
                 if not self._flush_requested:
                     self._flush_requested = True
                     self._wake.set()
-                return
-        self.flush()
+                flush = False
+        if mirror:
+            self._to_sinks(mirror)
+        if flush:
+            self.flush()
+
+    def add_sink(self, sink: Any) -> None:
+        """Also hand every message written from now on to ``sink(topic, schema_name, schema_json, data,
+        log_time_ns)`` (the same JSON bytes and schema as the file: the live view,
+        :mod:`flightsvc.telemetry.live`).  A sink that raises is removed (reported once on stderr)."""
+        self._sinks.append(sink)
+
+    def _to_sinks(self, mirror: list[tuple[str, bytes, int]]) -> None:
+        for sink in list(self._sinks):
+            try:
+                for topic, data, log_time in mirror:
+                    name, schema = self._schemas[topic]
+                    sink(topic, name, schema, data, log_time)
+            except Exception as e:  # a viewer must never stop the flight or the log
+                self._sinks.remove(sink)
+                print(f"flightsvc: live view sink failed and was removed: {type(e).__name__}: {e}", file=sys.stderr)
 
     def write_raw(self, topic: str, t_us: int, data: bytes, sample: Mapping[str, Any] | None = None) -> None:
         """Write an already JSON-encoded message (``sample`` builds the schema of a new topic; without it
