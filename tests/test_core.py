@@ -291,7 +291,7 @@ def test_local_position_target_fast_path_same_as_generic():
                 assert (va is None) == (vb is None)
                 if va is not None:
                     assert va.tolist() == vb.tolist()
-            assert repr((oa.yaw_rad, oa.yawspeed_rad_s)) == repr((ob.yaw_rad, ob.yawspeed_rad_s))
+            assert repr((oa.yaw_rad, oa.yaw_rate_rad_s)) == repr((ob.yaw_rad, ob.yaw_rate_rad_s))
     for core in (a, b):
         core.advance(PREFLIGHT_DELAY_US + FRAME_US)
         core.set_position_target((0.2, 0.0, -1.0), None, None, 0.0)

@@ -140,7 +140,7 @@ class OffboardSetpoint:
     vel_ned_m_s: np.ndarray | None = None
     acc_ned_m_s2: np.ndarray | None = None
     yaw_rad: float = math.nan
-    yawspeed_rad_s: float = math.nan
+    yaw_rate_rad_s: float = math.nan
     q_frd2ned: np.ndarray | None = None
     thrust_norm: float = 0.0
     rates_frd_rad_s: np.ndarray | None = None
@@ -158,7 +158,7 @@ class Directive:
     vel_ned_m_s: np.ndarray | None = None
     acc_ned_m_s2: np.ndarray | None = None
     yaw_rad: float = math.nan
-    yawspeed_rad_s: float = math.nan
+    yaw_rate_rad_s: float = math.nan
     vel_max_up_m_s: float = math.nan
     """Overrides of the velocity limits (NaN: the MPC_* parameter)."""
     vel_max_dn_m_s: float = math.nan
@@ -626,7 +626,7 @@ class Commander:
                 vel_ned_m_s=sp.vel_ned_m_s,
                 acc_ned_m_s2=sp.acc_ned_m_s2,
                 yaw_rad=sp.yaw_rad,
-                yawspeed_rad_s=sp.yawspeed_rad_s,
+                yaw_rate_rad_s=sp.yaw_rate_rad_s,
             )
             d = self._ground_idle_or_takeoff(t_us, d, self._flying or self._wants_climb(d))
             if d.kind == "position" and self._flying and self._ramp_start_us is None:
@@ -639,7 +639,7 @@ class Commander:
         if cached is not None and sp is self._ob_src:
             return cached
         if sp.kind == "attitude":
-            d = Directive(kind="attitude", q_frd2ned=sp.q_frd2ned, thrust_norm=sp.thrust_norm, yawspeed_rad_s=sp.yawspeed_rad_s)
+            d = Directive(kind="attitude", q_frd2ned=sp.q_frd2ned, thrust_norm=sp.thrust_norm, yaw_rate_rad_s=sp.yaw_rate_rad_s)
         elif sp.kind == "rates":
             d = Directive(kind="rates", rates_frd_rad_s=sp.rates_frd_rad_s, thrust_norm=sp.thrust_norm)
         else:

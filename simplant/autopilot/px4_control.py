@@ -362,11 +362,11 @@ def quat_from_two_vectors(src: np.ndarray, dst: np.ndarray) -> np.ndarray:
 
 
 @njit(cache=True)
-def attitude_control(q_frd2ned: np.ndarray, q_sp_frd2ned: np.ndarray, yawspeed_ff_rad_s: float, ac: np.ndarray) -> np.ndarray:
+def attitude_control(q_frd2ned: np.ndarray, q_sp_frd2ned: np.ndarray, yaw_rate_ff_rad_s: float, ac: np.ndarray) -> np.ndarray:
     """AttitudeControl::update: body rate setpoint (rad/s, FRD) from the attitude error.
 
     Tilt (reduced attitude) is prioritised, yaw mixed in with ``MC_YAW_WEIGHT``; the yaw gain is
-    compensated by the weight as PX4's ``setProportionalGain``; ``yawspeed_ff_rad_s`` (world z, NaN = none)
+    compensated by the weight as PX4's ``setProportionalGain``; ``yaw_rate_ff_rad_s`` (world z, NaN = none)
     is fed forward; each axis is limited to ``MC_*RATE_MAX``.
     """
     yaw_w = min(max(ac[AC_YAW_WEIGHT], 0.0), 1.0)
@@ -398,10 +398,10 @@ def attitude_control(q_frd2ned: np.ndarray, q_sp_frd2ned: np.ndarray, yawspeed_f
     rates = np.empty(3)
     for i in range(3):
         rates[i] = 2.0 * s * qe[i + 1] * kp[i]
-    if math.isfinite(yawspeed_ff_rad_s):
+    if math.isfinite(yaw_rate_ff_rad_s):
         # world z expressed in body: last row of R (= last column of R^T)
         for i in range(3):
-            rates[i] += R[2, i] * yawspeed_ff_rad_s
+            rates[i] += R[2, i] * yaw_rate_ff_rad_s
     for i in range(3):
         lim = ac[AC_RATE_MAX + i]
         rates[i] = min(max(rates[i], -lim), lim)

@@ -55,7 +55,7 @@ from .layouts import (
     DV_VMAX_UP,
     DV_VMAX_XY,
     DV_YAW,
-    DV_YAWSPEED,
+    DV_YAW_RATE,
     IZ_ATT,
     IZ_GYRO,
     KIND_CRAZYFLIE,
@@ -102,7 +102,7 @@ from .layouts import (
     SP_Q,
     SP_RATES,
     SP_THRUST,
-    SP_YAWSPEED,
+    SP_YAW_RATE_FF,
     ST_DGYRO_F,
     ST_GYRO_F,
     ST_GYRO_PREV,
@@ -309,14 +309,14 @@ def _outer_update(
         for j in range(4):
             sp[SP_Q + j] = q_sp[j]
         sp[SP_THRUST] = thrust
-        ys = dv[DV_YAWSPEED]
-        sp[SP_YAWSPEED] = ys if math.isfinite(ys) else 0.0
+        ys = dv[DV_YAW_RATE]
+        sp[SP_YAW_RATE_FF] = ys if math.isfinite(ys) else 0.0
     elif kind == 2:
         sp[SP_MODE] = MODE_ATTITUDE
         for j in range(4):
             sp[SP_Q + j] = dv[DV_Q + j]
         sp[SP_THRUST] = dv[DV_THRUST]
-        sp[SP_YAWSPEED] = dv[DV_YAWSPEED]
+        sp[SP_YAW_RATE_FF] = dv[DV_YAW_RATE]
     elif kind == 3:
         sp[SP_MODE] = MODE_RATES
         for j in range(3):
@@ -470,7 +470,7 @@ def _inner_steps(
                 u_out[j] = min(max(u_direct[j], 0.0), 1.0)
         elif kind == KIND_PX4:
             if mode == MODE_ATTITUDE and s % k_att == 0:
-                r = px4.attitude_control(q_est, q_sp, sp[SP_YAWSPEED], ac)
+                r = px4.attitude_control(q_est, q_sp, sp[SP_YAW_RATE_FF], ac)
                 for j in range(3):
                     rates_sp[j] = r[j]
             elif mode == MODE_RATES:

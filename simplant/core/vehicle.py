@@ -69,7 +69,7 @@ from .layouts import (
     DV_VMAX_UP,
     DV_VMAX_XY,
     DV_YAW,
-    DV_YAWSPEED,
+    DV_YAW_RATE,
     IZ_ATT,
     IZ_GYRO,
     IZ_N,
@@ -104,7 +104,7 @@ from .layouts import (
     SP_N,
     SP_Q,
     SP_THRUST,
-    SP_YAWSPEED,
+    SP_YAW_RATE_FF,
     ST_LANDED,
     ST_N,
     ST_RATES_SP,
@@ -245,7 +245,7 @@ class VehicleCore:
         self._st[ST_LANDED] = 1.0
         self._sp = np.zeros(SP_N)
         self._sp[SP_Q] = 1.0
-        self._sp[SP_YAWSPEED] = np.nan
+        self._sp[SP_YAW_RATE_FF] = np.nan
         self._u_direct = np.zeros(self.n_rotors)
         self._u_out = np.zeros(self.n_rotors)
         self._cf_s = np.zeros((6, 2))
@@ -438,7 +438,7 @@ class VehicleCore:
                 yaw = psi + yaw
         self.commander.set_offboard_setpoint(
             OffboardSetpoint(
-                kind="position", t_us=self.t_us, pos_ned_m=pos, vel_ned_m_s=vel, acc_ned_m_s2=acc, yaw_rad=yaw, yawspeed_rad_s=yr
+                kind="position", t_us=self.t_us, pos_ned_m=pos, vel_ned_m_s=vel, acc_ned_m_s2=acc, yaw_rad=yaw, yaw_rate_rad_s=yr
             )
         )
         return True
@@ -472,7 +472,7 @@ class VehicleCore:
             pos_ned_m=None if pos_ned_m is None else np.array(pos_ned_m),
             vel_ned_m_s=None if vel_ned_m_s is None else np.array(vel_ned_m_s),
             acc_ned_m_s2=None if acc_ned_m_s2 is None else np.array(acc_ned_m_s2),
-            yaw_rad=yaw, yawspeed_rad_s=yr,
+            yaw_rad=yaw, yaw_rate_rad_s=yr,
         )
         self._pos_sp_key, self._pos_sp = key, sp
         com.set_offboard_setpoint(sp)
@@ -496,7 +496,7 @@ class VehicleCore:
         except SetpointError as e:
             return self._reject(e)
         self.commander.set_offboard_setpoint(
-            OffboardSetpoint(kind="attitude", t_us=self.t_us, q_frd2ned=q, thrust_norm=t, yawspeed_rad_s=yr)
+            OffboardSetpoint(kind="attitude", t_us=self.t_us, q_frd2ned=q, thrust_norm=t, yaw_rate_rad_s=yr)
         )
         return True
 
@@ -576,7 +576,7 @@ class VehicleCore:
                 dv[DV_VEL : DV_VEL + 3] = _NAN3 if d.vel_ned_m_s is None else d.vel_ned_m_s
                 dv[DV_ACC : DV_ACC + 3] = _NAN3 if d.acc_ned_m_s2 is None else d.acc_ned_m_s2
                 dv[DV_YAW] = d.yaw_rad
-                dv[DV_YAWSPEED] = d.yawspeed_rad_s
+                dv[DV_YAW_RATE] = d.yaw_rate_rad_s
                 dv[DV_VMAX_UP] = d.vel_max_up_m_s
                 dv[DV_VMAX_DN] = d.vel_max_dn_m_s
                 dv[DV_VMAX_XY] = d.vel_max_xy_m_s
@@ -588,7 +588,7 @@ class VehicleCore:
                 if k == "attitude":
                     dv[DV_Q : DV_Q + 4] = d.q_frd2ned
                     dv[DV_THRUST] = d.thrust_norm
-                    dv[DV_YAWSPEED] = d.yawspeed_rad_s
+                    dv[DV_YAW_RATE] = d.yaw_rate_rad_s
                 elif k == "rates":
                     dv[DV_RATES : DV_RATES + 3] = d.rates_frd_rad_s
                     dv[DV_THRUST] = d.thrust_norm
