@@ -42,6 +42,13 @@ __all__ = ["CompanionSimplant", "FlightService", "FollowResult", "RunnerConfig",
            "make_trajectory_or_error"]
 
 
+MOTOR_TELEMETRY_HZ = 50.0
+"""A simulated flight with the truth channel of a controller that does not command the motors itself (the
+PX4 baseline, attitude and rates laws) asks simplant for its motor outputs (SERVO_OUTPUT_RAW) at this rate
+(SET_MESSAGE_INTERVAL; default 10 Hz) before following, so that the control-effort metrics see every
+controller's motors alike (``analysis.effort``)."""
+
+
 def versions() -> dict[str, str]:
     out: dict[str, str] = {"python": sys.version.split()[0]}
     for mod in ("flightsvc", "numpy", "scipy", "pymavlink", "mcap", "numba"):
@@ -85,6 +92,16 @@ def make_trajectory_or_error(spec: Any, start_pos_ned_m: Any, duration_s: float 
         return make_trajectory(str(spec), start_pos_ned_m, float(start_yaw_rad), duration_s)
     except (ValueError, KeyError, TypeError) as e:
         raise ConfigError(f"trajectory {spec!r}: {e}") from None
+
+
+def initial_state_or_error(spec: Any) -> Any:
+    from firmware_profiles.scenario import parse_initial_state
+    from firmware_profiles.specs import SpecError
+
+    try:
+        return parse_initial_state(spec)
+    except SpecError as e:
+        raise ConfigError(str(e)) from None
 
 
 def make_controller_or_error(name: str, profile: Any, params: Mapping[str, Any] | None = None,
@@ -209,7 +226,7 @@ class FlightService:
                  None = None, metadata: Mapping[str, Any] | None = None, connect_timeout_s: float = 10.0,
                  companion: CompanionSimplant | None = None, sim_options: Mapping[str, Any] | None = None,
                  calibration: Any = None, heartbeat_timeout_s: float | None = None,
-                 log_writer: str = "auto") -> None:
+                 log_writer: str = "auto", live: str | None = None) -> None:
         if clock not in ("realtime", "lockstep"):
             raise ConfigError(f"clock must be 'realtime' or 'lockstep', got {clock!r}")
         self.profile = load_profile_or_error(profile)
@@ -223,7 +240,17 @@ class FlightService:
         if log_writer not in ("auto", "process", "inline"):
             raise ConfigError(f"log_writer must be 'auto', 'process' or 'inline', got {log_writer!r}")
         if log_writer == "auto":  # measured on 2 CPUs: inline 18.4-19.5x lockstep, process 14.0-15.6x
-            log_writer = "process" if (os.cpu_count() or 1) >= 4 else "inline"
+            log_writer = "process" if (os.cpu_count() or 1) >= 4 and live is None else "inline"
+        if live is not None:
+            if self.log_path is None:
+                raise ConfigError("the live view serves the flight log's messages: give a log path too")
+            if log_writer == "process":
+                raise ConfigError("the live view mirrors the in-process log writer: use log_writer='inline'")
+            from flightsvc.telemetry.live import LiveView
+
+            self.live: LiveView | None = LiveView(live)  # no I/O yet: the server starts in __aenter__
+        else:
+            self.live = None
         self.log_writer = log_writer
         """``process``: the MCAP log is encoded and written by a child process, off the control loop (the
         choice of ``auto`` with 4 CPUs or more); ``inline``: in this process, after each lockstep grant
@@ -245,6 +272,7 @@ class FlightService:
         self.vehicle: VehicleSession | None = None
         self.log: Any = None
         self.results: list[FollowResult] = []
+        self._motor_rate_set = False
         self._run_md: dict[str, Any] = {}
         self._watch: asyncio.Task[None] | None = None
         self.sim: Any = None
@@ -261,13 +289,18 @@ class FlightService:
     def simulate(cls, profile: Any = "crazyflie21", *, clock: str = "lockstep", wind: str | None = None,
                  seed: int = 0, speed: float | None = None, log: str | os.PathLike[str] | None = None,
                  simplant_args: tuple[str, ...] = (), truth: bool = True, disturbance: str | None = None,
-                 link: str = "udp", **kw: Any) -> FlightService:
+                 link: str = "udp", initial_state: Any = None, uncertainty: str | None = None,
+                 **kw: Any) -> FlightService:
         """A service flying a simulated simplant vehicle.  ``link="udp"``: a companion process it starts
         (and stops after); ``link="memory"``: the same vehicle (server, core, lockstep rule, options) in this
         process, the same MAVLink datagrams over an in-memory link (lockstep only).  ``truth`` asks simplant
         for its exact-state debug channel, logged as ``/truth`` (the analysis then measures the path really
-        flown, not the noisy estimate); ``disturbance`` is a simplant disturbance spec; ``simplant_args``
-        more ``simplant serve`` options."""
+        flown, not the noisy estimate) and, if needed, for the motor outputs at :data:`MOTOR_TELEMETRY_HZ`;
+        ``disturbance`` is a simplant disturbance spec; ``simplant_args``
+        more ``simplant serve`` options.  ``initial_state`` (a ``firmware_profiles.scenario`` spec or
+        ``InitialState``): the vehicle boots armed in flight, held at that state until OFFBOARD (then no
+        takeoff: :meth:`follow` starts from it); ``uncertainty`` (``mass=1.1,inertia=0.9/1.1/1``): the true
+        plant's mass and inertia are the profile's times these factors (the controllers keep the profile's)."""
         if link not in ("udp", "memory"):
             raise ConfigError(f"link must be 'udp' or 'memory', got {link!r}")
         if link == "memory" and clock != "lockstep":
@@ -278,9 +311,21 @@ class FlightService:
             extra += ("--truth",)
         if disturbance:
             extra += ("--disturbance", str(disturbance))
+        init = initial_state_or_error(initial_state)
+        if init is not None:
+            extra += ("--initial-state", init.spec())
+        if uncertainty:
+            from simplant.physics.disturbances import DisturbanceError, Uncertainty
+
+            try:
+                Uncertainty.parse(str(uncertainty))
+            except DisturbanceError as e:
+                raise ConfigError(f"uncertainty: {e}") from None
+            extra += ("--uncertainty", str(uncertainty))
         svc = cls(None, profile, clock=clock, log=log,
                   sim_options={"wind": wind, "seed": seed, "speed": speed, "extra_args": extra,
-                               "disturbance": disturbance, "link": link},
+                               "disturbance": disturbance, "link": link,
+                               "motor_telemetry_hz": MOTOR_TELEMETRY_HZ if truth else None},
                   **kw)
         return svc
 
@@ -314,6 +359,9 @@ class FlightService:
                 self.log = opener.open(self.log_path, md)
             except OSError as e:
                 raise ConfigError(f"cannot write log {self.log_path}: {e.strerror or e}") from None
+            if self.live is not None:
+                self.live.start()
+                self.log.add_sink(self.live.publish)
         if memory:
             await self._open_memory()
         elif self.url is None:
@@ -405,6 +453,9 @@ class FlightService:
                 if self.log is not None:
                     with contextlib.suppress(Exception):
                         self.log.close()
+                if self.live is not None:
+                    with contextlib.suppress(Exception):
+                        self.live.stop()
 
     def _log_messages(self, batch: list[tuple[Any, int | None]]) -> None:
         """The in-process log's batch tap: every telemetry message of a datagram (a lockstep frame) as
@@ -491,6 +542,14 @@ class FlightService:
             md.update(self.metadata)
             self._run_md = md
             self.log.add_metadata("run", md)
+        hz = self._sim_options.get("motor_telemetry_hz") if self.url is None else None
+        if hz and getattr(ctrl, "command_kind", "") != "thrust_torques" and not self._motor_rate_set:
+            # the motor outputs at a rate the control-effort metrics can use (analysis.effort); a thrust +
+            # torques law's own /setpoint u_norm are the motor commands already
+            from flightsvc.link import mavlink
+
+            await v.set_message_interval(mavlink.MAVLINK_MSG_ID_SERVO_OUTPUT_RAW, round(1e6 / hz))
+            self._motor_rate_set = True
         session = OffboardSession(v, runner, traj, cfg, self.log)
         result = await session.follow()
         self.results.append(result)
@@ -513,10 +572,12 @@ async def fly_once(*, profile: str, controller: str, trajectory: str, log: str |
                    land: bool = True, metadata: dict[str, Any] | None = None, disturbance: str | None = None,
                    calibration: str | os.PathLike[str] | None = None,
                    heartbeat_timeout_s: float | None = None, safety: str | None = None,
-                   link: str = "udp") -> Any:
+                   link: str = "udp", initial_state: Any = None, uncertainty: str | None = None,
+                   live: str | None = None) -> Any:
     """One full mission (takeoff, follow, hold, land) into ``log``; returns the FollowResult.  If the
     takeoff or the trajectory fails while the vehicle still answers, it is landed before the error is
-    raised (a vehicle is never left hovering by an aborted mission)."""
+    raised (a vehicle is never left hovering by an aborted mission).  With ``initial_state`` the simulated
+    vehicle starts in flight at that state and there is no takeoff (``FlightService.simulate``)."""
     cal = None
     if calibration is not None:
         from flightsvc.calibration import Calibration, CalibrationError
@@ -527,17 +588,26 @@ async def fly_once(*, profile: str, controller: str, trajectory: str, log: str |
             raise ConfigError(str(e)) from None
     md = {"trajectory": trajectory, "controller": controller, "disturbance": wind or disturbance or "none",
           "seed": seed, "calibration": str(calibration) if calibration else "profile curve", **(metadata or {})}
+    init = initial_state_or_error(initial_state)
+    if init is not None or uncertainty:
+        if connect:
+            raise ConfigError("initial_state and uncertainty are simulator options: not with connect")
+        md.update({"initial_state": init.spec() if init is not None else None, "uncertainty": uncertainty})
     if connect:
         svc = FlightService.connect(connect, profile, clock=clock, log=log, metadata=md,
                                     connect_timeout_s=connect_timeout_s, calibration=cal,
-                                    heartbeat_timeout_s=heartbeat_timeout_s)
+                                    heartbeat_timeout_s=heartbeat_timeout_s, live=live)
     else:
         svc = FlightService.simulate(profile, clock=clock, wind=wind, seed=seed, log=log, metadata=md,
                                      connect_timeout_s=connect_timeout_s, disturbance=disturbance,
-                                     calibration=cal, heartbeat_timeout_s=heartbeat_timeout_s, link=link)
+                                     calibration=cal, heartbeat_timeout_s=heartbeat_timeout_s, link=link,
+                                     initial_state=init, uncertainty=uncertainty, live=live)
     async with svc:
+        if svc.live is not None:
+            print(f"live view: {svc.live.url} (Foxglove: Open connection)", file=sys.stderr, flush=True)
         try:
-            await svc.takeoff(altitude_m)
+            if init is None:
+                await svc.takeoff(altitude_m)
             result = await svc.follow(trajectory, controller, duration_s=duration_s, rate_hz=rate_hz,
                                       estimator=estimator, safety=safety)
         except FlightServiceError as e:

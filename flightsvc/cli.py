@@ -98,6 +98,19 @@ def _validate_fly(args: argparse.Namespace) -> Any:
             raise ConfigError(str(e)) from None
     if args.connect:
         parse_url(args.connect)
+        if args.initial_state or args.uncertainty:
+            raise ConfigError("--initial-state and --uncertainty are simulator options: not with --connect")
+    if args.initial_state:
+        from flightsvc.api import initial_state_or_error
+
+        initial_state_or_error(args.initial_state)
+    if args.uncertainty:
+        from simplant.physics.disturbances import DisturbanceError, Uncertainty
+
+        try:
+            Uncertainty.parse(args.uncertainty)
+        except DisturbanceError as e:
+            raise ConfigError(f"--uncertainty: {e}") from None
     if args.link == "memory":
         if args.connect:
             raise ConfigError("--link memory flies simplant in this process: not with --connect")
@@ -107,6 +120,10 @@ def _validate_fly(args: argparse.Namespace) -> Any:
         raise ConfigError(f"--duration must be positive, got {args.duration}")
     if args.heartbeat_timeout is not None and not (math.isfinite(args.heartbeat_timeout) and args.heartbeat_timeout > 0):
         raise ConfigError(f"--heartbeat-timeout must be a positive number of seconds, got {args.heartbeat_timeout}")
+    if args.live is not None:
+        from flightsvc.telemetry.live import parse_live_address
+
+        parse_live_address(args.live)
     if args.log:
         d = Path(args.log).resolve().parent
         if not d.exists():
@@ -126,6 +143,9 @@ def _summary(metrics: dict[str, Any], result: Any) -> str:
         f"step_us: p50 {f('step_p50_us', fmt='{:.1f}')}  p99 {f('step_p99_us', fmt='{:.1f}')}   "
         f"jitter_p99_us: {f('jitter_p99_us', fmt='{:.1f}')}   curvature_peaks: {f('curvature_peaks', fmt='{:.0f}')}"
         f"   (position: {metrics.get('position_source', '-')})",
+        f"effort: thrust rate {f('thrust_rate_rms_n_s', fmt='{:.2f}')} N/s  torque rate "
+        f"{f('torque_rate_rms_nm_s', fmt='{:.3f}')} N m/s  motor HF {f('motor_hf_share', 100.0, '{:.2f}')} %"
+        f"   (from: {metrics.get('effort_source') or '-'})",
     ]
     return "\n".join(lines)
 
@@ -147,7 +167,7 @@ def cmd_fly(args: argparse.Namespace) -> int:
             altitude_m=args.altitude, rate_hz=args.rate, estimator=args.estimator,
             connect_timeout_s=args.timeout or (15.0 if args.connect else 60.0), disturbance=args.disturbance,
             calibration=args.calibration, heartbeat_timeout_s=args.heartbeat_timeout, safety=args.safety,
-            link=args.link))
+            link=args.link, initial_state=args.initial_state, uncertainty=args.uncertainty, live=args.live))
         from flightsvc.analysis import analyze
 
         try:
@@ -219,12 +239,20 @@ def build_parser() -> argparse.ArgumentParser:
     f.add_argument("--calibration", default=None,
                    help="thrust calibration JSON from `flightsvc identify` (default: the profile's curve)")
     f.add_argument("--seed", type=int, default=0, help="simplant seed (companion only)")
+    f.add_argument("--initial-state", default=None, metavar="SPEC",
+                   help="start in flight (no takeoff), held at this state until OFFBOARD, e.g. "
+                        "pos_ned_m=0/5/-2,euler_rad=0/0/0 (companion only)")
+    f.add_argument("--uncertainty", default=None, metavar="SPEC",
+                   help="true plant = nominal x factors, e.g. mass=1.1,inertia=0.9 (companion only)")
     f.add_argument("--clock", choices=["lockstep", "realtime"], default=None,
                    help="lockstep (default with the companion) or realtime (default with --connect)")
     f.add_argument("--link", choices=["udp", "memory"], default="udp",
                    help="companion simplant: its own process over UDP (default) or in this process over an "
                         "in-memory link (lockstep only; the same vehicle and bytes)")
     f.add_argument("--log", default=None, help="MCAP log file to write (default: a temporary file)")
+    f.add_argument("--live", nargs="?", const="127.0.0.1:8765", default=None, metavar="HOST:PORT",
+                   help="serve the flight live to Foxglove over WebSocket (default 127.0.0.1:8765, loopback; "
+                        "0.0.0.0:8765 for the network), the same channels and schemas as the log")
     f.add_argument("--connect", default=None, help="vehicle URL, e.g. udp://:14540 (default: start simplant)")
     f.add_argument("--altitude", type=float, default=1.0, help="takeoff altitude in m (default 1.0)")
     f.add_argument("--rate", type=float, default=None,
