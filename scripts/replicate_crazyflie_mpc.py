@@ -92,6 +92,8 @@ async def fly(profile: Path, name: str, duration_s: float | None, log: Path, clo
     out: dict[str, Any] = {"completed": bool(m["completed"]), "steps": int(result.steps),
                            "missed_deadlines": int(result.missed_deadlines), "fallbacks": int(result.fallbacks),
                            "step_p50_us": m.get("step_p50_us"), "step_p99_us": m.get("step_p99_us"),
+                           "thrust_rate_rms_n_s": m.get("thrust_rate_rms_n_s"),
+                           "motor_hf_share": m.get("motor_hf_share"),
                            "wall_s": time.monotonic() - t0}
     for i, ax in enumerate("xyz"):
         out[f"rmse_{ax}_cm"] = float(math.sqrt(np.mean(err_cm[:, i] ** 2)))
@@ -128,6 +130,9 @@ async def main_async(args: argparse.Namespace) -> int:
                   f"{r[f'peak_{ax}_curvature_over_p90']:.2f} x p90")
         print(f"{name}_missed_deadlines: {r['missed_deadlines']} of {r['steps'] + r['missed_deadlines']}")
         print(f"{name}_fallbacks: {r['fallbacks']}")
+        for k in ("thrust_rate_rms_n_s", "motor_hf_share"):  # control effort (issue 12), beside the RMSE
+            v = r[k]
+            print(f"{name}_{k}: {v:.4g}" if isinstance(v, float) else f"{name}_{k}: {v}")
         print(f"{name}_step_p50_us: {r['step_p50_us']:.0f}")
         print(f"{name}_step_p99_us: {r['step_p99_us']:.0f}")
         if not r["completed"]:
