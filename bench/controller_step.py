@@ -55,7 +55,9 @@ def main() -> None:
     inputs = _inputs(traj, args.steps)
     dt_s = 0.01
     worst = 0.0
-    cases = [(name, {}) for name in CONTROLLERS]
+    # laws that ask for a reference preview (the MPCs) are timed over a flight's problems by their own benches
+    # (bench/mpc_step.py, bench/nmpc_step.py, bench/ssa_mpc_step.py)
+    cases = [(name, {}) for name in CONTROLLERS if getattr(CONTROLLERS[name], "preview", None) is None]
     if args.reference:
         cases += [(name, {"impl": "reference"}) for name in ("pid", "lqr", "lqi")]
     for name, params in cases:

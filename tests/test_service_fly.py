@@ -41,8 +41,8 @@ SPIRAL_RMSE_BOUND_M = 0.11
 
 
 async def _mission(log: Path, controller: str, trajectory: str, duration_s: float | None = None,
-                   seed: int = 1, config: RunnerConfig | None = None) -> object:
-    async with FlightService.simulate(profile="crazyflie21", log=log, seed=seed) as svc:
+                   seed: int = 1, config: RunnerConfig | None = None, link: str = "udp") -> object:
+    async with FlightService.simulate(profile="crazyflie21", log=log, seed=seed, link=link) as svc:
         await svc.takeoff(1.0)
         assert svc.vehicle is not None and svc.vehicle.is_simplant
         z = svc.vehicle.position().pos_ned_m[2]
@@ -54,12 +54,19 @@ async def _mission(log: Path, controller: str, trajectory: str, duration_s: floa
         return result
 
 
+UDP_CONTROLLERS = ("px4", "lqi")
+"""Flown over UDP against the simplant process; every other controller over the memory link (the same vehicle
+and bytes, tested identical in test_memory_link.py), so that each new controller costs no process start."""
+
+
 @pytest.mark.parametrize("controller", CONTROLLER_REGISTRY.names())  # every listed controller
 def test_controller_hover_and_spiral(tmp_path: Path, controller: str) -> None:
+    link = "udp" if controller in UDP_CONTROLLERS else "memory"
+
     async def main() -> None:
         for traj, dur, bound in (("hover:time_s=3", None, HOVER_RMSE_BOUND_M), ("spiral", 8.0, SPIRAL_RMSE_BOUND_M)):
             log = tmp_path / f"{controller}_{traj[:5]}.mcap"
-            result = await _mission(log, controller, traj, dur)
+            result = await _mission(log, controller, traj, dur, link=link)
             assert result.completed, result
             assert result.fallbacks == 0
             assert result.steps == pytest.approx((dur or 3.0) * 100, abs=2)  # 100 Hz on vehicle time
