@@ -30,6 +30,7 @@ __all__ = [
     "R_flu2frd",
     "R_frd2ned",
     "dcm_to_quat",
+    "enu_rows_to_ned",
     "enu_to_ned",
     "euler_to_quat",
     "flu_to_frd",
@@ -255,6 +256,11 @@ def enu_to_ned(v_enu: np.ndarray) -> np.ndarray:
 def ned_rows_to_enu(p_ned: np.ndarray) -> np.ndarray:
     """(n, 3) NED rows -> (n, 3) ENU rows (east, north, up), for arrays of samples (plots, logs)."""
     return np.asarray(p_ned, dtype=float) @ R_enu2ned.T
+
+
+def enu_rows_to_ned(p_enu: np.ndarray) -> np.ndarray:
+    """(n, 3) ENU rows -> (n, 3) NED rows (north, east, down): the inverse of :func:`ned_rows_to_enu`."""
+    return np.asarray(p_enu, dtype=float) @ R_enu2ned
 
 
 @njit(cache=True)

@@ -1,0 +1,678 @@
+"""``mpc`` and ``mpci``: the comparison paper's linear MPC (section "MPC") and MPC with integral action (the
+paper's "future work": its conclusion asks for an MPC with integral action as a fifth controller).
+
+Model: the 12-state hover linearization ``lqr`` uses (:func:`.model.hover_linear_model`, the paper's A with
+its typo fixed), discretized by zero-order hold at the control period ``Ts = 1 / rate_hz`` (declared:
+the runner runs the loop at it).  ``X = [x, xd, y, yd, z, zd, phi, phid, theta, thetad, psi, psid]``,
+``U = [U1, U2, U3, U4]`` (thrust N, FLU roll / pitch / yaw torque N m), the same paper frames (ENU world,
+FLU body, horizontal errors in the heading frame) as ``lqr``; torques go back to FRD.
+
+Cost (paper, "MPC"; its symbols), over the prediction horizon ``Np = 12`` with ``Nc = 4`` free moves
+(``U(k+i|k) = U(k+Nc-1|k)`` for ``i >= Nc``, MATLAB's move blocking):
+
+    J(z_k) = sum_{i=1}^{Np} e_X(i)' Q e_X(i) + sum_{i=0}^{Np-1} e_U(i)' R_U e_U(i)
+             + sum_{i=0}^{Nc-1} dU(i)' R_dU dU(i)     [+ e_X(Np)' P_f e_X(Np) with terminal="dare"]
+    e_X(i) = X(k+i|k) - X_ref(k+i|k),  e_U(i) = U(k+i|k) - U_ref(k+i|k),  dU(i) = U(k+i|k) - U(k+i-1|k)
+    z_k = [U(k|k); ...; U(k+Nc-1|k)],   0 <= U1 <= U1_max,   |U2..4| <= tau_max      (hard bounds)
+
+The paper writes the state and input sums to ``h_c - 1`` (the control horizon) and says it predicts to the
+prediction horizon; MATLAB's ``mpc``, which it used, sums the outputs over the prediction horizon ``p`` and
+the rate only over the free moves: that is what is done here.  (MATLAB also squares its ``Weights``: the
+paper prints ``e' Q e`` and we follow the print.)  ``X_ref`` comes from the reference preview
+(``preview = PreviewRequest(step_s=Ts, count=Np + 1)``): position and velocity, and with ``acc_ff`` (the
+default, as ``lqr``) the equilibrium angles ``theta = a_x / g``, ``phi = -a_y / g`` and
+``U_ref = [m (g + a_z), 0, 0, 0]`` along it; without it the paper's hover ``U_ref = [m g, 0, 0, 0]`` and
+zero angles.  Called without a preview (tests, the contract), the reference is extrapolated at constant
+acceleration.
+
+Bounds: the profile's limits (:class:`.model.NominalVehicle`: total thrust and the torques the rotors can
+give, or the profile's ``max_torque_nm`` when smaller).  On ``quad_1p25kg`` that is the paper's 25 N but
+1.56 / 1.56 / 0.2 N m instead of its 7 N m (which the rotors cannot give); on any profile whose limits are
+looser than the paper's 25 N / 7 N m the paper's apply.
+
+``mpci`` (offset-free MPC): the prediction model is augmented with the integrals of the position error on
+x, y, z, as the paper's LQI does (``X_I' = -(X - X_ref)_{x,y,z}``, here the discrete form
+``X_I(i+1) = X_I(i) - Ts (p(i) - p_ref(i))``), weighted by ``Q_I`` in the cost; the runtime integral is the
+LQI's (world frame, clamped, frozen while the command saturates).  Chosen over a disturbance model +
+observer because it is what the paper asks for ("adding integral action to the MPC"), it needs no observer
+tuned against the pose noise, and the comparison with ``lqi`` is then of like with like: the same integral
+states, the predictive law instead of the fixed gain.
+
+Weights.  ``weights="paper"``: the paper's GA weights (its printed Q has a spurious zero row; its 12 diagonal
+entries in order are kept, as for the LQI) and no terminal cost.  They do not fly our plant: see
+:data:`RETUNED_MPC_R_FACTOR` for the measurement and the retune (``weights="retuned"``, the default).
+
+Solver: OSQP on the condensed QP (the 4 Nc = 16 moves; the Hessian and the constraint matrix are built once,
+each step only the linear term ``q`` changes: ``osqp.update(q=)``), warm-started from the previous solution.
+``form="sparse"`` solves the same QP in the sparse (states as variables) form, where ``q``, ``l`` and ``u``
+change per step; the condensed form was chosen by measurement (docs/mpc.md: ``bench/mpc_step.py``).  A
+solver failure, a status other than solved, or a solve over ``time_budget_us`` raises from ``step`` (the
+runner logs the fallback and holds position).  Internals: ``solver_status``, ``solver_iterations``,
+``solve_us``, ``predicted_pos_ned_m`` (the Np + 1 predicted positions, NED; the runner logs them as the
+Foxglove path ``/prediction``), plus ``u_paper``, ``sat_thrust``, ``sat_torque`` (and ``integral_enu_m_s``).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+import time
+from collections.abc import Mapping, Sequence
+from typing import Any
+
+import numpy as np
+import scipy.linalg
+import scipy.sparse as sp
+
+from firmware_profiles.frames import GRAVITY_M_S2, enu_rows_to_ned, flu_to_frd, ned_rows_to_enu
+from firmware_profiles.specs import Param, PluginInfo
+
+from ._kernels.mpc import MEM_HAVE_U_PREV, MEM_N, MEM_U_PREV, MEM_X_I, mpc_post, mpc_pre
+from ._util import check_impl, f64c, jsonable
+from .base import PreviewRequest, Reference, ReferencePreview, ThrustTorques, VehicleState
+from .model import (
+    PAPER_VEHICLE,
+    NominalVehicle,
+    hover_linear_model,
+    nominal_vehicle,
+    paper_state,
+    wrap_pi,
+)
+
+PAPER_MPC_Q_DIAG: tuple[float, ...] = (42.15, 200.0, 147.0, 115.0, 200.0, 22.0, 0.5, 8.1, 0.2, 5.125, 149.0,
+                                       189.0)
+"""The paper's MPC state weights Q (x, xd, y, yd, z, zd, phi, phid, theta, thetad, psi, psid).  The printed
+matrix has a spurious all-zero 10th row and its last entries shifted right; its 12 non-zero entries in order
+are the diagonal (the paper: "the MPC controller has twenty weights" = 12 + 4 + 4)."""
+PAPER_MPC_RU_DIAG: tuple[float, ...] = (0.192, 0.09, 0.16, 4.25)
+PAPER_MPC_RDU_DIAG: tuple[float, ...] = (0.1, 0.077, 0.2, 0.83)
+PAPER_NP, PAPER_NC = 12, 4
+
+RETUNED_MPC_R_FACTOR = (1.0, 1.0e5, 1.0e5, 1.0e3)
+"""Retuned weights (``weights="retuned"``, the default): the paper's Q; R_U and R_dU x (1, 1e5, 1e5, 1e3) on
+(thrust, roll, pitch, yaw torque), the factors ``lqr`` uses; and the DARE terminal cost (``terminal="dare"``).
+
+Why.  (1) Our control period is 10 ms, so the paper's 12-step horizon spans 0.12 s, in which a torque barely
+moves the position (four integrators): without a terminal cost the position error hardly enters the cost,
+and the paper's weights leave the position loop marginal (unconstrained closed loop: largest |z| = 1.000,
+a 0.3 m hover offset still 0.28 m after 10 s on the test plant of tests/test_controllers.py).  The paper's
+MATLAB sample time is not given; at 100 Hz the field's fix is the terminal cost of the unconstrained
+infinite-horizon problem (the DARE of the same Q, R_U; Rawlings & Mayne), which also makes the long-horizon
+limit exact (tested against ``control.dlqr``).  (2) With the terminal cost the paper's torque weights put the
+attitude modes at hundreds of rad/s: behind the profiles' 50 ms rotor lag the closed loop is unstable
+(largest |z| 1.009, damping -0.02), the same finding as ``lqr``'s.  The factors above give damping >= 0.55
+(mpc) / 0.39 (mpci) for every mode behind the lag (tests/test_mpc.py checks it).  The paper's Q weighs
+velocity (200) above position (42): its position loop is slow (hover offset halves in ~2 s), kept as the
+paper's."""
+RETUNED_MPC_TERMINAL = "dare"
+PAPER_QI_DIAG: tuple[float, ...] = (500.0, 443.0, 0.002)
+"""The paper's LQI integral weights (x, y, z): the paper has no MPC-I, so ``mpci:weights=paper`` takes them."""
+RETUNED_QI_DIAG: tuple[float, ...] = (5000.0, 5000.0, 5000.0)
+"""mpci's integral weights: the largest that keeps every mode damped >= 0.35 behind the 50 ms lag (0.39;
+2000: 0.42, 20000: 0.32).  Under a constant 0.5/0.5/0.3 m/s^2 push the hover RMSE over 30 s is 0.017 m
+(500: 0.032, lqi: 0.022); the offset goes to zero on all three axes."""
+
+_VEH_KEYS = {"mass_kg", "inertia_diag_kg_m2", "max_total_thrust_n", "max_torque_nm"}
+_IPOS = (0, 2, 4)  # x, y, z in the paper state
+OK_STATUSES = ("solved",)
+
+
+def _diag(values: Sequence[float], n: int, what: str, positive: bool = False) -> np.ndarray:
+    v = np.asarray(values, dtype=float).ravel()
+    if v.shape != (n,) or not np.all(np.isfinite(v)) or np.any(v < 0.0) or (positive and np.any(v <= 0.0)):
+        raise ValueError(f"{what}: need {n} finite {'positive' if positive else 'non-negative'} diagonal "
+                         f"entries, got {list(v)}")
+    return np.diag(v)
+
+
+def zoh(A: np.ndarray, B: np.ndarray, Ts: float) -> tuple[np.ndarray, np.ndarray]:
+    """Zero-order-hold discretization: ``expm([[A, B], [0, 0]] Ts) = [[Ad, Bd], [0, I]]``."""
+    n, m = B.shape
+    M = np.zeros((n + m, n + m))
+    M[:n, :n], M[:n, n:] = A, B
+    E = scipy.linalg.expm(M * Ts)
+    return E[:n, :n], E[:n, n:]
+
+
+def augment_integral_discrete(Ad: np.ndarray, Bd: np.ndarray, Ts: float) -> tuple[np.ndarray, np.ndarray,
+                                                                                  np.ndarray]:
+    """``X_I(i+1) = X_I(i) - Ts (C X(i) - r(i))`` with C picking x, y, z: (A_aug, B_aug, E) with
+    ``X_aug(i+1) = A_aug X_aug(i) + B_aug U(i) + E r(i)`` (r = the reference position, 3)."""
+    n, m = Bd.shape
+    C = np.zeros((3, n))
+    for k, i in enumerate(_IPOS):
+        C[k, i] = 1.0
+    Aa = np.eye(n + 3)
+    Aa[:n, :n] = Ad
+    Aa[n:, :n] = -Ts * C
+    Ba = np.zeros((n + 3, m))
+    Ba[:n] = Bd
+    E = np.zeros((n + 3, 3))
+    E[n:] = Ts * np.eye(3)
+    return Aa, Ba, E
+
+
+@dataclasses.dataclass
+class CondensedQp:
+    """The condensed QP of the cost in the module doc: ``min 1/2 z' H z + q' z``, ``lb <= z <= ub`` with
+    ``q = G w``, ``w = [X0; r (3 Np, integral only); X_ref (n Np); U_ref (4 Np); U_prev (4)]``, and the
+    predicted states ``X = Sx X0 + Su z + Sr r``.  Built once."""
+
+    H: np.ndarray
+    G: np.ndarray
+    Sx: np.ndarray
+    Su: np.ndarray
+    Sr: np.ndarray
+    Mu: np.ndarray
+    D: np.ndarray
+    Qbar: np.ndarray
+    Rbar: np.ndarray
+    Rdbar: np.ndarray
+
+
+def build_condensed(Ad: np.ndarray, Bd: np.ndarray, E: np.ndarray | None, Q: np.ndarray, R_U: np.ndarray,
+                    R_dU: np.ndarray, Np: int, Nc: int, P_f: np.ndarray | None = None) -> CondensedQp:
+    """Prediction matrices and the QP's Hessian / linear-term map (module doc's cost; ``P_f`` adds to the
+    last stage's Q)."""
+    n, m = Bd.shape
+    nr = 0 if E is None else E.shape[1]
+    Apow = [np.eye(n)]
+    for _ in range(Np):
+        Apow.append(Ad @ Apow[-1])
+    Sx = np.vstack([Apow[i] for i in range(1, Np + 1)])
+    Su = np.zeros((n * Np, m * Nc))
+    Sr = np.zeros((n * Np, nr * Np))
+    for i in range(1, Np + 1):  # X_i = A^i X0 + sum_{j<i} A^(i-1-j) (B U_j + E r_j), U_j = z_min(j, Nc-1)
+        rows = slice(n * (i - 1), n * i)
+        for j in range(i):
+            k = min(j, Nc - 1)
+            Su[rows, m * k:m * (k + 1)] += Apow[i - 1 - j] @ Bd
+            if E is not None:
+                Sr[rows, nr * j:nr * (j + 1)] = Apow[i - 1 - j] @ E
+    Mu = np.zeros((m * Np, m * Nc))  # the held inputs U_0..U_{Np-1} from the moves
+    for j in range(Np):
+        k = min(j, Nc - 1)
+        Mu[m * j:m * (j + 1), m * k:m * (k + 1)] = np.eye(m)
+    D = np.eye(m * Nc)  # dU_0 = z_0 - U_prev, dU_k = z_k - z_{k-1}
+    for k in range(1, Nc):
+        D[m * k:m * (k + 1), m * (k - 1):m * k] = -np.eye(m)
+    Qs = [Q] * Np
+    if P_f is not None:
+        Qs[-1] = Q + P_f
+    Qbar = scipy.linalg.block_diag(*Qs)
+    Rbar = scipy.linalg.block_diag(*([R_U] * Np))
+    Rdbar = scipy.linalg.block_diag(*([R_dU] * Nc))
+    H = Su.T @ Qbar @ Su + Mu.T @ Rbar @ Mu + D.T @ Rdbar @ D
+    H = 0.5 * (H + H.T)
+    E0 = np.zeros((m * Nc, m))
+    E0[:m] = np.eye(m)
+    SQ = Su.T @ Qbar
+    # q = Su' Qbar (Sx X0 + Sr r - X_ref) - Mu' Rbar U_ref - D' Rdbar E0 U_prev
+    G = np.hstack([SQ @ Sx, SQ @ Sr, -SQ, -Mu.T @ Rbar, -D.T @ Rdbar @ E0])
+    return CondensedQp(H, G, Sx, Su, Sr, Mu, D, Qbar, Rbar, Rdbar)
+
+
+def first_move_gain(qp: CondensedQp, m: int = 4) -> np.ndarray:
+    """The unconstrained first move's linear map: ``U_0 = -K w`` (``K`` = the first ``m`` rows of
+    ``H^-1 G``); its first ``n`` columns are the state feedback gain."""
+    return np.linalg.solve(qp.H, qp.G)[:m]
+
+
+class ReferenceMpc:
+    """The law as the module doc writes it, in plain NumPy around OSQP (the one implementation)."""
+
+    def __init__(self, *, vehicle: NominalVehicle, Q: np.ndarray, R_U: np.ndarray, R_dU: np.ndarray,
+                 Q_I: np.ndarray | None, Np: int, Nc: int, Ts: float, terminal: str, acc_ff: bool,
+                 integral_limit: float, form: str, eps: float, max_iter: int,
+                 time_budget_us: float | None, impl: str = "compiled", direct: bool = True) -> None:
+        import osqp  # imported here: only the MPCs need it
+
+        self._osqp = osqp
+        self.vehicle = vehicle
+        self.m_kg = vehicle.mass_kg
+        self.Np, self.Nc, self.Ts = int(Np), int(Nc), float(Ts)
+        self.integral = Q_I is not None
+        self.acc_ff = bool(acc_ff)
+        self.integral_limit = float(integral_limit)
+        self.form = form
+        self.eps, self.max_iter = float(eps), int(max_iter)
+        self.time_budget_us = None if time_budget_us is None else float(time_budget_us)
+        self.impl = check_impl("mpci" if self.integral else "mpc", impl)
+        self.direct = bool(direct)
+        A, B = hover_linear_model(vehicle.mass_kg, vehicle.inertia_diag_kg_m2)
+        Ad, Bd = zoh(A, B, self.Ts)
+        self.n_model = 12
+        if self.integral:
+            Ad, Bd, E = augment_integral_discrete(Ad, Bd, self.Ts)
+            Qx = scipy.linalg.block_diag(Q, Q_I)
+        else:
+            E, Qx = None, Q
+        self.Ad, self.Bd, self.E, self.Qx = Ad, Bd, E, Qx
+        self.n = Ad.shape[0]
+        self.R_U, self.R_dU = R_U, R_dU
+        self.P_f = None
+        if terminal == "dare":  # the infinite-horizon cost-to-go of the unconstrained law (rate weight aside)
+            self.P_f = scipy.linalg.solve_discrete_are(Ad, Bd, Qx, R_U)
+        self.qp = build_condensed(Ad, Bd, E, Qx, R_U, R_dU, self.Np, self.Nc, self.P_f)
+        hover = np.array([vehicle.hover_thrust_n, 0.0, 0.0, 0.0])
+        self.U_eq = hover  # the model's input origin: U = U_eq + u
+        tau = np.asarray(vehicle.max_torque_nm, dtype=float)
+        self.U_min = np.array([0.0, *(-tau)])
+        self.U_max = np.array([vehicle.max_total_thrust_n, *tau])
+        self.lb = np.tile(self.U_min - hover, self.Nc)
+        self.ub = np.tile(self.U_max - hover, self.Nc)
+        # the predicted positions (rows x, y, z of each stage): X_pos = Px X0 + Pu z + Pr r
+        pos_rows = np.array([self.n * i + j for i in range(self.Np) for j in _IPOS])
+        self._Px, self._Pu, self._Pr = self.qp.Sx[pos_rows], self.qp.Su[pos_rows], self.qp.Sr[pos_rows]
+        self._sat_tol = 1e-3 * np.maximum(1.0, np.abs(self.U_max))  # "at the bound" (OSQP's eps is 1e-4)
+        nw = self.qp.G.shape[1]
+        self._w, self._aux, self._q, self._z = np.zeros(nw), np.zeros(8), np.zeros(4 * self.Nc), np.zeros(4 * self.Nc)
+        self.name = "mpci" if self.integral else "mpc"
+        self._setup_solver()
+        self.mem = np.zeros(MEM_N)
+        """The law's state (``_kernels.mpc`` layout): the world-ENU integral X_I of (reference - position)
+        (3), the last applied input minus U_eq (4), whether there is one (after a reset: U_ref(0) is used)."""
+        self.X_I_enu_m_s = self.mem[MEM_X_I:MEM_X_I + 3]
+        self.u_prev = self.mem[MEM_U_PREV:MEM_U_PREV + 4]
+        self._U, self._tq, self._sat = np.zeros(4), np.zeros(3), np.zeros(4, dtype=bool)
+        self._last: tuple[Any, ...] | None = None
+
+    # -- the QP -----------------------------------------------------------------------------------
+    def _setup_solver(self) -> None:
+        settings = dict(verbose=False, warm_starting=True, polishing=False, eps_abs=self.eps, eps_rel=self.eps,
+                        max_iter=self.max_iter, check_termination=5, adaptive_rho=True)
+        if self.time_budget_us is not None:
+            settings["time_limit"] = self.time_budget_us * 1e-6
+        nz = 4 * self.Nc
+        if self.form == "condensed":
+            self.solver = OsqpQp(self._osqp, sp.csc_matrix(np.triu(self.qp.H)), np.zeros(nz),
+                                 sp.identity(nz, format="csc"), self.lb, self.ub, self.direct, **settings)
+            return
+        # sparse: v = [X_1..X_Np, z]; X_{i+1} - A X_i - B U_m(i) = E r_i (X_0 given)
+        n, Np = self.n, self.Np
+        qp = self.qp
+        Ab = sp.kron(sp.eye(Np), sp.eye(n)) - sp.kron(sp.eye(Np, k=-1), sp.csc_matrix(self.Ad))
+        Bb = -sp.kron(sp.eye(Np), sp.csc_matrix(self.Bd)) @ sp.csc_matrix(qp.Mu)
+        Acon = sp.vstack([sp.hstack([Ab, Bb]), sp.hstack([sp.csc_matrix((nz, n * Np)), sp.eye(nz)])],
+                         format="csc")
+        Pz = qp.Mu.T @ qp.Rbar @ qp.Mu + qp.D.T @ qp.Rdbar @ qp.D
+        P = sp.block_diag([sp.csc_matrix(qp.Qbar), sp.csc_matrix(Pz)], format="csc")
+        self._eq_n = n * Np
+        leq = np.zeros(n * Np)
+        self._l = np.concatenate([leq, self.lb])
+        self._u = np.concatenate([leq, self.ub])
+        self.solver = OsqpQp(self._osqp, sp.triu(P, format="csc"), np.zeros(n * Np + nz), Acon, self._l.copy(),
+                             self._u.copy(), self.direct, **settings)
+        E0 = np.zeros((nz, 4))
+        E0[:4] = np.eye(4)
+        self._qz_up = -qp.D.T @ qp.Rdbar @ E0
+        self._qz_ur = -qp.Mu.T @ qp.Rbar
+
+    def reset(self) -> None:
+        self.mem[:] = 0.0
+        self._last = None
+        self._setup_solver()  # a fresh solver: no warm start or rho carried over (reset == new controller)
+
+    @property
+    def integral_enu_m_s(self) -> np.ndarray:
+        return self.X_I_enu_m_s.copy()
+
+    # -- one step ---------------------------------------------------------------------------------
+    def preview_rows(self, reference: Reference, preview: ReferencePreview | None) -> tuple[np.ndarray, ...]:
+        """(pos, vel, acc) NED (Np + 1, 3), yaw and yaw rate NED (Np + 1,) of the reference over the
+        horizon: the preview's rows, or without one (or a short one) a constant-acceleration extrapolation
+        of ``reference``."""
+        N = self.Np + 1
+        if preview is not None and len(preview) >= N:
+            return (preview.pos_ned_m[:N], preview.vel_ned_m_s[:N], preview.acc_ned_m_s2[:N],
+                    preview.yaw_rad[:N], preview.yaw_rate_rad_s[:N])
+        t = (np.arange(N) * self.Ts)[:, None]
+        p, v, a = (np.asarray(x, dtype=float) for x in (reference.pos_ned_m, reference.vel_ned_m_s,
+                                                         reference.acc_ned_m_s2))
+        yr = float(reference.yaw_rate_rad_s)
+        return (p + v * t + 0.5 * a * t * t, v + a * t, np.ascontiguousarray(np.broadcast_to(a, (N, 3))),
+                float(reference.yaw_rad) + yr * t[:, 0], np.full(N, yr))
+
+    def linear_inputs(self, state: VehicleState, rows: tuple[np.ndarray, ...]) -> tuple[np.ndarray, np.ndarray]:
+        """The QP's parameter vector ``w = [X0 (n); r (3 Np, mpci only); X_ref(1..Np) (n Np);
+        U_ref(0..Np-1) - U_eq (4 Np); U_prev (4)]`` and ``aux = [dp_enu (3), cos psi, sin psi,
+        p_ref(0)_enu (3)]``, in plain NumPy (the readable form of ``_kernels.mpc.mpc_linear_inputs``).
+        Everything is relative to the reference's current point, horizontal parts in the heading frame
+        (the world rotated by the vehicle's yaw psi), angles in the paper's frames; ``U_prev`` is
+        ``U_ref(0)`` on the first step after a reset."""
+        g, m, Np = GRAVITY_M_S2, self.m_kg, self.Np
+        p_ned, v_ned, a_ned, yaw_ned, yaw_rate_ned = rows
+        X = paper_state(state)  # ENU world, FLU body, ZYX Euler angles (model.py)
+        p_enu, v_enu, a_enu = ned_rows_to_enu(p_ned), ned_rows_to_enu(v_ned), ned_rows_to_enu(a_ned)
+        psi = X.yaw_rad
+        c, s = math.cos(psi), math.sin(psi)
+        Rh = np.array([[c, s], [-s, c]])  # world ENU -> heading frame (horizontal)
+        dp_ref = p_enu - p_enu[0]
+        ph, vh, ah = dp_ref[:, :2] @ Rh.T, v_enu[:, :2] @ Rh.T, a_enu[:, :2] @ Rh.T
+        psi_r = 0.5 * math.pi - np.asarray(yaw_ned, dtype=float)  # paper yaw (ENU, counter-clockwise from east)
+        psi_rel = np.concatenate([[0.0], np.cumsum([wrap_pi(d) for d in np.diff(psi_r)])])
+        Xr = np.zeros((Np + 1, 12))  # X_ref(i)
+        Xr[:, 0], Xr[:, 1], Xr[:, 2], Xr[:, 3] = ph[:, 0], vh[:, 0], ph[:, 1], vh[:, 1]
+        Xr[:, 4], Xr[:, 5] = dp_ref[:, 2], v_enu[:, 2]
+        Xr[:, 10], Xr[:, 11] = psi_rel, -np.asarray(yaw_rate_ned, dtype=float)
+        Ur = np.zeros((Np + 1, 4))  # U_ref(i) - U_eq
+        if self.acc_ff:
+            Xr[:, 8], Xr[:, 6] = ah[:, 0] / g, -ah[:, 1] / g  # theta = a_x / g, phi = -a_y / g (hover model)
+            Ur[:, 0] = m * a_enu[:, 2]
+        dp = X.pos_enu_m - p_enu[0]
+        x_h, y_h = Rh @ dp[:2]
+        xd_h, yd_h = Rh @ X.vel_enu_m_s[:2]
+        pr, qr, rr = X.rates_flu_rad_s
+        X0 = np.array([x_h, xd_h, y_h, yd_h, dp[2], X.vel_enu_m_s[2], X.roll_rad, pr, X.pitch_rad, qr,
+                       wrap_pi(psi - psi_r[0]), rr])
+        if self.integral:
+            X0 = np.concatenate([X0, Rh @ self.X_I_enu_m_s[:2], self.X_I_enu_m_s[2:]])
+            Xr_stages = np.hstack([Xr[1:], np.zeros((Np, 3))])  # the integrals' reference is 0
+            r = Xr[:Np][:, list(_IPOS)].ravel()  # the reference positions the integrals see, stages 0..Np-1
+        else:
+            Xr_stages, r = Xr[1:], np.zeros(0)
+        u_prev = self.u_prev if self.mem[MEM_HAVE_U_PREV] else Ur[0]
+        w = np.concatenate([X0, r, Xr_stages.ravel(), Ur[:Np].ravel(), u_prev])
+        aux = np.array([dp[0], dp[1], dp[2], c, s, *p_enu[0]])
+        return w, aux
+
+    def step(self, state: VehicleState, reference: Reference, dt_s: float,
+             preview: ReferencePreview | None = None) -> ThrustTorques:
+        rows = self.preview_rows(reference, preview)
+        w, aux, q = self._w, self._aux, self._q
+        if self.impl == "compiled":
+            try:
+                ok = mpc_pre(state.pos_ned_m, state.vel_ned_m_s, state.q_frd2ned, state.rates_frd_rad_s, *rows,
+                             self.mem, self.integral, self.acc_ff, self.m_kg, self.Np, self.qp.G, w, aux, q)
+            except TypeError:  # not C-contiguous float64 (lists, views): converted, nothing was updated
+                ok = mpc_pre(f64c(state.pos_ned_m), f64c(state.vel_ned_m_s), f64c(state.q_frd2ned),
+                             f64c(state.rates_frd_rad_s), *(f64c(x) for x in rows), self.mem, self.integral,
+                             self.acc_ff, self.m_kg, self.Np, self.qp.G, w, aux, q)
+        else:
+            w[:], aux[:] = self.linear_inputs(state, rows)
+            ok = bool(np.isfinite(w).all())
+            if ok:
+                self.u_prev[:] = w[-4:]
+                self.mem[MEM_HAVE_U_PREV] = 1.0
+                q[:] = self.qp.G @ w
+        if not ok:
+            # a broken estimate or reference: a non-finite command (the runner falls back), solver untouched
+            self._last = ("skipped: non-finite input", 0, 0.0, False)
+            return ThrustTorques(math.nan, np.full(3, math.nan))
+        t0 = time.perf_counter()
+        if self.form == "condensed":
+            z, status, iters = self.solver.solve_q(q)
+        else:
+            z, status, iters = self._solve_sparse(w)
+        solve_us = (time.perf_counter() - t0) * 1e6
+        if status not in OK_STATUSES:
+            self.solver.reset_warm_start()
+            raise RuntimeError(f"{self.name}: OSQP {status} after {iters} iterations")
+        if self.time_budget_us is not None and solve_us > self.time_budget_us:
+            raise RuntimeError(f"{self.name}: solve took {solve_us:.0f} us, over the time budget "
+                               f"{self.time_budget_us:.0f} us")
+        self._z[:] = z
+        U, sat, tq = self._U, self._sat, self._tq
+        if self.impl == "compiled":
+            mpc_post(self._z, self.mem, self.U_eq, self.U_min, self.U_max, self._sat_tol, aux, float(dt_s),
+                     self.integral, self.integral_limit, U, tq, sat)
+        else:
+            U[:] = np.minimum(np.maximum(self.U_eq + z[:4], self.U_min), self.U_max)  # OSQP meets them to eps
+            sat[:] = (self.U_min + self._sat_tol >= U) | (self.U_max - self._sat_tol <= U)
+            self.u_prev[:] = U - self.U_eq
+            # integral of (reference - position), world frame, frozen while anything saturates (anti-windup)
+            if self.integral and not sat.any() and math.isfinite(float(dt_s)) and float(dt_s) > 0.0:
+                lim = self.integral_limit
+                self.X_I_enu_m_s[:] = np.clip(self.X_I_enu_m_s - aux[:3] * float(dt_s), -lim, lim)
+            tq[:] = flu_to_frd(U[1:4].copy())
+        self._last = (status, iters, solve_us, True)
+        return ThrustTorques(float(U[0]), tq.copy())
+
+    def _solve_sparse(self, w: np.ndarray) -> tuple[np.ndarray, str, int]:
+        n, Np, neq = self.n, self.Np, self._eq_n
+        o_r = n
+        o_x = n + (3 * Np if self.integral else 0)
+        o_u = o_x + n * Np
+        X0, Xr, Ur, up = w[:n], w[o_x:o_u], w[o_u:o_u + 4 * Np], w[o_u + 4 * Np:]
+        q = np.concatenate([-(self.qp.Qbar @ Xr), self._qz_ur @ Ur + self._qz_up @ up])
+        eq = (w[o_r:o_x].reshape(Np, 3) @ self.E.T).ravel() if self.integral else np.zeros(neq)
+        eq[:n] += self.Ad @ X0
+        self._l[:neq] = eq
+        self._u[:neq] = eq
+        x, status, iters = self.solver.solve_qlu(q, self._l, self._u)
+        return x[neq:], status, iters
+
+    def predicted_pos_ned_m(self) -> np.ndarray | None:
+        """The last step's predicted positions X(k+i|k), i = 0..Np, NED (Np + 1, 3); None before a solve."""
+        if self._last is None or not self._last[3]:
+            return None
+        z, w, aux = self._z, self._w, self._aux
+        n, Np = self.n, self.Np
+        X0 = w[:n]
+        pos = self._Px @ X0 + self._Pu @ z
+        if self.integral:
+            pos = pos + self._Pr @ w[n:n + 3 * Np]
+        pos = np.vstack([[X0[0], X0[2], X0[4]], pos.reshape(Np, 3)])
+        c, s = aux[3], aux[4]
+        world = np.empty_like(pos)
+        world[:, 0] = c * pos[:, 0] - s * pos[:, 1]  # heading frame -> ENU
+        world[:, 1] = s * pos[:, 0] + c * pos[:, 1]
+        world[:, 2] = pos[:, 2]
+        return enu_rows_to_ned(world + aux[5:8])
+
+    @property
+    def solver_n(self) -> int:
+        return 4 * self.Nc + (self.n * self.Np if self.form == "sparse" else 0)
+
+    def internals(self) -> Mapping[str, Any]:
+        """Built when asked (the runner logs it after the setpoint is out), not in the step."""
+        if self._last is None:
+            return {}
+        status, iters, solve_us, solved = self._last
+        pred = self.predicted_pos_ned_m()
+        U = self._U if solved else np.full(4, math.nan)
+        sat = self._sat if solved else np.zeros(4, dtype=bool)
+        d: dict[str, Any] = {"solver_status": status, "solver_iterations": int(iters), "solve_us": float(solve_us),
+                             "predicted_pos_ned_m": [] if pred is None else pred.tolist(),
+                             "u_paper": U.tolist(), "sat_thrust": bool(sat[0]),
+                             "sat_torque": [bool(b) for b in sat[1:]]}
+        if self.integral:
+            d["integral_enu_m_s"] = self.X_I_enu_m_s.tolist()
+        return jsonable(d)
+
+
+class OsqpQp:
+    """OSQP with the per-step calls only: ``update(q=[, l=, u=])`` then ``solve``.  With ``direct=True``
+    (default) the extension's solver object is called without the Python wrapper's per-call namespace of
+    results (the wrapper builds ~20 attributes per solve: ~half the cost of a warm-started solve of this
+    size); ``direct=False`` uses the public API only (tested to give the same solution)."""
+
+    def __init__(self, osqp_module: Any, P: Any, q: np.ndarray, A: Any, lo: np.ndarray, hi: np.ndarray,
+                 direct: bool = True, **settings: Any) -> None:
+        self.s = osqp_module.OSQP()
+        self.s.setup(P=P, q=q, A=A, l=lo, u=hi, **settings)
+        self.n, self.m = int(q.shape[0]), int(lo.shape[0])
+        self._ext = getattr(self.s, "_solver", None) if direct else None
+
+    def _result(self) -> tuple[np.ndarray, str, int]:
+        ext = self._ext
+        info = ext.info
+        return ext.solution.x, str(info.status), int(info.iter)
+
+    def solve_q(self, q: np.ndarray) -> tuple[np.ndarray, str, int]:
+        if self._ext is None:
+            self.s.update(q=q)
+            res = self.s.solve(raise_error=False)
+            return res.x, str(res.info.status), int(res.info.iter)
+        self._ext.update_data_vec(q=q, l=None, u=None)
+        self._ext.solve()
+        return self._result()
+
+    def solve_qlu(self, q: np.ndarray, lo: np.ndarray, hi: np.ndarray) -> tuple[np.ndarray, str, int]:
+        if self._ext is None:
+            self.s.update(q=q, l=lo, u=hi)
+            res = self.s.solve(raise_error=False)
+            return res.x, str(res.info.status), int(res.info.iter)
+        self._ext.update_data_vec(q=q, l=lo, u=hi)
+        self._ext.solve()
+        return self._result()
+
+    def reset_warm_start(self) -> None:
+        self.s.warm_start(x=np.zeros(self.n), y=np.zeros(self.m))
+
+
+WEIGHT_SETS = ("retuned", "paper")
+
+
+class _MpcBase:
+    name = ""
+    command_kind = ThrustTorques.kind
+    _integral = False
+
+    def __init__(self, profile: Any = None, *, weights: str = "retuned", q_diag: Sequence[float] | None = None,
+                 ru_diag: Sequence[float] | None = None, rdu_diag: Sequence[float] | None = None,
+                 qi_diag: Sequence[float] | None = None, np_steps: int = PAPER_NP, nc_steps: int = PAPER_NC,
+                 rate_hz: float = 100.0, terminal: str | None = None, acc_ff: bool = True,
+                 integral_limit: float = 5.0, scale_to_vehicle: bool = True, form: str = "condensed",
+                 eps: float = 1e-4, max_iter: int = 200, time_budget_us: float | None = None,
+                 impl: str = "compiled", osqp_api: str = "direct", **vehicle: Any) -> None:
+        bad = set(vehicle) - _VEH_KEYS
+        if bad:
+            raise ValueError(f"{self.name}: unknown parameter(s) {sorted(bad)}")
+        if weights not in WEIGHT_SETS:
+            raise ValueError(f"{self.name}: unknown weight set {weights!r} (known: {', '.join(WEIGHT_SETS)})")
+        if osqp_api not in ("direct", "public"):
+            raise ValueError(f"{self.name}: osqp_api must be direct or public, not {osqp_api!r}")
+        if form not in ("condensed", "sparse"):
+            raise ValueError(f"{self.name}: form must be condensed or sparse, not {form!r}")
+        if not (int(np_steps) == np_steps and int(nc_steps) == nc_steps and 1 <= nc_steps <= np_steps):
+            raise ValueError(f"{self.name}: need 1 <= nc_steps <= np_steps, got {nc_steps}, {np_steps}")
+        if not (math.isfinite(rate_hz) and rate_hz > 0.0):
+            raise ValueError(f"{self.name}: rate_hz must be > 0, got {rate_hz}")
+        self.weight_set = weights
+        paper = weights == "paper"
+        fac = (1.0,) * 4 if paper else RETUNED_MPC_R_FACTOR
+        ru0 = tuple(r * f for r, f in zip(PAPER_MPC_RU_DIAG, fac, strict=True))
+        rdu0 = tuple(r * f for r, f in zip(PAPER_MPC_RDU_DIAG, fac, strict=True))
+        qi0 = PAPER_QI_DIAG if paper else RETUNED_QI_DIAG
+        if terminal is None:
+            terminal = "none" if paper else RETUNED_MPC_TERMINAL
+        if terminal not in ("none", "dare"):
+            raise ValueError(f"{self.name}: terminal must be none or dare, not {terminal!r}")
+        if any(x is not None for x in (q_diag, ru_diag, rdu_diag, qi_diag)):
+            self.weight_set += "+overrides"
+        self.vehicle: NominalVehicle = nominal_vehicle(profile, **vehicle)
+        self.Q = _diag(PAPER_MPC_Q_DIAG if q_diag is None else q_diag, 12, f"{self.name} q_diag")
+        self.Q_I = _diag(qi0 if qi_diag is None else qi_diag, 3, f"{self.name} qi_diag") if self._integral \
+            else None
+        self.R_U_paper_vehicle = _diag(ru0 if ru_diag is None else ru_diag, 4, f"{self.name} ru_diag", True)
+        self.R_dU_paper_vehicle = _diag(rdu0 if rdu_diag is None else rdu_diag, 4, f"{self.name} rdu_diag")
+        self.scale_to_vehicle = bool(scale_to_vehicle)
+        s = np.ones(4)
+        if self.scale_to_vehicle:  # same closed loop in accelerations on another vehicle (as lqr)
+            ref = PAPER_VEHICLE
+            s[0] = (ref.mass_kg / self.vehicle.mass_kg) ** 2
+            for i in range(3):
+                s[i + 1] = (ref.inertia_diag_kg_m2[i] / self.vehicle.inertia_diag_kg_m2[i]) ** 2
+        self.R_U = self.R_U_paper_vehicle * s
+        self.R_dU = self.R_dU_paper_vehicle * s
+        self.Np, self.Nc = int(np_steps), int(nc_steps)
+        self.rate_hz = float(rate_hz)
+        self.preview = PreviewRequest(step_s=1.0 / self.rate_hz, count=self.Np + 1)
+        self.terminal, self.acc_ff, self.form = terminal, bool(acc_ff), form
+        self.integral_limit = float(integral_limit)
+        self.eps, self.max_iter = float(eps), int(max_iter)
+        self.time_budget_us = None if time_budget_us is None else float(time_budget_us)
+        self.law = ReferenceMpc(vehicle=self.vehicle, Q=self.Q, R_U=self.R_U, R_dU=self.R_dU, Q_I=self.Q_I,
+                                Np=self.Np, Nc=self.Nc, Ts=1.0 / self.rate_hz, terminal=terminal,
+                                acc_ff=self.acc_ff, integral_limit=self.integral_limit, form=form,
+                                eps=self.eps, max_iter=self.max_iter, time_budget_us=self.time_budget_us,
+                                impl=impl, direct=osqp_api == "direct")
+        self.impl, self.osqp_api = impl, osqp_api
+
+    @property
+    def integral_enu_m_s(self) -> np.ndarray:
+        return self.law.integral_enu_m_s
+
+    def first_move_gain(self) -> np.ndarray:
+        """The unconstrained law's first move ``U_0 - U_eq = -K w`` (module doc's ``w``)."""
+        return first_move_gain(self.law.qp)
+
+    def reset(self, state: VehicleState, reference: Reference) -> None:
+        self.law.reset()
+
+    def step(self, state: VehicleState, reference: Reference, dt_s: float,
+             preview: ReferencePreview | None = None) -> ThrustTorques:
+        return self.law.step(state, reference, dt_s, preview)
+
+    def internals(self) -> Mapping[str, Any]:
+        return self.law.internals()
+
+    def config(self) -> Mapping[str, Any]:
+        return {"controller": self.name, "weight_set": self.weight_set, "np_steps": self.Np,
+                "nc_steps": self.Nc, "rate_hz": self.rate_hz, "terminal": self.terminal, "form": self.form,
+                "q_diag": [float(x) for x in np.diag(self.Q)],
+                "qi_diag": None if self.Q_I is None else [float(x) for x in np.diag(self.Q_I)],
+                "ru_diag": [float(x) for x in np.diag(self.R_U)],
+                "rdu_diag": [float(x) for x in np.diag(self.R_dU)],
+                "scale_to_vehicle": self.scale_to_vehicle, "acc_ff": self.acc_ff,
+                "integral_limit": self.integral_limit if self._integral else None, "eps": self.eps,
+                "max_iter": self.max_iter, "time_budget_us": self.time_budget_us, "impl": self.impl,
+                "osqp_api": self.osqp_api,
+                "input_bounds": {"thrust_n": [float(self.law.U_min[0]), float(self.law.U_max[0])],
+                                 "torque_nm": [float(x) for x in self.law.U_max[1:]]},
+                "vehicle": dataclasses.asdict(self.vehicle)}
+
+
+class Mpc(_MpcBase):
+    """The paper's linear MPC (module doc)."""
+
+    name = "mpc"
+    _integral = False
+
+
+class Mpci(_MpcBase):
+    """Linear MPC with integral states on x, y, z (module doc)."""
+
+    name = "mpci"
+    _integral = True
+
+
+def _params(name: str) -> tuple[Param, ...]:
+    out = [
+        Param("weights", str, "retuned", "", "weight set", choices=WEIGHT_SETS),
+        Param("q_diag", tuple, None, "", "Q diagonal override (12 numbers a/b/...)", optional=True),
+        Param("ru_diag", tuple, None, "", "R_U diagonal override (4 numbers)", optional=True),
+        Param("rdu_diag", tuple, None, "", "R_dU diagonal override (4 numbers)", optional=True),
+    ]
+    if name == "mpci":
+        out.append(Param("qi_diag", tuple, None, "", "Q_I (integral) diagonal override (3 numbers)",
+                         optional=True))
+    out += [
+        Param("np_steps", int, PAPER_NP, "", "prediction horizon, steps", low=1),
+        Param("nc_steps", int, PAPER_NC, "", "control horizon (free moves), steps", low=1),
+        Param("rate_hz", float, 100.0, "Hz", "control rate = the model's discretization rate", low=0.0),
+        Param("terminal", str, None, "", "terminal cost: none or dare (default: dare retuned, none paper)",
+              optional=True, choices=("none", "dare")),
+        Param("acc_ff", bool, True, "", "reference acceleration along the horizon (equilibrium angles, thrust)"),
+        Param("integral_limit", float, 5.0, "m s", "integrator clamp (mpci)", low=0.0, low_inclusive=True),
+        Param("scale_to_vehicle", bool, True, "", "rescale R_U, R_dU from the paper's vehicle to the profile's"),
+        Param("form", str, "condensed", "", "QP form given to OSQP", choices=("condensed", "sparse")),
+        Param("eps", float, 1e-4, "", "OSQP eps_abs = eps_rel", low=0.0),
+        Param("max_iter", int, 200, "", "OSQP iteration limit (reached: the step raises)", low=1),
+        Param("time_budget_us", float, None, "us", "solve time budget (over: the step raises); none = off",
+              optional=True, low=0.0),
+        Param("impl", str, "compiled", "", "compiled parameter kernel or the readable NumPy form (reference)",
+              choices=("compiled", "reference")),
+        Param("osqp_api", str, "direct", "", "OSQP calls: the extension's solver object directly or the "
+              "public wrapper (same solution)", choices=("direct", "public")),
+    ]
+    return tuple(out)
+
+
+PLUGINS = (
+    PluginInfo("controller", "mpc", Mpc, _params("mpc"),
+               "linear MPC (comparison paper; OSQP, Np 12, Nc 4), thrust + torques"),
+    PluginInfo("controller", "mpci", Mpci, _params("mpci"),
+               "linear MPC with integral action on x, y, z (offset-free; OSQP), thrust + torques"),
+)
