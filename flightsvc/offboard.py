@@ -54,6 +54,7 @@ from flightsvc.control.base import (
 from flightsvc.errors import UnsupportedCommandKind
 from flightsvc.link import mavlink
 from flightsvc.link.codec import LEAN, LazyMessage
+from flightsvc.telemetry.mcap_log import prediction_record
 from flightsvc.vehicle import (
     PX4_AUTO_LAND,
     PX4_AUTO_LOITER,
@@ -467,6 +468,9 @@ class ControlRunner:
             internals["t_us"] = ct_us
             internals["step_us"] = step_us_
             recs.append(("/controller", ct_us, internals))
+            pred = internals.get("predicted_pos_ned_m")
+            if pred:  # any controller that reports its predicted path: Foxglove-viewable on /prediction
+                recs.append(prediction_record(ct_us, pred))
         if ref is not None:
             recs.append(("/reference", t_us, {"t_us": t_us, "pos_ned_m": _vec(ref.pos_ned_m),
                                               "vel_ned_m_s": _vec(ref.vel_ned_m_s),

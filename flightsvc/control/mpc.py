@@ -11,7 +11,7 @@ Cost (paper, "MPC"; its symbols), over the prediction horizon ``Np = 12`` with `
 (``U(k+i|k) = U(k+Nc-1|k)`` for ``i >= Nc``, MATLAB's move blocking):
 
     J(z_k) = sum_{i=1}^{Np} e_X(i)' Q e_X(i) + sum_{i=0}^{Np-1} e_U(i)' R_U e_U(i)
-             + sum_{i=0}^{Nc-1} dU(i)' R_dU dU(i)     [+ e_X(Np)' P_f e_X(Np) with terminal="dare"]
+             + sum_{i=0}^{Nc-1} dU(i)' R_dU dU(i)     [terminal="dare": P_f in place of Q at i = Np]
     e_X(i) = X(k+i|k) - X_ref(k+i|k),  e_U(i) = U(k+i|k) - U_ref(k+i|k),  dU(i) = U(k+i|k) - U(k+i-1|k)
     z_k = [U(k|k); ...; U(k+Nc-1|k)],   0 <= U1 <= U1_max,   |U2..4| <= tau_max      (hard bounds)
 
@@ -33,7 +33,9 @@ looser than the paper's 25 N / 7 N m the paper's apply.
 ``mpci`` (offset-free MPC): the prediction model is augmented with the integrals of the position error on
 x, y, z, as the paper's LQI does (``X_I' = -(X - X_ref)_{x,y,z}``, here the discrete form
 ``X_I(i+1) = X_I(i) - Ts (p(i) - p_ref(i))``), weighted by ``Q_I`` in the cost; the runtime integral is the
-LQI's (world frame, clamped, frozen while the command saturates).  Chosen over a disturbance model +
+LQI's (world frame, clamped) with per-channel anti-windup (z held while the thrust saturates, x and y
+while the roll or pitch torque does: the thrust saturates on a step in altitude, which must not stop the
+horizontal integrals).  Chosen over a disturbance model +
 observer because it is what the paper asks for ("adding integral action to the MPC"), it needs no observer
 tuned against the pose noise, and the comparison with ``lqi`` is then of like with like: the same integral
 states, the predictive law instead of the fixed gain.
@@ -101,16 +103,25 @@ infinite-horizon problem (the DARE of the same Q, R_U; Rawlings & Mayne), which 
 limit exact (tested against ``control.dlqr``).  (2) With the terminal cost the paper's torque weights put the
 attitude modes at hundreds of rad/s: behind the profiles' 50 ms rotor lag the closed loop is unstable
 (largest |z| 1.009, damping -0.02), the same finding as ``lqr``'s.  The factors above give damping >= 0.55
-(mpc) / 0.39 (mpci) for every mode behind the lag (tests/test_mpc.py checks it).  The paper's Q weighs
+for every mode behind the lag (tests/test_mpc.py checks it); mpci's are :data:`RETUNED_MPCI_RU_FACTOR`.  The paper's Q weighs
 velocity (200) above position (42): its position loop is slow (hover offset halves in ~2 s), kept as the
 paper's."""
 RETUNED_MPC_TERMINAL = "dare"
 PAPER_QI_DIAG: tuple[float, ...] = (500.0, 443.0, 0.002)
 """The paper's LQI integral weights (x, y, z): the paper has no MPC-I, so ``mpci:weights=paper`` takes them."""
-RETUNED_QI_DIAG: tuple[float, ...] = (5000.0, 5000.0, 5000.0)
-"""mpci's integral weights: the largest that keeps every mode damped >= 0.35 behind the 50 ms lag (0.39;
-2000: 0.42, 20000: 0.32).  Under a constant 0.5/0.5/0.3 m/s^2 push the hover RMSE over 30 s is 0.017 m
-(500: 0.032, lqi: 0.022); the offset goes to zero on all three axes."""
+RETUNED_QI_DIAG: tuple[float, ...] = (20000.0, 20000.0, 20000.0)
+RETUNED_MPCI_RU_FACTOR = (1.0, 3.0e4, 3.0e4, 1.0e3)
+RETUNED_MPCI_RDU_FACTOR = (1.0, 1.0e3, 1.0e3, 1.0e3)
+"""mpci's retune: Q_I = 2e4 on x, y, z; R_U x (1, 3e4, 3e4, 1e3) (the factors ``lqi`` uses) and R_dU x
+(1, 1e3, 1e3, 1e3); the DARE terminal cost.
+
+Why.  With mpc's factors (1e5 on both) and Q_I from 500 to 5e3, mpci flew the rose in the paper's wind no
+better than lqi (memory-link lockstep, seed 1: 0.064-0.077 m vs lqi 0.063 m): the paper's Q weighs velocity
+above position, and the slow position loop lets the gusts (std ~1 N, ~0.1 s correlation) through.  A
+linear analysis (the unconstrained first-move law, 100 Hz ZOH, 50 ms rotor lag, colored gust) trades
+damping against rejection along one curve; these weights fly the rose in wind at 0.052 m (seed 1, lqi
+0.063 m) with the smallest damping of any mode behind the lag 0.26 at 14 rad/s (lqi's retune: >= 0.35;
+mpc's: 0.55).  Under a constant 0.5/0.5/0.3 m/s^2 push the offset goes to zero on all three axes."""
 
 _VEH_KEYS = {"mass_kg", "inertia_diag_kg_m2", "max_total_thrust_n", "max_torque_nm"}
 _IPOS = (0, 2, 4)  # x, y, z in the paper state
@@ -172,22 +183,26 @@ class CondensedQp:
 
 def build_condensed(Ad: np.ndarray, Bd: np.ndarray, E: np.ndarray | None, Q: np.ndarray, R_U: np.ndarray,
                     R_dU: np.ndarray, Np: int, Nc: int, P_f: np.ndarray | None = None) -> CondensedQp:
-    """Prediction matrices and the QP's Hessian / linear-term map (module doc's cost; ``P_f`` adds to the
-    last stage's Q)."""
+    """Prediction matrices and the QP's Hessian / linear-term map (module doc's cost; ``P_f``, the
+    cost-to-go of the remaining infinite horizon, replaces the last stage's Q)."""
     n, m = Bd.shape
     nr = 0 if E is None else E.shape[1]
     Apow = [np.eye(n)]
     for _ in range(Np):
         Apow.append(Ad @ Apow[-1])
     Sx = np.vstack([Apow[i] for i in range(1, Np + 1)])
+    AB = np.array([Apow[j] @ Bd for j in range(Np)])  # A^j B
+    cum = np.cumsum(AB, axis=0)  # sum_{j<=k} A^j B
     Su = np.zeros((n * Np, m * Nc))
     Sr = np.zeros((n * Np, nr * Np))
     for i in range(1, Np + 1):  # X_i = A^i X0 + sum_{j<i} A^(i-1-j) (B U_j + E r_j), U_j = z_min(j, Nc-1)
         rows = slice(n * (i - 1), n * i)
-        for j in range(i):
-            k = min(j, Nc - 1)
-            Su[rows, m * k:m * (k + 1)] += Apow[i - 1 - j] @ Bd
-            if E is not None:
+        for k in range(min(i, Nc - 1)):  # the free moves before the last one act once
+            Su[rows, m * k:m * (k + 1)] = AB[i - 1 - k]
+        if i >= Nc:  # the last move is held from Nc-1 to i-1: sum_{j=Nc-1}^{i-1} A^(i-1-j) B
+            Su[rows, m * (Nc - 1):] = cum[i - Nc]
+        if E is not None:
+            for j in range(i):
                 Sr[rows, nr * j:nr * (j + 1)] = Apow[i - 1 - j] @ E
     Mu = np.zeros((m * Np, m * Nc))  # the held inputs U_0..U_{Np-1} from the moves
     for j in range(Np):
@@ -196,17 +211,18 @@ def build_condensed(Ad: np.ndarray, Bd: np.ndarray, E: np.ndarray | None, Q: np.
     D = np.eye(m * Nc)  # dU_0 = z_0 - U_prev, dU_k = z_k - z_{k-1}
     for k in range(1, Nc):
         D[m * k:m * (k + 1), m * (k - 1):m * k] = -np.eye(m)
-    Qs = [Q] * Np
-    if P_f is not None:
-        Qs[-1] = Q + P_f
+    Qs = np.array([Q] * Np)
+    if P_f is not None:  # the cost-to-go from stage Np on (it includes that stage's Q)
+        Qs[-1] = P_f
     Qbar = scipy.linalg.block_diag(*Qs)
     Rbar = scipy.linalg.block_diag(*([R_U] * Np))
     Rdbar = scipy.linalg.block_diag(*([R_dU] * Nc))
-    H = Su.T @ Qbar @ Su + Mu.T @ Rbar @ Mu + D.T @ Rdbar @ D
+    QSu = np.einsum("iab,ibk->iak", Qs, Su.reshape(Np, n, -1)).reshape(n * Np, -1)  # Qbar Su (block diagonal)
+    H = Su.T @ QSu + Mu.T @ Rbar @ Mu + D.T @ Rdbar @ D
     H = 0.5 * (H + H.T)
     E0 = np.zeros((m * Nc, m))
     E0[:m] = np.eye(m)
-    SQ = Su.T @ Qbar
+    SQ = QSu.T  # Su' Qbar
     # q = Su' Qbar (Sx X0 + Sr r - X_ref) - Mu' Rbar U_ref - D' Rdbar E0 U_prev
     G = np.hstack([SQ @ Sx, SQ @ Sr, -SQ, -Mu.T @ Rbar, -D.T @ Rdbar @ E0])
     return CondensedQp(H, G, Sx, Su, Sr, Mu, D, Qbar, Rbar, Rdbar)
@@ -280,7 +296,8 @@ class ReferenceMpc:
     # -- the QP -----------------------------------------------------------------------------------
     def _setup_solver(self) -> None:
         settings = dict(verbose=False, warm_starting=True, polishing=False, eps_abs=self.eps, eps_rel=self.eps,
-                        max_iter=self.max_iter, check_termination=5, adaptive_rho=True)
+                        max_iter=self.max_iter, check_termination=5, adaptive_rho=True,
+                        adaptive_rho_interval=25)  # fixed, not OSQP's setup-time-based default: deterministic
         if self.time_budget_us is not None:
             settings["time_limit"] = self.time_budget_us * 1e-6
         nz = 4 * self.Nc
@@ -420,10 +437,13 @@ class ReferenceMpc:
             U[:] = np.minimum(np.maximum(self.U_eq + z[:4], self.U_min), self.U_max)  # OSQP meets them to eps
             sat[:] = (self.U_min + self._sat_tol >= U) | (self.U_max - self._sat_tol <= U)
             self.u_prev[:] = U - self.U_eq
-            # integral of (reference - position), world frame, frozen while anything saturates (anti-windup)
-            if self.integral and not sat.any() and math.isfinite(float(dt_s)) and float(dt_s) > 0.0:
+            # integral of (reference - position), world frame; anti-windup per channel: z held while the
+            # thrust saturates, x and y while the roll or pitch torque does
+            if self.integral and math.isfinite(float(dt_s)) and float(dt_s) > 0.0:
                 lim = self.integral_limit
-                self.X_I_enu_m_s[:] = np.clip(self.X_I_enu_m_s - aux[:3] * float(dt_s), -lim, lim)
+                new = np.clip(self.X_I_enu_m_s - aux[:3] * float(dt_s), -lim, lim)
+                hold = np.array([sat[1] or sat[2], sat[1] or sat[2], sat[0]])
+                self.X_I_enu_m_s[:] = np.where(hold, self.X_I_enu_m_s, new)
             tq[:] = flu_to_frd(U[1:4].copy())
         self._last = (status, iters, solve_us, True)
         return ThrustTorques(float(U[0]), tq.copy())
@@ -551,9 +571,12 @@ class _MpcBase:
             raise ValueError(f"{self.name}: rate_hz must be > 0, got {rate_hz}")
         self.weight_set = weights
         paper = weights == "paper"
-        fac = (1.0,) * 4 if paper else RETUNED_MPC_R_FACTOR
-        ru0 = tuple(r * f for r, f in zip(PAPER_MPC_RU_DIAG, fac, strict=True))
-        rdu0 = tuple(r * f for r, f in zip(PAPER_MPC_RDU_DIAG, fac, strict=True))
+        fu = fdu = (1.0,) * 4
+        if not paper:
+            fu, fdu = ((RETUNED_MPCI_RU_FACTOR, RETUNED_MPCI_RDU_FACTOR) if self._integral
+                       else (RETUNED_MPC_R_FACTOR, RETUNED_MPC_R_FACTOR))
+        ru0 = tuple(r * f for r, f in zip(PAPER_MPC_RU_DIAG, fu, strict=True))
+        rdu0 = tuple(r * f for r, f in zip(PAPER_MPC_RDU_DIAG, fdu, strict=True))
         qi0 = PAPER_QI_DIAG if paper else RETUNED_QI_DIAG
         if terminal is None:
             terminal = "none" if paper else RETUNED_MPC_TERMINAL
@@ -649,8 +672,9 @@ def _params(name: str) -> tuple[Param, ...]:
         out.append(Param("qi_diag", tuple, None, "", "Q_I (integral) diagonal override (3 numbers)",
                          optional=True))
     out += [
-        Param("np_steps", int, PAPER_NP, "", "prediction horizon, steps", low=1),
-        Param("nc_steps", int, PAPER_NC, "", "control horizon (free moves), steps", low=1),
+        Param("np_steps", int, PAPER_NP, "", "prediction horizon, steps", low=1, low_inclusive=True),
+        Param("nc_steps", int, PAPER_NC, "", "control horizon (free moves), steps", low=1,
+              low_inclusive=True),
         Param("rate_hz", float, 100.0, "Hz", "control rate = the model's discretization rate", low=0.0),
         Param("terminal", str, None, "", "terminal cost: none or dare (default: dare retuned, none paper)",
               optional=True, choices=("none", "dare")),
@@ -659,7 +683,8 @@ def _params(name: str) -> tuple[Param, ...]:
         Param("scale_to_vehicle", bool, True, "", "rescale R_U, R_dU from the paper's vehicle to the profile's"),
         Param("form", str, "condensed", "", "QP form given to OSQP", choices=("condensed", "sparse")),
         Param("eps", float, 1e-4, "", "OSQP eps_abs = eps_rel", low=0.0),
-        Param("max_iter", int, 200, "", "OSQP iteration limit (reached: the step raises)", low=1),
+        Param("max_iter", int, 200, "", "OSQP iteration limit (reached: the step raises)", low=1,
+              low_inclusive=True),
         Param("time_budget_us", float, None, "us", "solve time budget (over: the step raises); none = off",
               optional=True, low=0.0),
         Param("impl", str, "compiled", "", "compiled parameter kernel or the readable NumPy form (reference)",

@@ -33,11 +33,13 @@ from typing import IO, Any
 import numpy as np
 import orjson
 
+from firmware_profiles.frames import ned_rows_to_enu
 from firmware_profiles.frames import pose_ned_frd_to_enu_flu as _pose_enu_flu
 
 from .schemas import EVENT_KINDS, schema_for_topic
 
-__all__ = ["BODY_FRAME", "WORLD_FRAME", "McapLogError", "McapLogWriter", "encode_metadata", "write_synthetic_log"]
+__all__ = ["BODY_FRAME", "WORLD_FRAME", "McapLogError", "McapLogWriter", "encode_metadata", "prediction_record",
+           "write_synthetic_log"]
 
 WORLD_FRAME = "world_enu"
 """Foxglove frame id of the world (ENU, origin at home)."""
@@ -49,6 +51,18 @@ _BODY = BODY_FRAME.encode()
 _OPTS = orjson.OPT_SERIALIZE_NUMPY | orjson.OPT_NON_STR_KEYS
 _dumps = orjson.dumps
 _monotonic_ns = time.monotonic_ns
+
+
+def prediction_record(t_us: int, predicted_pos_ned_m: Any) -> tuple[str, int, bytes]:
+    """A controller's predicted path (``(N, 3)`` NED positions) as the ``/prediction`` record: a
+    ``foxglove.PosesInFrame`` in ``world_enu`` (converted with frames.py; identity orientations), Foxglove
+    fields only, for :meth:`McapLogWriter.write_many`."""
+    enu = ned_rows_to_enu(np.asarray(predicted_pos_ned_m, dtype=float).reshape(-1, 3))
+    sec, usec = divmod(int(t_us), 1_000_000)
+    ident = {"x": 0.0, "y": 0.0, "z": 0.0, "w": 1.0}
+    msg = {"timestamp": {"sec": sec, "nsec": usec * 1000}, "frame_id": WORLD_FRAME,
+           "poses": [{"position": {"x": x, "y": y, "z": z}, "orientation": ident} for x, y, z in enu.tolist()]}
+    return ("/prediction", int(t_us), _dumps(msg))  # orjson writes a non-finite number as null
 
 
 class McapLogError(RuntimeError):

@@ -4,7 +4,7 @@ Every channel is JSON-encoded (``message_encoding = "json"``) with a JSON Schema
 "jsonschema"``).  The fixed topics have hand-written schemas; ``/mavlink/<MSGNAME>`` gets a permissive
 schema built from the first message's fields (:func:`mavlink_schema`); ``/pose`` and ``/tf`` use
 Foxglove's well-known ``foxglove.PoseInFrame`` / ``foxglove.FrameTransform`` so a log opens in
-Foxglove's 3D panel.
+Foxglove's 3D panel; ``/prediction`` (a controller's predicted path) is a ``foxglove.PosesInFrame``.
 """
 
 from __future__ import annotations
@@ -15,6 +15,7 @@ from typing import Any
 __all__ = [
     "EVENT_KINDS",
     "FOXGLOVE_FRAME_TRANSFORM",
+    "FOXGLOVE_POSES_IN_FRAME",
     "FOXGLOVE_POSE_IN_FRAME",
     "TOPIC_SCHEMAS",
     "generic_schema",
@@ -205,6 +206,28 @@ FOXGLOVE_FRAME_TRANSFORM: dict[str, Any] = {
 }
 """Foxglove's well-known ``foxglove.FrameTransform`` (JSON encoding)."""
 
+FOXGLOVE_POSES_IN_FRAME: dict[str, Any] = {
+    "title": "foxglove.PosesInFrame",
+    "description": "An array of timestamped poses for an object or reference frame in 3D space",
+    "type": "object",
+    "properties": {
+        "timestamp": {**_TIME, "description": "Timestamp of pose"},
+        "frame_id": {"type": "string", "description": "Frame of reference for pose position and orientation"},
+        "poses": {
+            "type": "array",
+            "items": {
+                "title": "foxglove.Pose",
+                "type": "object",
+                "description": "Pose in 3D space",
+                "properties": {"position": _VECTOR3, "orientation": _QUATERNION},
+            },
+            "description": "Poses in 3D space",
+        },
+    },
+}
+"""Foxglove's well-known ``foxglove.PosesInFrame`` (JSON encoding): ``/prediction``, a controller's predicted
+path (Foxglove's 3D panel draws it as a line)."""
+
 TOPIC_SCHEMAS: dict[str, tuple[str, dict[str, Any]]] = {
     "/setpoint": ("flightsvc.Setpoint", SETPOINT),
     "/reference": ("flightsvc.Reference", REFERENCE),
@@ -215,6 +238,7 @@ TOPIC_SCHEMAS: dict[str, tuple[str, dict[str, Any]]] = {
     "/truth": ("flightsvc.Truth", TRUTH),
     "/pose": ("foxglove.PoseInFrame", FOXGLOVE_POSE_IN_FRAME),
     "/tf": ("foxglove.FrameTransform", FOXGLOVE_FRAME_TRANSFORM),
+    "/prediction": ("foxglove.PosesInFrame", FOXGLOVE_POSES_IN_FRAME),
 }
 """topic -> (schema name, JSON Schema) for the fixed topics."""
 

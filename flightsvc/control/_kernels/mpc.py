@@ -155,7 +155,8 @@ def mpc_post(z: np.ndarray, mem: np.ndarray, U_eq: np.ndarray, U_min: np.ndarray
              sat_tol: np.ndarray, aux: np.ndarray, dt_s: float, integral: bool, integral_limit: float,
              U: np.ndarray, torque_frd: np.ndarray, sat: np.ndarray) -> bool:
     """The first move applied: ``U = clip(U_eq + z[0:4])``, saturation flags, ``u_prev``, and the integral
-    ``X_I -= dp dt`` (clamped; frozen while anything saturates or dt is not > 0); returns any saturation."""
+    ``X_I -= dp dt`` (clamped; z frozen while the thrust saturates, x and y while the roll or pitch torque
+    does, all when dt is not > 0); returns any saturation."""
     any_sat = False
     for k in range(4):
         u = U_eq[k] + z[k]
@@ -165,8 +166,10 @@ def mpc_post(z: np.ndarray, mem: np.ndarray, U_eq: np.ndarray, U_min: np.ndarray
         any_sat = any_sat or sat[k]
         mem[MEM_U_PREV + k] = u - U_eq[k]
     mem[MEM_HAVE_U_PREV] = 1.0
-    if integral and not any_sat and math.isfinite(dt_s) and dt_s > 0.0:
+    if integral and math.isfinite(dt_s) and dt_s > 0.0:
         for k in range(3):
+            if (k == 2 and sat[0]) or (k < 2 and (sat[1] or sat[2])):
+                continue  # the channel that moves this axis is saturated: hold its integral
             x = mem[MEM_X_I + k] - aux[k] * dt_s
             mem[MEM_X_I + k] = -integral_limit if x < -integral_limit else integral_limit if x > integral_limit \
                 else x
