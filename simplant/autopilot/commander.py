@@ -140,7 +140,7 @@ class OffboardSetpoint:
     vel_ned_m_s: np.ndarray | None = None
     acc_ned_m_s2: np.ndarray | None = None
     yaw_rad: float = math.nan
-    yawspeed_rad_s: float = math.nan
+    yaw_rate_rad_s: float = math.nan
     q_frd2ned: np.ndarray | None = None
     thrust_norm: float = 0.0
     rates_frd_rad_s: np.ndarray | None = None
@@ -158,7 +158,7 @@ class Directive:
     vel_ned_m_s: np.ndarray | None = None
     acc_ned_m_s2: np.ndarray | None = None
     yaw_rad: float = math.nan
-    yawspeed_rad_s: float = math.nan
+    yaw_rate_rad_s: float = math.nan
     vel_max_up_m_s: float = math.nan
     """Overrides of the velocity limits (NaN: the MPC_* parameter)."""
     vel_max_dn_m_s: float = math.nan
@@ -339,6 +339,20 @@ class Commander:
         self._mode_entry = None
         self._event("Armed by external command" if not force else "Armed by external command (forced)")
         return MAV_RESULT_ACCEPTED
+
+    def start_airborne(self, t_us: int) -> None:
+        """A scenario that starts in flight (``VehicleCore(initial_state=...)``): armed, taken off and flying
+        in HOLD, as if it had flown there (no preflight auto-disarm, no takeoff ramp)."""
+        self.t_us = t_us
+        self.armed = True
+        self._arm_t_us = t_us
+        self._taken_off = True
+        self._flying = True
+        self._landed_since_us = None
+        self.land_detector.landed = False
+        self.user_mode = AUTO_LOITER
+        self._mode_entry = None
+        self._event("Armed in flight at the scenario's initial state (held until it leaves Hold)")
 
     def _arming_check(self, t_us: int) -> str:
         if t_us < PREFLIGHT_DELAY_US:
@@ -612,7 +626,7 @@ class Commander:
                 vel_ned_m_s=sp.vel_ned_m_s,
                 acc_ned_m_s2=sp.acc_ned_m_s2,
                 yaw_rad=sp.yaw_rad,
-                yawspeed_rad_s=sp.yawspeed_rad_s,
+                yaw_rate_rad_s=sp.yaw_rate_rad_s,
             )
             d = self._ground_idle_or_takeoff(t_us, d, self._flying or self._wants_climb(d))
             if d.kind == "position" and self._flying and self._ramp_start_us is None:
@@ -625,7 +639,7 @@ class Commander:
         if cached is not None and sp is self._ob_src:
             return cached
         if sp.kind == "attitude":
-            d = Directive(kind="attitude", q_frd2ned=sp.q_frd2ned, thrust_norm=sp.thrust_norm, yawspeed_rad_s=sp.yawspeed_rad_s)
+            d = Directive(kind="attitude", q_frd2ned=sp.q_frd2ned, thrust_norm=sp.thrust_norm, yaw_rate_rad_s=sp.yaw_rate_rad_s)
         elif sp.kind == "rates":
             d = Directive(kind="rates", rates_frd_rad_s=sp.rates_frd_rad_s, thrust_norm=sp.thrust_norm)
         else:
