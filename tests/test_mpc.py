@@ -4,7 +4,7 @@ directions, offset-free action, the retune's damping, solver failures, the compi
 
 Figures behind the bounds (measured on this machine; the flights are lockstep, so deterministic):
 
-* rose (15 s) in the paper's wind, seed 1, memory link: mpci 0.053 m, lqi 0.067 m (RMSE 3D, truth).
+* rose (15 s) in the paper's wind, seed 1, memory link: mpci 0.058 m, lqi 0.067 m (RMSE 3D, truth).
 * test plant (tests/test_controllers.py, 50 ms lag), constant 0.5/0.5/0.3 m/s^2 push, 30 s: final horizontal
   offset mpci 0.000 m, mpc 0.58 m.
 * SITL (UDP), quad_1p25kg seed 1, hover 4 s + spiral 10 s: mpc 0.019 / 0.022 m, mpci 0.014 / 0.009 m.
@@ -284,7 +284,7 @@ def test_paper_weights_do_not_fly_the_retune_is_damped_behind_the_lag():
     """Why the retune (flightsvc/control/mpc.py RETUNED_*): the paper's weights at 100 Hz (12 steps = 0.12 s,
     no terminal cost) leave the loop marginal (|z| = 1.000 to 4 digits) and do not bring a hover offset back;
     with the DARE terminal cost they are unstable behind the 50 ms rotor lag; the retuned mpc is damped >=
-    0.5 behind it, mpci >= 0.25 (its wind-rejection trade-off, see RETUNED_MPCI_RU_FACTOR)."""
+    0.5 behind it, mpci >= 0.22 (its wind-rejection trade-off, see RETUNED_MPCI_RU_FACTOR)."""
     zmax, _ = _lag_closed_loop(Mpc(VEH, weights="paper"))
     assert 0.9995 < zmax <= 1.0 + 1e-9
     e, ok, _ = fly(Mpc(VEH, weights="paper"), lambda t: Reference.hold([0.0, 0.0, -1.0], round(t * 1e6)), 5.0,
@@ -295,7 +295,7 @@ def test_paper_weights_do_not_fly_the_retune_is_damped_behind_the_lag():
     zmax, zeta = _lag_closed_loop(Mpc(VEH))
     assert zmax < 1.0 and zeta > 0.5
     zmax, zeta = _lag_closed_loop(Mpci(VEH))
-    assert zmax < 1.0 and zeta > 0.25
+    assert zmax < 1.0 and zeta > 0.22
 
 
 # ----------------------------------------------------------------------------------------- failures
@@ -364,7 +364,8 @@ def test_memory_flight_logs_prediction_and_a_failing_solver_falls_back(tmp_path:
 
 def test_mpci_rejects_the_paper_wind_better_than_lqi(tmp_path: Path) -> None:
     """The paper's rose in its gusting side wind (paper_wind seed 1, 15 s, memory-link lockstep): RMSE 3D
-    (truth) mpci 0.053 m vs lqi 0.067 m measured.  Bound: mpci below 0.9 x lqi, and below 0.07 m."""
+    (truth) mpci 0.058 m vs lqi 0.067 m measured (lockstep: the same every run).  Bound: mpci below 0.92 x
+    lqi, and below 0.065 m.  The thrust's RMS rate (the control effort): mpci below lqi's (8 vs 37 N/s)."""
     out = {}
     for name in ("mpci", "lqi"):
         log = tmp_path / f"{name}.mcap"
@@ -379,9 +380,11 @@ def test_mpci_rejects_the_paper_wind_better_than_lqi(tmp_path: Path) -> None:
 
         r = asyncio.run(run())
         assert r.completed and r.fallbacks == 0
-        out[name] = analyze(log)["rmse_3d_m"]
-    print(f"rose + paper wind, 15 s: rmse_3d {out}")
-    assert out["mpci"] < 0.9 * out["lqi"] and out["mpci"] < 0.07
+        m = analyze(log)
+        out[name] = (m["rmse_3d_m"], m["thrust_rate_rms_n_s"])
+    print(f"rose + paper wind, 15 s: (rmse_3d, thrust rate rms) {out}")
+    assert out["mpci"][0] < 0.92 * out["lqi"][0] and out["mpci"][0] < 0.065
+    assert out["mpci"][1] < out["lqi"][1]
 
 
 # ----------------------------------------------------------------------------------------- real SITL

@@ -91,8 +91,10 @@ PAPER_MPC_RDU_DIAG: tuple[float, ...] = (0.1, 0.077, 0.2, 0.83)
 PAPER_NP, PAPER_NC = 12, 4
 
 RETUNED_MPC_R_FACTOR = (1.0, 1.0e5, 1.0e5, 1.0e3)
-"""Retuned weights (``weights="retuned"``, the default): the paper's Q; R_U and R_dU x (1, 1e5, 1e5, 1e3) on
-(thrust, roll, pitch, yaw torque), the factors ``lqr`` uses; and the DARE terminal cost (``terminal="dare"``).
+RETUNED_MPC_RDU_FACTOR = (100.0, 1.0e5, 1.0e5, 1.0e3)
+"""Retuned weights (``weights="retuned"``, the default): the paper's Q; R_U x (1, 1e5, 1e5, 1e3) on (thrust,
+roll, pitch, yaw torque), the factors ``lqr`` uses, R_dU x (100, 1e5, 1e5, 1e3); and the DARE terminal cost
+(``terminal="dare"``).
 
 Why.  (1) Our control period is 10 ms, so the paper's 12-step horizon spans 0.12 s, in which a torque barely
 moves the position (four integrators): without a terminal cost the position error hardly enters the cost,
@@ -105,23 +107,27 @@ attitude modes at hundreds of rad/s: behind the profiles' 50 ms rotor lag the cl
 (largest |z| 1.009, damping -0.02), the same finding as ``lqr``'s.  The factors above give damping >= 0.55
 for every mode behind the lag (tests/test_mpc.py checks it); mpci's are :data:`RETUNED_MPCI_RU_FACTOR`.  The paper's Q weighs
 velocity (200) above position (42): its position loop is slow (hover offset halves in ~2 s), kept as the
-paper's."""
+paper's.  (3) The thrust rate weight x100 (0.1 -> 10): the commanded thrust's RMS rate on an 8 s spiral
+(memory link, seed 1) drops from 19.5 N/s to 3.8 N/s (lqr: 62, lqi: 41) at the same RMSE (0.025 m): the
+estimate noise no longer reaches the thrust."""
 RETUNED_MPC_TERMINAL = "dare"
 PAPER_QI_DIAG: tuple[float, ...] = (500.0, 443.0, 0.002)
 """The paper's LQI integral weights (x, y, z): the paper has no MPC-I, so ``mpci:weights=paper`` takes them."""
-RETUNED_QI_DIAG: tuple[float, ...] = (20000.0, 20000.0, 20000.0)
+RETUNED_QI_DIAG: tuple[float, ...] = (20000.0, 20000.0, 2000.0)
 RETUNED_MPCI_RU_FACTOR = (1.0, 3.0e4, 3.0e4, 1.0e3)
-RETUNED_MPCI_RDU_FACTOR = (1.0, 1.0e3, 1.0e3, 1.0e3)
-"""mpci's retune: Q_I = 2e4 on x, y, z; R_U x (1, 3e4, 3e4, 1e3) (the factors ``lqi`` uses) and R_dU x
-(1, 1e3, 1e3, 1e3); the DARE terminal cost.
+RETUNED_MPCI_RDU_FACTOR = (100.0, 1.0e4, 1.0e4, 1.0e3)
+"""mpci's retune: Q_I = (2e4, 2e4, 2e3) on x, y, z; R_U x (1, 3e4, 3e4, 1e3) (the factors ``lqi`` uses) and
+R_dU x (100, 1e4, 1e4, 1e3); the DARE terminal cost.
 
-Why.  With mpc's factors (1e5 on both) and Q_I from 500 to 5e3, mpci flew the rose in the paper's wind no
-better than lqi (memory-link lockstep, seed 1: 0.064-0.077 m vs lqi 0.063 m): the paper's Q weighs velocity
+Why.  With mpc's factors (1e5) and Q_I from 500 to 5e3, mpci flew the rose in the paper's wind no better
+than lqi (memory-link lockstep, seed 1, 33 s: 0.064-0.077 m vs lqi 0.063 m): the paper's Q weighs velocity
 above position, and the slow position loop lets the gusts (std ~1 N, ~0.1 s correlation) through.  A
 linear analysis (the unconstrained first-move law, 100 Hz ZOH, 50 ms rotor lag, colored gust) trades
-damping against rejection along one curve; these weights fly the rose in wind at 0.052 m (seed 1, lqi
-0.063 m) with the smallest damping of any mode behind the lag 0.26 at 14 rad/s (lqi's retune: >= 0.35;
-mpc's: 0.55).  Under a constant 0.5/0.5/0.3 m/s^2 push the offset goes to zero on all three axes."""
+damping against rejection along one curve; these weights fly the rose in wind (15 s) at 0.058 m (lqi
+0.067 m) with the smallest damping of any mode behind the lag 0.25 at 14 rad/s (lqi's retune: >= 0.35;
+mpc's: 0.54).  The z integral is 10x lighter and the thrust rate weight 100x the paper's: with Q_I,z = 2e4
+the thrust's RMS rate was 70 N/s (lqi 41) for a 0.005 m better RMSE; now 8 N/s.  Under a constant
+0.5/0.5/0.3 m/s^2 push the offset goes to zero on all three axes."""
 
 _VEH_KEYS = {"mass_kg", "inertia_diag_kg_m2", "max_total_thrust_n", "max_torque_nm"}
 _IPOS = (0, 2, 4)  # x, y, z in the paper state
@@ -574,7 +580,7 @@ class _MpcBase:
         fu = fdu = (1.0,) * 4
         if not paper:
             fu, fdu = ((RETUNED_MPCI_RU_FACTOR, RETUNED_MPCI_RDU_FACTOR) if self._integral
-                       else (RETUNED_MPC_R_FACTOR, RETUNED_MPC_R_FACTOR))
+                       else (RETUNED_MPC_R_FACTOR, RETUNED_MPC_RDU_FACTOR))
         ru0 = tuple(r * f for r, f in zip(PAPER_MPC_RU_DIAG, fu, strict=True))
         rdu0 = tuple(r * f for r, f in zip(PAPER_MPC_RDU_DIAG, fdu, strict=True))
         qi0 = PAPER_QI_DIAG if paper else RETUNED_QI_DIAG
