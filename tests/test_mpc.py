@@ -7,7 +7,7 @@ Figures behind the bounds (measured on this machine; the flights are lockstep, s
 * rose (15 s) in the paper's wind, seed 1, memory link: mpci 0.058 m, lqi 0.067 m (RMSE 3D, truth).
 * test plant (tests/test_controllers.py, 50 ms lag), constant 0.5/0.5/0.3 m/s^2 push, 30 s: final horizontal
   offset mpci 0.000 m, mpc 0.58 m.
-* SITL (UDP), quad_1p25kg seed 1, hover 4 s + spiral 10 s: mpc 0.019 / 0.022 m, mpci 0.014 / 0.009 m.
+* SITL (UDP), quad_1p25kg seed 1, hover 4 s + spiral 10 s: mpc 0.020 / 0.022 m, mpci 0.016 / 0.009 m.
 """
 
 from __future__ import annotations
@@ -406,8 +406,8 @@ def _second_segment_rmse_m(log: Path) -> float:
 @pytest.mark.parametrize("name", MPCS)
 def test_sitl_mpc_and_mpci_hover_and_spiral(tmp_path: Path, name: str) -> None:
     """The simplant process over UDP, lockstep, quad_1p25kg (estimate noise 1 cm / 0.0175 rad, 50 ms rotor
-    lag), one session: hover 4 s then the spiral 10 s.  Measured (RMSE 3D, truth): mpc hover 0.019 m, spiral
-    0.022 m; mpci hover 0.014 m, spiral 0.009 m.  Bounds: hover < 0.03 m, spiral < 0.04 m (1.8x mpc's; a
+    lag), one session: hover 4 s then the spiral 10 s.  Measured (RMSE 3D, truth): mpc hover 0.020 m, spiral
+    0.022 m; mpci hover 0.016 m, spiral 0.009 m.  Bounds: hover < 0.03 m, spiral < 0.04 m (1.8x mpc's; a
     sign or frame error is of the order of the 2 m radius), no fallback, no thrust saturation."""
     log = tmp_path / f"{name}.mcap"
 
