@@ -231,11 +231,11 @@ class QpSolver:
         if self._osqp is None or self._shape != Am.shape:
             self._osqp = osqp.OSQP()
             self._osqp.setup(P=Pm, q=G, A=Ad, l=lo, u=hi, verbose=False, eps_abs=1e-8, eps_rel=1e-8,
-                             polishing=True, max_iter=20000)
+                             polishing=False, max_iter=20000)
             self._shape = Am.shape
         else:
             self._osqp.update(Px=Pm.data, Ax=Ad.data, q=G, l=lo, u=hi)
-        res = self._osqp.solve()
+        res = self._osqp.solve(raise_error=False)
         status = str(res.info.status)
         if res.x is None or not np.all(np.isfinite(res.x)):
             raise RuntimeError(f"qp_mpc_smc: OSQP {status}")
@@ -337,12 +337,12 @@ class MpcSmc:
             integral_limit=integral_limit).items()}
         if self.impl != "compiled":
             self._cfg["impl"] = self.impl
-        self._qp = QpSolver(self.n_p, self.n_c) if self.solver == "qp" else None
         self._state_reset()
 
     # ------------------------------------------------------------------ state
     def _state_reset(self) -> None:
         self.rng = np.random.default_rng(self.seed)
+        self._qp = QpSolver(self.n_p, self.n_c) if self.solver == "qp" else None  # no warm start across resets
         self.vel_ref_ned_m_s = np.zeros(3)    # vartheta_d(t-1): the velocity reference, kept in the world frame
         self.rate_ref_frd_rad_s = np.zeros(3)  # and the body-rate reference
         self.tilt_ref = np.zeros(2)          # phi_d, theta_d from the last translational step
