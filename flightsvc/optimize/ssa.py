@@ -52,18 +52,26 @@ def counts(n: int, pd: float, sd: float) -> tuple[int, int]:
 
 
 def draws(rng: np.random.Generator, n: int, d: int, iterations: int, n_pd: int, n_sd: int) -> dict[str, np.ndarray]:
-    """Every random number the run uses, drawn up front in this order (the compiled twin takes them)."""
-    g = iterations
+    """Every random number the run uses, drawn up front (the compiled twin takes them): one block of uniforms
+    of normals and one of random bytes (A's signs): three generator calls, as the draws are a large share of
+    a 50-iteration run's time."""
+    g, nf = iterations, n - n_pd
+    u = rng.random(n * d + g + g * n_pd + g * n + g * n_sd)
+    bits = np.frombuffer(rng.bytes(g * nf * d), dtype=np.uint8) & 1     # A's signs: one random bit each
+    z = rng.standard_normal(g * n_pd + g * nf + g * n_sd * d)
+    cut = np.cumsum([n * d, g, g * n_pd, g * n])
+    uu = np.split(u, cut)
+    zz = np.split(z, np.cumsum([g * n_pd, g * nf]))
     return {
-        "u0": rng.random((n, d)),
-        "r2": rng.random(g),
-        "alpha": 1.0 - rng.random((g, n_pd)),          # (0, 1]: never a division by 0
-        "d_disc": rng.standard_normal((g, n_pd)),
-        "d_foll": rng.standard_normal((g, n - n_pd)),
-        "a_sign": (2 * rng.integers(0, 2, size=(g, n - n_pd, d)) - 1).astype(float),
-        "danger": np.argsort(rng.random((g, n)), axis=1)[:, :n_sd].astype(np.int64),   # ranks, no repeats
-        "beta": rng.standard_normal((g, n_sd, d)),
-        "k": 2.0 * rng.random((g, n_sd)) - 1.0,
+        "u0": uu[0].reshape(n, d),
+        "r2": uu[1],
+        "alpha": 1.0 - uu[2].reshape(g, n_pd),                            # (0, 1]: never a division by 0
+        "a_sign": (2.0 * bits - 1.0).reshape(g, nf, d),                   # A: random +-1
+        "danger": np.argsort(uu[3].reshape(g, n), axis=1)[:, :n_sd].astype(np.int64),  # ranks, no repeats
+        "k": 2.0 * uu[4].reshape(g, n_sd) - 1.0,
+        "d_disc": zz[0].reshape(g, n_pd),
+        "d_foll": zz[1].reshape(g, nf),
+        "beta": zz[2].reshape(g, n_sd, d),
     }
 
 

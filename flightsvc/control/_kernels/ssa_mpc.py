@@ -21,12 +21,14 @@ NX = 6
 
 @njit(cache=True)
 def horizon_cost_batch(X, A, B, theta_prev, ref, q, r, u_lo, u_hi, y_lo, y_hi, n_c, w_pen, out):
-    """``out[k]`` = J of row k of X (P, Nc * 6): the rollout of ``ssa_mpc_smc.horizon_cost``; NaN -> inf."""
+    """``out[k]`` = J of row k of X (P, Nc * 6): the rollout of ``ssa_mpc_smc.horizon_cost``; NaN -> inf.
+    Uses the model's structure (``ssa_mpc_smc.linearize``; checked by :func:`cost_args`): the position rows
+    are ``x += B_pp v`` (A_pp = I, no angle terms), the angle rows ``delta = A_aa delta + B_aa omega``."""
     P = X.shape[0]
     n_p = ref.shape[0]
     th = np.empty(NX)
     eta = np.empty(NX)
-    new = np.empty(NX)
+    na = np.empty(3)
     for k in range(P):
         c = 0.0
         for i in range(n_c):
@@ -46,13 +48,18 @@ def horizon_cost_batch(X, A, B, theta_prev, ref, q, r, u_lo, u_hi, y_lo, y_hi, n
                         c += w_pen * hi * hi
                     if lo > 0.0:
                         c += w_pen * lo * lo
-            for j in range(NX):
+            for j in range(3):
+                s = eta[j]
+                for m in range(3):
+                    s += B[j, m] * th[m]
+                eta[j] = s
                 s = 0.0
-                for m in range(NX):
-                    s += A[j, m] * eta[m] + B[j, m] * th[m]
-                new[j] = s
+                for m in range(3, NX):
+                    s += A[j + 3, m] * eta[m] + B[j + 3, m] * th[m]
+                na[j] = s
+            for j in range(3):
+                eta[j + 3] = na[j]
             for j in range(NX):
-                eta[j] = new[j]
                 e = eta[j] - ref[i, j]
                 c += q[j] * e * e
                 hi = eta[j] - y_hi[j]
@@ -257,6 +264,11 @@ def ga_kernel(lo, hi, x0, has_x0, u0, tour, cx, wd, mut, noise, pc, pm, mutation
 
 
 def cost_args(p: Any) -> tuple:
+    """The kernels' cost arguments; checks the structure :func:`horizon_cost_batch` relies on."""
+    A, B = np.asarray(p.A), np.asarray(p.B)
+    if not (np.array_equal(A[:3, :3], np.eye(3)) and not A[:3, 3:].any() and not A[3:, :3].any()
+            and not B[:3, 3:].any() and not B[3:, :3].any()):
+        raise ValueError("horizon_cost_batch: the model has not the kinematic block structure it assumes")
     f = np.ascontiguousarray
     return (f(p.A, dtype=np.float64), f(p.B, dtype=np.float64), f(p.theta_prev, dtype=np.float64),
             f(p.ref, dtype=np.float64), f(p.q, dtype=np.float64), f(p.r, dtype=np.float64),
