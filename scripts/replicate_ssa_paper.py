@@ -204,7 +204,10 @@ async def main_async(args: argparse.Namespace) -> int:
     out = Path(args.out) if args.out else Path(tempfile.mkdtemp(prefix="ssa_paper_"))
     out.mkdir(parents=True, exist_ok=True)
     prof = load_profile(PROFILE)
-    cases = ["nominal", "fd"] if args.quick else list(CASES)
+    cases = ["nominal", "fd"] if args.quick else (args.cases.split(",") if args.cases else list(CASES))
+    bad = sorted(set(cases) - set(CASES))
+    if bad:
+        raise SystemExit(f"unknown case(s) {', '.join(bad)}; valid: {', '.join(CASES)}")
     rows: list[dict[str, Any]] = []
     rec = Recorder(prof)
     if args.quick:
@@ -213,7 +216,7 @@ async def main_async(args: argparse.Namespace) -> int:
         for ctrl in ("ssa_mpc_smc", "smc"):
             c: Any = rec if (ctrl == "ssa_mpc_smc" and case == "fd") else ctrl
             rows.append(await fly(c, case, args.duration, out))
-    if not args.quick:
+    if not args.quick and not args.no_variants:
         for ctrl in ("ga_mpc_smc", "pso_mpc_smc", "qp_mpc_smc"):
             rows.append(await fly(ctrl, "fd", args.duration, out))
     opt = compare_optimizers(rec.problems, 20, 50) if rec.problems else {}
@@ -243,6 +246,8 @@ def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     ap.add_argument("--duration", type=float, default=70.0, help="flight length, s (the seed: 70)")
     ap.add_argument("--out", default=None, help="output directory (default: a temporary one)")
+    ap.add_argument("--cases", default=None, help=f"comma-separated subset of {', '.join(CASES)}")
+    ap.add_argument("--no-variants", action="store_true", help="skip the GA/PSO/QP-MPC-SMC flights under F_d")
     ap.add_argument("--quick", action="store_true", help="nominal and F_d only, SSA-MPC-SMC and SMC (the tests)")
     return asyncio.run(main_async(ap.parse_args(argv)))
 

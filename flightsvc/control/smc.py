@@ -57,6 +57,11 @@ from .model import nominal_vehicle
 E3 = np.array([0.0, 0.0, 1.0])
 
 
+def cross3(a: np.ndarray, b: np.ndarray) -> np.ndarray:
+    """a x b for 3-vectors (np.cross costs tens of microseconds a call here)."""
+    return np.array([a[1] * b[2] - a[2] * b[1], a[2] * b[0] - a[0] * b[2], a[0] * b[1] - a[1] * b[0]])
+
+
 def sat(x: np.ndarray) -> np.ndarray:
     """The seed's F(s) applied to s / phi': 1 above, s / phi' inside the layer, -1 below."""
     return np.clip(x, -1.0, 1.0)
@@ -179,7 +184,7 @@ class Smc:
         e_dot = Rm @ w - np.array([0.0, 0.0, yaw_rate_d_rad_s])
         dd_cmd = self.att.law(e, e_dot, dt_s)
         w_dot = np.linalg.solve(Rm, dd_cmd)
-        M = self.J * w_dot + np.cross(w, self.J * w)
+        M = self.J * w_dot + cross3(w, self.J * w)
         self._last.update({"att_err_rad": e, "s_att": self.att.s, "integ_att_err_rad_s": self.att.integ})
         return np.clip(M, -np.asarray(self.vehicle.max_torque_nm), np.asarray(self.vehicle.max_torque_nm))
 

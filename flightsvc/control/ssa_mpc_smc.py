@@ -71,7 +71,7 @@ from flightsvc.optimize import ssa as ssa_mod
 from ._util import jsonable
 from .base import PreviewRequest, Reference, ReferencePreview, ThrustTorques, VehicleState
 from .model import nominal_vehicle
-from .smc import NAN_COMMAND, SlidingSurface, euler_rate_matrix, finite_inputs, thrust_and_tilt
+from .smc import NAN_COMMAND, SlidingSurface, cross3, euler_rate_matrix, finite_inputs, thrust_and_tilt
 
 NX = 6  # eta and vartheta sizes
 BIG = 1e9  # "no bound" (finite: the penalty and OSQP both take it)
@@ -437,7 +437,7 @@ class MpcSmc:
         e_att = np.array([euler[0] - delta_d[0], euler[1] - delta_d[1], wrap_pi(euler[2] - delta_d[2])])
         e_w = w - self.rate_ref_frd_rad_s
         w_dot = theta_dot[3:] + np.linalg.solve(Rm, self.att.law(e_att, Rm @ e_w, dt_s))
-        M = self.J * w_dot + np.cross(w, self.J * w)
+        M = self.J * w_dot + cross3(w, self.J * w)
         lim = np.asarray(self.vehicle.max_torque_nm, float)
         M = np.clip(M, -lim, lim)
         pred = (eta0[:3] + rollout(p, du)[:, :3]).tolist()
