@@ -102,7 +102,8 @@ async def fly(controller: Any, case: str, duration_s: float, out: Path) -> dict[
     name = controller if isinstance(controller, str) else controller.name
     log = out / f"{name}_{case}.mcap"
     start = paper_offset_ned()
-    init = f"pos_ned_m={start[0]:.6f}/{start[1]:.6f}/{start[2]:.6f}"
+    yaw0 = float(make_trajectory(TRAJ, np.zeros(3), 0.0, None).sample(0.0).yaw_rad)  # the paper's psi(0) = psi_d(0)
+    init = f"pos_ned_m={start[0]:.6f}/{start[1]:.6f}/{start[2]:.6f},euler_rad=0/0/{yaw0:.6f}"
     t0 = time.monotonic()
     async with FlightService.simulate(profile=PROFILE, clock="lockstep", link="memory", log=log, disturbance=dist,
                                       uncertainty=unc, initial_state=init) as svc:
@@ -204,7 +205,7 @@ async def main_async(args: argparse.Namespace) -> int:
     out = Path(args.out) if args.out else Path(tempfile.mkdtemp(prefix="ssa_paper_"))
     out.mkdir(parents=True, exist_ok=True)
     prof = load_profile(PROFILE)
-    cases = ["nominal", "fd"] if args.quick else (args.cases.split(",") if args.cases else list(CASES))
+    cases = ["fd"] if args.quick else (args.cases.split(",") if args.cases else list(CASES))
     bad = sorted(set(cases) - set(CASES))
     if bad:
         raise SystemExit(f"unknown case(s) {', '.join(bad)}; valid: {', '.join(CASES)}")
@@ -248,7 +249,7 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--out", default=None, help="output directory (default: a temporary one)")
     ap.add_argument("--cases", default=None, help=f"comma-separated subset of {', '.join(CASES)}")
     ap.add_argument("--no-variants", action="store_true", help="skip the GA/PSO/QP-MPC-SMC flights under F_d")
-    ap.add_argument("--quick", action="store_true", help="nominal and F_d only, SSA-MPC-SMC and SMC (the tests)")
+    ap.add_argument("--quick", action="store_true", help="F_d only, SSA-MPC-SMC and SMC (the tests)")
     return asyncio.run(main_async(ap.parse_args(argv)))
 
 

@@ -3,13 +3,12 @@ kinematic model gives the velocity reference, solved each step by a population o
 algorithm; GA and PSO as the seed's comparisons; OSQP's exact QP beyond the seed), over the sliding-mode
 dynamics loop of :mod:`flightsvc.control.smc` -> thrust + torques.
 
-Outer loop (the seed's MPC).  eta = (X, delta) = (x, y, z, phi, theta, psi), vartheta = (v, omega) (body
-velocity and body rates); the kinematics X_dot = T(delta) v, delta_dot = R(delta) omega (the seed's T and R,
-:func:`smc.body_to_world`, :func:`smc.euler_rate_matrix`; the same matrices in NED/FRD).  Linearized at the
-current eta_0 and the last reference vartheta(k-1) (Taylor, higher orders dropped), in deviations from eta_0
-and sampled at Ts::
+Outer loop (the seed's MPC).  eta = (X, delta) = (x, y, z, phi, theta, psi), vartheta = (v, omega) (velocity
+and body rates); the kinematics delta_dot = R(delta) omega (the seed's R, :func:`smc.euler_rate_matrix`, the
+same matrix in NED/FRD) and X_dot = v.  Linearized at the current eta_0 and the last reference vartheta(k-1)
+(Taylor, higher orders dropped), in deviations from eta_0 and sampled at Ts::
 
-    eta(k+1) = A eta(k) + B vartheta(k),    A = I + Ts d(J(eta) vartheta)/d eta,  B = Ts J(eta_0)
+    eta(k+1) = A eta(k) + B vartheta(k),    A = I + Ts d(J(eta) vartheta_0)/d eta,  B = Ts J(eta_0)
     xi = [eta; vartheta(k-1)],  xi(k+1) = [[A, B], [0, I]] xi(k) + [[B], [I]] Delta vartheta(k),  O = [I 0] xi
 
     J(Delta U) = sum_{i=1}^{Np} ||eta(k+i) - eta_d(k+i)||_Q^2 + sum_{i=0}^{Nc-1} ||Delta vartheta(k+i)||_R^2
@@ -18,9 +17,11 @@ subject to Delta U_min <= Delta vartheta <= Delta U_max, U_min <= vartheta(k-1) 
 (k = t .. t+Nc-1) and output bounds on the tilt |phi|, |theta| <= max_tilt over the horizon.  Np = Nc = 5
 (the seed's).  The first increment gives the reference vartheta_d(t) = vartheta_d(t-1) + Delta vartheta*.
 
-* The population optimizers search the box of Delta U (30 numbers) and see the U and output bounds as an
-  exterior quadratic penalty (``w_pen`` times the squared excess); ``qp`` solves the same cost as the QP the
-  seed writes (``Delta U' H Delta U + G' Delta U``, H and G from Psi and Theta) with every bound hard (OSQP).
+Where we depart from the seed, and why (measured in docs/ssa_mpc_smc.md):
+
+* The velocity is the world-frame one (X_dot = v, the seed's T v with v re-expressed in the world).  With the
+  seed's body velocity the Jacobian's d(T v)/d delta term lets the MPC steer the position by rotating the body
+  (a quadcopter's velocity does not turn with its body), and every tuning we tried diverged.
 * eta_d: the trajectory's position and yaw at t + i Ts (the reference preview), and the tilt the
   translational sliding-mode law asked for at the previous tick (the seed's eta_d has no tilt; a quadcopter
   tilts to move, so its tilt reference is the force direction).
@@ -28,19 +29,25 @@ subject to Delta U_min <= Delta vartheta <= Delta U_max, U_min <= vartheta(k-1) 
   the applied move jump to its bound each step).
 * Ts: the seed samples the MPC at 0.01 s, so Np = 5 sees 50 ms, shorter than the inner loops' own time
   constants; with that horizon every Q/R gives a lightly damped loop (hover double integrator: zeta <= 0.22
-  at the bandwidths the inner loop can follow, ``docs/ssa_mpc_smc.md``).  We keep Np = Nc = 5 and predict at
-  ``pred_step_s`` = 0.1 s (a 0.5 s horizon, zeta ~0.6), re-solve every control tick (0.01 s) and apply the
-  first increment spread over the tick: vartheta_d += (dt / Ts) Delta vartheta*.  ``pred_step_s=0.01`` is the
-  seed's literal sampling.
+  at the bandwidths the inner loop can follow).  We keep Np = Nc = 5 and predict at ``pred_step_s`` = 0.2 s
+  (a 1 s horizon), re-solve every control tick (0.01 s) and apply the first increment spread over the tick:
+  vartheta_d += (dt / Ts) Delta vartheta*.  ``pred_step_s=0.01`` is the seed's literal sampling.
+* The population optimizers search the box of Delta U (30 numbers) and see the U and output bounds as an
+  exterior quadratic penalty (``w_pen`` times the squared excess); ``qp`` solves the same cost as the QP the
+  seed writes (``Delta U' H Delta U + G' Delta U``, H and G from Psi and Theta) with every bound hard (OSQP).
 
-Inner loop (the seed's SMC, on the velocity errors e = v - v_d (world) and e = omega - omega_d (body)): the
-seed writes s = e_v_dot + 2 Lambda e_v + Lambda^2 int e_v, whose input appears only in its derivative (the
-force sets v_dot); we slide on its integral, sigma = e + 2 Lambda int e + Lambda^2 int int e (sigma_dot is the
-seed's s, so sigma = 0 gives s = 0 too; relative degree one in the force/torque)::
+Inner loop (the seed's SMC).  Translation, on the velocity error e_v = v - v_d (world): the seed writes
+s = e_v_dot + 2 Lambda e_v + Lambda^2 int e_v, whose input appears only in its derivative (the force sets
+v_dot); we slide on its integral, sigma = e_v + 2 Lambda int e_v + Lambda^2 int int e_v (sigma_dot is the
+seed's s, so sigma = 0 gives s = 0 too; relative degree one in the force)::
 
     a_cmd = a_d - 2 Lambda_v e_v - Lambda_v^2 int e_v - k_v sat(sigma_v / phi_v)   -> thrust, tilt (smc)
-    omega_dot_cmd = omega_dot_d - 2 Lambda_w e_w - Lambda_w^2 int e_w - k_w sat(sigma_w / phi_w)
-    M = J omega_dot_cmd + omega x J omega
+
+Rotation: the :mod:`smc` attitude surface on e = delta - delta_d (delta_d: the tilt of a_cmd and the
+reference yaw), its rate error against the MPC's omega_d (the seed's omega_e) and the MPC's omega_d_dot as
+feed-forward: omega_dot_cmd = omega_d_dot + R^-1 (-2 Lambda_a e_dot - Lambda_a^2 e - k_a sat(s_a / phi_a)),
+M = J omega_dot_cmd + omega x J omega.  (Sliding on the rate error alone, the seed's literal reading, left the
+attitude to the MPC's slow rotational rows and limit-cycled in our runs.)
 
 Q, R, Lambda, k_sw, phi' are not in the seed: chosen and derived in ``docs/ssa_mpc_smc.md`` (MPC bandwidths
 from the hover closed form, the inner loops faster than the outer ones, k_sw above the disturbance, phi' =
@@ -271,16 +278,16 @@ class MpcSmc:
     command_kind = ThrustTorques.kind
     rate_hz = 100.0
     PARAMS = (
-        Param("pred_step_s", float, 0.1, "s", "MPC sampling time Ts (the seed: 0.01)", low=0.0),
+        Param("pred_step_s", float, 0.2, "s", "MPC sampling time Ts (the seed: 0.01)", low=0.0),
         Param("np_steps", int, 5, "", "prediction horizon Np (the seed: 5)", low=0),
         Param("nc_steps", int, 5, "", "control horizon Nc <= Np (the seed: 5)", low=0),
         Param("q_pos", float, 1.0, "1/m^2", "Q on the position error", low=0.0),
         Param("q_att", float, 1.0, "1/rad^2", "Q on the attitude error", low=0.0),
-        Param("r_vel", float, 1.0, "s^2/m^2", "R on the velocity increments", low=0.0),
+        Param("r_vel", float, 0.1, "s^2/m^2", "R on the velocity increments", low=0.0),
         Param("r_rate", float, 1.0, "s^2/rad^2", "R on the body-rate increments", low=0.0),
-        Param("max_vel_m_s", float, 8.0, "m/s", "U bound on the body velocity", low=0.0),
+        Param("max_vel_m_s", float, 6.0, "m/s", "U bound on the body velocity", low=0.0),
         Param("max_rate_rad_s", float, 3.0, "rad/s", "U bound on the body rates", low=0.0),
-        Param("max_acc_m_s2", float, 6.0, "m/s^2", "Delta U bound: velocity increment / Ts", low=0.0),
+        Param("max_acc_m_s2", float, 4.0, "m/s^2", "Delta U bound: velocity increment / Ts", low=0.0),
         Param("max_ang_acc_rad_s2", float, 40.0, "rad/s^2", "Delta U bound: rate increment / Ts", low=0.0),
         Param("max_tilt_rad", float, 0.6, "rad", "output bound on |roll|, |pitch| (and the thrust tilt)", low=0.0),
         Param("w_pen", float, 1e4, "", "penalty weight of the U / output bounds (population solvers)", low=0.0),
@@ -298,9 +305,9 @@ class MpcSmc:
               choices=("compiled", "reference")),
     )
 
-    def __init__(self, profile: Any = None, *, pred_step_s: float = 0.1, np_steps: int = 5, nc_steps: int = 5,
-                 q_pos: float = 1.0, q_att: float = 1.0, r_vel: float = 1.0, r_rate: float = 1.0,
-                 max_vel_m_s: float = 8.0, max_rate_rad_s: float = 3.0, max_acc_m_s2: float = 6.0,
+    def __init__(self, profile: Any = None, *, pred_step_s: float = 0.2, np_steps: int = 5, nc_steps: int = 5,
+                 q_pos: float = 1.0, q_att: float = 1.0, r_vel: float = 0.1, r_rate: float = 1.0,
+                 max_vel_m_s: float = 6.0, max_rate_rad_s: float = 3.0, max_acc_m_s2: float = 4.0,
                  max_ang_acc_rad_s2: float = 40.0, max_tilt_rad: float = 0.6, w_pen: float = 1e4,
                  population: int = 20, iterations: int = 50, seed: int = 0, lambda_vel_rad_s: float = 1.5,
                  k_sw_vel_m_s2: float = 1.5, phi_vel_m_s: float = 0.5, lambda_att_rad_s: float = 8.0,
