@@ -125,12 +125,12 @@ async def _fly(controller: str, log, link: str, duration_s: float):
 
 def test_memory_link_flight_tracks_the_spiral(tmp_path):
     """10 s of the seed's spiral (ramped in over 6 s) on quad_1p44kg with the profile's sensor noise: measured
-    RMSE 0.158 m for ssa_mpc_smc (smc: 0.096 m; docs/ssa_mpc_smc.md); bound about 2x that."""
+    RMSE 0.033 m for ssa_mpc_smc (docs/ssa_mpc_smc.md); bound 0.08 m (about 2.5x: sensor noise, seeds, VM)."""
     log = tmp_path / "f.mcap"
     r = asyncio.run(_fly("ssa_mpc_smc", log, "memory", 10.0))
     m = analyze(log)
     assert m["completed"] and r.reason == "completed", r.reason
-    assert m["rmse_3d_m"] < 0.3, m["rmse_3d_m"]
+    assert m["rmse_3d_m"] < 0.08, m["rmse_3d_m"]
 
 
 @pytest.mark.sitl
@@ -139,4 +139,4 @@ def test_udp_sitl_flight_of_ssa_mpc_smc(tmp_path):
     r = asyncio.run(_fly("ssa_mpc_smc", log, "udp", 6.0))
     m = analyze(log)
     assert m["completed"] and r.reason == "completed", r.reason
-    assert m["rmse_3d_m"] < 0.3, m["rmse_3d_m"]  # 6 s: measured 0.1-0.16 m over memory and UDP
+    assert m["rmse_3d_m"] < 0.15, m["rmse_3d_m"]  # 6 s over UDP (noise, no lockstep pacing slack): see docs

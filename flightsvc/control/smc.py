@@ -151,23 +151,31 @@ class Smc:
         Param("k_sw_att_rad_s2", float, 25.0, "rad/s^2", "attitude switching gain k_a", low=0.0,
               low_inclusive=True),
         Param("phi_att_rad_s", float, 1.5, "rad/s", "attitude boundary layer phi_a", low=0.0),
+        Param("lambda_yaw_rad_s", float, 2.0, "rad/s", "yaw surface Lambda (the yaw torque authority is small)",
+              low=0.0),
+        Param("k_sw_yaw_rad_s2", float, 2.0, "rad/s^2", "yaw switching gain", low=0.0, low_inclusive=True),
+        Param("phi_yaw_rad_s", float, 0.5, "rad/s", "yaw boundary layer", low=0.0),
         Param("max_tilt_rad", float, 0.6, "rad", "tilt limit of the thrust direction", low=0.0),
         Param("integral_limit", float, 5.0, "m s / rad s", "clamp of each integral", low=0.0),
     )
 
     def __init__(self, profile: Any = None, *, lambda_pos_rad_s: float = 1.5, k_sw_pos_m_s2: float = 1.5,
                  phi_pos_m_s: float = 0.5, lambda_att_rad_s: float = 8.0, k_sw_att_rad_s2: float = 25.0,
-                 phi_att_rad_s: float = 1.5, max_tilt_rad: float = 0.6, integral_limit: float = 5.0) -> None:
+                 phi_att_rad_s: float = 1.5, lambda_yaw_rad_s: float = 2.0,
+                 k_sw_yaw_rad_s2: float = 2.0, phi_yaw_rad_s: float = 0.5, max_tilt_rad: float = 0.6, integral_limit: float = 5.0) -> None:
         self.vehicle = nominal_vehicle(profile)
         self.J = np.asarray(self.vehicle.inertia_diag_kg_m2, float)
         self.max_tilt_rad = float(max_tilt_rad)
         self.pos = SlidingSurface(np.full(3, lambda_pos_rad_s), np.full(3, k_sw_pos_m_s2), np.full(3, phi_pos_m_s),
                                   integral_limit)
-        self.att = SlidingSurface(np.full(3, lambda_att_rad_s), np.full(3, k_sw_att_rad_s2),
-                                  np.full(3, phi_att_rad_s), integral_limit)
+        self.att = SlidingSurface(np.array([lambda_att_rad_s] * 2 + [lambda_yaw_rad_s]),
+                                  np.array([k_sw_att_rad_s2] * 2 + [k_sw_yaw_rad_s2]),
+                                  np.array([phi_att_rad_s] * 2 + [phi_yaw_rad_s]), integral_limit)
         self._cfg = {"lambda_pos_rad_s": float(lambda_pos_rad_s), "k_sw_pos_m_s2": float(k_sw_pos_m_s2),
                      "phi_pos_m_s": float(phi_pos_m_s), "lambda_att_rad_s": float(lambda_att_rad_s),
                      "k_sw_att_rad_s2": float(k_sw_att_rad_s2), "phi_att_rad_s": float(phi_att_rad_s),
+                     "lambda_yaw_rad_s": float(lambda_yaw_rad_s), "k_sw_yaw_rad_s2": float(k_sw_yaw_rad_s2),
+                     "phi_yaw_rad_s": float(phi_yaw_rad_s),
                      "max_tilt_rad": self.max_tilt_rad, "integral_limit": float(integral_limit)}
         self._last: dict[str, Any] = {}
 

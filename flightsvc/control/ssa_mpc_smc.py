@@ -300,6 +300,10 @@ class MpcSmc:
         Param("lambda_att_rad_s", float, 8.0, "rad/s", "inner attitude surface Lambda_a", low=0.0),
         Param("k_sw_att_rad_s2", float, 25.0, "rad/s^2", "attitude switching gain k_a", low=0.0, low_inclusive=True),
         Param("phi_att_rad_s", float, 1.5, "rad/s", "attitude boundary layer phi_a", low=0.0),
+        Param("lambda_yaw_rad_s", float, 2.0, "rad/s", "yaw surface Lambda (the yaw torque authority is small)",
+              low=0.0),
+        Param("k_sw_yaw_rad_s2", float, 2.0, "rad/s^2", "yaw switching gain", low=0.0, low_inclusive=True),
+        Param("phi_yaw_rad_s", float, 0.5, "rad/s", "yaw boundary layer", low=0.0),
         Param("integral_limit", float, 5.0, "", "clamp of each inner integral", low=0.0),
         Param("impl", str, "compiled", "", "compiled (numba kernels) or reference (NumPy)",
               choices=("compiled", "reference")),
@@ -311,7 +315,8 @@ class MpcSmc:
                  max_ang_acc_rad_s2: float = 40.0, max_tilt_rad: float = 0.6, w_pen: float = 1e4,
                  population: int = 20, iterations: int = 50, seed: int = 0, lambda_vel_rad_s: float = 1.5,
                  k_sw_vel_m_s2: float = 1.5, phi_vel_m_s: float = 0.5, lambda_att_rad_s: float = 8.0,
-                 k_sw_att_rad_s2: float = 25.0, phi_att_rad_s: float = 1.5, integral_limit: float = 5.0,
+                 k_sw_att_rad_s2: float = 25.0, phi_att_rad_s: float = 1.5, lambda_yaw_rad_s: float = 2.0,
+                 k_sw_yaw_rad_s2: float = 2.0, phi_yaw_rad_s: float = 0.5, integral_limit: float = 5.0,
                  impl: str = "compiled") -> None:
         if not 1 <= int(nc_steps) <= int(np_steps):
             raise ValueError(f"{self.name}: need 1 <= nc_steps <= np_steps, got {nc_steps}, {np_steps}")
@@ -332,8 +337,9 @@ class MpcSmc:
         self.preview = PreviewRequest(times_s=tuple(self.ts_s * i for i in range(self.n_p + 1)))
         self.vel = VelocitySurface(np.full(3, lambda_vel_rad_s), np.full(3, k_sw_vel_m_s2), np.full(3, phi_vel_m_s),
                                    integral_limit)
-        self.att = SlidingSurface(np.full(3, lambda_att_rad_s), np.full(3, k_sw_att_rad_s2),
-                                  np.full(3, phi_att_rad_s), integral_limit)
+        self.att = SlidingSurface(np.array([lambda_att_rad_s] * 2 + [lambda_yaw_rad_s]),
+                                  np.array([k_sw_att_rad_s2] * 2 + [k_sw_yaw_rad_s2]),
+                                  np.array([phi_att_rad_s] * 2 + [phi_yaw_rad_s]), integral_limit)
         self._cfg = {k: v for k, v in dict(
             pred_step_s=self.ts_s, np_steps=self.n_p, nc_steps=self.n_c, q_pos=q_pos, q_att=q_att, r_vel=r_vel,
             r_rate=r_rate, max_vel_m_s=max_vel_m_s, max_rate_rad_s=max_rate_rad_s, max_acc_m_s2=max_acc_m_s2,
@@ -341,6 +347,7 @@ class MpcSmc:
             population=population, iterations=iterations, seed=seed, lambda_vel_rad_s=lambda_vel_rad_s,
             k_sw_vel_m_s2=k_sw_vel_m_s2, phi_vel_m_s=phi_vel_m_s, lambda_att_rad_s=lambda_att_rad_s,
             k_sw_att_rad_s2=k_sw_att_rad_s2, phi_att_rad_s=phi_att_rad_s,
+            lambda_yaw_rad_s=lambda_yaw_rad_s, k_sw_yaw_rad_s2=k_sw_yaw_rad_s2, phi_yaw_rad_s=phi_yaw_rad_s,
             integral_limit=integral_limit).items()}
         if self.impl != "compiled":
             self._cfg["impl"] = self.impl
