@@ -50,6 +50,11 @@ CASES = {  # name -> (disturbance, uncertainty)
     "fd_unc-10": (DIST, "mass=0.9,inertia=0.9/0.9/0.9"),
     "fd_unc+20": (DIST, "mass=1.2,inertia=1.2/1.2/1.2"),
     "fd_unc-20": (DIST, "mass=0.8,inertia=0.8/0.8/0.8"),
+    # the seed's F_d with its torques at 40 %: quad_1p44kg's yaw authority is 0.23 N m, the seed's yaw
+    # disturbance torque 0.5 N m (not rejectable by any controller on this airframe)
+    "fd_t40": (DIST + ":torque_scale=0.4", None),
+    "fd_t40_unc+20": (DIST + ":torque_scale=0.4", "mass=1.2,inertia=1.2/1.2/1.2"),
+    "fd_t40_unc-20": (DIST + ":torque_scale=0.4", "mass=0.8,inertia=0.8/0.8/0.8"),
 }
 
 
