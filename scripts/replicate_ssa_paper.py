@@ -9,7 +9,7 @@ Iy, Iz scaled by 1 +- 10 % and 1 +- 20 % while the controllers keep the profile'
 combinations per level, all + and all -).
 
 Flies SSA-MPC-SMC and SMC (and GA/PSO-MPC-SMC under F_d) and compares the rolling optimizers on MPC problems
-recorded in the SSA flight: compute time per solve relative to SSA, final cost relative to OSQP's exact QP
+recorded in the first case's SSA flight: compute time per solve relative to SSA, final cost relative to OSQP's exact QP
 optimum, best cost per iteration.  Writes a Markdown table, a JSON file and PNG plots into --out; prints one
 ``name: value`` line per figure.  The seed's NMPC baseline is not built (see docs/replication_ssa_paper.md).
 
@@ -220,7 +220,7 @@ async def main_async(args: argparse.Namespace) -> int:
         rec.every = 20
     for case in cases:
         for ctrl in ("ssa_mpc_smc", "smc"):
-            c: Any = rec if (ctrl == "ssa_mpc_smc" and case == "fd") else ctrl
+            c: Any = rec if (ctrl == "ssa_mpc_smc" and case == cases[0]) else ctrl
             rows.append(await fly(c, case, args.duration, out))
     if not args.quick and not args.no_variants:
         for ctrl in ("ga_mpc_smc", "pso_mpc_smc", "qp_mpc_smc"):
