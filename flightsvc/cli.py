@@ -7,6 +7,7 @@
   as a companion process (and stops it after); takes off, flies the trajectory in OFFBOARD, holds, lands,
   and prints a summary computed from the log (flightsvc.analysis).
 * ``flightsvc analyze`` / ``flightsvc compare``: flightsvc.analysis.cli.
+* ``flightsvc campaign run|report|tune``: many flights (flightsvc.campaign, docs/campaigns.md).
 * ``flightsvc demo [--out DIR]``: the rose petal on quad_1p25kg with LQI and with the PX4 baseline.
 * ``flightsvc identify --profile P [--connect URL] [--out cal.json]``: thrust-stand identification
   (flightsvc.identify); ``fly --calibration cal.json`` then maps newtons through it.
@@ -250,6 +251,9 @@ def build_parser() -> argparse.ArgumentParser:
         pass
     else:
         register(sub)
+    from flightsvc.campaign.cli import register as register_campaign
+
+    register_campaign(sub)
     return p
 
 

@@ -55,6 +55,10 @@ def _parser(parser_class: type[argparse.ArgumentParser] = _Parser) -> argparse.A
     s.add_argument("--as-px4", action="store_true",
                    help="answer as stock PX4 SITL: no simplant identity in AUTOPILOT_VERSION, "
                         "SET_ACTUATOR_CONTROL_TARGET ignored (to test a client's PX4 path)")
+    s.add_argument("--uncertainty", default=None, metavar="SPEC",
+                   help="true plant = profile x factors, e.g. mass=1.05,inertia=0.95/1.1/1.0 (Monte Carlo)")
+    s.add_argument("--sensor-noise", default=None, metavar="SPEC",
+                   help="sensor sigmas replacing the profile's, e.g. pos_m=0.01,vel_m_s=0.01,att_rad=0.0175")
     return p
 
 
@@ -66,6 +70,7 @@ def _serve_config(args: argparse.Namespace) -> Any:
         speed=args.speed, wind=args.wind, disturbance=args.disturbance, seed=args.seed,
         lockstep_period_ms=args.lockstep_period_ms, sensors=not args.no_sensors, truth=args.truth,
         thrust_stand=args.thrust_stand, pose_loss=args.pose_loss, as_px4=args.as_px4,
+        uncertainty=args.uncertainty, sensor_noise=args.sensor_noise,
     )
 
 

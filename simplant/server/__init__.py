@@ -65,6 +65,12 @@ class ServeConfig:
     as_px4: bool = False
     """Answer as stock PX4 SITL (no simplant identity, SET_ACTUATOR_CONTROL_TARGET ignored): to test clients'
     PX4 paths."""
+    uncertainty: str | None = None
+    """True plant = profile with mass/inertia scaled (``mass=1.05,inertia=0.95/1.1/1.0``, see
+    ``Uncertainty.parse``); the service keeps the nominal profile (Monte Carlo model error)."""
+    sensor_noise: str | None = None
+    """Override the profile's sensor noise sigmas (``pos_m=0.01,vel_m_s=0.01,att_rad=0.0175,gyro_rad_s=0.0175,
+    accel_m_s2=0.1``; keys not given keep the profile's value)."""
 
 
 def _make_disturbance(cfg: ServeConfig, profile: Any) -> Any:
@@ -98,6 +104,44 @@ def _validate(cfg: ServeConfig) -> None:
         raise ServeError(f"--pose-loss {cfg.pose_loss} outside [0, 1)")
     if cfg.thrust_stand and (cfg.wind or cfg.disturbance):
         raise ServeError("--thrust-stand holds the vehicle on a load cell: no --wind or --disturbance with it")
+
+
+SENSOR_NOISE_KEYS = {"pos_m": "pos_noise_m", "vel_m_s": "vel_noise_m_s", "att_rad": "att_noise_rad",
+                     "gyro_rad_s": "gyro_noise_rad_s", "accel_m_s2": "accel_noise_m_s2"}
+
+
+def _uncertainty(spec: str | None) -> Any:
+    if not spec:
+        return None
+    from simplant.physics.disturbances import DisturbanceError, Uncertainty
+
+    try:
+        return Uncertainty.parse(spec)
+    except DisturbanceError as e:
+        raise ServeError(f"--uncertainty: {e}") from None
+
+
+def _with_sensor_noise(profile: Any, spec: str | None) -> Any:
+    """``profile`` with the sensor sigmas of ``spec`` (``pos_m=0.02,att_rad=0.01``) replaced."""
+    if not spec:
+        return profile
+    import dataclasses
+
+    kv: dict[str, float] = {}
+    for part in spec.split(","):
+        key, sep, val = part.partition("=")
+        key = key.strip()
+        if not sep or key not in SENSOR_NOISE_KEYS:
+            raise ServeError(f"--sensor-noise: bad item {part!r}; expected key=value with keys "
+                             f"{', '.join(SENSOR_NOISE_KEYS)}")
+        try:
+            v = float(val)
+        except ValueError:
+            raise ServeError(f"--sensor-noise: {key}={val!r} is not a number") from None
+        if not (v >= 0.0 and v < float("inf")):
+            raise ServeError(f"--sensor-noise: {key}={val} must be a finite number >= 0")
+        kv[SENSOR_NOISE_KEYS[key]] = v
+    return dataclasses.replace(profile, sensors=dataclasses.replace(profile.sensors, **kv))
 
 
 def build(cfg: ServeConfig, *, log_stream: TextIO | None = None, endpoint: Any = None) -> tuple[MavServer, Any]:
@@ -134,7 +178,8 @@ def build(cfg: ServeConfig, *, log_stream: TextIO | None = None, endpoint: Any =
     try:
         if cfg.thrust_stand:
             disturbance = StandClamp(float(profile.vehicle.max_total_thrust_n))
-        core = VehicleCore(profile, seed=cfg.seed, disturbance=disturbance, sensors=cfg.sensors, speed=cfg.speed)
+        core = VehicleCore(_with_sensor_noise(profile, cfg.sensor_noise), seed=cfg.seed, disturbance=disturbance,
+                           uncertainty=_uncertainty(cfg.uncertainty), sensors=cfg.sensors, speed=cfg.speed)
         if cfg.thrust_stand:
             load_cell = LoadCell(core, profile, seed=cfg.seed)
             # a clamped vehicle is "landed" at low thrust and never takes off: no auto-disarm on the stand
