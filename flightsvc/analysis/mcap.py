@@ -121,6 +121,13 @@ def read_log(
     if position_source != "auto" and position_source not in POSITION_SOURCES:
         raise ValueError(f"position_source must be auto or one of {POSITION_SOURCES}, got {position_source!r}")
     raw = read_raw(src, None if all_topics else ANALYSIS_TOPICS)
+    return from_raw(raw, position_source, source_name(src) if isinstance(src, str | os.PathLike) else "")
+
+
+def from_raw(raw: Any, position_source: str = "auto", path: str = "") -> FlightLog:
+    """The :class:`FlightLog` of a log's records (``raw.messages``: ``topic``, JSON ``data``,
+    ``log_time_ns``, ``publish_time_ns``; ``raw.metadata``; ``raw.complete``) -- read from a file by
+    :func:`read_log`, or kept in memory (``flightsvc.campaign.memlog``)."""
     recs: dict[str, list[dict[str, Any]]] = defaultdict(list)
     times: dict[str, list[int]] = defaultdict(list)
     pubs: dict[str, list[int]] = defaultdict(list)
@@ -180,7 +187,7 @@ def read_log(
 
     return FlightLog(
         source="mcap",
-        path=source_name(src) if isinstance(src, str | os.PathLike) else "",
+        path=path,
         metadata=md,
         position=position,
         position_source=pos_src,

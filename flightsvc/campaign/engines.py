@@ -1,7 +1,7 @@
 """Engines that run a campaign's rows through :func:`flightsvc.campaign.task.run_row`.
 
 * ``local`` (default): a process pool on this machine, one run per worker process (``--workers``, default
-  one per CPU).  A worker process that dies mid-run breaks the pool: it is rebuilt and the runs that were
+  one per CPU), forked from the driver when it runs one thread (see :func:`start_method`).  A worker process that dies mid-run breaks the pool: it is rebuilt and the runs that were
   in flight are submitted again (up to ``max_attempts``; then the run is recorded as ``error`` with the
   reason, never dropped).
 * ``dask``: dask.distributed, the very same task function.  ``address=None`` starts a LocalCluster
@@ -18,6 +18,8 @@ from __future__ import annotations
 import concurrent.futures as cf
 import multiprocessing as mp
 import os
+import sys
+import threading
 from collections.abc import Callable, Mapping
 from typing import Any
 
@@ -43,6 +45,13 @@ def _error_row(row: Mapping[str, Any], reason: str) -> dict[str, Any]:
     return out
 
 
+def start_method() -> str:
+    """``fork`` on Linux while this process runs a single thread (the workers start at once and inherit
+    the imported stack and numba's loaded kernels: no per-worker cache load, no concurrent compiling on a
+    cold cache), else ``spawn`` (forking a multi-threaded process can deadlock the child)."""
+    return "fork" if sys.platform.startswith("linux") and threading.active_count() == 1 else "spawn"
+
+
 def _warm() -> int:
     """Pool initializer: import the flight stack once per worker (numba caches load here)."""
     import flightsvc.api  # noqa: F401
@@ -55,22 +64,35 @@ class LocalEngine:
     """The ``local`` engine (see the module doc).  ``on_pool`` is called with each new pool (tests)."""
 
     def __init__(self, *, workers: int | None = None, log_dir: str | None = None, max_attempts: int = 3,
-                 on_pool: Callable[[cf.ProcessPoolExecutor], None] | None = None) -> None:
+                 on_pool: Callable[[cf.ProcessPoolExecutor], None] | None = None,
+                 start_method: str | None = None) -> None:
         self.workers = workers or default_workers()
+        self.start_method = start_method
+        self._warmed = False
         self.log_dir = log_dir
         self.max_attempts = max_attempts
         self.on_pool = on_pool
         self._pool: cf.ProcessPoolExecutor | None = None
 
     def _new_pool(self) -> cf.ProcessPoolExecutor:
-        ctx = mp.get_context("spawn")  # no inherited event loop, threads or numba state
+        ctx = mp.get_context(self.start_method or start_method())
         pool = cf.ProcessPoolExecutor(max_workers=self.workers, mp_context=ctx, initializer=_warm)
         if self.on_pool is not None:
             self.on_pool(pool)
         return pool
 
+    def _warm_parent(self, row: Mapping[str, Any]) -> None:
+        """Before the first fork: fly a shortened copy of a row here (result discarded), so the forked
+        workers inherit the loaded kernels of exactly this campaign's stack."""
+        if self._warmed or (self.start_method or start_method()) != "fork":
+            return
+        self._warmed = True
+        run_row({**row, "duration_s": 0.2, "metrics": ""})
+
     def run(self, rows: list[Mapping[str, Any]], on_result: OnResult) -> None:
         n = self.workers
+        if rows:
+            self._warm_parent(rows[0])
         queue = list(rows)[::-1]  # pop() from the end = the plan's order
         attempts: dict[str, int] = {}
         while queue:
@@ -106,8 +128,8 @@ class LocalEngine:
                             queue.append(row)
                     except Exception as e:
                         on_result(row, _error_row(row, f"{type(e).__name__}: {e}"), attempts[rid])
-            if broken:
-                pool.shutdown(wait=False, cancel_futures=True)
+            if broken:  # its workers are gone: joined at once (then the next pool can fork again)
+                pool.shutdown(wait=True, cancel_futures=True)
                 self._pool = None
 
     def close(self) -> None:
