@@ -4,25 +4,41 @@
 records analysis reads (:data:`flightsvc.analysis.mcap.ANALYSIS_TOPICS`), JSON-encoded exactly as
 :class:`~flightsvc.telemetry.McapLogWriter` encodes them; :meth:`flight_log` hands them to the same
 assembly ``read_log`` uses (``analysis.mcap.from_raw``), so the metrics equal those of the written file
-(tested) at a fraction of the cost (no chunking, compression, file, or reading back).
+(tested) at a fraction of the cost (no chunking, compression, file, or reading back; the telemetry the
+analysis does not read is not even recorded: :class:`AnalysisRecorder`).
 """
 
 from __future__ import annotations
 
 import time
-from collections.abc import Mapping, Sequence
+from collections.abc import Iterable, Mapping, Sequence
 from typing import Any
 
 import orjson
 
 from flightsvc.analysis.mcap import ANALYSIS_TOPICS, from_raw
-from flightsvc.telemetry.mcap_log import _OPTS, McapLogWriter, _default, encode_metadata
+from flightsvc.telemetry.mcap_log import _OPTS, _default, encode_metadata
 from flightsvc.telemetry.reader import McapMessage, RawLog
+from flightsvc.telemetry.recorder import TRUTH_TYPES, TelemetryRecorder
 from flightsvc.telemetry.schemas import EVENT_KINDS
+
+# the MAVLink messages the analysis topics come from (the others are never recorded: cheaper per frame)
+ANALYSIS_MESSAGES = frozenset(t.removeprefix("/mavlink/") for t in ANALYSIS_TOPICS if t.startswith("/mavlink/")) \
+    | TRUTH_TYPES
+
+
+class AnalysisRecorder(TelemetryRecorder):
+    """The service's telemetry recorder restricted to :data:`ANALYSIS_MESSAGES`."""
+
+    def records(self, batch: Iterable[tuple[Any, int]]) -> list[Any]:
+        keep = ANALYSIS_MESSAGES
+        return super().records([(m, t) for m, t in batch if m._type in keep])
 
 
 class MemoryLog:
-    pose_records = staticmethod(McapLogWriter.pose_records)
+    @staticmethod
+    def pose_records(t_us: int, pos_ned_m: Any, q_frd2ned: Any) -> tuple[()]:
+        return ()  # /pose and /tf are for viewers, not analysis: not even encoded
 
     def __init__(self, metadata: Mapping[str, Any] | None = None) -> None:
         self.messages: list[McapMessage] = []

@@ -62,7 +62,10 @@ async def fly_row(row: Mapping[str, Any], log: Path | Any) -> Any:
                                  disturbance=row.get("disturbance") or None, simplant_args=simplant_args(row),
                                  link="memory", log_writer="inline", **kw)
     if not file_log:
+        from flightsvc.campaign.memlog import AnalysisRecorder
+
         svc.log = log  # the in-memory log: the service writes to it as to its MCAP writer
+        svc._recorder = AnalysisRecorder()
     async with svc:
         if not row.get("initial_state"):
             await svc.takeoff(float(row.get("altitude_m") or 1.0))
