@@ -185,8 +185,28 @@ def test_local_engine_survives_a_killed_worker_and_resumes(tmp_path: Path, capsy
     assert (tmp_path / "report" / "hist_max_err_m.png").exists()
 
 
+def test_tune_improves_on_the_start_and_prints_a_flyable_spec(tmp_path: Path) -> None:
+    from flightsvc.api import load_profile_or_error, make_controller_or_error
+    from flightsvc.campaign.tune import TuneSpec, Var, tune
+
+    c = Campaign(name="tune", runs=1, metrics=("rmse_3d_m",),
+                 fly=Fly(profile="quad_1p25kg", controller="lqi", trajectory="line:time_s=2", duration_s=2.0,
+                         altitude_m=0.5))
+    spec = TuneSpec(method="ga", population=3, iterations=1, seed=1,
+                    params=(Var("q_diag[0,2,4]", 0.3, 3.0, log=True),))
+    res = tune(c, spec, tmp_path, workers=2, progress=None)
+    assert res.f <= res.x0_f  # elitist GA: never worse than the hand-tuned start it was seeded with
+    assert res.flights == res.evaluations and 0.0 < res.f < 0.2
+    ctrl = make_controller_or_error(res.spec, load_profile_or_error("quad_1p25kg"))
+    q = ctrl.config()["q_diag"]
+    base = make_controller_or_error("lqi", load_profile_or_error("quad_1p25kg")).config()["q_diag"]
+    factor = q[0] / base[0]
+    assert q[2] / base[2] == pytest.approx(factor) and 0.3 <= factor <= 3.0 and q[1] == base[1]
+
+
 def test_dask_cluster_runs_the_same_task_and_retries_a_killed_worker(tmp_path: Path) -> None:
-    """A real LocalCluster (2 worker processes); one worker is killed mid-run: its run is rescheduled on
+    """(Last in this file: a Dask client leaves threads in this process, and the local engine only forks a
+    single-threaded driver.)  A real LocalCluster (2 worker processes); one worker is killed mid-run: its run is rescheduled on
     another worker and recorded once, with the same result the row gives in this process."""
     distributed = pytest.importorskip("distributed")
     c = _campaign(runs=3)
@@ -217,22 +237,3 @@ def test_dask_cluster_runs_the_same_task_and_retries_a_killed_worker(tmp_path: P
     assert moved and all(not r["worker"].endswith(f":{killed['pid']}") for r in moved)
     again = run_row(next(r for r in expand(c) if r["run_id"] == moved[0]["run_id"]))
     assert again["rmse_3d_m"] == moved[0]["rmse_3d_m"]  # bit-identical on another process
-
-
-def test_tune_improves_on_the_start_and_prints_a_flyable_spec(tmp_path: Path) -> None:
-    from flightsvc.api import load_profile_or_error, make_controller_or_error
-    from flightsvc.campaign.tune import TuneSpec, Var, tune
-
-    c = Campaign(name="tune", runs=1, metrics=("rmse_3d_m",),
-                 fly=Fly(profile="quad_1p25kg", controller="lqi", trajectory="line:time_s=2", duration_s=2.0,
-                         altitude_m=0.5))
-    spec = TuneSpec(method="ga", population=3, iterations=1, seed=1,
-                    params=(Var("q_diag[0,2,4]", 0.3, 3.0, log=True),))
-    res = tune(c, spec, tmp_path, workers=2, progress=None)
-    assert res.f <= res.x0_f  # elitist GA: never worse than the hand-tuned start it was seeded with
-    assert res.flights == res.evaluations and 0.0 < res.f < 0.2
-    ctrl = make_controller_or_error(res.spec, load_profile_or_error("quad_1p25kg"))
-    q = ctrl.config()["q_diag"]
-    base = make_controller_or_error("lqi", load_profile_or_error("quad_1p25kg")).config()["q_diag"]
-    factor = q[0] / base[0]
-    assert q[2] / base[2] == pytest.approx(factor) and 0.3 <= factor <= 3.0 and q[1] == base[1]

@@ -10,7 +10,7 @@ from typing import Any
 
 import numpy as np
 
-from flightsvc.campaign.store import load_results
+from flightsvc.campaign.store import load_plan, load_results
 
 PERCENTILES = (5, 50, 95)
 
@@ -103,6 +103,9 @@ def plots(rows: Sequence[Mapping[str, Any]], out: Path, metrics: Sequence[str] |
 
 def report(out_dir: str | Path, *, plot: bool = True) -> tuple[list[dict[str, Any]], str, list[Path]]:
     rows = load_results(out_dir)
+    plan = {r["run_id"] for r in load_plan(out_dir)}
+    if plan:  # the runs of the campaign last run into DIR (results of an older plan stay on disk, unreported)
+        rows = [r for r in rows if r["run_id"] in plan]
     summary = summarize(rows)
     md = table(summary)
     pngs = plots(rows, Path(out_dir) / "report") if plot and rows else []
