@@ -95,7 +95,8 @@ def default_space(controller: str, profile: str) -> list[Var]:
     if name == "pid":
         from flightsvc.api import load_profile_or_error, make_controller_or_error
 
-        gains = make_controller_or_error(controller, load_profile_or_error(profile)).config()["gains"]
+        cfg = make_controller_or_error(controller, load_profile_or_error(profile)).config()
+        gains = cfg.get("gains_paper_vehicle", cfg["gains"])  # explicit gains are in the paper vehicle's terms
         return [Var(k, gains[k] / 4.0, gains[k] * 4.0, log=True) for k in _PID_KEYS if gains.get(k, 0.0) > 0.0]
     if name in ("lqr", "lqi"):
         groups = dict(_LQ_GROUPS)
@@ -179,7 +180,8 @@ def _base_config(controller: str, profile: str, space: list[Var]) -> dict[str, A
     out = {}
     for v in space:
         if v.indices is not None:
-            base = cfg.get(v.param)
+            # an explicit tuple is read in the paper vehicle's terms when the controller rescales (lqr r_diag)
+            base = cfg.get(f"{v.param}_paper_vehicle", cfg.get(v.param))
             if not isinstance(base, (list, tuple)) or max(v.indices) >= len(base):
                 raise CampaignError(f"tune.params.{v.key}: the controller's {v.param} has no such elements")
             out[v.param] = [float(b) for b in base]
@@ -256,7 +258,8 @@ def _scalar_default(fly: Fly, v: Var) -> float:
     from flightsvc.api import load_profile_or_error, make_controller_or_error
 
     cfg = make_controller_or_error(fly.controller, load_profile_or_error(fly.profile)).config()
-    val = cfg.get(v.param, cfg.get("gains", {}).get(v.param))
+    gains = cfg.get("gains_paper_vehicle", cfg.get("gains", {}))
+    val = cfg.get(v.param, gains.get(v.param) if isinstance(gains, dict) else None)
     if not isinstance(val, (int, float)) or (v.log and val <= 0):
         return float(np.mean(v.bounds()))
     return v.coord(float(val))
