@@ -33,14 +33,9 @@ def _uncertainty_spec(row: Mapping[str, Any]) -> str:
 
 
 def simplant_args(row: Mapping[str, Any]) -> tuple[str, ...]:
-    """The ``simplant serve`` options the row's plant needs beyond the profile."""
-    args: list[str] = []
-    unc = _uncertainty_spec(row)
-    if unc:
-        args += ["--uncertainty", unc]
-    if row.get("sensor_noise"):
-        args += ["--sensor-noise", str(row["sensor_noise"])]
-    return tuple(args)
+    """The ``simplant serve`` options the row's plant needs beyond the profile and the service's own
+    (``uncertainty=`` and ``initial_state=`` go through ``FlightService.simulate``)."""
+    return ("--sensor-noise", str(row["sensor_noise"])) if row.get("sensor_noise") else ()
 
 
 async def fly_row(row: Mapping[str, Any], log: Path | Any) -> Any:
@@ -49,6 +44,9 @@ async def fly_row(row: Mapping[str, Any], log: Path | Any) -> Any:
     from flightsvc.api import FlightService
 
     kw: dict[str, Any] = {}
+    unc = _uncertainty_spec(row)
+    if unc:
+        kw["uncertainty"] = unc
     if row.get("initial_state"):
         kw["initial_state"] = row["initial_state"]
     if row.get("world"):

@@ -62,12 +62,14 @@ class ServeConfig:
     """Clamp the vehicle on a load cell and stream NAMED_VALUE_FLOAT STAND_N."""
     pose_loss: float = 0.0
     """Fault injection: probability that one frame's position messages are dropped (seeded)."""
+    initial_state: str | None = None
+    """A scenario's initial state in flight (``firmware_profiles.scenario`` spec): boot armed, held there
+    until OFFBOARD."""
+    uncertainty: str | None = None
+    """True plant = the profile's nominal mass/inertia x these factors (``Uncertainty.parse`` spec)."""
     as_px4: bool = False
     """Answer as stock PX4 SITL (no simplant identity, SET_ACTUATOR_CONTROL_TARGET ignored): to test clients'
     PX4 paths."""
-    uncertainty: str | None = None
-    """True plant = profile with mass/inertia scaled (``mass=1.05,inertia=0.95/1.1/1.0``, see
-    ``Uncertainty.parse``); the service keeps the nominal profile (Monte Carlo model error)."""
     sensor_noise: str | None = None
     """Override the profile's sensor noise sigmas (``pos_m=0.01,vel_m_s=0.01,att_rad=0.0175,gyro_rad_s=0.0175,
     accel_m_s2=0.1``; keys not given keep the profile's value)."""
@@ -89,6 +91,25 @@ def _make_disturbance(cfg: ServeConfig, profile: Any) -> Any:
         raise ServeError(str(e)) from None
 
 
+def _scenario(cfg: ServeConfig, profile: Any) -> tuple[Any, Any]:
+    """The parsed ``--initial-state`` and ``--uncertainty`` (one-line ServeError on a bad spec)."""
+    from firmware_profiles.scenario import parse_initial_state
+    from firmware_profiles.specs import SpecError
+    from simplant.physics.disturbances import DisturbanceError, Uncertainty
+
+    try:
+        init = parse_initial_state(cfg.initial_state) if cfg.initial_state else None
+    except SpecError as e:
+        raise ServeError(f"--initial-state: {e}") from None
+    try:
+        unc = Uncertainty.parse(cfg.uncertainty) if cfg.uncertainty else None
+    except DisturbanceError as e:
+        raise ServeError(f"--uncertainty: {e}") from None
+    if init is not None and cfg.thrust_stand:
+        raise ServeError("--thrust-stand holds the vehicle on a load cell: no --initial-state with it")
+    return init, unc
+
+
 def _validate(cfg: ServeConfig) -> None:
     if not 1 <= cfg.sysid <= 255:
         raise ServeError(f"--sysid {cfg.sysid} outside 1..255")
@@ -108,17 +129,6 @@ def _validate(cfg: ServeConfig) -> None:
 
 SENSOR_NOISE_KEYS = {"pos_m": "pos_noise_m", "vel_m_s": "vel_noise_m_s", "att_rad": "att_noise_rad",
                      "gyro_rad_s": "gyro_noise_rad_s", "accel_m_s2": "accel_noise_m_s2"}
-
-
-def _uncertainty(spec: str | None) -> Any:
-    if not spec:
-        return None
-    from simplant.physics.disturbances import DisturbanceError, Uncertainty
-
-    try:
-        return Uncertainty.parse(spec)
-    except DisturbanceError as e:
-        raise ServeError(f"--uncertainty: {e}") from None
 
 
 def _with_sensor_noise(profile: Any, spec: str | None) -> Any:
@@ -169,6 +179,7 @@ def build(cfg: ServeConfig, *, log_stream: TextIO | None = None, endpoint: Any =
     except EndpointError as e:
         raise ServeError(str(e)) from None
     disturbance = _make_disturbance(cfg, profile)
+    initial_state, uncertainty = _scenario(cfg, profile)
 
     from simplant.core import VehicleCore
 
@@ -179,7 +190,7 @@ def build(cfg: ServeConfig, *, log_stream: TextIO | None = None, endpoint: Any =
         if cfg.thrust_stand:
             disturbance = StandClamp(float(profile.vehicle.max_total_thrust_n))
         core = VehicleCore(_with_sensor_noise(profile, cfg.sensor_noise), seed=cfg.seed, disturbance=disturbance,
-                           uncertainty=_uncertainty(cfg.uncertainty), sensors=cfg.sensors, speed=cfg.speed)
+                           sensors=cfg.sensors, speed=cfg.speed, initial_state=initial_state, uncertainty=uncertainty)
         if cfg.thrust_stand:
             load_cell = LoadCell(core, profile, seed=cfg.seed)
             # a clamped vehicle is "landed" at low thrust and never takes off: no auto-disarm on the stand
