@@ -1,7 +1,7 @@
 #!/usr/bin/env python3
-"""Campaign throughput: a fixed campaign of 20 s hover-to-helix runs (crazyflie21, LQI, takeoff to 1 m then
-the helix, lockstep over the memory link, metrics from the in-memory log) on the local engine with 1 and
-with 2 worker processes.
+"""Campaign throughput: a fixed campaign of 20 s hover-to-helix runs (crazyflie21, LQI; each run starts
+hovering at 1 m -- ``initial_state``, no takeoff -- and flies the 20 s helix, lockstep over the memory link,
+metrics from the in-memory log) on the local engine with 1 and with 2 worker processes.
 
 Prints ``name: value unit`` lines, the headline last:
 
@@ -34,7 +34,7 @@ from flightsvc.campaign.engines import LocalEngine
 
 CAMPAIGN = Campaign(name="bench", runs=1, seed=0, metrics=("rmse_3d_m", "max_err_m"),
                     fly=Fly(profile="crazyflie21", controller="lqi", trajectory="helix", duration_s=20.0,
-                            altitude_m=1.0))
+                            initial_state="pos_ned_m=0/0/-1"))
 
 
 def measure(workers: int, runs: int) -> tuple[float, int]:

@@ -6,7 +6,9 @@ MARKED AS A STAND-IN: the paper's experiment 1 flies its ESO-based controller on
 Delta arm with a 1.2 kg swinging payload.  Until that arm and controller land (the aerial-manipulator issue),
 this flies the same protocol on the FIXED-arm ``manipulator_base`` profile (4.6 kg, arm carried as fixed
 mass) with the ``eso`` estimator feeding the controller (default ``lqi``; ``--controller`` takes any spec):
-hold the base at its hover point for ``--duration`` s (the paper's experiment length is not given: 20 s).
+each run starts hovering at 1 m (``initial_state``: the vehicle is released at the nominal hover thrust, so
+the drawn mass shows as a small initial sag the controller removes) and holds the base there for
+``--duration`` s (the paper's experiment length is not given: 20 s).
 
 Protocol, per the paper:
 
@@ -51,7 +53,7 @@ def campaign(runs: int, duration_s: float, controller: str, seed: int = 0) -> Ca
     return Campaign(name="eso_table4_fixed_arm", runs=runs, seed=seed,
                     metrics=("mean_err_m", "rmse_3d_m", "max_err_m"), diverged_m=2.0,
                     fly=Fly(profile="manipulator_base", controller=controller, estimator="eso",
-                            trajectory="hover", duration_s=duration_s, altitude_m=1.0),
+                            trajectory="hover", duration_s=duration_s, initial_state="pos_ned_m=0/0/-1"),
                     groups=groups)
 
 
