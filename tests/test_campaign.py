@@ -18,7 +18,9 @@ from flightsvc.campaign.engines import DaskEngine, LocalEngine
 from flightsvc.campaign.runner import run_campaign
 from flightsvc.campaign.store import load_results
 
-HOVER = Fly(profile="crazyflie21", controller="lqi", trajectory="hover", duration_s=1.0, altitude_m=0.5)
+# every flight starts hovering (initial_state: no takeoff), 1 s of trajectory: the cheapest real flight
+HOVER = Fly(profile="crazyflie21", controller="lqi", trajectory="hover", duration_s=1.0,
+            initial_state="pos_ned_m=0/0/-0.5")
 
 TOML = """
 [campaign]
@@ -191,7 +193,7 @@ def test_tune_improves_on_the_start_and_prints_a_flyable_spec(tmp_path: Path) ->
 
     c = Campaign(name="tune", runs=1, metrics=("rmse_3d_m",),
                  fly=Fly(profile="quad_1p25kg", controller="lqi", trajectory="line:time_s=2", duration_s=2.0,
-                         altitude_m=0.5))
+                         initial_state="pos_ned_m=0/0/-1"))
     spec = TuneSpec(method="ga", population=3, iterations=1, seed=1,
                     params=(Var("q_diag[0,2,4]", 0.3, 3.0, log=True),))
     res = tune(c, spec, tmp_path, workers=2, progress=None)
