@@ -69,10 +69,12 @@ def run_campaign(campaign: Campaign, out: str | Path, *, engine: str | Any = "lo
     store = ResultStore(out)
     store.open(campaign, plan)
     finished = store.finished_ids()
-    todo = [r for r in plan if r["run_id"] not in finished]
-    prog = Progress(campaign.name, len(plan), len(plan) - len(todo), progress)
+    # one flight per run_id (a population may hold the same candidate twice: flown once, read by both)
+    todo = list({r["run_id"]: r for r in plan if r["run_id"] not in finished}.values())
+    n_plan = len({r["run_id"] for r in plan})
+    prog = Progress(campaign.name, n_plan, n_plan - len(todo), progress)
     if progress is not None and finished:
-        print(f"campaign {campaign.name}: resuming, {len(plan) - len(todo)} of {len(plan)} runs already done",
+        print(f"campaign {campaign.name}: resuming, {n_plan - len(todo)} of {n_plan} runs already done",
               file=progress, flush=True)
     counts: dict[str, int] = {}
 
@@ -90,5 +92,5 @@ def run_campaign(campaign: Campaign, out: str | Path, *, engine: str | Any = "lo
         if own:
             eng.close()
     wall = time.monotonic() - t0
-    return {"total": len(plan), "flown": sum(counts.values()), "skipped": len(plan) - len(todo), "counts": counts,
+    return {"total": n_plan, "flown": sum(counts.values()), "skipped": n_plan - len(todo), "counts": counts,
             "wall_s": wall, "runs_per_min": (sum(counts.values()) / wall * 60.0) if wall > 0 and counts else 0.0}
