@@ -49,6 +49,8 @@ def _replication() -> Any:
 
 rep = _replication()
 PROFILE = rep.PROFILE
+QUICK_START = "pos_ned_m=0/0/-1.5"
+"""--quick (the tests): start hovering at 1.5 m instead of the replication's takeoff to 1.5 m (cheaper)."""
 METRICS = ("rmse_x_m", "rmse_y_m", "rmse_z_m", "rmse_3d_m", "curvature_peaks", "step_p50_us", "step_p99_us",
            "max_err_m")
 
@@ -59,7 +61,8 @@ def fly_case(case: str, controller: str, runs: int, quick: bool, out: Path, engi
     c = Campaign(name=f"{case}", runs=runs, seed=1,
                  metrics=METRICS, diverged_m=10.0,
                  fly=Fly(profile=PROFILE, controller=controller, trajectory=rep.CASES[case], duration_s=dur,
-                         altitude_m=1.5, disturbance="paper_wind" if case == "rose_wind" else ""))
+                         altitude_m=1.5, disturbance="paper_wind" if case == "rose_wind" else "",
+                         initial_state=QUICK_START if quick else ""))
     run_campaign(c, out, engine=engine, progress=None)
     from flightsvc.campaign.spec import expand
 
@@ -102,7 +105,7 @@ def main() -> int:
     for ctrl in controllers:
         c = Campaign(name=f"tune_{ctrl}", runs=1, seed=a.seed, metrics=("rmse_3d_m", "max_err_m"), diverged_m=10.0,
                      fly=Fly(profile=PROFILE, controller=ctrl, trajectory=line_t, altitude_m=1.5,
-                             duration_s=None))
+                             duration_s=None, initial_state=QUICK_START if a.quick else ""))
         t = TuneSpec(method="ga", metric="rmse_3d_m", seed=a.seed, trajectories=(line_t, spiral_t))
         t = dataclasses.replace(t, **{k: v for k, v in (("population", a.population),
                                                         ("iterations", a.iterations)) if v is not None})
