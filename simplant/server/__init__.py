@@ -70,6 +70,9 @@ class ServeConfig:
     as_px4: bool = False
     """Answer as stock PX4 SITL (no simplant identity, SET_ACTUATOR_CONTROL_TARGET ignored): to test clients'
     PX4 paths."""
+    sensor_noise: str | None = None
+    """Override the profile's sensor noise sigmas (``pos_m=0.01,vel_m_s=0.01,att_rad=0.0175,gyro_rad_s=0.0175,
+    accel_m_s2=0.1``; keys not given keep the profile's value)."""
 
 
 def _make_disturbance(cfg: ServeConfig, profile: Any) -> Any:
@@ -124,6 +127,33 @@ def _validate(cfg: ServeConfig) -> None:
         raise ServeError("--thrust-stand holds the vehicle on a load cell: no --wind or --disturbance with it")
 
 
+SENSOR_NOISE_KEYS = {"pos_m": "pos_noise_m", "vel_m_s": "vel_noise_m_s", "att_rad": "att_noise_rad",
+                     "gyro_rad_s": "gyro_noise_rad_s", "accel_m_s2": "accel_noise_m_s2"}
+
+
+def _with_sensor_noise(profile: Any, spec: str | None) -> Any:
+    """``profile`` with the sensor sigmas of ``spec`` (``pos_m=0.02,att_rad=0.01``) replaced."""
+    if not spec:
+        return profile
+    import dataclasses
+
+    kv: dict[str, float] = {}
+    for part in spec.split(","):
+        key, sep, val = part.partition("=")
+        key = key.strip()
+        if not sep or key not in SENSOR_NOISE_KEYS:
+            raise ServeError(f"--sensor-noise: bad item {part!r}; expected key=value with keys "
+                             f"{', '.join(SENSOR_NOISE_KEYS)}")
+        try:
+            v = float(val)
+        except ValueError:
+            raise ServeError(f"--sensor-noise: {key}={val!r} is not a number") from None
+        if not (v >= 0.0 and v < float("inf")):
+            raise ServeError(f"--sensor-noise: {key}={val} must be a finite number >= 0")
+        kv[SENSOR_NOISE_KEYS[key]] = v
+    return dataclasses.replace(profile, sensors=dataclasses.replace(profile.sensors, **kv))
+
+
 def build(cfg: ServeConfig, *, log_stream: TextIO | None = None, endpoint: Any = None) -> tuple[MavServer, Any]:
     """Load the profile, build the core, open the socket (or use ``endpoint``: the in-memory one of
     ``simplant.server.memory``, which ignores ``cfg.mavlink`` and ``cfg.bind``).  Raises :class:`ServeError`."""
@@ -159,8 +189,8 @@ def build(cfg: ServeConfig, *, log_stream: TextIO | None = None, endpoint: Any =
     try:
         if cfg.thrust_stand:
             disturbance = StandClamp(float(profile.vehicle.max_total_thrust_n))
-        core = VehicleCore(profile, seed=cfg.seed, disturbance=disturbance, sensors=cfg.sensors, speed=cfg.speed,
-                           initial_state=initial_state, uncertainty=uncertainty)
+        core = VehicleCore(_with_sensor_noise(profile, cfg.sensor_noise), seed=cfg.seed, disturbance=disturbance,
+                           sensors=cfg.sensors, speed=cfg.speed, initial_state=initial_state, uncertainty=uncertainty)
         if cfg.thrust_stand:
             load_cell = LoadCell(core, profile, seed=cfg.seed)
             # a clamped vehicle is "landed" at low thrust and never takes off: no auto-disarm on the stand
