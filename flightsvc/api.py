@@ -88,19 +88,20 @@ def make_trajectory_or_error(spec: Any, start_pos_ned_m: Any, duration_s: float 
 
 
 def make_controller_or_error(name: str, profile: Any, params: Mapping[str, Any] | None = None,
-                             safety: Any = None) -> Any:
+                             safety: Any = None, world: Any = None) -> Any:
     """A controller from a spec ``NAME[:key=value,...]`` (or a controller object), wrapped by the safety
-    filter ``safety`` (a spec or a filter object) when given."""
+    filter ``safety`` (a spec or a filter object) when given.  ``world`` (obstacles,
+    ``firmware_profiles.world``) reaches every controller and filter that takes a ``world`` keyword."""
     from flightsvc.control import make_controller, make_safety_filter
     from flightsvc.control.safety import with_safety
 
     try:
         ctrl = name if hasattr(name, "step") and hasattr(name, "command_kind") else \
-            make_controller(str(name), profile, **dict(params or {}))
+            make_controller(str(name), profile, world=world, **dict(params or {}))
         filt = None
         if safety is not None:
             filt = safety if hasattr(safety, "filter") and hasattr(safety, "command_kinds") else \
-                make_safety_filter(str(safety), profile)
+                make_safety_filter(str(safety), profile, world=world)
         return with_safety(ctrl, filt)
     except (ValueError, KeyError, TypeError) as e:
         raise ConfigError(str(e)) from None
@@ -209,10 +210,12 @@ class FlightService:
                  None = None, metadata: Mapping[str, Any] | None = None, connect_timeout_s: float = 10.0,
                  companion: CompanionSimplant | None = None, sim_options: Mapping[str, Any] | None = None,
                  calibration: Any = None, heartbeat_timeout_s: float | None = None,
-                 log_writer: str = "auto") -> None:
+                 log_writer: str = "auto", world: Any = None) -> None:
         if clock not in ("realtime", "lockstep"):
             raise ConfigError(f"clock must be 'realtime' or 'lockstep', got {clock!r}")
         self.profile = load_profile_or_error(profile)
+        self.world = _world_or_error(world)
+        """The obstacles (``firmware_profiles.world.World``) the controllers, filters and the log know."""
         if url is not None:
             parse_url(url)  # a bad URL fails here, before any I/O
         self.url = url
@@ -261,13 +264,14 @@ class FlightService:
     def simulate(cls, profile: Any = "crazyflie21", *, clock: str = "lockstep", wind: str | None = None,
                  seed: int = 0, speed: float | None = None, log: str | os.PathLike[str] | None = None,
                  simplant_args: tuple[str, ...] = (), truth: bool = True, disturbance: str | None = None,
-                 link: str = "udp", **kw: Any) -> FlightService:
+                 link: str = "udp", world: Any = None, **kw: Any) -> FlightService:
         """A service flying a simulated simplant vehicle.  ``link="udp"``: a companion process it starts
         (and stops after); ``link="memory"``: the same vehicle (server, core, lockstep rule, options) in this
         process, the same MAVLink datagrams over an in-memory link (lockstep only).  ``truth`` asks simplant
         for its exact-state debug channel, logged as ``/truth`` (the analysis then measures the path really
         flown, not the noisy estimate); ``disturbance`` is a simplant disturbance spec; ``simplant_args``
-        more ``simplant serve`` options."""
+        more ``simplant serve`` options; ``world``: obstacles (a ``World``, a world file, obstacle specs), the
+        same for simplant (``--obstacle`` each: ground truth, clearances, collisions) and the service."""
         if link not in ("udp", "memory"):
             raise ConfigError(f"link must be 'udp' or 'memory', got {link!r}")
         if link == "memory" and clock != "lockstep":
@@ -278,7 +282,10 @@ class FlightService:
             extra += ("--truth",)
         if disturbance:
             extra += ("--disturbance", str(disturbance))
-        svc = cls(None, profile, clock=clock, log=log,
+        w = _world_or_error(world)
+        for spec in w.specs():
+            extra += ("--obstacle", spec)
+        svc = cls(None, profile, clock=clock, log=log, world=w,
                   sim_options={"wind": wind, "seed": seed, "speed": speed, "extra_args": extra,
                                "disturbance": disturbance, "link": link},
                   **kw)
@@ -303,6 +310,8 @@ class FlightService:
         if self.url is None:
             md["disturbance"] = self._sim_options.get("wind") or self._sim_options.get("disturbance") or "none"
             md["seed"] = self._sim_options.get("seed", 0)
+        if self.world:
+            md["world"] = self.world.as_dict()
         md.update(self.metadata)
         self._run_md = md
         if self.log_path is not None:
@@ -460,7 +469,7 @@ class FlightService:
         v = self._require()
         from flightsvc.actuation import ThrustMapping
 
-        ctrl = make_controller_or_error(controller, self.profile, controller_params, safety)
+        ctrl = make_controller_or_error(controller, self.profile, controller_params, safety, self.world)
         est = make_estimator_or_error(estimator, self.profile)
         pos = v.position()
         if pos is None:
@@ -499,6 +508,16 @@ class FlightService:
         return result
 
 
+def _world_or_error(world: Any) -> Any:
+    """A ``firmware_profiles.world.World`` from a World, a world file, a dict or obstacle specs (ConfigError)."""
+    from firmware_profiles.world import WorldError, make_world
+
+    try:
+        return make_world(world)
+    except WorldError as e:
+        raise ConfigError(str(e)) from None
+
+
 def _safe(f: Any) -> Any:
     try:
         return dict(f()) if callable(f) else f
@@ -513,7 +532,7 @@ async def fly_once(*, profile: str, controller: str, trajectory: str, log: str |
                    land: bool = True, metadata: dict[str, Any] | None = None, disturbance: str | None = None,
                    calibration: str | os.PathLike[str] | None = None,
                    heartbeat_timeout_s: float | None = None, safety: str | None = None,
-                   link: str = "udp") -> Any:
+                   link: str = "udp", world: Any = None) -> Any:
     """One full mission (takeoff, follow, hold, land) into ``log``; returns the FollowResult.  If the
     takeoff or the trajectory fails while the vehicle still answers, it is landed before the error is
     raised (a vehicle is never left hovering by an aborted mission)."""
@@ -530,11 +549,12 @@ async def fly_once(*, profile: str, controller: str, trajectory: str, log: str |
     if connect:
         svc = FlightService.connect(connect, profile, clock=clock, log=log, metadata=md,
                                     connect_timeout_s=connect_timeout_s, calibration=cal,
-                                    heartbeat_timeout_s=heartbeat_timeout_s)
+                                    heartbeat_timeout_s=heartbeat_timeout_s, world=world)
     else:
         svc = FlightService.simulate(profile, clock=clock, wind=wind, seed=seed, log=log, metadata=md,
                                      connect_timeout_s=connect_timeout_s, disturbance=disturbance,
-                                     calibration=cal, heartbeat_timeout_s=heartbeat_timeout_s, link=link)
+                                     calibration=cal, heartbeat_timeout_s=heartbeat_timeout_s, link=link,
+                                     world=world)
     async with svc:
         try:
             await svc.takeoff(altitude_m)

@@ -81,7 +81,8 @@ def _validate_fly(args: argparse.Namespace) -> Any:
     from flightsvc.offboard import check_rate_hz
 
     profile = load_profile_or_error(args.profile)
-    ctrl = make_controller_or_error(args.controller, profile, safety=args.safety)
+    world = _fly_world(args)
+    ctrl = make_controller_or_error(args.controller, profile, safety=args.safety, world=world)
     try:
         check_rate_hz(ctrl, control_rate_hz(ctrl, args.rate))
     except ValueError as e:
@@ -114,6 +115,16 @@ def _validate_fly(args: argparse.Namespace) -> Any:
     return profile
 
 
+def _fly_world(args: argparse.Namespace) -> Any:
+    """The obstacles of ``--world FILE`` and ``--obstacle SPEC`` (firmware_profiles.world), checked."""
+    from firmware_profiles.world import WorldError, make_world
+
+    try:
+        return make_world(args.world, args.obstacle)
+    except WorldError as e:
+        raise ConfigError(str(e)) from None
+
+
 def _summary(metrics: dict[str, Any], result: Any) -> str:
     def f(key: str, scale: float = 1.0, fmt: str = "{:.4f}") -> str:
         v = metrics.get(key)
@@ -127,6 +138,8 @@ def _summary(metrics: dict[str, Any], result: Any) -> str:
         f"jitter_p99_us: {f('jitter_p99_us', fmt='{:.1f}')}   curvature_peaks: {f('curvature_peaks', fmt='{:.0f}')}"
         f"   (position: {metrics.get('position_source', '-')})",
     ]
+    if "min_clearance_m" in metrics:
+        lines.append(f"obstacles: min_clearance_m {f('min_clearance_m')}   collisions {metrics.get('collisions')}")
     return "\n".join(lines)
 
 
@@ -147,7 +160,7 @@ def cmd_fly(args: argparse.Namespace) -> int:
             altitude_m=args.altitude, rate_hz=args.rate, estimator=args.estimator,
             connect_timeout_s=args.timeout or (15.0 if args.connect else 60.0), disturbance=args.disturbance,
             calibration=args.calibration, heartbeat_timeout_s=args.heartbeat_timeout, safety=args.safety,
-            link=args.link))
+            link=args.link, world=_fly_world(args)))
         from flightsvc.analysis import analyze
 
         try:
@@ -216,6 +229,10 @@ def build_parser() -> argparse.ArgumentParser:
                    help="simplant disturbance spec, e.g. force_step:north_n=0.5,start_s=10 (companion only)")
     f.add_argument("--safety", default=None,
                    help="safety filter spec wrapping the controller, e.g. altitude_band:max_alt_m=1.5")
+    f.add_argument("--world", default=None, metavar="FILE",
+                   help="obstacles from a TOML world file ([[obstacle]] tables); simplant and the service know them")
+    f.add_argument("--obstacle", action="append", default=[], metavar="SPEC",
+                   help="an obstacle, e.g. sphere:north_m=2,east_m=-3,down_m=-6,radius_m=0.5 (repeatable)")
     f.add_argument("--calibration", default=None,
                    help="thrust calibration JSON from `flightsvc identify` (default: the profile's curve)")
     f.add_argument("--seed", type=int, default=0, help="simplant seed (companion only)")

@@ -55,6 +55,11 @@ def _parser(parser_class: type[argparse.ArgumentParser] = _Parser) -> argparse.A
     s.add_argument("--as-px4", action="store_true",
                    help="answer as stock PX4 SITL: no simplant identity in AUTOPILOT_VERSION, "
                         "SET_ACTUATOR_CONTROL_TARGET ignored (to test a client's PX4 path)")
+    s.add_argument("--world", default=None, metavar="FILE",
+                   help="obstacles from a TOML world file ([[obstacle]] tables, firmware_profiles.world)")
+    s.add_argument("--obstacle", action="append", default=[], metavar="SPEC",
+                   help="an obstacle, e.g. sphere:north_m=2,east_m=-3,down_m=-6,radius_m=0.5 (repeatable): "
+                        "clearances on the truth channel (DEBUG_FLOAT_ARRAY CLEARANCE), entering one = a crash")
     return p
 
 
@@ -66,6 +71,7 @@ def _serve_config(args: argparse.Namespace) -> Any:
         speed=args.speed, wind=args.wind, disturbance=args.disturbance, seed=args.seed,
         lockstep_period_ms=args.lockstep_period_ms, sensors=not args.no_sensors, truth=args.truth,
         thrust_stand=args.thrust_stand, pose_loss=args.pose_loss, as_px4=args.as_px4,
+        world=args.world, obstacles=tuple(args.obstacle),
     )
 
 

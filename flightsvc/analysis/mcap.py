@@ -104,6 +104,7 @@ ANALYSIS_TOPICS = frozenset(
         "/mavlink/ATTITUDE",
         "/mavlink/ACTUATOR_OUTPUT_STATUS",
         "/mavlink/SERVO_OUTPUT_RAW",
+        "/mavlink/STATUSTEXT",
     }
 )
 """The topics the standard FlightLog series are built from (``read_log(..., all_topics=False)``)."""

@@ -401,6 +401,9 @@ def compute_metrics(log: FlightLog, segment: str = "trajectory") -> dict[str, An
     if log.loop is not None and "fallback" in log.loop:
         fb = log.loop.window(t0, t1)["fallback"]
         out["fallback_steps"] = int(np.sum(fb.astype(bool))) if fb.dtype != object else 0
+    from .obstacles import obstacle_metrics  # issue 14: min_clearance_m, collisions (logs with a world)
+
+    out.update(obstacle_metrics(log))
     return out
 
 

@@ -42,17 +42,33 @@ CONTROLLERS = RegistryView(CONTROLLER_REGISTRY, lambda info: info.factory)
 """name -> class (factory) of every listed controller, built-in and entry points."""
 
 
-def make_controller(spec: str, profile: Any = None, **params: Any) -> Any:
+def _takes_world(factory: Any) -> bool:
+    import inspect
+
+    try:
+        return "world" in inspect.signature(factory).parameters
+    except (TypeError, ValueError):
+        return False
+
+
+def make_controller(spec: str, profile: Any = None, *, world: Any = None, **params: Any) -> Any:
     """Build a controller from ``NAME[:key=value,...]``; ``params`` (keywords, typed or strings) override
-    the spec's.  Raises :class:`UnknownControllerError` / :class:`~firmware_profiles.specs.SpecError`."""
+    the spec's.  ``world`` (obstacles, ``firmware_profiles.world.World``) is passed to a controller whose
+    factory takes a ``world`` keyword.  Raises :class:`UnknownControllerError` /
+    :class:`~firmware_profiles.specs.SpecError`."""
     try:
         info, kw = CONTROLLER_REGISTRY.resolve(spec, params)
     except UnknownPluginError as e:
         raise UnknownControllerError(str(e)) from None
+    if world is not None and _takes_world(info.factory):
+        kw["world"] = world
     return info.factory(profile, **kw)
 
 
-def make_safety_filter(spec: str, profile: Any = None, **params: Any) -> Any:
-    """Build a safety filter from ``NAME[:key=value,...]`` (e.g. ``altitude_band:max_alt_m=1.5``)."""
+def make_safety_filter(spec: str, profile: Any = None, *, world: Any = None, **params: Any) -> Any:
+    """Build a safety filter from ``NAME[:key=value,...]`` (e.g. ``altitude_band:max_alt_m=1.5``);
+    ``world`` (obstacles) goes to a filter whose factory takes a ``world`` keyword (``cbf``)."""
     info, kw = SAFETY_FILTER_REGISTRY.resolve(spec, params)
+    if world is not None and _takes_world(info.factory):
+        kw["world"] = world
     return info.factory(profile, **kw)

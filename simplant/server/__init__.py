@@ -19,6 +19,11 @@ Debug modes (off by default: PX4 has neither):
   total thrust (seeded load-cell noise, 0.2 % of full scale) as NAMED_VALUE_FLOAT ``STAND_N`` (N, 50 Hz).
   Auto-disarm (``COM_DISARM_LAND``, ``COM_DISARM_PRFLT``) is disabled on the stand (a clamped vehicle is
   "landed" at low thrust and never "takes off"); no wind or disturbance may be given with it.
+* ``world=`` / ``obstacles=`` (``--world FILE``, ``--obstacle SPEC``): obstacles (``firmware_profiles.world``)
+  known as ground truth.  With ``--truth`` the true clearance to every obstacle goes out as DEBUG_FLOAT_ARRAY
+  ``CLEARANCE`` (see ``streams.py``); after every advance the server checks the true position, and entering an
+  obstacle is a collision: STATUSTEXT ``collision: obstacle I ...`` and a forced disarm (motors off, the
+  vehicle falls as a crashed one does; the server's ``collisions`` list keeps (t_us, index, clearance_m)).
 """
 
 from __future__ import annotations
@@ -65,6 +70,10 @@ class ServeConfig:
     as_px4: bool = False
     """Answer as stock PX4 SITL (no simplant identity, SET_ACTUATOR_CONTROL_TARGET ignored): to test clients'
     PX4 paths."""
+    world: str | None = None
+    """A TOML world file of obstacles (``firmware_profiles.world``)."""
+    obstacles: tuple[str, ...] = ()
+    """Obstacle specs (``sphere:north_m=..,east_m=..,down_m=..,radius_m=..``), added to the world file's."""
 
 
 def _make_disturbance(cfg: ServeConfig, profile: Any) -> Any:
@@ -125,6 +134,12 @@ def build(cfg: ServeConfig, *, log_stream: TextIO | None = None, endpoint: Any =
     except EndpointError as e:
         raise ServeError(str(e)) from None
     disturbance = _make_disturbance(cfg, profile)
+    from firmware_profiles.world import WorldError, make_world
+
+    try:
+        world = make_world(cfg.world, cfg.obstacles)
+    except WorldError as e:
+        raise ServeError(str(e)) from None
 
     from simplant.core import VehicleCore
 
@@ -152,7 +167,7 @@ def build(cfg: ServeConfig, *, log_stream: TextIO | None = None, endpoint: Any =
     server = MavServer(
         core, profile, ep, sysid=cfg.sysid, compid=cfg.compid, lockstep=cfg.clock == "lockstep",
         log=RateLimitedLog(log_stream), truth=cfg.truth, load_cell=load_cell, pose_loss=cfg.pose_loss, seed=cfg.seed,
-        as_px4=cfg.as_px4,
+        as_px4=cfg.as_px4, world=world,
     )
     return server, ep
 
@@ -199,6 +214,7 @@ def ready_line(cfg: ServeConfig, ep: UdpEndpoint) -> str:
         f"sysid={cfg.sysid} speed={cfg.speed:g} period_ms={cfg.lockstep_period_ms}"
         + (" truth=1" if cfg.truth else "") + (" thrust_stand=1" if cfg.thrust_stand else "")
         + (" as_px4=1" if cfg.as_px4 else "")
+        + (f" obstacles={len(cfg.obstacles)}" if cfg.obstacles else "") + (f" world={cfg.world}" if cfg.world else "")
     )
 
 

@@ -129,8 +129,14 @@ class MavServer:
         seed: int = 0,
         load_cell: Any = None,
         as_px4: bool = False,
+        world: Any = None,
     ) -> None:
         self.core = core
+        self.world = world if world else None
+        """Obstacles (``firmware_profiles.world.World``) checked against the true position after every advance."""
+        self.collisions: list[tuple[int, int, float]] = []
+        """(t_us, obstacle index, clearance_m) of every collision (one per entry into an obstacle)."""
+        self._inside: set[int] = set()
         self.as_px4 = as_px4
         """Answer as stock PX4 SITL does (``--as-px4``): no simplant identity in AUTOPILOT_VERSION and no
         actuator setpoints (SET_ACTUATOR_CONTROL_TARGET ignored, as PX4 v1.17 ignores it)."""
@@ -150,7 +156,7 @@ class MavServer:
         }
         self.log = log or RateLimitedLog()
         self.streams = Streams(core, profile, self.enc, counters=self._errors_comm, lockstep=lockstep, truth=truth,
-                               load_cell=load_cell, pose_loss=pose_loss, seed=seed)
+                               load_cell=load_cell, pose_loss=pose_loss, seed=seed, world=self.world)
         if as_px4:
             self.streams.custom_version = bytes.fromhex("0f5e3b9a1c2d4e6f")  # a stand-in for PX4's git hash
         self.pending: deque[tuple[Rx, tuple[str, int]]] = deque()
@@ -273,6 +279,26 @@ class MavServer:
 
     def advance(self, dt_us: int) -> None:
         self.core.advance(dt_us)
+        if self.world is not None:
+            self._check_collisions()
+
+    def _check_collisions(self) -> None:
+        """Entering an obstacle (true position, at the frame's end) is a crash: a STATUSTEXT and a forced
+        disarm (the motors stop; the vehicle falls).  One event per entry."""
+        tf = getattr(self.core, "truth_flat", None)
+        pos = tf()[0:3] if tf is not None else self.core.truth()["pos_ned_m"]
+        for i, c in enumerate(self.world.clearances_m(pos).tolist()):
+            if c < 0.0 and i not in self._inside:
+                self._inside.add(i)
+                t = int(self.core.t_us)
+                self.collisions.append((t, i, float(c)))
+                o = self.world.obstacles[i]
+                self.core.events.append((t, f"collision: obstacle {i} ({o.kind}) at t={t / 1e6:.3f}s, "
+                                            f"clearance {c:.3f} m: motors off"))
+                if getattr(self.core, "armed", False):
+                    self.core.disarm(force=True)
+            elif c >= 0.0:
+                self._inside.discard(i)
 
     def _stamp(self, stamp_us: int, addr: tuple[str, int]) -> None:
         g = self._grant_at_us

@@ -24,6 +24,10 @@ Optional debug streams (not sent by PX4, so off unless the server is started wit
     ``rates_frd_rad_s``, ``covariance[0]`` NaN.
 
   Each is its own stream: SET_MESSAGE_INTERVAL / GET_MESSAGE_INTERVAL / REQUEST_MESSAGE work on either.
+  With obstacles (``--world`` / ``--obstacle``) the truth channel also carries ``DEBUG_FLOAT_ARRAY`` (common
+  dialect, id 350) name ``CLEARANCE``, ``array_id`` = the number of obstacles, ``data[i]`` = the true signed
+  distance from the vehicle to obstacle ``i``'s surface (m, negative inside; NaN past the last obstacle, at
+  most 58), ``time_usec`` = sim time, 50 Hz with the other truth messages.
 * ``--thrust-stand``: ``NAMED_VALUE_FLOAT`` name ``STAND_N``, the load cell's measured total thrust in
   newtons (``simplant.server.stand``), 50 Hz, ``time_boot_ms`` = simulation time.
 """
@@ -106,6 +110,10 @@ DEFAULT_RATES_HZ: dict[str, float] = {
 
 TRUTH_RATES_HZ: dict[str, float] = {"LOCAL_POSITION_NED_COV": 50.0, "ATTITUDE_QUATERNION_COV": 50.0}
 """The truth debug channel (``--truth``)."""
+CLEARANCE_RATES_HZ: dict[str, float] = {"DEBUG_FLOAT_ARRAY": 50.0}
+"""The obstacle clearances on the truth channel (``--truth`` with obstacles)."""
+MAX_OBSTACLES_ON_WIRE = 58
+"""DEBUG_FLOAT_ARRAY.data holds 58 floats."""
 STAND_RATES_HZ: dict[str, float] = {"NAMED_VALUE_FLOAT": 50.0}
 """The load cell of the thrust stand (``--thrust-stand``)."""
 
@@ -126,8 +134,9 @@ class Streams:
 
     def __init__(self, core: Any, profile: Any, encoder: Encoder, *, counters: Callable[[], int] | None = None,
                  lockstep: bool = False, truth: bool = False, load_cell: Any = None, pose_loss: float = 0.0,
-                 seed: int = 0) -> None:
+                 seed: int = 0, world: Any = None) -> None:
         self.core = core
+        self.world = world if world else None
         # fault injection (--pose-loss): each frame's position messages (LOCAL_POSITION_NED and ODOMETRY,
         # together) are dropped with this probability, from their own seeded generator
         self.pose_loss = float(pose_loss)
@@ -159,6 +168,9 @@ class Streams:
             values["LOCAL_POSITION_NED_COV"] = self._v_truth_position
             values["ATTITUDE_QUATERNION_COV"] = self._v_truth_attitude
             rates.update(TRUTH_RATES_HZ)
+            if self.world is not None:
+                values["DEBUG_FLOAT_ARRAY"] = self._v_truth_clearance
+                rates.update(CLEARANCE_RATES_HZ)
         self.load_cell = load_cell
         if load_cell is not None:
             values["NAMED_VALUE_FLOAT"] = self._v_stand_thrust
@@ -512,6 +524,12 @@ class Streams:
         """ATTITUDE_QUATERNION_COV with the true attitude and body rates (see the module docstring)."""
         x = self._truth()
         return (t_us, x[6], x[7], x[8], x[9], x[10], x[11], x[12], *self._nan9)
+
+    def _v_truth_clearance(self, t_us: int) -> tuple:
+        """DEBUG_FLOAT_ARRAY CLEARANCE: the true clearance to every obstacle (see the module docstring)."""
+        c = self.world.clearances_m(self._truth()[0:3]).tolist()[:MAX_OBSTACLES_ON_WIRE]
+        data = c + [NAN] * (MAX_OBSTACLES_ON_WIRE - len(c))
+        return (t_us, len(self.world.obstacles), b"CLEARANCE", *data)
 
     def _v_stand_thrust(self, t_us: int) -> tuple:
         """NAMED_VALUE_FLOAT STAND_N: the load cell's measured total thrust (N)."""
