@@ -34,8 +34,17 @@ import numpy as np
 
 from .specs import Param, PluginInfo, SpecError, format_spec, parse_spec
 
-__all__ = ["Box", "Cylinder", "OBSTACLE_KINDS", "Sphere", "World", "WorldError", "load_world", "make_world",
-           "parse_obstacle"]
+__all__ = [
+    "OBSTACLE_KINDS",
+    "Box",
+    "Cylinder",
+    "Sphere",
+    "World",
+    "WorldError",
+    "load_world",
+    "make_world",
+    "parse_obstacle",
+]
 
 
 class WorldError(SpecError):

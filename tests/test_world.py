@@ -58,7 +58,7 @@ def test_toml_world_file(tmp_path: Path) -> None:
     bad.write_text('[[obstacle]]\nkind = "sphere"\nnorth_m = "two"\n')
     with pytest.raises(WorldError, match="north_m"):
         load_world(bad)
-    with pytest.raises(WorldError, match="no such file|No such file"):
+    with pytest.raises(WorldError, match=r"(?i)no such file"):
         load_world(tmp_path / "missing.toml")
 
 
