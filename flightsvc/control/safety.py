@@ -1,7 +1,10 @@
 """Safety filters: a plug-in kind that wraps any controller whose command kind it understands.
 
 A :class:`SafetyFilter` sees the controller's command and returns the command to send (the same object when
-it does not act).  :func:`with_safety` composes a controller and a filter into one controller (the runner
+it does not act).  Optional stages a filter may add (``cbf`` does): ``bind(controller)`` (called once by
+:class:`Filtered`; raise ValueError to refuse a controller), ``filter_reference(state, reference, dt_s)``
+(the reference the controller then tracks) and ``filter_force(state, reference, force_ned_n, dt_s)``, used
+with a controller that has a force stage (``nominal_force_ned_n`` + ``command_for_force``).  :func:`with_safety` composes a controller and a filter into one controller (the runner
 needs no special case); the filter's internals are logged under ``safety`` in the controller's record.
 
 ``altitude_band``: keeps the altitude between ``min_alt_m`` and ``max_alt_m`` by clipping the collective
@@ -58,6 +61,15 @@ class Filtered:
                              f"commands; controller {controller.name!r} commands {controller.command_kind!r}")
         self.controller = controller
         self.safety = safety
+        bind = getattr(safety, "bind", None)  # a filter that needs to know the controller (cbf: its mode)
+        if callable(bind):
+            bind(controller)
+        # optional stages (cbf): a reference filter before the controller, a force filter between a force-stage
+        # controller's nominal force and its command
+        self._filter_reference = getattr(safety, "filter_reference", None)
+        force = getattr(safety, "filter_force", None)
+        self._filter_force = force if callable(force) and callable(getattr(controller, "nominal_force_ned_n", None)) \
+            and callable(getattr(controller, "command_for_force", None)) else None
         self.name = f"{controller.name}+{safety.name}"
         self.command_kind = controller.command_kind
         for attr in ("rate_hz", "preview"):  # the controller's declarations hold for the pair
@@ -69,7 +81,14 @@ class Filtered:
         self.safety.reset(state, reference)
 
     def step(self, state: VehicleState, reference: Reference, dt_s: float, **kw: Any) -> Command:
-        cmd = self.controller.step(state, reference, dt_s, **kw)
+        if self._filter_reference is not None:
+            reference = self._filter_reference(state, reference, dt_s)
+        if self._filter_force is not None:
+            c = self.controller
+            force = self._filter_force(state, reference, c.nominal_force_ned_n(state, reference, dt_s, **kw), dt_s)
+            cmd = c.command_for_force(state, reference, force, dt_s)
+        else:
+            cmd = self.controller.step(state, reference, dt_s, **kw)
         return self.safety.filter(state, reference, cmd, dt_s)
 
     def internals(self) -> Mapping[str, Any]:

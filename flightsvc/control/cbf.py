@@ -1,0 +1,319 @@
+"""``cbf``: the CBF-QP paper's safety filter (seed ``smc-backstepping-cbf-qp.txt``): keeps the vehicle out of
+the world's obstacles (``firmware_profiles.world``) by correcting the force a controller asks for.
+
+Barrier of one spherical obstacle (centre ``p_c``, radius ``r_0``), with the velocity for relative degree one::
+
+    h1(p, v) = |p - p_c|^2 - r_0^2 - delta_0^2 - v^T v
+
+and the condition ``h1' + gamma h1 >= 0``, with the disturbance bounded by Young's inequality
+(``-2 v^T d_p >= -c3 |v|^2 - |d_p|^2 / c3``)::
+
+    Psi(F) = 2 v^T (p - p_c) - 2 v^T (F/m - g e3) - c3 |v|^2 - d_bar^2 / c3 + gamma h1  >=  0
+
+``F* = argmin 1/2 |F - F_norm|^2`` subject to it; for one obstacle the closed form (the paper's)::
+
+    F_safe = m v / (2 |v|^2) Psi(F_norm)   if Psi(F_norm) < 0,   else 0;     F = F_norm + F_safe
+
+Several obstacles and input bounds: the same objective with one row ``(2 v / m)^T F <= b_i`` per obstacle
+and the box ``F_lo <= F <= F_hi`` (horizontal ``|F_n|, |F_e| <= max_force_n sin(max_tilt_rad)``, vertical
+thrust in ``[0, max_force_n]``), solved by OSQP (set up once per obstacle count, then updated; polished, so
+its active-set solution equals the closed form when one obstacle row is the only active constraint, tested).
+``solver="auto"`` (default) takes the closed form when there is one obstacle and its result is inside the
+box, the QP otherwise; ``"closed_form"`` / ``"qp"`` force one.
+
+Frames: the paper writes ``F/m - g e3`` in its z-up world; here everything is NED (``F/m + g e_down``), the
+same inequality (it only involves inner products of world vectors, so no frame conversion is needed).
+
+Choices where the paper is silent (said here):
+
+* ``d_bar`` (not in Table 1): 0.35 m/s^2, the norm bound of the paper's ``d_p`` (components <= 0.2).
+* At ``|v| -> 0`` the condition does not depend on F (``h1`` has relative degree one only through v): below
+  ``1e-6 m/s`` the row is dropped (nothing the force can do; ``h1 >= 0`` there anyway unless the vehicle is
+  within ``d_bar^2 / (c3 gamma)`` of the surface).  An infeasible QP (the box and a row disagree) keeps the
+  force of the tightest row alone, clipped to the box, and says so in the internals (``status``).
+* Boxes and cylinders enter as their bounding spheres (the paper's barrier is a sphere's); ``margin_m``
+  inflates every radius.
+
+Which controllers (``Filtered`` calls :meth:`CbfFilter.bind`):
+
+* **force mode** -- a controller with a force stage (``nominal_force_ned_n`` + ``command_for_force``:
+  ``smc_backstepping``): its F_norm is corrected on the vehicle's estimated state, as in the paper.
+* **acceleration-setpoint mode** -- any other controller of a thrust + torques, attitude or position command
+  (``lqi``, ``lqr``, ``mpc``, the PX4 baseline, ...): the filter runs the CBF on a *virtual* point mass that
+  follows the trajectory (``a_n = a_ref + kp (p_ref - p_s) + kd (v_ref - v_s)``, integrated exactly), and the
+  controller tracks that safe reference (its position, velocity and acceleration feed-forward; the PX4
+  baseline sends them as the position target).  The barrier then holds for the virtual point exactly; the
+  vehicle keeps its own tracking error from it, which ``margin_m`` (default 0.15 m in this mode) covers.
+  A body-rates controller is refused (the kinds check).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+import time
+from collections.abc import Mapping
+from typing import Any
+
+import numpy as np
+
+from firmware_profiles.frames import GRAVITY_M_S2
+from firmware_profiles.specs import Param, PluginInfo
+
+from .base import AttitudeThrust, Command, PositionTarget, Reference, ThrustTorques, VehicleState
+from .cascade import plain
+from .model import nominal_vehicle
+
+TABLE1_CBF = {"gamma": 5.0, "c3": 5.0, "delta_0": 0.0}
+"""The paper's Table 1 (filter part)."""
+D_BAR_M_S2 = 0.35
+"""|d_p| <= sqrt(3) * 0.2 = 0.346 m/s^2 for the paper's d_p."""
+E_DOWN = np.array([0.0, 0.0, 1.0])
+V_MIN_M_S = 1e-6
+
+
+def spheres_of(world: Any, margin_m: float = 0.0) -> tuple[np.ndarray, np.ndarray]:
+    """(centres (n, 3) NED m, radii (n,) m) of the world's obstacles (bounding spheres), + margin_m."""
+    obs = tuple(getattr(world, "obstacles", ()) or ())
+    if not obs:
+        return np.zeros((0, 3)), np.zeros(0)
+    c = np.array([o.center_ned_m for o in obs], dtype=float)
+    r = np.array([o.bounding_radius_m() for o in obs], dtype=float) + float(margin_m)
+    return c, r
+
+
+def barrier_rows(p: np.ndarray, v: np.ndarray, centres: np.ndarray, radii: np.ndarray, *, mass_kg: float,
+                 gamma: float, c3: float, delta_0: float, d_bar: float) -> tuple[np.ndarray, np.ndarray,
+                                                                                np.ndarray]:
+    """For each obstacle: ``h1``, and the row ``g^T F <= b`` of ``Psi(F) >= 0`` (``g = 2 v / m`` for all).
+    Returns (h1 (n,), g (3,), b (n,)), with ``Psi(F) = b - g^T F``."""
+    d = p - centres                                        # (n, 3)
+    vv = float(v @ v)
+    h1 = np.einsum("ij,ij->i", d, d) - radii * radii - delta_0 * delta_0 - vv
+    b = 2.0 * (d @ v) - 2.0 * GRAVITY_M_S2 * float(v[2]) - c3 * vv - d_bar * d_bar / c3 + gamma * h1
+    return h1, (2.0 / mass_kg) * v, b
+
+
+def closed_form_force(p: Any, v: Any, centre: Any, radius: float, force_norm_ned_n: Any, *, mass_kg: float,
+                      gamma: float, c3: float, delta_0: float, d_bar: float) -> tuple[np.ndarray, float]:
+    """The paper's F = F_norm + F_safe for one sphere: ``F_safe = m v Psi / (2 |v|^2)`` when ``Psi < 0``.
+    Returns (F (3,), Psi(F_norm))."""
+    p, v, pc, Fn = (np.asarray(x, dtype=float) for x in (p, v, centre, force_norm_ned_n))
+    m, g = mass_kg, GRAVITY_M_S2
+    h1 = float((p - pc) @ (p - pc)) - radius * radius - delta_0 * delta_0 - float(v @ v)
+    a = Fn / m + g * E_DOWN                                # the paper's F/m - g e3, in NED
+    Psi = 2.0 * float(v @ (p - pc)) - 2.0 * float(v @ a) - c3 * float(v @ v) - d_bar * d_bar / c3 + gamma * h1
+    vv = float(v @ v)
+    if Psi >= 0.0 or vv < V_MIN_M_S * V_MIN_M_S:
+        return Fn.copy(), Psi
+    return Fn + (m * Psi / (2.0 * vv)) * v, Psi
+
+
+class ForceQp:
+    """``min 1/2 |F - F_n|^2`` s.t. ``g^T F <= b_i`` (n rows) and ``lo <= F <= hi``, with OSQP (one
+    problem per row count, updated in place)."""
+
+    def __init__(self, n_rows: int, lo: np.ndarray, hi: np.ndarray) -> None:
+        import osqp
+        import scipy.sparse as sp
+
+        self.n = int(n_rows)
+        self.lo, self.hi = np.asarray(lo, float), np.asarray(hi, float)
+        # A = [[G (n x 3, dense)], [I3]], column-major with every entry of G structural
+        rows, cols, vals = [], [], []
+        for j in range(3):
+            for i in range(self.n):
+                rows.append(i)
+                cols.append(j)
+                vals.append(1.0)
+            rows.append(self.n + j)
+            cols.append(j)
+            vals.append(1.0)
+        A = sp.csc_matrix((vals, (rows, cols)), shape=(self.n + 3, 3))
+        A.sort_indices()
+        self._A_data = np.array(A.data, dtype=float)
+        # positions of G's entries in A.data: column j holds rows 0..n-1 then the identity row
+        self._g_pos = np.array([[j * (self.n + 1) + i for j in range(3)] for i in range(self.n)], dtype=int)
+        self._l = np.concatenate([np.full(self.n, -np.inf), self.lo])
+        self._u = np.concatenate([np.zeros(self.n), self.hi])
+        self.prob = osqp.OSQP()
+        self.prob.setup(sp.csc_matrix(np.eye(3)), np.zeros(3), A, self._l, self._u, verbose=False,
+                        eps_abs=1e-9, eps_rel=1e-9, polishing=True, max_iter=4000, warm_starting=True)
+        self.last_status = ""
+        self.last_iterations = 0
+
+    def solve(self, g: np.ndarray, b: np.ndarray, force_norm: np.ndarray) -> np.ndarray | None:
+        data = self._A_data
+        for i in range(self.n):
+            data[self._g_pos[i]] = g
+        self._u[: self.n] = b
+        self.prob.update(q=-force_norm, u=self._u, Ax=data)
+        res = self.prob.solve()
+        self.last_status = str(res.info.status)
+        self.last_iterations = int(res.info.iter)
+        if res.x is None or not np.all(np.isfinite(res.x)) or "solved" not in self.last_status.lower() \
+                or "inaccurate" in self.last_status.lower():
+            return None
+        return np.asarray(res.x, dtype=float)
+
+
+class CbfFilter:
+    """The CBF-QP paper's obstacle filter (see the module doc): force mode or acceleration-setpoint mode."""
+
+    name = "cbf"
+    command_kinds = frozenset({ThrustTorques.kind, AttitudeThrust.kind, PositionTarget.kind})
+
+    def __init__(self, profile: Any = None, *, gamma: float = TABLE1_CBF["gamma"], c3: float = TABLE1_CBF["c3"],
+                 delta_0: float = TABLE1_CBF["delta_0"], d_bar: float = D_BAR_M_S2, solver: str = "auto",
+                 margin_m: float | None = None, max_force_n: float | None = None, max_tilt_rad: float = 1.0,
+                 kp_s2: float = 4.0, kd_s: float = 4.0, world: Any = None) -> None:
+        if solver not in ("auto", "closed_form", "qp"):
+            raise ValueError(f"cbf: solver={solver!r} must be auto, closed_form or qp")
+        for key, val in (("gamma", gamma), ("c3", c3), ("kp_s2", kp_s2), ("kd_s", kd_s)):
+            if not (math.isfinite(float(val)) and float(val) > 0.0):
+                raise ValueError(f"cbf: {key}={val} must be a positive number")
+        veh = nominal_vehicle(profile)
+        self.mass_kg = veh.mass_kg
+        self.gamma, self.c3, self.delta_0, self.d_bar = float(gamma), float(c3), float(delta_0), float(d_bar)
+        self.solver = solver
+        self.margin_arg = margin_m
+        self.max_force_n = float(veh.max_total_thrust_n if max_force_n is None else max_force_n)
+        self.max_tilt_rad = float(max_tilt_rad)
+        h = self.max_force_n * math.sin(self.max_tilt_rad)
+        self.lo = np.array([-h, -h, -self.max_force_n])
+        self.hi = np.array([h, h, 0.0])
+        self.kp_s2, self.kd_s = float(kp_s2), float(kd_s)
+        self.world = world
+        self.mode = "force"
+        self.margin_m = 0.0 if margin_m is None else float(margin_m)
+        self._set_world()
+        self._qp: ForceQp | None = None
+        self._p_s = np.zeros(3)
+        self._v_s = np.zeros(3)
+        self._virtual_started = False
+        self.acted_steps = 0
+        self._last: dict[str, Any] = {"acted": False}
+
+    def _set_world(self) -> None:
+        self.centres, self.radii = spheres_of(self.world, self.margin_m)
+
+    # ------------------------------------------------------------------ composition
+    def bind(self, controller: Any) -> None:
+        """Choose the mode for ``controller`` (``Filtered`` calls this once)."""
+        has_force = callable(getattr(controller, "nominal_force_ned_n", None)) and \
+            callable(getattr(controller, "command_for_force", None))
+        self.mode = "force" if has_force else "acceleration"
+        self.margin_m = (0.0 if has_force else 0.15) if self.margin_arg is None else float(self.margin_arg)
+        self._set_world()
+
+    def reset(self, state: VehicleState, reference: Reference) -> None:
+        self.acted_steps = 0
+        self._last = {"acted": False}
+        self._virtual_started = False
+        if reference is not None:
+            self._p_s = np.array(reference.pos_ned_m, dtype=float)
+            self._v_s = np.array(reference.vel_ned_m_s, dtype=float)
+            self._virtual_started = True
+
+    # ------------------------------------------------------------------ the CBF itself
+    def safe_force(self, p: np.ndarray, v: np.ndarray, force_norm: np.ndarray) -> np.ndarray:
+        """F* for the state (p, v) and the nominal force (NED, N); records the internals."""
+        t0 = time.perf_counter()
+        n = len(self.radii)
+        info: dict[str, Any] = {"acted": False, "mode": self.mode}
+        if n == 0:
+            self._last = info
+            return force_norm
+        h1, g, b = barrier_rows(p, v, self.centres, self.radii, mass_kg=self.mass_kg, gamma=self.gamma,
+                                c3=self.c3, delta_0=self.delta_0, d_bar=self.d_bar)
+        psi = b - float(g @ force_norm)
+        k = int(np.argmin(psi))
+        info.update({"h1_min": float(h1.min()), "psi_min": float(psi[k]), "tightest": k})
+        out = force_norm
+        vv = float(v @ v)
+        if psi[k] < 0.0 and vv >= V_MIN_M_S * V_MIN_M_S:
+            cf = force_norm + (self.mass_kg * float(psi[k]) / (2.0 * vv)) * v  # the tightest row alone
+            use_cf = self.solver == "closed_form" or (
+                self.solver == "auto" and n == 1 and bool(np.all(cf >= self.lo)) and bool(np.all(cf <= self.hi)))
+            if use_cf:
+                out, info["solver"] = cf, "closed_form"
+            else:
+                if self._qp is None or self._qp.n != n:
+                    self._qp = ForceQp(n, self.lo, self.hi)
+                x = self._qp.solve(g, b, force_norm)
+                info["solver"], info["status"] = "qp", self._qp.last_status
+                info["qp_iterations"] = self._qp.last_iterations
+                out = x if x is not None else np.clip(cf, self.lo, self.hi)
+            info["acted"] = True
+            self.acted_steps += 1
+        info["solve_us"] = (time.perf_counter() - t0) * 1e6
+        info["acted_steps"] = self.acted_steps
+        self._last = info
+        return out
+
+    # ------------------------------------------------------------------ force mode
+    def filter_force(self, state: VehicleState, reference: Reference, force_ned_n: np.ndarray,
+                     dt_s: float) -> np.ndarray:
+        p = np.asarray(state.pos_ned_m, dtype=float)
+        v = np.asarray(state.vel_ned_m_s, dtype=float)
+        Fn = np.asarray(force_ned_n, dtype=float)
+        if not (np.all(np.isfinite(p)) and np.all(np.isfinite(v)) and np.all(np.isfinite(Fn))):
+            self._last = {"acted": False, "mode": self.mode}
+            return Fn  # a non-finite command falls back in the runner
+        out = self.safe_force(p, v, Fn)
+        if self._last.get("acted"):
+            self._last["force_norm_ned_n"] = Fn.tolist()
+            self._last["force_safe_ned_n"] = (out - Fn).tolist()
+        return out
+
+    # ------------------------------------------------------------------ acceleration-setpoint mode
+    def filter_reference(self, state: VehicleState, reference: Reference, dt_s: float) -> Reference:
+        if self.mode != "acceleration" or len(self.radii) == 0:
+            return reference
+        if not self._virtual_started:
+            self.reset(state, reference)
+        m, g = self.mass_kg, GRAVITY_M_S2
+        p_r = np.asarray(reference.pos_ned_m, dtype=float)
+        v_r = np.asarray(reference.vel_ned_m_s, dtype=float)
+        a_r = np.asarray(reference.acc_ned_m_s2, dtype=float)
+        p_s, v_s = self._p_s, self._v_s
+        a_n = a_r + self.kp_s2 * (p_r - p_s) + self.kd_s * (v_r - v_s)
+        F = self.safe_force(p_s, v_s, m * (a_n - g * E_DOWN))
+        a = F / m + g * E_DOWN
+        out = dataclasses.replace(reference, pos_ned_m=p_s.copy(), vel_ned_m_s=v_s.copy(), acc_ned_m_s2=a,
+                                  jerk_ned_m_s3=np.zeros(3))
+        if self._last.get("acted"):
+            self._last["virtual_offset_m"] = float(np.linalg.norm(p_s - p_r))
+        dt = max(float(dt_s), 0.0)
+        self._p_s = p_s + v_s * dt + 0.5 * a * dt * dt
+        self._v_s = v_s + a * dt
+        return out
+
+    def filter(self, state: VehicleState, reference: Reference, command: Command, dt_s: float) -> Command:
+        return command
+
+    def internals(self) -> Mapping[str, Any]:
+        return plain(self._last)
+
+    def config(self) -> Mapping[str, Any]:
+        return {"safety_filter": self.name, "mode": self.mode, "gamma": self.gamma, "c3": self.c3,
+                "delta_0": self.delta_0, "d_bar": self.d_bar, "solver": self.solver, "margin_m": self.margin_m,
+                "max_force_n": self.max_force_n, "max_tilt_rad": self.max_tilt_rad, "kp_s2": self.kp_s2,
+                "kd_s": self.kd_s, "obstacles": len(self.radii)}
+
+
+PLUGINS = (PluginInfo("safety filter", CbfFilter.name, CbfFilter, (
+    Param("gamma", float, TABLE1_CBF["gamma"], "1/s", "class-K gain, alpha(h) = gamma h (Table 1)", low=0.0),
+    Param("c3", float, TABLE1_CBF["c3"], "1/s", "Young's-inequality constant (Table 1)", low=0.0),
+    Param("delta_0", float, TABLE1_CBF["delta_0"], "m", "barrier offset delta_0 (Table 1)"),
+    Param("d_bar", float, D_BAR_M_S2, "m/s^2", "disturbance bound (not in Table 1)", low=0.0, low_inclusive=True),
+    Param("solver", str, "auto", "", "closed form (one obstacle), OSQP QP, or auto", choices=("auto", "closed_form", "qp")),
+    Param("margin_m", float, None, "m", "added to every radius (none: 0, or 0.15 in acceleration mode)",
+          optional=True, low=0.0, low_inclusive=True),
+    Param("max_force_n", float, None, "N", "QP input bound on the thrust (none: the vehicle's maximum)",
+          optional=True, low=0.0),
+    Param("max_tilt_rad", float, 1.0, "rad", "QP input bound on the horizontal force, max_force_n sin(.)", low=0.0),
+    Param("kp_s2", float, 4.0, "1/s^2", "acceleration mode: the virtual point's position gain", low=0.0),
+    Param("kd_s", float, 4.0, "1/s", "acceleration mode: the virtual point's velocity gain", low=0.0),
+), "CBF-QP paper's obstacle filter (h1 with velocity; closed form or OSQP): corrects the force, or the "
+   "acceleration setpoint of other controllers", extra={"command_kinds": CbfFilter.command_kinds}),)
