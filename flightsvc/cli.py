@@ -99,6 +99,19 @@ def _validate_fly(args: argparse.Namespace) -> Any:
             raise ConfigError(str(e)) from None
     if args.connect:
         parse_url(args.connect)
+        if args.initial_state or args.uncertainty:
+            raise ConfigError("--initial-state and --uncertainty are simulator options: not with --connect")
+    if args.initial_state:
+        from flightsvc.api import initial_state_or_error
+
+        initial_state_or_error(args.initial_state)
+    if args.uncertainty:
+        from simplant.physics.disturbances import DisturbanceError, Uncertainty
+
+        try:
+            Uncertainty.parse(args.uncertainty)
+        except DisturbanceError as e:
+            raise ConfigError(f"--uncertainty: {e}") from None
     if args.link == "memory":
         if args.connect:
             raise ConfigError("--link memory flies simplant in this process: not with --connect")
@@ -137,6 +150,9 @@ def _summary(metrics: dict[str, Any], result: Any) -> str:
         f"step_us: p50 {f('step_p50_us', fmt='{:.1f}')}  p99 {f('step_p99_us', fmt='{:.1f}')}   "
         f"jitter_p99_us: {f('jitter_p99_us', fmt='{:.1f}')}   curvature_peaks: {f('curvature_peaks', fmt='{:.0f}')}"
         f"   (position: {metrics.get('position_source', '-')})",
+        f"effort: thrust rate {f('thrust_rate_rms_n_s', fmt='{:.2f}')} N/s  torque rate "
+        f"{f('torque_rate_rms_nm_s', fmt='{:.3f}')} N m/s  motor HF {f('motor_hf_share', 100.0, '{:.2f}')} %"
+        f"   (from: {metrics.get('effort_source') or '-'})",
     ]
     if "min_clearance_m" in metrics:
         lines.append(f"obstacles: min_clearance_m {f('min_clearance_m')}   collisions {metrics.get('collisions')}")
@@ -160,7 +176,8 @@ def cmd_fly(args: argparse.Namespace) -> int:
             altitude_m=args.altitude, rate_hz=args.rate, estimator=args.estimator,
             connect_timeout_s=args.timeout or (15.0 if args.connect else 60.0), disturbance=args.disturbance,
             calibration=args.calibration, heartbeat_timeout_s=args.heartbeat_timeout, safety=args.safety,
-            link=args.link, world=_fly_world(args)))
+            link=args.link, initial_state=args.initial_state, uncertainty=args.uncertainty,
+            world=_fly_world(args)))
         from flightsvc.analysis import analyze
 
         try:
@@ -236,6 +253,11 @@ def build_parser() -> argparse.ArgumentParser:
     f.add_argument("--calibration", default=None,
                    help="thrust calibration JSON from `flightsvc identify` (default: the profile's curve)")
     f.add_argument("--seed", type=int, default=0, help="simplant seed (companion only)")
+    f.add_argument("--initial-state", default=None, metavar="SPEC",
+                   help="start in flight (no takeoff), held at this state until OFFBOARD, e.g. "
+                        "pos_ned_m=0/5/-2,euler_rad=0/0/0 (companion only)")
+    f.add_argument("--uncertainty", default=None, metavar="SPEC",
+                   help="true plant = nominal x factors, e.g. mass=1.1,inertia=0.9 (companion only)")
     f.add_argument("--clock", choices=["lockstep", "realtime"], default=None,
                    help="lockstep (default with the companion) or realtime (default with --connect)")
     f.add_argument("--link", choices=["udp", "memory"], default="udp",
