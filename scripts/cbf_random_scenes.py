@@ -8,14 +8,14 @@ radius 0.2-0.5 m; none within 0.5 m of the take-off column or the start), the pa
 same MAVLink bytes as over UDP) with the filter on every controller asked for; the true clearance and the
 collisions come from the log (``flightsvc analyze``: ``min_clearance_m`` from /truth, ``collisions``).
 
-    python scripts/cbf_random_scenes.py [--scenes 200] [--controllers smc_backstepping,lqi] [--out DIR]
-    python scripts/cbf_random_scenes.py --scenes 1 --controllers lqi --duration 4     # the script test
+    python scripts/cbf_random_scenes.py [--scenes 200] [--controllers smc_backstepping,lqi] [--loop pure|memory]
+    python scripts/cbf_random_scenes.py --scenes 1 --controllers lqi --duration 4 --loop memory  # the script test
 
 Prints ``name: value`` lines (collisions, clearance and tracking statistics per controller) and writes the
 per-flight rows as JSON into ``--out``.  The figures of the full 200 are in docs/replication_cbf_paper.md.
 """
 
-# test-args: --scenes 1 --controllers lqi --duration 4
+# test-args: --scenes 1 --controllers lqi --duration 4 --loop memory
 from __future__ import annotations
 
 import argparse
@@ -80,9 +80,16 @@ def make_scene(seed: int, duration_s: float | None = None) -> dict[str, Any]:
     raise RuntimeError(f"scene {seed}: no obstacle could be placed")  # pragma: no cover
 
 
+SETTLE_S = 3.0
+"""After the trajectory the filtered controller keeps flying (a hover where the vehicle is) for this long:
+the filter only acts while a controller flies, and the service's hold at the end is PX4's, unfiltered (a
+vehicle still moving past an obstacle then drifted into it: two of the first nine memory-link scenes)."""
+
+
 async def fly_scene(scene: dict[str, Any], controller: str, log: Path, safety: str | None = "cbf",
                     seed: int = 0) -> dict[str, Any]:
-    """Fly one scene (take off to 2 m, the trajectory with ``controller`` + ``safety``); its metrics."""
+    """Fly one scene over the memory link (take off to 2 m, the trajectory with ``controller`` + ``safety``,
+    then SETTLE_S of filtered hover); its metrics from the log."""
     from flightsvc.analysis import analyze
     from flightsvc.api import FlightService
 
@@ -92,12 +99,74 @@ async def fly_scene(scene: dict[str, Any], controller: str, log: Path, safety: s
         await svc.takeoff(ALTITUDE_M)
         result = await svc.follow(scene["trajectory"], controller=controller, safety=safety,
                                   duration_s=scene["duration_s"])
+        if result.completed:
+            await svc.follow(f"hover:time_s={SETTLE_S}", controller=controller, safety=safety)
     m = analyze(log)
     return {"seed": scene["seed"], "controller": controller, "safety": safety, "trajectory": scene["trajectory"],
             "obstacles": len(scene["obstacles"]), "reason": result.reason, "fallbacks": result.fallbacks,
             "collisions": m.get("collisions"), "min_clearance_m": m.get("min_clearance_m"),
             "rmse_3d_m": m.get("rmse_3d_m"), "max_err_m": m.get("max_err_m"),
             "wall_s": time.perf_counter() - t0}
+
+
+def fly_scene_pure(scene: dict[str, Any], controller: str, safety: str | None = "cbf",
+                   seed: int = 0) -> dict[str, Any]:
+    """The same scene in a pure lockstep loop, without MAVLink: simplant's VehicleCore (physics, sensors
+    with the profile's noise, disturbance), started held at the hover point (``initial_state``) and released
+    by OFFBOARD, and the controller + filter stepped with it at 100 Hz on the core's estimate (every frame;
+    over MAVLink the pose comes at 30 Hz), thrust + torques -> motors through the service's ThrustMapping.
+    A collision (true position inside an obstacle) ends the flight, as simplant's crash rule does."""
+    from firmware_profiles import load_profile
+    from firmware_profiles.scenario import InitialState
+    from firmware_profiles.world import make_world
+    from flightsvc.actuation import ThrustMapping
+    from flightsvc.api import make_controller_or_error
+    from flightsvc.control.base import VehicleState
+    from flightsvc.trajectories import make_trajectory
+    from simplant.core import VehicleCore
+    from simplant.physics.disturbances import make_disturbance
+
+    t_wall = time.perf_counter()
+    prof = load_profile(PROFILE)
+    world = make_world(scene["obstacles"])
+    dist = make_disturbance(DISTURBANCE, mass_kg=prof.vehicle.mass_kg, inertia_kg_m2=prof.vehicle.inertia)
+    core = VehicleCore(prof, seed=seed, disturbance=dist,
+                       initial_state=InitialState(pos_ned_m=tuple(START_NED_M)))  # type: ignore[arg-type]
+    ctrl = make_controller_or_error(controller, prof, safety=safety, world=world)
+    mapping = ThrustMapping(prof)
+    traj = make_trajectory(scene["trajectory"], START_NED_M, 0.0, scene["duration_s"])
+    dt_us = 10_000
+    u_hover, _ = mapping.motors_controls(prof.vehicle.mass_kg * 9.80665, np.zeros(3))
+    core.set_actuator_target(u_hover)
+    core.set_mode(6, 0)  # OFFBOARD: released from the hold
+    t_start = core.t_us
+    n = int(round((traj.duration_s + SETTLE_S) * 1e6 / dt_us))
+    min_c, collisions, errs = math.inf, 0, []
+    reason = "completed"
+    for k in range(n):
+        p, v, q, w = core.estimate()
+        st = VehicleState(core.t_us, p, v, q, w)
+        t = min(k * dt_us * 1e-6, traj.duration_s)
+        ref = traj.sample(t, t_start)
+        if k == 0:
+            ctrl.reset(st, ref)
+        cmd = ctrl.step(st, ref, dt_us * 1e-6)
+        u, _ = mapping.motors_controls(cmd.thrust_n, cmd.torque_frd_nm)
+        core.set_actuator_target(u)
+        core.advance(dt_us)
+        pos = np.asarray(core.truth_flat()[0:3])
+        c = world.min_clearance_m(pos)
+        min_c = min(min_c, c)
+        if k * dt_us * 1e-6 <= traj.duration_s:
+            errs.append(float(np.linalg.norm(pos - traj.sample(min((k + 1) * dt_us * 1e-6, traj.duration_s)).pos_ned_m)))
+        if c < 0.0:
+            collisions, reason = 1, "collision"
+            break
+    e = np.asarray(errs)
+    return {"seed": scene["seed"], "controller": controller, "safety": safety, "trajectory": scene["trajectory"],
+            "obstacles": len(scene["obstacles"]), "reason": reason, "fallbacks": 0, "collisions": collisions,
+            "min_clearance_m": float(min_c), "rmse_3d_m": float(np.sqrt(np.mean(e * e))),
+            "max_err_m": float(e.max()), "wall_s": time.perf_counter() - t_wall}
 
 
 def summarize(rows: list[dict[str, Any]]) -> dict[str, Any]:
@@ -116,6 +185,9 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--first-seed", type=int, default=0)
     ap.add_argument("--controllers", default="smc_backstepping,lqi")
     ap.add_argument("--duration", type=float, default=None, help="cap every trajectory at this many seconds")
+    ap.add_argument("--loop", choices=("pure", "memory"), default="pure",
+                    help="pure: VehicleCore + controller in one lockstep loop, no MAVLink (the 200); memory: the "
+                         "service over the in-memory MAVLink link (slower, the tests' sample)")
     ap.add_argument("--out", default=None, help="directory for cbf_random_scenes.json (default: none written)")
     ap.add_argument("--jsonl", default=None, help="append each flight's row to this file as it lands")
     args = ap.parse_args(argv)
@@ -125,7 +197,10 @@ def main(argv: list[str] | None = None) -> int:
         for k in range(args.first_seed, args.first_seed + args.scenes):
             scene = make_scene(k, args.duration)
             for ctrl in controllers:
-                row = asyncio.run(fly_scene(scene, ctrl, Path(tmp) / f"s{k}_{ctrl}.mcap", seed=k))
+                if args.loop == "pure":
+                    row = fly_scene_pure(scene, ctrl, seed=k)
+                else:
+                    row = asyncio.run(fly_scene(scene, ctrl, Path(tmp) / f"s{k}_{ctrl}.mcap", seed=k))
                 rows.append(row)
                 if args.jsonl:
                     with open(args.jsonl, "a") as f:

@@ -97,6 +97,19 @@ def barrier_rows(p: np.ndarray, v: np.ndarray, centres: np.ndarray, radii: np.nd
     return h1, (2.0 / mass_kg) * v, b
 
 
+def ecbf_rows(p: np.ndarray, v: np.ndarray, centres: np.ndarray, radii: np.ndarray, *, mass_kg: float,
+              kp_s2: float, kd_s: float, d_bar: float) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """The exponential CBF of ``h0 = |p - p_c|^2 - r^2`` (relative degree two; Nguyen & Sreenath, ACC 2016):
+    ``h0'' + kd h0' + kp h0 >= 0`` with ``h0'' = 2|v|^2 + 2 (p - p_c)^T (F/m + g e_down + d)`` and
+    ``2 (p - p_c)^T d >= -2 |p - p_c| d_bar``, as rows ``G_i^T F <= b_i``.  Returns (h0, G (n, 3), b)."""
+    d = p - centres
+    h0 = np.einsum("ij,ij->i", d, d) - radii * radii
+    G = (-2.0 / mass_kg) * d
+    b = (2.0 * float(v @ v) + 2.0 * GRAVITY_M_S2 * d[:, 2] + 2.0 * kd_s * (d @ v) + kp_s2 * h0
+         - 2.0 * d_bar * np.linalg.norm(d, axis=1))
+    return h0, G, b
+
+
 def closed_form_force(p: Any, v: Any, centre: Any, radius: float, force_norm_ned_n: Any, *, mass_kg: float,
                       gamma: float, c3: float, delta_0: float, d_bar: float) -> tuple[np.ndarray, float]:
     """The paper's F = F_norm + F_safe for one sphere: ``F_safe = m v Psi / (2 |v|^2)`` when ``Psi < 0``.
@@ -113,7 +126,7 @@ def closed_form_force(p: Any, v: Any, centre: Any, radius: float, force_norm_ned
 
 
 class ForceQp:
-    """``min 1/2 |F - F_n|^2`` s.t. ``g^T F <= b_i`` (n rows) and ``lo <= F <= hi``, with OSQP (one
+    """``min 1/2 |F - F_n|^2`` s.t. ``G_i^T F <= b_i`` (n rows) and ``lo <= F <= hi``, with OSQP (one
     problem per row count, updated in place)."""
 
     def __init__(self, n_rows: int, lo: np.ndarray, hi: np.ndarray) -> None:
@@ -145,10 +158,12 @@ class ForceQp:
         self.last_status = ""
         self.last_iterations = 0
 
-    def solve(self, g: np.ndarray, b: np.ndarray, force_norm: np.ndarray) -> np.ndarray | None:
+    def solve(self, G: np.ndarray, b: np.ndarray, force_norm: np.ndarray) -> np.ndarray | None:
+        """``G``: (n, 3) rows (or one (3,) row for all), ``b``: (n,)."""
         data = self._A_data
+        G = np.broadcast_to(np.asarray(G, dtype=float), (self.n, 3))
         for i in range(self.n):
-            data[self._g_pos[i]] = g
+            data[self._g_pos[i]] = G[i]
         self._u[: self.n] = b
         self.prob.update(q=-force_norm, u=self._u, Ax=data)
         res = self.prob.solve()
@@ -169,7 +184,8 @@ class CbfFilter:
     def __init__(self, profile: Any = None, *, gamma: float = TABLE1_CBF["gamma"], c3: float = TABLE1_CBF["c3"],
                  delta_0: float = TABLE1_CBF["delta_0"], d_bar: float = D_BAR_M_S2, solver: str = "auto",
                  margin_m: float | None = None, max_force_n: float | None = None, max_tilt_rad: float = 1.0,
-                 kp_s2: float = 4.0, kd_s: float = 4.0, world: Any = None) -> None:
+                 kp_s2: float = 4.0, kd_s: float = 4.0, ecbf: bool = True, ecbf_kp_s2: float = 4.0,
+                 ecbf_kd_s: float = 4.0, world: Any = None) -> None:
         if solver not in ("auto", "closed_form", "qp"):
             raise ValueError(f"cbf: solver={solver!r} must be auto, closed_form or qp")
         for key, val in (("gamma", gamma), ("c3", c3), ("kp_s2", kp_s2), ("kd_s", kd_s)):
@@ -180,7 +196,9 @@ class CbfFilter:
         self.gamma, self.c3, self.delta_0, self.d_bar = float(gamma), float(c3), float(delta_0), float(d_bar)
         self.solver = solver
         self.margin_arg = margin_m
-        self.max_force_n = float(veh.max_total_thrust_n if max_force_n is None else max_force_n)
+        self.max_force_n = float(0.8 * veh.max_total_thrust_n if max_force_n is None else max_force_n)
+        self.ecbf = bool(ecbf)
+        self.ecbf_kp_s2, self.ecbf_kd_s = float(ecbf_kp_s2), float(ecbf_kd_s)
         self.max_tilt_rad = float(max_tilt_rad)
         h = self.max_force_n * math.sin(self.max_tilt_rad)
         self.lo = np.array([-h, -h, -self.max_force_n])
@@ -232,18 +250,27 @@ class CbfFilter:
         psi = b - float(g @ force_norm)
         k = int(np.argmin(psi))
         info.update({"h1_min": float(h1.min()), "psi_min": float(psi[k]), "tightest": k})
-        out = force_norm
         vv = float(v @ v)
-        if psi[k] < 0.0 and vv >= V_MIN_M_S * V_MIN_M_S:
-            cf = force_norm + (self.mass_kg * float(psi[k]) / (2.0 * vv)) * v  # the tightest row alone
+        moving = vv >= V_MIN_M_S * V_MIN_M_S
+        G, B = (np.broadcast_to(g, (n, 3)), b) if moving else (np.zeros((0, 3)), np.zeros(0))
+        if self.ecbf:
+            h0, G2, b2 = ecbf_rows(p, v, self.centres, self.radii, mass_kg=self.mass_kg, kp_s2=self.ecbf_kp_s2,
+                                   kd_s=self.ecbf_kd_s, d_bar=self.d_bar)
+            G, B = np.vstack([G, G2]), np.concatenate([B, b2])
+            info["h0_min"] = float(h0.min())
+        out = force_norm
+        if len(B) and float(np.min(B - G @ force_norm)) < 0.0:
+            cf = force_norm + (self.mass_kg * float(psi[k]) / (2.0 * vv)) * v if moving and psi[k] < 0.0 \
+                else force_norm  # the paper's correction for the tightest h1 row alone
             use_cf = self.solver == "closed_form" or (
-                self.solver == "auto" and n == 1 and bool(np.all(cf >= self.lo)) and bool(np.all(cf <= self.hi)))
+                self.solver == "auto" and n == 1 and not self.ecbf and bool(np.all(cf >= self.lo))
+                and bool(np.all(cf <= self.hi)))
             if use_cf:
                 out, info["solver"] = cf, "closed_form"
             else:
-                if self._qp is None or self._qp.n != n:
-                    self._qp = ForceQp(n, self.lo, self.hi)
-                x = self._qp.solve(g, b, force_norm)
+                if self._qp is None or self._qp.n != len(B):
+                    self._qp = ForceQp(len(B), self.lo, self.hi)
+                x = self._qp.solve(G, B, force_norm)
                 info["solver"], info["status"] = "qp", self._qp.last_status
                 info["qp_iterations"] = self._qp.last_iterations
                 out = x if x is not None else np.clip(cf, self.lo, self.hi)
@@ -302,7 +329,8 @@ class CbfFilter:
         return {"safety_filter": self.name, "mode": self.mode, "gamma": self.gamma, "c3": self.c3,
                 "delta_0": self.delta_0, "d_bar": self.d_bar, "solver": self.solver, "margin_m": self.margin_m,
                 "max_force_n": self.max_force_n, "max_tilt_rad": self.max_tilt_rad, "kp_s2": self.kp_s2,
-                "kd_s": self.kd_s, "obstacles": len(self.radii)}
+                "kd_s": self.kd_s, "ecbf": self.ecbf, "ecbf_kp_s2": self.ecbf_kp_s2, "ecbf_kd_s": self.ecbf_kd_s,
+                "obstacles": len(self.radii)}
 
 
 PLUGINS = (PluginInfo("safety filter", CbfFilter.name, CbfFilter, (
@@ -313,10 +341,13 @@ PLUGINS = (PluginInfo("safety filter", CbfFilter.name, CbfFilter, (
     Param("solver", str, "auto", "", "closed form (one obstacle), OSQP QP, or auto", choices=("auto", "closed_form", "qp")),
     Param("margin_m", float, None, "m", "added to every radius (none: 0.1 m in force, 0.15 m in acceleration mode)",
           optional=True, low=0.0, low_inclusive=True),
-    Param("max_force_n", float, None, "N", "QP input bound on the thrust (none: the vehicle's maximum)",
+    Param("max_force_n", float, None, "N", "QP input bound on the thrust (none: 0.8 x the vehicle's maximum)",
           optional=True, low=0.0),
     Param("max_tilt_rad", float, 1.0, "rad", "QP input bound on the horizontal force, max_force_n sin(.)", low=0.0),
     Param("kp_s2", float, 4.0, "1/s^2", "acceleration mode: the virtual point's position gain", low=0.0),
     Param("kd_s", float, 4.0, "1/s", "acceleration mode: the virtual point's velocity gain", low=0.0),
+    Param("ecbf", bool, True, "", "add the exponential CBF of |p - p_c|^2 - r^2 to the QP (not in the paper)"),
+    Param("ecbf_kp_s2", float, 4.0, "1/s^2", "ECBF gain k_p", low=0.0),
+    Param("ecbf_kd_s", float, 4.0, "1/s", "ECBF gain k_d", low=0.0),
 ), "CBF-QP paper's obstacle filter (h1 with velocity; closed form or OSQP): corrects the force, or the "
    "acceleration setpoint of other controllers", extra={"command_kinds": CbfFilter.command_kinds}),)
