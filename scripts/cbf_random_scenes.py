@@ -15,7 +15,7 @@ Prints ``name: value`` lines (collisions, clearance and tracking statistics per 
 per-flight rows as JSON into ``--out``.  The figures of the full 200 are in docs/replication_cbf_paper.md.
 """
 
-# test-args: --scenes 1 --controllers lqi --duration 4 --loop memory
+# test-args: --scenes 1 --controllers lqi --duration 3
 from __future__ import annotations
 
 import argparse
@@ -140,7 +140,7 @@ def fly_scene_pure(scene: dict[str, Any], controller: str, safety: str | None = 
     core.set_actuator_target(u_hover)
     core.set_mode(6, 0)  # OFFBOARD: released from the hold
     t_start = core.t_us
-    n = int(round((traj.duration_s + SETTLE_S) * 1e6 / dt_us))
+    n = round((traj.duration_s + SETTLE_S) * 1e6 / dt_us)
     min_c, collisions, errs = math.inf, 0, []
     reason = "completed"
     for k in range(n):

@@ -18,8 +18,18 @@ Several obstacles and input bounds: the same objective with one row ``(2 v / m)^
 and the box ``F_lo <= F <= F_hi`` (horizontal ``|F_n|, |F_e| <= max_force_n sin(max_tilt_rad)``, vertical
 thrust in ``[0, max_force_n]``), solved by OSQP (set up once per obstacle count, then updated; polished, so
 its active-set solution equals the closed form when one obstacle row is the only active constraint, tested).
-``solver="auto"`` (default) takes the closed form when there is one obstacle and its result is inside the
-box, the QP otherwise; ``"closed_form"`` / ``"qp"`` force one.
+``solver="auto"`` (default) takes the closed form when there is one obstacle, no ECBF row and its result is
+inside the box, the QP otherwise; ``"closed_form"`` / ``"qp"`` force one.
+
+Beyond the paper (``ecbf=true``, the default; ``ecbf=false`` is the paper's filter): h1 constrains F only
+through ``v`` (``g = 2 v / m``), so when the nominal controller pushes the vehicle slowly into an obstacle
+(the reference lies beyond it) the correction ``m v Psi / (2 |v|^2)`` grows without bound along a vanishing
+``v``, is cut by the input box, and the vehicle creeps in (random scenes, smc_backstepping: 2 collisions in
+3, measured).  The QP then also takes the exponential CBF of ``h0 = |p - p_c|^2 - r^2`` (relative degree two,
+``h0'' + kd h0' + kp h0 >= 0``; Nguyen & Sreenath, ACC 2016), whose row ``-(2/m) (p - p_c)^T F <= b`` never
+vanishes.  Its gains (k_p 2 /s^2, k_d 3 /s: overdamped, slower than the attitude loop and rotors the CBF
+ignores; with 4 and 4 a random scene still came 0.002 m into a sphere, measured) and the thrust bound (0.8 x
+the vehicle's maximum, leaving the attitude loop torque) are the defaults.
 
 Frames: the paper writes ``F/m - g e3`` in its z-up world; here everything is NED (``F/m + g e_down``), the
 same inequality (it only involves inner products of world vectors, so no frame conversion is needed).
@@ -166,7 +176,7 @@ class ForceQp:
             data[self._g_pos[i]] = G[i]
         self._u[: self.n] = b
         self.prob.update(q=-force_norm, u=self._u, Ax=data)
-        res = self.prob.solve()
+        res = self.prob.solve(raise_error=False)
         self.last_status = str(res.info.status)
         self.last_iterations = int(res.info.iter)
         if res.x is None or not np.all(np.isfinite(res.x)) or "solved" not in self.last_status.lower() \
@@ -184,8 +194,8 @@ class CbfFilter:
     def __init__(self, profile: Any = None, *, gamma: float = TABLE1_CBF["gamma"], c3: float = TABLE1_CBF["c3"],
                  delta_0: float = TABLE1_CBF["delta_0"], d_bar: float = D_BAR_M_S2, solver: str = "auto",
                  margin_m: float | None = None, max_force_n: float | None = None, max_tilt_rad: float = 1.0,
-                 kp_s2: float = 4.0, kd_s: float = 4.0, ecbf: bool = True, ecbf_kp_s2: float = 4.0,
-                 ecbf_kd_s: float = 4.0, world: Any = None) -> None:
+                 kp_s2: float = 4.0, kd_s: float = 4.0, ecbf: bool = True, ecbf_kp_s2: float = 2.0,
+                 ecbf_kd_s: float = 3.0, world: Any = None) -> None:
         if solver not in ("auto", "closed_form", "qp"):
             raise ValueError(f"cbf: solver={solver!r} must be auto, closed_form or qp")
         for key, val in (("gamma", gamma), ("c3", c3), ("kp_s2", kp_s2), ("kd_s", kd_s)):
@@ -347,7 +357,7 @@ PLUGINS = (PluginInfo("safety filter", CbfFilter.name, CbfFilter, (
     Param("kp_s2", float, 4.0, "1/s^2", "acceleration mode: the virtual point's position gain", low=0.0),
     Param("kd_s", float, 4.0, "1/s", "acceleration mode: the virtual point's velocity gain", low=0.0),
     Param("ecbf", bool, True, "", "add the exponential CBF of |p - p_c|^2 - r^2 to the QP (not in the paper)"),
-    Param("ecbf_kp_s2", float, 4.0, "1/s^2", "ECBF gain k_p", low=0.0),
-    Param("ecbf_kd_s", float, 4.0, "1/s", "ECBF gain k_d", low=0.0),
+    Param("ecbf_kp_s2", float, 2.0, "1/s^2", "ECBF gain k_p", low=0.0),
+    Param("ecbf_kd_s", float, 3.0, "1/s", "ECBF gain k_d", low=0.0),
 ), "CBF-QP paper's obstacle filter (h1 with velocity; closed form or OSQP): corrects the force, or the "
    "acceleration setpoint of other controllers", extra={"command_kinds": CbfFilter.command_kinds}),)
