@@ -70,6 +70,7 @@ def test_qp_equals_the_closed_form_when_one_constraint_is_active() -> None:
         a = cf_filter.safe_force(p, v, Fn)
         if not cf_filter.internals()["acted"] or not (np.all(a >= qp_filter.lo) and np.all(a <= qp_filter.hi)):
             continue
+        np.testing.assert_allclose(a, closed_form_force(p, v, [0.0, 0.0, -2.0], 0.5, Fn, **PAPER)[0], atol=1e-12)
         b = qp_filter.safe_force(p, v, Fn)
         assert qp_filter.internals()["solver"] == "qp"
         np.testing.assert_allclose(b, a, atol=1e-6)

@@ -251,10 +251,12 @@ class CbfFilter:
         """F* for the state (p, v) and the nominal force (NED, N); records the internals."""
         t0 = time.perf_counter()
         n = len(self.radii)
-        info: dict[str, Any] = {"acted": False, "mode": self.mode}
         if n == 0:
-            self._last = info
+            self._last = {"acted": False, "mode": self.mode}
             return force_norm
+        if n == 1 and not self.ecbf and self.solver != "qp":
+            return self._closed_form_one(p, v, force_norm, t0)
+        info: dict[str, Any] = {"acted": False, "mode": self.mode}
         h1, g, b = barrier_rows(p, v, self.centres, self.radii, mass_kg=self.mass_kg, gamma=self.gamma,
                                 c3=self.c3, delta_0=self.delta_0, d_bar=self.d_bar)
         psi = b - float(g @ force_norm)
@@ -284,6 +286,42 @@ class CbfFilter:
                 info["solver"], info["status"] = "qp", self._qp.last_status
                 info["qp_iterations"] = self._qp.last_iterations
                 out = x if x is not None else np.clip(cf, self.lo, self.hi)
+            info["acted"] = True
+            self.acted_steps += 1
+        info["solve_us"] = (time.perf_counter() - t0) * 1e6
+        info["acted_steps"] = self.acted_steps
+        self._last = info
+        return out
+
+    def _closed_form_one(self, p: np.ndarray, v: np.ndarray, Fn: np.ndarray, t0: float) -> np.ndarray:
+        """The paper's closed form for one sphere in plain floats (the same numbers as
+        :func:`closed_form_force`; ``auto`` falls back to the QP when the result leaves the input box)."""
+        m, g = self.mass_kg, GRAVITY_M_S2
+        cx, cy, cz = self.centres[0].tolist()
+        r = float(self.radii[0])
+        px, py, pz = p.tolist()
+        vx, vy, vz = v.tolist()
+        fx, fy, fz = Fn.tolist()
+        dx, dy, dz = px - cx, py - cy, pz - cz
+        vv = vx * vx + vy * vy + vz * vz
+        h1 = dx * dx + dy * dy + dz * dz - r * r - self.delta_0 * self.delta_0 - vv
+        psi = (2.0 * (vx * dx + vy * dy + vz * dz) - 2.0 * (vx * fx / m + vy * fy / m + vz * (fz / m + g))
+               - self.c3 * vv - self.d_bar * self.d_bar / self.c3 + self.gamma * h1)
+        info: dict[str, Any] = {"acted": False, "mode": self.mode, "h1_min": h1, "psi_min": psi, "tightest": 0}
+        out = Fn
+        if psi < 0.0 and vv >= V_MIN_M_S * V_MIN_M_S:
+            k = m * psi / (2.0 * vv)
+            out = np.array([fx + k * vx, fy + k * vy, fz + k * vz])
+            lo, hi = self.lo, self.hi
+            if self.solver == "auto" and not (lo[0] <= out[0] <= hi[0] and lo[1] <= out[1] <= hi[1]
+                                              and lo[2] <= out[2] <= hi[2]):
+                if self._qp is None or self._qp.n != 1:
+                    self._qp = ForceQp(1, lo, hi)
+                x = self._qp.solve((2.0 / m) * v, np.array([psi + (2.0 / m) * (vx * fx + vy * fy + vz * fz)]), Fn)
+                info["solver"], info["status"] = "qp", self._qp.last_status
+                out = x if x is not None else np.clip(out, lo, hi)
+            else:
+                info["solver"] = "closed_form"
             info["acted"] = True
             self.acted_steps += 1
         info["solve_us"] = (time.perf_counter() - t0) * 1e6
