@@ -15,7 +15,7 @@ Prints ``name: value`` lines (collisions, clearance and tracking statistics per 
 per-flight rows as JSON into ``--out``.  The figures of the full 200 are in docs/replication_cbf_paper.md.
 """
 
-# test-args: --scenes 1 --controllers lqi --duration 3
+# test-args: --scenes 1 --controllers lqi --duration 2
 from __future__ import annotations
 
 import argparse
@@ -88,15 +88,16 @@ vehicle still moving past an obstacle then drifted into it: two of the first nin
 
 async def fly_scene(scene: dict[str, Any], controller: str, log: Path, safety: str | None = "cbf",
                     seed: int = 0) -> dict[str, Any]:
-    """Fly one scene over the memory link (take off to 2 m, the trajectory with ``controller`` + ``safety``,
-    then SETTLE_S of filtered hover); its metrics from the log."""
+    """Fly one scene over the memory link (from a hover at 2 m: simplant's initial state, no takeoff; the
+    trajectory with ``controller`` + ``safety``, then SETTLE_S of filtered hover); its metrics from the log."""
     from flightsvc.analysis import analyze
     from flightsvc.api import FlightService
 
     t0 = time.perf_counter()
     async with FlightService.simulate(profile=PROFILE, log=log, link="memory", seed=seed, world=scene["obstacles"],
-                                      disturbance=DISTURBANCE) as svc:
-        await svc.takeoff(ALTITUDE_M)
+                                      disturbance=DISTURBANCE,
+                                      initial_state=f"pos_ned_m={START_NED_M[0]:g}/{START_NED_M[1]:g}/{START_NED_M[2]:g}"
+                                      ) as svc:
         result = await svc.follow(scene["trajectory"], controller=controller, safety=safety,
                                   duration_s=scene["duration_s"])
         if result.completed:

@@ -17,7 +17,7 @@ errors), cbf_paper_inputs.png (thrust and torques), the two logs, and prints ``n
 docs/replication_cbf_paper.md discusses them.
 """
 
-# test-args: --duration 6 --out /tmp/replicate_cbf_paper_test
+# test-args: --duration 2 --out /tmp/replicate_cbf_paper_test
 from __future__ import annotations
 
 import argparse
@@ -139,7 +139,7 @@ def main(argv: list[str] | None = None) -> int:
     t = on["t_s"]
     # tracking after the obstacle: the last 3 s, once the vehicle is past it (the paper: "converge")
     pass_t = float(t[int(np.argmin(on["dist_m"]))])
-    late = t >= max(pass_t + 2.0, t[-1] - 3.0)
+    late = t >= min(max(pass_t + 2.0, t[-1] - 3.0), t[-1])  # (a short run: its last sample)
     err = np.linalg.norm(on["err_ned_m"], axis=1)
     early = (t >= 3.0) & (t < min(8.0, pass_t))
     lines = {

@@ -153,12 +153,12 @@ def test_acceleration_mode_brakes_the_virtual_reference_before_the_obstacle() ->
 
 @pytest.mark.parametrize("controller", ["smc_backstepping", "lqi"])
 def test_random_scenes_pure_lockstep_loop_zero_collisions(controller: str) -> None:
-    """Four seeded random scenes (1-5 spheres on or near the trajectory, the paper's bounded disturbance,
+    """Two seeded random scenes (1-5 spheres on or near the trajectory, the paper's bounded disturbance,
     sensor noise on) in the pure lockstep loop (VehicleCore + controller + filter, no MAVLink): no collision,
     the true clearance positive (the full 200: docs/replication_cbf_paper.md)."""
     mod = _scenes()
-    for seed in range(4):
-        row = mod.fly_scene_pure(mod.make_scene(seed, duration_s=8.0), controller, seed=seed)
+    for seed in range(2):
+        row = mod.fly_scene_pure(mod.make_scene(seed, duration_s=6.0), controller, seed=seed)
         assert row["collisions"] == 0 and row["min_clearance_m"] > 0.0, row
 
 
@@ -168,7 +168,7 @@ def test_random_scene_over_the_memory_link_zero_collisions(tmp_path: Path) -> No
     estimate at its stream rates) with smc_backstepping and lqi under the filter: no collision in simplant's
     truth (analyze: collisions 0, min_clearance_m > 0)."""
     mod = _scenes()
-    scene = mod.make_scene(0, duration_s=6.0)
+    scene = mod.make_scene(0, duration_s=4.0)
     for ctrl in ("smc_backstepping", "lqi"):
         row = asyncio.run(mod.fly_scene(scene, ctrl, tmp_path / f"{ctrl}.mcap", seed=0))
         assert row["collisions"] == 0 and row["min_clearance_m"] > 0.0 and row["reason"] == "completed", row

@@ -95,8 +95,8 @@ def test_simplant_streams_clearance_and_a_collision_is_a_crash(tmp_path: Path) -
     sphere = "sphere:north_m=1.5,east_m=0,down_m=-1,radius_m=0.3"
 
     async def main() -> object:
-        async with FlightService.simulate(profile="quad_1kg", log=log, link="memory", world=[sphere]) as svc:
-            await svc.takeoff(1.0)
+        async with FlightService.simulate(profile="quad_1kg", log=log, link="memory", world=[sphere],
+                                          initial_state="pos_ned_m=0/0/-1") as svc:
             return await svc.follow("line:north_m=3,east_m=0,up_m=0,time_s=4", controller="lqi")
 
     result = asyncio.run(main())
