@@ -164,7 +164,7 @@ class ForceQp:
         self._u = np.concatenate([np.zeros(self.n), self.hi])
         self.prob = osqp.OSQP()
         self.prob.setup(sp.csc_matrix(np.eye(3)), np.zeros(3), A, self._l, self._u, verbose=False,
-                        eps_abs=1e-9, eps_rel=1e-9, polishing=True, max_iter=4000, warm_starting=True)
+                        eps_abs=1e-6, eps_rel=1e-6, polishing=True, max_iter=4000, warm_starting=True)
         self.last_status = ""
         self.last_iterations = 0
 
