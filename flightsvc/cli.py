@@ -82,7 +82,8 @@ def _validate_fly(args: argparse.Namespace) -> Any:
     from flightsvc.offboard import check_rate_hz
 
     profile = load_profile_or_error(args.profile)
-    ctrl = make_controller_or_error(args.controller, profile, safety=args.safety)
+    world = _fly_world(args)
+    ctrl = make_controller_or_error(args.controller, profile, safety=args.safety, world=world)
     try:
         check_rate_hz(ctrl, control_rate_hz(ctrl, args.rate))
     except ValueError as e:
@@ -132,6 +133,16 @@ def _validate_fly(args: argparse.Namespace) -> Any:
     return profile
 
 
+def _fly_world(args: argparse.Namespace) -> Any:
+    """The obstacles of ``--world FILE`` and ``--obstacle SPEC`` (firmware_profiles.world), checked."""
+    from firmware_profiles.world import WorldError, make_world
+
+    try:
+        return make_world(args.world, args.obstacle)
+    except WorldError as e:
+        raise ConfigError(str(e)) from None
+
+
 def _summary(metrics: dict[str, Any], result: Any) -> str:
     def f(key: str, scale: float = 1.0, fmt: str = "{:.4f}") -> str:
         v = metrics.get(key)
@@ -148,6 +159,8 @@ def _summary(metrics: dict[str, Any], result: Any) -> str:
         f"{f('torque_rate_rms_nm_s', fmt='{:.3f}')} N m/s  motor HF {f('motor_hf_share', 100.0, '{:.2f}')} %"
         f"   (from: {metrics.get('effort_source') or '-'})",
     ]
+    if "min_clearance_m" in metrics:
+        lines.append(f"obstacles: min_clearance_m {f('min_clearance_m')}   collisions {metrics.get('collisions')}")
     return "\n".join(lines)
 
 
@@ -168,7 +181,8 @@ def cmd_fly(args: argparse.Namespace) -> int:
             altitude_m=args.altitude, rate_hz=args.rate, estimator=args.estimator,
             connect_timeout_s=args.timeout or (15.0 if args.connect else 60.0), disturbance=args.disturbance,
             calibration=args.calibration, heartbeat_timeout_s=args.heartbeat_timeout, safety=args.safety,
-            link=args.link, initial_state=args.initial_state, uncertainty=args.uncertainty, live=args.live))
+            link=args.link, initial_state=args.initial_state, uncertainty=args.uncertainty, live=args.live,
+            world=_fly_world(args)))
         from flightsvc.analysis import analyze
 
         try:
@@ -237,6 +251,10 @@ def build_parser() -> argparse.ArgumentParser:
                    help="simplant disturbance spec, e.g. force_step:north_n=0.5,start_s=10 (companion only)")
     f.add_argument("--safety", default=None,
                    help="safety filter spec wrapping the controller, e.g. altitude_band:max_alt_m=1.5")
+    f.add_argument("--world", default=None, metavar="FILE",
+                   help="obstacles from a TOML world file ([[obstacle]] tables); simplant and the service know them")
+    f.add_argument("--obstacle", action="append", default=[], metavar="SPEC",
+                   help="an obstacle, e.g. sphere:north_m=2,east_m=-3,down_m=-6,radius_m=0.5 (repeatable)")
     f.add_argument("--calibration", default=None,
                    help="thrust calibration JSON from `flightsvc identify` (default: the profile's curve)")
     f.add_argument("--seed", type=int, default=0, help="simplant seed (companion only)")

@@ -63,6 +63,11 @@ def _parser(parser_class: type[argparse.ArgumentParser] = _Parser) -> argparse.A
                         "SET_ACTUATOR_CONTROL_TARGET ignored (to test a client's PX4 path)")
     s.add_argument("--sensor-noise", default=None, metavar="SPEC",
                    help="sensor sigmas replacing the profile's, e.g. pos_m=0.01,vel_m_s=0.01,att_rad=0.0175")
+    s.add_argument("--world", default=None, metavar="FILE",
+                   help="obstacles from a TOML world file ([[obstacle]] tables, firmware_profiles.world)")
+    s.add_argument("--obstacle", action="append", default=[], metavar="SPEC",
+                   help="an obstacle, e.g. sphere:north_m=2,east_m=-3,down_m=-6,radius_m=0.5 (repeatable): "
+                        "clearances on the truth channel (DEBUG_FLOAT_ARRAY CLEARANCE), entering one = a crash")
     return p
 
 
@@ -75,6 +80,7 @@ def _serve_config(args: argparse.Namespace) -> Any:
         lockstep_period_ms=args.lockstep_period_ms, sensors=not args.no_sensors, truth=args.truth,
         thrust_stand=args.thrust_stand, pose_loss=args.pose_loss, as_px4=args.as_px4,
         initial_state=args.initial_state, uncertainty=args.uncertainty, sensor_noise=args.sensor_noise,
+        world=args.world, obstacles=tuple(args.obstacle),
     )
 
 

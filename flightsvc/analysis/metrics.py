@@ -50,6 +50,7 @@ from scipy.signal import find_peaks, savgol_coeffs, savgol_filter
 from .attitude import ATTITUDE_KEYS, attitude_metrics
 from .effort import effort_metrics
 from .flightlog import FlightLog, MissingDataError, Series
+from .obstacles import obstacle_metrics
 
 __all__ = [
     "CURVATURE_MIN_SPEED_M_S",
@@ -416,6 +417,7 @@ def compute_metrics(log: FlightLog, segment: str = "trajectory") -> dict[str, An
     if log.loop is not None and "fallback" in log.loop:
         fb = log.loop.window(t0, t1)["fallback"]
         out["fallback_steps"] = int(np.sum(fb.astype(bool))) if fb.dtype != object else 0
+    out.update(obstacle_metrics(log))  # min_clearance_m, collisions (logs with a world)
     out["tracking"] = "position"
     out.update(attitude_metrics(log, t0, t1))
     return out
