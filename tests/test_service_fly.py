@@ -59,12 +59,20 @@ UDP_CONTROLLERS = ("px4", "lqi")
 and bytes, tested identical in test_memory_link.py), so that each new controller costs no process start."""
 
 
+LOOSER_BOUNDS_M = {"ga_mpc_smc": (0.12, 0.2), "pso_mpc_smc": (0.12, 0.2)}
+"""(hover, spiral) RMSE bounds of the MPC cascades solved by GA and PSO: those optimizers end 4-8x above the
+QP's optimal cost on the recorded problems (docs/replication_ssa_paper.md), so their velocity references
+wander more than SSA's or the exact QP's; measured on crazyflie21: hover 0.080 / 0.049 m, spiral 0.119 /
+0.057 m (GA / PSO)."""
+
+
 @pytest.mark.parametrize("controller", CONTROLLER_REGISTRY.names())  # every listed controller
 def test_controller_hover_and_spiral(tmp_path: Path, controller: str) -> None:
     link = "udp" if controller in UDP_CONTROLLERS else "memory"
+    hover_bound, spiral_bound = LOOSER_BOUNDS_M.get(controller, (HOVER_RMSE_BOUND_M, SPIRAL_RMSE_BOUND_M))
 
     async def main() -> None:
-        for traj, dur, bound in (("hover:time_s=3", None, HOVER_RMSE_BOUND_M), ("spiral", 8.0, SPIRAL_RMSE_BOUND_M)):
+        for traj, dur, bound in (("hover:time_s=3", None, hover_bound), ("spiral", 8.0, spiral_bound)):
             log = tmp_path / f"{controller}_{traj[:5]}.mcap"
             result = await _mission(log, controller, traj, dur, link=link)
             assert result.completed, result
