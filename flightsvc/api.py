@@ -226,7 +226,7 @@ class FlightService:
                  None = None, metadata: Mapping[str, Any] | None = None, connect_timeout_s: float = 10.0,
                  companion: CompanionSimplant | None = None, sim_options: Mapping[str, Any] | None = None,
                  calibration: Any = None, heartbeat_timeout_s: float | None = None,
-                 log_writer: str = "auto") -> None:
+                 log_writer: str = "auto", signing_key: Any = None) -> None:
         if clock not in ("realtime", "lockstep"):
             raise ConfigError(f"clock must be 'realtime' or 'lockstep', got {clock!r}")
         self.profile = load_profile_or_error(profile)
@@ -246,6 +246,21 @@ class FlightService:
         choice of ``auto`` with 4 CPUs or more); ``inline``: in this process, after each lockstep grant
         (``auto`` below 4 CPUs, where a fourth busy process costs more than the encoding it takes over)."""
         self.metadata: dict[str, Any] = dict(metadata or {})
+        self.signing_key: Any = None
+        """MAVLink 2 signing (``signing_key=``: a key file path, 32 bytes or a ``SigningKey``): the service
+        signs everything it sends and drops vehicle messages without a valid signature; a simulated vehicle
+        gets the same key."""
+        self._signing_key_file: str | None = None  # the path the key came from (for the companion)
+        if signing_key is not None:
+            from firmware_profiles.mavlink_wire.signing import SigningKey, SigningKeyError
+
+            try:
+                self.signing_key = SigningKey.coerce(signing_key)
+            except SigningKeyError as e:
+                raise ConfigError(str(e)) from None
+            if isinstance(signing_key, (str, os.PathLike)):
+                self._signing_key_file = str(signing_key)
+        self._tmp_key_dir: Any = None
         self.connect_timeout_s = connect_timeout_s
         self._sim_options = dict(sim_options or {})
         self.companion = companion
@@ -359,7 +374,8 @@ class FlightService:
             self.companion = self._companion(addr[1])
             self.companion.start()
             self.vehicle = VehicleSession(link, clock=self.clock, connect_timeout_s=self.connect_timeout_s,
-                                          heartbeat_timeout_s=self.heartbeat_timeout_s)
+                                          heartbeat_timeout_s=self.heartbeat_timeout_s,
+                                          signing_key=self.signing_key)
             opener = asyncio.create_task(self.vehicle.open())
             while not opener.done():
                 await asyncio.wait({opener}, timeout=0.2)
@@ -378,7 +394,8 @@ class FlightService:
         else:
             link = make_link(self.url, MavCodec())
             self.vehicle = VehicleSession(link, clock=self.clock, connect_timeout_s=self.connect_timeout_s,
-                                          heartbeat_timeout_s=self.heartbeat_timeout_s)
+                                          heartbeat_timeout_s=self.heartbeat_timeout_s,
+                                          signing_key=self.signing_key)
             await self.vehicle.open()
         if self.log is not None:
             tap = self._forward_messages if self.log_writer == "process" else self._log_messages
@@ -390,9 +407,21 @@ class FlightService:
 
     def _companion(self, port: int) -> CompanionSimplant:
         o = self._sim_options
+        extra = tuple(o.get("extra_args", ()))
+        if self.signing_key is not None and port:  # the simulated vehicle gets our key (from a 0600 file)
+            extra = ("--signing-key", self._companion_key_file(), *extra)
         return CompanionSimplant(self.profile.path or self.profile.name, port, clock=self.clock,
                                  wind=o.get("wind"), seed=int(o.get("seed") or 0),
-                                 speed=o.get("speed"), extra_args=tuple(o.get("extra_args", ())))
+                                 speed=o.get("speed"), extra_args=extra)
+
+    def _companion_key_file(self) -> str:
+        """The key file for the companion: the one given, else the key written to a private temporary one."""
+        if self._signing_key_file is not None:
+            return self._signing_key_file
+        from firmware_profiles.mavlink_wire.signing import write_key_file
+
+        self._tmp_key_dir = tempfile.TemporaryDirectory(prefix="flightsvc-key-")
+        return str(write_key_file(Path(self._tmp_key_dir.name) / "signing.key", self.signing_key))
 
     async def _open_memory(self) -> None:
         """The vehicle ``simplant serve`` would run with the companion's arguments, in this process."""
@@ -405,9 +434,11 @@ class FlightService:
             self.sim = memory_vehicle(args[1:])  # without "serve"
         except ServeError as e:
             raise ConfigError(f"simplant: {e}") from None
+        if self.signing_key is not None and self.sim.config.signing_key is None:
+            self.sim.config = dataclasses.replace(self.sim.config, signing_key=self.signing_key)
         link = MemoryLink(self.sim, MavCodec())
         self.vehicle = VehicleSession(link, clock=self.clock, connect_timeout_s=self.connect_timeout_s,
-                                      heartbeat_timeout_s=self.heartbeat_timeout_s)
+                                      heartbeat_timeout_s=self.heartbeat_timeout_s, signing_key=self.signing_key)
         try:
             await self.vehicle.open()
         except ServeError as e:
@@ -436,6 +467,9 @@ class FlightService:
             try:
                 if self.companion is not None:
                     self.companion.stop()
+                if self._tmp_key_dir is not None:
+                    self._tmp_key_dir.cleanup()
+                    self._tmp_key_dir = None
             finally:
                 if self.log is not None:
                     with contextlib.suppress(Exception):
@@ -556,11 +590,13 @@ async def fly_once(*, profile: str, controller: str, trajectory: str, log: str |
                    land: bool = True, metadata: dict[str, Any] | None = None, disturbance: str | None = None,
                    calibration: str | os.PathLike[str] | None = None,
                    heartbeat_timeout_s: float | None = None, safety: str | None = None,
-                   link: str = "udp", initial_state: Any = None, uncertainty: str | None = None) -> Any:
+                   link: str = "udp", initial_state: Any = None, uncertainty: str | None = None,
+                   signing_key: Any = None) -> Any:
     """One full mission (takeoff, follow, hold, land) into ``log``; returns the FollowResult.  If the
     takeoff or the trajectory fails while the vehicle still answers, it is landed before the error is
     raised (a vehicle is never left hovering by an aborted mission).  With ``initial_state`` the simulated
-    vehicle starts in flight at that state and there is no takeoff (``FlightService.simulate``)."""
+    vehicle starts in flight at that state and there is no takeoff (``FlightService.simulate``).
+    ``signing_key``: MAVLink 2 signing on both sides (:class:`FlightService`)."""
     cal = None
     if calibration is not None:
         from flightsvc.calibration import Calibration, CalibrationError
@@ -579,12 +615,12 @@ async def fly_once(*, profile: str, controller: str, trajectory: str, log: str |
     if connect:
         svc = FlightService.connect(connect, profile, clock=clock, log=log, metadata=md,
                                     connect_timeout_s=connect_timeout_s, calibration=cal,
-                                    heartbeat_timeout_s=heartbeat_timeout_s)
+                                    heartbeat_timeout_s=heartbeat_timeout_s, signing_key=signing_key)
     else:
         svc = FlightService.simulate(profile, clock=clock, wind=wind, seed=seed, log=log, metadata=md,
                                      connect_timeout_s=connect_timeout_s, disturbance=disturbance,
                                      calibration=cal, heartbeat_timeout_s=heartbeat_timeout_s, link=link,
-                                     initial_state=init, uncertainty=uncertainty)
+                                     initial_state=init, uncertainty=uncertainty, signing_key=signing_key)
     async with svc:
         try:
             if init is None:

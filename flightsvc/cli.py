@@ -2,7 +2,7 @@
 
 * ``flightsvc fly --profile P --controller SPEC --trajectory SPEC [--duration S] [--wind W] [--seed N]
   [--clock lockstep|realtime] [--log run.mcap] [--connect URL] [--estimator SPEC] [--safety SPEC]
-  [--disturbance SPEC] [--calibration FILE]``: every SPEC is ``NAME[:key=value,...]`` (``fly --help`` lists
+  [--disturbance SPEC] [--calibration FILE] [--signing-key FILE]``: every SPEC is ``NAME[:key=value,...]`` (``fly --help`` lists
   the registered plug-ins and their keys, from the registries); without ``--connect`` it starts simplant
   as a companion process (and stops it after); takes off, flies the trajectory in OFFBOARD, holds, lands,
   and prints a summary computed from the log (flightsvc.analysis).
@@ -116,6 +116,13 @@ def _validate_fly(args: argparse.Namespace) -> Any:
             raise ConfigError("--link memory flies simplant in this process: not with --connect")
         if args.clock != "lockstep":
             raise ConfigError(f"--link memory runs the lockstep clock only, not --clock {args.clock}")
+    if args.signing_key:
+        from firmware_profiles.mavlink_wire.signing import SigningKey, SigningKeyError
+
+        try:
+            SigningKey.load(args.signing_key)
+        except SigningKeyError as e:
+            raise ConfigError(str(e)) from None
     if args.duration is not None and not args.duration > 0:
         raise ConfigError(f"--duration must be positive, got {args.duration}")
     if args.heartbeat_timeout is not None and not (math.isfinite(args.heartbeat_timeout) and args.heartbeat_timeout > 0):
@@ -163,7 +170,8 @@ def cmd_fly(args: argparse.Namespace) -> int:
             altitude_m=args.altitude, rate_hz=args.rate, estimator=args.estimator,
             connect_timeout_s=args.timeout or (15.0 if args.connect else 60.0), disturbance=args.disturbance,
             calibration=args.calibration, heartbeat_timeout_s=args.heartbeat_timeout, safety=args.safety,
-            link=args.link, initial_state=args.initial_state, uncertainty=args.uncertainty))
+            link=args.link, initial_state=args.initial_state, uncertainty=args.uncertainty,
+            signing_key=args.signing_key))
         from flightsvc.analysis import analyze
 
         try:
@@ -253,6 +261,9 @@ def build_parser() -> argparse.ArgumentParser:
     f.add_argument("--estimator", default="vehicle", help="estimator spec (default vehicle; list below)")
     f.add_argument("--timeout", type=float, default=None,
                    help="seconds to wait for the vehicle (default 15 with --connect, 60 for the companion)")
+    f.add_argument("--signing-key", default=None, metavar="FILE",
+                   help="MAVLink 2 signing key file (64 hex characters, chmod 600): sign everything sent, drop "
+                        "vehicle messages without a valid signature; the companion vehicle gets the same key")
     f.add_argument("--heartbeat-timeout", type=float, default=None, metavar="S",
                    help="seconds of silence (while this process runs) before the vehicle counts as lost "
                         "(default 5 with --connect, 15 for the companion)")

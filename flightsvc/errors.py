@@ -42,6 +42,11 @@ class ConnectionTimeout(FlightServiceError, TimeoutError):
     """No vehicle answered (no heartbeat) within the timeout."""
 
 
+class SigningError(FlightServiceError):
+    """MAVLink 2 signing: the vehicle does not sign, or signs with another key (nothing it sends is
+    accepted), or the key itself cannot be used."""
+
+
 class HeartbeatLost(FlightServiceError):
     """The vehicle's heartbeat stopped for longer than the heartbeat timeout."""
 

@@ -208,6 +208,8 @@ def _parser() -> argparse.ArgumentParser:
                    help="fit the calibration uses (both are reported; default quadratic)")
     p.add_argument("--seed", type=int, default=0, help="seed of our simplant's load-cell noise")
     p.add_argument("--timeout-s", type=float, default=10.0, help="connection timeout (default 10 s)")
+    p.add_argument("--signing-key", default=None, metavar="FILE",
+                   help="MAVLink 2 signing key file (64 hex characters, chmod 600)")
     return p
 
 
@@ -221,10 +223,11 @@ async def _run(args: argparse.Namespace, out: Any) -> Calibration:
 
     if args.connect:
         svc = FlightService.connect(args.connect, args.profile, clock=args.clock or "realtime",
-                                    connect_timeout_s=args.timeout_s)
+                                    connect_timeout_s=args.timeout_s, signing_key=args.signing_key)
     else:
         svc = FlightService.simulate(args.profile, clock=args.clock or "lockstep", seed=args.seed,
-                                     simplant_args=("--thrust-stand",), connect_timeout_s=args.timeout_s)
+                                     simplant_args=("--thrust-stand",), connect_timeout_s=args.timeout_s,
+                                     signing_key=args.signing_key)
     async with svc:
         assert svc.vehicle is not None
 

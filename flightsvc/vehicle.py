@@ -211,7 +211,8 @@ class VehicleSession(VehicleCommands):
 
     def __init__(self, url: str | LinkSpec | Link, *, clock: str = "realtime",
                  connect_timeout_s: float = 10.0, heartbeat_timeout_s: float = DEFAULT_HEARTBEAT_TIMEOUT_S,
-                 target_system: int | None = None, src_system: int = 255, src_component: int = 190) -> None:
+                 target_system: int | None = None, src_system: int = 255, src_component: int = 190,
+                 signing_key: Any = None) -> None:
         if clock not in ("realtime", "lockstep"):
             from flightsvc.errors import ConfigError
 
@@ -226,6 +227,19 @@ class VehicleSession(VehicleCommands):
         self.heartbeat_timeout_s = float(heartbeat_timeout_s)
         self._want_system = target_system
         self._src = (src_system, src_component)
+        self._signing_key: Any = None
+        if signing_key is not None:
+            from firmware_profiles.mavlink_wire.signing import SigningKey, SigningKeyError
+            from flightsvc.errors import ConfigError
+
+            try:
+                self._signing_key = SigningKey.coerce(signing_key)
+            except SigningKeyError as e:
+                raise ConfigError(str(e)) from None
+        self.signing: Any = None
+        """MAVLink 2 signing state of the link (``firmware_profiles.mavlink_wire.signing.Signing``) when a
+        key was given: everything sent is signed, vehicle frames without a valid fresh signature are dropped
+        (counted: :attr:`rx_unsigned`, :attr:`rx_bad_signature`, :attr:`rx_replayed`)."""
         self.link: Link | None = None
         self.target_system: int | None = None
         self.target_component: int | None = None
@@ -292,18 +306,24 @@ class VehicleSession(VehicleCommands):
         if isinstance(self._url, Link):
             self.link = self._url
             self.link.set_receiver(self._on_message, self._run_late_taps)
+            self._start_signing()
             if self.link.closed:
                 await self.link.open()
         else:
             self.link = make_link(self._url, MavCodec(*self._src))
             self.link.set_receiver(self._on_message, self._run_late_taps)
+            self._start_signing()
             await self.link.open()
         try:
-            await self.wait_for(lambda m: self.target_system is not None, self.connect_timeout_s,
-                                what="", grant=False)
+            await self._wait_heartbeat()
         except FlightError:
             where = self.link.spec.url
             await self.link.close()
+            sg = self.signing
+            if sg is not None and sg.refused and not sg.accepted:
+                from flightsvc.errors import SigningError
+
+                raise SigningError(self._signing_failure(where)) from None
             raise ConnectionTimeout(f"no vehicle answered on {where} within {self.connect_timeout_s:.0f} s "
                                     "(no MAVLink heartbeat)") from None
         if self.clock == "lockstep" and self._pending_marker is None:
@@ -312,6 +332,78 @@ class VehicleSession(VehicleCommands):
                 self.target_system, self.target_component, mavlink.MAV_CMD_REQUEST_MESSAGE, 0,
                 mavlink.MAVLINK_MSG_ID_SYSTEM_TIME, 0, 0, 0, 0, 0, 0))
         await self._identify()
+
+    def _start_signing(self) -> None:
+        """With a key: the link's signing state, its clock set now (link set-up)."""
+        assert self.link is not None
+        if self._signing_key is not None:
+            from firmware_profiles.mavlink_wire.signing import Signing
+
+            self.signing = self.link.codec.signing = Signing(self._signing_key)
+        else:
+            self.signing = self.link.codec.signing
+
+    SIGNING_GIVE_UP_S = 3.0
+    """Signing on: the vehicle's frames have all been refused for this long (awake time, at least 3 of them,
+    none accepted): it does not sign or has another key -- one clear error, before the connect timeout."""
+
+    async def _wait_heartbeat(self) -> None:
+        """Wait for the vehicle's heartbeat (``connect_timeout_s``); FlightError on a timeout, or as soon as
+        a signing link has refused everything the vehicle sent for :attr:`SIGNING_GIVE_UP_S`."""
+        sg = self.signing
+        if sg is None:
+            await self.wait_for(lambda m: self.target_system is not None, self.connect_timeout_s,
+                                what="", grant=False)
+            return
+        start = self.awake_now()
+        first_refused: float | None = None
+        while self.target_system is None:
+            left = self.connect_timeout_s - (self.awake_now() - start)
+            if left <= 0:
+                raise FlightError("no heartbeat")
+            with contextlib.suppress(FlightError):
+                await self.wait_for(lambda m: self.target_system is not None, min(left, 0.25), what="",
+                                    grant=False)
+            if sg.accepted or not sg.refused:
+                first_refused = None
+                continue
+            now = self.awake_now()
+            if first_refused is None:
+                first_refused = now
+            elif sg.refused >= 3 and now - first_refused >= self.SIGNING_GIVE_UP_S:
+                raise FlightError("only refused frames")
+
+    def _signing_failure(self, where: str) -> str:
+        sg = self.signing
+        assert sg is not None
+        if sg.unsigned and not sg.bad_signature:
+            why = "the vehicle does not sign its messages (no signing key on it?)"
+        elif sg.bad_signature and not sg.unsigned:
+            why = "the vehicle signs with another key (key mismatch)"
+        else:
+            why = "the vehicle does not sign with our key (no key on it, or another one)"
+        return (f"MAVLink signing: {why}: no validly signed message on {where} ({sg.unsigned} unsigned, "
+                f"{sg.bad_signature} badly signed, {sg.replayed} replayed frames refused)")
+
+    @property
+    def rx_unsigned(self) -> int:
+        """Signing on: vehicle frames dropped for having no signature."""
+        return self.signing.unsigned if self.signing is not None else 0
+
+    @property
+    def rx_bad_signature(self) -> int:
+        """Signing on: frames dropped for a wrong signature (another key, or altered)."""
+        return self.signing.bad_signature if self.signing is not None else 0
+
+    @property
+    def rx_replayed(self) -> int:
+        """Signing on: frames dropped for a timestamp not newer than their stream's (replays)."""
+        return self.signing.replayed if self.signing is not None else 0
+
+    @property
+    def rx_signed(self) -> int:
+        """Signing on: frames accepted with a valid signature."""
+        return self.signing.accepted if self.signing is not None else 0
 
     async def _identify(self) -> None:
         try:

@@ -58,6 +58,9 @@ def _parser(parser_class: type[argparse.ArgumentParser] = _Parser) -> argparse.A
     s.add_argument("--uncertainty", default=None, metavar="SPEC",
                    help="true plant = nominal x factors, e.g. mass=1.1,inertia=0.9/1.1/1.0 (controllers keep the "
                         "profile's nominal values)")
+    s.add_argument("--signing-key", default=None, metavar="FILE",
+                   help="MAVLink 2 signing: key file (64 hex characters, chmod 600); sign everything sent, refuse "
+                        "unsigned or wrongly signed input")
     s.add_argument("--as-px4", action="store_true",
                    help="answer as stock PX4 SITL: no simplant identity in AUTOPILOT_VERSION, "
                         "SET_ACTUATOR_CONTROL_TARGET ignored (to test a client's PX4 path)")
@@ -72,7 +75,7 @@ def _serve_config(args: argparse.Namespace) -> Any:
         speed=args.speed, wind=args.wind, disturbance=args.disturbance, seed=args.seed,
         lockstep_period_ms=args.lockstep_period_ms, sensors=not args.no_sensors, truth=args.truth,
         thrust_stand=args.thrust_stand, pose_loss=args.pose_loss, as_px4=args.as_px4,
-        initial_state=args.initial_state, uncertainty=args.uncertainty,
+        initial_state=args.initial_state, uncertainty=args.uncertainty, signing_key=args.signing_key,
     )
 
 

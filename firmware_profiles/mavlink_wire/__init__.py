@@ -1,9 +1,9 @@
 """The MAVLink wire shared by flightsvc (the service) and simplant (the vehicle): the dialect PX4 speaks
 (:mod:`.dialect`), framing constants, CRC, per-id metadata and the resynchronization rules (:mod:`.framing`),
-and PX4's custom mode encoding (:mod:`.px4_modes`).  Each side keeps its own fast codec; both follow these
+PX4's custom mode encoding (:mod:`.px4_modes`) and MAVLink 2 message signing (:mod:`.signing`).  Each side keeps its own fast codec; both follow these
 rules and tables."""
 
-from . import dialect
+from . import dialect, signing
 from .framing import (
     CRC_EXTRA_TABLE,
     CRC_EXTRAS,
@@ -45,6 +45,7 @@ __all__ = [
     "px4_mode_name",
     "px4_mode_parts",
     "px4_same_mode",
+    "signing",
     "unknown_frame_skippable",
     "valid_frame_length",
 ]

@@ -42,6 +42,7 @@ from firmware_profiles.mavlink_wire import (
     unknown_frame_skippable,
 )
 from firmware_profiles.mavlink_wire import dialect as mavlink
+from firmware_profiles.mavlink_wire.signing import UNSIGNED, Signing
 
 MAVLinkMessage = mavlink.MAVLink_message
 
@@ -244,10 +245,17 @@ def message_record(msg: MAVLinkMessage, t_us: int) -> dict[str, Any]:
 class MavCodec:
     """Encoder (our system/component id, sequence numbers) and frame decoder.
 
-    ``lean=False`` uses pymavlink for everything (the reference the fast path is tested against)."""
+    ``lean=False`` uses pymavlink for everything (the reference the fast path is tested against).
 
-    def __init__(self, src_system: int = 255, src_component: int = 190, *, lean: bool = True) -> None:
+    ``signing`` (:class:`~firmware_profiles.mavlink_wire.signing.Signing`): every frame sent is signed, and
+    every CRC-valid frame received is checked by it before it becomes a message (unsigned, badly signed and
+    replayed frames are dropped and counted there: ``signing.unsigned``, ``.bad_signature``, ``.replayed``),
+    by every decoder here (datagram, stream, the lockstep scanner)."""
+
+    def __init__(self, src_system: int = 255, src_component: int = 190, *, lean: bool = True,
+                 signing: Signing | None = None) -> None:
         self._mav = mavlink.MAVLink(None, srcSystem=src_system, srcComponent=src_component)
+        self.signing = signing
         self._lean = LEAN if lean else {}
         self._lean_enc = LEAN_BY_CLASS if lean else {}
         self._rows = np.zeros((64, 4), np.int64)  # scan_lazy's frame table (grows when a datagram holds more)
@@ -274,17 +282,22 @@ class MavCodec:
             return self._frame(sp, sp.flat(msg))
         mav.seq = (mav.seq + 1) % 256
         self.tx_messages += 1
+        if self.signing is not None and buf[0] == _V2:
+            buf = self.signing.sign_frame(buf)
         return buf
 
     def _frame(self, sp: LeanSpec, wire_values: tuple) -> bytes:
         mav = self._mav
         payload = sp.st.pack(*wire_values).rstrip(b"\x00") or b"\x00"
         msgid = sp.msgid
-        body = _HDR_V2.pack(_V2, len(payload), 0, 0, mav.seq, mav.srcSystem, mav.srcComponent,
-                            msgid & 0xFFFF, msgid >> 16) + payload
+        signing = self.signing
+        body = _HDR_V2.pack(_V2, len(payload), 0 if signing is None else _SIGNED, 0, mav.seq, mav.srcSystem,
+                            mav.srcComponent, msgid & 0xFFFF, msgid >> 16) + payload
         mav.seq = (mav.seq + 1) % 256
         self.tx_messages += 1
         crc = _crc(body[1:] + sp.extra, 0xFFFF)
+        if signing is not None:
+            return signing.sign(body + bytes((crc & 0xFF, crc >> 8)))
         return body + bytes((crc & 0xFF, crc >> 8))
 
     def encode_args(self, cls: type, *args: Any) -> bytes:
@@ -295,10 +308,13 @@ class MavCodec:
             return self.encode(cls(*args))
         return self._frame(sp, sp.args(*args))
 
-    def _decode_frames(self, data: bytes | bytearray, out: list[MAVLinkMessage], *, keep_tail: bool) -> int:
+    def _decode_frames(self, data: bytes | bytearray, out: list[MAVLinkMessage], *, keep_tail: bool,
+                       verify: bool = True) -> int:
         """Decode every complete frame in ``data`` (the wire module's resynchronization rules); returns the
-        index where an incomplete tail starts (``len(data)`` if none, or if ``keep_tail`` is false)."""
+        index where an incomplete tail starts (``len(data)`` if none, or if ``keep_tail`` is false).  With
+        ``signing``, a CRC-valid frame it refuses is skipped whole (``verify=False``: checked already)."""
         n = len(data)
+        signing = self.signing if verify else None
         i = 0
         decode = self._mav.decode
         lean = self._lean
@@ -345,6 +361,9 @@ class MavCodec:
                     self.rx_errors += 1
                     i += 1
                     continue
+                if signing is not None and signing.check(data, i, length) >= UNSIGNED:
+                    i += length  # a valid frame, refused: skipped whole
+                    continue
                 msgbuf = bytearray(mv[i:i + length])
                 plen = length - hl - 2 - sig
                 if plen >= sp.size:
@@ -376,6 +395,9 @@ class MavCodec:
                 self.rx_errors += 1
                 i += 1
                 continue
+            if signing is not None and signing.check(data, i, length) >= UNSIGNED:
+                i += length
+                continue
             out.append(msg)
             self.rx_messages += 1
             i += length
@@ -392,7 +414,7 @@ class MavCodec:
         """The lockstep decoder: one compiled pass finds and CRC-checks every frame of the datagram (the
         plain decoder's rules); returns the messages whose id is in ``first``, in order, and a function that
         gives the others, in order (called after the first ones were handled: they are unpacked only then).
-        Unsigned MAVLink 2 frames of lean messages not in ``full`` become :class:`LazyMessage`, the rest is
+        MAVLink 2 frames of lean messages not in ``full`` become :class:`LazyMessage`, the rest is
         decoded as usual.  The same messages and drops as :meth:`decode_datagram`."""
         buf = np.frombuffer(data, np.uint8)
         rows = self._rows
@@ -404,6 +426,10 @@ class MavCodec:
         self.rx_errors += int(counts[0])
         self.rx_unknown += int(counts[1])
         table = rows[:n].tolist()
+        signing = self.signing
+        if signing is not None:  # every frame checked here, before any is delivered
+            check = signing.check
+            table = [r for r in table if check(data, r[0], r[1]) < UNSIGNED]
         rest: list[list[int]] = []
         a = self._messages(data, table, first, full, rest)
         return a, lambda: self._messages(data, rest, None, full, None)
@@ -420,10 +446,10 @@ class MavCodec:
                 rest.append(row)  # type: ignore[union-attr]
                 continue
             sp = lean.get(msgid)
-            if sp is None or flags != 1 or (full is not None and msgid in full):
-                self._decode_frames(data[i:i + length], out, keep_tail=False)
+            if sp is None or not flags & 1 or (full is not None and msgid in full):
+                self._decode_frames(data[i:i + length], out, keep_tail=False, verify=False)
                 continue
-            plen = length - 12
+            plen = length - 12 - (13 if flags & 2 else 0)
             if plen >= sp.size:
                 values = sp.st.unpack_from(data, i + 10)
             else:

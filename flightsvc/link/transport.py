@@ -62,16 +62,27 @@ class Link:
         if self._batch_done is not None:
             self._batch_done()
 
-    def _decode_deliver(self, data: bytes) -> None:
-        """One datagram: decoded whole, or through the lockstep scanner when ``priority`` is set."""
+    def _decode_deliver(self, data: bytes, peer: tuple[str, int] | None = None) -> None:
+        """One datagram: decoded whole, or through the lockstep scanner when ``priority`` is set.  ``peer``
+        (signing links): becomes the link's peer, before any delivery, if the datagram holds a frame with a
+        valid signature."""
+        signing = self.codec.signing if peer is not None else None
+        before = signing.accepted if signing is not None else 0
         hot = self.priority
         if hot is None:
             msgs = self.codec.decode_datagram(data)
+            if signing is not None and signing.accepted != before:
+                self._learn_peer(peer)  # type: ignore[arg-type]
             if msgs:
                 self._deliver(msgs)
             return
         msgs, later = self.codec.scan_lazy(data, hot, self.full)
+        if signing is not None and signing.accepted != before:
+            self._learn_peer(peer)  # type: ignore[arg-type]
         self._deliver(msgs, later)
+
+    def _learn_peer(self, addr: tuple[str, int]) -> None:
+        pass
 
     async def open(self) -> None:
         raise NotImplementedError
@@ -107,7 +118,8 @@ class _UdpProtocol(asyncio.DatagramProtocol):
 
 
 class UdpLink(Link):
-    """``udpin``: bind and answer the last peer that sent to us; ``udpout``: send to a fixed peer."""
+    """``udpin``: bind and answer the last peer that sent to us (with signing: the last that sent a validly
+    signed frame, so an intruder cannot turn our traffic to itself); ``udpout``: send to a fixed peer."""
 
     def __init__(self, spec: LinkSpec, codec: MavCodec | None = None) -> None:
         super().__init__(spec, codec)
@@ -202,10 +214,16 @@ class UdpLink(Link):
     def _handle_datagram(self, data: bytes, addr: tuple[str, int]) -> None:
         self.rx_datagrams += 1
         if self.spec.kind == "udpin":
+            if self.codec.signing is not None:  # only a sender of a validly signed frame becomes the peer
+                self._decode_deliver(data, addr)
+                return
             self.peer = addr
         elif addr != self.peer:
             return
         self._decode_deliver(data)
+
+    def _learn_peer(self, addr: tuple[str, int]) -> None:
+        self.peer = addr
 
     def send_bytes(self, data: bytes) -> None:
         if self._transport is None or self.peer is None:

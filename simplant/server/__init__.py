@@ -67,6 +67,9 @@ class ServeConfig:
     until OFFBOARD."""
     uncertainty: str | None = None
     """True plant = the profile's nominal mass/inertia x these factors (``Uncertainty.parse`` spec)."""
+    signing_key: Any = None
+    """MAVLink 2 signing: a key file path (``--signing-key``; 64 hex characters, mode 0600) or a
+    ``SigningKey``; None: no key (SETUP_SIGNING may set one)."""
     as_px4: bool = False
     """Answer as stock PX4 SITL (no simplant identity, SET_ACTUATOR_CONTROL_TARGET ignored): to test clients'
     PX4 paths."""
@@ -150,6 +153,14 @@ def build(cfg: ServeConfig, *, log_stream: TextIO | None = None, endpoint: Any =
         raise ServeError(str(e)) from None
     disturbance = _make_disturbance(cfg, profile)
     initial_state, uncertainty = _scenario(cfg, profile)
+    signing = None
+    if cfg.signing_key is not None:
+        from firmware_profiles.mavlink_wire.signing import Signing, SigningKey, SigningKeyError
+
+        try:
+            signing = Signing(SigningKey.coerce(cfg.signing_key))
+        except SigningKeyError as e:
+            raise ServeError(str(e)) from None
 
     from simplant.core import VehicleCore
 
@@ -178,7 +189,7 @@ def build(cfg: ServeConfig, *, log_stream: TextIO | None = None, endpoint: Any =
     server = MavServer(
         core, profile, ep, sysid=cfg.sysid, compid=cfg.compid, lockstep=cfg.clock == "lockstep",
         log=RateLimitedLog(log_stream), truth=cfg.truth, load_cell=load_cell, pose_loss=cfg.pose_loss, seed=cfg.seed,
-        as_px4=cfg.as_px4,
+        as_px4=cfg.as_px4, signing=signing,
     )
     return server, ep
 
@@ -224,7 +235,7 @@ def ready_line(cfg: ServeConfig, ep: UdpEndpoint) -> str:
         f"simplant ready bind={ep.bound} target={ep.target} clock={cfg.clock} profile={cfg.profile} "
         f"sysid={cfg.sysid} speed={cfg.speed:g} period_ms={cfg.lockstep_period_ms}"
         + (" truth=1" if cfg.truth else "") + (" thrust_stand=1" if cfg.thrust_stand else "")
-        + (" as_px4=1" if cfg.as_px4 else "")
+        + (" as_px4=1" if cfg.as_px4 else "") + (" signing=1" if cfg.signing_key is not None else "")
     )
 
 
@@ -267,7 +278,8 @@ def serve(cfg: ServeConfig, *, stop: Callable[[], bool] | None = None, out: Text
     sys.stderr.write(
         f"simplant: stopped t={server.core.t_us / 1e6:.3f}s frames={st.frames} wall={st.wall_s:.2f}s "
         f"cpu={time.process_time() - cpu0:.2f}s "
-        f"overruns={st.overruns} rx_ok={rs.frames_ok} rx_dropped={rs.dropped} counters={server.counters}\n"
+        f"overruns={st.overruns} rx_ok={rs.frames_ok} rx_dropped={rs.dropped} rx_refused={rs.refused} "
+        f"counters={server.counters}\n"
     )
     return 0
 

@@ -14,7 +14,10 @@ one byte is completed by the first byte of the next datagram.  Here:
   byte, an unknown id is counted apart and skipped whole only where no valid frame starts inside it, so a
   good frame after junk or a false header in the same datagram is still found).  MAVLink 1 frames are
   accepted (pymavlink clients start in v1) only with their exact v1 payload length; MAVLink 2 frames with
-  unknown incompatibility flags are dropped; signed frames are accepted with the signature ignored.
+  unknown incompatibility flags are dropped.  Without a key signed frames are accepted with the signature
+  ignored (as a MAVLink library without a key does); with ``signing`` (``simplant serve --signing-key``:
+  :class:`firmware_profiles.mavlink_wire.signing.Signing`) every CRC-valid frame is checked by it and an
+  unsigned, badly signed or replayed one is refused (counted in :class:`RxStats`, skipped whole).
 
 Decoded messages are :class:`Rx` records whose ``f`` is a per-message ``namedtuple`` (fields by name,
 arrays as tuples, ``char[]`` fields as raw ``bytes``: use :func:`cstr`).
@@ -44,6 +47,13 @@ from firmware_profiles.mavlink_wire import (
 )
 from firmware_profiles.mavlink_wire import crc_raw as _crc_raw
 from firmware_profiles.mavlink_wire import dialect as mavlink2
+from firmware_profiles.mavlink_wire.signing import (
+    BAD_SIGNATURE,
+    REPLAYED,
+    UNSIGNED,
+    UNSIGNED_ALLOWED,
+    Signing,
+)
 
 __all__ = [
     "SPECS",
@@ -310,6 +320,8 @@ class Rx:
     f: Any
     """Named tuple of the fields."""
     v2: bool
+    signed: bool = False
+    """Its signature was checked and accepted (only with a signing key)."""
 
 
 @dataclass(slots=True)
@@ -325,10 +337,20 @@ class RxStats:
     unknown_id: int = 0
     bad_length: int = 0
     bad_flags: int = 0
+    unsigned: int = 0
+    """Signing on: valid frames refused for having no signature (and not in the unsigned allow list)."""
+    bad_signature: int = 0
+    replayed: int = 0
+    """Signing on: good signature, but a timestamp not newer than the stream's (or over a minute old)."""
 
     @property
     def dropped(self) -> int:
         return self.truncated + self.bad_crc + self.bad_length + self.bad_flags
+
+    @property
+    def refused(self) -> int:
+        """Valid frames the signing check refused (not in :attr:`dropped`: they are not malformed)."""
+        return self.unsigned + self.bad_signature + self.replayed
 
 
 def _next_magic(data: bytes, i: int) -> int:
@@ -341,11 +363,21 @@ def _next_magic(data: bytes, i: int) -> int:
     return min(a, b)
 
 
-def parse_datagram(data: bytes, stats: RxStats) -> list[Rx]:
-    """Every valid frame contained in ``data`` (one UDP datagram); fresh parser state each call."""
+def _refuse(verdict: int, stats: RxStats) -> None:
+    if verdict == UNSIGNED:
+        stats.unsigned += 1
+    elif verdict == BAD_SIGNATURE:
+        stats.bad_signature += 1
+    elif verdict == REPLAYED:
+        stats.replayed += 1
+
+
+def parse_datagram(data: bytes, stats: RxStats, signing: Signing | None = None) -> list[Rx]:
+    """Every valid frame contained in ``data`` (one UDP datagram); fresh parser state each call.  With
+    ``signing`` only the frames it accepts (see the module doc)."""
     stats.datagrams += 1
     n = len(data)
-    if n >= HEADER_V2 + 3 and data[0] == MAGIC_V2 and not data[2] and n == data[1] + HEADER_V2 + 2:
+    if signing is None and n >= HEADER_V2 + 3 and data[0] == MAGIC_V2 and not data[2] and n == data[1] + HEADER_V2 + 2:
         # the common datagram: exactly one unsigned MAVLink 2 frame (what the general scan finds in it)
         msgid = data[7] | (data[8] << 8) | (data[9] << 16)
         sp = SPECS.get(msgid)
@@ -402,11 +434,19 @@ def parse_datagram(data: bytes, stats: RxStats) -> list[Rx]:
                 stats.bad_crc += 1
                 i += 1
                 continue
+            signed = False
+            if signing is not None:
+                verdict = signing.check(data, i, total_end - i)
+                if verdict > UNSIGNED_ALLOWED:
+                    _refuse(verdict, stats)
+                    i = total_end  # a valid frame, refused: skipped whole
+                    continue
+                signed = verdict != UNSIGNED_ALLOWED
             if plen == sp.size:
                 f = sp.unpack_at(data, i + HEADER_V2)
             else:
                 f = sp.unpack(data[i + HEADER_V2 : end - 2])
-            out.append(Rx(sp.name, msgid, sysid, compid, seq, f, True))
+            out.append(Rx(sp.name, msgid, sysid, compid, seq, f, True, signed))
             ok += 1
             i = total_end
         else:  # MAVLink 1
@@ -434,6 +474,12 @@ def parse_datagram(data: bytes, stats: RxStats) -> list[Rx]:
                 stats.bad_crc += 1
                 i += 1
                 continue
+            if signing is not None:  # MAVLink 1 cannot be signed: only the unsigned allow list passes
+                verdict = signing.check(data, i, end - i)
+                if verdict > UNSIGNED_ALLOWED:
+                    _refuse(verdict, stats)
+                    i = end
+                    continue
             out.append(
                 Rx(sp.name, msgid, data[i + 3], data[i + 4], data[i + 2], sp.unpack(data[i + HEADER_V1 : end - 2]), False)
             )

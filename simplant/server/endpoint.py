@@ -16,6 +16,7 @@ import struct
 import time
 from collections.abc import Callable
 from dataclasses import dataclass
+from typing import Any
 
 
 class EndpointError(Exception):
@@ -54,17 +55,26 @@ def parse_host_port(text: str, *, default_host: str = "127.0.0.1") -> UdpAddress
 
 class DatagramQueue:
     """Outgoing MAVLink frames queued and flushed as datagrams of at most ``mtu`` bytes (several frames per
-    datagram, as PX4 does on UDP); a subclass's ``_emit(data)`` sends one datagram."""
+    datagram, as PX4 does on UDP); a subclass's ``_emit(data)`` sends one datagram.
+
+    ``signing`` (a :class:`firmware_profiles.mavlink_wire.signing.Signing`, set by the server when it has a
+    key): every frame queued is signed here, whichever encoder made it (one place: nothing leaves unsigned)."""
 
     def __init__(self, mtu: int = 1400) -> None:
         self.mtu = mtu
         self._tx: list[bytes] = []
         self._tx_len = 0
+        self.signing: Any = None
 
     def _emit(self, data: bytes) -> None:  # pragma: no cover - abstract
         raise NotImplementedError
 
     def queue(self, frame: bytes) -> None:
+        if self.signing is not None:
+            frame = self.signing.sign_frame(frame)
+        self._queue_one(frame)
+
+    def _queue_one(self, frame: bytes) -> None:
         if self._tx_len + len(frame) > self.mtu and self._tx:
             self.flush()
         self._tx.append(frame)
@@ -72,17 +82,25 @@ class DatagramQueue:
 
     def queue_all(self, frames: list[bytes]) -> None:
         """``queue`` each frame (one length check when they all fit the current datagram)."""
+        if self.signing is not None:
+            frames = [self.signing.sign_frame(f) for f in frames]
+        self._queue_signed(frames)
+
+    def _queue_signed(self, frames: list[bytes]) -> None:
         n = self._tx_len + sum(map(len, frames))
         if n <= self.mtu:
             self._tx.extend(frames)
             self._tx_len = n
         else:
             for f in frames:
-                self.queue(f)
+                self._queue_one(f)
 
     def queue_frames(self, data: bytes, ends: Callable[[], list[int]]) -> None:
         """``queue`` each of the consecutive frames in ``data`` (``ends()``: where each ends, asked only when
         they do not all fit the current datagram)."""
+        if self.signing is not None:
+            self._queue_signed(self.signing.sign_frames(data, ends()))
+            return
         n = self._tx_len + len(data)
         if n <= self.mtu:
             self._tx.append(data)
@@ -90,7 +108,7 @@ class DatagramQueue:
             return
         a = 0
         for b in ends():
-            self.queue(data[a:b])
+            self._queue_one(data[a:b])
             a = b
 
     def flush(self) -> None:

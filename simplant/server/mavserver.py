@@ -27,6 +27,15 @@ PX4-style behaviour (MAVLink 2, the dialect PX4 speaks: firmware_profiles.mavlin
   logged at a limited rate with the reason), never applied.
 * Messages whose target system/component is another one are ignored (0 = broadcast accepted).
 * Core events become STATUSTEXT (chunked beyond 50 characters).
+* MAVLink 2 signing (``--signing-key FILE``, or SETUP_SIGNING): everything sent is signed (at the endpoint's
+  queue); unsigned (except RADIO_STATUS), badly signed and replayed frames are refused before any handler
+  sees them (not applied, no ack), counted in ``rx_stats`` (``unsigned``, ``bad_signature``, ``replayed``)
+  and logged at a limited rate (never the key).  Only a sender of a validly signed frame can become the
+  telemetry peer.  SETUP_SIGNING (256) as PX4's ``MavlinkSignControl``: without a key the first one is
+  trusted (trust on first contact: whoever reaches the vehicle first sets the key); with a key only a
+  signed one gets through (so only a key holder changes the key, or disables signing with a blank key and
+  timestamp 0); refused while armed.  The key is not persisted (PX4 writes it to its storage): a restart
+  starts with ``--signing-key`` or none.
 * Debug options of ``simplant serve`` (see ``streams.py``): ``--truth`` adds the exact-state channel
   (LOCAL_POSITION_NED_COV + ATTITUDE_QUATERNION_COV, 50 Hz, stamped with simulation time);
   ``--thrust-stand`` clamps the vehicle on a load cell (``stand.py``) and streams NAMED_VALUE_FLOAT
@@ -46,6 +55,7 @@ from typing import Any, TextIO
 
 import numpy as np
 
+from firmware_profiles.mavlink_wire.signing import Signing, SigningKey, SigningKeyError
 from simplant.autopilot import setpoints as spv
 
 from .codec import Encoder, FrameBatch, MessageSpec, Rx, RxStats, cstr, mavlink2, parse_datagram, spec
@@ -129,6 +139,7 @@ class MavServer:
         seed: int = 0,
         load_cell: Any = None,
         as_px4: bool = False,
+        signing: Signing | None = None,
     ) -> None:
         self.core = core
         self.as_px4 = as_px4
@@ -146,8 +157,11 @@ class MavServer:
         self.rx_stats = RxStats()
         self.counters: dict[str, int] = {
             "foreign_target": 0, "rejected_setpoints": 0, "rejected_commands": 0, "unsupported_commands": 0,
-            "param_errors": 0, "ignored_messages": 0, "setpoints": 0, "commands": 0,
+            "param_errors": 0, "ignored_messages": 0, "setpoints": 0, "commands": 0, "signing_setups": 0,
+            "signing_setups_refused": 0,
         }
+        self.signing: Signing | None = None
+        self.set_signing(signing)
         self.log = log or RateLimitedLog()
         self.streams = Streams(core, profile, self.enc, counters=self._errors_comm, lockstep=lockstep, truth=truth,
                                load_cell=load_cell, pose_loss=pose_loss, seed=seed)
@@ -180,6 +194,7 @@ class MavServer:
             "PARAM_SET": self._on_param_set,
             "TIMESYNC": self._on_timesync,
             "HEARTBEAT": self._no_grant,
+            "SETUP_SIGNING": self._on_setup_signing,
         }
         self._after_ack: list[bytes] = []
         self._grant_at_us: int | None = None
@@ -237,16 +252,28 @@ class MavServer:
         for data, addr in self.ep.recv_all():
             self.receive_datagram(data, addr)
 
+    def set_signing(self, signing: Signing | None) -> None:
+        """Sign everything sent and check everything received with ``signing`` (None: no signing)."""
+        self.signing = signing
+        self.ep.signing = signing
+
     def receive_datagram(self, data: bytes, addr: tuple[str, int]) -> None:
         stats = self.rx_stats
         before = stats.dropped
-        msgs = parse_datagram(data, stats)
+        refused = stats.refused
+        signing = self.signing
+        msgs = parse_datagram(data, stats, signing)
         if msgs:
-            self.ep.saw_valid_from(addr)
+            if signing is None or any(m.signed for m in msgs):  # unsigned RADIO_STATUS never steers us
+                self.ep.saw_valid_from(addr)
             for m in msgs:
                 self.pending.append((m, addr))
         if stats.dropped != before:
             self.log("rx", f"dropped malformed input: {stats}")
+        if stats.refused != refused:
+            self.log("signing", f"refused {stats.refused - refused} frame(s) from {addr[0]}:{addr[1]} "
+                                f"(in all: unsigned={stats.unsigned} bad_signature={stats.bad_signature} "
+                                f"replayed={stats.replayed})")
 
     def pump(self, grant_at_us: int | None = None) -> bool:
         """Apply pending messages in arrival order.  With ``grant_at_us`` (lockstep), stop right after the
@@ -433,6 +460,40 @@ class MavServer:
         f = rx.f
         if f.tc1 == 0:  # a request: answer with our (simulation) time in ns
             self._send(self.enc.encode(self._sp_tsync, (self.core.t_us * 1000, f.ts1)))
+        return False
+
+    def _on_setup_signing(self, rx: Rx, addr: tuple[str, int]) -> bool:
+        """SETUP_SIGNING (see the module doc).  No ack exists for it in MAVLink: the sender sees the result
+        in whether the vehicle's frames are signed with its key."""
+        f = rx.f
+        if not self._for_me(f.target_system, f.target_component):
+            return False
+        if self.signing is not None and not rx.signed:  # (parse_datagram refuses these already)
+            return self._setup_refused("unsigned SETUP_SIGNING while a key is set")
+        if self.core.armed:
+            return self._setup_refused("SETUP_SIGNING while armed")
+        key = bytes(f.secret_key)
+        if not any(key) and f.initial_timestamp == 0:
+            if self.signing is not None:
+                self.set_signing(None)
+                self.counters["signing_setups"] += 1
+                self.log("signing", f"signing disabled by a signed SETUP_SIGNING from {addr[0]}:{addr[1]}")
+            return False
+        try:
+            new = SigningKey(key)
+        except SigningKeyError as e:  # pragma: no cover - the field is 32 bytes
+            return self._setup_refused(str(e))
+        t0 = int(f.initial_timestamp)
+        if self.signing is not None:
+            t0 = max(t0, self.signing.now())
+        self.set_signing(Signing(new, initial_timestamp=t0))
+        self.counters["signing_setups"] += 1
+        self.log("signing", f"signing key set by SETUP_SIGNING from {addr[0]}:{addr[1]}")
+        return False
+
+    def _setup_refused(self, why: str) -> bool:
+        self.counters["signing_setups_refused"] += 1
+        self.log("signing", f"refused: {why}")
         return False
 
     # ================================================================ commands
