@@ -80,6 +80,13 @@ def _validate_fly(args: argparse.Namespace) -> Any:
     from flightsvc.link import parse_url
     from flightsvc.offboard import check_rate_hz
 
+    if args.signing_key:
+        from firmware_profiles.mavlink_wire.signing import SigningKey, SigningKeyError
+
+        try:
+            SigningKey.load(args.signing_key)
+        except SigningKeyError as e:
+            raise ConfigError(str(e)) from None
     profile = load_profile_or_error(args.profile)
     ctrl = make_controller_or_error(args.controller, profile, safety=args.safety)
     try:
@@ -116,13 +123,6 @@ def _validate_fly(args: argparse.Namespace) -> Any:
             raise ConfigError("--link memory flies simplant in this process: not with --connect")
         if args.clock != "lockstep":
             raise ConfigError(f"--link memory runs the lockstep clock only, not --clock {args.clock}")
-    if args.signing_key:
-        from firmware_profiles.mavlink_wire.signing import SigningKey, SigningKeyError
-
-        try:
-            SigningKey.load(args.signing_key)
-        except SigningKeyError as e:
-            raise ConfigError(str(e)) from None
     if args.duration is not None and not args.duration > 0:
         raise ConfigError(f"--duration must be positive, got {args.duration}")
     if args.heartbeat_timeout is not None and not (math.isfinite(args.heartbeat_timeout) and args.heartbeat_timeout > 0):

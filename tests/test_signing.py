@@ -41,6 +41,7 @@ from flightsvc.link import MavCodec
 from simplant.server.codec import Encoder, RxStats, parse_datagram, spec
 
 KEY = SigningKey(bytes(range(1, 33)))
+IN_AIR = "pos_ned_m=0/0/-1"  # the vehicle boots armed, hovering 1 m up (no takeoff to wait for)
 OTHER = SigningKey(bytes(range(101, 133)))
 
 
@@ -255,7 +256,8 @@ async def test_signed_memory_flight_refuses_every_intruder_frame() -> None:
     spoofed position or state; the flight completes."""
     from flightsvc.api import FlightService
 
-    async with FlightService.simulate("crazyflie21", link="memory", signing_key=KEY, seed=1) as svc:
+    async with FlightService.simulate("crazyflie21", link="memory", signing_key=KEY, seed=1,
+                                      initial_state=IN_AIR) as svc:
         v = svc.vehicle
         server = svc.sim.server
         assert server.signing is not None and server.signing.key == KEY
@@ -275,7 +277,6 @@ async def test_signed_memory_flight_refuses_every_intruder_frame() -> None:
 
         link.send_bytes = capture_send
         link._decode_deliver = capture_recv
-        await svc.takeoff(1.0)
         positions: list[float] = []
         v.add_tap(lambda m, t: positions.append(abs(m.x) + abs(m.y)), names=("LOCAL_POSITION_NED",))
         veh0 = (server.rx_stats.unsigned, server.rx_stats.bad_signature, server.rx_stats.replayed)
@@ -308,7 +309,7 @@ async def test_signed_memory_flight_refuses_every_intruder_frame() -> None:
                 errors.append(float(((pos - hold) ** 2).sum() ** 0.5))
 
         task = asyncio.create_task(intruder())
-        result = await svc.follow("hover", "lqi", duration_s=3.0)
+        result = await svc.follow("hover", "lqi", duration_s=2.0)
         done.set()
         await task
         assert result.reason == "completed", result.text
@@ -321,7 +322,6 @@ async def test_signed_memory_flight_refuses_every_intruder_frame() -> None:
         assert server.core.armed and v.armed and v.mode_name == "OFFBOARD"
         assert max(errors) < 0.1, errors  # the hover held where it was (a tuned LQI hover: cm-level)
         assert positions and max(positions) < 1.0  # no spoofed 50 m position ever reached the session
-        await svc.land()
 
 
 @_sync
@@ -352,7 +352,7 @@ async def test_vehicle_without_our_key_is_one_clear_error(tmp_path: Path) -> Non
 @_sync
 async def test_signed_udp_flight_with_a_pymavlink_intruder(tmp_path: Path) -> None:
     """One real `simplant serve --signing-key` process over UDP and the service with the same key (file):
-    takeoff and a hover while a pymavlink socket on loopback sends the vehicle's port the hostile commands
+    a hover (booted in the air) while a pymavlink socket on loopback sends the vehicle's port the hostile commands
     (no key, wrong key, and the service's captured datagrams replayed) and the service's port spoofed
     telemetry.  The flight completes; the vehicle refused exactly the intruder's frames (its exit line's
     counts) and stayed armed in OFFBOARD; the service refused exactly the spoofed frames; the intruder never
@@ -363,7 +363,7 @@ async def test_signed_udp_flight_with_a_pymavlink_intruder(tmp_path: Path) -> No
     from tests.sitl import SimplantProcess
 
     key_file = write_key_file(tmp_path / "vehicle.key", KEY)
-    with SimplantProcess(extra_args=["--signing-key", str(key_file)]) as sp:
+    with SimplantProcess(extra_args=["--signing-key", str(key_file), "--initial-state", IN_AIR]) as sp:
         svc = FlightService.connect(sp.service_url, "crazyflie21", clock="lockstep", signing_key=key_file,
                                     connect_timeout_s=90.0)
         async with svc:
@@ -378,7 +378,7 @@ async def test_signed_udp_flight_with_a_pymavlink_intruder(tmp_path: Path) -> No
                 send(data)
 
             link.send_bytes = capture
-            await svc.takeoff(1.0)
+            await v.sleep_vehicle(0.2)  # some frames to capture
             sock = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
             sock.bind(("127.0.0.1", 0))
             to_vehicle = to_service = 0
@@ -401,13 +401,12 @@ async def test_signed_udp_flight_with_a_pymavlink_intruder(tmp_path: Path) -> No
                         to_service += _frames(batch)
 
             task = asyncio.create_task(intruder())
-            result = await svc.follow("hover", "lqi", duration_s=3.0)
+            result = await svc.follow("hover", "lqi", duration_s=2.0)
             await task
             assert result.reason == "completed", result.text
             assert v.armed and v.mode_name == "OFFBOARD"
             assert link.peer == sp.vehicle_addr
             assert (v.rx_unsigned - svc0[0], v.rx_bad_signature - svc0[1]) == tuple(n_spoof)
-            await svc.land()
             sock.close()
         sp.stop()
         text = sp.stderr_text()

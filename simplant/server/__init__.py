@@ -131,6 +131,14 @@ def build(cfg: ServeConfig, *, log_stream: TextIO | None = None, endpoint: Any =
     """Load the profile, build the core, open the socket (or use ``endpoint``: the in-memory one of
     ``simplant.server.memory``, which ignores ``cfg.mavlink`` and ``cfg.bind``).  Raises :class:`ServeError`."""
     _validate(cfg)
+    signing = None
+    if cfg.signing_key is not None:  # first: a bad key file is refused before anything is built
+        from firmware_profiles.mavlink_wire.signing import Signing, SigningKey, SigningKeyError
+
+        try:
+            signing = Signing(SigningKey.coerce(cfg.signing_key))
+        except SigningKeyError as e:
+            raise ServeError(str(e)) from None
     from firmware_profiles.loader import ProfileError, list_profiles, load_profile
 
     try:
@@ -153,14 +161,6 @@ def build(cfg: ServeConfig, *, log_stream: TextIO | None = None, endpoint: Any =
         raise ServeError(str(e)) from None
     disturbance = _make_disturbance(cfg, profile)
     initial_state, uncertainty = _scenario(cfg, profile)
-    signing = None
-    if cfg.signing_key is not None:
-        from firmware_profiles.mavlink_wire.signing import Signing, SigningKey, SigningKeyError
-
-        try:
-            signing = Signing(SigningKey.coerce(cfg.signing_key))
-        except SigningKeyError as e:
-            raise ServeError(str(e)) from None
 
     from simplant.core import VehicleCore
 
