@@ -38,11 +38,23 @@ from firmware_profiles.mavlink_wire.signing import (
 )
 from flightsvc.errors import ConfigError, SigningError
 from flightsvc.link import MavCodec
-from simplant.server.codec import Encoder, RxStats, parse_datagram, spec
+from simplant.server.codec import Encoder, FrameBatch, RxStats, parse_datagram, spec
+from simplant.server.endpoint import DatagramQueue
 
 KEY = SigningKey(bytes(range(1, 33)))
 IN_AIR = "pos_ned_m=0/0/-1"  # the vehicle boots armed, hovering 1 m up (no takeoff to wait for)
 OTHER = SigningKey(bytes(range(101, 133)))
+
+
+class Sink(DatagramQueue):
+    """simplant's send queue (where it signs), its datagrams kept."""
+
+    def __init__(self) -> None:
+        super().__init__()
+        self.sent: list[bytes] = []
+
+    def _emit(self, data: bytes) -> None:
+        self.sent.append(data)
 
 
 def _pm(key: SigningKey | None = None, *, sysid: int = 255, compid: int = 190, link_id: int = 0,
@@ -132,6 +144,26 @@ def test_signature_is_pymavlinks_on_the_same_bytes() -> None:
         hb = spec("HEARTBEAT")
         assert s.sign_frame(enc.encode(hb, hb.flat(type=6, autopilot=8, mavlink_version=3))) == \
             bytes(mavlink.MAVLink_heartbeat_message(6, 8, 0, 0, 0, 3).pack(ref))
+        # ... and with the flag set by the encoders themselves (the server's signing path): Encoder and the
+        # compiled FrameBatch, the endpoint only appending the signatures
+        enc.iflags = 1
+        att = spec("ATTITUDE")
+        vals = att.flat(time_boot_ms=77, roll=0.1, pitch=-0.2, yaw=3.0)
+        batch = FrameBatch(Encoder(255, 190))
+        batch.enc.seq, batch.enc.iflags = enc.seq, 1
+        data = batch.encode([att, hb], [*vals, *hb.flat(type=6, autopilot=8, mavlink_version=3)])
+        q = Sink()
+        q.signing = s
+        q.queue_frames(data, batch.ends)
+        q.queue(enc.encode(att, vals))
+        q.flush()
+        want = b""
+        for seq, msg in ((1, mavlink.MAVLink_attitude_message(77, 0.1, -0.2, 3.0, 0, 0, 0)),
+                         (2, mavlink.MAVLink_heartbeat_message(6, 8, 0, 0, 0, 3)),
+                         (1, mavlink.MAVLink_attitude_message(77, 0.1, -0.2, 3.0, 0, 0, 0))):
+            ref.seq = seq  # the batch's own sequence, then the encoder's (not moved by the batch)
+            want += bytes(msg.pack(ref))
+        assert q.sent == [want]
     # ours accepts pymavlink's, and the setpoint hot path (encode_args) signs the same bytes as encode
     theirs = bytes(msgs[1].pack(_pm(KEY, timestamp=Signing(KEY).now())))
     assert Signing(KEY).check(theirs, 0, len(theirs)) == ACCEPTED

@@ -30,6 +30,7 @@ from __future__ import annotations
 import hashlib
 import os
 import stat
+import struct
 import time
 from collections.abc import Callable, Iterable
 from pathlib import Path
@@ -61,6 +62,7 @@ REPLAYED = 4
 REFUSED = frozenset({UNSIGNED, BAD_SIGNATURE, REPLAYED})
 
 _sha256 = hashlib.sha256
+_LINK_TS = struct.Struct("<BIH")  # link id, timestamp low 32 bits, high 16 bits
 _EXTRA = {i: bytes((c,)) for i, c in CRC_EXTRAS.items()}
 
 
@@ -246,15 +248,22 @@ class Signing:
     def sign(self, body: bytes | bytearray) -> bytes:
         """``body`` = a MAVLink 2 frame with the signed flag already in its header (before its CRC was
         computed), CRC included; returns it with link id, timestamp and signature appended."""
-        signed = bytes(body) + bytes((self.link_id,)) + self.next_timestamp().to_bytes(6, "little")
+        t = self._t0 + (self._mono() - self._m0) // TIMESTAMP_UNIT_NS  # next_timestamp, inline (hot path)
+        if t <= self._last:
+            t = self._last + 1
+        self._last = t
+        signed = bytes(body) + _LINK_TS.pack(self.link_id, t & 0xFFFFFFFF, t >> 32)
         return signed + _sha256(self._secret + signed).digest()[:6]
 
     def sign_frame(self, frame: bytes | bytearray) -> bytes:
-        """An unsigned MAVLink 2 frame (any encoder's) signed: the flag set, the CRC recomputed, the
-        signature appended.  A signed frame is returned unchanged; MAVLink 1 cannot be signed (ValueError)."""
+        """A MAVLink 2 frame (any encoder's) signed: with the signed flag already in its header (and CRC),
+        the signature appended (:meth:`sign`); without, the flag set, the CRC recomputed, the signature
+        appended.  A frame with its signature is returned unchanged; MAVLink 1 cannot be signed (ValueError)."""
         if frame[0] != MAGIC_V2:
             raise ValueError("MAVLink 1 frames cannot be signed")
         if frame[2] & IFLAG_SIGNED:
+            if len(frame) == 12 + frame[1]:  # flagged by its encoder, no signature yet
+                return self.sign(frame)
             return bytes(frame)
         msgid = frame[7] | (frame[8] << 8) | (frame[9] << 16)
         n = len(frame)
@@ -267,8 +276,10 @@ class Signing:
         """The consecutive unsigned frames of ``data`` (``ends``: where each ends), each signed."""
         out = []
         a = 0
+        sign, sign_frame = self.sign, self.sign_frame
         for b in ends:
-            out.append(self.sign_frame(data[a:b]))
+            f = data[a:b]
+            out.append(sign(f) if f[2] & IFLAG_SIGNED and b - a == 12 + f[1] else sign_frame(f))
             a = b
         return out
 

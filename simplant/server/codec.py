@@ -178,14 +178,17 @@ def cstr(raw: bytes) -> str:
 
 
 class Encoder:
-    """Packs MAVLink 2 frames for one (sysid, compid), with its own sequence counter."""
+    """Packs MAVLink 2 frames for one (sysid, compid), with its own sequence counter.  ``iflags``: the
+    incompatibility flags of every header (``IFLAG_SIGNED`` when the server signs: the flag is then covered
+    by the CRC computed here, and the endpoint only appends the signature)."""
 
-    __slots__ = ("compid", "seq", "sysid")
+    __slots__ = ("compid", "iflags", "seq", "sysid")
 
     def __init__(self, sysid: int, compid: int) -> None:
         self.sysid = sysid
         self.compid = compid
         self.seq = 0
+        self.iflags = 0
 
     def encode(self, sp: MessageSpec, values: tuple) -> bytes:
         """One MAVLink 2 frame; ``values`` is the flat wire-order tuple of ``sp``."""
@@ -193,7 +196,8 @@ class Encoder:
         msgid = sp.msgid
         seq = self.seq
         self.seq = (seq + 1) & 0xFF
-        body = _HDR_V2.pack(MAGIC_V2, len(payload), 0, 0, seq, self.sysid, self.compid, msgid & 0xFFFF, msgid >> 16) + payload
+        body = _HDR_V2.pack(MAGIC_V2, len(payload), self.iflags, 0, seq, self.sysid, self.compid, msgid & 0xFFFF,
+                            msgid >> 16) + payload
         return body + _CRC_LE.pack(_crc_raw(body[1:] + sp.extra, 0xFFFF))
 
     def encode_payload(self, sp: MessageSpec, payload: bytes) -> bytes:
@@ -201,7 +205,8 @@ class Encoder:
         float field, which a float round trip could alter)."""
         payload = payload.rstrip(b"\x00") or b"\x00"
         msgid = sp.msgid
-        hdr = _HDR_V2.pack(MAGIC_V2, len(payload), 0, 0, self.seq, self.sysid, self.compid, msgid & 0xFFFF, msgid >> 16)
+        hdr = _HDR_V2.pack(MAGIC_V2, len(payload), self.iflags, 0, self.seq, self.sysid, self.compid, msgid & 0xFFFF,
+                           msgid >> 16)
         self.seq = (self.seq + 1) & 0xFF
         body = hdr + payload
         crc = crc_mcrf4xx(body[1:] + sp.extra)
@@ -210,10 +215,10 @@ class Encoder:
 
 @njit(cache=True)
 def _finish_frames(src: bytes, sizes: np.ndarray, ids: np.ndarray, extras: np.ndarray, seq: int, sysid: int,
-                   compid: int, dst: np.ndarray, ends: np.ndarray) -> int:
+                   compid: int, dst: np.ndarray, ends: np.ndarray, iflags: int) -> int:
     """MAVLink 2 frames of the payloads laid end to end in ``src`` (full length, message i of ``sizes[i]``
     bytes, id ``ids[i]``, CRC extra ``extras[i]``) into ``dst``: trailing zeros stripped (one byte kept),
-    header with sequence ``seq + i``, CRC-16/MCRF4XX.  ``ends[i]`` = end of frame i; returns the length."""
+    header with sequence ``seq + i`` and incompatibility flags ``iflags``, CRC-16/MCRF4XX.  ``ends[i]`` = end of frame i; returns the length."""
     a = 0
     o = 0
     for i in range(sizes.shape[0]):
@@ -224,7 +229,7 @@ def _finish_frames(src: bytes, sizes: np.ndarray, ids: np.ndarray, extras: np.nd
             plen -= 1
         dst[o] = 0xFD
         dst[o + 1] = plen
-        dst[o + 2] = 0
+        dst[o + 2] = iflags
         dst[o + 3] = 0
         dst[o + 4] = (seq + i) & 0xFF
         dst[o + 5] = sysid
@@ -299,7 +304,8 @@ class FrameBatch:
         st, sizes, ids, extras = ent
         enc = self.enc
         seq = enc.seq
-        total = _finish_frames(st.pack(*values), sizes, ids, extras, seq, enc.sysid, enc.compid, self._dst, self._ends)
+        total = _finish_frames(st.pack(*values), sizes, ids, extras, seq, enc.sysid, enc.compid, self._dst, self._ends,
+                               enc.iflags)
         enc.seq = (seq + n) & 0xFF
         return self._dst[:total].tobytes()
 

@@ -55,6 +55,7 @@ from typing import Any, TextIO
 
 import numpy as np
 
+from firmware_profiles.mavlink_wire import IFLAG_SIGNED
 from firmware_profiles.mavlink_wire.signing import Signing, SigningKey, SigningKeyError
 from simplant.autopilot import setpoints as spv
 
@@ -256,6 +257,7 @@ class MavServer:
         """Sign everything sent and check everything received with ``signing`` (None: no signing)."""
         self.signing = signing
         self.ep.signing = signing
+        self.enc.iflags = IFLAG_SIGNED if signing is not None else 0  # in the header before the CRC
 
     def receive_datagram(self, data: bytes, addr: tuple[str, int]) -> None:
         stats = self.rx_stats
