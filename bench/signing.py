@@ -117,7 +117,7 @@ def main() -> None:
 
     def scan(codec: MavCodec) -> Any:
         def f(d: bytes) -> None:
-            a, later = codec.scan_lazy(d, first)
+            later = codec.scan_lazy(d, first)[1]
             later()
         return f
 
@@ -140,9 +140,11 @@ def main() -> None:
     svc_frames = n_frames(plain["out"])
     svc_frames_s = n_frames(signed["out"])
     par0 = per_frame(lambda d: parse_datagram(d, RxStats()), plain["out"], svc_frames, reps) * us
+    def parse_with(s: Signing) -> Any:
+        return lambda d: parse_datagram(d, RxStats(), s)
+
     par1 = statistics.median(
-        per_frame(lambda d, s=fresh_verifier(): parse_datagram(d, RxStats(), s), signed["out"], svc_frames_s, 1)
-        for _ in range(reps)) * us
+        per_frame(parse_with(fresh_verifier()), signed["out"], svc_frames_s, 1) for _ in range(reps)) * us
     print(f"vehicle_parse_per_frame_us: {par0:.2f} us")
     print(f"vehicle_parse_signed_per_frame_us: {par1:.2f} us")
 

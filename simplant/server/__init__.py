@@ -279,6 +279,7 @@ def serve(cfg: ServeConfig, *, stop: Callable[[], bool] | None = None, out: Text
         f"simplant: stopped t={server.core.t_us / 1e6:.3f}s frames={st.frames} wall={st.wall_s:.2f}s "
         f"cpu={time.process_time() - cpu0:.2f}s "
         f"overruns={st.overruns} rx_ok={rs.frames_ok} rx_dropped={rs.dropped} rx_refused={rs.refused} "
+        f"(unsigned={rs.unsigned} bad_signature={rs.bad_signature} replayed={rs.replayed}) "
         f"counters={server.counters}\n"
     )
     return 0
