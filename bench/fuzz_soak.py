@@ -223,7 +223,7 @@ async def soak(packets: int, per_frame: int, *, signed: bool, seed: int,
             task = asyncio.create_task(inject())
             try:  # a leg that does not end within LEG_WALL_S wall seconds has hung: a crash
                 result = await asyncio.wait_for(svc.follow("hover", "lqi", duration_s=5.0), LEG_WALL_S)
-            except (Exception, asyncio.TimeoutError) as e:
+            except Exception as e:  # (TimeoutError included)
                 st["crashes"] += 1
                 if os.environ.get("FUZZ_DEBUG"):
                     print(f"# leg {st['legs']}: {type(e).__name__}: {e}", file=sys.stderr)
