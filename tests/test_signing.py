@@ -446,3 +446,22 @@ async def test_signed_udp_flight_with_a_pymavlink_intruder(tmp_path: Path) -> No
     assert m, text
     assert int(m.group(1)) == to_vehicle and to_vehicle > 0 and to_service > 0
     assert "'signing_setups': 0" in text and KEY.hex()[:16] not in text
+
+
+def test_fuzz_soak_short_with_signing_accepts_nothing() -> None:
+    """The CI version of ``bench/fuzz_soak.py`` with signing on: a few thousand mutated and hostile packets
+    (unsigned, random, well-formed lies in either side's name) into the vehicle and the service during a
+    hover: no crash, no arm/disarm or mode change nobody asked for, nothing reaches a handler, the hover
+    holds within 0.1 m and the leg completes."""
+    import importlib.util
+
+    path = Path(__file__).resolve().parents[1] / "bench" / "fuzz_soak.py"
+    sp = importlib.util.spec_from_file_location("fuzz_soak", path)
+    assert sp is not None and sp.loader is not None
+    mod = importlib.util.module_from_spec(sp)
+    sp.loader.exec_module(mod)
+    st = asyncio.run(mod.soak(3000, 50, signed=True, seed=3))
+    assert st["packets"] >= 3000
+    assert st["crashes"] == 0 and st["unintended_changes"] == 0 and st["wrong_results"] == 0
+    assert st["vehicle_reached_handlers"] == 0 and st["service_reached_handlers"] == 0
+    assert st["max_deviation_m"] < 0.1
