@@ -236,6 +236,8 @@ async def soak(packets: int, per_frame: int, *, signed: bool, seed: int,
                 st["wrong_results"] += 1
             if result is not None and result.reason != "completed":
                 st["crashes"] += 1
+                if os.environ.get("FUZZ_DEBUG"):
+                    print(f"# leg {st['legs']}: {result.reason}: {result.text}", file=sys.stderr)
             if result is None or result.reason != "completed":
                 break
     return st

@@ -168,6 +168,35 @@ def _message_time_us(msg: MAVLinkMessage) -> int | None:
     return message_time_us(msg)
 
 
+POSE_LIMIT = 1e5
+"""|position| (m), |velocity| (m/s) and |rates| (rad/s) above this are not a vehicle's telemetry."""
+_POSE_FIELDS: dict[str, tuple[tuple[str, ...], tuple[str, ...]]] = {
+    "LOCAL_POSITION_NED": (("x", "y", "z", "vx", "vy", "vz"), ()),
+    "ATTITUDE_QUATERNION": (("rollspeed", "pitchspeed", "yawspeed"), ("q1", "q2", "q3", "q4")),
+}
+
+
+def _plausible_pose(msg: Any, name: str) -> bool:
+    """Finite values within :data:`POSE_LIMIT` and, for a quaternion, a norm within 10 % of 1 (the
+    vehicle's own setpoint check)."""
+    fields, quat = _POSE_FIELDS[name]
+    if type(msg) is LazyMessage:  # the unpacked wire values (no message object built)
+        vals, idx = msg._values, msg._lean.index
+        v = [vals[idx[f]] for f in fields]
+        q = [vals[idx[f]] for f in quat]
+    else:
+        v = [getattr(msg, f) for f in fields]
+        q = [getattr(msg, f) for f in quat]
+    for x in v:
+        if not (-POSE_LIMIT <= x <= POSE_LIMIT):  # NaN fails too
+            return False
+    if q:
+        n = q[0] * q[0] + q[1] * q[1] + q[2] * q[2] + q[3] * q[3]
+        if not (0.81 <= n <= 1.21):
+            return False
+    return True
+
+
 def odometry_to_position(msg: MAVLinkMessage) -> Position | None:
     """ODOMETRY (frame LOCAL_NED / child BODY_FRD as PX4 sends it) -> NED pose and velocity."""
     from firmware_profiles.frames import rotate_frd2ned
@@ -257,6 +286,8 @@ class VehicleSession(VehicleCommands):
         """``time.monotonic()`` of the last heartbeat."""
         self.heartbeats = 0
         self.heartbeat_lost = False
+        self.rx_implausible = 0
+        """Pose messages dropped for values no vehicle sends (see ``_publish``)."""
         self.vehicle_t_us = 0
         self._vehicle_t_rx_s = 0.0  # monotonic arrival of the newest stamp (0: no stamped message yet)
         self._last_rx_s = 0.0  # monotonic arrival of the vehicle's last message
@@ -614,7 +645,13 @@ class VehicleSession(VehicleCommands):
         self._publish(msg, name, t_us, now)
 
     def _publish(self, msg: MAVLinkMessage, name: str, t_us: int | None, now: float) -> None:
-        """Cache, taps, subscribers, conditions, then the lockstep marker."""
+        """Cache, taps, subscribers, conditions, then the lockstep marker.  A pose message with values no
+        vehicle sends (non-finite, beyond :data:`POSE_LIMIT`, a quaternion far from unit norm) is dropped
+        here, counted in ``rx_implausible``: one such frame must not reach the controller (found by
+        bench/fuzz_soak.py: a NaN or 1e30 LOCAL_POSITION_NED stalled a lockstep flight)."""
+        if name in _POSE_FIELDS and not _plausible_pose(msg, name):
+            self.rx_implausible += 1
+            return
         sample = _tuple_new(Sample, (msg, t_us, now))  # Sample(msg, t_us, now) without its Python __new__
         self.cache[name] = sample
         if self._taps:

@@ -465,3 +465,31 @@ def test_fuzz_soak_short_with_signing_accepts_nothing() -> None:
     assert st["crashes"] == 0 and st["unintended_changes"] == 0 and st["wrong_results"] == 0
     assert st["vehicle_reached_handlers"] == 0 and st["service_reached_handlers"] == 0
     assert st["max_deviation_m"] < 0.1
+
+
+def test_session_drops_implausible_pose_telemetry() -> None:
+    """Found by the fuzz soak (one NaN or 1e30 LOCAL_POSITION_NED from the vehicle's ids stalled a lockstep
+    flight): pose messages with non-finite values, values beyond POSE_LIMIT or a quaternion far from unit
+    norm never reach the session's cache (plain and lockstep-lazy decoding alike) and are counted."""
+    import math
+
+    from flightsvc.vehicle import POSE_LIMIT, VehicleSession
+
+    v = VehicleSession("udp://127.0.0.1:0")
+    m = _pm(sysid=1, compid=1)
+    good = [mavlink.MAVLink_local_position_ned_message(5, 1.0, 2.0, -3.0, 0.1, 0, 0),
+            mavlink.MAVLink_attitude_quaternion_message(5, 1.0, 0, 0, 0, 0.1, 0, 0, [0, 0, 0, 0])]
+    bad = [mavlink.MAVLink_local_position_ned_message(6, math.nan, 0, -1, 0, 0, 0),
+           mavlink.MAVLink_local_position_ned_message(6, 0, 0, -1, 0, math.inf, 0),
+           mavlink.MAVLink_local_position_ned_message(6, 0, 2 * POSE_LIMIT, -1, 0, 0, 0),
+           mavlink.MAVLink_attitude_quaternion_message(6, math.nan, 0, 0, 0, 0, 0, 0, [0, 0, 0, 0]),
+           mavlink.MAVLink_attitude_quaternion_message(6, 0.5, 0, 0, 0, 0, 0, 0, [0, 0, 0, 0]),
+           mavlink.MAVLink_attitude_quaternion_message(6, 1.0, 0, 0, 0, 1e30, 0, 0, [0, 0, 0, 0])]
+    codec = MavCodec()
+    for lazy in (False, True):
+        for msg in good + bad:
+            data = bytes(msg.pack(m))
+            got = codec.scan_lazy(data, frozenset())[1]() if lazy else codec.decode_datagram(data)
+            v._publish(got[0], msg.get_type(), 1000, 0.0)
+        assert v.cache["LOCAL_POSITION_NED"].msg.x == 1.0 and v.cache["ATTITUDE_QUATERNION"].msg.q1 == 1.0
+    assert v.rx_implausible == 2 * len(bad)
