@@ -10,7 +10,10 @@ each side, sent straight into its receive path:
 * (a) the vehicle (``MavServer.receive_datagram``), half from a rogue address and half from the service's own
   address (its peer): tests/test_fuzz.py's mutations of the service's messages -- bit flips, truncations,
   frames cut across two datagrams, random bytes, garbage after a header, valid-CRC messages of every id of the
-  dialect with random fields, valid-CRC setpoints and commands with NaN / Inf / huge / wrong values;
+  dialect with random fields, valid-CRC setpoints and commands with NaN / Inf / huge / wrong values; with
+  signing on in the service's own ids (255/190), unsigned from system 254 (the vehicle acks a command to
+  the requester's ids, and without signing a DENIED answer to a fuzzed DO_SET_MODE in the service's name is
+  indistinguishable from the answer to the service's own: it ended a leg "offboard_refused");
 * (b) the service (the link's datagram path, i.e. from the vehicle's own address): the same mutations of the
   vehicle's telemetry (heartbeat, position, attitude, the lockstep marker), valid-CRC messages of every id
   from the vehicle's ids with random fields, and hostile fields (NaN / Inf / huge positions and times,
@@ -158,6 +161,8 @@ async def soak(packets: int, per_frame: int, *, signed: bool, seed: int,
         v, sim = svc.vehicle, svc.sim
         server, core, link = sim.server, sim.server.core, v.link
         to_vehicle, to_service = Fuzzer(seed), TelemetryFuzzer(seed + 1, lies=signed)
+        if not signed:  # in the service's own name (255/190) the vehicle's answers are the service's: a lie
+            to_vehicle.enc = Encoder(254, 190)
         n_half = max(1, per_frame // 2)
         state = {"veh": None, "svc": None}
         # the modes somebody asked for: the boot mode and every DO_SET_MODE the service sends
