@@ -493,3 +493,45 @@ def test_session_drops_implausible_pose_telemetry() -> None:
             v._publish(got[0], msg.get_type(), 1000, 0.0)
         assert v.cache["LOCAL_POSITION_NED"].msg.x == 1.0 and v.cache["ATTITUDE_QUATERNION"].msg.q1 == 1.0
     assert v.rx_implausible == 2 * len(bad)
+
+
+def test_setup_signing_as_px4() -> None:
+    """SETUP_SIGNING (PX4's MavlinkSignControl): with no key the first one sets it (trust on first contact)
+    and the vehicle signs with it from then on; then an unsigned SETUP_SIGNING (an intruder's) is refused
+    and counted, one signed with the current key changes the key, one while armed is refused, and a signed
+    blank key (timestamp 0) turns signing off."""
+    from simplant.server import ServeConfig, build
+    from simplant.server.memory import PEER, MemoryEndpoint
+
+    out: list[bytes] = []
+    server, _ = build(ServeConfig(clock="lockstep"), endpoint=MemoryEndpoint(out.append))
+
+    def send(msg: object, m: pm.MAVLink) -> None:
+        server.receive_datagram(bytes(msg.pack(m)), PEER)  # type: ignore[attr-defined]
+        server.pump()
+
+    def setup(key: SigningKey, ts: int = 1) -> object:
+        return mavlink.MAVLink_setup_signing_message(1, 1, list(key.secret), ts)
+
+    def signed_by(key: SigningKey) -> bool:  # the vehicle's next frame carries a good signature by ``key``
+        out.clear()
+        server.resend_presence()
+        f = out[-1]  # (HEARTBEAT + the lockstep marker: the first frame checked)
+        return bool(f[2] & 1) and Signing(key, initial_timestamp=0).check(f, 0, 25 + f[1]) == ACCEPTED
+
+    assert server.signing is None
+    send(setup(KEY, Signing(KEY).now()), _pm())  # unsigned, first contact: accepted
+    assert server.signing is not None and server.signing.key == KEY and signed_by(KEY)
+    send(setup(OTHER), _pm())  # an intruder's unsigned takeover: refused
+    assert server.signing.key == KEY and server.rx_stats.unsigned == 1
+    send(setup(OTHER, Signing(KEY).now()), _pm(KEY))  # signed by the key holder: the key changes
+    assert server.signing.key == OTHER and signed_by(OTHER)
+    server.core.arm(force=True)
+    send(setup(KEY), _pm(OTHER))
+    assert server.signing.key == OTHER and server.counters["signing_setups_refused"] == 1
+    server.core.disarm(force=True)
+    send(mavlink.MAVLink_setup_signing_message(1, 1, [0] * 32, 0), _pm(OTHER))  # signed blank key: off
+    assert server.signing is None and server.counters["signing_setups"] == 3
+    out.clear()
+    server.resend_presence()
+    assert not out[-1][2] & 1
