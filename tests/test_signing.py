@@ -435,6 +435,8 @@ async def test_signed_udp_flight_with_a_pymavlink_intruder(tmp_path: Path) -> No
             task = asyncio.create_task(intruder())
             result = await svc.follow("hover", "lqi", duration_s=2.0)
             await task
+            await v.sleep_vehicle(0.3)  # both sides read what is still in their sockets
+            link.read_pending()
             assert result.reason == "completed", result.text
             assert v.armed and v.mode_name == "OFFBOARD"
             assert link.peer == sp.vehicle_addr
