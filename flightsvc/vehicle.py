@@ -168,6 +168,35 @@ def _message_time_us(msg: MAVLinkMessage) -> int | None:
     return message_time_us(msg)
 
 
+POSE_LIMIT = 1e5
+"""|position| (m), |velocity| (m/s) and |rates| (rad/s) above this are not a vehicle's telemetry."""
+_POSE_FIELDS: dict[str, tuple[tuple[str, ...], tuple[str, ...]]] = {
+    "LOCAL_POSITION_NED": (("x", "y", "z", "vx", "vy", "vz"), ()),
+    "ATTITUDE_QUATERNION": (("rollspeed", "pitchspeed", "yawspeed"), ("q1", "q2", "q3", "q4")),
+}
+
+
+def _plausible_pose(msg: Any, name: str) -> bool:
+    """Finite values within :data:`POSE_LIMIT` and, for a quaternion, a norm within 10 % of 1 (the
+    vehicle's own setpoint check)."""
+    fields, quat = _POSE_FIELDS[name]
+    if type(msg) is LazyMessage:  # the unpacked wire values (no message object built)
+        vals, idx = msg._values, msg._lean.index
+        v = [vals[idx[f]] for f in fields]
+        q = [vals[idx[f]] for f in quat]
+    else:
+        v = [getattr(msg, f) for f in fields]
+        q = [getattr(msg, f) for f in quat]
+    for x in v:
+        if not (-POSE_LIMIT <= x <= POSE_LIMIT):  # NaN fails too
+            return False
+    if q:
+        n = q[0] * q[0] + q[1] * q[1] + q[2] * q[2] + q[3] * q[3]
+        if not (0.81 <= n <= 1.21):
+            return False
+    return True
+
+
 def odometry_to_position(msg: MAVLinkMessage) -> Position | None:
     """ODOMETRY (frame LOCAL_NED / child BODY_FRD as PX4 sends it) -> NED pose and velocity."""
     from firmware_profiles.frames import rotate_frd2ned
@@ -211,7 +240,8 @@ class VehicleSession(VehicleCommands):
 
     def __init__(self, url: str | LinkSpec | Link, *, clock: str = "realtime",
                  connect_timeout_s: float = 10.0, heartbeat_timeout_s: float = DEFAULT_HEARTBEAT_TIMEOUT_S,
-                 target_system: int | None = None, src_system: int = 255, src_component: int = 190) -> None:
+                 target_system: int | None = None, src_system: int = 255, src_component: int = 190,
+                 signing_key: Any = None) -> None:
         if clock not in ("realtime", "lockstep"):
             from flightsvc.errors import ConfigError
 
@@ -226,6 +256,19 @@ class VehicleSession(VehicleCommands):
         self.heartbeat_timeout_s = float(heartbeat_timeout_s)
         self._want_system = target_system
         self._src = (src_system, src_component)
+        self._signing_key: Any = None
+        if signing_key is not None:
+            from firmware_profiles.mavlink_wire.signing import SigningKey, SigningKeyError
+            from flightsvc.errors import ConfigError
+
+            try:
+                self._signing_key = SigningKey.coerce(signing_key)
+            except SigningKeyError as e:
+                raise ConfigError(str(e)) from None
+        self.signing: Any = None
+        """MAVLink 2 signing state of the link (``firmware_profiles.mavlink_wire.signing.Signing``) when a
+        key was given: everything sent is signed, vehicle frames without a valid fresh signature are dropped
+        (counted: :attr:`rx_unsigned`, :attr:`rx_bad_signature`, :attr:`rx_replayed`)."""
         self.link: Link | None = None
         self.target_system: int | None = None
         self.target_component: int | None = None
@@ -243,6 +286,8 @@ class VehicleSession(VehicleCommands):
         """``time.monotonic()`` of the last heartbeat."""
         self.heartbeats = 0
         self.heartbeat_lost = False
+        self.rx_implausible = 0
+        """Pose messages dropped for values no vehicle sends (see ``_publish``)."""
         self.vehicle_t_us = 0
         self._vehicle_t_rx_s = 0.0  # monotonic arrival of the newest stamp (0: no stamped message yet)
         self._last_rx_s = 0.0  # monotonic arrival of the vehicle's last message
@@ -292,18 +337,24 @@ class VehicleSession(VehicleCommands):
         if isinstance(self._url, Link):
             self.link = self._url
             self.link.set_receiver(self._on_message, self._run_late_taps)
+            self._start_signing()
             if self.link.closed:
                 await self.link.open()
         else:
             self.link = make_link(self._url, MavCodec(*self._src))
             self.link.set_receiver(self._on_message, self._run_late_taps)
+            self._start_signing()
             await self.link.open()
         try:
-            await self.wait_for(lambda m: self.target_system is not None, self.connect_timeout_s,
-                                what="", grant=False)
+            await self._wait_heartbeat()
         except FlightError:
             where = self.link.spec.url
             await self.link.close()
+            sg = self.signing
+            if sg is not None and sg.refused and not sg.accepted:
+                from flightsvc.errors import SigningError
+
+                raise SigningError(self._signing_failure(where)) from None
             raise ConnectionTimeout(f"no vehicle answered on {where} within {self.connect_timeout_s:.0f} s "
                                     "(no MAVLink heartbeat)") from None
         if self.clock == "lockstep" and self._pending_marker is None:
@@ -312,6 +363,78 @@ class VehicleSession(VehicleCommands):
                 self.target_system, self.target_component, mavlink.MAV_CMD_REQUEST_MESSAGE, 0,
                 mavlink.MAVLINK_MSG_ID_SYSTEM_TIME, 0, 0, 0, 0, 0, 0))
         await self._identify()
+
+    def _start_signing(self) -> None:
+        """With a key: the link's signing state, its clock set now (link set-up)."""
+        assert self.link is not None
+        if self._signing_key is not None:
+            from firmware_profiles.mavlink_wire.signing import Signing
+
+            self.signing = self.link.codec.signing = Signing(self._signing_key)
+        else:
+            self.signing = self.link.codec.signing
+
+    SIGNING_GIVE_UP_S = 3.0
+    """Signing on: the vehicle's frames have all been refused for this long (awake time, at least 3 of them,
+    none accepted): it does not sign or has another key -- one clear error, before the connect timeout."""
+
+    async def _wait_heartbeat(self) -> None:
+        """Wait for the vehicle's heartbeat (``connect_timeout_s``); FlightError on a timeout, or as soon as
+        a signing link has refused everything the vehicle sent for :attr:`SIGNING_GIVE_UP_S`."""
+        sg = self.signing
+        if sg is None:
+            await self.wait_for(lambda m: self.target_system is not None, self.connect_timeout_s,
+                                what="", grant=False)
+            return
+        start = self.awake_now()
+        first_refused: float | None = None
+        while self.target_system is None:
+            left = self.connect_timeout_s - (self.awake_now() - start)
+            if left <= 0:
+                raise FlightError("no heartbeat")
+            with contextlib.suppress(FlightError):
+                await self.wait_for(lambda m: self.target_system is not None, min(left, 0.25), what="",
+                                    grant=False)
+            if sg.accepted or not sg.refused:
+                first_refused = None
+                continue
+            now = self.awake_now()
+            if first_refused is None:
+                first_refused = now
+            elif sg.refused >= 3 and now - first_refused >= self.SIGNING_GIVE_UP_S:
+                raise FlightError("only refused frames")
+
+    def _signing_failure(self, where: str) -> str:
+        sg = self.signing
+        assert sg is not None
+        if sg.unsigned and not sg.bad_signature:
+            why = "the vehicle does not sign its messages (no signing key on it?)"
+        elif sg.bad_signature and not sg.unsigned:
+            why = "the vehicle signs with another key (key mismatch)"
+        else:
+            why = "the vehicle does not sign with our key (no key on it, or another one)"
+        return (f"MAVLink signing: {why}: no validly signed message on {where} ({sg.unsigned} unsigned, "
+                f"{sg.bad_signature} badly signed, {sg.replayed} replayed frames refused)")
+
+    @property
+    def rx_unsigned(self) -> int:
+        """Signing on: vehicle frames dropped for having no signature."""
+        return self.signing.unsigned if self.signing is not None else 0
+
+    @property
+    def rx_bad_signature(self) -> int:
+        """Signing on: frames dropped for a wrong signature (another key, or altered)."""
+        return self.signing.bad_signature if self.signing is not None else 0
+
+    @property
+    def rx_replayed(self) -> int:
+        """Signing on: frames dropped for a timestamp not newer than their stream's (replays)."""
+        return self.signing.replayed if self.signing is not None else 0
+
+    @property
+    def rx_signed(self) -> int:
+        """Signing on: frames accepted with a valid signature."""
+        return self.signing.accepted if self.signing is not None else 0
 
     async def _identify(self) -> None:
         try:
@@ -522,7 +645,13 @@ class VehicleSession(VehicleCommands):
         self._publish(msg, name, t_us, now)
 
     def _publish(self, msg: MAVLinkMessage, name: str, t_us: int | None, now: float) -> None:
-        """Cache, taps, subscribers, conditions, then the lockstep marker."""
+        """Cache, taps, subscribers, conditions, then the lockstep marker.  A pose message with values no
+        vehicle sends (non-finite, beyond :data:`POSE_LIMIT`, a quaternion far from unit norm) is dropped
+        here, counted in ``rx_implausible``: one such frame must not reach the controller (found by
+        bench/fuzz_soak.py: a NaN or 1e30 LOCAL_POSITION_NED stalled a lockstep flight)."""
+        if name in _POSE_FIELDS and not _plausible_pose(msg, name):
+            self.rx_implausible += 1
+            return
         sample = _tuple_new(Sample, (msg, t_us, now))  # Sample(msg, t_us, now) without its Python __new__
         self.cache[name] = sample
         if self._taps:

@@ -72,6 +72,9 @@ class ServeConfig:
     until OFFBOARD."""
     uncertainty: str | None = None
     """True plant = the profile's nominal mass/inertia x these factors (``Uncertainty.parse`` spec)."""
+    signing_key: Any = None
+    """MAVLink 2 signing: a key file path (``--signing-key``; 64 hex characters, mode 0600) or a
+    ``SigningKey``; None: no key (SETUP_SIGNING may set one)."""
     as_px4: bool = False
     """Answer as stock PX4 SITL (no simplant identity, SET_ACTUATOR_CONTROL_TARGET ignored): to test clients'
     PX4 paths."""
@@ -167,6 +170,14 @@ def build(cfg: ServeConfig, *, log_stream: TextIO | None = None, endpoint: Any =
     """Load the profile, build the core, open the socket (or use ``endpoint``: the in-memory one of
     ``simplant.server.memory``, which ignores ``cfg.mavlink`` and ``cfg.bind``).  Raises :class:`ServeError`."""
     _validate(cfg)
+    signing = None
+    if cfg.signing_key is not None:  # first: a bad key file is refused before anything is built
+        from firmware_profiles.mavlink_wire.signing import Signing, SigningKey, SigningKeyError
+
+        try:
+            signing = Signing(SigningKey.coerce(cfg.signing_key))
+        except SigningKeyError as e:
+            raise ServeError(str(e)) from None
     from firmware_profiles.loader import ProfileError, list_profiles, load_profile
 
     try:
@@ -223,7 +234,7 @@ def build(cfg: ServeConfig, *, log_stream: TextIO | None = None, endpoint: Any =
     server = MavServer(
         core, profile, ep, sysid=cfg.sysid, compid=cfg.compid, lockstep=cfg.clock == "lockstep",
         log=RateLimitedLog(log_stream), truth=cfg.truth, load_cell=load_cell, pose_loss=cfg.pose_loss, seed=cfg.seed,
-        as_px4=cfg.as_px4, world=world,
+        as_px4=cfg.as_px4, world=world, signing=signing,
     )
     return server, ep
 
@@ -271,6 +282,7 @@ def ready_line(cfg: ServeConfig, ep: UdpEndpoint) -> str:
         + (" truth=1" if cfg.truth else "") + (" thrust_stand=1" if cfg.thrust_stand else "")
         + (" as_px4=1" if cfg.as_px4 else "")
         + (f" obstacles={len(cfg.obstacles)}" if cfg.obstacles else "") + (f" world={cfg.world}" if cfg.world else "")
+        + (" signing=1" if cfg.signing_key is not None else "")
     )
 
 
@@ -313,7 +325,9 @@ def serve(cfg: ServeConfig, *, stop: Callable[[], bool] | None = None, out: Text
     sys.stderr.write(
         f"simplant: stopped t={server.core.t_us / 1e6:.3f}s frames={st.frames} wall={st.wall_s:.2f}s "
         f"cpu={time.process_time() - cpu0:.2f}s "
-        f"overruns={st.overruns} rx_ok={rs.frames_ok} rx_dropped={rs.dropped} counters={server.counters}\n"
+        f"overruns={st.overruns} rx_ok={rs.frames_ok} rx_dropped={rs.dropped} rx_refused={rs.refused} "
+        f"(unsigned={rs.unsigned} bad_signature={rs.bad_signature} replayed={rs.replayed}) "
+        f"counters={server.counters}\n"
     )
     return 0
 

@@ -14,7 +14,10 @@ one byte is completed by the first byte of the next datagram.  Here:
   byte, an unknown id is counted apart and skipped whole only where no valid frame starts inside it, so a
   good frame after junk or a false header in the same datagram is still found).  MAVLink 1 frames are
   accepted (pymavlink clients start in v1) only with their exact v1 payload length; MAVLink 2 frames with
-  unknown incompatibility flags are dropped; signed frames are accepted with the signature ignored.
+  unknown incompatibility flags are dropped.  Without a key signed frames are accepted with the signature
+  ignored (as a MAVLink library without a key does); with ``signing`` (``simplant serve --signing-key``:
+  :class:`firmware_profiles.mavlink_wire.signing.Signing`) every CRC-valid frame is checked by it and an
+  unsigned, badly signed or replayed one is refused (counted in :class:`RxStats`, skipped whole).
 
 Decoded messages are :class:`Rx` records whose ``f`` is a per-message ``namedtuple`` (fields by name,
 arrays as tuples, ``char[]`` fields as raw ``bytes``: use :func:`cstr`).
@@ -44,6 +47,13 @@ from firmware_profiles.mavlink_wire import (
 )
 from firmware_profiles.mavlink_wire import crc_raw as _crc_raw
 from firmware_profiles.mavlink_wire import dialect as mavlink2
+from firmware_profiles.mavlink_wire.signing import (
+    BAD_SIGNATURE,
+    REPLAYED,
+    UNSIGNED,
+    UNSIGNED_ALLOWED,
+    Signing,
+)
 
 __all__ = [
     "SPECS",
@@ -168,14 +178,17 @@ def cstr(raw: bytes) -> str:
 
 
 class Encoder:
-    """Packs MAVLink 2 frames for one (sysid, compid), with its own sequence counter."""
+    """Packs MAVLink 2 frames for one (sysid, compid), with its own sequence counter.  ``iflags``: the
+    incompatibility flags of every header (``IFLAG_SIGNED`` when the server signs: the flag is then covered
+    by the CRC computed here, and the endpoint only appends the signature)."""
 
-    __slots__ = ("compid", "seq", "sysid")
+    __slots__ = ("compid", "iflags", "seq", "sysid")
 
     def __init__(self, sysid: int, compid: int) -> None:
         self.sysid = sysid
         self.compid = compid
         self.seq = 0
+        self.iflags = 0
 
     def encode(self, sp: MessageSpec, values: tuple) -> bytes:
         """One MAVLink 2 frame; ``values`` is the flat wire-order tuple of ``sp``."""
@@ -183,7 +196,8 @@ class Encoder:
         msgid = sp.msgid
         seq = self.seq
         self.seq = (seq + 1) & 0xFF
-        body = _HDR_V2.pack(MAGIC_V2, len(payload), 0, 0, seq, self.sysid, self.compid, msgid & 0xFFFF, msgid >> 16) + payload
+        body = _HDR_V2.pack(MAGIC_V2, len(payload), self.iflags, 0, seq, self.sysid, self.compid, msgid & 0xFFFF,
+                            msgid >> 16) + payload
         return body + _CRC_LE.pack(_crc_raw(body[1:] + sp.extra, 0xFFFF))
 
     def encode_payload(self, sp: MessageSpec, payload: bytes) -> bytes:
@@ -191,7 +205,8 @@ class Encoder:
         float field, which a float round trip could alter)."""
         payload = payload.rstrip(b"\x00") or b"\x00"
         msgid = sp.msgid
-        hdr = _HDR_V2.pack(MAGIC_V2, len(payload), 0, 0, self.seq, self.sysid, self.compid, msgid & 0xFFFF, msgid >> 16)
+        hdr = _HDR_V2.pack(MAGIC_V2, len(payload), self.iflags, 0, self.seq, self.sysid, self.compid, msgid & 0xFFFF,
+                           msgid >> 16)
         self.seq = (self.seq + 1) & 0xFF
         body = hdr + payload
         crc = crc_mcrf4xx(body[1:] + sp.extra)
@@ -200,10 +215,10 @@ class Encoder:
 
 @njit(cache=True)
 def _finish_frames(src: bytes, sizes: np.ndarray, ids: np.ndarray, extras: np.ndarray, seq: int, sysid: int,
-                   compid: int, dst: np.ndarray, ends: np.ndarray) -> int:
+                   compid: int, dst: np.ndarray, ends: np.ndarray, iflags: int) -> int:
     """MAVLink 2 frames of the payloads laid end to end in ``src`` (full length, message i of ``sizes[i]``
     bytes, id ``ids[i]``, CRC extra ``extras[i]``) into ``dst``: trailing zeros stripped (one byte kept),
-    header with sequence ``seq + i``, CRC-16/MCRF4XX.  ``ends[i]`` = end of frame i; returns the length."""
+    header with sequence ``seq + i`` and incompatibility flags ``iflags``, CRC-16/MCRF4XX.  ``ends[i]`` = end of frame i; returns the length."""
     a = 0
     o = 0
     for i in range(sizes.shape[0]):
@@ -214,7 +229,7 @@ def _finish_frames(src: bytes, sizes: np.ndarray, ids: np.ndarray, extras: np.nd
             plen -= 1
         dst[o] = 0xFD
         dst[o + 1] = plen
-        dst[o + 2] = 0
+        dst[o + 2] = iflags
         dst[o + 3] = 0
         dst[o + 4] = (seq + i) & 0xFF
         dst[o + 5] = sysid
@@ -289,7 +304,8 @@ class FrameBatch:
         st, sizes, ids, extras = ent
         enc = self.enc
         seq = enc.seq
-        total = _finish_frames(st.pack(*values), sizes, ids, extras, seq, enc.sysid, enc.compid, self._dst, self._ends)
+        total = _finish_frames(st.pack(*values), sizes, ids, extras, seq, enc.sysid, enc.compid, self._dst, self._ends,
+                               enc.iflags)
         enc.seq = (seq + n) & 0xFF
         return self._dst[:total].tobytes()
 
@@ -310,6 +326,8 @@ class Rx:
     f: Any
     """Named tuple of the fields."""
     v2: bool
+    signed: bool = False
+    """Its signature was checked and accepted (only with a signing key)."""
 
 
 @dataclass(slots=True)
@@ -325,10 +343,20 @@ class RxStats:
     unknown_id: int = 0
     bad_length: int = 0
     bad_flags: int = 0
+    unsigned: int = 0
+    """Signing on: valid frames refused for having no signature (and not in the unsigned allow list)."""
+    bad_signature: int = 0
+    replayed: int = 0
+    """Signing on: good signature, but a timestamp not newer than the stream's (or over a minute old)."""
 
     @property
     def dropped(self) -> int:
         return self.truncated + self.bad_crc + self.bad_length + self.bad_flags
+
+    @property
+    def refused(self) -> int:
+        """Valid frames the signing check refused (not in :attr:`dropped`: they are not malformed)."""
+        return self.unsigned + self.bad_signature + self.replayed
 
 
 def _next_magic(data: bytes, i: int) -> int:
@@ -341,11 +369,21 @@ def _next_magic(data: bytes, i: int) -> int:
     return min(a, b)
 
 
-def parse_datagram(data: bytes, stats: RxStats) -> list[Rx]:
-    """Every valid frame contained in ``data`` (one UDP datagram); fresh parser state each call."""
+def _refuse(verdict: int, stats: RxStats) -> None:
+    if verdict == UNSIGNED:
+        stats.unsigned += 1
+    elif verdict == BAD_SIGNATURE:
+        stats.bad_signature += 1
+    elif verdict == REPLAYED:
+        stats.replayed += 1
+
+
+def parse_datagram(data: bytes, stats: RxStats, signing: Signing | None = None) -> list[Rx]:
+    """Every valid frame contained in ``data`` (one UDP datagram); fresh parser state each call.  With
+    ``signing`` only the frames it accepts (see the module doc)."""
     stats.datagrams += 1
     n = len(data)
-    if n >= HEADER_V2 + 3 and data[0] == MAGIC_V2 and not data[2] and n == data[1] + HEADER_V2 + 2:
+    if signing is None and n >= HEADER_V2 + 3 and data[0] == MAGIC_V2 and not data[2] and n == data[1] + HEADER_V2 + 2:
         # the common datagram: exactly one unsigned MAVLink 2 frame (what the general scan finds in it)
         msgid = data[7] | (data[8] << 8) | (data[9] << 16)
         sp = SPECS.get(msgid)
@@ -402,11 +440,19 @@ def parse_datagram(data: bytes, stats: RxStats) -> list[Rx]:
                 stats.bad_crc += 1
                 i += 1
                 continue
+            signed = False
+            if signing is not None:
+                verdict = signing.check(data, i, total_end - i)
+                if verdict > UNSIGNED_ALLOWED:
+                    _refuse(verdict, stats)
+                    i = total_end  # a valid frame, refused: skipped whole
+                    continue
+                signed = verdict != UNSIGNED_ALLOWED
             if plen == sp.size:
                 f = sp.unpack_at(data, i + HEADER_V2)
             else:
                 f = sp.unpack(data[i + HEADER_V2 : end - 2])
-            out.append(Rx(sp.name, msgid, sysid, compid, seq, f, True))
+            out.append(Rx(sp.name, msgid, sysid, compid, seq, f, True, signed))
             ok += 1
             i = total_end
         else:  # MAVLink 1
@@ -434,6 +480,12 @@ def parse_datagram(data: bytes, stats: RxStats) -> list[Rx]:
                 stats.bad_crc += 1
                 i += 1
                 continue
+            if signing is not None:  # MAVLink 1 cannot be signed: only the unsigned allow list passes
+                verdict = signing.check(data, i, end - i)
+                if verdict > UNSIGNED_ALLOWED:
+                    _refuse(verdict, stats)
+                    i = end
+                    continue
             out.append(
                 Rx(sp.name, msgid, data[i + 3], data[i + 4], data[i + 2], sp.unpack(data[i + HEADER_V1 : end - 2]), False)
             )
