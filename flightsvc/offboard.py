@@ -83,7 +83,10 @@ _VEL_IGNORE = 8 | 16 | 32
 _ACC_IGNORE = 64 | 128 | 256
 _YAW_IGNORE = 1024
 _YAW_RATE_IGNORE = 2048
-_ATT_RATES_IGNORE = 1 | 2 | 4
+_ATT_WITH_RATES_FF = 0
+"""SET_ATTITUDE_TARGET with a quaternion and the body rates given: body_yaw_rate = the command's yaw-rate
+feed-forward (PX4 takes it as the attitude loop's yaw_sp_move_rate and ignores the roll/pitch rates, which are
+sent as 0; simplant does the same)."""
 _ATT_IGNORE = 128
 
 
@@ -401,8 +404,8 @@ class ControlRunner:
                         float(cmd.yaw_rate_rad_s) if cmd.yaw_rate_rad_s is not None else 0.0)
         elif isinstance(cmd, AttitudeThrust):
             thr = self.mapping.thrust_normalized(cmd.thrust_n)
-            v.send_args(mavlink.MAVLink_set_attitude_target_message, t_us // 1000, ts, tc, _ATT_RATES_IGNORE,
-                        _vec(cmd.q_frd2ned), 0.0, 0.0, 0.0, thr)
+            v.send_args(mavlink.MAVLink_set_attitude_target_message, t_us // 1000, ts, tc, _ATT_WITH_RATES_FF,
+                        _vec(cmd.q_frd2ned), 0.0, 0.0, float(cmd.yaw_rate_ff_rad_s), thr)
         elif isinstance(cmd, RatesThrust):
             thr = self.mapping.thrust_normalized(cmd.thrust_n)
             r = cmd.rates_frd_rad_s

@@ -127,3 +127,52 @@ def test_runner_honours_declared_preview_and_rate(tmp_path: Path) -> None:
             await svc.land()
 
     asyncio.run(main())
+
+
+class _YawFeedForward:
+    """Level attitude at the start yaw, hover thrust, and a constant yaw-rate feed-forward (attitude + thrust)."""
+
+    name = "yaw_ff_probe"
+    command_kind = "attitude"
+
+    def __init__(self, profile: object, yaw_rate_ff_rad_s: float) -> None:
+        self.m_g = profile.vehicle.mass_kg * 9.80665
+        self.ff = yaw_rate_ff_rad_s
+        self.q0 = None
+
+    def reset(self, state: object, reference: object) -> None:
+        self.q0 = np.asarray(state.q_frd2ned, float).copy()
+
+    def step(self, state: object, reference: object, dt_s: float) -> object:
+        from flightsvc.control.base import AttitudeThrust
+
+        return AttitudeThrust(self.q0, self.m_g, self.ff)
+
+    def internals(self) -> dict:
+        return {}
+
+    def config(self) -> dict:
+        return {"yaw_rate_ff_rad_s": self.ff}
+
+
+def test_attitude_commands_carry_the_yaw_rate_feed_forward(tmp_path: Path) -> None:
+    """The runner sends AttitudeThrust.yaw_rate_ff_rad_s as SET_ATTITUDE_TARGET body_yaw_rate: on PX4's attitude
+    loop a constant feed-forward w with the yaw setpoint held settles the yaw w / MC_YAW_P ahead of it
+    (clockwise in NED for w > 0); without it the yaw stays on the setpoint."""
+    from firmware_profiles import load_profile
+    from firmware_profiles.frames import yaw_from_quat
+
+    profile = load_profile("px4_sih_quadx")
+    offsets = {}
+    async def fly(ff: float) -> float:
+        async with FlightService.simulate(profile, link="memory", log=tmp_path / f"ff{ff}.mcap") as svc:
+            await svc.takeoff(1.0)
+            yaw0 = yaw_from_quat(svc.vehicle.position().q_frd2ned)
+            await svc.follow("hover:time_s=3", controller=_YawFeedForward(profile, ff))
+            return float(np.angle(np.exp(1j * (yaw_from_quat(svc.vehicle.position().q_frd2ned) - yaw0))))
+
+    for ff in (0.0, 0.4):
+        offsets[ff] = asyncio.run(fly(ff))
+    k_yaw = 2.8  # PX4's MC_YAW_P default (simplant's px4 parameters)
+    assert abs(offsets[0.0]) < 0.03, offsets
+    assert offsets[0.4] == pytest.approx(0.4 / k_yaw, abs=0.05), offsets
