@@ -207,7 +207,9 @@ def _parser() -> argparse.ArgumentParser:
     p.add_argument("--fit", choices=("linear", "quadratic"), default="quadratic",
                    help="fit the calibration uses (both are reported; default quadratic)")
     p.add_argument("--seed", type=int, default=0, help="seed of our simplant's load-cell noise")
-    p.add_argument("--timeout-s", type=float, default=10.0, help="connection timeout (default 10 s)")
+    p.add_argument("--timeout-s", type=float, default=None,
+                   help="connection timeout (default 10 s with --connect, 60 s for our simplant companion, whose "
+                        "first start may compile kernels)")
     p.add_argument("--signing-key", default=None, metavar="FILE",
                    help="MAVLink 2 signing key file (64 hex characters, chmod 600)")
     return p
@@ -223,10 +225,10 @@ async def _run(args: argparse.Namespace, out: Any) -> Calibration:
 
     if args.connect:
         svc = FlightService.connect(args.connect, args.profile, clock=args.clock or "realtime",
-                                    connect_timeout_s=args.timeout_s, signing_key=args.signing_key)
+                                    connect_timeout_s=args.timeout_s or 10.0, signing_key=args.signing_key)
     else:
         svc = FlightService.simulate(args.profile, clock=args.clock or "lockstep", seed=args.seed,
-                                     simplant_args=("--thrust-stand",), connect_timeout_s=args.timeout_s,
+                                     simplant_args=("--thrust-stand",), connect_timeout_s=args.timeout_s or 60.0,
                                      signing_key=args.signing_key)
     async with svc:
         assert svc.vehicle is not None
@@ -241,7 +243,10 @@ async def _run(args: argparse.Namespace, out: Any) -> Calibration:
 
 
 def main(argv: Sequence[str] | None = None, out: Any = None) -> int:
-    args = _parser().parse_args(argv)
+    parser = _parser()
+    args = parser.parse_args(argv)
+    if args.timeout_s is not None and not (math.isfinite(args.timeout_s) and args.timeout_s > 0):
+        parser.error(f"--timeout-s must be a positive number of seconds, got {args.timeout_s}")
     out = out or sys.stdout
     from flightsvc.errors import FlightServiceError
 
