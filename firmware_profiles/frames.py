@@ -57,6 +57,9 @@ __all__ = [
     "wrap_pi",
     "yaw_enu_to_ned",
     "yaw_from_quat",
+    "EARTH_RADIUS_M",
+    "geodetic_to_ned",
+    "ned_to_geodetic",
 ]
 
 # Constant permutation matrices (self-inverse).
@@ -343,3 +346,58 @@ def euler_frd_ned_to_flu_nwu(roll_rad: float, pitch_rad: float, yaw_rad: float) 
 def euler_flu_nwu_to_frd_ned(roll_rad: float, pitch_rad: float, yaw_rad: float) -> tuple[float, float, float]:
     """The inverse of :func:`euler_frd_ned_to_flu_nwu` (the same flip)."""
     return euler_frd_ned_to_flu_nwu(roll_rad, pitch_rad, yaw_rad)
+
+
+EARTH_RADIUS_M = 6371000.0
+"""PX4's ``CONSTANTS_RADIUS_OF_EARTH`` (src/lib/geo/geo.h), the sphere of its map projection."""
+
+
+@njit(cache=True)
+def ned_to_geodetic(
+    north_m: float, east_m: float, down_m: float, ref_lat_deg: float, ref_lon_deg: float, ref_alt_m: float
+) -> tuple[float, float, float]:
+    """Local NED position (m, origin at the reference point) -> ``(lat_deg, lon_deg, alt_m)``.
+
+    PX4's azimuthal equidistant map projection on a sphere of :data:`EARTH_RADIUS_M`
+    (``MapProjection::reproject``, src/lib/geo/geo.cpp), so PX4, projecting the result back with
+    ``MapProjection::project`` around the same reference, recovers ``north_m, east_m``; altitude is
+    ``ref_alt_m - down_m`` (AMSL, up positive)."""
+    x_rad = north_m / EARTH_RADIUS_M
+    y_rad = east_m / EARTH_RADIUS_M
+    c = math.sqrt(x_rad * x_rad + y_rad * y_rad)
+    ref_lat = math.radians(ref_lat_deg)
+    ref_lon = math.radians(ref_lon_deg)
+    sin_lat0 = math.sin(ref_lat)
+    cos_lat0 = math.cos(ref_lat)
+    if c > 0.0:
+        sin_c = math.sin(c)
+        cos_c = math.cos(c)
+        lat = math.asin(cos_c * sin_lat0 + (x_rad * sin_c * cos_lat0) / c)
+        lon = ref_lon + math.atan2(y_rad * sin_c, c * cos_lat0 * cos_c - x_rad * sin_lat0 * sin_c)
+    else:
+        lat = ref_lat
+        lon = ref_lon
+    return math.degrees(lat), math.degrees(lon), ref_alt_m - down_m
+
+
+@njit(cache=True)
+def geodetic_to_ned(
+    lat_deg: float, lon_deg: float, alt_m: float, ref_lat_deg: float, ref_lon_deg: float, ref_alt_m: float
+) -> tuple[float, float, float]:
+    """``(lat_deg, lon_deg, alt_m)`` -> local NED (m) around the reference: PX4's ``MapProjection::project``
+    (the inverse of :func:`ned_to_geodetic`)."""
+    lat = math.radians(lat_deg)
+    lon = math.radians(lon_deg)
+    ref_lat = math.radians(ref_lat_deg)
+    ref_lon = math.radians(ref_lon_deg)
+    sin_lat0 = math.sin(ref_lat)
+    cos_lat0 = math.cos(ref_lat)
+    sin_lat = math.sin(lat)
+    cos_lat = math.cos(lat)
+    cos_d_lon = math.cos(lon - ref_lon)
+    arg = min(1.0, max(-1.0, sin_lat0 * sin_lat + cos_lat0 * cos_lat * cos_d_lon))
+    c = math.acos(arg)
+    k = c / math.sin(c) if abs(c) > 0.0 else 1.0
+    north = k * (cos_lat0 * sin_lat - sin_lat0 * cos_lat * cos_d_lon) * EARTH_RADIUS_M
+    east = k * cos_lat * math.sin(lon - ref_lon) * EARTH_RADIUS_M
+    return north, east, ref_alt_m - alt_m

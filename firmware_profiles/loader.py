@@ -42,6 +42,10 @@ TOML format (schema_version 1)
     [autopilot.crazyflie]  (kind = "crazyflie" only) rate_hz and the firmware's PID gains,
                          each { value, unit, source }
     [sim]                [physics_rate_hz]
+    [px4_hil]            (optional; ``simplant hil``) sim_model, sys_autostart, motor_outputs (the PX4
+                         output 1..n driving each rotor, profile order), [imu_rate_hz], [gps_rate_hz],
+                         [mag_rate_hz], [baro_rate_hz]
+    [px4_hil.params]     NAME = { value, type, unit, source } (extra PX4 parameters for the HIL airframe)
 
 Geometry generation (PX4 motor order, FRD, thrust along -z):
 
@@ -78,6 +82,7 @@ from .schema import (
     ParamValue,
     Plant,
     Profile,
+    Px4Hil,
     Rotor,
     SensorNoise,
     Sim,
@@ -332,6 +337,8 @@ def parse_profile(data: Mapping[str, Any], *, file: str = "<memory>", path: str 
     if sim_t is not None:
         sim = Sim(physics_rate_hz=sim_t.number("physics_rate_hz", gt=0.0, default=1000.0))
         sim_t.finish()
+    hil_t = root.sub("px4_hil", required=False)
+    px4_hil = _px4_hil(hil_t, geometry, sim) if hil_t is not None else None
     root.finish()
 
     _check_allocation(file, geometry)
@@ -346,6 +353,7 @@ def parse_profile(data: Mapping[str, Any], *, file: str = "<memory>", path: str 
         sim=sim,
         sources=dict(sorted(sources.items())),
         path=path,
+        px4_hil=px4_hil,
     )
 
 
@@ -583,6 +591,39 @@ def _param(ptab: _Table, name: str) -> ParamValue:
     if source:
         ptab.sources[key] = source
     return ParamValue(name=name, value=float(value), type=ptype, unit=unit, source=source)  # type: ignore[arg-type]
+
+
+def _px4_hil(t: _Table, geometry: Geometry, sim: Sim) -> Px4Hil:
+    sim_model = t.string("sim_model")
+    autostart = t.integer("sys_autostart", ge=1)
+    outs = t.raw("motor_outputs")
+    n = geometry.n_rotors
+    if (not isinstance(outs, list) or sorted(outs) != list(range(1, n + 1))
+            or not all(isinstance(o, int) and not isinstance(o, bool) for o in outs)):
+        raise t.error("motor_outputs", f"expected a permutation of 1..{n} (one PX4 output per rotor), got "
+                      f"{_describe(outs)}")
+    rates = {}
+    for k, default in (("imu_rate_hz", 250.0), ("gps_rate_hz", 10.0), ("mag_rate_hz", 50.0), ("baro_rate_hz", 50.0)):
+        hz = t.number(k, gt=0.0, default=default)
+        steps = sim.physics_rate_hz / hz
+        if abs(steps - round(steps)) > 1e-9 or steps < 1.0 - 1e-9:
+            raise t.error(k, f"expected sim.physics_rate_hz ({sim.physics_rate_hz:g} Hz) / rate to be an integer >= 1, "
+                          f"got {hz:g} Hz")
+        rates[k] = hz
+    for k in ("gps_rate_hz", "mag_rate_hz", "baro_rate_hz"):
+        ratio = rates["imu_rate_hz"] / rates[k]
+        if abs(ratio - round(ratio)) > 1e-9 or ratio < 1.0 - 1e-9:
+            raise t.error(k, f"expected imu_rate_hz ({rates['imu_rate_hz']:g} Hz) / rate to be an integer >= 1, "
+                          f"got {rates[k]:g} Hz")
+    params: dict[str, ParamValue] = {}
+    ptab = t.sub("params", required=False)
+    if ptab is not None:
+        for name in ptab.data:
+            if name != "note":
+                params[name] = _param(ptab, name)
+        ptab.finish()
+    t.finish()
+    return Px4Hil(sim_model=sim_model, sys_autostart=autostart, motor_outputs=tuple(outs), params=params, **rates)
 
 
 def _crazyflie(t: _Table) -> CrazyflieGains:

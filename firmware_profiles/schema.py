@@ -258,6 +258,28 @@ class Sim:
 
 
 @dataclass(frozen=True)
+class Px4Hil:
+    """How real PX4 firmware flies this plant through PX4's simulator MAVLink API (``simplant hil``).
+
+    ``motor_outputs[i]`` is the PX4 actuator output (1-based: Motor n, ``PWM_MAIN_FUNCn = 100 + n``,
+    ``HIL_ACTUATOR_CONTROLS.controls[n - 1]``) that drives the profile's rotor ``i`` (profile order);
+    the CA_ROTOR geometry printed for PX4 follows PX4's output order."""
+
+    sim_model: str
+    """``PX4_SIM_MODEL`` of the SITL airframe that runs simulator_mavlink (e.g. ``none_iris``)."""
+    sys_autostart: int
+    """Its ``SYS_AUTOSTART`` (``PX4_SYS_AUTOSTART``); must not be a SIH (0, 1100-series) or Gazebo one."""
+    motor_outputs: tuple[int, ...]
+    imu_rate_hz: float = 250.0
+    """HIL_SENSOR (IMU) rate: one lockstep step; PX4 SITL's IMU_INTEG_RATE default is 250 Hz."""
+    gps_rate_hz: float = 10.0
+    mag_rate_hz: float = 50.0
+    baro_rate_hz: float = 50.0
+    params: Mapping[str, ParamValue] = field(default_factory=dict)
+    """Extra PX4 parameters for the HIL airframe (on top of the derived geometry and autopilot.params)."""
+
+
+@dataclass(frozen=True)
 class Profile:
     vehicle: VehicleInfo
     geometry: Geometry
@@ -269,6 +291,8 @@ class Profile:
     """Dotted key (``vehicle.mass_kg``) -> where the value comes from (paper, datasheet, chosen...)."""
     path: str = ""
     """File the profile was loaded from."""
+    px4_hil: Px4Hil | None = None
+    """``[px4_hil]``: the PX4 airframe and parameters for hardware/software in the loop, if given."""
 
     @property
     def name(self) -> str:
