@@ -25,6 +25,7 @@ from numba import njit
 from .schema import GRAVITY_M_S2  # defined with the profiles (which load without numba)
 
 __all__ = [
+    "EARTH_RADIUS_M",
     "GRAVITY_M_S2",
     "R_enu2ned",
     "R_flu2frd",
@@ -38,9 +39,11 @@ __all__ = [
     "euler_to_quat",
     "flu_to_frd",
     "frd_to_flu",
+    "geodetic_to_ned",
     "ned_rows_to_enu",
     "ned_rows_to_nwu",
     "ned_to_enu",
+    "ned_to_geodetic",
     "nwu_rows_to_ned",
     "q_flu2enu_to_q_frd2ned",
     "q_frd2ned_to_q_flu2enu",
@@ -57,9 +60,6 @@ __all__ = [
     "wrap_pi",
     "yaw_enu_to_ned",
     "yaw_from_quat",
-    "EARTH_RADIUS_M",
-    "geodetic_to_ned",
-    "ned_to_geodetic",
 ]
 
 # Constant permutation matrices (self-inverse).

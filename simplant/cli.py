@@ -71,7 +71,64 @@ def _parser(parser_class: type[argparse.ArgumentParser] = _Parser) -> argparse.A
     s.add_argument("--obstacle", action="append", default=[], metavar="SPEC",
                    help="an obstacle, e.g. sphere:north_m=2,east_m=-3,down_m=-6,radius_m=0.5 (repeatable): "
                         "clearances on the truth channel (DEBUG_FLOAT_ARRAY CLEARANCE), entering one = a crash")
+    h = sub.add_parser("hil", help="be the simulator of real PX4 firmware (PX4's simulator MAVLink API)",
+                       description="simplant's plant as the simulator of a real PX4 (SITL over TCP 4560, or a "
+                                   "Pixhawk in HITL over serial): HIL_SENSOR / HIL_GPS / HIL_STATE_QUATERNION out, "
+                                   "HIL_ACTUATOR_CONTROLS in (docs/hil.md)")
+    h.add_argument("--profile", default="crazyflie21", help="vehicle profile name or TOML path")
+    h.add_argument("--listen", default=None, metavar="tcp://[HOST]:PORT",
+                   help="wait for PX4 SITL's simulator_mavlink to connect (the default: tcp://127.0.0.1:4560)")
+    h.add_argument("--connect", default=None, metavar="tcp://HOST:PORT", help="connect to a peer that listens")
+    h.add_argument("--serial", default=None, metavar="DEV:BAUD",
+                   help="a Pixhawk in HITL mode (SYS_HITL 1), e.g. /dev/ttyACM0:921600 (realtime)")
+    h.add_argument("--clock", choices=("lockstep", "realtime"), default=None,
+                   help="lockstep (default over TCP: time advances only on PX4's actuator answer) or realtime "
+                        "(default over serial)")
+    h.add_argument("--speed", type=float, default=1.0, help="realtime speed factor (and the freewheel pace)")
+    h.add_argument("--duration", type=float, default=None, metavar="S", help="stop after S s of simulation time")
+    h.add_argument("--freewheel-wait", type=float, default=None, metavar="S",
+                   help="lockstep, before PX4's first actuator message: wait S s for an answer to each sensor step "
+                        "before simulating it anyway (default one IMU period of real time)")
+    h.add_argument("--accept-timeout", type=float, default=None, metavar="S", help="give up if no PX4 connects")
+    h.add_argument("--seed", type=int, default=0, help="seed of sensor noise and stochastic disturbances")
+    h.add_argument("--no-sensors", action="store_true", help="exact sensor values (no noise)")
+    h.add_argument("--disturbance", default=None, help="disturbance spec (see simplant.physics.disturbances)")
+    h.add_argument("--uncertainty", default=None, metavar="SPEC", help="true plant = nominal x factors")
+    h.add_argument("--print-params", action="store_true",
+                   help="print the PX4 airframe and parameters for this profile and exit")
+    h.add_argument("--params-format", choices=("env", "nsh"), default="env",
+                   help="env: export PX4_PARAM_*=... lines (SITL); nsh: param set lines (a Pixhawk's console)")
     return p
+
+
+def _hil(args: argparse.Namespace) -> int:
+    from simplant.hil import HilConfig, HilError
+    from simplant.hil.io import parse_link, serve_hil
+
+    try:
+        if args.print_params:
+            from firmware_profiles import ProfileError
+            from simplant.hil.params import format_params
+
+            try:
+                sys.stdout.write(format_params(args.profile, args.params_format))
+            except ProfileError as e:
+                raise HilError(str(e)) from None
+            return 0
+        spec = parse_link(args.listen, args.connect, args.serial)
+        clock = args.clock or ("realtime" if spec.kind == "serial" else "lockstep")
+        if not args.speed > 0:
+            raise HilError(f"--speed must be > 0, got {args.speed:g}")
+        cfg = HilConfig(profile=args.profile, seed=args.seed, disturbance=args.disturbance,
+                        uncertainty=args.uncertainty, sensors=not args.no_sensors, lockstep=clock == "lockstep")
+        serve_hil(cfg, spec, duration_s=args.duration, speed=args.speed, freewheel_wait_s=args.freewheel_wait,
+                  accept_timeout_s=args.accept_timeout)
+        return 0
+    except HilError as e:
+        sys.stderr.write(f"simplant: error: {e}\n")
+        return 2
+    except KeyboardInterrupt:
+        return 130
 
 
 def _serve_config(args: argparse.Namespace) -> Any:
@@ -104,6 +161,8 @@ def memory_vehicle(argv: Sequence[str]) -> Any:
 
 def main(argv: Sequence[str] | None = None) -> int:
     args = _parser().parse_args(argv)
+    if args.command == "hil":
+        return _hil(args)
     if args.command == "serve":
         from simplant.server import ServeError, serve
 

@@ -46,11 +46,11 @@ from firmware_profiles.frames import ned_to_geodetic
 from firmware_profiles.mavlink_wire import dialect as mavlink
 from firmware_profiles.schema import GRAVITY_M_S2, Profile, Px4Hil
 
+from ..physics import rigid_body as rb
 from ..physics.disturbances import Uncertainty
 from ..physics.plant import PlantSim
-from ..physics.rigid_body import IX_POS, IX_Q, IX_RATES, IX_VEL
 from ..server.codec import Encoder, spec
-from .sensors import GpsSample, HilSensors, Home, ground_speed_m_s
+from .sensors import GpsSample, HilSensors, Home
 from .wire import StreamDecoder
 
 __all__ = [
@@ -122,11 +122,11 @@ class HilCounters:
 
 
 def _i16(v: float) -> int:
-    return max(-32768, min(32767, int(round(v))))
+    return max(-32768, min(32767, round(v)))
 
 
 def _u16(v: float) -> int:
-    return max(0, min(65535, int(round(v))))
+    return max(0, min(65535, round(v)))
 
 
 class HilBridge:
@@ -161,6 +161,8 @@ class HilBridge:
         self.output_of_rotor = np.array([o - 1 for o in self.hil.motor_outputs], dtype=np.int64)
         """PX4 output index (0-based, ``controls[]``) driving each profile rotor."""
         self.u = np.zeros(self.n_rotors)
+        """Normalized motor commands applied to the plant, profile rotor order."""
+        self._outputs = tuple(int(o) for o in self.output_of_rotor)
         self.enc = Encoder(config.sysid, config.compid)
         self.decoder = StreamDecoder()
         self.counters = HilCounters()
@@ -173,13 +175,12 @@ class HilBridge:
         self.peer_armed = False
         self.peer_lockstep_flag = False
         self.last_actuator_t_us = -1
-        self.last_controls = np.zeros(16)
+        self.last_controls: tuple[float, ...] = (0.0,) * 16
         self.state_interval_us = DEFAULT_STATE_INTERVAL_US
         self._next_state_us = 0
         self._mag = np.zeros(3)
         self._baro = (0.0, 0.0, 0.0)
         self.last_gps: GpsSample | None = None
-        self.plant.set_motor_commands(self.u)
         # the first sensors are those of t = one IMU period (motors off, at rest): PX4 reads a zero clock as unset
         self.plant.step(self.physics_steps)
 
@@ -197,24 +198,26 @@ class HilBridge:
         x = self.plant.state
         k = self.step_index
         t = self.plant.t_us
-        acc, gyro = self.sensors.imu(x, self.plant.specific_force_frd_m_s2)
+        sf = self.plant.specific_force_frd_m_s2
+        acc, gyro = self.sensors.imu(x, sf)
+        a0, a1, a2 = acc.tolist()
+        g0, g1, g2 = gyro.tolist()
         fields = FIELDS_ACCEL | FIELDS_GYRO
         if k % self.mag_every == 0:
-            self._mag = self.sensors.mag(x)
+            self._mag = self.sensors.mag(x).tolist()
             fields |= FIELDS_MAG
         if k % self.baro_every == 0:
             b = self.sensors.baro(x)
             self._baro = (b.abs_pressure_hpa, b.pressure_alt_m, b.temperature_degc)
             fields |= FIELDS_BARO
         m, (p_hpa, p_alt, temp) = self._mag, self._baro
-        out = [self.enc.encode(_SP_SENSOR, (
-            t, float(acc[0]), float(acc[1]), float(acc[2]), float(gyro[0]), float(gyro[1]), float(gyro[2]),
-            float(m[0]), float(m[1]), float(m[2]), p_hpa, 0.0, p_alt, temp, fields, 0))]
+        out = [self.enc.encode(_SP_SENSOR, (t, a0, a1, a2, g0, g1, g2, m[0], m[1], m[2], p_hpa, 0.0, p_alt, temp,
+                                            fields, 0))]
         self.counters.sensor_msgs += 1
         if k % self.gps_every == 0:
             out.append(self._gps_msg(t, x))
         if self.state_interval_us > 0 and t >= self._next_state_us:
-            out.append(self._state_msg(t, x))
+            out.append(self._state_msg(t, x, sf))
             self._next_state_us = max(self._next_state_us + self.state_interval_us, t - self.imu_dt_us + 1)
         self.sensor_t_us = t
         self.granted = False
@@ -223,26 +226,25 @@ class HilBridge:
     def _gps_msg(self, t: int, x: np.ndarray) -> bytes:
         g = self.sensors.gps(x)
         self.last_gps = g
-        v = g.vel_ned_m_s
-        gs = ground_speed_m_s(v)
-        cog = _u16(math.degrees(math.atan2(v[1], v[0])) % 360.0 * 100.0) % 36000 if gs > 0.05 else 65535
+        vn, ve, vd = g.vel_ned_m_s.tolist()
+        gs = math.hypot(vn, ve)
+        cog = _u16(math.degrees(math.atan2(ve, vn)) % 360.0 * 100.0) % 36000 if gs > 0.05 else 65535
         self.counters.gps_msgs += 1
         return self.enc.encode(_SP_GPS, (
             t, round(g.lat_deg * 1e7), round(g.lon_deg * 1e7), round(g.alt_amsl_m * 1000.0), _u16(g.eph_m * 100.0),
-            _u16(g.epv_m * 100.0), _u16(gs * 100.0), _i16(v[0] * 100.0), _i16(v[1] * 100.0), _i16(v[2] * 100.0),
+            _u16(g.epv_m * 100.0), _u16(gs * 100.0), _i16(vn * 100.0), _i16(ve * 100.0), _i16(vd * 100.0),
             cog, g.fix_type, g.satellites, 0, 0))
 
-    def _state_msg(self, t: int, x: np.ndarray) -> bytes:
-        p, v, q, w = x[IX_POS:IX_POS + 3], x[IX_VEL:IX_VEL + 3], x[IX_Q:IX_Q + 4], x[IX_RATES:IX_RATES + 3]
-        lat, lon, alt = ned_to_geodetic(float(p[0]), float(p[1]), float(p[2]), self.home.lat_deg, self.home.lon_deg,
-                                        self.home.alt_amsl_m)
-        air = np.linalg.norm(v - self.plant.last_wind_ned_m_s)
-        sf_mg = self.plant.specific_force_frd_m_s2 * (1000.0 / GRAVITY_M_S2)
+    def _state_msg(self, t: int, x: np.ndarray, sf_frd_m_s2: np.ndarray) -> bytes:
+        pn, pe, pd, vn, ve, vd, qw, qx, qy, qz, wx, wy, wz = x[:13].tolist()
+        lat, lon, alt = ned_to_geodetic(pn, pe, pd, self.home.lat_deg, self.home.lon_deg, self.home.alt_amsl_m)
+        wn, we, wd = self.plant.last_wind_ned_m_s.tolist()
+        air = math.sqrt((vn - wn) ** 2 + (ve - we) ** 2 + (vd - wd) ** 2)
+        s0, s1, s2 = (sf_frd_m_s2 * (1000.0 / GRAVITY_M_S2)).tolist()
         self.counters.state_msgs += 1
         return self.enc.encode(_SP_STATE, (
-            t, float(q[0]), float(q[1]), float(q[2]), float(q[3]), float(w[0]), float(w[1]), float(w[2]),
-            round(lat * 1e7), round(lon * 1e7), round(alt * 1000.0), _i16(v[0] * 100.0), _i16(v[1] * 100.0),
-            _i16(v[2] * 100.0), _u16(air * 100.0), _u16(air * 100.0), _i16(sf_mg[0]), _i16(sf_mg[1]), _i16(sf_mg[2])))
+            t, qw, qx, qy, qz, wx, wy, wz, round(lat * 1e7), round(lon * 1e7), round(alt * 1000.0), _i16(vn * 100.0),
+            _i16(ve * 100.0), _i16(vd * 100.0), _u16(air * 100.0), _u16(air * 100.0), _i16(s0), _i16(s1), _i16(s2)))
 
     # ------------------------------------------------------------------------------------------ input
     def receive(self, data: bytes) -> None:
@@ -260,14 +262,16 @@ class HilBridge:
                 self.counters.other_msgs += 1
 
     def _on_actuators(self, f: Any) -> None:
-        controls = np.asarray(f.controls, dtype=float)
-        if not np.all(np.isfinite(controls[self.output_of_rotor])):
+        c = f.controls
+        vals = [c[o] for o in self._outputs]
+        if not all(math.isfinite(v) for v in vals):
             self.counters.bad_actuator_msgs += 1
             return
         self.counters.actuator_msgs += 1
-        self.last_controls = controls
-        self.u = np.clip(controls[self.output_of_rotor], 0.0, 1.0)
-        self.plant.set_motor_commands(self.u)
+        self.last_controls = c
+        u = self.u
+        for i, v in enumerate(vals):  # PX4's motor range is [0, 1]; clipped like PlantSim.set_motor_commands
+            u[i] = 0.0 if v < 0.0 else (1.0 if v > 1.0 else v)
         self.peer_armed = bool(f.mode & M.MAV_MODE_FLAG_SAFETY_ARMED)
         self.peer_lockstep_flag = bool(f.flags & M.HIL_ACTUATOR_CONTROLS_FLAGS_LOCKSTEP)
         self.last_actuator_t_us = int(f.time_usec)
@@ -292,7 +296,10 @@ class HilBridge:
             raise LockstepError(
                 f"lockstep: no HIL_ACTUATOR_CONTROLS for the sensors stamped {self.sensor_t_us} us yet; "
                 f"simulation time stays at {self.t_us} us")
-        self.plant.step(self.physics_steps)
+        plant, k = self.plant, self.physics_steps
+        inputs = plant.inputs(k)  # the documented path of a loop that steps the plant itself
+        landed = rb.advance(plant.state_buffer, self.u, plant.params, inputs[0], inputs[1], inputs[2], plant.dt_s, k)
+        plant.commit_external_steps(k, bool(landed), inputs)
         self.step_index += 1
         self.granted = False
 

@@ -12,6 +12,7 @@ from firmware_profiles.mavlink_wire import (
     HEADER_V2,
     MAGIC_V1,
     MAGIC_V2,
+    crc_raw,
     frame_length,
     frame_msgid,
     unknown_frame_skippable,
@@ -33,6 +34,17 @@ class StreamDecoder:
         self.stats = RxStats()
 
     def feed(self, data: bytes) -> list[Rx]:
+        n = len(data)
+        if not self._buf and n >= HEADER_V2 + 3 and data[0] == MAGIC_V2 and not data[2] and n == data[1] + HEADER_V2 + 2:
+            # the common read: exactly one unsigned MAVLink 2 frame (what the general scan accepts)
+            msgid = data[7] | (data[8] << 8) | (data[9] << 16)
+            sp = SPECS.get(msgid)
+            plen = data[1]
+            if sp is not None and 0 < plen <= sp.size and crc_raw(data[1:n - 2] + sp.extra, 0xFFFF) == (
+                    data[n - 2] | (data[n - 1] << 8)):
+                f = sp.unpack_at(data, HEADER_V2) if plen == sp.size else sp.unpack(data[HEADER_V2:n - 2])
+                self.stats.frames_ok += 1
+                return [Rx(sp.name, msgid, data[5], data[6], data[4], f, True)]
         buf = self._buf
         buf += data
         out: list[Rx] = []
