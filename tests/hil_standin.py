@@ -8,7 +8,7 @@ and answers every HIL_SENSOR (id 0) with one HIL_ACTUATOR_CONTROLS stamped with 
 
 Its flight code is deliberately simple and knows only what PX4 would: the printed parameters
 (``simplant.hil.params.px4_params``: CA_ROTOR geometry in output order, MPC_THR_HOVER, THR_MDL_FAC) and the
-vehicle's mass and inertia.  Attitude: level and mag yaw from the first 0.1 s at rest, then gyro integration.
+vehicle's mass and inertia.  Attitude: level and mag yaw from the first 0.2 s at rest, then gyro integration.
 Altitude: baro (ISA) + accelerometer complementary filter.  Horizontal: HIL_GPS position and velocity.
 Control: a geometric attitude law (Lee et al. 2010) under PD position loops; thrust + torques allocated with
 the pseudo-inverse of the effectiveness from the CA_ROTOR parameters and mapped to the 0..1 outputs through
@@ -83,7 +83,6 @@ class Px4StandIn:
         self.rx = Received()
         self.mav = mavlink.MAVLink(None, srcSystem=1, srcComponent=1)
         self.mav.robust_parsing = True
-        self.controls_sent: list[tuple] = []
         self.sent_actuators = 0
         self.sock: socket.socket | None = None
         # estimator / controller state
@@ -92,7 +91,9 @@ class Px4StandIn:
         self.init_acc = [0.0, 0.0, 0.0]
         self.init_mag = [0.0, 0.0, 0.0]
         self.init_n = 0
-        self.baro_alt0 = None
+        self.baro_alt0: float | None = None
+        self.baro_sum = 0.0
+        self.baro_n = 0
         self.baro_alt = 0.0
         self.h = 0.0
         self.vh = 0.0
@@ -177,13 +178,16 @@ class Px4StandIn:
         t = s.time_usec
         dt = 0.0 if self.t_prev_us is None else (t - self.t_prev_us) * 1e-6
         self.t_prev_us = t
-        if s.fields_updated & 0x1A00 == 0x1A00:
+        baro = s.fields_updated & 0x1A00 == 0x1A00
+        if baro:
             alt = isa_altitude_m(s.abs_pressure * 100.0)
-            if self.baro_alt0 is None:
-                self.baro_alt0 = alt
-            self.baro_alt = alt - self.baro_alt0
-        if self.init_n < 25:  # 0.1 s at rest: level and heading from accel and mag
+            self.baro_alt = alt - (self.baro_alt0 or 0.0)
+        if self.init_n < 50:  # 0.2 s at rest: level, heading and the baro's zero
             self.init_n += 1
+            if baro:
+                self.baro_sum += alt
+                self.baro_n += 1
+                self.baro_alt0 = self.baro_sum / self.baro_n
             for i, v in enumerate((s.xacc, s.yacc, s.zacc)):
                 self.init_acc[i] += v
             for i, v in enumerate((s.xmag, s.ymag, s.zmag)):
