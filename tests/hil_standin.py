@@ -20,10 +20,13 @@ from __future__ import annotations
 
 import math
 import socket
+import struct
 import time
 from dataclasses import dataclass, field
+from types import SimpleNamespace
 
 import numpy as np
+from fastcrc import crc16
 
 from firmware_profiles import load_profile
 from firmware_profiles.frames import geodetic_to_ned
@@ -120,9 +123,12 @@ class Px4StandIn:
         self.sock.sendall(hb.pack(self.mav) + cmd.pack(self.mav))
 
     def run(self, timeout_s: float = 120.0) -> None:
-        """Answer until the simulator closes the connection."""
+        """Answer until the simulator closes the connection.  With ``record`` every frame is decoded by
+        pymavlink's parser; without (the bench) a lean splitter checks the CRC and unpacks HIL_SENSOR and
+        HIL_GPS with pymavlink's generated formats (PX4's own C parser costs next to nothing either)."""
         assert self.sock is not None
         self.sock.settimeout(timeout_s)
+        buf = bytearray()
         try:
             while True:
                 try:
@@ -132,7 +138,8 @@ class Px4StandIn:
                 if not data:
                     break
                 out = []
-                for m in self.mav.parse_buffer(data) or ():
+                msgs = self.mav.parse_buffer(data) or () if self.record else _fast_frames(buf, data)
+                for m in msgs:
                     reply = self.on_message(m)
                     if reply is not None:
                         out.append(reply)
@@ -145,7 +152,7 @@ class Px4StandIn:
             self.sock.close()
 
     def on_message(self, m) -> bytes | None:
-        mid = m.get_msgId()
+        mid = m.get_msgId() if self.record else m.msgid
         if mid == mavlink.MAVLINK_MSG_ID_HIL_SENSOR:
             if self.record:
                 self.rx.sensors.append(m)
@@ -154,10 +161,11 @@ class Px4StandIn:
                 return None
             controls = list(u) + [0.0] * (16 - self.n)
             self.sent_actuators += 1
-            msg = self.mav.hil_actuator_controls_encode(m.time_usec, controls,
-                                                        mavlink.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED
-                                                        | mavlink.MAV_MODE_FLAG_SAFETY_ARMED,
-                                                        mavlink.HIL_ACTUATOR_CONTROLS_FLAGS_LOCKSTEP)
+            mode = mavlink.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED | mavlink.MAV_MODE_FLAG_SAFETY_ARMED
+            flags = mavlink.HIL_ACTUATOR_CONTROLS_FLAGS_LOCKSTEP
+            if not self.record:
+                return _fast_actuators(self.sent_actuators & 0xFF, m.time_usec, controls, mode, flags)
+            msg = self.mav.hil_actuator_controls_encode(m.time_usec, controls, mode, flags)
             return msg.pack(self.mav)
         if mid == mavlink.MAVLINK_MSG_ID_HIL_GPS:
             if self.record:
@@ -208,8 +216,9 @@ class Px4StandIn:
         if ang > 0.0:
             k = math.sin(ang / 2) / (ang / dt)
             self.q = _quat_mul(self.q, (math.cos(ang / 2), wx * k, wy * k, wz * k))
-        qn = math.sqrt(sum(c * c for c in self.q))
-        self.q = tuple(c / qn for c in self.q)
+        qw, qx, qy, qz = self.q
+        qn = math.sqrt(qw * qw + qx * qx + qy * qy + qz * qz)
+        self.q = (qw / qn, qx / qn, qy / qn, qz / qn)
         R = _dcm(self.q)
         a_up = -(R[2][0] * s.xacc + R[2][1] * s.yacc + R[2][2] * s.zacc) - G
         err = self.baro_alt - self.h
@@ -233,19 +242,60 @@ class Px4StandIn:
         b1 = (b2[1] * b3[2] - b2[2] * b3[1], b2[2] * b3[0] - b2[0] * b3[2], b2[0] * b3[1] - b2[1] * b3[0])
         Rd = ((b1[0], b2[0], b3[0]), (b1[1], b2[1], b3[1]), (b1[2], b2[2], b3[2]))
         # e_R = 1/2 vee(Rd^T R - R^T Rd)
-        M = [[sum(Rd[k][i] * R[k][j] for k in range(3)) for j in range(3)] for i in range(3)]
-        e = (0.5 * (M[2][1] - M[1][2]), 0.5 * (M[0][2] - M[2][0]), 0.5 * (M[1][0] - M[0][1]))
+        def m(i, j):  # (Rd^T R)[i][j]
+            return Rd[0][i] * R[0][j] + Rd[1][i] * R[1][j] + Rd[2][i] * R[2][j]
+
+        e = (0.5 * (m(2, 1) - m(1, 2)), 0.5 * (m(0, 2) - m(2, 0)), 0.5 * (m(1, 0) - m(0, 1)))
         tau = tuple(self.J[i] * (-g["kr"] * e[i] - g["kw"] * w) for i, w in enumerate((wx, wy, wz)))
         thrust = -(F[0] * R[0][2] + F[1] * R[1][2] + F[2] * R[2][2])
         wrench = (thrust, tau[0], tau[1], tau[2])
         u = []
         fac = self.fac
-        for row in self.pinv:
-            f = sum(a * b for a, b in zip(row, wrench))
+        w0, w1, w2, w3 = wrench
+        for r0, r1, r2, r3 in self.pinv:
+            f = r0 * w0 + r1 * w1 + r2 * w2 + r3 * w3
             sn = max(0.0, min(1.0, f / self.t_max_rotor))
             ui = sn if fac <= 0.0 else (-(1 - fac) + math.sqrt((1 - fac) ** 2 + 4 * fac * sn)) / (2 * fac)
             u.append(max(0.0, min(1.0, ui)))
         return tuple(u)
+
+
+_FAST = {c.id: (c, struct.Struct(c.unpacker.format)) for c in (mavlink.MAVLink_hil_sensor_message,
+                                                               mavlink.MAVLink_hil_gps_message)}
+_ACT = mavlink.MAVLink_hil_actuator_controls_message
+_ACT_ST = struct.Struct(_ACT.unpacker.format)
+
+
+def _fast_frames(buf: bytearray, data: bytes) -> list:
+    """MAVLink 2 frames of ``buf + data`` (the tail kept): HIL_SENSOR and HIL_GPS unpacked, others skipped."""
+    buf += data
+    out = []
+    i, n = 0, len(buf)
+    while i + 12 <= n:
+        if buf[i] != 0xFD:
+            i += 1
+            continue
+        plen = buf[i + 1]
+        end = i + 12 + plen
+        if end > n:
+            break
+        msgid = buf[i + 7] | (buf[i + 8] << 8) | (buf[i + 9] << 16)
+        cls = _FAST.get(msgid)
+        if cls is not None:
+            c, st = cls
+            crc = crc16.mcrf4xx(bytes(buf[i + 1:end - 2]) + bytes((c.crc_extra,)), 0xFFFF)
+            if crc == buf[end - 2] | (buf[end - 1] << 8):
+                payload = bytes(buf[i + 10:end - 2]).ljust(st.size, b"\0")
+                out.append(SimpleNamespace(msgid=msgid, **dict(zip(c.ordered_fieldnames, st.unpack(payload)))))
+        i = end
+    del buf[:i]
+    return out
+
+
+def _fast_actuators(seq: int, time_usec: int, controls: list, mode: int, flags: int) -> bytes:
+    payload = _ACT_ST.pack(time_usec, flags, *controls, mode)
+    body = struct.pack("<BBBBBBBHB", 0xFD, len(payload), 0, 0, seq, 1, 1, _ACT.id & 0xFFFF, _ACT.id >> 16) + payload
+    return body + struct.pack("<H", crc16.mcrf4xx(body[1:] + bytes((_ACT.crc_extra,)), 0xFFFF))
 
 
 @dataclass

@@ -199,9 +199,7 @@ class HilBridge:
         k = self.step_index
         t = self.plant.t_us
         sf = self.plant.specific_force_frd_m_s2
-        acc, gyro = self.sensors.imu(x, sf)
-        a0, a1, a2 = acc.tolist()
-        g0, g1, g2 = gyro.tolist()
+        a0, a1, a2, g0, g1, g2 = self.sensors.imu_list(x, sf)
         fields = FIELDS_ACCEL | FIELDS_GYRO
         if k % self.mag_every == 0:
             self._mag = self.sensors.mag(x).tolist()

@@ -272,11 +272,14 @@ def serve_hil(config: HilConfig, spec: LinkSpec, *, duration_s: float | None = N
         out.write(f"simplant hil ready {spec} profile={bridge.profile.name} "
                   f"clock={'lockstep' if bridge.lockstep else 'realtime'}\n")
         out.flush()
+    cpu0 = time.process_time()
     try:
         res = run(bridge, link, duration_s=duration_s, speed=speed, freewheel_wait_s=freewheel_wait_s)
     finally:
         link.close()
+    cpu_s = time.process_time() - cpu0
     out.write(f"simplant hil done sim_s={res.sim_time_s:.3f} wall_s={res.wall_time_s:.3f} rtf={res.rtf:.2f} "
+              f"cpu_s={cpu_s:.3f} "
               f"steps={res.steps} freewheel={res.freewheel_steps} actuator_msgs={bridge.counters.actuator_msgs} "
               f"reason={res.reason.replace(' ', '_')}\n")
     out.flush()

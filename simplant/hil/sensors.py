@@ -28,7 +28,7 @@ import numpy as np
 from firmware_profiles.frames import ned_to_geodetic, rotate_ned2frd
 from firmware_profiles.schema import SensorNoise
 
-from ..physics.rigid_body import IX_POS, IX_Q, IX_VEL
+from ..physics.rigid_body import IX_POS, IX_Q, IX_RATES, IX_VEL
 from ..physics.sensors import AccelSensor, GyroSensor
 
 __all__ = [
@@ -36,6 +36,7 @@ __all__ = [
     "GPS_EPH_M",
     "GPS_EPV_M",
     "GPS_SATELLITES",
+    "IMU_BLOCK",
     "MAG_NOISE_GAUSS",
     "BaroSample",
     "GpsSample",
@@ -45,6 +46,8 @@ __all__ = [
     "isa_temperature_k",
 ]
 
+IMU_BLOCK = 256
+"""IMU noise samples drawn per numpy call (:meth:`HilSensors.imu_list`)."""
 MAG_NOISE_GAUSS = (0.02, 0.02, 0.03)
 """PX4 v1.17 sensor_mag_sim: ``noiseGauss3f(0.02f, 0.02f, 0.03f)``."""
 BARO_NOISE_PA = 1.0
@@ -128,12 +131,31 @@ class HilSensors:
         self._baro_sigma_pa = on * BARO_NOISE_PA
         self._gps_on = on
         self._mag_ned = np.asarray(home.mag_ned_gauss, dtype=float)
+        self._imu_noise: list[list[float]] = []
+        self._imu_i = 0
         self._gps_pos_err_ned_m = np.zeros(3)
         self._gps_vel_err_ned_m_s = np.zeros(3)
 
     def imu(self, x: np.ndarray, specific_force_frd_m_s2: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-        """``(accel_frd_m_s2, gyro_frd_rad_s)``."""
+        """``(accel_frd_m_s2, gyro_frd_rad_s)``: the sensors' own ``measure`` (one draw each)."""
         return self.accel.measure(x, specific_force_frd_m_s2), self.gyro.measure(x, specific_force_frd_m_s2)
+
+    def imu_list(self, x: np.ndarray, specific_force_frd_m_s2: np.ndarray) -> list[float]:
+        """The same model as :meth:`imu` (truth + ``noise_std`` x N(0, 1) + bias, from each sensor's own
+        generator) as six floats ``[ax, ay, az, gx, gy, gz]``, the noise drawn in blocks of
+        :data:`IMU_BLOCK` samples (one numpy call per block instead of several per sample: the 250 Hz hot
+        path).  Deterministic for a seed; not the same numbers as :meth:`imu`."""
+        i = self._imu_i
+        if i >= len(self._imu_noise):
+            na = self.accel.rng.standard_normal((IMU_BLOCK, 3)) * self.accel.noise_std + self.accel.bias
+            ng = self.gyro.rng.standard_normal((IMU_BLOCK, 3)) * self.gyro.noise_std + self.gyro.bias
+            self._imu_noise = np.hstack((na, ng)).tolist()
+            i = 0
+        self._imu_i = i + 1
+        n = self._imu_noise[i]
+        a0, a1, a2 = specific_force_frd_m_s2.tolist()
+        g0, g1, g2 = x[IX_RATES:IX_RATES + 3].tolist()
+        return [a0 + n[0], a1 + n[1], a2 + n[2], g0 + n[3], g1 + n[4], g2 + n[5]]
 
     def mag(self, x: np.ndarray) -> np.ndarray:
         """Magnetic field in FRD (gauss)."""

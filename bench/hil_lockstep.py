@@ -1,0 +1,88 @@
+#!/usr/bin/env python3
+"""Lockstep real-time factor of ``simplant hil`` (the PX4 simulator bridge) flown by the PX4 stand-in.
+
+Two processes, as with a real PX4 SITL: ``simplant hil --listen tcp://127.0.0.1:0`` (a subprocess) and the
+stand-in of ``tests/hil_standin.py`` (this process) connected over TCP, hover at 1 m then a climb, 250 Hz
+HIL_SENSOR steps, ``--duration`` s of simulation time per run (default 20), ``--runs`` runs (default 3).
+Per run: the RTF and the CPU each side spent per step in the flight loop.  Headline, last:
+``hil_lockstep_rtf``, the median.  ``python_loop_1k_us`` (a 1000-iteration Python loop, median of 200) says
+how fast this machine's Python was during the run, to compare figures taken under different loads.
+"""
+
+from __future__ import annotations
+
+import argparse
+import os
+import re
+import statistics
+import subprocess
+import sys
+import time
+
+ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
+sys.path.insert(0, ROOT)
+
+from tests.hil_standin import Px4StandIn  # noqa: E402
+
+
+def python_loop_us() -> float:
+    out = []
+    for _ in range(200):
+        t0 = time.perf_counter()
+        s = 0
+        for i in range(1000):
+            s += i
+        out.append((time.perf_counter() - t0) * 1e6)
+    return statistics.median(out)
+
+
+def one_run(profile: str, duration_s: float) -> tuple[float, float, float]:
+    env = dict(os.environ, PYTHONPATH=ROOT + os.pathsep + os.environ.get("PYTHONPATH", ""))
+    p = subprocess.Popen([sys.executable, "-m", "simplant", "hil", "--profile", profile, "--listen", "tcp://127.0.0.1:0",
+                          "--duration", str(duration_s), "--freewheel-wait", "30", "--accept-timeout", "120"],
+                         stdout=subprocess.PIPE, text=True, env=env)
+    assert p.stdout is not None
+    line = p.stdout.readline()
+    m = re.search(r"listen=tcp://[^:]+:(\d+)", line)
+    if not m:
+        p.kill()
+        raise SystemExit(f"hil_lockstep: simplant hil did not start: {line.strip()!r}")
+    s = Px4StandIn(profile, lambda t: 1.0 if t < duration_s / 2 else 1.5, record=False)
+    s.connect("127.0.0.1", int(m.group(1)))
+    cpu0 = time.process_time()
+    s.run()
+    standin_cpu = time.process_time() - cpu0
+    rest = p.stdout.read()
+    status = p.wait()
+    done = re.search(r"rtf=([0-9.]+) cpu_s=([0-9.]+) steps=(\d+)", rest)
+    if status != 0 or not done:
+        raise SystemExit(f"hil_lockstep: simplant hil failed: {rest.strip()!r}")
+    steps = int(done.group(3))
+    bridge_cpu = float(done.group(2))  # the bridge's loop only (its start-up excluded)
+    return float(done.group(1)), bridge_cpu / steps * 1e6, standin_cpu / steps * 1e6
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap.add_argument("--profile", default="crazyflie21")
+    ap.add_argument("--duration", type=float, default=20.0, help="simulation seconds per run (default 20)")
+    ap.add_argument("--runs", type=int, default=3)
+    args = ap.parse_args()
+    print(f"python_loop_1k_us: {python_loop_us():.1f} us", flush=True)
+    rtfs, bridge, standin = [], [], []
+    for i in range(args.runs):
+        rtf, b_us, s_us = one_run(args.profile, args.duration)
+        rtfs.append(rtf)
+        bridge.append(b_us)
+        standin.append(s_us)
+        print(f"run{i}_rtf: {rtf:.2f}x", flush=True)
+        print(f"run{i}_bridge_cpu_per_step: {b_us:.0f} us", flush=True)
+        print(f"run{i}_standin_cpu_per_step: {s_us:.0f} us", flush=True)
+    print(f"hil_bridge_cpu_per_step: {statistics.median(bridge):.0f} us")
+    print(f"hil_standin_cpu_per_step: {statistics.median(standin):.0f} us")
+    print(f"python_loop_1k_us_after: {python_loop_us():.1f} us")
+    print(f"hil_lockstep_rtf: {statistics.median(rtfs):.2f}x")
+
+
+if __name__ == "__main__":
+    main()
