@@ -181,6 +181,9 @@ class HilBridge:
         self._mag = np.zeros(3)
         self._baro = (0.0, 0.0, 0.0)
         self.last_gps: GpsSample | None = None
+        self._zero_inputs = np.zeros((self.physics_steps, 3))
+        self._no_hook = True
+        """No external wrench set on the plant (the bridge sets none; its disturbance comes by spec)."""
         # the first sensors are those of t = one IMU period (motors off, at rest): PX4 reads a zero clock as unset
         self.plant.step(self.physics_steps)
 
@@ -295,9 +298,15 @@ class HilBridge:
                 f"lockstep: no HIL_ACTUATOR_CONTROLS for the sensors stamped {self.sensor_t_us} us yet; "
                 f"simulation time stays at {self.t_us} us")
         plant, k = self.plant, self.physics_steps
-        inputs = plant.inputs(k)  # the documented path of a loop that steps the plant itself
-        landed = rb.advance(plant.state_buffer, self.u, plant.params, inputs[0], inputs[1], inputs[2], plant.dt_s, k)
-        plant.commit_external_steps(k, bool(landed), inputs)
+        if plant.disturbance is None and self._no_hook:  # nothing external: the same zero inputs every step
+            z = self._zero_inputs
+            landed = rb.advance(plant.state_buffer, self.u, plant.params, z, z, z, plant.dt_s, k)
+            plant.commit_external_steps(k, bool(landed))
+        else:  # the documented path of a loop that steps the plant itself
+            inputs = plant.inputs(k)
+            landed = rb.advance(plant.state_buffer, self.u, plant.params, inputs[0], inputs[1], inputs[2],
+                                plant.dt_s, k)
+            plant.commit_external_steps(k, bool(landed), inputs)
         self.step_index += 1
         self.granted = False
 

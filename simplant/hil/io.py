@@ -17,6 +17,7 @@ from collections.abc import Callable
 from dataclasses import dataclass
 from typing import Any, TextIO
 
+from ..server.clock import SPIN_BACKOFF_FRAMES, default_spin_s
 from .bridge import HilBridge, HilConfig, HilError
 
 __all__ = ["HilLink", "LinkSpec", "PeerClosed", "RunResult", "open_link", "parse_link", "run"]
@@ -191,6 +192,8 @@ def run(bridge: HilBridge, link: HilLink, *, duration_s: float | None = None, sp
     next_wall = wall0
     last_act_wall = wall0
     holding = False
+    spin_s = default_spin_s()  # poll before blocking, as simplant's own lockstep loop (server.clock)
+    backoff = 0
     try:
         while end_us is None or bridge.t_us - t0_us < end_us:
             link.send(bridge.sensor_frame())
@@ -207,6 +210,14 @@ def run(bridge: HilBridge, link: HilLink, *, duration_s: float | None = None, sp
                         bridge.advance()  # freewheeling: PX4 has not answered its first sensors yet
                         steps += 1
                         continue
+                if spin_s > 0.0 and backoff == 0 and not bridge.granted:
+                    spin_end = time.perf_counter() + spin_s
+                    while not bridge.granted and time.perf_counter() < spin_end:
+                        bridge.receive(link.recv(0.0))
+                    if not bridge.granted:
+                        backoff = SPIN_BACKOFF_FRAMES
+                elif backoff:
+                    backoff -= 1
                 waited = time.monotonic()
                 warned_at = waited
                 while not bridge.granted:
