@@ -62,10 +62,11 @@ def _dcm(q):
 
 class Px4StandIn:
     """``altitude_m(t_s)`` is the altitude setpoint (m above the start); ``stop_answering_after_s``: stop
-    sending actuator messages from that sensor time on (the connection stays open)."""
+    sending actuator messages from that sensor time on (the connection stays open); ``answer_from_s``: send
+    none before that sensor time (PX4 booting: the simulator's freewheeling period)."""
 
     def __init__(self, profile: str, altitude_m=lambda t: 1.0, *, stop_answering_after_s: float | None = None,
-                 record: bool = True, home: Home | None = None) -> None:
+                 answer_from_s: float = 0.0, record: bool = True, home: Home | None = None) -> None:
         p = load_profile(profile)
         params = {pv.name: pv.value for pv in px4_params(p)}
         self.n = int(params["CA_ROTOR_COUNT"])
@@ -82,6 +83,7 @@ class Px4StandIn:
         self.home = home or Home()
         self.altitude_m = altitude_m
         self.stop_after_us = None if stop_answering_after_s is None else round(stop_answering_after_s * 1e6)
+        self.answer_from_us = round(answer_from_s * 1e6)  # a PX4 still booting: no actuator messages before
         self.record = record
         self.rx = Received()
         self.mav = mavlink.MAVLink(None, srcSystem=1, srcComponent=1)
@@ -158,6 +160,8 @@ class Px4StandIn:
                 self.rx.sensors.append(m)
             u = self.step(m)
             if self.stop_after_us is not None and m.time_usec >= self.stop_after_us:
+                return None
+            if m.time_usec < self.answer_from_us:
                 return None
             controls = list(u) + [0.0] * (16 - self.n)
             self.sent_actuators += 1

@@ -254,6 +254,35 @@ def test_realtime_holds_the_last_actuator_values(monkeypatch):
     assert bridge.last_actuator_t_us < 0.45e6 and np.all(u_held > 0.2)  # motors kept at PX4's last command
 
 
+def test_freewheels_until_px4_answers_then_locks():
+    """PX4 boots on the first sensors without answering: those steps run unanswered (after a short wait
+    each); from its first actuator message on, every step waits for its answer."""
+    bridge = HilBridge(HilConfig(profile="px4_sih_quadx"))
+    log, out = io.StringIO(), {}
+    q: list = []
+
+    def serve():
+        link = hil_io.open_link(hil_io.LinkSpec("listen", "127.0.0.1", 0), on_listening=lambda h, p: q.append(p),
+                                timeout_s=30.0)
+        try:
+            out["result"] = hil_io.run(bridge, link, duration_s=0.6, freewheel_wait_s=0.002, log=log)
+        finally:
+            link.close()
+
+    th = threading.Thread(target=serve, daemon=True)
+    th.start()
+    while not q:
+        time.sleep(0.01)
+    standin = Px4StandIn("px4_sih_quadx", answer_from_s=0.2, record=False)
+    standin.connect("127.0.0.1", q[0])
+    _standin_thread(standin).join(60)
+    th.join(30)
+    res = out["result"]
+    assert res.sim_time_s == pytest.approx(0.6) and res.steps == 150
+    assert res.freewheel_steps >= 49  # every step before 0.2 s: nothing answered them
+    assert bridge.peer_answered and bridge.counters.actuator_msgs >= 150 - res.freewheel_steps
+
+
 def test_stream_decoder_resyncs_and_waits_for_split_frames():
     mav = mavlink.MAVLink(None)
     a = mav.hil_actuator_controls_encode(5, [0.25] * 16, 129, 1).pack(mav)
