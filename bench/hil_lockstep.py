@@ -5,7 +5,8 @@ Two processes, as with a real PX4 SITL: ``simplant hil --listen tcp://127.0.0.1:
 stand-in of ``tests/hil_standin.py`` (this process) connected over TCP, hover at 1 m then a climb, 250 Hz
 HIL_SENSOR steps, ``--duration`` s of simulation time per run (default 20), ``--runs`` runs (default 3).
 Per run: the RTF and the CPU each side spent per step in the flight loop.  Headline, last:
-``hil_lockstep_rtf``, the median.  ``python_loop_1k_us`` (a 1000-iteration Python loop, median of 200) says
+``hil_lockstep_rtf``, the median.  Before it, ``hil_bridge_only_step`` / ``_rtf``: the bridge's own cost per
+step in one process (no socket, no stand-in; includes the encoding of the actuator answer).  ``python_loop_1k_us`` (a 1000-iteration Python loop, median of 200) says
 how fast this machine's Python was during the run, to compare figures taken under different loads.
 """
 
@@ -22,7 +23,8 @@ import time
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 sys.path.insert(0, ROOT)
 
-from tests.hil_standin import Px4StandIn  # noqa: E402
+from simplant.hil import HilBridge, HilConfig  # noqa: E402
+from tests.hil_standin import Px4StandIn, _fast_actuators  # noqa: E402
 
 
 def python_loop_us() -> float:
@@ -62,6 +64,21 @@ def one_run(profile: str, duration_s: float) -> tuple[float, float, float]:
     return float(done.group(1)), bridge_cpu / steps * 1e6, standin_cpu / steps * 1e6
 
 
+def bridge_only_us(profile: str, steps: int = 2500) -> float:
+    """The bridge's own cost per step in this process, no socket and no stand-in: sensor frame, one
+    actuator message (pre-encoded per step, hover command), receive, advance."""
+    b = HilBridge(HilConfig(profile=profile))
+    mav = Px4StandIn(profile, record=False).mav
+    b.receive(mav.command_long_encode(0, 0, 511, 0, 115, 5000, 0, 0, 0, 0, 0).pack(mav))  # 200 Hz truth, as PX4
+    u = [b.plant.hover_command()] * 4 + [0.0] * 12
+    t0 = time.perf_counter()
+    for i in range(steps):
+        b.sensor_frame()
+        b.receive(_fast_actuators(i & 0xFF, b.sensor_t_us, u, 129, 1))
+        b.advance()
+    return (time.perf_counter() - t0) / steps * 1e6
+
+
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--profile", default="crazyflie21")
@@ -78,6 +95,9 @@ def main() -> None:
         print(f"run{i}_rtf: {rtf:.2f}x", flush=True)
         print(f"run{i}_bridge_cpu_per_step: {b_us:.0f} us", flush=True)
         print(f"run{i}_standin_cpu_per_step: {s_us:.0f} us", flush=True)
+    only = statistics.median(bridge_only_us(args.profile) for _ in range(3))
+    print(f"hil_bridge_only_step: {only:.0f} us (in process, no socket, no stand-in)")
+    print(f"hil_bridge_only_rtf: {HilBridge(HilConfig(profile=args.profile)).imu_dt_us / only:.1f}x")
     print(f"hil_bridge_cpu_per_step: {statistics.median(bridge):.0f} us")
     print(f"hil_standin_cpu_per_step: {statistics.median(standin):.0f} us")
     print(f"python_loop_1k_us_after: {python_loop_us():.1f} us")
