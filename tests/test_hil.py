@@ -283,6 +283,27 @@ def test_freewheels_until_px4_answers_then_locks():
     assert bridge.peer_answered and bridge.counters.actuator_msgs >= 150 - res.freewheel_steps
 
 
+def test_serve_hil_prints_ready_and_done_lines():
+    out = io.StringIO()
+    res: dict = {}
+    cfg = HilConfig(profile="crazyflie21", seed=1)
+    th = threading.Thread(target=lambda: res.update(r=hil_io.serve_hil(
+        cfg, hil_io.LinkSpec("listen", "127.0.0.1", 0), duration_s=0.4, freewheel_wait_s=30.0, accept_timeout_s=30.0,
+        out=out)), daemon=True)
+    th.start()
+    deadline = time.monotonic() + 60
+    while "ready" not in out.getvalue() and time.monotonic() < deadline:
+        time.sleep(0.01)
+    ready = out.getvalue().splitlines()[0]
+    assert ready.startswith("simplant hil ready listen=tcp://127.0.0.1:") and "clock=lockstep imu_hz=250" in ready
+    standin = Px4StandIn("crazyflie21", record=False)
+    standin.connect("127.0.0.1", int(ready.split("listen=tcp://127.0.0.1:")[1].split()[0]))
+    _standin_thread(standin).join(60)
+    th.join(30)
+    done = out.getvalue().splitlines()[-1]
+    assert done.startswith("simplant hil done sim_s=0.400 ") and "steps=100 freewheel=0 actuator_msgs=100" in done
+
+
 def test_stream_decoder_resyncs_and_waits_for_split_frames():
     mav = mavlink.MAVLink(None)
     a = mav.hil_actuator_controls_encode(5, [0.25] * 16, 129, 1).pack(mav)
