@@ -138,7 +138,8 @@ def open_link(spec: LinkSpec, *, on_listening: Callable[[str, int], None] | None
         try:
             sock, _ = srv.accept()
         except TimeoutError:
-            raise HilError(f"no PX4 connected to tcp://{spec.host}:{spec.port} within {timeout_s:g} s") from None
+            host, port = srv.getsockname()[:2]
+            raise HilError(f"no PX4 connected to tcp://{host}:{port} within {timeout_s:g} s") from None
         finally:
             srv.close()
     else:
