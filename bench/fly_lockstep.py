@@ -8,7 +8,10 @@ the vehicle computes the next frame), the service's and the vehicle's CPU time p
 ``follow()`` and the run's real-time factor (simulated seconds of the trajectory per wall second, measured
 over the OFFBOARD trajectory segment only); last, ``stack_lockstep_rtf``: the median of the runs.
 
-``bench/fly_memory.py`` flies the same missions over the in-memory link (one process).
+``bench/fly_memory.py`` flies the same missions over the in-memory link (one process).  With ``--parts``
+(memory link only) each run also prints the CPU time per lockstep frame of the vehicle's and the service's
+parts (``parts_*_us``: thread CPU time inside each part, nested parts included in their callers; the
+timers cost a few microseconds per call, so those runs are slower than untimed ones).
 """
 
 from __future__ import annotations
@@ -49,7 +52,82 @@ class _VehicleTimer:
         sim.receive = receive  # the link looks the method up at every send
 
 
+PARTS: tuple[tuple[str, str, str], ...] = (
+    # (module, class, method): the vehicle, then the service, roughly in the order of a frame
+    ("simplant.server.memory", "MemoryVehicle", "receive"),
+    ("simplant.server.mavserver", "MavServer", "receive_datagram"),
+    ("simplant.core.vehicle", "VehicleCore", "advance"),
+    ("simplant.core.vehicle", "VehicleCore", "_commander_tick"),
+    ("simplant.core.vehicle", "VehicleCore", "_run_period"),
+    ("simplant.server.mavserver", "MavServer", "begin_frame"),
+    ("simplant.server.streams", "Streams", "due_into"),
+    ("simplant.server.codec", "FrameBatch", "encode"),
+    ("flightsvc.link.transport", "Link", "_decode_deliver"),
+    ("flightsvc.link.codec", "MavCodec", "scan_lazy"),
+    ("flightsvc.offboard", "OffboardSession", "_on_frame"),
+    ("flightsvc.offboard", "OffboardSession", "_tick"),
+    ("flightsvc.offboard", "ControlRunner", "state"),
+    ("flightsvc.offboard", "ControlRunner", "step"),
+    ("flightsvc.offboard", "ControlRunner", "send"),
+    ("flightsvc.vehicle", "VehicleSession", "send_args"),
+    ("flightsvc.offboard", "ControlRunner", "log_tick"),
+    ("flightsvc.offboard", "ControlRunner", "flush_log"),
+    ("flightsvc.trajectories", "Trajectory", "sample"),
+    ("flightsvc.vehicle", "VehicleSession", "_run_late_taps"),
+    ("flightsvc.api", "FlightService", "_log_messages"),
+    ("flightsvc.telemetry.recorder", "TelemetryRecorder", "records"),
+    ("flightsvc.telemetry.mcap_log", "McapLogWriter", "write_many"),
+)
+
+
+class _PartTimers:
+    """Thread CPU time inside each of :data:`PARTS` (class attributes wrapped while the context is open)."""
+
+    def __init__(self) -> None:
+        self.ns: dict[str, int] = {}
+        self._saved: list[tuple[type, str, Any]] = []
+
+    def __enter__(self) -> _PartTimers:
+        import importlib
+
+        clock = time.thread_time_ns
+        for mod, cls_name, meth in PARTS:
+            cls = getattr(importlib.import_module(mod), cls_name)
+            inner = cls.__dict__[meth]
+            key = f"{cls_name}.{meth}"
+            self.ns[key] = 0
+
+            def timed(*a: Any, _f: Any = inner, _k: str = key, ns: dict[str, int] = self.ns, **kw: Any) -> Any:
+                t0 = clock()
+                try:
+                    return _f(*a, **kw)
+                finally:
+                    ns[_k] += clock() - t0
+
+            self._saved.append((cls, meth, inner))
+            setattr(cls, meth, timed)
+        return self
+
+    def reset(self) -> None:
+        for k in self.ns:
+            self.ns[k] = 0
+
+    def __exit__(self, *exc: object) -> None:
+        for cls, meth, inner in reversed(self._saved):
+            setattr(cls, meth, inner)
+        self._saved.clear()
+
+
 async def fly(args: argparse.Namespace, *, link: str, log_on: bool) -> dict[str, float | str]:
+    parts = _PartTimers() if getattr(args, "parts", False) and link == "memory" else None
+    if parts is None:
+        return await _fly(args, link=link, log_on=log_on, parts=None)
+    with parts:
+        return await _fly(args, link=link, log_on=log_on, parts=parts)
+
+
+async def _fly(args: argparse.Namespace, *, link: str, log_on: bool, parts: _PartTimers | None
+               ) -> dict[str, float | str]:
     """One mission (takeoff, ``--duration`` s of trajectory, land); the figures of its trajectory segment."""
     import flightsvc.estimation
     import flightsvc.trajectories  # noqa: F401
@@ -64,12 +142,15 @@ async def fly(args: argparse.Namespace, *, link: str, log_on: bool) -> dict[str,
             pid = comp.proc.pid if comp is not None and comp.proc is not None else None
             timer = _VehicleTimer(svc.sim) if svc.sim is not None else None
             frames0 = svc.vehicle.frames
+            if parts is not None:
+                parts.reset()
             ru0 = resource.getrusage(resource.RUSAGE_SELF)
             cpu0, veh0, wall0 = time.process_time(), _proc_cpu_s(pid) if pid else float("nan"), time.monotonic()
             result = await svc.follow(args.trajectory, controller=args.controller, duration_s=args.duration)
             ru1 = resource.getrusage(resource.RUSAGE_SELF)
             cpu1, veh1, wall1 = time.process_time(), _proc_cpu_s(pid) if pid else float("nan"), time.monotonic()
             frames = max(svc.vehicle.frames - frames0, 1)
+            part_ns = dict(parts.ns) if parts is not None else {}
             await svc.land()
     sim_s = (result.t_end_us - result.t_start_us) / 1e6 if result.t_end_us and result.t_start_us else 0.0
     wall = result.wall_s  # wall time of the same segment (trajectory start to the end)
@@ -90,6 +171,9 @@ async def fly(args: argparse.Namespace, *, link: str, log_on: bool) -> dict[str,
         out["vehicle_wall_per_frame_us"] = timer.total_s / frames * 1e6
     else:
         out["vehicle_cpu_per_frame_us"] = (veh1 - veh0) / frames * 1e6
+    if parts is not None:
+        for k, v in part_ns.items():
+            out[f"parts_{k.replace('.', '_')}_us"] = v / frames / 1e3
     out["wall_s"] = wall
     out["rtf"] = sim_s / wall if wall > 0 else float("nan")
     return out
@@ -120,6 +204,8 @@ def parser(doc: str) -> argparse.ArgumentParser:
     p.add_argument("--runs", type=int, default=3, help="missions flown; the headline is their median (default 3)")
     p.add_argument("--log-writer", choices=("auto", "inline", "process"), default="auto",
                    help="FlightService(log_writer=...): auto = inline below 4 CPUs (default auto)")
+    p.add_argument("--parts", action="store_true",
+                   help="memory link: CPU time per frame of each part of the vehicle and the service (slower)")
     return p
 
 

@@ -58,6 +58,7 @@ drag), unknown keys.
 
 from __future__ import annotations
 
+import marshal
 import math
 import re
 import tomllib
@@ -305,11 +306,30 @@ def load_profile(name_or_path: str | Path | Profile) -> Profile:
         raise ProfileError(str(path), "", f"no such profile file (bundled profiles: {known})") from None
     except OSError as e:
         raise ProfileError(str(path), "", f"cannot read the file: {e}") from None
+    return parse_profile(_parse_toml(text, file), file=file, path=str(path))
+
+
+_TOML_CACHE: dict[bytes, bytes] = {}
+"""File bytes -> its parsed TOML document, marshalled: a campaign loads the same profile two or three times
+per run (service, vehicle), and unmarshalling is ~30x cheaper than parsing; each call gets fresh objects."""
+
+
+def _parse_toml(text: bytes, file: str) -> dict[str, Any]:
+    blob = _TOML_CACHE.get(text)
+    if blob is not None:
+        return marshal.loads(blob)  # type: ignore[no-any-return]
     try:
         data = tomllib.loads(text.decode("utf-8"))
     except (tomllib.TOMLDecodeError, UnicodeDecodeError) as e:
         raise ProfileError(file, "", f"not valid TOML: {e}") from None
-    return parse_profile(data, file=file, path=str(path))
+    try:
+        blob = marshal.dumps(data)
+    except ValueError:  # a TOML date or time: not marshallable, parsed every time
+        return data
+    if len(_TOML_CACHE) >= 64:
+        _TOML_CACHE.clear()
+    _TOML_CACHE[text] = blob
+    return data
 
 
 def parse_profile(data: Mapping[str, Any], *, file: str = "<memory>", path: str = "") -> Profile:

@@ -25,6 +25,8 @@ attitude_setpoint / rates / rates_setpoint   the inner loops' setpoints and body
 
 from __future__ import annotations
 
+import itertools
+import operator
 from collections.abc import Iterable, Mapping
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -59,7 +61,8 @@ class Event:
 
 def _to_array(values: list[Any]) -> np.ndarray | None:
     """Column of a Series from per-record values (None / missing -> NaN); None if not numeric."""
-    kinds = {type(v) for v in values if v is not None}
+    kinds = set(map(type, values))
+    kinds.discard(type(None))
     if not kinds:
         return None
     if kinds <= {str}:
@@ -69,6 +72,9 @@ def _to_array(values: list[Any]) -> np.ndarray | None:
     if kinds <= {int, float, bool}:
         return np.array([np.nan if v is None else v for v in values], dtype=np.float64)
     if kinds <= {list, tuple}:
+        fast = _rows_array(values)
+        if fast is not None:
+            return fast
         n = max(len(v) for v in values if v is not None)
         out = np.full((len(values), n), np.nan)
         for i, v in enumerate(values):
@@ -80,6 +86,19 @@ def _to_array(values: list[Any]) -> np.ndarray | None:
                 return None
         return out
     return None
+
+
+def _rows_array(values: list[Any]) -> np.ndarray | None:
+    """The (N, n) float array of ``values`` when every one is a flat numeric row of the same length n (one
+    conversion in numpy, the same floats as the general per-row fill of :func:`_to_array`); else None."""
+    n = len(values[0]) if values[0] is not None else -1
+    if n <= 0:
+        return None
+    try:
+        arr = np.array(values, dtype=np.float64)  # None inside a row -> NaN, as in the per-row fill
+    except (TypeError, ValueError):  # ragged rows, a missing row, strings
+        return None
+    return arr if arr.shape == (len(values), n) else None
 
 
 @dataclass(frozen=True)
@@ -122,15 +141,12 @@ class Series:
         """Build from JSON-like dicts (a record's ``t_us`` key, or the ``t_us`` given alongside)."""
         recs = list(records)
         ts = np.array(list(t_us) if t_us is not None else [r["t_us"] for r in recs], dtype=np.int64)
-        keys: dict[str, None] = {}
-        for r in recs:
-            for k in r:
-                keys.setdefault(k, None)
+        keys = dict.fromkeys(itertools.chain.from_iterable(recs))  # every key, in order of first appearance
         cols: dict[str, np.ndarray] = {}
         for k in keys:
             if k == "t_us":
                 continue
-            arr = _to_array([r.get(k) for r in recs])
+            arr = _to_array(list(map(operator.methodcaller("get", k), recs)))
             if arr is not None:
                 cols[k] = arr
         order = np.argsort(ts, kind="stable")

@@ -125,24 +125,48 @@ def read_log(
     return from_raw(raw, position_source, source_name(src) if isinstance(src, str | os.PathLike) else "")
 
 
-def from_raw(raw: Any, position_source: str = "auto", path: str = "") -> FlightLog:
-    """The :class:`FlightLog` of a log's records (``raw.messages``: ``topic``, JSON ``data``,
-    ``log_time_ns``, ``publish_time_ns``; ``raw.metadata``; ``raw.complete``) -- read from a file by
-    :func:`read_log`, or kept in memory (``flightsvc.campaign.memlog``)."""
-    recs: dict[str, list[dict[str, Any]]] = defaultdict(list)
-    times: dict[str, list[int]] = defaultdict(list)
-    pubs: dict[str, list[int]] = defaultdict(list)
-    for m in raw.messages:
+def _decode_topic(ms: list[Any]) -> tuple[list[dict[str, Any]], list[int], list[int]]:
+    """One topic's records (JSON objects; undecodable and non-object payloads skipped), their times (the
+    record's ``t_us``, else the log time) and publish times.  The common case (every payload an object
+    with an integer ``t_us``) in a few whole-list calls, else record by record."""
+    loads = orjson.loads
+    try:
+        rs = list(map(loads, [m.data for m in ms]))
+    except orjson.JSONDecodeError:
+        rs = None
+    if rs is not None and all(type(r) is dict for r in rs):
+        ts = [r.get("t_us") for r in rs]
+        if all(type(t) is int for t in ts):
+            return rs, ts, [m.publish_time_ns for m in ms]
+    rs, ts, ps = [], [], []
+    for m in ms:
         try:
-            payload = orjson.loads(m.data)
+            payload = loads(m.data)
         except orjson.JSONDecodeError:
             continue
         if not isinstance(payload, dict):
             continue
         t = payload.get("t_us")
-        recs[m.topic].append(payload)
-        times[m.topic].append(int(t) if isinstance(t, int | float) else m.log_time_ns // 1000)
-        pubs[m.topic].append(m.publish_time_ns)
+        rs.append(payload)
+        ts.append(int(t) if isinstance(t, int | float) else m.log_time_ns // 1000)
+        ps.append(m.publish_time_ns)
+    return rs, ts, ps
+
+
+def from_raw(raw: Any, position_source: str = "auto", path: str = "") -> FlightLog:
+    """The :class:`FlightLog` of a log's records (``raw.messages``: ``topic``, JSON ``data``,
+    ``log_time_ns``, ``publish_time_ns``; ``raw.metadata``; ``raw.complete``) -- read from a file by
+    :func:`read_log`, or kept in memory (``flightsvc.campaign.memlog``)."""
+    recs: dict[str, list[dict[str, Any]]] = {}
+    times: dict[str, list[int]] = {}
+    pubs: dict[str, list[int]] = {}
+    by_topic: dict[str, list[Any]] = defaultdict(list)
+    for m in raw.messages:
+        by_topic[m.topic].append(m)
+    for topic, ms in by_topic.items():
+        rs, ts, ps = _decode_topic(ms)
+        if rs:
+            recs[topic], times[topic], pubs[topic] = rs, ts, ps
     topics: dict[str, Series] = {}
     for topic, rs in recs.items():
         if topic in ("/pose", "/tf", "/events"):

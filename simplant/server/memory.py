@@ -23,6 +23,10 @@ from .endpoint import DatagramQueue
 PEER = ("memory", 0)
 """The client's address as the vehicle sees it (the one peer of an in-memory link)."""
 
+_WARMED: set[str] = set()
+"""Profiles whose vehicle kernels this process has run already (:func:`simplant.server.warm_up` flies a
+throwaway core: once per process and profile is enough, a campaign worker builds a vehicle per run)."""
+
 
 class MemoryEndpoint(DatagramQueue):
     """The vehicle's end of an in-memory link: ``UdpEndpoint``'s send side, each datagram to ``deliver``."""
@@ -90,7 +94,10 @@ class MemoryVehicle:
         if self.server is not None:
             return
         server, _ = build(self.config, log_stream=self.log, endpoint=MemoryEndpoint(self._not_started))  # type: ignore[arg-type]
-        warm_up(server.core.profile if hasattr(server.core, "profile") else None)
+        key = str(self.config.profile)
+        if key not in _WARMED:
+            warm_up(server.core.profile if hasattr(server.core, "profile") else None)
+            _WARMED.add(key)
         self.server = server
 
     @staticmethod
