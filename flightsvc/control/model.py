@@ -196,11 +196,23 @@ def augment_integral(A: np.ndarray, B: np.ndarray) -> tuple[np.ndarray, np.ndarr
     return Ab, Bb
 
 
+_GAINS: dict[bytes, tuple[np.ndarray, np.ndarray]] = {}
+"""Solved LQR problems by their matrices' bytes: a campaign builds the same controller for every run."""
+
+
 def lqr_gain(A: np.ndarray, B: np.ndarray, Q: np.ndarray, R: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    """Continuous-time LQR: P from the CARE ``A'P + PA - PBR^-1B'P + Q = 0`` (scipy), ``K = R^-1 B' P``."""
-    P = scipy.linalg.solve_continuous_are(A, B, Q, R)
-    K = np.linalg.solve(R, B.T @ P)
-    return K, P
+    """Continuous-time LQR: P from the CARE ``A'P + PA - PBR^-1B'P + Q = 0`` (scipy), ``K = R^-1 B' P``.
+    Each call returns new arrays (a repeated problem is solved once per process)."""
+    mats = [np.ascontiguousarray(m, dtype=np.float64) for m in (A, B, Q, R)]
+    key = b"|".join(repr(m.shape).encode() + m.tobytes() for m in mats)
+    hit = _GAINS.get(key)
+    if hit is None:
+        P = scipy.linalg.solve_continuous_are(A, B, Q, R)
+        K = np.linalg.solve(R, B.T @ P)
+        if len(_GAINS) >= 64:
+            _GAINS.clear()
+        hit = _GAINS[key] = (K.copy(), P.copy())
+    return hit[0].copy(), hit[1].copy()
 
 
 def care_residual(A: np.ndarray, B: np.ndarray, Q: np.ndarray, R: np.ndarray, P: np.ndarray) -> float:
