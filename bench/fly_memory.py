@@ -5,7 +5,8 @@ The missions of ``bench/fly_lockstep.py`` (crazyflie21, LQI at 100 Hz, ``--durat
 default 60), flown ``--runs`` times (default 3) without the MCAP log, then as many times with it; each run's
 figures are printed (``vehicle_wall_per_frame_us``: the time inside the vehicle's ``receive``, grant to
 next frame; the service's CPU figures include it).  ``memory_lockstep_rtf_no_log`` is the median without the
-log, and last, the headline ``memory_lockstep_rtf``: the median with the log on.
+log, and last, the headline ``memory_lockstep_rtf``: the median with the log on.  ``--parts`` adds each
+run's CPU time per frame of the vehicle's and the service's parts (``parts_*_us``; timed runs are slower).
 """
 
 from __future__ import annotations
