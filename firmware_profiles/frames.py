@@ -38,9 +38,11 @@ __all__ = [
     "euler_to_quat",
     "flu_to_frd",
     "frd_to_flu",
+    "global_to_ned",
     "ned_rows_to_enu",
     "ned_rows_to_nwu",
     "ned_to_enu",
+    "ned_to_global",
     "nwu_rows_to_ned",
     "q_flu2enu_to_q_frd2ned",
     "q_frd2ned_to_q_flu2enu",
@@ -58,6 +60,31 @@ __all__ = [
     "yaw_enu_to_ned",
     "yaw_from_quat",
 ]
+
+EARTH_RADIUS_M = 6371000.0
+"""Sphere radius of the local-tangent-plane conversions below (simplant's GLOBAL_POSITION_INT uses it too)."""
+
+
+def ned_to_global(north_m: float, east_m: float, down_m: float, ref_lat_deg: float, ref_lon_deg: float,
+                  ref_alt_amsl_m: float) -> tuple[float, float, float]:
+    """A NED point (origin at the reference point on the ground) as (lat_deg, lon_deg, alt_amsl_m).
+
+    Equirectangular projection about the reference (north along the meridian, east along the parallel of
+    the reference latitude): within a few km of it this differs from PX4's azimuthal-equidistant
+    ``MapProjection`` by less than a centimetre per 100 m, and it is the one simplant streams positions with.
+    """
+    lat = ref_lat_deg + math.degrees(north_m / EARTH_RADIUS_M)
+    lon = ref_lon_deg + math.degrees(east_m / (EARTH_RADIUS_M * math.cos(math.radians(ref_lat_deg))))
+    return lat, lon, ref_alt_amsl_m - down_m
+
+
+def global_to_ned(lat_deg: float, lon_deg: float, alt_amsl_m: float, ref_lat_deg: float, ref_lon_deg: float,
+                  ref_alt_amsl_m: float) -> tuple[float, float, float]:
+    """The inverse of :func:`ned_to_global`: (north_m, east_m, down_m) of a global point."""
+    north = math.radians(lat_deg - ref_lat_deg) * EARTH_RADIUS_M
+    east = math.radians(lon_deg - ref_lon_deg) * EARTH_RADIUS_M * math.cos(math.radians(ref_lat_deg))
+    return north, east, ref_alt_amsl_m - alt_amsl_m
+
 
 # Constant permutation matrices (self-inverse).
 R_enu2ned = np.array([[0.0, 1.0, 0.0], [1.0, 0.0, 0.0], [0.0, 0.0, -1.0]])

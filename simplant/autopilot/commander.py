@@ -64,6 +64,8 @@ from firmware_profiles.mavlink_wire.px4_modes import (
     px4_mode_label,
 )
 
+from .mission import MissionExecutor, NavSetpoint
+from .orbit import RADIUS_MAX_M, RADIUS_MIN_M, Orbit
 from .params import ParamStore
 
 __all__ = [
@@ -79,6 +81,7 @@ __all__ = [
     "MAIN_OFFBOARD",
     "MAIN_POSCTL",
     "MAIN_STABILIZED",
+    "ORBIT",
     "PREFLIGHT_DELAY_US",
     "Commander",
     "Directive",
@@ -102,6 +105,8 @@ AUTO_MISSION = (MAIN_AUTO, SUB_AUTO_MISSION)
 AUTO_RTL = (MAIN_AUTO, SUB_AUTO_RTL)
 AUTO_LAND = (MAIN_AUTO, SUB_AUTO_LAND)
 OFFBOARD = (MAIN_OFFBOARD, 0)
+ORBIT = (MAIN_POSCTL, 1)
+"""PX4's Orbit (POSCTL main mode, sub mode ORBIT): entered only by MAV_CMD_DO_ORBIT."""
 
 _MANUAL_MAINS = {MAIN_MANUAL, MAIN_ALTCTL, MAIN_POSCTL, MAIN_ACRO, MAIN_STABILIZED}
 _VALID_AUTO_SUBS = {SUB_AUTO_READY, SUB_AUTO_TAKEOFF, SUB_AUTO_LOITER, SUB_AUTO_MISSION, SUB_AUTO_RTL, SUB_AUTO_LAND}
@@ -266,6 +271,13 @@ class Commander:
         self._ob_directive: Directive | None = None
         self._thrust_src: Directive | None = None
         self._thrust_mean = 0.0
+        # mission, reposition and orbit (the navigator's part of PX4)
+        self.mission: MissionExecutor | None = None
+        """The mission flown in AUTO_MISSION (None: no mission: hold)."""
+        self._reposition = False
+        self._loiter_vel_xy = math.nan
+        self._loiter_yaw = math.nan
+        self.orbit: Orbit | None = None
 
     # ------------------------------------------------------------------------------------------- state
 
@@ -540,6 +552,10 @@ class Commander:
         self._mode_entry = mode
         self._hold_ned_m = np.array(self._pos, dtype=float)
         self._hold_yaw = self._yaw
+        self._reposition = False
+        self._loiter_vel_xy = math.nan
+        if mode == AUTO_MISSION and self.mission is not None:
+            self.mission.restart_if_finished()
         if mode == AUTO_TAKEOFF:
             alt = self._takeoff_alt_m if self._takeoff_alt_m is not None else self.params.value("MIS_TAKEOFF_ALT")
             self._takeoff_target_ned_m = np.array([self._pos[0], self._pos[1], self.home_ned_m[2] - alt])
@@ -607,10 +623,126 @@ class Commander:
         if mode == AUTO_RTL:
             return self._rtl_directive(t_us)
 
-        # AUTO_LOITER, AUTO_MISSION (no mission: hold), manual modes when force-armed (no sticks: hold)
-        if self.land_detector.landed and not self._flying:
+        if mode == AUTO_MISSION and self.mission is not None and self.mission.items:
+            return self._mission_directive(t_us, self.mission)
+
+        if mode == ORBIT and self.orbit is not None and self._flying:
+            return self._orbit_directive(self.orbit)
+
+        # AUTO_LOITER (a reposition target or the entry point), AUTO_MISSION without a mission: hold;
+        # manual modes when force-armed (no sticks: hold)
+        d = Directive(kind="position", pos_ned_m=self._hold_ned_m.copy(), yaw_rad=self._hold_yaw,
+                      vel_max_xy_m_s=self._loiter_vel_xy)
+        if not self._flying:
+            if self._reposition:  # PX4: a reposition target above the vehicle takes it off
+                return self._ground_idle_or_takeoff(t_us, d, self._wants_climb(d))
+            if self.land_detector.landed:
+                return Directive(kind="off", reset_integrators=True)
+        return d
+
+    # ------------------------------------------------------------------ mission, reposition, orbit
+
+    def set_mission(self, mission: MissionExecutor | None) -> None:
+        """A new mission (uploaded or cleared).  Flown from its current item when in AUTO_MISSION."""
+        self.mission = mission
+
+    def reposition(self, t_us: int, pos_ned_m: Sequence[float], speed_m_s: float = math.nan,
+                   yaw_rad: float = math.nan, change_mode: bool = True) -> int:
+        """MAV_CMD_DO_REPOSITION as PX4: go to ``pos_ned_m`` (NaN components: keep the current one) and hold
+        there in AUTO_LOITER, at ``speed_m_s`` (NaN or <= 0: MPC_XY_CRUISE), yaw ``yaw_rad`` (NaN: keep).
+        Without ``change_mode`` it only applies when already in Hold (PX4: bit 0 of param2)."""
+        self.t_us = t_us
+        if not self.armed:
+            self._event("Reposition denied: not armed")
+            return MAV_RESULT_TEMPORARILY_REJECTED
+        if self.failsafe_mode is not None:
+            self._event("Reposition denied: failsafe active")
+            return MAV_RESULT_TEMPORARILY_REJECTED
+        if not change_mode and self.nav_mode != AUTO_LOITER:
+            return MAV_RESULT_ACCEPTED  # PX4: the target is taken only in Hold
+        base = self._hold_ned_m if (self.nav_mode == AUTO_LOITER and self._reposition) else np.array(self._pos)
+        tgt = np.array([float(v) if math.isfinite(v) else float(base[i]) for i, v in enumerate(pos_ned_m)])
+        self.user_mode = AUTO_LOITER
+        self._mode_entry = AUTO_LOITER
+        self._hold_ned_m = tgt
+        self._hold_yaw = float(yaw_rad) if math.isfinite(yaw_rad) else self._yaw
+        self._reposition = True
+        self._loiter_vel_xy = speed_m_s if math.isfinite(speed_m_s) and speed_m_s > 0 else min(
+            self.params.value("MPC_XY_CRUISE"), self.params.value("MPC_XY_VEL_MAX"))
+        self.orbit = None
+        return MAV_RESULT_ACCEPTED
+
+    def start_orbit(self, t_us: int, center_ne_m: Sequence[float], down_m: float, radius_m: float,
+                    speed_m_s: float, yaw_behaviour: int) -> int:
+        """MAV_CMD_DO_ORBIT as PX4: switch to Orbit about ``center_ne_m`` (NaN: the current position, or the
+        current centre when already orbiting) at ``down_m`` (NaN: the current altitude)."""
+        self.t_us = t_us
+        if not self.armed or not self._flying:
+            self._event("Orbit denied: not flying")
+            return MAV_RESULT_TEMPORARILY_REJECTED
+        if self.failsafe_mode is not None:
+            return MAV_RESULT_TEMPORARILY_REJECTED
+        cur = self.orbit if self.nav_mode == ORBIT else None
+        cn, ce = float(center_ne_m[0]), float(center_ne_m[1])
+        if not (math.isfinite(cn) and math.isfinite(ce)):
+            cn, ce = (cur.center_n_m, cur.center_e_m) if cur else (float(self._pos[0]), float(self._pos[1]))
+        dn = float(down_m) if math.isfinite(down_m) else (cur.down_m if cur else float(self._pos[2]))
+        if not math.isfinite(radius_m):
+            radius_m = cur.radius_m if cur else RADIUS_MIN_M
+        r = math.copysign(min(max(abs(radius_m), RADIUS_MIN_M), RADIUS_MAX_M), radius_m)
+        if not math.isfinite(speed_m_s):
+            speed_m_s = cur.speed_m_s if cur else 1.0  # PX4's default orbit speed, 1 m/s
+        yb = int(yaw_behaviour) if math.isfinite(yaw_behaviour) and 0 <= yaw_behaviour <= 4 else 0
+        self.orbit = Orbit(cn, ce, dn, r, float(speed_m_s), yb, self._yaw)
+        self.user_mode = ORBIT
+        self._mode_entry = ORBIT
+        self._reposition = False
+        return MAV_RESULT_ACCEPTED
+
+    def _orbit_directive(self, orbit: Orbit) -> Directive:
+        p = self.params
+        acc = p.values.get("MPC_ACC_HOR", 3.0)
+        sp = orbit.step(self._pos, self._yaw, acc, p.value("MPC_XY_VEL_MAX"),
+                        min(p.value("MPC_XY_CRUISE"), p.value("MPC_XY_VEL_MAX")))
+        return Directive(
+            kind="position",
+            pos_ned_m=np.array(sp.pos_ned_m),
+            vel_ned_m_s=None if sp.vel_ned_m_s is None else np.array(sp.vel_ned_m_s),
+            acc_ned_m_s2=None if sp.acc_ned_m_s2 is None else np.array(sp.acc_ned_m_s2),
+            yaw_rad=sp.yaw_rad,
+            vel_max_xy_m_s=sp.vel_max_xy_m_s,
+        )
+
+    def _mission_directive(self, t_us: int, mission: MissionExecutor) -> Directive:
+        p = self.params
+        mission.cruise_m_s = min(p.value("MPC_XY_CRUISE"), p.value("MPC_XY_VEL_MAX"))
+        mission.takeoff_alt_m = p.value("MIS_TAKEOFF_ALT")
+        if "NAV_ACC_RAD" in p:
+            mission.acc_rad_m = p.value("NAV_ACC_RAD")
+        if "NAV_MC_ALT_RAD" in p:
+            mission.alt_rad_m = p.value("NAV_MC_ALT_RAD")
+        sp: NavSetpoint = mission.step(t_us, self._pos, self._flying, self.land_detector.landed,
+                                       float(self.home_ned_m[2]), self._yaw)
+        if sp.kind == "rtl":
+            self._event("Mission: return to launch")
+            self.user_mode = AUTO_RTL
+            return self._directive(t_us)
+        if sp.kind == "land":
+            xy = np.array([sp.pos_ned_m[0], sp.pos_ned_m[1], math.nan])
+            if math.isfinite(sp.yaw_rad):
+                self._hold_yaw = sp.yaw_rad
+            return self._land_directive(t_us, xy)
+        if sp.kind == "hold" and not self._flying:
             return Directive(kind="off", reset_integrators=True)
-        return Directive(kind="position", pos_ned_m=self._hold_ned_m.copy(), yaw_rad=self._hold_yaw)
+        if math.isfinite(sp.yaw_rad):
+            self._hold_yaw = sp.yaw_rad
+        d = Directive(kind="position", pos_ned_m=np.array(sp.pos_ned_m), yaw_rad=self._hold_yaw,
+                      vel_max_xy_m_s=sp.vel_max_xy_m_s)
+        if sp.climb:
+            d.vel_max_up_m_s = p.value("MPC_TKO_SPEED")
+        if not self._flying:
+            return self._ground_idle_or_takeoff(t_us, d, self._wants_climb(d))
+        return d
 
     def _offboard_directive(self, t_us: int, sp: OffboardSetpoint) -> Directive:
         """The directive of an offboard setpoint.  Made once per setpoint object: while the same setpoint

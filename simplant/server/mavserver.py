@@ -61,6 +61,8 @@ from simplant.autopilot import setpoints as spv
 
 from .codec import Encoder, FrameBatch, MessageSpec, Rx, RxStats, cstr, mavlink2, parse_datagram, spec
 from .endpoint import UdpEndpoint
+from .ftp import FtpServer
+from .mission import MissionServer
 from .streams import HOME_ALT_AMSL_M, Streams
 
 M = mavlink2
@@ -216,6 +218,13 @@ class MavServer:
             M.MAV_CMD_REQUEST_MESSAGE: self._cmd_request_message,
             M.MAV_CMD_REQUEST_AUTOPILOT_CAPABILITIES: self._cmd_request_caps,
         }
+        # the mission protocol, DO_REPOSITION, DO_ORBIT, RTL (mission.py)
+        self.mission = MissionServer(self)
+        if hasattr(core, "commander"):
+            self._handlers.update(self.mission.handlers())
+            self._cmd_table.update(self.mission.commands())
+        self.ftp = FtpServer(self)  # MAVLink FTP: the packed parameter file, directory listing (ftp.py)
+        self._handlers.update(self.ftp.handlers())
 
     # ================================================================ frame / IO plumbing
     def _errors_comm(self) -> int:
@@ -240,6 +249,8 @@ class MavServer:
         if specs:
             batch = self._batch
             ep.queue_frames(batch.encode(specs, values), batch.ends)
+        if self.mission.active:
+            self.mission.poll(t)
         if events:
             self._drain_events()
         if marker:

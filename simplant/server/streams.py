@@ -89,6 +89,13 @@ SENSORS_PRESENT = (
     | M.MAV_SYS_STATUS_PREARM_CHECK
 )
 
+SENSORS_HEALTH = SENSORS_PRESENT | M.MAV_SYS_STATUS_GEOFENCE
+"""SYS_STATUS health.  The geofence: PX4 v1.17 (``SYS_STATUS.hpp``) has no health component for it, so its
+bit is clear in all three masks (so in the PX4 SITL captures); a health bit means "no error" in PX4's own
+rule for every other component, and ground stations read a clear geofence health bit as a breach (MAVProxy
+1.8.75 starts with the fence healthy and says "fence breach" at the first SYS_STATUS, against PX4 too).
+simplant has no fence and no breach: geofence not present, not enabled, healthy."""
+
 DEFAULT_RATES_HZ: dict[str, float] = {
     "HEARTBEAT": 1.0,
     "ATTITUDE": 100.0,
@@ -217,7 +224,7 @@ class Streams:
         self._stand_name = b"STAND_N"
         # constant messages (values fixed for the run)
         mv = int(4200 * self._cells)
-        self._sys_head = (SENSORS_PRESENT, SENSORS_PRESENT, SENSORS_PRESENT, 100, mv, -1, 0)
+        self._sys_head = (SENSORS_PRESENT, SENSORS_PRESENT, SENSORS_HEALTH, 100, mv, -1, 0)
         batt = [4200] * min(self._cells, 10)
         batt += [65535] * (10 - len(batt))
         self._battery = spec("BATTERY_STATUS").flat(
@@ -538,6 +545,8 @@ class Streams:
     def _v_autopilot_version(self, t_us: int) -> tuple:
         caps = (
             M.MAV_PROTOCOL_CAPABILITY_MISSION_FLOAT
+            | M.MAV_PROTOCOL_CAPABILITY_MISSION_INT
+            | M.MAV_PROTOCOL_CAPABILITY_FTP
             | M.MAV_PROTOCOL_CAPABILITY_PARAM_ENCODE_BYTEWISE
             | M.MAV_PROTOCOL_CAPABILITY_COMMAND_INT
             | M.MAV_PROTOCOL_CAPABILITY_SET_ATTITUDE_TARGET
