@@ -152,14 +152,21 @@ def test_sessions_and_error_codes() -> None:
     (r,) = c.ftp(F.OP_OPEN_FILE_RO, b"/no_such_file")
     assert _nak(r) == F.ERR_FILE_NOT_FOUND and r[4] == F.OP_OPEN_FILE_RO
     (r,) = c.ftp(F.OP_OPEN_FILE_RO, b"@PARAM/param.pck")
-    assert r[2] == F.OP_ACK
+    assert r[2] == F.OP_ACK and r[1] == 0
     (r,) = c.ftp(F.OP_OPEN_FILE_RO, b"@PARAM/param.pck")
-    assert _nak(r) == F.ERR_NO_SESSIONS_AVAILABLE  # PX4: one session
+    assert _nak(r) == F.ERR_FAIL  # that session is open
+    for s in range(1, F.MAX_SESSIONS):  # the client's session ids (MAVProxy picks its own)
+        (r,) = c.ftp(F.OP_OPEN_FILE_RO, b"@PARAM/param.pck", session=s)
+        assert r[2] == F.OP_ACK and r[1] == s
+    (r,) = c.ftp(F.OP_OPEN_FILE_RO, b"@PARAM/param.pck", session=F.MAX_SESSIONS)
+    assert _nak(r) == F.ERR_NO_SESSIONS_AVAILABLE
+    (r,) = c.ftp(F.OP_TERMINATE_SESSION, session=3)
+    assert r[2] == F.OP_ACK
     (r,) = c.ftp(F.OP_READ_FILE, offset=10**6)
     assert _nak(r) == F.ERR_EOF
     (r,) = c.ftp(F.OP_READ_FILE, offset=0, session=3)
     assert _nak(r) == F.ERR_INVALID_SESSION
-    (r,) = c.ftp(F.OP_TERMINATE_SESSION, session=2)
+    (r,) = c.ftp(F.OP_TERMINATE_SESSION, session=3)
     assert _nak(r) == F.ERR_INVALID_SESSION
     (r,) = c.ftp(F.OP_RESET_SESSIONS)
     assert r[2] == F.OP_ACK

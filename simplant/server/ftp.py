@@ -1,12 +1,15 @@
 """MAVLink FTP (FILE_TRANSFER_PROTOCOL, 110) for what ground stations use, answered as PX4's ``MavlinkFTP``
 (``src/modules/mavlink/mavlink_ftp.cpp``) answers, over a small read-only virtual file system.
 
-Payload (the 251 bytes of the message): ``seq_number u16, session u8, opcode u8, size u8, req_opcode u8,
+Replies go to the requester's system and component (the FTP spec; MAVProxy drops replies addressed to
+another component, and the PX4 source read sets target_component 0).  Payload (the 251 bytes of the message): ``seq_number u16, session u8, opcode u8, size u8, req_opcode u8,
 burst_complete u8, padding u8, offset u32, data[239]``.  Every reply carries ``seq_number + 1``, the request's
 opcode in ``req_opcode``, and is an ACK (128) or a NAK (129) whose ``data[0]`` is the error code (size 1;
-``FailErrno`` adds the errno, size 2).  Like PX4: one session (session 0), opening a second one ->
-``NoSessionsAvailable``; a read or terminate on another session -> ``InvalidSession``; a read at or past
-the end -> ``EOF``; ``size`` above 239 -> ``InvalidDataSize``; an unknown opcode -> ``UnknownCommand``.
+``FailErrno`` adds the errno, size 2).  Sessions: the open's reply carries the session id, which is the
+one the request asked for (ArduPilot's rule; PX4 always answers 0 and MAVProxy, which picks its own ids,
+keeps using its id: with PX4's rule its reads fail); up to ``MAX_SESSIONS`` at once, then
+``NoSessionsAvailable``; opening an id already open -> ``Fail`` (ArduPilot); a read or terminate on an id
+not open -> ``InvalidSession``; a read at or past the end -> ``EOF``; ``size`` above 239 -> ``InvalidDataSize``; an unknown opcode -> ``UnknownCommand``.
 
 Operations: TerminateSession, ResetSessions, ListDirectory (PX4's entries ``F<name>\\t<size>`` / ``D<name>``,
 NUL-separated, from the entry index in ``offset``; past the last entry -> ``EOF``), OpenFileRO (ACK with the
@@ -75,6 +78,7 @@ DATA_MAX = 239
 HEADER = struct.Struct("<HBBBBBBI")
 PARAM_PCK_MAGIC = 0x671B
 MAX_BURST_CHUNKS = 256
+MAX_SESSIONS = 4
 _WRITE_OPS = frozenset((OP_CREATE_FILE, OP_WRITE_FILE, OP_OPEN_FILE_WO, OP_TRUNCATE_FILE, OP_REMOVE_FILE, OP_RENAME,
                         OP_CREATE_DIRECTORY, OP_REMOVE_DIRECTORY))
 
@@ -109,7 +113,7 @@ class FtpServer:
     def __init__(self, server: Any) -> None:
         self.srv = server
         self._sp = spec("FILE_TRANSFER_PROTOCOL")
-        self._session: bytes | None = None  # the open file's contents (session 0)
+        self._sessions: dict[int, bytes] = {}  # session id -> the open file's contents
         self.counters = {"requests": 0, "naks": 0}
 
     def handlers(self) -> dict:
@@ -138,7 +142,7 @@ class FtpServer:
         payload = HEADER.pack((seq + 1) & 0xFFFF, session, opcode, len(data), req_opcode, burst_complete, 0,
                               offset) + data
         payload += b"\0" * (251 - len(payload))
-        self.srv._send(self.srv.enc.encode(self._sp, (0, rx.sysid, 0, *payload)))
+        self.srv._send(self.srv.enc.encode(self._sp, (0, rx.sysid, rx.compid, *payload)))
 
     def _nak(self, rx: Rx, seq: int, session: int, req_opcode: int, offset: int, err: int,
              burst_complete: int = 0) -> None:
@@ -161,29 +165,31 @@ class FtpServer:
         if opcode == OP_NONE:
             self._reply(rx, seq, session, OP_ACK, opcode, offset, b"")
         elif opcode == OP_TERMINATE_SESSION:
-            if session != 0 or self._session is None:
+            if self._sessions.pop(session, None) is None:
                 self._nak(rx, seq, session, opcode, offset, ERR_INVALID_SESSION)
             else:
-                self._session = None
                 self._reply(rx, seq, session, OP_ACK, opcode, offset, b"")
         elif opcode == OP_RESET_SESSIONS:
-            self._session = None
+            self._sessions.clear()
             self._reply(rx, seq, session, OP_ACK, opcode, offset, b"")
         elif opcode == OP_LIST_DIRECTORY:
             self._list(rx, seq, session, offset, text)
         elif opcode == OP_OPEN_FILE_RO:
-            if self._session is not None:
+            if session in self._sessions:
+                self._nak(rx, seq, session, opcode, offset, ERR_FAIL)
+                return False
+            if len(self._sessions) >= MAX_SESSIONS:
                 self._nak(rx, seq, session, opcode, offset, ERR_NO_SESSIONS_AVAILABLE)
                 return False
             content = self._file(text)
             if content is None:
                 self._nak(rx, seq, session, opcode, offset, ERR_FILE_NOT_FOUND)
                 return False
-            self._session = content
-            self._reply(rx, seq, 0, OP_ACK, opcode, offset, struct.pack("<I", len(content)))
+            self._sessions[session] = content
+            self._reply(rx, seq, session, OP_ACK, opcode, offset, struct.pack("<I", len(content)))
         elif opcode == OP_READ_FILE:
-            content = self._session
-            if session != 0 or content is None:
+            content = self._sessions.get(session)
+            if content is None:
                 self._nak(rx, seq, session, opcode, offset, ERR_INVALID_SESSION)
             elif offset >= len(content):
                 self._nak(rx, seq, session, opcode, offset, ERR_EOF)
@@ -214,8 +220,8 @@ class FtpServer:
         self._reply(rx, seq, session, OP_ACK, OP_LIST_DIRECTORY, offset, bytes(out))
 
     def _burst(self, rx: Rx, seq: int, session: int, offset: int, size: int) -> None:
-        content = self._session
-        if session != 0 or content is None:
+        content = self._sessions.get(session)
+        if content is None:
             self._nak(rx, seq, session, OP_BURST_READ_FILE, offset, ERR_INVALID_SESSION)
             return
         if offset >= len(content):

@@ -23,7 +23,7 @@
   centre lat/lon/alt as for DO_REPOSITION; while orbiting, ORBIT_EXECUTION_STATUS at 5 Hz (MAV_FRAME_GLOBAL:
   centre lat/lon degE7, altitude AMSL, signed radius) as PX4.
 * MAV_CMD_NAV_RETURN_TO_LAUNCH (20) -> AUTO_RTL; MAV_CMD_MISSION_START (300) -> AUTO_MISSION from item
-  param1 (as PX4).
+  param1 (as PX4); MAV_CMD_GET_HOME_POSITION (410) -> HOME_POSITION after the ack.
 
 PX4 re-sends its MISSION_REQUESTs on a timeout; here the client's own retries drive a stalled transfer
 (a repeated item or count is answered again), so no wall clock enters the vehicle.
@@ -99,6 +99,7 @@ class MissionServer:
             M.MAV_CMD_DO_ORBIT: self._cmd_orbit,
             M.MAV_CMD_NAV_RETURN_TO_LAUNCH: self._cmd_rtl,
             M.MAV_CMD_MISSION_START: self._cmd_mission_start,
+            M.MAV_CMD_GET_HOME_POSITION: self._cmd_get_home,
         }
         return {cmd: self._activating(h) for cmd, h in table.items()}
 
@@ -313,6 +314,13 @@ class MissionServer:
         if math.isfinite(first) and first >= 0 and not self._set_current(int(first)):
             return self.srv._denied(f"MISSION_START first item {first}")
         return self.srv.core.set_mode(MAIN_AUTO, SUB_AUTO_MISSION)
+
+    def _cmd_get_home(self, p: tuple, rx: Rx) -> int:
+        frame = self.srv.streams.produce(M.MAVLINK_MSG_ID_HOME_POSITION, self.srv.core.t_us)
+        if frame is None:
+            return M.MAV_RESULT_FAILED
+        self.srv._after_ack.append(frame)
+        return M.MAV_RESULT_ACCEPTED
 
     def _cmd_rtl(self, p: tuple, rx: Rx) -> int:
         return self.srv.core.set_mode(MAIN_AUTO, SUB_AUTO_RTL)
