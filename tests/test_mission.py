@@ -8,6 +8,7 @@ from __future__ import annotations
 
 import asyncio
 import contextlib
+import itertools
 import math
 import time
 
@@ -49,7 +50,8 @@ async def _fly(sp: SimplantProcess) -> dict:
     from mavsdk.asyncio import ComponentType, Configuration, Mavsdk
     from mavsdk.asyncio.plugins.action import ActionAsync, OrbitYawBehavior
     from mavsdk.asyncio.plugins.mavlink_direct import MavlinkDirectAsync
-    from mavsdk.asyncio.plugins.mission import MissionAsync, MissionItem as MI, MissionPlan
+    from mavsdk.asyncio.plugins.mission import MissionAsync, MissionPlan
+    from mavsdk.asyncio.plugins.mission import MissionItem as MI
     from mavsdk.asyncio.plugins.telemetry import TelemetryAsync
 
     out: dict = {"track": [], "progress": [], "orbit_status": []}
@@ -192,7 +194,7 @@ def test_mavsdk_mission_goto_orbit():
     orbit = [x for x in out["track"] if out["t_orbit"] <= x[0] <= out["t_orbit_end"]]
     ang = [math.atan2(x[2] - ce, x[1] - cn) for x in orbit]
     turned = [0.0]
-    for a, b in zip(ang, ang[1:]):
+    for a, b in itertools.pairwise(ang):
         turned.append(turned[-1] + math.remainder(b - a, 2 * math.pi))
     radii = [math.hypot(x[1] - cn, x[2] - ce) for x, t in zip(orbit, turned) if t > 0.5 * math.pi]
     assert len(radii) > 20 and max(abs(r - 2.0) for r in radii) < 0.3, (min(radii), max(radii))
