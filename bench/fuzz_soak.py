@@ -248,6 +248,136 @@ async def soak(packets: int, per_frame: int, *, signed: bool, seed: int,
     return st
 
 
+def _raw_socket() -> Any:
+    """A raw IPv4 socket that sends UDP datagrams with any source address (root only; loopback here)."""
+    import socket
+
+    try:
+        return socket.socket(socket.AF_INET, socket.SOCK_RAW, socket.IPPROTO_RAW)
+    except PermissionError:
+        return None
+
+
+def _spoofed(raw: Any, src: tuple[str, int], dst: tuple[str, int], payload: bytes) -> None:
+    """One UDP datagram ``src -> dst`` (both on 127.0.0.0/8) through the raw socket: IPv4 header (the kernel
+    fills id and checksum), UDP header with checksum 0 (none, allowed in IPv4)."""
+    import socket
+    import struct
+
+    udp = struct.pack("!HHHH", src[1], dst[1], 8 + len(payload), 0)
+    ip = struct.pack("!BBHHHBBH4s4s", 0x45, 0, 28 + len(payload), 0, 0, 64, socket.IPPROTO_UDP, 0,
+                     socket.inet_aton(src[0]), socket.inet_aton(dst[0]))
+    raw.sendto(ip + udp + payload, (dst[0], 0))
+
+
+async def soak_udp(packets: int, per_frame: int, *, signed: bool, seed: int, source: str) -> dict[str, float]:
+    """The soak over real UDP sockets: simplant as its own process (lockstep), the service on its UDP link;
+    every ~2 ms ``per_frame`` mutated packets to each side, from ``source``: ``rogue`` (a socket of its own
+    on 127.0.0.1) or ``spoofed`` (the other side's own address, forged with a raw socket: to the service as
+    the vehicle, to the vehicle as the service).  Observed from the service: its view of arming and mode,
+    the hover's deviation (the truth channel), fuzz messages its codec accepted, legs ending wrong; the
+    vehicle process staying alive."""
+    import socket
+
+    from flightsvc.api import FlightService
+
+    st: dict[str, float] = {"packets": 0, "crashes": 0, "unintended_changes": 0, "max_deviation_m": 0.0,
+                            "wrong_results": 0, "legs": 0, "peer_hijacks": 0}
+    raw = _raw_socket() if source == "spoofed" else None
+    if source == "spoofed" and raw is None:
+        raise SystemExit("fuzz_soak: --udp spoofed needs a raw socket (root)")
+    rogue = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+    rogue.bind(("127.0.0.1", 0))
+    rogue.setblocking(False)
+    async with FlightService.simulate("crazyflie21", link="udp", initial_state=HOLD, seed=seed,
+                                      signing_key=KEY if signed else None) as svc:
+        v = svc.vehicle
+        link = v.link
+        svc_addr = ("127.0.0.1", link.local_address[1])
+        veh_addr = link.peer
+        assert veh_addr is not None
+        to_vehicle, to_service = Fuzzer(seed), TelemetryFuzzer(seed + 1, lies=signed)
+        if not signed:
+            to_vehicle.enc = Encoder(254, 190)
+        asked = {v.custom_mode}
+        start_command = v.start_command
+
+        def recording_start_command(command: int, params: Any, *a: Any, **k: Any) -> Any:
+            params = tuple(params)
+            if command == mavlink.MAV_CMD_DO_SET_MODE:
+                asked.add(px4_custom_mode(int(params[1]), int(params[2])))
+            return start_command(command, params, *a, **k)
+
+        v.start_command = recording_start_command
+        state: list[Any] = [None]
+        hold: list[Any] = [None]
+        done = [False]
+
+        def truth_pos() -> Any:
+            smp = v.cache.get("LOCAL_POSITION_NED_COV") or v.cache.get("LOCAL_POSITION_NED")
+            return None if smp is None else (smp.msg.x, smp.msg.y, smp.msg.z)
+
+        def send(pkt: bytes, dst: tuple[str, int], as_src: tuple[str, int]) -> None:
+            try:
+                if raw is not None:
+                    _spoofed(raw, as_src, dst, pkt)
+                else:
+                    rogue.sendto(pkt, dst)
+            except OSError:
+                pass
+
+        async def inject() -> None:
+            t_end = time.monotonic() + LEG_WALL_S
+            while not done[0] and st["packets"] < packets and time.monotonic() < t_end:
+                await asyncio.sleep(0.002)
+                t_ms = int(v.t_us // 1000) if getattr(v, "t_us", None) else 0
+                for pkt in to_service.packets(t_ms, per_frame):
+                    send(pkt, svc_addr, veh_addr)
+                for pkt in to_vehicle.packets(t_ms, per_frame):
+                    send(pkt, veh_addr, svc_addr)
+                st["packets"] += 2 * per_frame
+                await asyncio.sleep(0)
+                link_peer = link.peer
+                if link_peer is not None and link_peer != veh_addr:
+                    st["peer_hijacks"] += 1
+                now = (v.armed, v.custom_mode)
+                if state[0] is not None and state[0] != now and (not now[0] or now[1] not in asked):
+                    st["unintended_changes"] += 1
+                state[0] = now
+                p = truth_pos()
+                if p is not None and hold[0] is not None:
+                    st["max_deviation_m"] = max(st["max_deviation_m"], math.dist(p, hold[0]))
+
+        while st["packets"] < packets:
+            st["legs"] += 1
+            hold[0] = truth_pos()
+            task = asyncio.create_task(inject())
+            try:
+                result = await asyncio.wait_for(svc.follow("hover", "lqi", duration_s=5.0), LEG_WALL_S)
+            except Exception as e:
+                st["crashes"] += 1
+                if os.environ.get("FUZZ_DEBUG"):
+                    print(f"# leg {st['legs']}: {type(e).__name__}: {e}", file=sys.stderr)
+                result = None
+            done[0] = True
+            await task
+            done[0] = False
+            if svc.companion is not None and svc.companion.failure() is not None:
+                st["crashes"] += 1
+                break
+            if result is None or result.reason != "completed":
+                st["wrong_results"] += 1
+                if os.environ.get("FUZZ_DEBUG") and result is not None:
+                    print(f"# leg {st['legs']}: {result.reason}: {result.text}", file=sys.stderr)
+                break
+        if signed:  # what the service's signature check refused (the fuzz frames that had a valid CRC)
+            st["service_refused"] = v.rx_unsigned + v.rx_bad_signature + v.rx_replayed
+    rogue.close()
+    if raw is not None:
+        raw.close()
+    return st
+
+
 def main() -> None:
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     p.add_argument("--packets", type=int, default=1_000_000, help="packets per mode, both sides (default 1e6)")
@@ -256,13 +386,21 @@ def main() -> None:
     p.add_argument("--mode", choices=("both", "unsigned", "signed"), default="both")
     p.add_argument("--sides", nargs="+", choices=("vehicle", "service"), default=["vehicle", "service"],
                    help="which side(s) to fuzz (default both)")
+    p.add_argument("--udp", nargs="+", choices=("rogue", "spoofed"),
+                   help="over real UDP sockets instead (simplant as its own process): from a rogue socket and/or "
+                        "from the other side's own address (raw socket, root)")
     args = p.parse_args()
     modes = {"both": (False, True), "unsigned": (False,), "signed": (True,)}[args.mode]
     total = {"packets": 0.0, "crashes": 0.0, "unintended_changes": 0.0}
-    for signed in modes:
+    runs = [(signed, src) for src in (args.udp or [None]) for signed in modes]
+    for signed, src in runs:
         t0 = time.monotonic()
-        st = asyncio.run(soak(args.packets, args.per_frame, signed=signed, seed=args.seed, sides=tuple(args.sides)))
-        name = "signed" if signed else "unsigned"
+        if src is None:
+            st = asyncio.run(soak(args.packets, args.per_frame, signed=signed, seed=args.seed,
+                                  sides=tuple(args.sides)))
+        else:
+            st = asyncio.run(soak_udp(args.packets, args.per_frame, signed=signed, seed=args.seed, source=src))
+        name = ("signed" if signed else "unsigned") + (f"_udp_{src}" if src else "")
         for k, val in st.items():
             key = k
             if signed and k.endswith("reached_handlers"):
