@@ -6,8 +6,10 @@ PX4-style behaviour (MAVLink 2, the dialect PX4 speaks: firmware_profiles.mavlin
   0 or 1, force with param2 = 21196), DO_SET_MODE (param1 with MAV_MODE_FLAG_CUSTOM_MODE_ENABLED, param2 PX4
   main mode, param3 sub mode; answered with TWO acks as PX4: ACCEPTED at once from the "receiver", then the
   commander's verdict), NAV_TAKEOFF (param7 AMSL altitude; NaN or below home -> MIS_TAKEOFF_ALT), NAV_LAND,
-  SET_MESSAGE_INTERVAL, GET_MESSAGE_INTERVAL, REQUEST_MESSAGE, REQUEST_AUTOPILOT_CAPABILITIES; anything else
-  MAV_RESULT_UNSUPPORTED.  Non-finite or non-integral parameters where an integer is meant -> DENIED.
+  SET_MESSAGE_INTERVAL, GET_MESSAGE_INTERVAL, REQUEST_MESSAGE, REQUEST_AUTOPILOT_CAPABILITIES; the navigator's
+  (``mission.py``): DO_REPOSITION, DO_ORBIT, NAV_RETURN_TO_LAUNCH, DO_SET_MISSION_CURRENT, MISSION_START,
+  GET_HOME_POSITION; anything else MAV_RESULT_UNSUPPORTED.
+* The mission protocol (``mission.py``) and MAVLink FTP (``ftp.py``) have their own modules.  Non-finite or non-integral parameters where an integer is meant -> DENIED.
 * Parameters: PARAM_REQUEST_LIST, PARAM_REQUEST_READ (name or index), PARAM_SET (echoed with PARAM_VALUE;
   a refused set echoes the unchanged value).  INT32 parameters travel bytewise in the float field
   (MAV_PROTOCOL_CAPABILITY_PARAM_ENCODE_BYTEWISE, as PX4; MAVSDK decodes them so for PX4).  Unknown names
