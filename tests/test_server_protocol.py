@@ -296,7 +296,7 @@ def test_request_message_and_unsupported_commands(rt_vehicle):
     assert command_long(conn, M.MAV_CMD_REQUEST_MESSAGE, M.MAVLINK_MSG_ID_HOME_POSITION)[0].result == 0
     assert conn.recv_match(type="HOME_POSITION", blocking=True, timeout=2) is not None
     assert command_long(conn, M.MAV_CMD_REQUEST_MESSAGE, M.MAVLINK_MSG_ID_VFR_HUD)[0].result == M.MAV_RESULT_UNSUPPORTED
-    assert command_long(conn, M.MAV_CMD_DO_REPOSITION)[0].result == M.MAV_RESULT_UNSUPPORTED
+    assert command_long(conn, M.MAV_CMD_DO_SET_ROI)[0].result == M.MAV_RESULT_UNSUPPORTED  # (DO_REPOSITION: mission.py)
     assert command_long(conn, 31999)[0].result == M.MAV_RESULT_UNSUPPORTED
     # COMMAND_INT works too
     conn.mav.command_int_send(1, 1, 0, M.MAV_CMD_REQUEST_MESSAGE, 0, 0, M.MAVLINK_MSG_ID_HEARTBEAT, 0, 0, 0, 0, 0, 0)
