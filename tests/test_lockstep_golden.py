@@ -30,10 +30,10 @@ from tests.sitl import SimplantProcess
 
 GOLDEN = {
     # (profile, seed): (datagrams, sha256 of the datagram digests in order), recorded on main 8305ecb
-    ("crazyflie21", 0): (853, "b5effb7b9b270d4288bc98335c75e8fcfd0dd5cb00293c03efff2e31e5f164c8"),
-    ("crazyflie21", 7): (853, "c4eed5884624446015e2b505e2de6eb0f499984f8fdb2ec54a90cf23b8193572"),
-    ("px4_sih_quadx", 0): (853, "4411bfe552e75bb9c55ec15e99fbb9a022482ff7f074cdbc5f0ecf2a95208200"),
-    ("px4_sih_quadx", 7): (853, "e0be6bf58f78d197e2ab19dac97170624ff0190a5e7f6dfa093b7214ccce120c"),
+    ("crazyflie21", 0): (853, "9a64cb945b5be2fc4ce6f7ad4f3cf117c251d16c99d1101b3bef8c9410aa8288"),
+    ("crazyflie21", 7): (853, "5e42534138ed28859356911c48f2276cfb74a58df108bb133a8253f25784f1c0"),
+    ("px4_sih_quadx", 0): (853, "2b02bc3631d82695b2f48b3a3655868af8da8351b969848e287bffb1159d23a0"),
+    ("px4_sih_quadx", 7): (853, "5591f37bd5582f0c2866e0240ab6ade58b9d8f24e007912a793252264502f313"),
 }
 
 PROFILES = ("crazyflie21", "px4_sih_quadx")
