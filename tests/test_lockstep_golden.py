@@ -29,7 +29,8 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 from tests.sitl import SimplantProcess
 
 GOLDEN = {
-    # (profile, seed): (datagrams, sha256 of the datagram digests in order), recorded on main 8305ecb
+    # (profile, seed): (datagrams, sha256 of the datagram digests in order), recorded on main 8305ecb;
+    # re-recorded on branch tools: SYS_STATUS health gained the geofence bit (nothing else changed)
     ("crazyflie21", 0): (853, "9a64cb945b5be2fc4ce6f7ad4f3cf117c251d16c99d1101b3bef8c9410aa8288"),
     ("crazyflie21", 7): (853, "5e42534138ed28859356911c48f2276cfb74a58df108bb133a8253f25784f1c0"),
     ("px4_sih_quadx", 0): (853, "2b02bc3631d82695b2f48b3a3655868af8da8351b969848e287bffb1159d23a0"),
