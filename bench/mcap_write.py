@@ -166,7 +166,7 @@ def main() -> None:
         return
 
     try:
-        import foxglove  # noqa: F401
+        import foxglove
     except ImportError:
         foxglove = None
     if foxglove is not None:
