@@ -284,3 +284,41 @@ def test_item_checks_and_global_ned_round_trip():
     assert (n, e_, d) == pytest.approx((12.5, -7.25, -3.0), abs=1e-9)
     # 1e-7 degree (the wire's resolution) is about 1.1 cm north
     assert global_to_ned(REF[0] + 1e-7, REF[1], REF[2], *REF)[0] == pytest.approx(0.0111, abs=1e-4)
+
+
+def test_executor_and_orbit_pure():
+    """The executor on a scripted path: DO items passed over, waypoints reached in order only inside the
+    acceptance radius and after their hold time, then hold; the orbit's speed limit and direction."""
+    from simplant.autopilot.mission import MissionExecutor, to_nav_items
+    from simplant.autopilot.orbit import Orbit
+
+    def wp(seq, n, e, hold=0.0, cmd=pm.MAV_CMD_NAV_WAYPOINT, p2=0.5):
+        lat, lon = _latlon(n, e)
+        return MissionItem(seq, pm.MAV_FRAME_GLOBAL_RELATIVE_ALT_INT, cmd, 0, 1, hold, p2, 0, math.nan,
+                           round(lat * 1e7), round(lon * 1e7), 2.0)
+
+    items = [wp(0, 4.0, 0.0), MissionItem(1, 2, pm.MAV_CMD_DO_CHANGE_SPEED, 0, 1, 1, 1.5, -1, 0, 0, 0, 0.0),
+             wp(2, 4.0, 4.0, hold=1.0)]
+    ex = MissionExecutor(to_nav_items(items, *REF))
+    sp = ex.step(0, (0.0, 0.0, -2.0), True, False, 0.0, 0.0)
+    assert sp.kind == "position" and sp.pos_ned_m == pytest.approx((4.0, 0.0, -2.0), abs=0.02) and not ex.reached
+    ex.step(1, (3.4, 0.0, -2.0), True, False, 0.0, 0.0)  # 0.6 m off: outside the 0.5 m radius
+    assert not ex.reached
+    ex.step(2, (3.6, 0.0, -2.0), True, False, 0.0, 0.0)
+    assert ex.reached == [0]
+    sp = ex.step(3, (3.6, 0.0, -2.0), True, False, 0.0, 0.0)  # the speed item, then waypoint 2 at 1.5 m/s
+    assert sp.pos_ned_m == pytest.approx((4.0, 4.0, -2.0), abs=0.02) and sp.vel_max_xy_m_s == 1.5
+    ex.step(1_000_000, (4.0, 3.9, -2.0), True, False, 0.0, 0.0)
+    ex.step(1_900_000, (4.0, 3.9, -2.0), True, False, 0.0, 0.0)
+    assert ex.reached == [0] and not ex.finished  # holding param1 = 1 s
+    ex.step(2_000_000, (4.0, 3.9, -2.0), True, False, 0.0, 0.0)
+    assert ex.reached == [0, 2] and ex.finished
+    assert ex.step(2_100_000, (4.1, 3.9, -2.0), True, False, 0.0, 0.0).kind == "hold"
+    # orbit: clockwise seen from above (north -> east), speed limited to sqrt(a r)
+    o = Orbit(0.0, 0.0, -3.0, 2.0, 5.0)
+    s = o.step((2.0, 0.0, -3.0), 0.0, acc_hor_m_s2=2.0, vel_max_m_s=10.0, cruise_m_s=5.0)
+    assert s.vel_ned_m_s == pytest.approx((0.0, 2.0, 0.0)) and s.acc_ned_m_s2 == pytest.approx((-2.0, 0.0, 0.0))
+    assert abs(math.remainder(s.yaw_rad - math.pi, 2 * math.pi)) < 1e-9  # front to the centre (south)
+    s = Orbit(0.0, 0.0, -3.0, -2.0, 1.0).step((2.0, 0.0, -3.0), 0.0, 3.0, 10.0, 5.0)
+    assert s.vel_ned_m_s == pytest.approx((0.0, -1.0, 0.0))  # negative radius: counter-clockwise
+    assert Orbit(0.0, 0.0, -3.0, 2.0, 1.0).step((10.0, 0.0, -3.0), 0.0, 3.0, 10.0, 5.0).approaching
