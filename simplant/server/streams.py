@@ -42,7 +42,7 @@ from typing import Any
 import numpy as np
 from numba import njit
 
-from firmware_profiles.frames import quat_to_euler, rotate_ned2frd
+from firmware_profiles.frames import ned_to_geodetic, quat_to_euler, rotate_ned2frd
 from simplant.core import layouts as _L
 
 from .codec import Encoder, MessageSpec, mavlink2, spec
@@ -66,7 +66,6 @@ HOME_LAT_DEG = 47.397742
 """PX4 SITL's default home (Zurich), used for HOME_POSITION / GLOBAL_POSITION_INT."""
 HOME_LON_DEG = 8.545594
 HOME_ALT_AMSL_M = 488.0
-_EARTH_RADIUS_M = 6371000.0
 _MAG_NED_GAUSS = np.array([0.21, 0.015, 0.43])
 """Nominal Earth field near the home point (north, east, down), gauss."""
 
@@ -88,6 +87,13 @@ SENSORS_PRESENT = (
     | M.MAV_SYS_STATUS_SENSOR_BATTERY
     | M.MAV_SYS_STATUS_PREARM_CHECK
 )
+
+SENSORS_HEALTH = SENSORS_PRESENT | M.MAV_SYS_STATUS_GEOFENCE
+"""SYS_STATUS health.  The geofence: PX4 v1.17 (``SYS_STATUS.hpp``) has no health component for it, so its
+bit is clear in all three masks (so in the PX4 SITL captures); a health bit means "no error" in PX4's own
+rule for every other component, and ground stations read a clear geofence health bit as a breach (MAVProxy
+1.8.75 starts with the fence healthy and says "fence breach" at the first SYS_STATUS, against PX4 too).
+simplant has no fence and no breach: geofence not present, not enabled, healthy."""
 
 DEFAULT_RATES_HZ: dict[str, float] = {
     "HEARTBEAT": 1.0,
@@ -217,7 +223,7 @@ class Streams:
         self._stand_name = b"STAND_N"
         # constant messages (values fixed for the run)
         mv = int(4200 * self._cells)
-        self._sys_head = (SENSORS_PRESENT, SENSORS_PRESENT, SENSORS_PRESENT, 100, mv, -1, 0)
+        self._sys_head = (SENSORS_PRESENT, SENSORS_PRESENT, SENSORS_HEALTH, 100, mv, -1, 0)
         batt = [4200] * min(self._cells, 10)
         batt += [65535] * (10 - len(batt))
         self._battery = spec("BATTERY_STATUS").flat(
@@ -507,8 +513,8 @@ class Streams:
 
     def _v_global_position_int(self, t_us: int) -> tuple:
         p, v, _, _ = self._estimate()
-        lat = HOME_LAT_DEG + math.degrees(float(p[0]) / _EARTH_RADIUS_M)
-        lon = HOME_LON_DEG + math.degrees(float(p[1]) / (_EARTH_RADIUS_M * math.cos(math.radians(HOME_LAT_DEG))))
+        lat, lon, _ = ned_to_geodetic(float(p[0]), float(p[1]), float(p[2]), HOME_LAT_DEG, HOME_LON_DEG,
+                                      HOME_ALT_AMSL_M)
         yaw = float(self._rpy()[2])
         hdg = round(math.degrees(yaw) % 360.0 * 100) % 36000
         return (t_us // 1000, round(lat * 1e7), round(lon * 1e7), round((HOME_ALT_AMSL_M - float(p[2])) * 1000),
@@ -538,6 +544,8 @@ class Streams:
     def _v_autopilot_version(self, t_us: int) -> tuple:
         caps = (
             M.MAV_PROTOCOL_CAPABILITY_MISSION_FLOAT
+            | M.MAV_PROTOCOL_CAPABILITY_MISSION_INT
+            | M.MAV_PROTOCOL_CAPABILITY_FTP
             | M.MAV_PROTOCOL_CAPABILITY_PARAM_ENCODE_BYTEWISE
             | M.MAV_PROTOCOL_CAPABILITY_COMMAND_INT
             | M.MAV_PROTOCOL_CAPABILITY_SET_ATTITUDE_TARGET
