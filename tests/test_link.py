@@ -95,6 +95,53 @@ def test_udp_listen_answers_the_sender_and_port_in_use_is_clear() -> None:
     asyncio.run(main())
 
 
+def test_udp_listen_keeps_its_peer_against_junk_and_foreign_frames() -> None:
+    """Unsigned listening link: the first sender of a valid frame is the peer; junk or non-heartbeat frames
+    from another socket are dropped (not delivered, replies still go to the peer); a HEARTBEAT from another
+    address (a restarted vehicle) takes the link over."""
+    import socket
+
+    async def main() -> None:
+        got: list[str] = []
+        a = await open_link("udpin://127.0.0.1:0", lambda m: got.append(m.get_type()))
+        addr = ("127.0.0.1", a.local_address[1])
+        enc = MavCodec()
+        vehicle = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+        rogue = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+        vehicle.bind(("127.0.0.1", 0))
+        rogue.bind(("127.0.0.1", 0))
+        rogue.setblocking(False)
+
+        async def settle(n: int) -> None:
+            for _ in range(200):
+                if len(got) >= n:
+                    return
+                await asyncio.sleep(0.01)
+
+        rogue.sendto(b"\xfd\x09garbage" * 20, addr)  # junk first: not a peer
+        vehicle.sendto(enc.encode(_heartbeat()), addr)
+        await settle(1)
+        assert a.peer == vehicle.getsockname()
+        rogue.sendto(enc.encode(mavlink.MAVLink_system_time_message(0, 5)), addr)  # valid, not a heartbeat
+        rogue.sendto(b"\x00" * 40, addr)
+        vehicle.sendto(enc.encode(mavlink.MAVLink_system_time_message(0, 6)), addr)
+        await settle(2)
+        a.send(mavlink.MAVLink_system_time_message(0, 7))
+        await asyncio.sleep(0.05)
+        assert a.peer == vehicle.getsockname() and got == ["HEARTBEAT", "SYSTEM_TIME"]
+        assert a.rx_foreign == 3
+        with pytest.raises(BlockingIOError):
+            rogue.recvfrom(4096)  # the rogue got nothing back
+        rogue.sendto(enc.encode(_heartbeat()), addr)  # a vehicle restarted on another port
+        await settle(3)
+        assert a.peer == rogue.getsockname() and a.peer_changes == 2
+        await a.close()
+        vehicle.close()
+        rogue.close()
+
+    asyncio.run(main())
+
+
 def test_serial_link_over_a_pty() -> None:
     async def main() -> None:
         master, slave = os.openpty()

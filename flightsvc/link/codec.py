@@ -434,6 +434,15 @@ class MavCodec:
         a = self._messages(data, table, first, full, rest)
         return a, lambda: self._messages(data, rest, None, full, None)
 
+    def frame_ids(self, data: bytes) -> list[int]:
+        """The message ids of the CRC-valid frames of one datagram, in order (no counters touched, nothing
+        decoded): what a listening link checks before it takes a new sender as its peer."""
+        buf = np.frombuffer(data, np.uint8)
+        rows = np.zeros((max(4, len(data) // 12 + 1), 4), np.int64)
+        counts = np.zeros(2, np.int64)
+        n = _scan_frames(buf, _CRC_EXTRA, _KNOWN_ID, rows, counts)
+        return [int(r[2]) for r in rows[:max(n, 0)]]
+
     def _messages(self, data: bytes, table: list[list[int]], first: frozenset[int] | None,
                   full: frozenset[int] | None, rest: list[list[int]] | None) -> list[Any]:
         """The messages of scanned frames (rows ``[start, length, msgid, flags]``); with ``first``, only those

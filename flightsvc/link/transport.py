@@ -118,14 +118,18 @@ class _UdpProtocol(asyncio.DatagramProtocol):
 
 
 class UdpLink(Link):
-    """``udpin``: bind and answer the last peer that sent to us (with signing: the last that sent a validly
-    signed frame, so an intruder cannot turn our traffic to itself); ``udpout``: send to a fixed peer."""
+    """``udpin``: bind and answer the peer: the first sender of a CRC-valid frame, then another address only
+    when it sends a HEARTBEAT (a restarted vehicle); other addresses' datagrams are dropped (with signing: the
+    last sender of a validly signed frame, so an intruder cannot turn our traffic to itself); ``udpout``: send
+    to a fixed peer."""
 
     def __init__(self, spec: LinkSpec, codec: MavCodec | None = None) -> None:
         super().__init__(spec, codec)
         self._transport: asyncio.DatagramTransport | None = None
         self._sock: socket.socket | None = None
         self.peer: tuple[str, int] | None = None
+        self.peer_changes = 0  # listening link: how often a sender became the peer
+        self.rx_foreign = 0  # listening link, unsigned: datagrams from another address dropped
         self.tx_errors = 0
         self.rx_datagrams = 0
         self.drain_max = 0
@@ -217,7 +221,18 @@ class UdpLink(Link):
             if self.codec.signing is not None:  # only a sender of a validly signed frame becomes the peer
                 self._decode_deliver(data, addr)
                 return
-            self.peer = addr
+            if addr != self.peer:
+                # Unsigned: a new sender becomes the peer only with a CRC-valid frame, and once a peer is
+                # known only with a HEARTBEAT (a vehicle restarted on another port); anything else from
+                # another address is dropped, so junk or stray telemetry from another socket can neither
+                # take the link over nor reach the session (a sender that forges heartbeats still can: only
+                # signing stops that).
+                ids = self.codec.frame_ids(data)
+                if not ids or (self.peer is not None and 0 not in ids):
+                    self.rx_foreign += 1
+                    return
+                self.peer = addr
+                self.peer_changes += 1
         elif addr != self.peer:
             return
         self._decode_deliver(data)
