@@ -42,6 +42,8 @@ __all__ = [
     "ned_rows_to_nwu",
     "ned_to_enu",
     "nwu_rows_to_ned",
+    "point_child_to_parent",
+    "point_parent_to_child",
     "q_flu2enu_to_q_frd2ned",
     "q_frd2ned_to_q_flu2enu",
     "quat_conj",
@@ -343,3 +345,26 @@ def euler_frd_ned_to_flu_nwu(roll_rad: float, pitch_rad: float, yaw_rad: float) 
 def euler_flu_nwu_to_frd_ned(roll_rad: float, pitch_rad: float, yaw_rad: float) -> tuple[float, float, float]:
     """The inverse of :func:`euler_frd_ned_to_flu_nwu` (the same flip)."""
     return euler_frd_ned_to_flu_nwu(roll_rad, pitch_rad, yaw_rad)
+
+
+@njit(cache=True)
+def point_child_to_parent(R_child2parent: np.ndarray, origin_parent_m: np.ndarray, p_child_m: np.ndarray) -> np.ndarray:
+    """A point of a child frame in its parent: ``R p + origin`` (e.g. the Delta arm frame Sigma_D into body
+    FRD, the ESO paper's eq. 1 ``p^B = R_D^B p^D + p_F^B``)."""
+    out = np.empty(3)
+    for i in range(3):
+        out[i] = (R_child2parent[i, 0] * p_child_m[0] + R_child2parent[i, 1] * p_child_m[1]
+                  + R_child2parent[i, 2] * p_child_m[2] + origin_parent_m[i])
+    return out
+
+
+@njit(cache=True)
+def point_parent_to_child(R_child2parent: np.ndarray, origin_parent_m: np.ndarray, p_parent_m: np.ndarray) -> np.ndarray:
+    """Inverse of :func:`point_child_to_parent`: ``R^T (p - origin)``."""
+    out = np.empty(3)
+    d0 = p_parent_m[0] - origin_parent_m[0]
+    d1 = p_parent_m[1] - origin_parent_m[1]
+    d2 = p_parent_m[2] - origin_parent_m[2]
+    for i in range(3):
+        out[i] = R_child2parent[0, i] * d0 + R_child2parent[1, i] * d1 + R_child2parent[2, i] * d2
+    return out

@@ -42,6 +42,13 @@ TOML format (schema_version 1)
     [autopilot.crazyflie]  (kind = "crazyflie" only) rate_hz and the firmware's PID gains,
                          each { value, unit, source }
     [sim]                [physics_rate_hz]
+    [arm]                (optional, the Delta arm of firmware_profiles.delta_arm) r_f_m, r_m_m, l_u_m,
+                         l_l_m, origin_frd_m (3), rotation_arm2frd (3x3), joint_min_rad, joint_max_rad,
+                         home_pos_arm_m (3), mass_base_kg, mass_upper_link_kg, mass_lower_link_kg,
+                         mass_platform_kg, [payload_kg]; [arm.servo] model, natural_freq_rad_s, damping,
+                         max_speed_rad_s, stall_torque_nm.  vehicle.mass_kg/inertia_kg_m2 then describe
+                         the whole vehicle (arm at home, no payload); the base must keep a positive mass and
+                         a positive definite inertia.
 
 Geometry generation (PX4 motor order, FRD, thrust along -z):
 
@@ -67,6 +74,7 @@ from typing import Any
 
 import numpy as np
 
+from .delta_arm import DeltaArm
 from .schema import (
     GRAVITY_M_S2,
     Autopilot,
@@ -327,6 +335,8 @@ def parse_profile(data: Mapping[str, Any], *, file: str = "<memory>", path: str 
     plant = _plant(plant_t, command)
     sensors = _sensors(_req(root.sub("sensors")))
     autopilot = _autopilot(_req(root.sub("autopilot")))
+    arm_t = root.sub("arm", required=False)
+    arm = _arm(arm_t, vehicle) if arm_t is not None else None
     sim_t = root.sub("sim", required=False)
     sim = Sim()
     if sim_t is not None:
@@ -346,6 +356,7 @@ def parse_profile(data: Mapping[str, Any], *, file: str = "<memory>", path: str 
         sim=sim,
         sources=dict(sorted(sources.items())),
         path=path,
+        arm=arm,
     )
 
 
@@ -476,6 +487,58 @@ def _vehicle(t: _Table, geometry: Geometry, command: CommandCurve) -> VehicleInf
         max_total_thrust_n=float(max_total),
         max_torque_nm=max_torque,  # type: ignore[arg-type]
     )
+
+
+def _arm(t: _Table, vehicle: VehicleInfo) -> DeltaArm:
+    from . import delta_arm as da
+
+    r_f = t.number("r_f_m", gt=0.0)
+    r_m = t.number("r_m_m", gt=0.0)
+    if not r_m < r_f:
+        raise t.error("r_m_m", f"expected a platform radius below r_f_m ({r_f:g} m), got {r_m:g}")
+    l_u = t.number("l_u_m", gt=0.0)
+    l_l = t.number("l_l_m", gt=0.0)
+    origin = t.vector("origin_frd_m")
+    rot = t.matrix3("rotation_arm2frd")
+    R = np.array(rot)
+    if not np.allclose(R @ R.T, np.eye(3), atol=1e-9) or not np.linalg.det(R) > 0.0:
+        raise t.error("rotation_arm2frd", "expected a rotation matrix (orthonormal, determinant +1)")
+    qmin = t.number("joint_min_rad", ge=-math.pi)
+    qmax = t.number("joint_max_rad", le=math.pi)
+    if not qmin < qmax:
+        raise t.error("joint_max_rad", f"expected a limit above joint_min_rad ({qmin:g}), got {qmax:g}")
+    home = t.vector("home_pos_arm_m")
+    masses = {k: t.number(k, ge=0.0) for k in ("mass_base_kg", "mass_upper_link_kg", "mass_lower_link_kg",
+                                                "mass_platform_kg")}
+    payload = t.number("payload_kg", ge=0.0, default=0.0)
+    st = _req(t.sub("servo"))
+    servo = da.Servo(
+        model=st.string("model"),
+        natural_freq_rad_s=st.number("natural_freq_rad_s", gt=0.0),
+        damping=st.number("damping", gt=0.0),
+        max_speed_rad_s=st.number("max_speed_rad_s", gt=0.0),
+        stall_torque_nm=st.number("stall_torque_nm", gt=0.0),
+    )
+    st.finish()
+    t.finish()
+    arm = da.DeltaArm(
+        r_f_m=r_f, r_m_m=r_m, l_u_m=l_u, l_l_m=l_l, origin_frd_m=origin, rotation_arm2frd=rot,  # type: ignore[arg-type]
+        joint_min_rad=qmin, joint_max_rad=qmax, home_pos_arm_m=home, servo=servo,  # type: ignore[arg-type]
+        payload_kg=payload, **masses,
+    )
+    try:
+        da.check_workspace(arm, np.array(home))
+    except da.ArmError as e:
+        raise t.error("home_pos_arm_m", f"expected a point in the arm's workspace: {e}") from None
+    m_b, J_b = da.base_rigid_body(vehicle.mass_kg, vehicle.inertia, arm)
+    if not m_b > 0.0:
+        raise t.error("mass_base_kg", f"the arm ({vehicle.mass_kg - m_b:g} kg) must weigh less than "
+                      f"vehicle.mass_kg ({vehicle.mass_kg:g} kg), which includes it")
+    eig = np.linalg.eigvalsh(0.5 * (J_b + J_b.T))
+    if not eig.min() > 0.0:
+        raise t.error("mass_base_kg", "vehicle.inertia_kg_m2 minus the arm's share leaves the base a "
+                      f"non-positive-definite inertia (eigenvalues {np.round(eig, 5).tolist()})")
+    return arm
 
 
 def _plant(p: _Table, command: CommandCurve) -> Plant:

@@ -22,6 +22,8 @@ from typing import Literal
 
 import numpy as np
 
+from .delta_arm import DeltaArm
+
 GRAVITY_M_S2 = 9.80665
 """Standard gravity (PX4's CONSTANTS_ONE_G)."""
 
@@ -269,6 +271,10 @@ class Profile:
     """Dotted key (``vehicle.mass_kg``) -> where the value comes from (paper, datasheet, chosen...)."""
     path: str = ""
     """File the profile was loaded from."""
+    arm: DeltaArm | None = None
+    """The Delta arm under the base (``[arm]`` section, :mod:`firmware_profiles.delta_arm`), else None.
+    With an arm, ``vehicle.mass_kg`` / ``inertia`` describe the whole vehicle with the arm at its home pose
+    and no payload (what a controller knows); the plant splits them (``delta_arm.base_rigid_body``)."""
 
     @property
     def name(self) -> str:
