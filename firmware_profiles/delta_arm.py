@@ -38,11 +38,11 @@ from dataclasses import dataclass
 import numpy as np
 
 __all__ = [
+    "ROD_S",
     "ArmError",
     "ArmWorkspaceError",
     "DeltaArm",
     "Servo",
-    "ROD_S",
     "arm_to_body_frd",
     "base_rigid_body",
     "body_frd_to_arm",
