@@ -6,20 +6,42 @@ from typing import TYPE_CHECKING
 
 import numpy as np
 
+from firmware_profiles import delta_arm
+
+from . import arm as arm_mod
 from . import rigid_body as rb
 from .disturbances import Disturbance, Uncertainty, make_disturbance
 
 if TYPE_CHECKING:
     from firmware_profiles.schema import Profile
 
-__all__ = ["PlantSim"]
+__all__ = ["PlantSim", "arm_variant"]
+
+
+def arm_variant(profile: Profile, arm: bool = True, arm_payload_kg: float | None = None) -> Profile:
+    """``profile`` with its arm (``arm=True``, payload replaced if ``arm_payload_kg`` is given) or without
+    (``arm=False``: the arm carried as fixed mass, the vehicle as before the arm was simulated)."""
+    import dataclasses
+
+    if profile.arm is None:
+        if arm_payload_kg:
+            raise ValueError(f"profile {profile.name} has no arm: it cannot carry an arm payload")
+        return profile
+    if not arm:
+        return dataclasses.replace(profile, arm=None)
+    if arm_payload_kg is not None:
+        kg = float(arm_payload_kg)
+        if not (kg >= 0.0 and np.isfinite(kg)):
+            raise ValueError(f"arm_payload_kg must be a finite mass >= 0, got {arm_payload_kg!r}")
+        return dataclasses.replace(profile, arm=dataclasses.replace(profile.arm, payload_kg=kg))
+    return profile
 
 
 _POS = rb.STATE["pos_ned_m"]
 _VEL = rb.STATE["vel_ned_m_s"]
 _Q = rb.STATE["q_frd2ned"]
 _RATES = rb.STATE["rates_frd_rad_s"]
-_ROTORS = rb.STATE["rotor_speed_rad_s"]
+_ROTORS = rb.STATE["rotor_speed_rad_s"]  # to the end of the arm-less state; PlantSim bounds it by n_rotors
 
 def _physics_dt_us(profile: Profile) -> int:
     rate = float(profile.sim.physics_rate_hz)
@@ -48,11 +70,16 @@ class PlantSim:
         disturbance: Disturbance | str | None = None,
         uncertainty: Uncertainty | None = None,
         seed: int = 0,
+        arm: bool = True,
+        arm_payload_kg: float | None = None,
     ) -> None:
+        profile = arm_variant(profile, arm, arm_payload_kg)
         self.profile = profile
         self.uncertainty = uncertainty
         self.params = rb.pack_params(profile, uncertainty)
         self.n_rotors = profile.geometry.n_rotors
+        self._rotors = slice(rb.IX_ROTOR, rb.IX_ROTOR + self.n_rotors)
+        self.has_arm = profile.arm is not None
         self.dt_us = _physics_dt_us(profile)
         self.dt_s = self.dt_us * 1e-6
         self.mass_kg = float(self.params[rb.P_MASS])
@@ -62,7 +89,7 @@ class PlantSim:
                 disturbance, mass_kg=self.mass_kg, inertia_kg_m2=self.inertia_kg_m2, default_seed=seed
             )
         self.disturbance: Disturbance | None = disturbance
-        self._x = rb.initial_state(self.n_rotors)
+        self._x = rb.initial_state(self.n_rotors, self.params)
         self._u = np.zeros(self.n_rotors)
         self._hook_force_ned_n = np.zeros(3)
         self._hook_torque_frd_nm = np.zeros(3)
@@ -105,7 +132,7 @@ class PlantSim:
             (_VEL, vel_ned_m_s),
             (_Q, q_frd2ned),
             (_RATES, rates_frd_rad_s),
-            (_ROTORS, rotor_speed_rad_s),
+            (self._rotors, rotor_speed_rad_s),
         ):
             if v is not None:
                 a = np.asarray(v, dtype=float)
@@ -116,7 +143,7 @@ class PlantSim:
         if not qn > 0.0:
             raise ValueError("q_frd2ned must be non-zero")
         self._x[_Q] /= qn
-        self._x[_ROTORS] = np.maximum(self._x[_ROTORS], 0.0)
+        self._x[self._rotors] = np.maximum(self._x[self._rotors], 0.0)
         self._landed = self._x[rb.IX_POS + 2] >= 0.0 and bool(rb.ground_contact(self._x, self.params))
 
     @property
@@ -137,7 +164,7 @@ class PlantSim:
 
     @property
     def rotor_speed_rad_s(self) -> np.ndarray:
-        return self._x[_ROTORS].copy()
+        return self._x[self._rotors].copy()
 
     @property
     def landed(self) -> bool:
@@ -226,6 +253,55 @@ class PlantSim:
         self._last_torque_frd_nm = t[-1]
         self._last_wind_ned_m_s = w[-1]
         self._steps += n
+
+    # ----------------------------------------------------------------------------------------- the arm
+    def _need_arm(self) -> None:
+        if not self.has_arm:
+            raise ValueError(f"profile {self.profile.name} has no arm ([arm] section)")
+
+    def set_arm_joint_target(self, q_rad) -> None:
+        """The three servo setpoints (rad), clipped to the joint limits, held until changed."""
+        self._need_arm()
+        q = np.asarray(q_rad, dtype=float)
+        if q.shape != (3,) or not np.all(np.isfinite(q)):
+            raise ValueError(f"arm joint target must be 3 finite angles in rad, got {q_rad!r}")
+        arm_mod.set_joint_command(self.params, q)
+
+    def set_arm_ee_target(self, p_arm_m) -> None:
+        """End-effector setpoint in the arm frame (m): inverse kinematics to the servo setpoints
+        (raises ArmWorkspaceError with the reason outside the workspace)."""
+        self._need_arm()
+        self.set_arm_joint_target(delta_arm.inverse_kinematics(self.profile.arm, np.asarray(p_arm_m, float)))
+
+    @property
+    def arm_joint_rad(self) -> np.ndarray:
+        self._need_arm()
+        o = rb.IX_ROTOR + self.n_rotors
+        return self._x[o : o + 3].copy()
+
+    @property
+    def arm_joint_rate_rad_s(self) -> np.ndarray:
+        self._need_arm()
+        o = rb.IX_ROTOR + self.n_rotors
+        return self._x[o + 3 : o + 6].copy()
+
+    def set_arm_state(self, q_rad, qd_rad_s=(0.0, 0.0, 0.0)) -> None:
+        """Overwrite the arm's joint angles and rates (test set-ups); the setpoint follows ``q_rad``."""
+        self._need_arm()
+        o = rb.IX_ROTOR + self.n_rotors
+        self._x[o : o + 3] = np.asarray(q_rad, dtype=float)
+        self._x[o + 3 : o + 6] = np.asarray(qd_rad_s, dtype=float)
+        self.set_arm_joint_target(q_rad)
+
+    def arm_truth(self) -> dict[str, np.ndarray]:
+        """The arm's true state and coupling terms now (simplant.physics.arm.TRUTH_LAYOUT: q, q', q'',
+        p_E in the arm frame / FRD / NED, p_C^B and its rates, w', Delta_v (eq. 14), Delta_omega (eq. 29),
+        f_c, tau_c, a_f, tau_s, M_M^B, the total mass), with the last step's external wrench."""
+        self._need_arm()
+        out = np.empty(arm_mod.TRUTH_N)
+        arm_mod.truth_terms(self._x, self.params, self._last_force_ned_n, self._last_torque_frd_nm,
+                            self._last_wind_ned_m_s, out)
+        return {name: out[sl].copy() for name, sl in arm_mod.TRUTH_LAYOUT.slices().items()}
 
     # ----------------------------------------------------------------------------------------- outputs
     @property

@@ -175,7 +175,9 @@ def pack_params(profile: Profile, uncertainty: Uncertainty | None = None) -> np.
     """Flat float64 parameter vector of the *true* plant described by ``profile``.
 
     Layout: the ``P_*`` offsets of this module.  ``uncertainty`` scales the true mass and inertia (the
-    plant then differs from the nominal profile the controllers know).
+    plant then differs from the nominal profile the controllers know).  A profile with an arm gets the
+    arm block after the rotors (``simplant.physics.arm.pack_params_with_arm``: P_MASS is then the total
+    mass with payload, P_J the base's own inertia).
     """
     if profile.geometry.n_rotors < 1:
         raise ValueError("profile has no rotors")
@@ -226,13 +228,21 @@ def pack_params(profile: Profile, uncertainty: Uncertainty | None = None) -> np.
         p[b : b + 3] = r.pos_frd_m
         p[b + 3 : b + 6] = axis
         p[b + 6] = r.yaw_sign
+    if profile.arm is not None:
+        return _arm.pack_params_with_arm(profile, p)
     return p
 
 
-def initial_state(n_rotors: int) -> np.ndarray:
-    """At rest on the ground at the origin, level, facing north, motors stopped."""
+def initial_state(n_rotors: int, params: np.ndarray | None = None) -> np.ndarray:
+    """At rest on the ground at the origin, level, facing north, motors stopped (and, with an arm's
+    ``params``, the arm's states after the rotors: at its setpoints, at rest)."""
     x = np.zeros(STATE_LAYOUT.size(n_rotors=n_rotors))
     x[IX_Q] = 1.0
+    if params is not None and _arm.has_arm(params):
+        xa = np.zeros(len(_arm.ARM_STATE_FIELDS) * 3)
+        ab = _arm.arm_param_offset(n_rotors)
+        xa[0:3] = params[ab + _arm.A_CMD : ab + _arm.A_CMD + 3]
+        x = np.concatenate([x, xa])
     return x
 
 
@@ -401,9 +411,11 @@ def _deriv_r(x, w_cmd, params, f_ext_ned, tau_ext_frd, wind_ned, out, wrench, R)
         out[IX_ROTOR + i] = (w_cmd[i] - x[IX_ROTOR + i]) * inv_tau
 
 
+@njit(cache=True)
 def work_size(nx: int) -> int:
-    """Length of an allocation-free :func:`rk4_step_ws` scratch for a state of length ``nx``."""
-    return 6 * nx + 15
+    """Length of an allocation-free :func:`rk4_step_ws` scratch for a state of length ``nx`` (with room for
+    the arm's scratch, used only by arm vehicles)."""
+    return 6 * nx + 15 + _arm.ARM_WORK_N
 
 
 @njit(cache=True)
@@ -416,7 +428,10 @@ def rk4_step_ws(x, u_cmd, params, ext_force_ned_n, ext_torque_frd_nm, wind_ned_m
     :func:`ground_contact` afterwards).
     """
     nx = x.shape[0]
-    n = nx - N_BASE
+    n = int(params[P_N_ROTORS])
+    if _arm.has_arm(params):
+        _rk4_arm(x, u_cmd, params, ext_force_ned_n, ext_torque_frd_nm, wind_ned_m_s, dt_s, work)
+        return
     k1 = work[0:nx]
     k2 = work[nx : 2 * nx]
     k3 = work[2 * nx : 3 * nx]
@@ -441,6 +456,46 @@ def rk4_step_ws(x, u_cmd, params, ext_force_ned_n, ext_torque_frd_nm, wind_ned_m
     for j in range(nx):
         xt[j] = x[j] + dt_s * k3[j]
     _deriv_r(xt, wc, params, ext_force_ned_n, ext_torque_frd_nm, wind_ned_m_s, k4, wr, R)
+    s = dt_s / 6.0
+    for j in range(nx):
+        x[j] += s * (k1[j] + 2.0 * k2[j] + 2.0 * k3[j] + k4[j])
+    qn = math.sqrt(x[6] * x[6] + x[7] * x[7] + x[8] * x[8] + x[9] * x[9])
+    for j in range(6, 10):
+        x[j] /= qn
+    for i in range(n):
+        if x[IX_ROTOR + i] < 0.0:
+            x[IX_ROTOR + i] = 0.0
+
+
+@njit(cache=True)
+def _rk4_arm(x, u_cmd, params, ext_force_ned_n, ext_torque_frd_nm, wind_ned_m_s, dt_s, work):
+    """:func:`rk4_step_ws` of an arm vehicle (simplant.physics.arm.deriv_arm)."""
+    nx = x.shape[0]
+    n = int(params[P_N_ROTORS])
+    if work.shape[0] < 6 * nx + 15 + _arm.ARM_WORK_N:
+        work = np.empty(6 * nx + 15 + _arm.ARM_WORK_N)
+    k1 = work[0:nx]
+    k2 = work[nx : 2 * nx]
+    k3 = work[2 * nx : 3 * nx]
+    k4 = work[3 * nx : 4 * nx]
+    xt = work[4 * nx : 5 * nx]
+    wc = work[5 * nx : 5 * nx + n]
+    wr = work[6 * nx : 6 * nx + 6]
+    R = work[6 * nx + 6 : 6 * nx + 15].reshape((3, 3))
+    S = work[6 * nx + 15 : 6 * nx + 15 + _arm.ARM_WORK_N]
+    for i in range(n):
+        wc[i] = rotor_speed_for_command(u_cmd[i], params)
+    _arm.deriv_arm(x, wc, params, ext_force_ned_n, ext_torque_frd_nm, wind_ned_m_s, k1, wr, R, S)
+    h = 0.5 * dt_s
+    for j in range(nx):
+        xt[j] = x[j] + h * k1[j]
+    _arm.deriv_arm(xt, wc, params, ext_force_ned_n, ext_torque_frd_nm, wind_ned_m_s, k2, wr, R, S)
+    for j in range(nx):
+        xt[j] = x[j] + h * k2[j]
+    _arm.deriv_arm(xt, wc, params, ext_force_ned_n, ext_torque_frd_nm, wind_ned_m_s, k3, wr, R, S)
+    for j in range(nx):
+        xt[j] = x[j] + dt_s * k3[j]
+    _arm.deriv_arm(xt, wc, params, ext_force_ned_n, ext_torque_frd_nm, wind_ned_m_s, k4, wr, R, S)
     s = dt_s / 6.0
     for j in range(nx):
         x[j] += s * (k1[j] + 2.0 * k2[j] + 2.0 * k3[j] + k4[j])
@@ -518,6 +573,9 @@ def specific_force_frd(x, params, ext_force_ned_n, wind_ned_m_s, landed, out):
     Written into ``out`` (3,).
     """
     R = R_frd2ned(x[IX_Q : IX_Q + 4])
+    if not landed and _arm.has_arm(params):
+        _arm.specific_force_arm(x, params, ext_force_ned_n, out)
+        return
     if landed:
         g = params[P_G]
         out[0] = -R[2, 0] * g
@@ -536,7 +594,7 @@ def specific_force_frd(x, params, ext_force_ned_n, wind_ned_m_s, landed, out):
 def advance(x, u_cmd, params, forces_ned_n, torques_frd_nm, winds_ned_m_s, dt_s, k):
     """Run ``k`` RK4 steps (each followed by ground contact) in place; row ``i`` of the (k, 3) input
     arrays is held during step ``i``.  Returns ``landed`` after the last step."""
-    work = np.empty(6 * x.shape[0] + 15)
+    work = np.empty(work_size(x.shape[0]))
     landed = False
     for i in range(k):
         rk4_step_ws(x, u_cmd, params, forces_ned_n[i], torques_frd_nm[i], winds_ned_m_s[i], dt_s, work)
@@ -554,7 +612,7 @@ def advance_batch(X, U, P, forces_ned_n, torques_frd_nm, winds_ned_m_s, dt_s, k,
     (the machine's cores are shared); one Python call for the whole batch.
     """
     nv = X.shape[0]
-    work = np.empty(6 * X.shape[1] + 15)
+    work = np.empty(work_size(X.shape[1]))
     for v in range(nv):
         x = X[v]
         landed = False
@@ -564,3 +622,6 @@ def advance_batch(X, U, P, forces_ned_n, torques_frd_nm, winds_ned_m_s, dt_s, k,
             )
             landed = ground_contact(x, P[v])
         landed_out[v] = landed
+
+
+from . import arm as _arm  # noqa: E402  (the arm's kernels use this module's layout and forces)
