@@ -71,6 +71,8 @@ def _parser(parser_class: type[argparse.ArgumentParser] = _Parser) -> argparse.A
     s.add_argument("--obstacle", action="append", default=[], metavar="SPEC",
                    help="an obstacle, e.g. sphere:north_m=2,east_m=-3,down_m=-6,radius_m=0.5 (repeatable): "
                         "clearances on the truth channel (DEBUG_FLOAT_ARRAY CLEARANCE), entering one = a crash")
+    s.add_argument("--arm-payload-kg", type=float, default=None, metavar="KG",
+                   help="payload at the Delta arm's end-effector (profiles with an [arm], e.g. 1.2 as the ESO paper)")
     return p
 
 
@@ -84,6 +86,7 @@ def _serve_config(args: argparse.Namespace) -> Any:
         thrust_stand=args.thrust_stand, pose_loss=args.pose_loss, as_px4=args.as_px4,
         initial_state=args.initial_state, uncertainty=args.uncertainty, sensor_noise=args.sensor_noise,
         world=args.world, obstacles=tuple(args.obstacle), signing_key=args.signing_key,
+        arm_payload_kg=args.arm_payload_kg,
     )
 
 

@@ -41,6 +41,7 @@ from typing import TYPE_CHECKING
 
 import numpy as np
 
+from firmware_profiles import delta_arm
 from firmware_profiles.allocation import effectiveness_matrix
 from firmware_profiles.frames import euler_to_quat, rotate_frd2ned, rotate_ned2frd, yaw_from_quat
 from simplant.autopilot import crazyflie_pid as cf
@@ -49,8 +50,10 @@ from simplant.autopilot import setpoints as spv
 from simplant.autopilot.commander import AUTO_LOITER, Commander, Directive, OffboardSetpoint
 from simplant.autopilot.params import ParamStore
 from simplant.autopilot.setpoints import SetpointError
+from simplant.physics import arm as arm_mod
 from simplant.physics import rigid_body as rb
 from simplant.physics.disturbances import Disturbance, Uncertainty, make_disturbance
+from simplant.physics.plant import arm_variant
 
 from .arena import ARENA_SLOTS, pack_arena
 from .kernels import control_period, tel_all
@@ -162,8 +165,12 @@ class VehicleCore:
         sensors: bool = True,
         speed: float = 1.0,
         initial_state: InitialState | None = None,
+        arm_payload_kg: float | None = None,
     ) -> None:
+        profile = arm_variant(profile, True, arm_payload_kg)
         self.profile = profile
+        self.has_arm = profile.arm is not None
+        """A Delta arm under the base (profile ``[arm]``): joint/end-effector targets and its telemetry."""
         self.seed = int(seed)
         self.speed = float(speed)
         self.n_rotors = profile.geometry.n_rotors
@@ -190,7 +197,11 @@ class VehicleCore:
         self.pos_dt_s = self.k_pos * self.dt_s
 
         self._pp = rb.pack_params(profile, uncertainty)
-        self._x = rb.initial_state(self.n_rotors)
+        self._x = rb.initial_state(self.n_rotors, self._pp)
+        self._rotors = slice(rb.IX_ROTOR, rb.IX_ROTOR + self.n_rotors)
+        self._arm_out = np.zeros(arm_mod.TRUTH_N) if self.has_arm else None
+        self._arm_t_us = -1
+        self._last_torque = np.zeros(3)
         if isinstance(disturbance, str):
             disturbance = make_disturbance(
                 disturbance,
@@ -323,7 +334,7 @@ class VehicleCore:
         x[rb.STATE["rates_frd_rad_s"]] = init.rates_frd_rad_s
         pp = self._pp
         u_hover = float(rb.command_for_thrust(float(pp[rb.P_MASS]) * float(pp[rb.P_G]) / self.n_rotors, pp))
-        x[rb.STATE["rotor_speed_rad_s"]] = rb.rotor_speed_for_command(u_hover, pp)
+        x[self._rotors] = rb.rotor_speed_for_command(u_hover, pp)
         self._u_out[:] = u_hover
         self._st[ST_LANDED] = 0.0
         self._phys_landed = False
@@ -610,6 +621,7 @@ class VehicleCore:
             W = np.ascontiguousarray(W, dtype=float)
             self._last_force = F[-1]
             self._last_wind = W[-1]
+            self._last_torque = T[-1]
         else:
             F = self._zero3
             if F.shape[0] != n:
@@ -704,7 +716,7 @@ class VehicleCore:
             "vel_ned_m_s": x[rb.STATE["vel_ned_m_s"]].copy(),
             "q_frd2ned": x[rb.STATE["q_frd2ned"]].copy(),
             "rates_frd_rad_s": x[rb.STATE["rates_frd_rad_s"]].copy(),
-            "rotor_speed_rad_s": x[rb.STATE["rotor_speed_rad_s"]].copy(),
+            "rotor_speed_rad_s": x[self._rotors].copy(),
             "on_ground": bool(self._phys_landed),
         }
 
@@ -747,6 +759,80 @@ class VehicleCore:
             ob[OB_ACC_SP : OB_ACC_SP + 3].copy(),
             float(ob[OB_YAW_SP]),
         )
+
+    # ----------------------------------------------------------------------------------------- the arm
+    def _arm_reject(self, why: str) -> bool:
+        self.rejected_setpoints += 1
+        self.last_setpoint_error = why
+        return False
+
+    def set_arm_joint_target(self, q_rad: object) -> bool:
+        """The Delta arm's three servo setpoints (rad), held until changed; False (reason in
+        ``last_setpoint_error``) when there is no arm, a value is not finite or outside the joint limits."""
+        if not self.has_arm:
+            return self._arm_reject(f"profile {self.profile.name} has no arm")
+        try:
+            q = np.asarray(q_rad, dtype=float).reshape(3)
+        except (TypeError, ValueError):
+            return self._arm_reject(f"arm joint target must be 3 angles in rad, got {q_rad!r}")
+        arm = self.profile.arm
+        if not np.all(np.isfinite(q)):
+            return self._arm_reject(f"arm joint target not finite: {q.tolist()}")
+        if np.any(q < arm.joint_min_rad) or np.any(q > arm.joint_max_rad):
+            return self._arm_reject(f"arm joint target {np.round(q, 4).tolist()} rad outside the joint limits "
+                                    f"[{arm.joint_min_rad:g}, {arm.joint_max_rad:g}]")
+        arm_mod.set_joint_command(self._pp, q)
+        self._arm_t_us = -1
+        return True
+
+    def set_arm_ee_target(self, p_arm_m: object) -> bool:
+        """End-effector setpoint in the arm frame (m), through the arm's inverse kinematics; False (reason
+        in ``last_setpoint_error``) outside the workspace."""
+        if not self.has_arm:
+            return self._arm_reject(f"profile {self.profile.name} has no arm")
+        try:
+            q = delta_arm.inverse_kinematics(self.profile.arm, np.asarray(p_arm_m, dtype=float))
+        except (delta_arm.ArmError, TypeError, ValueError) as e:
+            return self._arm_reject(f"arm end-effector target: {e}")
+        return self.set_arm_joint_target(q)
+
+    def arm_joint_target_rad(self) -> np.ndarray:
+        ab = arm_mod.arm_param_offset(self.n_rotors)
+        return self._pp[ab + arm_mod.A_CMD : ab + arm_mod.A_CMD + 3].copy()
+
+    def _arm_terms(self) -> np.ndarray:
+        """The arm's TRUTH_LAYOUT vector at ``t_us`` (one compiled call per frame, cached)."""
+        out = self._arm_out
+        if out is None:
+            raise ValueError(f"profile {self.profile.name} has no arm")
+        if self._arm_t_us != self.t_us:
+            arm_mod.truth_terms(self._x, self._pp, self._last_force, self._last_torque, self._last_wind, out)
+            self._arm_t_us = self.t_us
+        return out
+
+    def arm_flat(self) -> list[float]:
+        """The ARM telemetry (docs/architecture.md "Delta arm"): q (3), q' (3), p_E^D (3), p_E^D' (3), the
+        servo setpoints (3), payload_kg, p_C^B (3), M_M^B (9, row-major) -- what the arm's encoders and
+        its kinematics give (no sensor noise)."""
+        o = self._arm_terms()
+        return [*o[arm_mod.T_Q : arm_mod.T_QD + 3].tolist(), *o[arm_mod.T_PE : arm_mod.T_VE + 3].tolist(),
+                *self.arm_joint_target_rad().tolist(), float(self.profile.arm.payload_kg),
+                *o[arm_mod.T_PC : arm_mod.T_PC + 3].tolist(), *o[arm_mod.T_MM : arm_mod.T_MM + 9].tolist()]
+
+    def arm_truth(self) -> dict[str, np.ndarray]:
+        """The arm's true state and coupling terms (simplant.physics.arm.TRUTH_LAYOUT)."""
+        o = self._arm_terms()
+        return {name: o[sl].copy() for name, sl in arm_mod.TRUTH_LAYOUT.slices().items()}
+
+    def arm_truth_flat(self) -> list[float]:
+        """ARM_TRUTH (truth channel): Delta_v NED (3, eq. 14), Delta_omega FRD (3, eq. 29), f_c NED (3),
+        tau_c FRD (3), p_C^B (3), p_C^B' (3), p_C^B'' (3), omega' (3), p_E NED (3), a_f NED (3), tau_s FRD (3)."""
+        o = self._arm_terms()
+        out: list[float] = []
+        for off in (arm_mod.T_DV, arm_mod.T_DW, arm_mod.T_FC, arm_mod.T_TC, arm_mod.T_PC, arm_mod.T_PCD,
+                    arm_mod.T_PCDD, arm_mod.T_WD, arm_mod.T_PEN, arm_mod.T_AF, arm_mod.T_TS):
+            out += o[off : off + 3].tolist()
+        return out
 
     def motor_outputs_norm(self) -> np.ndarray:
         return self._u_out.copy()

@@ -85,6 +85,8 @@ class ServeConfig:
     """A TOML world file of obstacles (``firmware_profiles.world``)."""
     obstacles: tuple[str, ...] = ()
     """Obstacle specs (``sphere:north_m=..,east_m=..,down_m=..,radius_m=..``), added to the world file's."""
+    arm_payload_kg: float | None = None
+    """Payload at the Delta arm's end-effector (profiles with ``[arm]``; None: the profile's, default 0)."""
 
 
 def _make_disturbance(cfg: ServeConfig, profile: Any) -> Any:
@@ -216,7 +218,8 @@ def build(cfg: ServeConfig, *, log_stream: TextIO | None = None, endpoint: Any =
         if cfg.thrust_stand:
             disturbance = StandClamp(float(profile.vehicle.max_total_thrust_n))
         core = VehicleCore(_with_sensor_noise(profile, cfg.sensor_noise), seed=cfg.seed, disturbance=disturbance,
-                           sensors=cfg.sensors, speed=cfg.speed, initial_state=initial_state, uncertainty=uncertainty)
+                           sensors=cfg.sensors, speed=cfg.speed, initial_state=initial_state, uncertainty=uncertainty,
+                           arm_payload_kg=cfg.arm_payload_kg)
         if cfg.thrust_stand:
             load_cell = LoadCell(core, profile, seed=cfg.seed)
             # a clamped vehicle is "landed" at low thrust and never takes off: no auto-disarm on the stand

@@ -25,6 +25,9 @@ PX4-style behaviour (MAVLink 2, the dialect PX4 speaks: firmware_profiles.mavlin
   of :mod:`simplant.autopilot.setpoints` (finite, |pos| <= 10 km, |vel| <= 100 m/s, |acc| <= 100 m/s^2,
   |rates| <= 50 rad/s, |yaw| <= 4 pi, quaternion norm within 10 % of 1).  Anything else is refused (counted,
   logged at a limited rate with the reason), never applied.
+* DEBUG_FLOAT_ARRAY name ``ARM_CMD`` (vehicles with a Delta arm, docs/architecture.md "Delta arm"): array_id 1
+  joint targets (rad), 2 end-effector target (m, arm frame) in data[0:3]; refused with a STATUSTEXT (at most
+  once per second) on a vehicle without an arm or outside the workspace.  Not a lockstep grant.
 * Messages whose target system/component is another one are ignored (0 = broadcast accepted).
 * Core events become STATUSTEXT (chunked beyond 50 characters).
 * MAVLink 2 signing (``--signing-key FILE``, or SETUP_SIGNING): everything sent is signed (at the endpoint's
@@ -65,6 +68,8 @@ from .streams import HOME_ALT_AMSL_M, Streams
 
 M = mavlink2
 
+ARM_CMD_JOINTS = 1
+ARM_CMD_END_EFFECTOR = 2
 FORCE_MAGIC = 21196.0
 
 # SET_POSITION_TARGET type_mask bits (POSITION_TARGET_TYPEMASK)
@@ -202,7 +207,9 @@ class MavServer:
             "TIMESYNC": self._on_timesync,
             "HEARTBEAT": self._no_grant,
             "SETUP_SIGNING": self._on_setup_signing,
+            "DEBUG_FLOAT_ARRAY": self._on_debug_float_array,
         }
+        self._arm_refused_at_us = -(10**12)
         self._after_ack: list[bytes] = []
         self._grant_at_us: int | None = None
         self._granted = False
@@ -479,6 +486,39 @@ class MavServer:
         self.counters["setpoints"] += 1
         self._stamp(int(f.time_usec), addr)
         return True
+
+    def _on_debug_float_array(self, rx: Rx, addr: tuple[str, int]) -> bool:
+        """DEBUG_FLOAT_ARRAY name ``ARM_CMD``: the Delta arm's setpoint (docs/architecture.md "Delta arm"):
+        array_id 1 = joint targets data[0:3] (rad), 2 = end-effector target data[0:3] (m, arm frame).
+        Refused (counted, STATUSTEXT at most once per second of sim time) without an arm, with another
+        array_id or a target outside the joint limits / workspace.  Not a lockstep grant."""
+        f = rx.f
+        if cstr(f.name) != "ARM_CMD":
+            self.counters["ignored_messages"] += 1
+            return False
+        core = self.core
+        kind = int(f.array_id)
+        target = tuple(f.data[0:3])
+        if not getattr(core, "has_arm", False):
+            return self._arm_refused(f"ARM_CMD refused: profile {self.profile.name} has no arm")
+        if kind == ARM_CMD_JOINTS:
+            ok = core.set_arm_joint_target(target)
+        elif kind == ARM_CMD_END_EFFECTOR:
+            ok = core.set_arm_ee_target(target)
+        else:
+            return self._arm_refused(f"ARM_CMD refused: array_id {kind} (1 joints rad, 2 end-effector m)")
+        if not ok:
+            return self._arm_refused(f"ARM_CMD refused: {self._core_reason()}")
+        self.counters["setpoints"] += 1
+        return False
+
+    def _arm_refused(self, why: str) -> bool:
+        self._reject_sp(why)
+        t = int(self.core.t_us)
+        if t - self._arm_refused_at_us >= 1_000_000:
+            self._arm_refused_at_us = t
+            self.statustext(why, M.MAV_SEVERITY_ERROR)
+        return False
 
     def _on_system_time(self, rx: Rx, addr: tuple[str, int]) -> bool:
         self._stamp(rx.f.time_boot_ms * 1000, addr)

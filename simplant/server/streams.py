@@ -28,6 +28,10 @@ Optional debug streams (not sent by PX4, so off unless the server is started wit
   dialect, id 350) name ``CLEARANCE``, ``array_id`` = the number of obstacles, ``data[i]`` = the true signed
   distance from the vehicle to obstacle ``i``'s surface (m, negative inside; NaN past the last obstacle, at
   most 58), ``time_usec`` = sim time, 50 Hz with the other truth messages.
+* a vehicle with a Delta arm (profile ``[arm]``) streams ``DEBUG_FLOAT_ARRAY`` name ``ARM`` (100 Hz) and, with
+  ``--truth``, ``ARM_TRUTH`` (100 Hz); fields in docs/architecture.md "Delta arm".  Streams of one message id
+  are keyed ``"DEBUG_FLOAT_ARRAY:ARM"``; SET_MESSAGE_INTERVAL / REQUEST_MESSAGE of id 350 act on the first
+  one registered (ARM on an arm vehicle, CLEARANCE otherwise).
 * ``--thrust-stand``: ``NAMED_VALUE_FLOAT`` name ``STAND_N``, the load cell's measured total thrust in
   newtons (``simplant.server.stand``), 50 Hz, ``time_boot_ms`` = simulation time.
 """
@@ -114,8 +118,16 @@ CLEARANCE_RATES_HZ: dict[str, float] = {"DEBUG_FLOAT_ARRAY": 50.0}
 """The obstacle clearances on the truth channel (``--truth`` with obstacles)."""
 MAX_OBSTACLES_ON_WIRE = 58
 """DEBUG_FLOAT_ARRAY.data holds 58 floats."""
+ARM_RATES_HZ: dict[str, float] = {"DEBUG_FLOAT_ARRAY:ARM": 100.0}
+"""The Delta arm's telemetry (vehicles with an arm)."""
+ARM_TRUTH_RATES_HZ: dict[str, float] = {"DEBUG_FLOAT_ARRAY:ARM_TRUTH": 100.0}
+"""The arm's true coupling terms on the truth channel (``--truth``, vehicles with an arm)."""
 STAND_RATES_HZ: dict[str, float] = {"NAMED_VALUE_FLOAT": 50.0}
 """The load cell of the thrust stand (``--thrust-stand``)."""
+
+
+ARM_ARRAY_VERSION = 1
+"""DEBUG_FLOAT_ARRAY.array_id of the ARM / ARM_TRUTH layouts (bumped when their fields change)."""
 
 
 def _f(x: Any) -> float:
@@ -164,6 +176,10 @@ class Streams:
             "AUTOPILOT_VERSION": self._v_autopilot_version,
         }
         rates = dict(DEFAULT_RATES_HZ)
+        arm = bool(getattr(core, "has_arm", False))
+        if arm:
+            values["DEBUG_FLOAT_ARRAY:ARM"] = self._v_arm
+            rates.update(ARM_RATES_HZ)
         if truth:
             values["LOCAL_POSITION_NED_COV"] = self._v_truth_position
             values["ATTITUDE_QUATERNION_COV"] = self._v_truth_attitude
@@ -171,14 +187,21 @@ class Streams:
             if self.world is not None:
                 values["DEBUG_FLOAT_ARRAY"] = self._v_truth_clearance
                 rates.update(CLEARANCE_RATES_HZ)
+            if arm:
+                values["DEBUG_FLOAT_ARRAY:ARM_TRUTH"] = self._v_arm_truth
+                rates.update(ARM_TRUTH_RATES_HZ)
         self.load_cell = load_cell
         if load_cell is not None:
             values["NAMED_VALUE_FLOAT"] = self._v_stand_thrust
             rates.update(STAND_RATES_HZ)
         # name -> (spec, values function); name -> a function returning the encoded frame
-        self._values: dict[str, tuple[MessageSpec, Callable[[int], tuple]]] = {n: (spec(n), f) for n, f in values.items()}
+        # a key "MSG:NAME" is a second stream of one message (the arm's DEBUG_FLOAT_ARRAYs)
+        self._values: dict[str, tuple[MessageSpec, Callable[[int], tuple]]] = {
+            n: (spec(n.partition(":")[0]), f) for n, f in values.items()}
         self._producers: dict[str, Callable[[int], bytes]] = {n: self._producer(n) for n in values}
-        self._msgid_to_name = {spec(n).msgid: n for n in self._producers}
+        self._msgid_to_name: dict[int, str] = {}
+        for n in self._producers:
+            self._msgid_to_name.setdefault(self._values[n][0].msgid, n)
         self._default_us: dict[str, int] = {
             n: (round(1e6 / r) if r > 0 else -1) for n, r in rates.items()
         }
@@ -530,6 +553,16 @@ class Streams:
         c = self.world.clearances_m(self._truth()[0:3]).tolist()[:MAX_OBSTACLES_ON_WIRE]
         data = c + [NAN] * (MAX_OBSTACLES_ON_WIRE - len(c))
         return (t_us, len(self.world.obstacles), b"CLEARANCE", *data)
+
+    def _v_arm(self, t_us: int) -> tuple:
+        """DEBUG_FLOAT_ARRAY ARM: the arm's joint state, end-effector and mass model (docs/architecture.md)."""
+        d = self.core.arm_flat()
+        return (t_us, ARM_ARRAY_VERSION, b"ARM", *d, *(NAN,) * (58 - len(d)))
+
+    def _v_arm_truth(self, t_us: int) -> tuple:
+        """DEBUG_FLOAT_ARRAY ARM_TRUTH: the arm's true coupling terms (docs/architecture.md "Delta arm")."""
+        d = self.core.arm_truth_flat()
+        return (t_us, ARM_ARRAY_VERSION, b"ARM_TRUTH", *d, *(NAN,) * (58 - len(d)))
 
     def _v_stand_thrust(self, t_us: int) -> tuple:
         """NAMED_VALUE_FLOAT STAND_N: the load cell's measured total thrust (N)."""
