@@ -548,11 +548,17 @@ class FlightService:
     async def follow(self, trajectory: Any, controller: Any = "lqi", *, duration_s: float | None = None,
                      rate_hz: float | None = None, estimator: Any = "vehicle",
                      controller_params: Mapping[str, Any] | None = None,
-                     config: RunnerConfig | None = None, safety: Any = None) -> FollowResult:
+                     config: RunnerConfig | None = None, safety: Any = None, end_effector: str | None = None,
+                     planner: str | None = None, ee_target_ned_m: Any = None) -> FollowResult:
         """Fly ``trajectory`` (a spec ``NAME:key=value,...`` or a trajectory object, started at the current
         position) with ``controller`` (a spec ``lqi:weights=paper`` or an object) in OFFBOARD, then hold;
         returns why it ended.  ``safety``: a safety filter spec (``altitude_band:max_alt_m=1.5``) wrapping
-        the controller.  The loop runs at the controller's declared ``rate_hz``, else ``rate_hz`` (100 Hz)."""
+        the controller.  The loop runs at the controller's declared ``rate_hz``, else ``rate_hz`` (100 Hz).
+        On a profile with a Delta arm: ``end_effector`` (a trajectory spec, e.g. ``flower``) is flown by the
+        end-effector from where it is, with the cooperative planner ``planner`` (``"ep"``: the planner also
+        plans the base, ``trajectory`` then only sets the duration; ``"pp"``: the base flies ``trajectory``);
+        ``planner="pp"`` without ``end_effector`` holds the end-effector at ``ee_target_ned_m`` (default: where
+        it is at the start) while the base flies ``trajectory`` (flightsvc.arm, flightsvc.planning)."""
         v = self._require()
         from flightsvc.actuation import ThrustMapping
 
@@ -595,8 +601,29 @@ class FlightService:
 
             await v.set_message_interval(mavlink.MAVLINK_MSG_ID_SERVO_OUTPUT_RAW, round(1e6 / hz))
             self._motor_rate_set = True
+        link = None
+        if end_effector is not None or planner is not None:
+            from firmware_profiles.specs import SpecError
+            from flightsvc.arm import ArmLink, EndEffectorTrajectory
+
+            mode = planner or "ep"
+            if mode not in ("ep", "pp"):
+                raise ConfigError(f"planner must be 'ep' or 'pp', got {planner!r}")
+            if self.profile.arm is None:
+                raise ConfigError(f"profile {self.profile.name} has no Delta arm: no end-effector planning")
+            try:
+                ee = EndEffectorTrajectory(end_effector) if end_effector is not None else None
+                link = ArmLink(v, self.profile, ctrl, mode=mode, ee_trajectory=ee, ee_target_ned_m=ee_target_ned_m,
+                               log=self.log)
+            except (ValueError, SpecError) as e:
+                raise ConfigError(f"end-effector: {e}") from None
+            runner.arm = link
         session = OffboardSession(v, runner, traj, cfg, self.log)
-        result = await session.follow()
+        try:
+            result = await session.follow()
+        finally:
+            if link is not None:
+                link.close()
         self.results.append(result)
         if self.log is not None:
             self.log.add_metadata("result", result.as_dict())
@@ -628,12 +655,16 @@ async def fly_once(*, profile: str, controller: str, trajectory: str, log: str |
                    calibration: str | os.PathLike[str] | None = None,
                    heartbeat_timeout_s: float | None = None, safety: str | None = None,
                    link: str = "udp", initial_state: Any = None, uncertainty: str | None = None,
-                   live: str | None = None, world: Any = None, signing_key: Any = None) -> Any:
+                   live: str | None = None, world: Any = None, signing_key: Any = None,
+                   end_effector: str | None = None, planner: str | None = None,
+                   arm_payload_kg: float | None = None) -> Any:
     """One full mission (takeoff, follow, hold, land) into ``log``; returns the FollowResult.  If the
     takeoff or the trajectory fails while the vehicle still answers, it is landed before the error is
     raised (a vehicle is never left hovering by an aborted mission).  With ``initial_state`` the simulated
     vehicle starts in flight at that state and there is no takeoff (``FlightService.simulate``).
-    ``signing_key``: MAVLink 2 signing on both sides (:class:`FlightService`)."""
+    ``signing_key``: MAVLink 2 signing on both sides (:class:`FlightService`).  ``end_effector``,
+    ``planner``: the Delta arm's cooperative planning (:meth:`FlightService.follow`); ``arm_payload_kg``: the
+    simulated arm's payload (simplant ``--arm-payload-kg``)."""
     cal = None
     if calibration is not None:
         from flightsvc.calibration import Calibration, CalibrationError
@@ -657,7 +688,9 @@ async def fly_once(*, profile: str, controller: str, trajectory: str, log: str |
         svc = FlightService.simulate(profile, clock=clock, wind=wind, seed=seed, log=log, metadata=md,
                                      connect_timeout_s=connect_timeout_s, disturbance=disturbance,
                                      calibration=cal, heartbeat_timeout_s=heartbeat_timeout_s, link=link,
-                                     initial_state=init, uncertainty=uncertainty, live=live, world=world, signing_key=signing_key)
+                                     initial_state=init, uncertainty=uncertainty, live=live, world=world, signing_key=signing_key,
+                                     simplant_args=() if arm_payload_kg is None else
+                                     ("--arm-payload-kg", str(float(arm_payload_kg))))
     async with svc:
         if svc.live is not None:
             print(f"live view: {svc.live.url} (Foxglove: Open connection)", file=sys.stderr, flush=True)
@@ -665,7 +698,8 @@ async def fly_once(*, profile: str, controller: str, trajectory: str, log: str |
             if init is None:
                 await svc.takeoff(altitude_m)
             result = await svc.follow(trajectory, controller, duration_s=duration_s, rate_hz=rate_hz,
-                                      estimator=estimator, safety=safety)
+                                      estimator=estimator, safety=safety, end_effector=end_effector,
+                                      planner=planner)
         except FlightServiceError as e:
             if land and not isinstance(e, HeartbeatLost) and svc.vehicle is not None and svc.vehicle.armed:
                 with contextlib.suppress(FlightServiceError):

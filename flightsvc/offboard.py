@@ -258,6 +258,7 @@ class ControlRunner:
         self._ctrl_log: tuple[int, float] | None = None
         self._on_pose_values = getattr(estimator, "on_pose_values", None)  # the pass-through's float entry
         self.trajectory: Any = None  # set by the OffboardSession flying it (the source of the preview)
+        self.arm: Any = None  # a flightsvc.arm.ArmLink on a vehicle with a Delta arm (issue 15), or None
         self._preview = getattr(controller, "preview", None)
         if self._preview is not None and not isinstance(self._preview, PreviewRequest):
             raise ValueError(f"controller {controller.name!r}: preview must be a PreviewRequest, got "
@@ -801,6 +802,8 @@ class OffboardSession:
                     r.send(t_us, cmd)
                     r.log_tick(t_us, state, ref, period_us, jitter_us, 0.0, True)
                     return True
+            if r.arm is not None:  # the arm link (flightsvc.arm): q_d out; in E-P mode the planned base in
+                ref = r.arm.on_tick(t_us, t_s, state, ref)
             cmd, fallback, step_us = r.step(t_us, state, ref, t_s)
             if fallback:
                 self._fallback_since_us = t_us

@@ -105,6 +105,8 @@ ANALYSIS_TOPICS = frozenset(
         "/mavlink/ACTUATOR_OUTPUT_STATUS",
         "/mavlink/SERVO_OUTPUT_RAW",
         "/mavlink/STATUSTEXT",
+        "/arm",  # the service's arm link (flightsvc.arm): analysis.manipulator
+        "/arm_truth",
     }
 )
 """The topics the standard FlightLog series are built from (``read_log(..., all_topics=False)``)."""
