@@ -418,6 +418,9 @@ def compute_metrics(log: FlightLog, segment: str = "trajectory") -> dict[str, An
         fb = log.loop.window(t0, t1)["fallback"]
         out["fallback_steps"] = int(np.sum(fb.astype(bool))) if fb.dtype != object else 0
     out.update(obstacle_metrics(log))  # min_clearance_m, collisions (logs with a world)
+    from .manipulator import manipulator_metrics
+
+    out.update(manipulator_metrics(log, t0, t1))  # base/ee errors of an aerial-manipulator flight (issue 15)
     out["tracking"] = "position"
     out.update(attitude_metrics(log, t0, t1))
     return out
