@@ -549,7 +549,8 @@ class FlightService:
                      rate_hz: float | None = None, estimator: Any = "vehicle",
                      controller_params: Mapping[str, Any] | None = None,
                      config: RunnerConfig | None = None, safety: Any = None, end_effector: str | None = None,
-                     planner: str | None = None, ee_target_ned_m: Any = None) -> FollowResult:
+                     planner: str | None = None, ee_target_ned_m: Any = None,
+                     arm_path: Any = None) -> FollowResult:
         """Fly ``trajectory`` (a spec ``NAME:key=value,...`` or a trajectory object, started at the current
         position) with ``controller`` (a spec ``lqi:weights=paper`` or an object) in OFFBOARD, then hold;
         returns why it ended.  ``safety``: a safety filter spec (``altitude_band:max_alt_m=1.5``) wrapping
@@ -558,7 +559,8 @@ class FlightService:
         end-effector from where it is, with the cooperative planner ``planner`` (``"ep"``: the planner also
         plans the base, ``trajectory`` then only sets the duration; ``"pp"``: the base flies ``trajectory``);
         ``planner="pp"`` without ``end_effector`` holds the end-effector at ``ee_target_ned_m`` (default: where
-        it is at the start) while the base flies ``trajectory`` (flightsvc.arm, flightsvc.planning)."""
+        it is at the start) while the base flies ``trajectory`` (flightsvc.arm, flightsvc.planning);
+        ``arm_path`` (``t_s -> p_E^D``, arm frame, m): the arm follows it, no planner."""
         v = self._require()
         from flightsvc.actuation import ThrustMapping
 
@@ -602,19 +604,19 @@ class FlightService:
             await v.set_message_interval(mavlink.MAVLINK_MSG_ID_SERVO_OUTPUT_RAW, round(1e6 / hz))
             self._motor_rate_set = True
         link = None
-        if end_effector is not None or planner is not None:
+        if end_effector is not None or planner is not None or arm_path is not None:
             from firmware_profiles.specs import SpecError
             from flightsvc.arm import ArmLink, EndEffectorTrajectory
 
-            mode = planner or "ep"
-            if mode not in ("ep", "pp"):
+            mode = "path" if arm_path is not None else (planner or "ep")
+            if mode not in ("ep", "pp", "path"):
                 raise ConfigError(f"planner must be 'ep' or 'pp', got {planner!r}")
             if self.profile.arm is None:
                 raise ConfigError(f"profile {self.profile.name} has no Delta arm: no end-effector planning")
             try:
                 ee = EndEffectorTrajectory(end_effector) if end_effector is not None else None
                 link = ArmLink(v, self.profile, ctrl, mode=mode, ee_trajectory=ee, ee_target_ned_m=ee_target_ned_m,
-                               log=self.log)
+                               log=self.log, arm_path=arm_path)
             except (ValueError, SpecError) as e:
                 raise ConfigError(f"end-effector: {e}") from None
             runner.arm = link

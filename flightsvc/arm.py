@@ -13,6 +13,8 @@ Per control tick (:meth:`ArmLink.on_tick`, called by the runner before the contr
 * the planner (:class:`flightsvc.planning.CooperativePlanner`) steps with the desired end-effector (the
   end-effector trajectory in E-P mode, or a fixed point in P-P mode), the measured base pose and the
   measured end-effector ``p_E^D``;
+* ``mode="path"``: no planner, the arm follows ``arm_path(t_s)`` (arm frame; the paper's experiment 1
+  swing), the base its trajectory;
 * the joint targets q_d go out (ARM_CMD), and in E-P mode the planned base ``p_d`` replaces the reference
   the controller follows (P-P: the base flies its own trajectory);
 * ``/arm`` is logged: desired and measured end-effector (NED), planned base, q_d; ``/arm_truth`` records the
@@ -57,11 +59,17 @@ class ArmLink:
     """Joint targets out and arm telemetry in, per control step; see the module."""
 
     def __init__(self, vehicle: Any, profile: Any, controller: Any, *, mode: str = "ep",
-                 ee_trajectory: Any = None, ee_target_ned_m: Any = None, log: Any = None) -> None:
+                 ee_trajectory: Any = None, ee_target_ned_m: Any = None, log: Any = None,
+                 arm_path: Any = None) -> None:
         from flightsvc.planning import CooperativePlanner
 
         if getattr(profile, "arm", None) is None:
             raise ValueError(f"arm link: profile {profile.name} has no arm")
+        if mode not in ("ep", "pp", "path"):
+            raise ValueError(f"arm link: mode must be 'ep', 'pp' or 'path', not {mode!r}")
+        if mode == "path" and arm_path is None:
+            raise ValueError("arm link: mode 'path' needs arm_path (t_s -> p_E^D, arm frame)")
+        self.arm_path = arm_path
         if mode == "ep" and ee_trajectory is None:
             raise ValueError("arm link: E-P mode needs an end-effector trajectory")
         self.vehicle = vehicle
@@ -72,7 +80,7 @@ class ArmLink:
         self.ee_trajectory = ee_trajectory
         self.ee_target_ned_m = None if ee_target_ned_m is None else np.asarray(ee_target_ned_m, float)
         self.log = log
-        self.planner = CooperativePlanner(self.arm, mode)
+        self.planner = CooperativePlanner(self.arm, "pp" if mode == "path" else mode)
         self.telemetry: ArmTelemetry | None = None
         self._t_prev_us: int | None = None
         self.sent = 0
@@ -129,7 +137,13 @@ class ArmLink:
         pe_d, ve_d = self.desired_ee(t_s)
         R = R_frd2ned(np.asarray(state.q_frd2ned, float))
         base_ref = (np.asarray(ref.pos_ned_m, float), np.asarray(ref.vel_ned_m_s, float))
-        if dt > 0.0:
+        if self.mode == "path":  # the arm follows its own path (arm frame), the base its trajectory
+            from firmware_profiles.delta_arm import inverse_kinematics
+
+            p_ee_d_arm = np.asarray(self.arm_path(t_s), float)
+            pe_d = self.ee_world(state, p_ee_d_arm)
+            p_d, v_d, q_d = base_ref[0], base_ref[1], inverse_kinematics(self.arm, p_ee_d_arm)
+        elif dt > 0.0:
             st = self.planner.step(dt, pe_d, ve_d, state.pos_ned_m, R, state.rates_frd_rad_s, tel.p_ee_arm_m,
                                    v_ned_m_s=state.vel_ned_m_s, base_ref=base_ref)
             p_d, v_d, q_d = st.p_d_ned_m, st.v_d_ned_m_s, st.q_d_rad

@@ -16,7 +16,7 @@ from firmware_profiles.frames import dcm_to_quat, euler_to_quat, quat_to_dcm
 from flightsvc.analysis import load
 from flightsvc.api import fly_once
 from flightsvc.control.base import Reference, VehicleState
-from flightsvc.control.eso_so3 import EsoSo3, desired_rotation, error_quaternion, hat
+from flightsvc.control.eso_so3 import PAPER_GAINS, EsoSo3, desired_rotation, error_quaternion, hat
 
 G = 9.80665
 
@@ -61,8 +61,10 @@ def test_position_eso_converges_to_a_known_constant_force() -> None:
 
 
 def test_paper_gains_and_the_error_quaternion() -> None:
-    c = EsoSo3(load_profile("manipulator_base"))
+    c = EsoSo3(load_profile("manipulator_base"), **{k: PAPER_GAINS[k] for k in ("k_omega", "k_q")})
     assert (c.Lambda_p[0, 0], c.K_v[0, 0], c.Lambda_q[0, 0], c.K_omega[0, 0], c.k_q) == (1.5, 2.0, 3.0, 3.4, 8.0)
+    d = EsoSo3(load_profile("manipulator_base"))  # the defaults: K_omega, k_q halved (the module says why)
+    assert (d.Lambda_p[0, 0], d.K_v[0, 0], d.Lambda_q[0, 0], d.K_omega[0, 0], d.k_q) == (1.5, 2.0, 3.0, 1.7, 4.0)
     # hover force in NED points down (body +z): R_d = I at yaw 0 (eq. 34); yaw 90 deg turns b1 east
     assert np.allclose(desired_rotation(np.array([0.0, 0.0, 45.0]), 0.0), np.eye(3))
     assert np.allclose(desired_rotation(np.array([0.0, 0.0, 45.0]), math.pi / 2)[:, 0], [0.0, 1.0, 0.0])

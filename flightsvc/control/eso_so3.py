@@ -27,7 +27,12 @@ Attitude loop (Sec. V)::
     u_w   = M^-1 (tau - w x (M w) + tau_s)                                      (30)
 
 Gains (Sec. VII): Lambda_p = 1.5, K_v = 2.0, Lambda_q = 3.0, K_omega = 3.4, k_q = 8 (the paper's k_beta of
-eq. 39-45 is printed as k_q in Sec. VII; the same gain).
+eq. 39-45 is printed as k_q in Sec. VII; the same gain).  **K_omega and k_q default to half the paper's
+(1.7, 4.0)**: the torque gains are in N m units, i.e. tied to the paper's (unpublished) inertia M; on this
+base (the arm as real dynamics, the profile's 0.08 s rotor lag) the paper's values put the rate loop at
+K_omega / M ~ 36 rad/s, three times the rotors' bandwidth, and the base fell out of a 4 s hover with the
+torques saturating (measured in simplant, memory link, Table III noises); half flies (1.4 cm mean error).
+``eso_so3:k_omega=3.4,k_q=8`` gives the paper's.  Lambda_p, K_v and Lambda_q are the paper's.
 
 Where the paper is vague or wrong, what the field does (said here):
 
@@ -81,6 +86,8 @@ from .model import NominalVehicle, nominal_vehicle
 
 PAPER_GAINS: dict[str, float] = {"lambda_p": 1.5, "k_v": 2.0, "lambda_q": 3.0, "k_omega": 3.4, "k_q": 8.0}
 """Sec. VII: Lambda_p, K_v, Lambda_q, K_omega (diagonals, the same on each axis) and k_q (= k_beta)."""
+DEFAULT_GAINS: dict[str, float] = {**PAPER_GAINS, "k_omega": 1.7, "k_q": 4.0}
+"""The defaults: the paper's, with K_omega and k_q halved (see the module: the paper's diverge here)."""
 
 G_NED = np.array([0.0, 0.0, GRAVITY_M_S2])
 E3 = np.array([0.0, 0.0, 1.0])
@@ -131,7 +138,7 @@ class EsoSo3:
 
     def __init__(self, profile: Any = None, *, lambda_p: float = PAPER_GAINS["lambda_p"],
                  k_v: float = PAPER_GAINS["k_v"], lambda_q: float = PAPER_GAINS["lambda_q"],
-                 k_omega: float = PAPER_GAINS["k_omega"], k_q: float = PAPER_GAINS["k_q"],
+                 k_omega: float = DEFAULT_GAINS["k_omega"], k_q: float = DEFAULT_GAINS["k_q"],
                  w_p_rad_s: float = 15.0, w_omega_rad_s: float = 10.0, deriv_filter_rad_s: float = 5.0,
                  max_tilt_rad: float = 0.6, payload_kg: float = 0.0, actuator_lag_s: float | None = None,
                  omega_d_dot: bool = False, rate_hz: float = 100.0,
@@ -333,8 +340,9 @@ PLUGINS = (
         Param("lambda_p", float, PAPER_GAINS["lambda_p"], "1/s", "Lambda_p (Sec. VII)", low=0.0),
         Param("k_v", float, PAPER_GAINS["k_v"], "1/s", "K_v (Sec. VII)", low=0.0),
         Param("lambda_q", float, PAPER_GAINS["lambda_q"], "1/s", "Lambda_q (Sec. VII)", low=0.0),
-        Param("k_omega", float, PAPER_GAINS["k_omega"], "N m s", "K_omega (Sec. VII)", low=0.0),
-        Param("k_q", float, PAPER_GAINS["k_q"], "N m", "k_q = k_beta (Sec. VII)", low=0.0),
+        Param("k_omega", float, DEFAULT_GAINS["k_omega"], "N m s", "K_omega (half the paper's 3.4, see the doc)",
+              low=0.0),
+        Param("k_q", float, DEFAULT_GAINS["k_q"], "N m", "k_q = k_beta (half the paper's 8, see the doc)", low=0.0),
         Param("w_p_rad_s", float, 15.0, "rad/s", "position ESO bandwidth (eq. 15; not in the paper)", low=0.0),
         Param("w_omega_rad_s", float, 10.0, "rad/s", "attitude ESO bandwidth (eq. 33; not in the paper)",
               low=0.0),
