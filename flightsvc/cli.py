@@ -189,7 +189,8 @@ def cmd_fly(args: argparse.Namespace) -> int:
             connect_timeout_s=args.timeout or (15.0 if args.connect else 60.0), disturbance=args.disturbance,
             calibration=args.calibration, heartbeat_timeout_s=args.heartbeat_timeout, safety=args.safety,
             link=args.link, initial_state=args.initial_state, uncertainty=args.uncertainty, live=args.live,
-            world=_fly_world(args), signing_key=args.signing_key))
+            world=_fly_world(args), signing_key=args.signing_key, end_effector=args.end_effector,
+            planner=args.planner, arm_payload_kg=args.arm_payload_kg))
         from flightsvc.analysis import analyze
 
         try:
@@ -268,6 +269,14 @@ def build_parser() -> argparse.ArgumentParser:
     f.add_argument("--initial-state", default=None, metavar="SPEC",
                    help="start in flight (no takeoff), held at this state until OFFBOARD, e.g. "
                         "pos_ned_m=0/5/-2,euler_rad=0/0/0 (companion only)")
+    f.add_argument("--end-effector", default=None, metavar="TRAJECTORY",
+                   help="a Delta-arm vehicle's end-effector flies this trajectory (e.g. flower) from where it is, "
+                        "with the cooperative planner (--planner)")
+    f.add_argument("--planner", choices=["ep", "pp"], default=None,
+                   help="cooperative planner: ep plans the base too (the trajectory sets the duration); pp: the "
+                        "base flies the trajectory, the end-effector its own or holds its start point")
+    f.add_argument("--arm-payload-kg", type=float, default=None,
+                   help="payload at the simulated arm's end-effector, kg (companion only)")
     f.add_argument("--uncertainty", default=None, metavar="SPEC",
                    help="true plant = nominal x factors, e.g. mass=1.1,inertia=0.9 (companion only)")
     f.add_argument("--clock", choices=["lockstep", "realtime"], default=None,

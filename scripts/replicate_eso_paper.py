@@ -140,13 +140,13 @@ def _plots(out: Path, runs: dict[str, dict[str, Any]], eso: dict[str, Any]) -> N
 def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     ap.add_argument("--out", default=None, help="output directory (default: a temporary one)")
-    ap.add_argument("--short", action="store_true", help="3-4 s flights (the test's run)")
-    ap.add_argument("--settle", type=float, default=None, help="seconds left out after the start (default 3, short 1)")
+    ap.add_argument("--short", action="store_true", help="2.5 s flights (the test's run)")
+    ap.add_argument("--settle", type=float, default=None, help="seconds left out after the start (default 3, short 0.5)")
     args = ap.parse_args(argv)
     out = Path(args.out) if args.out else Path(tempfile.mkdtemp(prefix="eso_paper_"))
     out.mkdir(parents=True, exist_ok=True)
-    d1, d2, d3 = (3.5, 3.5, 4.0) if args.short else (20.0, 20.0, 100.0)
-    settle = args.settle if args.settle is not None else (1.0 if args.short else 3.0)
+    d1, d2, d3 = (2.5, 2.5, 2.5) if args.short else (20.0, 20.0, 100.0)
+    settle = args.settle if args.settle is not None else (0.5 if args.short else 3.0)
 
     def swing(t_s: float) -> np.ndarray:
         return np.array([SWING_AMP_M * math.sin(SWING_W_RAD_S * t_s), 0.0, -0.22])
