@@ -141,11 +141,12 @@ def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     ap.add_argument("--out", default=None, help="output directory (default: a temporary one)")
     ap.add_argument("--short", action="store_true", help="2.5 s flights (the test's run)")
+    ap.add_argument("--flower-s", type=float, default=100.0, help="experiment 3's duration (the flower: 100 s)")
     ap.add_argument("--settle", type=float, default=None, help="seconds left out after the start (default 3, short 0.5)")
     args = ap.parse_args(argv)
     out = Path(args.out) if args.out else Path(tempfile.mkdtemp(prefix="eso_paper_"))
     out.mkdir(parents=True, exist_ok=True)
-    d1, d2, d3 = (2.5, 2.5, 2.5) if args.short else (20.0, 20.0, 100.0)
+    d1, d2, d3 = (2.5, 2.5, 2.5) if args.short else (20.0, 20.0, args.flower_s)
     settle = args.settle if args.settle is not None else (0.5 if args.short else 3.0)
 
     def swing(t_s: float) -> np.ndarray:

@@ -61,6 +61,11 @@ Where the paper is vague or wrong, what the field does (said here):
 * **Known terms a_f, tau_s**: from the arm state the service has (:meth:`EsoSo3.set_arm_state`, fed by
   :mod:`flightsvc.arm` from the arm's telemetry); without arm telemetry the arm is the profile's fixed mass:
   ``p_C^B = 0``, ``M_M^B = 0`` (the profile's inertia already holds it), a_f = 0, tau_s = 0.
+* **Known terms off by default** (``known_terms=False``): tau_s of (31) computed from the arm telemetry was
+  anti-correlated with the truth channel's tau_c (correlation -0.8 on roll and pitch, experiment 1) and with it
+  the base diverged in experiment 1 (0.65 m mean error over 20 s); with the ESOs taking the whole coupling it
+  held (4.1 cm mean over 12 s).  Which side's sign convention is off (eq. 8/31 here or the plant's f_c/tau_c)
+  is not resolved; ``known_terms=true`` restores the paper's a_f and tau_s.
 * ``m = m_B + m_M`` is the profile's mass plus ``payload_kg`` (the paper's 1.2 kg payload of experiment 1).
 
 Rate: 100 Hz (the paper's ground station commands the vehicle at 100 Hz; simplant's default lockstep frame).
@@ -141,7 +146,7 @@ class EsoSo3:
                  k_omega: float = DEFAULT_GAINS["k_omega"], k_q: float = DEFAULT_GAINS["k_q"],
                  w_p_rad_s: float = 15.0, w_omega_rad_s: float = 10.0, deriv_filter_rad_s: float = 5.0,
                  max_tilt_rad: float = 0.6, payload_kg: float = 0.0, actuator_lag_s: float | None = None,
-                 omega_d_dot: bool = False, rate_hz: float = 100.0,
+                 omega_d_dot: bool = False, known_terms: bool = False, rate_hz: float = 100.0,
                  impl: str = "reference", **vehicle: Any) -> None:
         from flightsvc.estimation.eso import LinearESO
 
@@ -170,6 +175,7 @@ class EsoSo3:
             raise ValueError(f"eso_so3: actuator_lag_s={actuator_lag_s} must be >= 0")
         self.actuator_lag_s = float(actuator_lag_s)
         self.use_omega_d_dot = bool(omega_d_dot)
+        self.known_terms = bool(known_terms)
         self.m = self.vehicle.mass_kg + self.payload_kg  # m_B + m_M
         self.M = np.diag(self.vehicle.inertia_diag_kg_m2)
         self.M_inv = np.linalg.inv(self.M)
@@ -260,6 +266,8 @@ class EsoSo3:
         v_r_dot = p_d_ddot - 2.0 * Lp @ (v - p_d_dot) - Lp @ Lp @ p_tilde
         r_v = v - v_r                                                                     # (19)
         a_f = -R @ np.cross(omega, np.cross(omega, self.p_C_B))                           # (13)
+        if not self.known_terms:
+            a_f = np.zeros(3)
         f_vec = m * (G_NED + a_f + self.K_v @ r_v - v_r_dot + Delta_v_hat)                # (24)
         f_vec = self._limit_force(f_vec)
         f = float(np.linalg.norm(f_vec))                                                  # (34)
@@ -287,6 +295,8 @@ class EsoSo3:
         beta_v_dot = 0.5 * (beta0 * np.eye(3) + hat(beta_v)) @ e_omega                    # (43)
         omega_r_dot = R_tilde_dot.T @ omega_d + R_tilde.T @ omega_d_dot - 2.0 * Lq @ beta_v_dot
         tau_s = m * np.cross(self.p_C_B, R.T @ G_NED) - np.cross(omega, self.M_M_B @ omega)  # (31)
+        if not self.known_terms:
+            tau_s = np.zeros(3)
         tau = (M @ (omega_r_dot - Delta_omega_hat) + np.cross(omega, M @ omega) - self.K_omega @ r_omega
                - self.k_q * beta_v - tau_s)                                               # (45)
         tau_cmd = np.clip(tau, -self.tau_max, self.tau_max)
@@ -331,7 +341,7 @@ class EsoSo3:
                 "w_p_rad_s": self.w_p, "w_omega_rad_s": self.w_omega,
                 "deriv_filter_rad_s": self.deriv_filter_rad_s, "max_tilt_rad": self.max_tilt_rad,
                 "payload_kg": self.payload_kg, "actuator_lag_s": self.actuator_lag_s,
-                "omega_d_dot": self.use_omega_d_dot, "mass_kg": self.m, "rate_hz": self.rate_hz, "impl": self.impl,
+                "omega_d_dot": self.use_omega_d_dot, "known_terms": self.known_terms, "mass_kg": self.m, "rate_hz": self.rate_hz, "impl": self.impl,
                 "inertia_diag_kg_m2": list(self.vehicle.inertia_diag_kg_m2)}
 
 
@@ -354,6 +364,8 @@ PLUGINS = (
         Param("actuator_lag_s", float, None, "s", "rotor lag modelled in the ESOs' input (default: the profile's "
               "motor time constant)", low=0.0, low_inclusive=True),
         Param("omega_d_dot", bool, False, "", "use the differentiated w_d' in (43) (False: w_d' = 0)"),
+        Param("known_terms", bool, False, "", "use a_f (13) and tau_s (31) from the arm state (default off, see "
+              "the doc: the ESOs take all the coupling)"),
         Param("rate_hz", float, 100.0, "Hz", "control rate (the vehicle's lockstep frame must keep it)", low=0.0),
         Param("impl", str, "reference", "", "plain NumPy (reference) or the numba twin (compiled)",
               choices=("reference", "compiled")),
