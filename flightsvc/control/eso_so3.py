@@ -251,6 +251,12 @@ class EsoSo3:
         p_d_ddot = np.asarray(reference.acc_ned_m_s2, float)
         psi = float(reference.yaw_rad)
         dt = float(dt_s)
+        if not (np.all(np.isfinite(p)) and np.all(np.isfinite(v)) and np.all(np.isfinite(R))
+                and np.all(np.isfinite(omega)) and np.all(np.isfinite(p_d)) and np.all(np.isfinite(p_d_dot))
+                and np.all(np.isfinite(p_d_ddot)) and math.isfinite(psi) and math.isfinite(dt)):
+            # a broken input: a non-finite command (the runner holds), the observers and integrators untouched
+            self._internals = {"invalid_input": True}
+            return ThrustTorques(math.nan, np.full(3, math.nan))
 
         # ---- ESOs: eq. (15) with the measured p and the last u_v; eq. (33) with the measured w, last u_w
         xp = self.eso_p.update(p, self.u_v, dt)
