@@ -45,6 +45,8 @@ __all__ = [
     "ned_to_enu",
     "ned_to_geodetic",
     "nwu_rows_to_ned",
+    "point_child_to_parent",
+    "point_parent_to_child",
     "q_flu2enu_to_q_frd2ned",
     "q_frd2ned_to_q_flu2enu",
     "quat_conj",
@@ -401,3 +403,24 @@ def geodetic_to_ned(
     north = k * (cos_lat0 * sin_lat - sin_lat0 * cos_lat * cos_d_lon) * EARTH_RADIUS_M
     east = k * cos_lat * math.sin(lon - ref_lon) * EARTH_RADIUS_M
     return north, east, ref_alt_m - alt_m
+@njit(cache=True)
+def point_child_to_parent(R_child2parent: np.ndarray, origin_parent_m: np.ndarray, p_child_m: np.ndarray) -> np.ndarray:
+    """A point of a child frame in its parent: ``R p + origin`` (e.g. the Delta arm frame Sigma_D into body
+    FRD, the ESO paper's eq. 1 ``p^B = R_D^B p^D + p_F^B``)."""
+    out = np.empty(3)
+    for i in range(3):
+        out[i] = (R_child2parent[i, 0] * p_child_m[0] + R_child2parent[i, 1] * p_child_m[1]
+                  + R_child2parent[i, 2] * p_child_m[2] + origin_parent_m[i])
+    return out
+
+
+@njit(cache=True)
+def point_parent_to_child(R_child2parent: np.ndarray, origin_parent_m: np.ndarray, p_parent_m: np.ndarray) -> np.ndarray:
+    """Inverse of :func:`point_child_to_parent`: ``R^T (p - origin)``."""
+    out = np.empty(3)
+    d0 = p_parent_m[0] - origin_parent_m[0]
+    d1 = p_parent_m[1] - origin_parent_m[1]
+    d2 = p_parent_m[2] - origin_parent_m[2]
+    for i in range(3):
+        out[i] = R_child2parent[0, i] * d0 + R_child2parent[1, i] * d1 + R_child2parent[2, i] * d2
+    return out
