@@ -251,6 +251,12 @@ def ned_to_enu(v_ned: np.ndarray) -> np.ndarray:
 
 
 @njit(cache=True)
+def ned_to_enu_tuple(v_ned: np.ndarray) -> tuple[float, float, float]:
+    """:func:`ned_to_enu` as a tuple (east, north, up): no array allocated, for compiled inner loops."""
+    return v_ned[1], v_ned[0], -v_ned[2]
+
+
+@njit(cache=True)
 def enu_to_ned(v_enu: np.ndarray) -> np.ndarray:
     out = np.empty(3)
     out[0] = v_enu[1]

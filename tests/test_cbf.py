@@ -1,5 +1,5 @@
-"""The cbf safety filter (issue 14): the seed's closed form, the OSQP QP equal to it when one constraint is
-active, the QP's rows and bounds, the modes it wraps controllers in, and seeded random scenes flown with it
+"""The cbf safety filter (issue 14): the seed's closed form, the QP (compiled active set and OSQP) equal to it
+when one constraint is active, the compiled QP equal to OSQP, the QP's rows and bounds, the modes it wraps controllers in, and seeded random scenes flown with it
 (zero collisions)."""
 
 from __future__ import annotations
@@ -62,6 +62,7 @@ def test_qp_equals_the_closed_form_when_one_constraint_is_active() -> None:
     world = World((Sphere(0.0, 0.0, -2.0, 0.5),))
     cf_filter = CbfFilter(PROF, world=world, solver="closed_form", ecbf=False, margin_m=0.0)
     qp_filter = CbfFilter(PROF, world=world, solver="qp", ecbf=False, margin_m=0.0)
+    osqp_filter = CbfFilter(PROF, world=world, solver="qp", ecbf=False, margin_m=0.0, qp_solver="osqp")
     n = 0
     while n < 25:
         p = np.array([0.0, 0.0, -2.0]) + rng.uniform(-2.5, 2.5, 3)
@@ -71,9 +72,10 @@ def test_qp_equals_the_closed_form_when_one_constraint_is_active() -> None:
         if not cf_filter.internals()["acted"] or not (np.all(a >= qp_filter.lo) and np.all(a <= qp_filter.hi)):
             continue
         np.testing.assert_allclose(a, closed_form_force(p, v, [0.0, 0.0, -2.0], 0.5, Fn, **PAPER)[0], atol=1e-12)
-        b = qp_filter.safe_force(p, v, Fn)
+        b = qp_filter.safe_force(p, v, Fn)  # the compiled active set (default)
         assert qp_filter.internals()["solver"] == "qp"
-        np.testing.assert_allclose(b, a, atol=1e-6)
+        np.testing.assert_allclose(b, a, atol=1e-9)
+        np.testing.assert_allclose(osqp_filter.safe_force(p, v, Fn), a, atol=1e-6)
         n += 1
 
 
@@ -104,6 +106,33 @@ def test_qp_with_several_obstacles_keeps_every_row_and_the_bounds_and_is_optimal
             assert 0.5 * (F - Fn) @ (F - Fn) <= ref.fun + 1e-6
             checked += 1
     assert checked >= 10
+
+
+@pytest.mark.parametrize("ecbf", [True, False])
+def test_compiled_active_set_qp_equals_osqp(ecbf: bool) -> None:
+    """The default QP solver (compiled dual active set, ``_kernels/cbf.py``) against the readable form with
+    OSQP (polished, 1e-6): ten spheres, seeded states around them, most with rows active; same force, same
+    internals (acted, the tightest row, h1 / h0 minima)."""
+    rng = np.random.default_rng(12)
+    world = World(tuple(Sphere(*(np.array([0.0, 0.0, -2.0]) + rng.uniform(-2.0, 2.0, 3)), 0.3) for _ in range(10)))
+    fast = CbfFilter(PROF, world=world, ecbf=ecbf)
+    oracle = CbfFilter(PROF, world=world, ecbf=ecbf, qp_solver="osqp")
+    acted = multi = 0
+    for _ in range(300):
+        p = np.array([0.0, 0.0, -2.0]) + rng.uniform(-2.5, 2.5, 3)
+        v = rng.uniform(-2.0, 2.0, 3)
+        Fn = np.array([0.0, 0.0, -G]) + rng.uniform(-6.0, 6.0, 3)
+        a, b = fast.safe_force(p, v, Fn), oracle.safe_force(p, v, Fn)
+        ia, ib = fast.internals(), oracle.internals()
+        assert ia["acted"] == ib["acted"] and ia["tightest"] == ib["tightest"]
+        assert ia["h1_min"] == pytest.approx(ib["h1_min"]) and ia.get("h0_min") == pytest.approx(ib.get("h0_min"))
+        if ia["acted"] and ib["status"] == "solved" and ia["status"] == "solved":
+            np.testing.assert_allclose(a, b, atol=1e-6)
+            acted += 1
+            multi += int(ia["qp_iterations"] >= 2)
+        elif not ia["acted"]:
+            assert np.array_equal(a, Fn) and np.array_equal(b, Fn)
+    assert acted >= 100 and multi >= 10  # the comparison saw the QP work, with several rows active
 
 
 def test_modes_and_refusal() -> None:

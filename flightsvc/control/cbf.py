@@ -73,6 +73,7 @@ import numpy as np
 from firmware_profiles.frames import GRAVITY_M_S2
 from firmware_profiles.specs import Param, PluginInfo
 
+from ._kernels import cbf as _k
 from .base import AttitudeThrust, Command, PositionTarget, Reference, ThrustTorques, VehicleState
 from .cascade import plain
 from .model import nominal_vehicle
@@ -83,6 +84,7 @@ D_BAR_M_S2 = 0.35
 """|d_p| <= sqrt(3) * 0.2 = 0.346 m/s^2 for the paper's d_p."""
 E_DOWN = np.array([0.0, 0.0, 1.0])
 V_MIN_M_S = 1e-6
+QP_SOLVERS = ("active_set", "osqp")
 
 
 def spheres_of(world: Any, margin_m: float = 0.0) -> tuple[np.ndarray, np.ndarray]:
@@ -195,9 +197,12 @@ class CbfFilter:
                  delta_0: float = TABLE1_CBF["delta_0"], d_bar: float = D_BAR_M_S2, solver: str = "auto",
                  margin_m: float | None = None, max_force_n: float | None = None, max_tilt_rad: float = 1.0,
                  kp_s2: float = 4.0, kd_s: float = 4.0, ecbf: bool = True, ecbf_kp_s2: float = 2.0,
-                 ecbf_kd_s: float = 3.0, world: Any = None) -> None:
+                 ecbf_kd_s: float = 3.0, qp_solver: str = "active_set", world: Any = None) -> None:
         if solver not in ("auto", "closed_form", "qp"):
             raise ValueError(f"cbf: solver={solver!r} must be auto, closed_form or qp")
+        if qp_solver not in QP_SOLVERS:
+            raise ValueError(f"cbf: qp_solver={qp_solver!r} must be one of {', '.join(QP_SOLVERS)}")
+        self.qp_solver = qp_solver
         for key, val in (("gamma", gamma), ("c3", c3), ("kp_s2", kp_s2), ("kd_s", kd_s)):
             if not (math.isfinite(float(val)) and float(val) > 0.0):
                 raise ValueError(f"cbf: {key}={val} must be a positive number")
@@ -227,6 +232,14 @@ class CbfFilter:
 
     def _set_world(self) -> None:
         self.centres, self.radii = spheres_of(self.world, self.margin_m)
+        self.centres = np.ascontiguousarray(self.centres, dtype=float)
+        self._par = np.zeros(_k.PAR_N)
+        self._par[[_k.PAR_MASS, _k.PAR_GAMMA, _k.PAR_C3, _k.PAR_DELTA0, _k.PAR_DBAR, _k.PAR_ECBF, _k.PAR_EKP,
+                   _k.PAR_EKD]] = (self.mass_kg, self.gamma, self.c3, self.delta_0, self.d_bar, float(self.ecbf),
+                                   self.ecbf_kp_s2, self.ecbf_kd_s)
+        self._par_h1 = self._par.copy()  # the closed form's box fallback: h1 rows only
+        self._par_h1[_k.PAR_ECBF] = 0.0
+        self._out, self._info = np.zeros(3), np.zeros(_k.INFO_N)
 
     # ------------------------------------------------------------------ composition
     def bind(self, controller: Any) -> None:
@@ -256,6 +269,8 @@ class CbfFilter:
             return force_norm
         if n == 1 and not self.ecbf and self.solver != "qp":
             return self._closed_form_one(p, v, force_norm, t0)
+        if self.qp_solver == "active_set" and self.solver != "closed_form":
+            return self._qp_compiled(p, v, force_norm, t0, self._par)
         info: dict[str, Any] = {"acted": False, "mode": self.mode}
         h1, g, b = barrier_rows(p, v, self.centres, self.radii, mass_kg=self.mass_kg, gamma=self.gamma,
                                 c3=self.c3, delta_0=self.delta_0, d_bar=self.d_bar)
@@ -293,6 +308,33 @@ class CbfFilter:
         self._last = info
         return out
 
+    def _qp_compiled(self, p: np.ndarray, v: np.ndarray, Fn: np.ndarray, t0: float, par: np.ndarray,
+                     info: dict[str, Any] | None = None) -> np.ndarray:
+        """The QP path above (same rows, box, fallback) in one compiled call (``_kernels.cbf``)."""
+        try:
+            st = _k.cbf_force_qp(p, v, Fn, self.centres, self.radii, par, self.lo, self.hi, self._out, self._info)
+        except TypeError:  # not C-contiguous float64: converted
+            p, v, Fn = (np.ascontiguousarray(x, dtype=float) for x in (p, v, Fn))
+            st = _k.cbf_force_qp(p, v, Fn, self.centres, self.radii, par, self.lo, self.hi, self._out, self._info)
+        fi = self._info
+        if info is None:
+            info = {"acted": False, "mode": self.mode, "h1_min": float(fi[_k.INFO_H1_MIN]),
+                    "psi_min": float(fi[_k.INFO_PSI_MIN]), "tightest": int(fi[_k.INFO_TIGHTEST])}
+            if par[_k.PAR_ECBF]:
+                info["h0_min"] = float(fi[_k.INFO_H0_MIN])
+        out = Fn
+        if st != _k.ST_UNTOUCHED:
+            out = self._out.copy()
+            info["solver"] = "qp"
+            info["status"] = "solved" if st == _k.ST_SOLVED else "infeasible: tightest h1 row, clipped"
+            info["qp_iterations"] = int(fi[_k.INFO_ITERS])
+            info["acted"] = True
+            self.acted_steps += 1
+        info["solve_us"] = (time.perf_counter() - t0) * 1e6
+        info["acted_steps"] = self.acted_steps
+        self._last = info
+        return out
+
     def _closed_form_one(self, p: np.ndarray, v: np.ndarray, Fn: np.ndarray, t0: float) -> np.ndarray:
         """The paper's closed form for one sphere in plain floats (the same numbers as
         :func:`closed_form_force`; ``auto`` falls back to the QP when the result leaves the input box)."""
@@ -313,8 +355,11 @@ class CbfFilter:
             k = m * psi / (2.0 * vv)
             out = np.array([fx + k * vx, fy + k * vy, fz + k * vz])
             lo, hi = self.lo, self.hi
-            if self.solver == "auto" and not (lo[0] <= out[0] <= hi[0] and lo[1] <= out[1] <= hi[1]
-                                              and lo[2] <= out[2] <= hi[2]):
+            outside = self.solver == "auto" and not (lo[0] <= out[0] <= hi[0] and lo[1] <= out[1] <= hi[1]
+                                                     and lo[2] <= out[2] <= hi[2])
+            if outside and self.qp_solver == "active_set":
+                return self._qp_compiled(p, v, Fn, t0, self._par_h1, info)
+            if outside:
                 if self._qp is None or self._qp.n != 1:
                     self._qp = ForceQp(1, lo, hi)
                 x = self._qp.solve((2.0 / m) * v, np.array([psi + (2.0 / m) * (vx * fx + vy * fy + vz * fz)]), Fn)
@@ -377,7 +422,7 @@ class CbfFilter:
         return {"safety_filter": self.name, "mode": self.mode, "gamma": self.gamma, "c3": self.c3,
                 "delta_0": self.delta_0, "d_bar": self.d_bar, "solver": self.solver, "margin_m": self.margin_m,
                 "max_force_n": self.max_force_n, "max_tilt_rad": self.max_tilt_rad, "kp_s2": self.kp_s2,
-                "kd_s": self.kd_s, "ecbf": self.ecbf, "ecbf_kp_s2": self.ecbf_kp_s2, "ecbf_kd_s": self.ecbf_kd_s,
+                "kd_s": self.kd_s, "ecbf": self.ecbf, "qp_solver": self.qp_solver, "ecbf_kp_s2": self.ecbf_kp_s2, "ecbf_kd_s": self.ecbf_kd_s,
                 "obstacles": len(self.radii)}
 
 
@@ -397,5 +442,7 @@ PLUGINS = (PluginInfo("safety filter", CbfFilter.name, CbfFilter, (
     Param("ecbf", bool, True, "", "add the exponential CBF of |p - p_c|^2 - r^2 to the QP (not in the paper)"),
     Param("ecbf_kp_s2", float, 2.0, "1/s^2", "ECBF gain k_p", low=0.0),
     Param("ecbf_kd_s", float, 3.0, "1/s", "ECBF gain k_d", low=0.0),
+    Param("qp_solver", str, "active_set", "", "the QP's solver: active_set (compiled dual active set, exact) or "
+          "osqp (the readable form, the oracle)", choices=QP_SOLVERS),
 ), "CBF-QP paper's obstacle filter (h1 with velocity; closed form or OSQP): corrects the force, or the "
    "acceleration setpoint of other controllers", extra={"command_kinds": CbfFilter.command_kinds}),)

@@ -69,7 +69,25 @@ import scipy.sparse as sp
 from firmware_profiles.frames import GRAVITY_M_S2, enu_rows_to_ned, flu_to_frd, ned_rows_to_enu
 from firmware_profiles.specs import Param, PluginInfo
 
-from ._kernels.mpc import MEM_HAVE_U_PREV, MEM_N, MEM_U_PREV, MEM_X_I, mpc_post, mpc_pre
+from ._kernels.mpc import (
+    MEM_HAVE_U_PREV,
+    MEM_N,
+    MEM_U_PREV,
+    MEM_X_I,
+    PACK_FIELDS,
+    PAR_ACC_FF,
+    PAR_DT,
+    PAR_ILIM,
+    PAR_INTEGRAL,
+    PAR_MASS,
+    PAR_MAX_ITER,
+    PAR_N,
+    PAR_NP,
+    mpc_post,
+    mpc_pre,
+    mpc_step_box,
+)
+from ._kernels.qp import box_qp
 from ._util import check_impl, f64c, jsonable
 from .base import PreviewRequest, Reference, ReferencePreview, ThrustTorques, VehicleState
 from .model import (
@@ -132,6 +150,7 @@ the thrust's RMS rate was 70 N/s (lqi 41) for a 0.005 m better RMSE; now 8 N/s. 
 _VEH_KEYS = {"mass_kg", "inertia_diag_kg_m2", "max_total_thrust_n", "max_torque_nm"}
 _IPOS = (0, 2, 4)  # x, y, z in the paper state
 OK_STATUSES = ("solved",)
+QP_SOLVERS = ("active_set", "osqp")
 
 
 def _diag(values: Sequence[float], n: int, what: str, positive: bool = False) -> np.ndarray:
@@ -246,10 +265,17 @@ class ReferenceMpc:
     def __init__(self, *, vehicle: NominalVehicle, Q: np.ndarray, R_U: np.ndarray, R_dU: np.ndarray,
                  Q_I: np.ndarray | None, Np: int, Nc: int, Ts: float, terminal: str, acc_ff: bool,
                  integral_limit: float, form: str, eps: float, max_iter: int,
-                 time_budget_us: float | None, impl: str = "compiled", direct: bool = True) -> None:
+                 time_budget_us: float | None, impl: str = "compiled", direct: bool = True,
+                 solver: str | None = None) -> None:
         import osqp  # imported here: only the MPCs need it
 
         self._osqp = osqp
+        if solver is None:
+            solver = "active_set" if form == "condensed" else "osqp"
+        if solver not in QP_SOLVERS or (solver == "active_set" and form != "condensed"):
+            raise ValueError(f"solver must be one of {', '.join(QP_SOLVERS)} (active_set: condensed form only), "
+                             f"not {solver!r} with form={form!r}")
+        self.solver_kind = solver
         self.vehicle = vehicle
         self.m_kg = vehicle.mass_kg
         self.Np, self.Nc, self.Ts = int(Np), int(Nc), float(Ts)
@@ -287,20 +313,44 @@ class ReferenceMpc:
         pos_rows = np.array([self.n * i + j for i in range(self.Np) for j in _IPOS])
         self._Px, self._Pu, self._Pr = self.qp.Sx[pos_rows], self.qp.Su[pos_rows], self.qp.Sr[pos_rows]
         self._sat_tol = 1e-3 * np.maximum(1.0, np.abs(self.U_max))  # "at the bound" (OSQP's eps is 1e-4)
-        nw = self.qp.G.shape[1]
-        self._w, self._aux, self._q, self._z = np.zeros(nw), np.zeros(8), np.zeros(4 * self.Nc), np.zeros(4 * self.Nc)
+        nw, nz = self.qp.G.shape[1], 4 * self.Nc
+        # every per-step vector is a view into one packed array (the compiled step's few-argument form)
+        sizes = {"mem": MEM_N, "w": nw, "aux": 8, "q": nz, "lb": nz, "ub": nz, "z": nz, "rhs": nz, "U_eq": 4,
+                 "U_min": 4, "U_max": 4, "sat_tol": 4, "U": 4, "tq": 3, "sat": 4, "par": PAR_N}
+        self._lay = np.cumsum([0] + [sizes[k] for k in PACK_FIELDS]).astype(np.int64)
+        self._ws = np.zeros(int(self._lay[-1]))
+        v = {k: self._ws[self._lay[i]:self._lay[i + 1]] for i, k in enumerate(PACK_FIELDS)}
+        for k in ("lb", "ub", "U_eq", "U_min", "U_max", "sat_tol"):
+            v[k][:] = getattr(self, k if k in ("lb", "ub") else ("_sat_tol" if k == "sat_tol" else k))
+        self.lb, self.ub, self.U_eq, self.U_min, self.U_max = v["lb"], v["ub"], v["U_eq"], v["U_min"], v["U_max"]
+        self._sat_tol = v["sat_tol"]
+        self._w, self._aux, self._q, self._z = v["w"], v["aux"], v["q"], v["z"]
+        self._U_fused, self._tq_fused, self._satf, self._par = v["U"], v["tq"], v["sat"], v["par"]
+        self._par[[PAR_MASS, PAR_NP, PAR_MAX_ITER, PAR_INTEGRAL, PAR_ACC_FF, PAR_ILIM]] = (
+            self.m_kg, self.Np, self.max_iter, float(self.integral), float(self.acc_ff), self.integral_limit)
         self.name = "mpci" if self.integral else "mpc"
+        self._H = np.ascontiguousarray(self.qp.H)
+        self._GT = np.ascontiguousarray(self.qp.G.T)  # q = G w in the kernels, as sum_k w_k G[:, k]
+        self._iw = np.zeros(2 * nz, dtype=np.int64)
+        self._act, self._qp_idx = self._iw[:nz], self._iw[nz:]  # the working set (warm start), work
+        self._qp_rhs, self._qp_L = v["rhs"], np.zeros((nz, nz))
         self._setup_solver()
-        self.mem = np.zeros(MEM_N)
+        self.mem = v["mem"]
         """The law's state (``_kernels.mpc`` layout): the world-ENU integral X_I of (reference - position)
         (3), the last applied input minus U_eq (4), whether there is one (after a reset: U_ref(0) is used)."""
         self.X_I_enu_m_s = self.mem[MEM_X_I:MEM_X_I + 3]
         self.u_prev = self.mem[MEM_U_PREV:MEM_U_PREV + 4]
         self._U, self._tq, self._sat = np.zeros(4), np.zeros(3), np.zeros(4, dtype=bool)
         self._last: tuple[Any, ...] | None = None
+        self._fused_last = False
 
     # -- the QP -----------------------------------------------------------------------------------
     def _setup_solver(self) -> None:
+        self._z[:] = 0.0
+        self._act[:] = 0
+        if self.solver_kind == "active_set":
+            self.solver = None
+            return
         settings = dict(verbose=False, warm_starting=True, polishing=False, eps_abs=self.eps, eps_rel=self.eps,
                         max_iter=self.max_iter, check_termination=5, adaptive_rho=True,
                         adaptive_rho_interval=25)  # fixed, not OSQP's setup-time-based default: deterministic
@@ -403,14 +453,16 @@ class ReferenceMpc:
              preview: ReferencePreview | None = None) -> ThrustTorques:
         rows = self.preview_rows(reference, preview)
         w, aux, q = self._w, self._aux, self._q
+        if self.impl == "compiled" and self.solver_kind == "active_set":
+            return self._step_fused(state, rows, float(dt_s))
         if self.impl == "compiled":
             try:
                 ok = mpc_pre(state.pos_ned_m, state.vel_ned_m_s, state.q_frd2ned, state.rates_frd_rad_s, *rows,
-                             self.mem, self.integral, self.acc_ff, self.m_kg, self.Np, self.qp.G, w, aux, q)
+                             self.mem, self.integral, self.acc_ff, self.m_kg, self.Np, self._GT, w, aux, q)
             except TypeError:  # not C-contiguous float64 (lists, views): converted, nothing was updated
                 ok = mpc_pre(f64c(state.pos_ned_m), f64c(state.vel_ned_m_s), f64c(state.q_frd2ned),
                              f64c(state.rates_frd_rad_s), *(f64c(x) for x in rows), self.mem, self.integral,
-                             self.acc_ff, self.m_kg, self.Np, self.qp.G, w, aux, q)
+                             self.acc_ff, self.m_kg, self.Np, self._GT, w, aux, q)
         else:
             w[:], aux[:] = self.linear_inputs(state, rows)
             ok = bool(np.isfinite(w).all())
@@ -423,14 +475,17 @@ class ReferenceMpc:
             self._last = ("skipped: non-finite input", 0, 0.0, False)
             return ThrustTorques(math.nan, np.full(3, math.nan))
         t0 = time.perf_counter()
-        if self.form == "condensed":
+        if self.solver_kind == "active_set":
+            iters = box_qp(self._H, q, self.lb, self.ub, self._z, self._act, self._qp_idx, self._qp_rhs,
+                           self._qp_L, self.max_iter)
+            z, status = self._z, "solved" if iters >= 0 else "active set: iteration limit"
+        elif self.form == "condensed":
             z, status, iters = self.solver.solve_q(q)
         else:
             z, status, iters = self._solve_sparse(w)
         solve_us = (time.perf_counter() - t0) * 1e6
         if status not in OK_STATUSES:
-            self.solver.reset_warm_start()
-            raise RuntimeError(f"{self.name}: OSQP {status} after {iters} iterations")
+            self._fail(status, iters)
         if self.time_budget_us is not None and solve_us > self.time_budget_us:
             raise RuntimeError(f"{self.name}: solve took {solve_us:.0f} us, over the time budget "
                                f"{self.time_budget_us:.0f} us")
@@ -452,7 +507,41 @@ class ReferenceMpc:
                 self.X_I_enu_m_s[:] = np.where(hold, self.X_I_enu_m_s, new)
             tq[:] = flu_to_frd(U[1:4].copy())
         self._last = (status, iters, solve_us, True)
+        self._fused_last = False
         return ThrustTorques(float(U[0]), tq.copy())
+
+    def _fail(self, status: str, iters: int) -> None:
+        if self.solver is not None:
+            self.solver.reset_warm_start()
+        self._z[:] = 0.0
+        self._act[:] = 0
+        raise RuntimeError(f"{self.name}: {'OSQP ' if self.solver is not None else ''}{status} after "
+                           f"{iters} iterations")
+
+    def _step_fused(self, state: VehicleState, rows: tuple[np.ndarray, ...], dt_s: float) -> ThrustTorques:
+        """The compiled step: parameter vector, box QP (active set, warm-started) and first move in one call
+        (``_kernels.mpc.mpc_step_box``); ``solve_us`` is that whole call."""
+        self._par[PAR_DT] = dt_s
+        args = (self._ws, self._lay, self._iw, self._GT, self._H, self._qp_L)
+        t0 = time.perf_counter()
+        try:
+            it = mpc_step_box(state.pos_ned_m, state.vel_ned_m_s, state.q_frd2ned, state.rates_frd_rad_s, *rows,
+                              *args)
+        except TypeError:  # not float64 arrays (lists, ints): converted, nothing was updated
+            it = mpc_step_box(f64c(state.pos_ned_m), f64c(state.vel_ned_m_s), f64c(state.q_frd2ned),
+                              f64c(state.rates_frd_rad_s), *(f64c(x) for x in rows), *args)
+        solve_us = (time.perf_counter() - t0) * 1e6
+        if it == -2:
+            self._last = ("skipped: non-finite input", 0, 0.0, False)
+            return ThrustTorques(math.nan, np.full(3, math.nan))
+        if it < 0:
+            self._fail("active set: iteration limit", self.max_iter)
+        if self.time_budget_us is not None and solve_us > self.time_budget_us:
+            raise RuntimeError(f"{self.name}: solve took {solve_us:.0f} us, over the time budget "
+                               f"{self.time_budget_us:.0f} us")
+        self._last = ("solved", it, solve_us, True)
+        self._fused_last = True
+        return ThrustTorques(float(self._U_fused[0]), self._tq_fused.copy())
 
     def _solve_sparse(self, w: np.ndarray) -> tuple[np.ndarray, str, int]:
         n, Np, neq = self.n, self.Np, self._eq_n
@@ -496,8 +585,9 @@ class ReferenceMpc:
             return {}
         status, iters, solve_us, solved = self._last
         pred = self.predicted_pos_ned_m()
-        U = self._U if solved else np.full(4, math.nan)
-        sat = self._sat if solved else np.zeros(4, dtype=bool)
+        fused = self._fused_last
+        U = (self._U_fused if fused else self._U) if solved else np.full(4, math.nan)
+        sat = ((self._satf > 0.5) if fused else self._sat) if solved else np.zeros(4, dtype=bool)
         d: dict[str, Any] = {"solver_status": status, "solver_iterations": int(iters), "solve_us": float(solve_us),
                              "predicted_pos_ned_m": [] if pred is None else pred.tolist(),
                              "u_paper": U.tolist(), "sat_thrust": bool(sat[0]),
@@ -561,7 +651,8 @@ class _MpcBase:
                  rate_hz: float = 100.0, terminal: str | None = None, acc_ff: bool = True,
                  integral_limit: float = 5.0, scale_to_vehicle: bool = True, form: str = "condensed",
                  eps: float = 1e-4, max_iter: int = 200, time_budget_us: float | None = None,
-                 impl: str = "compiled", osqp_api: str = "direct", **vehicle: Any) -> None:
+                 impl: str = "compiled", osqp_api: str = "direct", solver: str | None = None,
+                 **vehicle: Any) -> None:
         bad = set(vehicle) - _VEH_KEYS
         if bad:
             raise ValueError(f"{self.name}: unknown parameter(s) {sorted(bad)}")
@@ -571,6 +662,11 @@ class _MpcBase:
             raise ValueError(f"{self.name}: osqp_api must be direct or public, not {osqp_api!r}")
         if form not in ("condensed", "sparse"):
             raise ValueError(f"{self.name}: form must be condensed or sparse, not {form!r}")
+        if solver is None:
+            solver = "active_set" if form == "condensed" else "osqp"
+        if solver not in QP_SOLVERS or (solver == "active_set" and form != "condensed"):
+            raise ValueError(f"{self.name}: solver must be one of {', '.join(QP_SOLVERS)} (active_set with "
+                             f"form=condensed only), not {solver!r} with form={form!r}")
         if not (int(np_steps) == np_steps and int(nc_steps) == nc_steps and 1 <= nc_steps <= np_steps):
             raise ValueError(f"{self.name}: need 1 <= nc_steps <= np_steps, got {nc_steps}, {np_steps}")
         if not (math.isfinite(rate_hz) and rate_hz > 0.0):
@@ -616,8 +712,8 @@ class _MpcBase:
                                 Np=self.Np, Nc=self.Nc, Ts=1.0 / self.rate_hz, terminal=terminal,
                                 acc_ff=self.acc_ff, integral_limit=self.integral_limit, form=form,
                                 eps=self.eps, max_iter=self.max_iter, time_budget_us=self.time_budget_us,
-                                impl=impl, direct=osqp_api == "direct")
-        self.impl, self.osqp_api = impl, osqp_api
+                                impl=impl, direct=osqp_api == "direct", solver=solver)
+        self.impl, self.osqp_api, self.solver = impl, osqp_api, solver
 
     @property
     def integral_enu_m_s(self) -> np.ndarray:
@@ -647,7 +743,7 @@ class _MpcBase:
                 "scale_to_vehicle": self.scale_to_vehicle, "acc_ff": self.acc_ff,
                 "integral_limit": self.integral_limit if self._integral else None, "eps": self.eps,
                 "max_iter": self.max_iter, "time_budget_us": self.time_budget_us, "impl": self.impl,
-                "osqp_api": self.osqp_api,
+                "osqp_api": self.osqp_api, "solver": self.solver,
                 "input_bounds": {"thrust_n": [float(self.law.U_min[0]), float(self.law.U_max[0])],
                                  "torque_nm": [float(x) for x in self.law.U_max[1:]]},
                 "vehicle": dataclasses.asdict(self.vehicle)}
@@ -687,9 +783,11 @@ def _params(name: str) -> tuple[Param, ...]:
         Param("acc_ff", bool, True, "", "reference acceleration along the horizon (equilibrium angles, thrust)"),
         Param("integral_limit", float, 5.0, "m s", "integrator clamp (mpci)", low=0.0, low_inclusive=True),
         Param("scale_to_vehicle", bool, True, "", "rescale R_U, R_dU from the paper's vehicle to the profile's"),
-        Param("form", str, "condensed", "", "QP form given to OSQP", choices=("condensed", "sparse")),
+        Param("form", str, "condensed", "", "QP form (sparse: OSQP only)", choices=("condensed", "sparse")),
+        Param("solver", str, None, "", "QP solver: active_set (compiled, exact; default for the condensed form) "
+              "or osqp (the oracle; default for sparse)", optional=True, choices=QP_SOLVERS),
         Param("eps", float, 1e-4, "", "OSQP eps_abs = eps_rel", low=0.0),
-        Param("max_iter", int, 200, "", "OSQP iteration limit (reached: the step raises)", low=1,
+        Param("max_iter", int, 200, "", "QP iteration limit (reached: the step raises)", low=1,
               low_inclusive=True),
         Param("time_budget_us", float, None, "us", "solve time budget (over: the step raises); none = off",
               optional=True, low=0.0),

@@ -15,11 +15,13 @@ from firmware_profiles.frames import (
     flu_to_frd,
     frd_to_flu,
     ned_to_enu,
+    ned_to_enu_tuple,
     q_frd2ned_to_q_flu2enu,
     quat_to_euler,
 )
 
 from .._util import F64
+from .qp import box_qp
 
 M2 = "float64[:, ::1]"
 MEM_X_I, MEM_U_PREV, MEM_HAVE_U_PREV, MEM_N = 0, 3, 7, 8
@@ -76,9 +78,9 @@ def mpc_linear_inputs(pos_ned: np.ndarray, vel_ned: np.ndarray, q_frd2ned: np.nd
     psi_rel = 0.0
     psi_prev = psi_r0
     for i in range(Np + 1):
-        pi_ = ned_to_enu(p_ned[i])
-        vi = ned_to_enu(v_ned[i])
-        ai = ned_to_enu(a_ned[i])
+        pi_ = ned_to_enu_tuple(p_ned[i])
+        vi = ned_to_enu_tuple(v_ned[i])
+        ai = ned_to_enu_tuple(a_ned[i])
         dx, dy, dz = pi_[0] - p0[0], pi_[1] - p0[1], pi_[2] - p0[2]
         xh = c * dx + s * dy
         yh = -s * dx + c * dy
@@ -128,9 +130,9 @@ def mpc_linear_inputs(pos_ned: np.ndarray, vel_ned: np.ndarray, q_frd2ned: np.nd
 def mpc_pre(pos_ned: np.ndarray, vel_ned: np.ndarray, q_frd2ned: np.ndarray, rates_frd: np.ndarray,
             p_ned: np.ndarray, v_ned: np.ndarray, a_ned: np.ndarray, yaw_ned: np.ndarray,
             yaw_rate_ned: np.ndarray, mem: np.ndarray, integral: bool, acc_ff: bool, mass_kg: float, Np: int,
-            G: np.ndarray, w: np.ndarray, aux: np.ndarray, q: np.ndarray) -> bool:
-    """:func:`mpc_linear_inputs` on the packed ``mem``, then the QP's linear term ``q = G w``; False (q not
-    computed, ``mem`` unchanged) when ``w`` is not finite."""
+            GT: np.ndarray, w: np.ndarray, aux: np.ndarray, q: np.ndarray) -> bool:
+    """:func:`mpc_linear_inputs` on the packed ``mem``, then the QP's linear term ``q = G w`` (``GT`` = G
+    transposed, C-contiguous); False (q not computed, ``mem`` unchanged) when ``w`` is not finite."""
     u_prev = mem[MEM_U_PREV:MEM_U_PREV + 4].copy()
     have = mem[MEM_HAVE_U_PREV] != 0.0
     mpc_linear_inputs(pos_ned, vel_ned, q_frd2ned, rates_frd, p_ned, v_ned, a_ned, yaw_ned, yaw_rate_ned,
@@ -141,11 +143,14 @@ def mpc_pre(pos_ned: np.ndarray, vel_ned: np.ndarray, q_frd2ned: np.ndarray, rat
     if not have:
         mem[MEM_U_PREV:MEM_U_PREV + 4] = u_prev
         mem[MEM_HAVE_U_PREV] = 1.0
-    for i in range(G.shape[0]):
-        acc = 0.0
-        for k in range(G.shape[1]):
-            acc += G[i, k] * w[k]
-        q[i] = acc
+    nz = q.shape[0]
+    for i in range(nz):
+        q[i] = 0.0
+    for k in range(GT.shape[0]):  # q = G w as sum_k w_k G[:, k]: contiguous, no serial dependence
+        wk = w[k]
+        if wk != 0.0:
+            for i in range(nz):
+                q[i] += GT[k, i] * wk
     return True
 
 
@@ -175,3 +180,41 @@ def mpc_post(z: np.ndarray, mem: np.ndarray, U_eq: np.ndarray, U_min: np.ndarray
                 else x
     torque_frd[:] = flu_to_frd(U[1:4].copy())
     return any_sat
+
+
+PACK_FIELDS = ("mem", "w", "aux", "q", "lb", "ub", "z", "rhs", "U_eq", "U_min", "U_max", "sat_tol", "U", "tq",
+               "sat", "par")
+"""The packed work vector ``ws`` of :func:`mpc_step_box` (one array, so the call has few arguments: numba's
+dispatch costs ~0.5 us per argument): these fields in this order; ``lay[k]`` is field k's offset,
+``lay[len(PACK_FIELDS)]`` the end.  ``par`` = [mass_kg, Np, max_iter, integral, acc_ff, integral_limit,
+dt_s]; ``sat`` holds 0/1."""
+PAR_MASS, PAR_NP, PAR_MAX_ITER, PAR_INTEGRAL, PAR_ACC_FF, PAR_ILIM, PAR_DT, PAR_N = 0, 1, 2, 3, 4, 5, 6, 7
+
+
+@njit(f"int64({F64}, {F64}, {F64}, {F64}, {M2}, {M2}, {M2}, {F64}, {F64}, {F64}, int64[::1], int64[::1], "
+      f"{M2}, {M2}, {M2})", cache=True)
+def mpc_step_box(pos_ned: np.ndarray, vel_ned: np.ndarray, q_frd2ned: np.ndarray, rates_frd: np.ndarray,
+                 p_ned: np.ndarray, v_ned: np.ndarray, a_ned: np.ndarray, yaw_ned: np.ndarray,
+                 yaw_rate_ned: np.ndarray, ws: np.ndarray, lay: np.ndarray, iw: np.ndarray, GT: np.ndarray,
+                 H: np.ndarray, L: np.ndarray) -> int:
+    """One whole MPC step in one call: :func:`mpc_pre`, the box QP by :func:`.qp.box_qp` (``z`` and the
+    working set ``iw[:nz]`` are its warm start; ``iw[nz:]`` is work), :func:`mpc_post`, on the packed
+    ``ws`` (:data:`PACK_FIELDS`).  Returns the QP's iterations, -2 when ``w`` is not finite (nothing
+    updated), -1 when the QP solver failed (``mem`` not updated)."""
+    mem, w, aux, q = ws[lay[0]:lay[1]], ws[lay[1]:lay[2]], ws[lay[2]:lay[3]], ws[lay[3]:lay[4]]
+    lb, ub, z, rhs = ws[lay[4]:lay[5]], ws[lay[5]:lay[6]], ws[lay[6]:lay[7]], ws[lay[7]:lay[8]]
+    U_eq, U_min, U_max, sat_tol = ws[lay[8]:lay[9]], ws[lay[9]:lay[10]], ws[lay[10]:lay[11]], ws[lay[11]:lay[12]]
+    U, tq, satf, par = ws[lay[12]:lay[13]], ws[lay[13]:lay[14]], ws[lay[14]:lay[15]], ws[lay[15]:lay[16]]
+    integral = par[PAR_INTEGRAL] != 0.0
+    if not mpc_pre(pos_ned, vel_ned, q_frd2ned, rates_frd, p_ned, v_ned, a_ned, yaw_ned, yaw_rate_ned, mem,
+                   integral, par[PAR_ACC_FF] != 0.0, par[PAR_MASS], int(par[PAR_NP]), GT, w, aux, q):
+        return -2
+    nz = q.shape[0]
+    it = box_qp(H, q, lb, ub, z, iw[:nz], iw[nz:2 * nz], rhs, L, int(par[PAR_MAX_ITER]))
+    if it < 0:
+        return -1
+    sat = np.zeros(4, dtype=np.bool_)
+    mpc_post(z, mem, U_eq, U_min, U_max, sat_tol, aux, par[PAR_DT], integral, par[PAR_ILIM], U, tq, sat)
+    for k in range(4):
+        satf[k] = 1.0 if sat[k] else 0.0
+    return it
