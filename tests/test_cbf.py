@@ -9,15 +9,19 @@ import importlib.util
 from pathlib import Path
 
 import numpy as np
+import orjson
 import pytest
 
 from firmware_profiles import load_profile
 from firmware_profiles.frames import GRAVITY_M_S2
 from firmware_profiles.world import Sphere, World
+from flightsvc.analysis import analyze
+from flightsvc.api import FlightService
 from flightsvc.control import make_controller, make_safety_filter
 from flightsvc.control.base import RatesThrust, Reference, VehicleState
 from flightsvc.control.cbf import CbfFilter, barrier_rows, closed_form_force, ecbf_rows
 from flightsvc.control.safety import with_safety
+from flightsvc.telemetry.reader import read_raw
 
 G = GRAVITY_M_S2
 PROF = load_profile("quad_1kg")
@@ -201,3 +205,32 @@ def test_random_scene_over_the_memory_link_zero_collisions(tmp_path: Path) -> No
     for ctrl in ("smc_backstepping", "lqi"):
         row = asyncio.run(mod.fly_scene(scene, ctrl, tmp_path / f"{ctrl}.mcap", seed=0))
         assert row["collisions"] == 0 and row["min_clearance_m"] > 0.0 and row["reason"] == "completed", row
+
+
+def _records(log: Path, topic: str) -> list[dict]:
+    return [orjson.loads(m.data) for m in read_raw(str(log)).messages if m.topic == topic]
+
+
+@pytest.mark.sitl
+def test_sitl_smc_backstepping_with_cbf_goes_around_a_sphere(tmp_path: Path) -> None:
+    """The simplant process over UDP (lockstep, quad_1kg, sensor noise on): smc_backstepping + cbf flies a line
+    4 m north through a sphere (r 0.4 m at 2 m north, on the line) and back to a hover: simplant's truth
+    has no collision and a positive clearance, the filter acted, the flight completed without fallback."""
+    log = tmp_path / "smc_cbf.mcap"
+    sphere = "sphere:north_m=2.0,east_m=0.05,down_m=-2.0,radius_m=0.4"
+
+    async def run():
+        async with FlightService.simulate(profile="quad_1kg", log=log, seed=3, world=[sphere],
+                                          initial_state="pos_ned_m=0/0/-2") as svc:
+            r = await svc.follow("line:north_m=4,east_m=0,up_m=0,time_s=5", controller="smc_backstepping",
+                                 safety="cbf", duration_s=5.0)
+            await svc.follow("hover:time_s=2", controller="smc_backstepping", safety="cbf")
+        return r
+
+    r = asyncio.run(run())
+    assert r.completed and r.fallbacks == 0, r
+    m = analyze(log)
+    print(f"SITL smc_backstepping+cbf: min_clearance_m {m['min_clearance_m']:.3f}, collisions {m['collisions']}")
+    assert m["collisions"] == 0 and m["min_clearance_m"] > 0.0, m
+    acted = [rec for rec in _records(log, "/controller") if rec.get("safety", {}).get("acted")]
+    assert len(acted) > 10

@@ -120,10 +120,12 @@ def test_input_rate_weight_is_the_lqr_of_the_rate_augmented_system():
     assert np.max(np.abs(Kc - Ka)) / np.max(np.abs(Ka)) < 1e-3
 
 
+@pytest.mark.parametrize("solver", ["active_set", "osqp"])
 @pytest.mark.parametrize("cls", [Mpc, Mpci])
-def test_osqp_step_is_the_unconstrained_map_away_from_the_bounds(cls):
-    """A small offset (no bound active): the command is U_eq - K w, OSQP to its tolerance."""
-    c = cls(VEH, eps=1e-9, max_iter=4000)
+def test_osqp_step_is_the_unconstrained_map_away_from_the_bounds(cls, solver):
+    """A small offset (no bound active): the command is U_eq - K w (the active set exactly, OSQP to its
+    tolerance)."""
+    c = cls(VEH, eps=1e-9, max_iter=4000, solver=solver)
     st = VehicleState(0, np.array([0.05, -0.03, -1.02]), np.array([0.02, 0.01, 0.0]),
                       np.array([0.9999, 0.005, -0.004, 0.01]) / np.linalg.norm([0.9999, 0.005, -0.004, 0.01]),
                       np.array([0.01, -0.02, 0.0]))
@@ -140,12 +142,14 @@ def test_osqp_step_is_the_unconstrained_map_away_from_the_bounds(cls):
 # ----------------------------------------------------------------------------------------- implementations
 @pytest.mark.parametrize("name", MPCS)
 def test_compiled_kernel_equals_the_readable_law_and_public_osqp_api(name):
-    """Random states and a spiral's preview, 60 steps: the compiled parameter kernel and post step (default)
-    give the readable NumPy law's commands, internals and integrals; the direct OSQP calls the public API's."""
+    """Random states and a spiral's preview, 60 steps: the fused compiled step (default: parameter kernel,
+    active-set QP, post step in one call) gives the readable NumPy law's commands, internals and integrals
+    (1e-9), and so does OSQP to a tight tolerance; the direct OSQP calls give the public API's."""
     rng = np.random.default_rng(3)
     traj = make_trajectory("spiral", [0.0, 0.0, -1.0])
+    tight = {"solver": "osqp", "eps": 1e-10, "max_iter": 20000}
     ctrls = [make_controller(name, VEH), make_controller(name, VEH, impl="reference"),
-             make_controller(name, VEH, osqp_api="public")]
+             make_controller(name, VEH, **tight), make_controller(name, VEH, osqp_api="public", **tight)]
     st0 = VehicleState.hover_at([0.0, 0.0, -1.0])
     for c in ctrls:
         c.reset(st0, traj.sample(0.0))
@@ -157,15 +161,42 @@ def test_compiled_kernel_equals_the_readable_law_and_public_osqp_api(name):
         ref = traj.sample(t)
         pv = sample_preview(traj, t, ctrls[0].preview)
         out = [c.step(st, ref, 0.01, preview=pv) for c in ctrls]
-        for o in out[1:]:
-            assert o.thrust_n == pytest.approx(out[0].thrust_n, abs=1e-9)
-            np.testing.assert_allclose(o.torque_frd_nm, out[0].torque_frd_nm, atol=1e-9)
+        for o, tol in zip(out[1:], (1e-9, 1e-6, 1e-6), strict=True):
+            assert o.thrust_n == pytest.approx(out[0].thrust_n, abs=tol)
+            np.testing.assert_allclose(o.torque_frd_nm, out[0].torque_frd_nm, atol=tol)
+        assert out[3].thrust_n == pytest.approx(out[2].thrust_n, abs=1e-12)  # public == direct OSQP
         i0 = ctrls[0].internals()
-        for c in ctrls[1:]:
-            np.testing.assert_allclose(c.internals()["predicted_pos_ned_m"], i0["predicted_pos_ned_m"], atol=1e-9)
+        for c, tol in zip(ctrls[1:], (1e-9, 1e-6, 1e-6), strict=True):
+            np.testing.assert_allclose(c.internals()["predicted_pos_ned_m"], i0["predicted_pos_ned_m"], atol=tol)
             if name == "mpci":
-                np.testing.assert_allclose(c.internals()["integral_enu_m_s"], i0["integral_enu_m_s"], atol=1e-12)
+                np.testing.assert_allclose(c.internals()["integral_enu_m_s"], i0["integral_enu_m_s"], atol=tol)
     assert i0["solver_status"] == "solved" and len(i0["predicted_pos_ned_m"]) == 13
+
+
+@pytest.mark.parametrize("name", MPCS)
+def test_active_set_equals_tight_osqp_with_bounds_active(name):
+    """Far, moving references from random states (thrust and torques at their bounds, several bounds active):
+    the compiled active-set solution of each step's QP equals OSQP's at a tight tolerance (1e-6 of the
+    input range), on the tight-limit vehicle where torques saturate too."""
+    veh = NominalVehicle(1.25, VEH.inertia_diag_kg_m2, 18.0, (0.5, 0.6, 0.1))
+    rng = np.random.default_rng(8)
+    fast = make_controller(name, veh)
+    oracle = make_controller(name, veh, solver="osqp", eps=1e-11, max_iter=50000)
+    active = 0
+    for c in (fast, oracle):
+        c.reset(VehicleState.hover_at([0.0, 0.0, -1.0]), Reference.hold([0.0, 0.0, -1.0]))
+    for k in range(80):
+        q = rng.normal(size=4) * np.array([1.0, 0.2, 0.2, 0.5]) + np.array([1.0, 0.0, 0.0, 0.0])
+        st = VehicleState(k, rng.normal(size=3) * 2.0, rng.normal(size=3), q / np.linalg.norm(q),
+                          rng.normal(size=3) * 0.5)
+        ref = Reference(k, rng.normal(size=3) * 5.0, rng.normal(size=3) * 2.0, rng.normal(size=3) * 3.0,
+                        float(rng.uniform(-3.0, 3.0)))
+        a, b = fast.step(st, ref, 0.01), oracle.step(st, ref, 0.01)
+        np.testing.assert_allclose(fast.law._z, oracle.law._z, atol=1e-6 * 18.0)
+        assert a.thrust_n == pytest.approx(b.thrust_n, abs=1e-5)
+        active += int(np.count_nonzero(fast.law._act))
+        assert fast.internals()["solver_status"] == "solved"
+    assert active >= 80  # bounds were active (on average one or more per step)
 
 
 # ----------------------------------------------------------------------------------------- bounds, directions
@@ -302,10 +333,15 @@ def test_paper_weights_do_not_fly_the_retune_is_damped_behind_the_lag():
 def test_solver_failure_and_time_budget_raise_from_step():
     st = VehicleState.hover_at([0.0, 0.0, -1.0])
     ref = Reference.hold([1.0, 0.5, -1.5])
-    c = make_controller("mpc", VEH, max_iter=1, eps=1e-12)
+    c = make_controller("mpc", VEH, max_iter=1, eps=1e-12, solver="osqp")
     c.reset(st, ref)
     with pytest.raises(RuntimeError, match="mpc: OSQP maximum iterations reached"):
         c.step(st, ref, 0.01)
+    far = Reference.hold([100.0, -80.0, -60.0], yaw_rad=2.0)  # several bounds to find: > 1 active-set iteration
+    c = make_controller("mpc", VEH, max_iter=1)
+    c.reset(st, far)
+    with pytest.raises(RuntimeError, match="mpc: active set: iteration limit"):
+        c.step(st, far, 0.01)
     c = make_controller("mpci", VEH, time_budget_us=0.001)
     c.reset(st, ref)
     with pytest.raises(RuntimeError, match=r"mpci: (OSQP run time limit reached|solve took .* over the time budget)"):
@@ -331,7 +367,7 @@ def test_memory_flight_logs_prediction_and_a_failing_solver_falls_back(tmp_path:
         async with FlightService.simulate(profile="quad_1p25kg", log=log, seed=1, link="memory") as svc:
             await svc.takeoff(1.0)
             r1 = await svc.follow("spiral", controller="mpc", duration_s=4.0)
-            r2 = await svc.follow("hover", controller="mpc:max_iter=1,eps=1e-12", duration_s=0.3)
+            r2 = await svc.follow("hover", controller="mpc:solver=osqp,max_iter=1,eps=1e-12", duration_s=0.3)
             await svc.land()
         return r1, r2
 

@@ -70,7 +70,7 @@ from typing import Any
 
 import numpy as np
 
-from firmware_profiles.frames import GRAVITY_M_S2
+from firmware_profiles.frames import GRAVITY_M_S2, R_frd2ned
 from firmware_profiles.specs import Param, PluginInfo
 
 from ._kernels import cbf as _k
@@ -85,6 +85,9 @@ D_BAR_M_S2 = 0.35
 E_DOWN = np.array([0.0, 0.0, 1.0])
 V_MIN_M_S = 1e-6
 QP_SOLVERS = ("active_set", "osqp")
+ECBF_GAINS_FORCE = (1.0, 2.0)
+"""(k_p 1/s^2, k_d 1/s) of the ECBF rows in force mode (module doc: why not 2 / 3)."""
+ECBF_GAINS_ACCELERATION = (2.0, 3.0)
 
 
 def spheres_of(world: Any, margin_m: float = 0.0) -> tuple[np.ndarray, np.ndarray]:
@@ -120,6 +123,43 @@ def ecbf_rows(p: np.ndarray, v: np.ndarray, centres: np.ndarray, radii: np.ndarr
     b = (2.0 * float(v @ v) + 2.0 * GRAVITY_M_S2 * d[:, 2] + 2.0 * kd_s * (d @ v) + kp_s2 * h0
          - 2.0 * d_bar * np.linalg.norm(d, axis=1))
     return h0, G, b
+
+
+def realized_thrust_interval_n(p: np.ndarray, v: np.ndarray, thrust_dir_ned: np.ndarray, centres: np.ndarray,
+                               radii: np.ndarray, *, mass_kg: float, gamma: float, c3: float, delta_0: float,
+                               d_bar: float, ecbf: bool, kp_s2: float, kd_s: float, max_thrust_n: float
+                               ) -> tuple[float, float, bool]:
+    """The collective thrusts T for which the force the vehicle *realizes* now, ``T t`` (``t`` the unit
+    thrust direction of the current attitude, NED), keeps every barrier row (h1's, and the ECBF rows with
+    ``ecbf``): each row ``A_i^T (T t) <= b_i`` bounds T from one side.  Returns (lo, hi, feasible); when the
+    rows disagree, the interval of the ECBF rows alone (the position barrier first), and if that is empty
+    too, its midpoint as both ends (feasible False)."""
+    G1 = np.zeros((0, 3))
+    b1 = np.zeros(0)
+    if float(v @ v) >= V_MIN_M_S * V_MIN_M_S:
+        _, g, b = barrier_rows(p, v, centres, radii, mass_kg=mass_kg, gamma=gamma, c3=c3, delta_0=delta_0,
+                               d_bar=d_bar)
+        G1, b1 = g[None, :], np.array([float(b.min())])
+    G2, b2 = np.zeros((0, 3)), np.zeros(0)
+    if ecbf:
+        _, G2, b2 = ecbf_rows(p, v, centres, radii, mass_kg=mass_kg, kp_s2=kp_s2, kd_s=kd_s, d_bar=d_bar)
+
+    def interval(G: np.ndarray, b: np.ndarray) -> tuple[float, float]:
+        a = G @ thrust_dir_ned
+        up = a > 1e-12
+        dn = a < -1e-12
+        hi = float(np.min(b[up] / a[up])) if up.any() else max_thrust_n
+        lo = float(np.max(b[dn] / a[dn])) if dn.any() else 0.0
+        return max(lo, 0.0), min(hi, max_thrust_n)
+
+    lo, hi = interval(np.vstack([G1, G2]), np.concatenate([b1, b2]))
+    if lo <= hi:
+        return lo, hi, True
+    lo, hi = interval(G2, b2)
+    if lo <= hi:
+        return lo, hi, False
+    mid = min(max(0.5 * (lo + hi), 0.0), max_thrust_n)
+    return mid, mid, False
 
 
 def closed_form_force(p: Any, v: Any, centre: Any, radius: float, force_norm_ned_n: Any, *, mass_kg: float,
@@ -196,13 +236,15 @@ class CbfFilter:
     def __init__(self, profile: Any = None, *, gamma: float = TABLE1_CBF["gamma"], c3: float = TABLE1_CBF["c3"],
                  delta_0: float = TABLE1_CBF["delta_0"], d_bar: float = D_BAR_M_S2, solver: str = "auto",
                  margin_m: float | None = None, max_force_n: float | None = None, max_tilt_rad: float = 1.0,
-                 kp_s2: float = 4.0, kd_s: float = 4.0, ecbf: bool = True, ecbf_kp_s2: float = 2.0,
-                 ecbf_kd_s: float = 3.0, qp_solver: str = "active_set", world: Any = None) -> None:
+                 kp_s2: float = 4.0, kd_s: float = 4.0, ecbf: bool = True, ecbf_kp_s2: float | None = None,
+                 ecbf_kd_s: float | None = None, qp_solver: str = "active_set", realized: bool = True,
+                 world: Any = None) -> None:
         if solver not in ("auto", "closed_form", "qp"):
             raise ValueError(f"cbf: solver={solver!r} must be auto, closed_form or qp")
         if qp_solver not in QP_SOLVERS:
             raise ValueError(f"cbf: qp_solver={qp_solver!r} must be one of {', '.join(QP_SOLVERS)}")
         self.qp_solver = qp_solver
+        self.realized = bool(realized)
         for key, val in (("gamma", gamma), ("c3", c3), ("kp_s2", kp_s2), ("kd_s", kd_s)):
             if not (math.isfinite(float(val)) and float(val) > 0.0):
                 raise ValueError(f"cbf: {key}={val} must be a positive number")
@@ -213,9 +255,11 @@ class CbfFilter:
         self.margin_arg = margin_m
         self.max_force_n = float(0.8 * veh.max_total_thrust_n if max_force_n is None else max_force_n)
         self.ecbf = bool(ecbf)
-        self.ecbf_kp_s2, self.ecbf_kd_s = float(ecbf_kp_s2), float(ecbf_kd_s)
+        self.ecbf_args = (ecbf_kp_s2, ecbf_kd_s)
+        self._set_ecbf_gains(force_mode=True)
         self.max_tilt_rad = float(max_tilt_rad)
         h = self.max_force_n * math.sin(self.max_tilt_rad)
+        self.max_thrust_n = float(veh.max_total_thrust_n)
         self.lo = np.array([-h, -h, -self.max_force_n])
         self.hi = np.array([h, h, 0.0])
         self.kp_s2, self.kd_s = float(kp_s2), float(kd_s)
@@ -229,6 +273,12 @@ class CbfFilter:
         self._virtual_started = False
         self.acted_steps = 0
         self._last: dict[str, Any] = {"acted": False}
+
+    def _set_ecbf_gains(self, force_mode: bool) -> None:
+        kp0, kd0 = ECBF_GAINS_FORCE if force_mode else ECBF_GAINS_ACCELERATION
+        kp, kd = self.ecbf_args
+        self.ecbf_kp_s2 = float(kp0 if kp is None else kp)
+        self.ecbf_kd_s = float(kd0 if kd is None else kd)
 
     def _set_world(self) -> None:
         self.centres, self.radii = spheres_of(self.world, self.margin_m)
@@ -248,6 +298,7 @@ class CbfFilter:
             callable(getattr(controller, "command_for_force", None))
         self.mode = "force" if has_force else "acceleration"
         self.margin_m = (0.1 if has_force else 0.15) if self.margin_arg is None else float(self.margin_arg)
+        self._set_ecbf_gains(has_force)
         self._set_world()
 
     def reset(self, state: VehicleState, reference: Reference) -> None:
@@ -413,7 +464,30 @@ class CbfFilter:
         return out
 
     def filter(self, state: VehicleState, reference: Reference, command: Command, dt_s: float) -> Command:
-        return command
+        """Force mode with ``realized=true``: the thrust stage (module doc).  Otherwise the command as it is."""
+        if not (self.realized and self.mode == "force" and len(self.radii) and isinstance(command, ThrustTorques)):
+            return command
+        p = np.asarray(state.pos_ned_m, dtype=float)
+        v = np.asarray(state.vel_ned_m_s, dtype=float)
+        T = float(command.thrust_n)
+        t_dir = -R_frd2ned(np.asarray(state.q_frd2ned, dtype=float))[:, 2]  # thrust along -z body (FRD)
+        if not (np.all(np.isfinite(p)) and np.all(np.isfinite(v)) and np.all(np.isfinite(t_dir))
+                and np.isfinite(T)):
+            return command
+        lo, hi, ok = realized_thrust_interval_n(
+            p, v, t_dir, self.centres, self.radii, mass_kg=self.mass_kg, gamma=self.gamma, c3=self.c3,
+            delta_0=self.delta_0, d_bar=self.d_bar, ecbf=self.ecbf, kp_s2=self.ecbf_kp_s2, kd_s=self.ecbf_kd_s,
+            max_thrust_n=self.max_thrust_n)
+        out = min(max(T, lo), hi)
+        if out == T:
+            return command
+        info = dict(self._last)
+        info.update({"acted": True, "thrust_in_n": T, "thrust_out_n": out, "thrust_rows_feasible": ok})
+        if not self._last.get("acted"):
+            self.acted_steps += 1
+            info["acted_steps"] = self.acted_steps
+        self._last = info
+        return dataclasses.replace(command, thrust_n=out)
 
     def internals(self) -> Mapping[str, Any]:
         return plain(self._last)
@@ -422,7 +496,8 @@ class CbfFilter:
         return {"safety_filter": self.name, "mode": self.mode, "gamma": self.gamma, "c3": self.c3,
                 "delta_0": self.delta_0, "d_bar": self.d_bar, "solver": self.solver, "margin_m": self.margin_m,
                 "max_force_n": self.max_force_n, "max_tilt_rad": self.max_tilt_rad, "kp_s2": self.kp_s2,
-                "kd_s": self.kd_s, "ecbf": self.ecbf, "qp_solver": self.qp_solver, "ecbf_kp_s2": self.ecbf_kp_s2, "ecbf_kd_s": self.ecbf_kd_s,
+                "kd_s": self.kd_s, "ecbf": self.ecbf, "qp_solver": self.qp_solver, "realized": self.realized,
+                "ecbf_kp_s2": self.ecbf_kp_s2, "ecbf_kd_s": self.ecbf_kd_s,
                 "obstacles": len(self.radii)}
 
 
@@ -440,8 +515,12 @@ PLUGINS = (PluginInfo("safety filter", CbfFilter.name, CbfFilter, (
     Param("kp_s2", float, 4.0, "1/s^2", "acceleration mode: the virtual point's position gain", low=0.0),
     Param("kd_s", float, 4.0, "1/s", "acceleration mode: the virtual point's velocity gain", low=0.0),
     Param("ecbf", bool, True, "", "add the exponential CBF of |p - p_c|^2 - r^2 to the QP (not in the paper)"),
-    Param("ecbf_kp_s2", float, 2.0, "1/s^2", "ECBF gain k_p", low=0.0),
-    Param("ecbf_kd_s", float, 3.0, "1/s", "ECBF gain k_d", low=0.0),
+    Param("ecbf_kp_s2", float, None, "1/s^2", "ECBF gain k_p (none: 1 in force, 2 in acceleration mode)",
+          optional=True, low=0.0),
+    Param("ecbf_kd_s", float, None, "1/s", "ECBF gain k_d (none: 2 in force, 3 in acceleration mode)",
+          optional=True, low=0.0),
+    Param("realized", bool, True, "", "force mode: the thrust keeps the barrier rows with the force the current "
+          "attitude realizes (not in the paper)"),
     Param("qp_solver", str, "active_set", "", "the QP's solver: active_set (compiled dual active set, exact) or "
           "osqp (the readable form, the oracle)", choices=QP_SOLVERS),
 ), "CBF-QP paper's obstacle filter (h1 with velocity; closed form or OSQP): corrects the force, or the "
