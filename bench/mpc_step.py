@@ -2,11 +2,12 @@
 memory link (the whole stack: the runner's preview, warm starts as in flight, its raised GC threshold) and
 the runner's own timing of ``controller.step`` (``/loop`` ``step_us``) gives p50 / p99.
 
-Run: ``python bench/mpc_step.py [--runs 3] [--duration 15] [--cases mpc_sparse,mpc,mpci,nmpc]``.
+Run: ``python bench/mpc_step.py [--runs 3] [--duration 15] [--cases mpc_sparse,mpc_osqp,mpc,mpci,nmpc]``.
 Prints ``name: value unit`` lines, medians over the runs; the headline (last line) is ``nmpc_step_p99_us``
 (``nan`` with a skip line when ``nmpc`` is not registered).  Targets on this machine (issue 12): linear MPC
 p99 <= 150 us, NMPC p99 <= 1000 us.  ``mpc_sparse`` is the same QP in OSQP's sparse form (the measurement
-behind the condensed default; docs/mpc.md).
+behind the condensed default; docs/mpc.md), ``mpc_osqp`` the condensed QP with OSQP (the oracle path)
+instead of the default compiled active set.
 """
 
 from __future__ import annotations
@@ -25,6 +26,7 @@ from flightsvc.control import CONTROLLER_REGISTRY
 # name -> (controller spec, profile, trajectory); the registry name is the spec's part before ':'
 CASES: dict[str, tuple[str, str, str]] = {
     "mpc_sparse": ("mpc:form=sparse,max_iter=4000", "quad_1p25kg", "spiral"),
+    "mpc_osqp": ("mpc:solver=osqp", "quad_1p25kg", "spiral"),
     "mpc": ("mpc", "quad_1p25kg", "spiral"),
     "mpci": ("mpci", "quad_1p25kg", "spiral"),
     "nmpc": ("nmpc", "crazyflie21", "helix"),  # the Crazyflie paper's MPC (nmpc helper), last: the headline

@@ -5,7 +5,7 @@ The paper's scenario, as it lists it: m = 1 kg, J = diag(0.02, 0.08, 0.07) (prof
 disturbances d_p, d_eta (``cbf`` disturbance); p_d = [2 cos t + 1, 2 sin t + 1, 0.2 t + 0.1], psi_d =
 sin(cos 0.5 t) (``cbf_helix``, the curve at its own origin, no ramp); the obstacle at [2, 3, 4] with
 r0 = 0.5; the initial state p0 = [3, 1, 0], v0 = 0, eta0 = [-0.5, 0.6, 0.7], omega0 = [1, 1, 0] (simplant
-holds the vehicle there until OFFBOARD); Table 1's gains (``smc_backstepping``, ``cbf:margin_m=0,ecbf=false``: the filter as written).  The
+holds the vehicle there until OFFBOARD); Table 1's gains (``smc_backstepping``, ``cbf:margin_m=0,ecbf=false,realized=false``: the filter as written).  The
 paper's z-up world is read as the trajectories read it (ENU) and its origin placed at ``ORIGIN_NED_M``
 (2 m above simplant's ground: the paper's p0 has z = 0).  The paper feeds back the exact state, so simplant
 runs ``--no-sensors``.  The same run without the filter shows what the filter prevents.
@@ -33,7 +33,7 @@ ORIGIN_NED_M = (0.0, 0.0, -2.0)
 P_C_PAPER_M = (2.0, 3.0, 4.0)
 R0_M = 0.5
 P0, V0, ETA0, OMEGA0 = (3.0, 1.0, 0.0), (0.0, 0.0, 0.0), (-0.5, 0.6, 0.7), (1.0, 1.0, 0.0)
-FILTER = "cbf:margin_m=0,ecbf=false"
+FILTER = "cbf:margin_m=0,ecbf=false,realized=false"
 
 
 def scene() -> dict[str, Any]:

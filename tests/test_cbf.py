@@ -98,7 +98,7 @@ def test_qp_with_several_obstacles_keeps_every_row_and_the_bounds_and_is_optimal
         if not f.internals()["acted"]:
             continue
         _, g, b = barrier_rows(p, v, f.centres, f.radii, **PAPER)
-        _, G2, b2 = ecbf_rows(p, v, f.centres, f.radii, mass_kg=1.0, kp_s2=2.0, kd_s=3.0, d_bar=0.35)
+        _, G2, b2 = ecbf_rows(p, v, f.centres, f.radii, mass_kg=1.0, kp_s2=f.ecbf_kp_s2, kd_s=f.ecbf_kd_s, d_bar=0.35)
         rows = np.vstack([np.broadcast_to(g, (3, 3)), G2])
         bs = np.concatenate([b, b2])
         assert np.all(rows @ F <= bs + 1e-6)

@@ -16,8 +16,11 @@ and the condition ``h1' + gamma h1 >= 0``, with the disturbance bounded by Young
 
 Several obstacles and input bounds: the same objective with one row ``(2 v / m)^T F <= b_i`` per obstacle
 and the box ``F_lo <= F <= F_hi`` (horizontal ``|F_n|, |F_e| <= max_force_n sin(max_tilt_rad)``, vertical
-thrust in ``[0, max_force_n]``), solved by OSQP (set up once per obstacle count, then updated; polished, so
-its active-set solution equals the closed form when one obstacle row is the only active constraint, tested).
+thrust in ``[0, max_force_n]``), solved by a compiled dual active-set method (``qp_solver="active_set"``,
+default: Goldfarb-Idnani, ``_kernels/qp.py``; rows and solve in one call, ``_kernels/cbf.py``) or by OSQP
+(``qp_solver="osqp"``, the readable form: set up once per obstacle count, then updated; polished).  Both
+end on the optimal active set, so they equal the closed form when one obstacle row is the only active
+constraint (tested), and each other (tested, 1e-6).
 ``solver="auto"`` (default) takes the closed form when there is one obstacle, no ECBF row and its result is
 inside the box, the QP otherwise; ``"closed_form"`` / ``"qp"`` force one.
 
@@ -27,9 +30,21 @@ through ``v`` (``g = 2 v / m``), so when the nominal controller pushes the vehic
 ``v``, is cut by the input box, and the vehicle creeps in (random scenes, smc_backstepping: 2 collisions in
 3, measured).  The QP then also takes the exponential CBF of ``h0 = |p - p_c|^2 - r^2`` (relative degree two,
 ``h0'' + kd h0' + kp h0 >= 0``; Nguyen & Sreenath, ACC 2016), whose row ``-(2/m) (p - p_c)^T F <= b`` never
-vanishes.  Its gains (k_p 2 /s^2, k_d 3 /s: overdamped, slower than the attitude loop and rotors the CBF
-ignores; with 4 and 4 a random scene still came 0.002 m into a sphere, measured) and the thrust bound (0.8 x
-the vehicle's maximum, leaving the attitude loop torque) are the defaults.
+vanishes.  Its gains: k_p 1 /s^2, k_d 2 /s in force mode, 2 and 3 in acceleration mode (overdamped, slower than
+the attitude loop and rotors the CBF ignores; with 4 and 4 a random scene still came 0.002 m into a sphere,
+and in force mode with 2 and 3 one of 200 still did with the thrust stage below; measured,
+docs/replication_cbf_paper.md); the thrust bound (0.8 x the vehicle's maximum, leaving the attitude loop
+torque) is the default.
+
+Realized force (``realized=true``, the default; force mode; not in the paper): the CBF assumes the force F*
+acts at once, but the vehicle realizes ``T t`` -- the commanded thrust along its *current* thrust axis t,
+while the attitude loop turns t towards F*.  In the random scenes that lag was the collisions: a large
+sideways F_norm had tilted the vehicle towards a sphere, the filter's F* pointed away, and for the steps the
+attitude needed to turn (torques and motors saturated) the full thrust pushed the vehicle in.  So after the
+controller's thrust + torques, the thrust is clipped to the interval for which ``T t`` keeps the same rows
+(:func:`realized_thrust_interval_n`; the ECBF rows alone when h1's disagree with them), the attitude being a
+state within the step as in the altitude band's ECBF (``safety.py``).  ``realized=false`` is the paper's
+filter, which only corrects F.
 
 Frames: the paper writes ``F/m - g e3`` in its z-up world; here everything is NED (``F/m + g e_down``), the
 same inequality (it only involves inner products of world vectors, so no frame conversion is needed).

@@ -44,12 +44,16 @@ Weights.  ``weights="paper"``: the paper's GA weights (its printed Q has a spuri
 entries in order are kept, as for the LQI) and no terminal cost.  They do not fly our plant: see
 :data:`RETUNED_MPC_R_FACTOR` for the measurement and the retune (``weights="retuned"``, the default).
 
-Solver: OSQP on the condensed QP (the 4 Nc = 16 moves; the Hessian and the constraint matrix are built once,
-each step only the linear term ``q`` changes: ``osqp.update(q=)``), warm-started from the previous solution.
-``form="sparse"`` solves the same QP in the sparse (states as variables) form, where ``q``, ``l`` and ``u``
-change per step; the condensed form was chosen by measurement (docs/mpc.md: ``bench/mpc_step.py``).  A
-solver failure, a status other than solved, or a solve over ``time_budget_us`` raises from ``step`` (the
-runner logs the fallback and holds position).  Internals: ``solver_status``, ``solver_iterations``,
+Solver: the condensed QP (the 4 Nc = 16 moves, box bounds only; the Hessian and the map ``q = G w`` are built
+once, each step only the linear term ``q`` changes).  ``solver="active_set"`` (default): an exact primal
+active-set method on the bounds (``_kernels/qp.py``), warm-started from the previous step's working set and
+fused with the parameter vector and the first move into one compiled call (``_kernels/mpc.py``
+``mpc_step_box``); ``solver="osqp"``: OSQP (``update(q=)``, warm-started), the readable / oracle path, tested
+equal.  ``form="sparse"`` solves the same QP with OSQP in the sparse (states as variables) form, where ``q``,
+``l`` and ``u`` change per step; the condensed form was chosen by measurement (docs/mpc.md:
+``bench/mpc_step.py``).  A solver failure, a status other than solved (OSQP; the active set at
+``max_iter``), or a solve over ``time_budget_us`` raises from ``step`` (the runner logs the fallback and
+holds position).  Internals: ``solver_status``, ``solver_iterations``,
 ``solve_us``, ``predicted_pos_ned_m`` (the Np + 1 predicted positions, NED; the runner logs them as the
 Foxglove path ``/prediction``), plus ``u_paper``, ``sat_thrust``, ``sat_torque`` (and ``integral_enu_m_s``).
 """
