@@ -538,5 +538,5 @@ PLUGINS = (PluginInfo("safety filter", CbfFilter.name, CbfFilter, (
           "attitude realizes (not in the paper)"),
     Param("qp_solver", str, "active_set", "", "the QP's solver: active_set (compiled dual active set, exact) or "
           "osqp (the readable form, the oracle)", choices=QP_SOLVERS),
-), "CBF-QP paper's obstacle filter (h1 with velocity; closed form or OSQP): corrects the force, or the "
+), "CBF-QP paper's obstacle filter (h1 with velocity; closed form or a QP): corrects the force, or the "
    "acceleration setpoint of other controllers", extra={"command_kinds": CbfFilter.command_kinds}),)

@@ -805,7 +805,7 @@ def _params(name: str) -> tuple[Param, ...]:
 
 PLUGINS = (
     PluginInfo("controller", "mpc", Mpc, _params("mpc"),
-               "linear MPC (comparison paper; OSQP, Np 12, Nc 4), thrust + torques"),
+               "linear MPC (comparison paper; compiled active set or OSQP, Np 12, Nc 4), thrust + torques"),
     PluginInfo("controller", "mpci", Mpci, _params("mpci"),
-               "linear MPC with integral action on x, y, z (offset-free; OSQP), thrust + torques"),
+               "linear MPC with integral action on x, y, z (offset-free; active set or OSQP), thrust + torques"),
 )
