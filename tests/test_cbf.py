@@ -214,17 +214,17 @@ def _records(log: Path, topic: str) -> list[dict]:
 @pytest.mark.sitl
 def test_sitl_smc_backstepping_with_cbf_goes_around_a_sphere(tmp_path: Path) -> None:
     """The simplant process over UDP (lockstep, quad_1kg, sensor noise on): smc_backstepping + cbf flies a line
-    4 m north through a sphere (r 0.4 m at 2 m north, on the line) and back to a hover: simplant's truth
+    3 m north in 3 s through a sphere (r 0.4 m at 1.5 m north, on the line), then 1 s of hover: simplant's truth
     has no collision and a positive clearance, the filter acted, the flight completed without fallback."""
     log = tmp_path / "smc_cbf.mcap"
-    sphere = "sphere:north_m=2.0,east_m=0.05,down_m=-2.0,radius_m=0.4"
+    sphere = "sphere:north_m=1.5,east_m=0.05,down_m=-2.0,radius_m=0.4"
 
     async def run():
         async with FlightService.simulate(profile="quad_1kg", log=log, seed=3, world=[sphere],
                                           initial_state="pos_ned_m=0/0/-2") as svc:
-            r = await svc.follow("line:north_m=4,east_m=0,up_m=0,time_s=5", controller="smc_backstepping",
-                                 safety="cbf", duration_s=5.0)
-            await svc.follow("hover:time_s=2", controller="smc_backstepping", safety="cbf")
+            r = await svc.follow("line:north_m=3,east_m=0,up_m=0,time_s=3", controller="smc_backstepping",
+                                 safety="cbf", duration_s=3.0)
+            await svc.follow("hover:time_s=1", controller="smc_backstepping", safety="cbf")
         return r
 
     r = asyncio.run(run())
