@@ -18,7 +18,7 @@ from firmware_profiles.world import Sphere, World
 from flightsvc.analysis import analyze
 from flightsvc.api import FlightService
 from flightsvc.control import make_controller, make_safety_filter
-from flightsvc.control.base import RatesThrust, Reference, VehicleState
+from flightsvc.control.base import RatesThrust, Reference, ThrustTorques, VehicleState
 from flightsvc.control.cbf import CbfFilter, barrier_rows, closed_form_force, ecbf_rows
 from flightsvc.control.safety import with_safety
 from flightsvc.telemetry.reader import read_raw
@@ -234,3 +234,38 @@ def test_sitl_smc_backstepping_with_cbf_goes_around_a_sphere(tmp_path: Path) -> 
     assert m["collisions"] == 0 and m["min_clearance_m"] > 0.0, m
     acted = [rec for rec in _records(log, "/controller") if rec.get("safety", {}).get("acted")]
     assert len(acted) > 10
+
+
+def test_realized_force_stage_cuts_the_thrust_that_pushes_into_a_sphere() -> None:
+    """Force mode, ``realized=true``: a vehicle 0.15 m from a sphere's (inflated) surface, drifting at it at
+    0.3 m/s and tilted 0.6 rad towards it, asks 15 N: every thrust along that axis pushes it in (the ECBF row
+    written out is violated even at zero thrust), so the stage cuts the thrust to the least violation, 0,
+    for the steps the attitude loop needs to turn; tilted away, the 15 N are kept; ``realized=false`` (the
+    paper's filter) never changes the thrust."""
+    from firmware_profiles.frames import euler_to_quat
+
+    world = World((Sphere(1.0, 0.0, -2.0, 0.4),))
+    f = make_safety_filter("cbf", PROF, world=world)
+    f.bind(make_controller("smc_backstepping", PROF))
+    paper = make_safety_filter("cbf:realized=false", PROF, world=world)
+    paper.bind(make_controller("smc_backstepping", PROF))
+    r = 0.4 + f.margin_m
+    p = np.array([1.0 - r - 0.15, 0.0, -2.0])
+    v = np.array([0.3, 0.0, 0.0])
+    cmd = ThrustTorques(15.0, np.zeros(3))
+    ref = Reference.hold([3.0, 0.0, -2.0])
+    toward = VehicleState(0, p, v, euler_to_quat(0.0, -0.6, 0.0), np.zeros(3))  # nose down: thrust tilts north
+    f.reset(toward, ref)
+    out = f.filter(toward, ref, cmd, 0.01)
+    t_dir = np.array([np.sin(0.6), 0.0, -np.cos(0.6)])
+    d = p - world.obstacles[0].center_ned_m
+
+    def ecbf(T: float) -> float:  # h0'' + kd h0' + kp h0 - 2 d_bar |d| with the realized force T t_dir
+        h0_dd = 2 * v @ v + 2 * d @ (T * t_dir / 1.0 + np.array([0, 0, G]))
+        return h0_dd + f.ecbf_kd_s * 2 * d @ v + f.ecbf_kp_s2 * (d @ d - r * r) - 2 * 0.35 * np.linalg.norm(d)
+
+    assert ecbf(0.0) < 0.0 and ecbf(15.0) < ecbf(0.0)  # thrust along this axis only makes it worse
+    assert out.thrust_n == 0.0 and f.internals()["acted"] and not f.internals()["thrust_rows_feasible"]
+    away = VehicleState(0, p, v, euler_to_quat(0.0, 0.6, 0.0), np.zeros(3))
+    assert f.filter(away, ref, cmd, 0.01).thrust_n == cmd.thrust_n
+    assert paper.filter(toward, ref, cmd, 0.01) is cmd
