@@ -16,8 +16,11 @@ and the condition ``h1' + gamma h1 >= 0``, with the disturbance bounded by Young
 
 Several obstacles and input bounds: the same objective with one row ``(2 v / m)^T F <= b_i`` per obstacle
 and the box ``F_lo <= F <= F_hi`` (horizontal ``|F_n|, |F_e| <= max_force_n sin(max_tilt_rad)``, vertical
-thrust in ``[0, max_force_n]``), solved by OSQP (set up once per obstacle count, then updated; polished, so
-its active-set solution equals the closed form when one obstacle row is the only active constraint, tested).
+thrust in ``[0, max_force_n]``), solved by a compiled dual active-set method (``qp_solver="active_set"``,
+default: Goldfarb-Idnani, ``_kernels/qp.py``; rows and solve in one call, ``_kernels/cbf.py``) or by OSQP
+(``qp_solver="osqp"``, the readable form: set up once per obstacle count, then updated; polished).  Both
+end on the optimal active set, so they equal the closed form when one obstacle row is the only active
+constraint (tested), and each other (tested, 1e-6).
 ``solver="auto"`` (default) takes the closed form when there is one obstacle, no ECBF row and its result is
 inside the box, the QP otherwise; ``"closed_form"`` / ``"qp"`` force one.
 
@@ -27,9 +30,21 @@ through ``v`` (``g = 2 v / m``), so when the nominal controller pushes the vehic
 ``v``, is cut by the input box, and the vehicle creeps in (random scenes, smc_backstepping: 2 collisions in
 3, measured).  The QP then also takes the exponential CBF of ``h0 = |p - p_c|^2 - r^2`` (relative degree two,
 ``h0'' + kd h0' + kp h0 >= 0``; Nguyen & Sreenath, ACC 2016), whose row ``-(2/m) (p - p_c)^T F <= b`` never
-vanishes.  Its gains (k_p 2 /s^2, k_d 3 /s: overdamped, slower than the attitude loop and rotors the CBF
-ignores; with 4 and 4 a random scene still came 0.002 m into a sphere, measured) and the thrust bound (0.8 x
-the vehicle's maximum, leaving the attitude loop torque) are the defaults.
+vanishes.  Its gains: k_p 1 /s^2, k_d 2 /s in force mode, 2 and 3 in acceleration mode (overdamped, slower than
+the attitude loop and rotors the CBF ignores; with 4 and 4 a random scene still came 0.002 m into a sphere,
+and in force mode with 2 and 3 one of 200 still did with the thrust stage below; measured,
+docs/replication_cbf_paper.md); the thrust bound (0.8 x the vehicle's maximum, leaving the attitude loop
+torque) is the default.
+
+Realized force (``realized=true``, the default; force mode; not in the paper): the CBF assumes the force F*
+acts at once, but the vehicle realizes ``T t`` -- the commanded thrust along its *current* thrust axis t,
+while the attitude loop turns t towards F*.  In the random scenes that lag was the collisions: a large
+sideways F_norm had tilted the vehicle towards a sphere, the filter's F* pointed away, and for the steps the
+attitude needed to turn (torques and motors saturated) the full thrust pushed the vehicle in.  So after the
+controller's thrust + torques, the thrust is clipped to the interval for which ``T t`` keeps the same rows
+(:func:`realized_thrust_interval_n`; the ECBF rows alone when h1's disagree with them), the attitude being a
+state within the step as in the altitude band's ECBF (``safety.py``).  ``realized=false`` is the paper's
+filter, which only corrects F.
 
 Frames: the paper writes ``F/m - g e3`` in its z-up world; here everything is NED (``F/m + g e_down``), the
 same inequality (it only involves inner products of world vectors, so no frame conversion is needed).
@@ -70,9 +85,10 @@ from typing import Any
 
 import numpy as np
 
-from firmware_profiles.frames import GRAVITY_M_S2
+from firmware_profiles.frames import GRAVITY_M_S2, R_frd2ned
 from firmware_profiles.specs import Param, PluginInfo
 
+from ._kernels import cbf as _k
 from .base import AttitudeThrust, Command, PositionTarget, Reference, ThrustTorques, VehicleState
 from .cascade import plain
 from .model import nominal_vehicle
@@ -83,6 +99,10 @@ D_BAR_M_S2 = 0.35
 """|d_p| <= sqrt(3) * 0.2 = 0.346 m/s^2 for the paper's d_p."""
 E_DOWN = np.array([0.0, 0.0, 1.0])
 V_MIN_M_S = 1e-6
+QP_SOLVERS = ("active_set", "osqp")
+ECBF_GAINS_FORCE = (1.0, 2.0)
+"""(k_p 1/s^2, k_d 1/s) of the ECBF rows in force mode (module doc: why not 2 / 3)."""
+ECBF_GAINS_ACCELERATION = (2.0, 3.0)
 
 
 def spheres_of(world: Any, margin_m: float = 0.0) -> tuple[np.ndarray, np.ndarray]:
@@ -118,6 +138,43 @@ def ecbf_rows(p: np.ndarray, v: np.ndarray, centres: np.ndarray, radii: np.ndarr
     b = (2.0 * float(v @ v) + 2.0 * GRAVITY_M_S2 * d[:, 2] + 2.0 * kd_s * (d @ v) + kp_s2 * h0
          - 2.0 * d_bar * np.linalg.norm(d, axis=1))
     return h0, G, b
+
+
+def realized_thrust_interval_n(p: np.ndarray, v: np.ndarray, thrust_dir_ned: np.ndarray, centres: np.ndarray,
+                               radii: np.ndarray, *, mass_kg: float, gamma: float, c3: float, delta_0: float,
+                               d_bar: float, ecbf: bool, kp_s2: float, kd_s: float, max_thrust_n: float
+                               ) -> tuple[float, float, bool]:
+    """The collective thrusts T for which the force the vehicle *realizes* now, ``T t`` (``t`` the unit
+    thrust direction of the current attitude, NED), keeps every barrier row (h1's, and the ECBF rows with
+    ``ecbf``): each row ``A_i^T (T t) <= b_i`` bounds T from one side.  Returns (lo, hi, feasible); when the
+    rows disagree, the interval of the ECBF rows alone (the position barrier first), and if that is empty
+    too, its midpoint as both ends (feasible False)."""
+    G1 = np.zeros((0, 3))
+    b1 = np.zeros(0)
+    if float(v @ v) >= V_MIN_M_S * V_MIN_M_S:
+        _, g, b = barrier_rows(p, v, centres, radii, mass_kg=mass_kg, gamma=gamma, c3=c3, delta_0=delta_0,
+                               d_bar=d_bar)
+        G1, b1 = g[None, :], np.array([float(b.min())])
+    G2, b2 = np.zeros((0, 3)), np.zeros(0)
+    if ecbf:
+        _, G2, b2 = ecbf_rows(p, v, centres, radii, mass_kg=mass_kg, kp_s2=kp_s2, kd_s=kd_s, d_bar=d_bar)
+
+    def interval(G: np.ndarray, b: np.ndarray) -> tuple[float, float]:
+        a = G @ thrust_dir_ned
+        up = a > 1e-12
+        dn = a < -1e-12
+        hi = float(np.min(b[up] / a[up])) if up.any() else max_thrust_n
+        lo = float(np.max(b[dn] / a[dn])) if dn.any() else 0.0
+        return max(lo, 0.0), min(hi, max_thrust_n)
+
+    lo, hi = interval(np.vstack([G1, G2]), np.concatenate([b1, b2]))
+    if lo <= hi:
+        return lo, hi, True
+    lo, hi = interval(G2, b2)
+    if lo <= hi:
+        return lo, hi, False
+    mid = min(max(0.5 * (lo + hi), 0.0), max_thrust_n)
+    return mid, mid, False
 
 
 def closed_form_force(p: Any, v: Any, centre: Any, radius: float, force_norm_ned_n: Any, *, mass_kg: float,
@@ -194,10 +251,15 @@ class CbfFilter:
     def __init__(self, profile: Any = None, *, gamma: float = TABLE1_CBF["gamma"], c3: float = TABLE1_CBF["c3"],
                  delta_0: float = TABLE1_CBF["delta_0"], d_bar: float = D_BAR_M_S2, solver: str = "auto",
                  margin_m: float | None = None, max_force_n: float | None = None, max_tilt_rad: float = 1.0,
-                 kp_s2: float = 4.0, kd_s: float = 4.0, ecbf: bool = True, ecbf_kp_s2: float = 2.0,
-                 ecbf_kd_s: float = 3.0, world: Any = None) -> None:
+                 kp_s2: float = 4.0, kd_s: float = 4.0, ecbf: bool = True, ecbf_kp_s2: float | None = None,
+                 ecbf_kd_s: float | None = None, qp_solver: str = "active_set", realized: bool = True,
+                 world: Any = None) -> None:
         if solver not in ("auto", "closed_form", "qp"):
             raise ValueError(f"cbf: solver={solver!r} must be auto, closed_form or qp")
+        if qp_solver not in QP_SOLVERS:
+            raise ValueError(f"cbf: qp_solver={qp_solver!r} must be one of {', '.join(QP_SOLVERS)}")
+        self.qp_solver = qp_solver
+        self.realized = bool(realized)
         for key, val in (("gamma", gamma), ("c3", c3), ("kp_s2", kp_s2), ("kd_s", kd_s)):
             if not (math.isfinite(float(val)) and float(val) > 0.0):
                 raise ValueError(f"cbf: {key}={val} must be a positive number")
@@ -208,9 +270,11 @@ class CbfFilter:
         self.margin_arg = margin_m
         self.max_force_n = float(0.8 * veh.max_total_thrust_n if max_force_n is None else max_force_n)
         self.ecbf = bool(ecbf)
-        self.ecbf_kp_s2, self.ecbf_kd_s = float(ecbf_kp_s2), float(ecbf_kd_s)
+        self.ecbf_args = (ecbf_kp_s2, ecbf_kd_s)
+        self._set_ecbf_gains(force_mode=True)
         self.max_tilt_rad = float(max_tilt_rad)
         h = self.max_force_n * math.sin(self.max_tilt_rad)
+        self.max_thrust_n = float(veh.max_total_thrust_n)
         self.lo = np.array([-h, -h, -self.max_force_n])
         self.hi = np.array([h, h, 0.0])
         self.kp_s2, self.kd_s = float(kp_s2), float(kd_s)
@@ -225,8 +289,22 @@ class CbfFilter:
         self.acted_steps = 0
         self._last: dict[str, Any] = {"acted": False}
 
+    def _set_ecbf_gains(self, force_mode: bool) -> None:
+        kp0, kd0 = ECBF_GAINS_FORCE if force_mode else ECBF_GAINS_ACCELERATION
+        kp, kd = self.ecbf_args
+        self.ecbf_kp_s2 = float(kp0 if kp is None else kp)
+        self.ecbf_kd_s = float(kd0 if kd is None else kd)
+
     def _set_world(self) -> None:
         self.centres, self.radii = spheres_of(self.world, self.margin_m)
+        self.centres = np.ascontiguousarray(self.centres, dtype=float)
+        self._par = np.zeros(_k.PAR_N)
+        self._par[[_k.PAR_MASS, _k.PAR_GAMMA, _k.PAR_C3, _k.PAR_DELTA0, _k.PAR_DBAR, _k.PAR_ECBF, _k.PAR_EKP,
+                   _k.PAR_EKD]] = (self.mass_kg, self.gamma, self.c3, self.delta_0, self.d_bar, float(self.ecbf),
+                                   self.ecbf_kp_s2, self.ecbf_kd_s)
+        self._par_h1 = self._par.copy()  # the closed form's box fallback: h1 rows only
+        self._par_h1[_k.PAR_ECBF] = 0.0
+        self._out, self._info = np.zeros(3), np.zeros(_k.INFO_N)
 
     # ------------------------------------------------------------------ composition
     def bind(self, controller: Any) -> None:
@@ -235,6 +313,7 @@ class CbfFilter:
             callable(getattr(controller, "command_for_force", None))
         self.mode = "force" if has_force else "acceleration"
         self.margin_m = (0.1 if has_force else 0.15) if self.margin_arg is None else float(self.margin_arg)
+        self._set_ecbf_gains(has_force)
         self._set_world()
 
     def reset(self, state: VehicleState, reference: Reference) -> None:
@@ -256,6 +335,8 @@ class CbfFilter:
             return force_norm
         if n == 1 and not self.ecbf and self.solver != "qp":
             return self._closed_form_one(p, v, force_norm, t0)
+        if self.qp_solver == "active_set" and self.solver != "closed_form":
+            return self._qp_compiled(p, v, force_norm, t0, self._par)
         info: dict[str, Any] = {"acted": False, "mode": self.mode}
         h1, g, b = barrier_rows(p, v, self.centres, self.radii, mass_kg=self.mass_kg, gamma=self.gamma,
                                 c3=self.c3, delta_0=self.delta_0, d_bar=self.d_bar)
@@ -293,6 +374,33 @@ class CbfFilter:
         self._last = info
         return out
 
+    def _qp_compiled(self, p: np.ndarray, v: np.ndarray, Fn: np.ndarray, t0: float, par: np.ndarray,
+                     info: dict[str, Any] | None = None) -> np.ndarray:
+        """The QP path above (same rows, box, fallback) in one compiled call (``_kernels.cbf``)."""
+        try:
+            st = _k.cbf_force_qp(p, v, Fn, self.centres, self.radii, par, self.lo, self.hi, self._out, self._info)
+        except TypeError:  # not C-contiguous float64: converted
+            p, v, Fn = (np.ascontiguousarray(x, dtype=float) for x in (p, v, Fn))
+            st = _k.cbf_force_qp(p, v, Fn, self.centres, self.radii, par, self.lo, self.hi, self._out, self._info)
+        fi = self._info
+        if info is None:
+            info = {"acted": False, "mode": self.mode, "h1_min": float(fi[_k.INFO_H1_MIN]),
+                    "psi_min": float(fi[_k.INFO_PSI_MIN]), "tightest": int(fi[_k.INFO_TIGHTEST])}
+            if par[_k.PAR_ECBF]:
+                info["h0_min"] = float(fi[_k.INFO_H0_MIN])
+        out = Fn
+        if st != _k.ST_UNTOUCHED:
+            out = self._out.copy()
+            info["solver"] = "qp"
+            info["status"] = "solved" if st == _k.ST_SOLVED else "infeasible: tightest h1 row, clipped"
+            info["qp_iterations"] = int(fi[_k.INFO_ITERS])
+            info["acted"] = True
+            self.acted_steps += 1
+        info["solve_us"] = (time.perf_counter() - t0) * 1e6
+        info["acted_steps"] = self.acted_steps
+        self._last = info
+        return out
+
     def _closed_form_one(self, p: np.ndarray, v: np.ndarray, Fn: np.ndarray, t0: float) -> np.ndarray:
         """The paper's closed form for one sphere in plain floats (the same numbers as
         :func:`closed_form_force`; ``auto`` falls back to the QP when the result leaves the input box)."""
@@ -313,8 +421,11 @@ class CbfFilter:
             k = m * psi / (2.0 * vv)
             out = np.array([fx + k * vx, fy + k * vy, fz + k * vz])
             lo, hi = self.lo, self.hi
-            if self.solver == "auto" and not (lo[0] <= out[0] <= hi[0] and lo[1] <= out[1] <= hi[1]
-                                              and lo[2] <= out[2] <= hi[2]):
+            outside = self.solver == "auto" and not (lo[0] <= out[0] <= hi[0] and lo[1] <= out[1] <= hi[1]
+                                                     and lo[2] <= out[2] <= hi[2])
+            if outside and self.qp_solver == "active_set":
+                return self._qp_compiled(p, v, Fn, t0, self._par_h1, info)
+            if outside:
                 if self._qp is None or self._qp.n != 1:
                     self._qp = ForceQp(1, lo, hi)
                 x = self._qp.solve((2.0 / m) * v, np.array([psi + (2.0 / m) * (vx * fx + vy * fy + vz * fz)]), Fn)
@@ -368,7 +479,30 @@ class CbfFilter:
         return out
 
     def filter(self, state: VehicleState, reference: Reference, command: Command, dt_s: float) -> Command:
-        return command
+        """Force mode with ``realized=true``: the thrust stage (module doc).  Otherwise the command as it is."""
+        if not (self.realized and self.mode == "force" and len(self.radii) and isinstance(command, ThrustTorques)):
+            return command
+        p = np.asarray(state.pos_ned_m, dtype=float)
+        v = np.asarray(state.vel_ned_m_s, dtype=float)
+        T = float(command.thrust_n)
+        t_dir = -R_frd2ned(np.asarray(state.q_frd2ned, dtype=float))[:, 2]  # thrust along -z body (FRD)
+        if not (np.all(np.isfinite(p)) and np.all(np.isfinite(v)) and np.all(np.isfinite(t_dir))
+                and np.isfinite(T)):
+            return command
+        lo, hi, ok = realized_thrust_interval_n(
+            p, v, t_dir, self.centres, self.radii, mass_kg=self.mass_kg, gamma=self.gamma, c3=self.c3,
+            delta_0=self.delta_0, d_bar=self.d_bar, ecbf=self.ecbf, kp_s2=self.ecbf_kp_s2, kd_s=self.ecbf_kd_s,
+            max_thrust_n=self.max_thrust_n)
+        out = min(max(T, lo), hi)
+        if out == T:
+            return command
+        info = dict(self._last)
+        info.update({"acted": True, "thrust_in_n": T, "thrust_out_n": out, "thrust_rows_feasible": ok})
+        if not self._last.get("acted"):
+            self.acted_steps += 1
+            info["acted_steps"] = self.acted_steps
+        self._last = info
+        return dataclasses.replace(command, thrust_n=out)
 
     def internals(self) -> Mapping[str, Any]:
         return plain(self._last)
@@ -377,7 +511,8 @@ class CbfFilter:
         return {"safety_filter": self.name, "mode": self.mode, "gamma": self.gamma, "c3": self.c3,
                 "delta_0": self.delta_0, "d_bar": self.d_bar, "solver": self.solver, "margin_m": self.margin_m,
                 "max_force_n": self.max_force_n, "max_tilt_rad": self.max_tilt_rad, "kp_s2": self.kp_s2,
-                "kd_s": self.kd_s, "ecbf": self.ecbf, "ecbf_kp_s2": self.ecbf_kp_s2, "ecbf_kd_s": self.ecbf_kd_s,
+                "kd_s": self.kd_s, "ecbf": self.ecbf, "qp_solver": self.qp_solver, "realized": self.realized,
+                "ecbf_kp_s2": self.ecbf_kp_s2, "ecbf_kd_s": self.ecbf_kd_s,
                 "obstacles": len(self.radii)}
 
 
@@ -395,7 +530,13 @@ PLUGINS = (PluginInfo("safety filter", CbfFilter.name, CbfFilter, (
     Param("kp_s2", float, 4.0, "1/s^2", "acceleration mode: the virtual point's position gain", low=0.0),
     Param("kd_s", float, 4.0, "1/s", "acceleration mode: the virtual point's velocity gain", low=0.0),
     Param("ecbf", bool, True, "", "add the exponential CBF of |p - p_c|^2 - r^2 to the QP (not in the paper)"),
-    Param("ecbf_kp_s2", float, 2.0, "1/s^2", "ECBF gain k_p", low=0.0),
-    Param("ecbf_kd_s", float, 3.0, "1/s", "ECBF gain k_d", low=0.0),
-), "CBF-QP paper's obstacle filter (h1 with velocity; closed form or OSQP): corrects the force, or the "
+    Param("ecbf_kp_s2", float, None, "1/s^2", "ECBF gain k_p (none: 1 in force, 2 in acceleration mode)",
+          optional=True, low=0.0),
+    Param("ecbf_kd_s", float, None, "1/s", "ECBF gain k_d (none: 2 in force, 3 in acceleration mode)",
+          optional=True, low=0.0),
+    Param("realized", bool, True, "", "force mode: the thrust keeps the barrier rows with the force the current "
+          "attitude realizes (not in the paper)"),
+    Param("qp_solver", str, "active_set", "", "the QP's solver: active_set (compiled dual active set, exact) or "
+          "osqp (the readable form, the oracle)", choices=QP_SOLVERS),
+), "CBF-QP paper's obstacle filter (h1 with velocity; closed form or a QP): corrects the force, or the "
    "acceleration setpoint of other controllers", extra={"command_kinds": CbfFilter.command_kinds}),)
