@@ -48,6 +48,7 @@ def test_user_errors_are_one_clear_line(args: list[str], needles: list[str],
     _one_line_error(subprocess.CompletedProcess([], rc, "", err), *needles)
 
 
+@pytest.mark.wallclock
 def test_port_in_use_and_no_vehicle_are_one_clear_line() -> None:
     with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as s:
         s.bind(("127.0.0.1", 0))
@@ -73,6 +74,7 @@ def test_fly_prints_a_summary_from_the_log(tmp_path: Path) -> None:
     assert a.returncode == 0 and '"completed": true' in a.stdout
 
 
+@pytest.mark.wallclock
 @pytest.mark.sitl
 def test_sigkilled_service_leaves_a_readable_log(tmp_path: Path) -> None:
     log = tmp_path / "killed.mcap"

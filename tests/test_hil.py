@@ -216,6 +216,7 @@ def _bridge_thread(bridge, duration_s, log, out):
     return th, q[0]
 
 
+@pytest.mark.wallclock
 def test_lockstep_waits_for_a_silent_peer_and_never_advances(monkeypatch):
     monkeypatch.setattr(hil_io, "STALL_WARN_S", 0.3)
     bridge = HilBridge(HilConfig(profile="px4_sih_quadx"))
@@ -238,6 +239,7 @@ def test_lockstep_waits_for_a_silent_peer_and_never_advances(monkeypatch):
     assert bridge.t_us == 500_000 and out["result"].stalls >= 1
 
 
+@pytest.mark.wallclock
 def test_realtime_holds_the_last_actuator_values(monkeypatch):
     monkeypatch.setattr(hil_io, "HOLD_WARN_S", 0.2)
     bridge = HilBridge(HilConfig(profile="px4_sih_quadx", lockstep=False))

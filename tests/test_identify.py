@@ -150,6 +150,7 @@ def test_stand_holds_full_thrust_and_refuses_bad_setpoints():
         assert "rejected setpoint: SET_ACTUATOR_CONTROL_TARGET" in sp.stderr_text()
 
 
+@pytest.mark.wallclock
 def test_identify_against_a_realtime_stand_via_connect():
     """The realtime path (setpoints streamed at 50 Hz by a task) against a vehicle we did not start."""
     with SimplantProcess(profile="crazyflie21", clock="realtime", extra_args=["--thrust-stand", "--seed", "1"]) as sp:

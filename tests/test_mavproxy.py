@@ -17,7 +17,7 @@ import pytest
 from tests.sitl import SimplantProcess
 
 pytest.importorskip("MAVProxy")
-pytestmark = [pytest.mark.sitl]
+pytestmark = [pytest.mark.sitl, pytest.mark.wallclock]
 
 
 class MavProxy:

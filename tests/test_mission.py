@@ -156,6 +156,7 @@ async def _fly(sp: SimplantProcess) -> dict:
     return out
 
 
+@pytest.mark.wallclock
 @pytest.mark.sitl
 def test_mavsdk_mission_goto_orbit():
     pytest.importorskip("mavsdk")

@@ -17,7 +17,7 @@ from flightsvc.analysis.metrics import loop_gaps
 from flightsvc.api import FlightService
 from flightsvc.vehicle import PX4_MAIN_OFFBOARD
 
-pytestmark = [pytest.mark.sitl]
+pytestmark = [pytest.mark.sitl, pytest.mark.wallclock]
 
 
 def test_loop_gaps_closed_form() -> None:

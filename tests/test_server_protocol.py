@@ -263,6 +263,7 @@ def test_port_in_use_is_a_clear_error():
 @pytest.mark.sitl
 @pytest.mark.parametrize(("sig", "clock"), [(signal.SIGTERM, "realtime"), (signal.SIGINT, "realtime"),
                                             (signal.SIGTERM, "lockstep")])
+@pytest.mark.wallclock
 def test_signals_end_it_cleanly(sig, clock):
     sp = SimplantProcess(clock=clock).start()
     try:

@@ -13,7 +13,7 @@ from simplant.server.streams import DEFAULT_RATES_HZ
 from tests.sitl import SimplantProcess, command_long, pymavlink_connection, wait_heartbeat
 
 M = mavutil.mavlink
-pytestmark = pytest.mark.sitl
+pytestmark = [pytest.mark.sitl, pytest.mark.wallclock]
 
 TIME_FIELD = {"HIGHRES_IMU": "time_usec", "ODOMETRY": "time_usec", "SERVO_OUTPUT_RAW": "time_usec"}
 
