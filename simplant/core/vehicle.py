@@ -793,7 +793,7 @@ class VehicleCore:
         try:
             q = delta_arm.inverse_kinematics(self.profile.arm, np.asarray(p_arm_m, dtype=float))
         except (delta_arm.ArmError, TypeError, ValueError) as e:
-            return self._arm_reject(f"arm end-effector target: {e}")
+            return self._arm_reject(str(e))
         return self.set_arm_joint_target(q)
 
     def arm_joint_target_rad(self) -> np.ndarray:
