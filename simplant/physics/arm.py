@@ -305,40 +305,77 @@ def fk(params, q, out):
 
 
 @njit(cache=True, inline="always")
-def _add_point(S, m, R, pf0, pf1, pf2, rx, ry, rz, vx, vy, vz, ax, ay, az, w0, w1, w2):
-    """Accumulate one point mass (arm-frame position/velocity/acceleration) into the sums, in FRD."""
-    bx = R[0] * rx + R[1] * ry + R[2] * rz + pf0
-    by = R[3] * rx + R[4] * ry + R[5] * rz + pf1
-    bz = R[6] * rx + R[7] * ry + R[8] * rz + pf2
-    dx = R[0] * vx + R[1] * vy + R[2] * vz
-    dy = R[3] * vx + R[4] * vy + R[5] * vz
-    dz = R[6] * vx + R[7] * vy + R[8] * vz
-    ex = R[0] * ax + R[1] * ay + R[2] * az
-    ey = R[3] * ax + R[4] * ay + R[5] * az
-    ez = R[6] * ax + R[7] * ay + R[8] * az
-    S[W_C] += m * bx
-    S[W_C + 1] += m * by
-    S[W_C + 2] += m * bz
-    S[W_C1] += m * dx
-    S[W_C1 + 1] += m * dy
-    S[W_C1 + 2] += m * dz
-    S[W_C2] += m * ex
-    S[W_C2 + 1] += m * ey
-    S[W_C2 + 2] += m * ez
-    r2 = bx * bx + by * by + bz * bz
-    S[W_MM] += m * (r2 - bx * bx)
-    S[W_MM + 4] += m * (r2 - by * by)
-    S[W_MM + 8] += m * (r2 - bz * bz)
-    S[W_MM + 1] -= m * bx * by
-    S[W_MM + 2] -= m * bx * bz
-    S[W_MM + 5] -= m * by * bz
-    # g = 2 w x r' + r''
-    gx = 2.0 * (w1 * dz - w2 * dy) + ex
-    gy = 2.0 * (w2 * dx - w0 * dz) + ey
-    gz = 2.0 * (w0 * dy - w1 * dx) + ez
-    S[W_K] += m * (by * gz - bz * gy)
-    S[W_K + 1] += m * (bz * gx - bx * gz)
-    S[W_K + 2] += m * (bx * gy - by * gx)
+def _add_point(S, m, rx, ry, rz, vx, vy, vz, ax, ay, az, w0, w1, w2):
+    """Accumulate one point mass (arm-frame position, velocity, acceleration; w = omega in the arm frame)
+    into the arm-frame sums: m r, m r', m r'', m r r^T (6 entries), m r x (2 w x r' + r'')."""
+    S[W_C] += m * rx
+    S[W_C + 1] += m * ry
+    S[W_C + 2] += m * rz
+    S[W_C1] += m * vx
+    S[W_C1 + 1] += m * vy
+    S[W_C1 + 2] += m * vz
+    S[W_C2] += m * ax
+    S[W_C2 + 1] += m * ay
+    S[W_C2 + 2] += m * az
+    mx = m * rx
+    my = m * ry
+    mz = m * rz
+    S[W_MM] += mx * rx
+    S[W_MM + 4] += my * ry
+    S[W_MM + 8] += mz * rz
+    S[W_MM + 1] += mx * ry
+    S[W_MM + 2] += mx * rz
+    S[W_MM + 5] += my * rz
+    gx = 2.0 * (w1 * vz - w2 * vy) + ax
+    gy = 2.0 * (w2 * vx - w0 * vz) + ay
+    gz = 2.0 * (w0 * vy - w1 * vx) + az
+    S[W_K] += my * gz - mz * gy
+    S[W_K + 1] += mz * gx - mx * gz
+    S[W_K + 2] += mx * gy - my * gx
+
+
+@njit(cache=True)
+def _sums_to_frd(S, Rd, pf0, pf1, pf2, m_arm, w0, w1, w2):
+    """The arm-frame sums -> FRD about O (r = R_D^B r_D + p_F): c, c', c'', M_M = tr(Q) I - Q with
+    Q = R Q_D R^T + (R c_D) p_F^T + p_F (R c_D)^T + m p_F p_F^T, K = R K_D + p_F x (2 w x c' + c'')."""
+    for o in (W_C, W_C1, W_C2, W_K):
+        a0, a1, a2 = S[o], S[o + 1], S[o + 2]
+        S[o] = Rd[0] * a0 + Rd[1] * a1 + Rd[2] * a2
+        S[o + 1] = Rd[3] * a0 + Rd[4] * a1 + Rd[5] * a2
+        S[o + 2] = Rd[6] * a0 + Rd[7] * a1 + Rd[8] * a2
+    rc0, rc1, rc2 = S[W_C], S[W_C + 1], S[W_C + 2]  # R c_D
+    S[W_C] = rc0 + m_arm * pf0
+    S[W_C + 1] = rc1 + m_arm * pf1
+    S[W_C + 2] = rc2 + m_arm * pf2
+    d0, d1, d2 = S[W_C1], S[W_C1 + 1], S[W_C1 + 2]
+    e0 = 2.0 * (w1 * d2 - w2 * d1) + S[W_C2]
+    e1 = 2.0 * (w2 * d0 - w0 * d2) + S[W_C2 + 1]
+    e2 = 2.0 * (w0 * d1 - w1 * d0) + S[W_C2 + 2]
+    S[W_K] += pf1 * e2 - pf2 * e1
+    S[W_K + 1] += pf2 * e0 - pf0 * e2
+    S[W_K + 2] += pf0 * e1 - pf1 * e0
+    # Q_D (symmetric, upper entries stored) -> Q in FRD
+    q00, q11, q22 = S[W_MM], S[W_MM + 4], S[W_MM + 8]
+    q01, q02, q12 = S[W_MM + 1], S[W_MM + 2], S[W_MM + 5]
+    Q = S[W_D2H : W_D2H + 9]  # scratch: d2h is no longer needed
+    for i in range(3):
+        r0, r1, r2 = Rd[3 * i], Rd[3 * i + 1], Rd[3 * i + 2]
+        t0 = q00 * r0 + q01 * r1 + q02 * r2  # (Q_D R^T)[:, i]
+        t1 = q01 * r0 + q11 * r1 + q12 * r2
+        t2 = q02 * r0 + q12 * r1 + q22 * r2
+        for j in range(3):
+            Q[3 * j + i] = Rd[3 * j] * t0 + Rd[3 * j + 1] * t1 + Rd[3 * j + 2] * t2
+    pf = (pf0, pf1, pf2)
+    rc = (rc0, rc1, rc2)
+    for i in range(3):
+        for j in range(3):
+            Q[3 * i + j] += rc[i] * pf[j] + pf[i] * rc[j] + m_arm * pf[i] * pf[j]
+    tr = Q[0] + Q[4] + Q[8]
+    for k in range(9):
+        S[W_MM + k] = -Q[k]
+    S[W_MM] += tr
+    S[W_MM + 4] += tr
+    S[W_MM + 8] += tr
 
 
 @njit(cache=True)
@@ -402,15 +439,20 @@ def arm_eval(x, params, n, wrench, f_ext_ned, tau_ext_frd, R, S):
         hd2 = dh[3 * i + 2] * qdd + d2h[3 * i + 2] * qd * qd
         b[i] = A[3 * i] * hd0 + A[3 * i + 1] * hd1 + A[3 * i + 2] * hd2 - (e0 * e0 + e1 * e1 + e2 * e2)
     _solve3(A, b[0], b[1], b[2], S, W_PDD)
-    # point masses -> sums (FRD)
+    # point masses -> arm-frame sums -> FRD about O
     for j in range(W_C, W_K + 3):
         S[j] = 0.0
     Rd = params[ab + A_ROT : ab + A_ROT + 9]
     pf0, pf1, pf2 = params[ab + A_PF], params[ab + A_PF + 1], params[ab + A_PF + 2]
     w0, w1, w2 = x[rb.IX_RATES], x[rb.IX_RATES + 1], x[rb.IX_RATES + 2]
-    _add_point(S, params[ab + A_MB], Rd, pf0, pf1, pf2, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, w0, w1, w2)
+    # omega in the arm frame: R_D^B^T w
+    v0 = Rd[0] * w0 + Rd[3] * w1 + Rd[6] * w2
+    v1 = Rd[1] * w0 + Rd[4] * w1 + Rd[7] * w2
+    v2 = Rd[2] * w0 + Rd[5] * w1 + Rd[8] * w2
     mu = 0.5 * params[ab + A_MU]
     ml = 0.5 * params[ab + A_ML]
+    mp = params[ab + A_MP]
+    m_arm = params[ab + A_MB] + 6.0 * (mu + ml) + mp  # the mounting base sits at the arm frame's origin
     pd0, pd1, pd2 = S[W_PD], S[W_PD + 1], S[W_PD + 2]
     pa0, pa1, pa2 = S[W_PDD], S[W_PDD + 1], S[W_PDD + 2]
     for i in range(3):
@@ -429,17 +471,13 @@ def arm_eval(x, params, n, wrench, f_ext_ned, tau_ext_frd, R, S):
         T0, T1, T2 = p0 + rm * ux, p1 + rm * uy, p2
         for k in range(2):
             s = S1 if k == 0 else S2
-            _add_point(S, mu, Rd, pf0, pf1, pf2,
-                       j0 + s * (E0 - j0), j1 + s * (E1 - j1), s * E2,
-                       s * Ed0, s * Ed1, s * Ed2, s * Ea0, s * Ea1, s * Ea2, w0, w1, w2)
-            _add_point(S, ml, Rd, pf0, pf1, pf2,
-                       E0 + s * (T0 - E0), E1 + s * (T1 - E1), E2 + s * (T2 - E2),
+            _add_point(S, mu, j0 + s * (E0 - j0), j1 + s * (E1 - j1), s * E2,
+                       s * Ed0, s * Ed1, s * Ed2, s * Ea0, s * Ea1, s * Ea2, v0, v1, v2)
+            _add_point(S, ml, E0 + s * (T0 - E0), E1 + s * (T1 - E1), E2 + s * (T2 - E2),
                        Ed0 + s * (pd0 - Ed0), Ed1 + s * (pd1 - Ed1), Ed2 + s * (pd2 - Ed2),
-                       Ea0 + s * (pa0 - Ea0), Ea1 + s * (pa1 - Ea1), Ea2 + s * (pa2 - Ea2), w0, w1, w2)
-    _add_point(S, params[ab + A_MP], Rd, pf0, pf1, pf2, p0, p1, p2, pd0, pd1, pd2, pa0, pa1, pa2, w0, w1, w2)
-    S[W_MM + 3] = S[W_MM + 1]
-    S[W_MM + 6] = S[W_MM + 2]
-    S[W_MM + 7] = S[W_MM + 5]
+                       Ea0 + s * (pa0 - Ea0), Ea1 + s * (pa1 - Ea1), Ea2 + s * (pa2 - Ea2), v0, v1, v2)
+    _add_point(S, mp, p0, p1, p2, pd0, pd1, pd2, pa0, pa1, pa2, v0, v1, v2)
+    _sums_to_frd(S, Rd, pf0, pf1, pf2, m_arm, w0, w1, w2)
     # Newton-Euler of base + points about O (module docstring)
     m = params[rb.P_MASS]
     g = params[rb.P_G]
