@@ -260,7 +260,7 @@ class VehicleCore:
         self._u_direct = np.zeros(self.n_rotors)
         self._u_out = np.zeros(self.n_rotors)
         self._cf_s = np.zeros((6, 2))
-        self._work = np.empty(rb.work_size(self._x.shape[0]))
+        self._work = np.zeros(rb.work_size(self._x.shape[0]))
         self._pc = np.zeros(px4.PC_N)
         self._pc_base = np.zeros(px4.PC_N)
         self._ac = np.zeros(px4.AC_N)

@@ -110,11 +110,14 @@ A_MP = ARM_PARAM_LAYOUT.offset("arm_mass_platform_kg")
 A_CMD = ARM_PARAM_LAYOUT.offset("arm_joint_cmd_rad")
 A_N = ARM_PARAM_LAYOUT.size()
 
-# scratch of one evaluation (a slice of the RK4 work array; see rigid_body.work_size)
+# one evaluation of the arm's kinematics (a block: what the base's dynamics need from the arm at one time),
+# then scratch; slices of the RK4 work array (rigid_body.work_size)
 ARM_WORK = Layout("arm_work", [
     Field("qdd_rad_s2", 3), Field("p_arm_m", 3), Field("pd_arm_m_s", 3), Field("pdd_arm_m_s2", 3),
-    Field("c_frd_kg_m", 3), Field("c1_frd_kg_m_s", 3), Field("c2_frd_kg_m_s2", 3), Field("mm_frd_kg_m2", 9),
-    Field("k_frd_nm", 3), Field("wdot_frd_rad_s2", 3), Field("acc_frd_m_s2", 3),
+    Field("c_frd_kg_m", 3, "sum m r (FRD, from O)"), Field("c1_frd_kg_m_s", 3, "sum m r'"),
+    Field("c2_frd_kg_m_s2", 3, "sum m r''"), Field("mm_frd_kg_m2", 9, "M_M^B"),
+    Field("k_frd_nm", 3, "sum m r x r''"), Field("pm_frd_kg_m2_s", 9, "sum m r' r^T"),
+    Field("wdot_frd_rad_s2", 3), Field("acc_frd_m_s2", 3),
     Field("h_arm_m", 9), Field("dh_arm_m", 9), Field("d2h_arm_m", 9), Field("a_rows_m", 9),
 ])
 W_QDD = ARM_WORK.offset("qdd_rad_s2")
@@ -126,6 +129,7 @@ W_C1 = ARM_WORK.offset("c1_frd_kg_m_s")
 W_C2 = ARM_WORK.offset("c2_frd_kg_m_s2")
 W_MM = ARM_WORK.offset("mm_frd_kg_m2")
 W_K = ARM_WORK.offset("k_frd_nm")
+W_PM = ARM_WORK.offset("pm_frd_kg_m2_s")
 W_WDOT = ARM_WORK.offset("wdot_frd_rad_s2")
 W_ACC = ARM_WORK.offset("acc_frd_m_s2")
 W_H = ARM_WORK.offset("h_arm_m")
@@ -133,6 +137,11 @@ W_DH = ARM_WORK.offset("dh_arm_m")
 W_D2H = ARM_WORK.offset("d2h_arm_m")
 W_A = ARM_WORK.offset("a_rows_m")
 ARM_WORK_N = ARM_WORK.size()
+BLOCK_N = W_WDOT
+"""The kinematic block (q'' ... sum m r' r^T) at the start of ARM_WORK."""
+# the RK4 of an arm vehicle: one evaluation scratch, the blocks at t, t + h/2, t + h, the cache key of the
+# block at t (valid flag, q, q', q_cmd) and the arm's own RK4 stages
+ARM_RK4_N = ARM_WORK_N + 3 * BLOCK_N + 10 + 36
 
 TRUTH_LAYOUT = Layout("arm_truth", [
     Field("q_rad", 3, "joint angles"),
@@ -304,87 +313,107 @@ def fk(params, q, out):
     _fk_into(h, params[ab + A_LL], out, 0)
 
 
-@njit(cache=True, inline="always")
-def _add_point(S, m, rx, ry, rz, vx, vy, vz, ax, ay, az, w0, w1, w2):
-    """Accumulate one point mass (arm-frame position, velocity, acceleration; w = omega in the arm frame)
-    into the arm-frame sums: m r, m r', m r'', m r r^T (6 entries), m r x (2 w x r' + r'')."""
-    S[W_C] += m * rx
-    S[W_C + 1] += m * ry
-    S[W_C + 2] += m * rz
-    S[W_C1] += m * vx
-    S[W_C1 + 1] += m * vy
-    S[W_C1 + 2] += m * vz
-    S[W_C2] += m * ax
-    S[W_C2 + 1] += m * ay
-    S[W_C2 + 2] += m * az
+@njit(cache=True)
+def _add_point(B, m, rx, ry, rz, vx, vy, vz, ax, ay, az):
+    """Accumulate one point mass (arm-frame position, velocity, acceleration) into the arm-frame sums of
+    block B: m r, m r', m r'', m r r^T (upper entries), m r x r'', m r' r^T."""
+    B[W_C] += m * rx
+    B[W_C + 1] += m * ry
+    B[W_C + 2] += m * rz
+    B[W_C1] += m * vx
+    B[W_C1 + 1] += m * vy
+    B[W_C1 + 2] += m * vz
+    B[W_C2] += m * ax
+    B[W_C2 + 1] += m * ay
+    B[W_C2 + 2] += m * az
     mx = m * rx
     my = m * ry
     mz = m * rz
-    S[W_MM] += mx * rx
-    S[W_MM + 4] += my * ry
-    S[W_MM + 8] += mz * rz
-    S[W_MM + 1] += mx * ry
-    S[W_MM + 2] += mx * rz
-    S[W_MM + 5] += my * rz
-    gx = 2.0 * (w1 * vz - w2 * vy) + ax
-    gy = 2.0 * (w2 * vx - w0 * vz) + ay
-    gz = 2.0 * (w0 * vy - w1 * vx) + az
-    S[W_K] += my * gz - mz * gy
-    S[W_K + 1] += mz * gx - mx * gz
-    S[W_K + 2] += mx * gy - my * gx
+    B[W_MM] += mx * rx
+    B[W_MM + 4] += my * ry
+    B[W_MM + 8] += mz * rz
+    B[W_MM + 1] += mx * ry
+    B[W_MM + 2] += mx * rz
+    B[W_MM + 5] += my * rz
+    B[W_K] += my * az - mz * ay
+    B[W_K + 1] += mz * ax - mx * az
+    B[W_K + 2] += mx * ay - my * ax
+    mvx = m * vx
+    mvy = m * vy
+    mvz = m * vz
+    B[W_PM] += mvx * rx
+    B[W_PM + 1] += mvx * ry
+    B[W_PM + 2] += mvx * rz
+    B[W_PM + 3] += mvy * rx
+    B[W_PM + 4] += mvy * ry
+    B[W_PM + 5] += mvy * rz
+    B[W_PM + 6] += mvz * rx
+    B[W_PM + 7] += mvz * ry
+    B[W_PM + 8] += mvz * rz
 
 
 @njit(cache=True)
-def _sums_to_frd(S, Rd, pf0, pf1, pf2, m_arm, w0, w1, w2):
-    """The arm-frame sums -> FRD about O (r = R_D^B r_D + p_F): c, c', c'', M_M = tr(Q) I - Q with
-    Q = R Q_D R^T + (R c_D) p_F^T + p_F (R c_D)^T + m p_F p_F^T, K = R K_D + p_F x (2 w x c' + c'')."""
-    for o in (W_C, W_C1, W_C2, W_K):
-        a0, a1, a2 = S[o], S[o + 1], S[o + 2]
-        S[o] = Rd[0] * a0 + Rd[1] * a1 + Rd[2] * a2
-        S[o + 1] = Rd[3] * a0 + Rd[4] * a1 + Rd[5] * a2
-        S[o + 2] = Rd[6] * a0 + Rd[7] * a1 + Rd[8] * a2
-    rc0, rc1, rc2 = S[W_C], S[W_C + 1], S[W_C + 2]  # R c_D
-    S[W_C] = rc0 + m_arm * pf0
-    S[W_C + 1] = rc1 + m_arm * pf1
-    S[W_C + 2] = rc2 + m_arm * pf2
-    d0, d1, d2 = S[W_C1], S[W_C1 + 1], S[W_C1 + 2]
-    e0 = 2.0 * (w1 * d2 - w2 * d1) + S[W_C2]
-    e1 = 2.0 * (w2 * d0 - w0 * d2) + S[W_C2 + 1]
-    e2 = 2.0 * (w0 * d1 - w1 * d0) + S[W_C2 + 2]
-    S[W_K] += pf1 * e2 - pf2 * e1
-    S[W_K + 1] += pf2 * e0 - pf0 * e2
-    S[W_K + 2] += pf0 * e1 - pf1 * e0
-    # Q_D (symmetric, upper entries stored) -> Q in FRD
-    q00, q11, q22 = S[W_MM], S[W_MM + 4], S[W_MM + 8]
-    q01, q02, q12 = S[W_MM + 1], S[W_MM + 2], S[W_MM + 5]
-    Q = S[W_D2H : W_D2H + 9]  # scratch: d2h is no longer needed
+def _rot_sym(B, o, Rd, Q):
+    """Q (9,) = R B[o] R^T for the symmetric 3x3 stored as upper entries in B[o : o + 9]."""
+    q00, q11, q22 = B[o], B[o + 4], B[o + 8]
+    q01, q02, q12 = B[o + 1], B[o + 2], B[o + 5]
     for i in range(3):
         r0, r1, r2 = Rd[3 * i], Rd[3 * i + 1], Rd[3 * i + 2]
-        t0 = q00 * r0 + q01 * r1 + q02 * r2  # (Q_D R^T)[:, i]
+        t0 = q00 * r0 + q01 * r1 + q02 * r2
         t1 = q01 * r0 + q11 * r1 + q12 * r2
         t2 = q02 * r0 + q12 * r1 + q22 * r2
         for j in range(3):
             Q[3 * j + i] = Rd[3 * j] * t0 + Rd[3 * j + 1] * t1 + Rd[3 * j + 2] * t2
+
+
+@njit(cache=True)
+def _sums_to_frd(B, Rd, pf0, pf1, pf2, m_arm, Q):
+    """The arm-frame sums of block B -> FRD about O (r = R_D^B r_D + p_F), in place:
+    c = R c_D + m p_F, c' = R c'_D, c'' = R c''_D, M_M = tr(S) I - S with S = R S_D R^T + (R c_D) p_F^T +
+    p_F (R c_D)^T + m p_F p_F^T, K = R K_D + p_F x c'', P = R P_D R^T + c' p_F^T.  Q (9,) scratch."""
+    for o in (W_C, W_C1, W_C2, W_K):
+        a0, a1, a2 = B[o], B[o + 1], B[o + 2]
+        B[o] = Rd[0] * a0 + Rd[1] * a1 + Rd[2] * a2
+        B[o + 1] = Rd[3] * a0 + Rd[4] * a1 + Rd[5] * a2
+        B[o + 2] = Rd[6] * a0 + Rd[7] * a1 + Rd[8] * a2
+    rc0, rc1, rc2 = B[W_C], B[W_C + 1], B[W_C + 2]  # R c_D
+    B[W_C] = rc0 + m_arm * pf0
+    B[W_C + 1] = rc1 + m_arm * pf1
+    B[W_C + 2] = rc2 + m_arm * pf2
+    e0, e1, e2 = B[W_C2], B[W_C2 + 1], B[W_C2 + 2]
+    B[W_K] += pf1 * e2 - pf2 * e1
+    B[W_K + 1] += pf2 * e0 - pf0 * e2
+    B[W_K + 2] += pf0 * e1 - pf1 * e0
     pf = (pf0, pf1, pf2)
     rc = (rc0, rc1, rc2)
+    _rot_sym(B, W_MM, Rd, Q)
     for i in range(3):
         for j in range(3):
             Q[3 * i + j] += rc[i] * pf[j] + pf[i] * rc[j] + m_arm * pf[i] * pf[j]
     tr = Q[0] + Q[4] + Q[8]
     for k in range(9):
-        S[W_MM + k] = -Q[k]
-    S[W_MM] += tr
-    S[W_MM + 4] += tr
-    S[W_MM + 8] += tr
+        B[W_MM + k] = -Q[k]
+    B[W_MM] += tr
+    B[W_MM + 4] += tr
+    B[W_MM + 8] += tr
+    # P = R P_D R^T + c' p_F^T (P_D is a full 3x3)
+    for i in range(3):
+        for j in range(3):
+            acc = 0.0
+            for k in range(3):
+                acc += (B[W_PM + 3 * k] * Rd[3 * j] + B[W_PM + 3 * k + 1] * Rd[3 * j + 1]
+                        + B[W_PM + 3 * k + 2] * Rd[3 * j + 2]) * Rd[3 * i + k]
+            Q[3 * i + j] = acc
+    d = (B[W_C1], B[W_C1 + 1], B[W_C1 + 2])
+    for i in range(3):
+        for j in range(3):
+            B[W_PM + 3 * i + j] = Q[3 * i + j] + d[i] * pf[j]
 
 
 @njit(cache=True)
-def arm_eval(x, params, n, wrench, f_ext_ned, tau_ext_frd, R, S):
-    """One evaluation of the arm + base dynamics at state x: fills the scratch S (:data:`ARM_WORK`) with
-    q'', the kinematics, the sums, w' and a_O (FRD).  ``wrench`` holds the rotor + drag force and torque
-    (FRD) from rigid_body._forces_frd; R (3, 3) the attitude."""
-    ab = rb.P_ROTOR0 + rb.ROTOR_STRIDE * n
-    ia = rb.N_BASE + n
+def arm_kin(q, qd, params, ab, B, S):
+    """The arm at joint state (q, q') (3,) each: the servos' q'', the kinematics (eq. 2-3 and their
+    derivatives) and the mass sums in FRD, into block B (:data:`BLOCK_N`); S: ARM_WORK scratch."""
     rf = params[ab + A_RF]
     rm = params[ab + A_RM]
     lu = params[ab + A_LU]
@@ -398,17 +427,15 @@ def arm_eval(x, params, n, wrench, f_ext_ned, tau_ext_frd, R, S):
     A = S[W_A : W_A + 9]
     # servos
     for i in range(3):
-        q = x[ia + i]
-        qd = x[ia + 3 + i]
-        vref = _sat(wp * (params[ab + A_CMD + i] - q), vmax)
-        S[W_QDD + i] = _sat(wv * (vref - qd), amax)
+        vref = _sat(wp * (params[ab + A_CMD + i] - q[i]), vmax)
+        B[W_QDD + i] = _sat(wv * (vref - qd[i]), amax)
     # eq. 3 and its derivatives in q
     r = rf - rm
     for i in range(3):
         ux = UX0 if i == 0 else (UX1 if i == 1 else UX2)
         uy = UY0 if i == 0 else (UY1 if i == 1 else UY2)
-        c = math.cos(x[ia + i])
-        s = math.sin(x[ia + i])
+        c = math.cos(q[i])
+        s = math.sin(q[i])
         rho = r + lu * c
         h[3 * i] = rho * ux
         h[3 * i + 1] = rho * uy
@@ -419,91 +446,97 @@ def arm_eval(x, params, n, wrench, f_ext_ned, tau_ext_frd, R, S):
         d2h[3 * i] = -lu * c * ux
         d2h[3 * i + 1] = -lu * c * uy
         d2h[3 * i + 2] = -lu * s
-    _fk_into(h, params[ab + A_LL], S, W_P)
-    p0, p1, p2 = S[W_P], S[W_P + 1], S[W_P + 2]
-    b = S[W_WDOT : W_WDOT + 3]  # temporary (w' is computed last)
+    _fk_into(h, params[ab + A_LL], B, W_P)
+    p0, p1, p2 = B[W_P], B[W_P + 1], B[W_P + 2]
+    b = S[W_WDOT : W_WDOT + 3]  # temporary
     for i in range(3):
         A[3 * i] = p0 - h[3 * i]
         A[3 * i + 1] = p1 - h[3 * i + 1]
         A[3 * i + 2] = p2 - h[3 * i + 2]
-        b[i] = (A[3 * i] * dh[3 * i] + A[3 * i + 1] * dh[3 * i + 1] + A[3 * i + 2] * dh[3 * i + 2]) * x[ia + 3 + i]
-    _solve3(A, b[0], b[1], b[2], S, W_PD)
+        b[i] = (A[3 * i] * dh[3 * i] + A[3 * i + 1] * dh[3 * i + 1] + A[3 * i + 2] * dh[3 * i + 2]) * qd[i]
+    _solve3(A, b[0], b[1], b[2], B, W_PD)
     for i in range(3):
-        qd = x[ia + 3 + i]
-        qdd = S[W_QDD + i]
-        e0 = S[W_PD] - dh[3 * i] * qd
-        e1 = S[W_PD + 1] - dh[3 * i + 1] * qd
-        e2 = S[W_PD + 2] - dh[3 * i + 2] * qd
-        hd0 = dh[3 * i] * qdd + d2h[3 * i] * qd * qd
-        hd1 = dh[3 * i + 1] * qdd + d2h[3 * i + 1] * qd * qd
-        hd2 = dh[3 * i + 2] * qdd + d2h[3 * i + 2] * qd * qd
+        qdi = qd[i]
+        qdd = B[W_QDD + i]
+        e0 = B[W_PD] - dh[3 * i] * qdi
+        e1 = B[W_PD + 1] - dh[3 * i + 1] * qdi
+        e2 = B[W_PD + 2] - dh[3 * i + 2] * qdi
+        hd0 = dh[3 * i] * qdd + d2h[3 * i] * qdi * qdi
+        hd1 = dh[3 * i + 1] * qdd + d2h[3 * i + 1] * qdi * qdi
+        hd2 = dh[3 * i + 2] * qdd + d2h[3 * i + 2] * qdi * qdi
         b[i] = A[3 * i] * hd0 + A[3 * i + 1] * hd1 + A[3 * i + 2] * hd2 - (e0 * e0 + e1 * e1 + e2 * e2)
-    _solve3(A, b[0], b[1], b[2], S, W_PDD)
+    _solve3(A, b[0], b[1], b[2], B, W_PDD)
     # point masses -> arm-frame sums -> FRD about O
-    for j in range(W_C, W_K + 3):
-        S[j] = 0.0
-    Rd = params[ab + A_ROT : ab + A_ROT + 9]
-    pf0, pf1, pf2 = params[ab + A_PF], params[ab + A_PF + 1], params[ab + A_PF + 2]
-    w0, w1, w2 = x[rb.IX_RATES], x[rb.IX_RATES + 1], x[rb.IX_RATES + 2]
-    # omega in the arm frame: R_D^B^T w
-    v0 = Rd[0] * w0 + Rd[3] * w1 + Rd[6] * w2
-    v1 = Rd[1] * w0 + Rd[4] * w1 + Rd[7] * w2
-    v2 = Rd[2] * w0 + Rd[5] * w1 + Rd[8] * w2
+    for j in range(W_C, W_PM + 9):
+        B[j] = 0.0
     mu = 0.5 * params[ab + A_MU]
     ml = 0.5 * params[ab + A_ML]
     mp = params[ab + A_MP]
     m_arm = params[ab + A_MB] + 6.0 * (mu + ml) + mp  # the mounting base sits at the arm frame's origin
-    pd0, pd1, pd2 = S[W_PD], S[W_PD + 1], S[W_PD + 2]
-    pa0, pa1, pa2 = S[W_PDD], S[W_PDD + 1], S[W_PDD + 2]
+    pd0, pd1, pd2 = B[W_PD], B[W_PD + 1], B[W_PD + 2]
+    pa0, pa1, pa2 = B[W_PDD], B[W_PDD + 1], B[W_PDD + 2]
     for i in range(3):
         ux = UX0 if i == 0 else (UX1 if i == 1 else UX2)
         uy = UY0 if i == 0 else (UY1 if i == 1 else UY2)
-        qd = x[ia + 3 + i]
-        qdd = S[W_QDD + i]
+        qdi = qd[i]
+        qdd = B[W_QDD + i]
         j0, j1 = rf * ux, rf * uy
         # elbow E = h + r_M u (its rates are those of h)
         E0, E1, E2 = h[3 * i] + rm * ux, h[3 * i + 1] + rm * uy, h[3 * i + 2]
-        Ed0, Ed1, Ed2 = dh[3 * i] * qd, dh[3 * i + 1] * qd, dh[3 * i + 2] * qd
-        Ea0 = dh[3 * i] * qdd + d2h[3 * i] * qd * qd
-        Ea1 = dh[3 * i + 1] * qdd + d2h[3 * i + 1] * qd * qd
-        Ea2 = dh[3 * i + 2] * qdd + d2h[3 * i + 2] * qd * qd
+        Ed0, Ed1, Ed2 = dh[3 * i] * qdi, dh[3 * i + 1] * qdi, dh[3 * i + 2] * qdi
+        Ea0 = dh[3 * i] * qdd + d2h[3 * i] * qdi * qdi
+        Ea1 = dh[3 * i + 1] * qdd + d2h[3 * i + 1] * qdi * qdi
+        Ea2 = dh[3 * i + 2] * qdd + d2h[3 * i + 2] * qdi * qdi
         # attachment on the platform T = p + r_M u
         T0, T1, T2 = p0 + rm * ux, p1 + rm * uy, p2
         for k in range(2):
             s = S1 if k == 0 else S2
-            _add_point(S, mu, j0 + s * (E0 - j0), j1 + s * (E1 - j1), s * E2,
-                       s * Ed0, s * Ed1, s * Ed2, s * Ea0, s * Ea1, s * Ea2, v0, v1, v2)
-            _add_point(S, ml, E0 + s * (T0 - E0), E1 + s * (T1 - E1), E2 + s * (T2 - E2),
+            _add_point(B, mu, j0 + s * (E0 - j0), j1 + s * (E1 - j1), s * E2,
+                       s * Ed0, s * Ed1, s * Ed2, s * Ea0, s * Ea1, s * Ea2)
+            _add_point(B, ml, E0 + s * (T0 - E0), E1 + s * (T1 - E1), E2 + s * (T2 - E2),
                        Ed0 + s * (pd0 - Ed0), Ed1 + s * (pd1 - Ed1), Ed2 + s * (pd2 - Ed2),
-                       Ea0 + s * (pa0 - Ea0), Ea1 + s * (pa1 - Ea1), Ea2 + s * (pa2 - Ea2), v0, v1, v2)
-    _add_point(S, mp, p0, p1, p2, pd0, pd1, pd2, pa0, pa1, pa2, v0, v1, v2)
-    _sums_to_frd(S, Rd, pf0, pf1, pf2, m_arm, w0, w1, w2)
-    # Newton-Euler of base + points about O (module docstring)
+                       Ea0 + s * (pa0 - Ea0), Ea1 + s * (pa1 - Ea1), Ea2 + s * (pa2 - Ea2))
+    _add_point(B, mp, p0, p1, p2, pd0, pd1, pd2, pa0, pa1, pa2)
+    Rd = params[ab + A_ROT : ab + A_ROT + 9]
+    _sums_to_frd(B, Rd, params[ab + A_PF], params[ab + A_PF + 1], params[ab + A_PF + 2], m_arm, h)
+
+
+@njit(cache=True)
+def newton_euler(x, params, wrench, f_ext_ned, tau_ext_frd, R, B, S):
+    """Base + arm points about O (module docstring) with the arm's block B at this time and the base's
+    state x: w' into S[W_WDOT], a_O (FRD) into S[W_ACC].  ``wrench``: rotor + drag force and torque (FRD)."""
     m = params[rb.P_MASS]
     g = params[rb.P_G]
+    w0, w1, w2 = x[rb.IX_RATES], x[rb.IX_RATES + 1], x[rb.IX_RATES + 2]
     gb0, gb1, gb2 = g * R[2, 0], g * R[2, 1], g * R[2, 2]
-    c0, c1, c2 = S[W_C], S[W_C + 1], S[W_C + 2]
+    c0, c1, c2 = B[W_C], B[W_C + 1], B[W_C + 2]
     fe0 = R[0, 0] * f_ext_ned[0] + R[1, 0] * f_ext_ned[1] + R[2, 0] * f_ext_ned[2]
     fe1 = R[0, 1] * f_ext_ned[0] + R[1, 1] * f_ext_ned[1] + R[2, 1] * f_ext_ned[2]
     fe2 = R[0, 2] * f_ext_ned[0] + R[1, 2] * f_ext_ned[1] + R[2, 2] * f_ext_ned[2]
     # w x c, w x (w x c)
     wc0, wc1, wc2 = w1 * c2 - w2 * c1, w2 * c0 - w0 * c2, w0 * c1 - w1 * c0
     wwc0, wwc1, wwc2 = w1 * wc2 - w2 * wc1, w2 * wc0 - w0 * wc2, w0 * wc1 - w1 * wc0
-    d0, d1, d2 = S[W_C1], S[W_C1 + 1], S[W_C1 + 2]
+    d0, d1, d2 = B[W_C1], B[W_C1 + 1], B[W_C1 + 2]
     wd0, wd1, wd2 = w1 * d2 - w2 * d1, w2 * d0 - w0 * d2, w0 * d1 - w1 * d0
-    rt0 = wrench[0] + fe0 + m * gb0 - wwc0 - 2.0 * wd0 - S[W_C2]
-    rt1 = wrench[1] + fe1 + m * gb1 - wwc1 - 2.0 * wd1 - S[W_C2 + 1]
-    rt2 = wrench[2] + fe2 + m * gb2 - wwc2 - 2.0 * wd2 - S[W_C2 + 2]
-    # J_O = M + M_M; J_O w
-    J = S[W_H : W_H + 9]  # h is no longer needed: reuse as J_O
+    rt0 = wrench[0] + fe0 + m * gb0 - wwc0 - 2.0 * wd0 - B[W_C2]
+    rt1 = wrench[1] + fe1 + m * gb1 - wwc1 - 2.0 * wd1 - B[W_C2 + 1]
+    rt2 = wrench[2] + fe2 + m * gb2 - wwc2 - 2.0 * wd2 - B[W_C2 + 2]
+    # sum m r x (2 w x r' + r'') = K + 2 (w tr(P) - P w)
+    P = B[W_PM : W_PM + 9]
+    trp = P[0] + P[4] + P[8]
+    k0 = B[W_K] + 2.0 * (w0 * trp - (P[0] * w0 + P[1] * w1 + P[2] * w2))
+    k1 = B[W_K + 1] + 2.0 * (w1 * trp - (P[3] * w0 + P[4] * w1 + P[5] * w2))
+    k2 = B[W_K + 2] + 2.0 * (w2 * trp - (P[6] * w0 + P[7] * w1 + P[8] * w2))
+    # J_O = M + M_M
+    J = S[W_A : W_A + 9]
     for k in range(9):
-        J[k] = params[rb.P_J + k] + S[W_MM + k]
+        J[k] = params[rb.P_J + k] + B[W_MM + k]
     jw0 = J[0] * w0 + J[1] * w1 + J[2] * w2
     jw1 = J[3] * w0 + J[4] * w1 + J[5] * w2
     jw2 = J[6] * w0 + J[7] * w1 + J[8] * w2
-    rr0 = wrench[3] + tau_ext_frd[0] + (c1 * gb2 - c2 * gb1) - (w1 * jw2 - w2 * jw1) - S[W_K]
-    rr1 = wrench[4] + tau_ext_frd[1] + (c2 * gb0 - c0 * gb2) - (w2 * jw0 - w0 * jw2) - S[W_K + 1]
-    rr2 = wrench[5] + tau_ext_frd[2] + (c0 * gb1 - c1 * gb0) - (w0 * jw1 - w1 * jw0) - S[W_K + 2]
+    rr0 = wrench[3] + tau_ext_frd[0] + (c1 * gb2 - c2 * gb1) - (w1 * jw2 - w2 * jw1) - k0
+    rr1 = wrench[4] + tau_ext_frd[1] + (c2 * gb0 - c0 * gb2) - (w2 * jw0 - w0 * jw2) - k1
+    rr2 = wrench[5] + tau_ext_frd[2] + (c0 * gb1 - c1 * gb0) - (w0 * jw1 - w1 * jw0) - k2
     # (J_O + [c]x[c]x / m) w' = rr - c x rt / m
     im = 1.0 / m
     cc = c0 * c0 + c1 * c1 + c2 * c2
@@ -526,12 +559,20 @@ def arm_eval(x, params, n, wrench, f_ext_ned, tau_ext_frd, R, S):
 
 
 @njit(cache=True)
-def deriv_arm(x, w_cmd, params, f_ext_ned, tau_ext_frd, wind_ned, out, wrench, R, S):
-    """dx/dt of an arm vehicle into ``out`` (rigid_body._deriv_r's arm twin)."""
+def arm_eval(x, params, n, wrench, f_ext_ned, tau_ext_frd, R, S):
+    """One full evaluation at state x (the arm's block at the start of S, then w' and a_O)."""
+    ab = rb.P_ROTOR0 + rb.ROTOR_STRIDE * n
+    ia = rb.N_BASE + n
+    arm_kin(x[ia : ia + 3], x[ia + 3 : ia + 6], params, ab, S, S)
+    newton_euler(x, params, wrench, f_ext_ned, tau_ext_frd, R, S, S)
+
+
+@njit(cache=True)
+def _base_deriv(x, w_cmd, params, f_ext_ned, tau_ext_frd, wind_ned, out, wrench, R, B, S, n):
+    """d/dt of the base's part of x (position ... rotor speeds) with the arm's block B at this time."""
     quat_to_dcm_into_(x, R)
     rb._forces_frd(x, params, wind_ned, R, wrench)
-    n = int(params[rb.P_N_ROTORS])
-    arm_eval(x, params, n, wrench, f_ext_ned, tau_ext_frd, R, S)
+    newton_euler(x, params, wrench, f_ext_ned, tau_ext_frd, R, B, S)
     out[0] = x[3]
     out[1] = x[4]
     out[2] = x[5]
@@ -551,10 +592,111 @@ def deriv_arm(x, w_cmd, params, f_ext_ned, tau_ext_frd, wind_ned, out, wrench, R
     inv_tau = 1.0 / params[rb.P_TAU]
     for i in range(n):
         out[rb.IX_ROTOR + i] = (w_cmd[i] - x[rb.IX_ROTOR + i]) * inv_tau
+
+
+@njit(cache=True)
+def deriv_arm(x, w_cmd, params, f_ext_ned, tau_ext_frd, wind_ned, out, wrench, R, S):
+    """dx/dt of an arm vehicle into ``out`` (rigid_body._deriv_r's arm twin), arm states included."""
+    n = int(params[rb.P_N_ROTORS])
+    ab = rb.P_ROTOR0 + rb.ROTOR_STRIDE * n
     ia = rb.N_BASE + n
+    arm_kin(x[ia : ia + 3], x[ia + 3 : ia + 6], params, ab, S, S)
+    _base_deriv(x, w_cmd, params, f_ext_ned, tau_ext_frd, wind_ned, out, wrench, R, S, S, n)
     for i in range(3):
         out[ia + i] = x[ia + 3 + i]
         out[ia + 3 + i] = S[W_QDD + i]
+
+
+@njit(cache=True)
+def _servo_qdd(params, ab, q, qd, i):
+    vref = _sat(params[ab + A_WP] * (params[ab + A_CMD + i] - q), params[ab + A_VMAX])
+    return _sat(params[ab + A_WV] * (vref - qd), params[ab + A_AMAX])
+
+
+@njit(cache=True)
+def rk4_arm(x, w_cmd, params, f_ext_ned, tau_ext_frd, wind_ned, dt_s, work):
+    """One RK4 step of an arm vehicle in place (``work``: rigid_body.work_size).
+
+    The arm's own states (q, q') do not depend on the base (stiff servos), so they take their own RK4
+    step first; the base's RK4 then sees the arm as a known motion evaluated at t, t + h/2 and t + h (the
+    midpoint state by cubic Hermite interpolation from the ends, O(h^4)): two kinematic evaluations per
+    step (the one at t is the previous step's end, kept with its key) instead of four."""
+    nx = x.shape[0]
+    n = int(params[rb.P_N_ROTORS])
+    ab = rb.P_ROTOR0 + rb.ROTOR_STRIDE * n
+    ia = rb.N_BASE + n
+    k1 = work[0:nx]
+    k2 = work[nx : 2 * nx]
+    k3 = work[2 * nx : 3 * nx]
+    k4 = work[3 * nx : 4 * nx]
+    xt = work[4 * nx : 5 * nx]
+    wr = work[6 * nx : 6 * nx + 6]
+    R = work[6 * nx + 6 : 6 * nx + 15].reshape((3, 3))
+    o = 6 * nx + 15
+    S = work[o : o + ARM_WORK_N]
+    o += ARM_WORK_N
+    B0 = work[o : o + BLOCK_N]
+    BM = work[o + BLOCK_N : o + 2 * BLOCK_N]
+    B1 = work[o + 2 * BLOCK_N : o + 3 * BLOCK_N]
+    o += 3 * BLOCK_N
+    key = work[o : o + 10]
+    y = work[o + 10 : o + 46]  # 6 stages of the arm's 6 states
+    # the block at t: the previous step's end if it was computed for this very arm state and setpoint
+    fresh = key[0] == 1.0
+    for i in range(3):
+        if key[1 + i] != x[ia + i] or key[4 + i] != x[ia + 3 + i] or key[7 + i] != params[ab + A_CMD + i]:
+            fresh = False
+    if fresh:
+        for j in range(BLOCK_N):
+            B0[j] = B1[j]
+    else:
+        arm_kin(x[ia : ia + 3], x[ia + 3 : ia + 6], params, ab, B0, S)
+    # the arm's RK4 (servo only): y[0:6] start, y[6:12] .. y[24:30] stages, y[30:36] the end
+    h = 0.5 * dt_s
+    for i in range(3):
+        q = x[ia + i]
+        qd = x[ia + 3 + i]
+        a1 = B0[W_QDD + i]
+        q2 = q + h * qd
+        qd2 = qd + h * a1
+        a2 = _servo_qdd(params, ab, q2, qd2, i)
+        q3 = q + h * qd2
+        qd3 = qd + h * a2
+        a3 = _servo_qdd(params, ab, q3, qd3, i)
+        q4 = q + dt_s * qd3
+        qd4 = qd + dt_s * a3
+        a4 = _servo_qdd(params, ab, q4, qd4, i)
+        y[30 + i] = q + dt_s / 6.0 * (qd + 2.0 * qd2 + 2.0 * qd3 + qd4)
+        y[33 + i] = qd + dt_s / 6.0 * (a1 + 2.0 * a2 + 2.0 * a3 + a4)
+    arm_kin(y[30:33], y[33:36], params, ab, B1, S)
+    for i in range(3):  # the midpoint by cubic Hermite (q with q', q' with q'')
+        q0, q1 = x[ia + i], y[30 + i]
+        v0, v1 = x[ia + 3 + i], y[33 + i]
+        y[i] = 0.5 * (q0 + q1) + 0.125 * dt_s * (v0 - v1)
+        y[3 + i] = 0.5 * (v0 + v1) + 0.125 * dt_s * (B0[W_QDD + i] - B1[W_QDD + i])
+    arm_kin(y[0:3], y[3:6], params, ab, BM, S)
+    # the base's RK4 with the arm's blocks at t, t + h/2, t + h
+    nb = ia
+    _base_deriv(x, w_cmd, params, f_ext_ned, tau_ext_frd, wind_ned, k1, wr, R, B0, S, n)
+    for j in range(nb):
+        xt[j] = x[j] + h * k1[j]
+    _base_deriv(xt, w_cmd, params, f_ext_ned, tau_ext_frd, wind_ned, k2, wr, R, BM, S, n)
+    for j in range(nb):
+        xt[j] = x[j] + h * k2[j]
+    _base_deriv(xt, w_cmd, params, f_ext_ned, tau_ext_frd, wind_ned, k3, wr, R, BM, S, n)
+    for j in range(nb):
+        xt[j] = x[j] + dt_s * k3[j]
+    _base_deriv(xt, w_cmd, params, f_ext_ned, tau_ext_frd, wind_ned, k4, wr, R, B1, S, n)
+    s = dt_s / 6.0
+    for j in range(nb):
+        x[j] += s * (k1[j] + 2.0 * k2[j] + 2.0 * k3[j] + k4[j])
+    for i in range(6):
+        x[ia + i] = y[30 + i]
+    key[0] = 1.0
+    for i in range(3):
+        key[1 + i] = x[ia + i]
+        key[4 + i] = x[ia + 3 + i]
+        key[7 + i] = params[ab + A_CMD + i]
 
 
 @njit(cache=True, inline="always")

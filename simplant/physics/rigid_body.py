@@ -415,7 +415,7 @@ def _deriv_r(x, w_cmd, params, f_ext_ned, tau_ext_frd, wind_ned, out, wrench, R)
 def work_size(nx: int) -> int:
     """Length of an allocation-free :func:`rk4_step_ws` scratch for a state of length ``nx`` (with room for
     the arm's scratch, used only by arm vehicles)."""
-    return 6 * nx + 15 + _arm.ARM_WORK_N
+    return 6 * nx + 15 + _arm.ARM_RK4_N
 
 
 @njit(cache=True)
@@ -469,36 +469,15 @@ def rk4_step_ws(x, u_cmd, params, ext_force_ned_n, ext_torque_frd_nm, wind_ned_m
 
 @njit(cache=True)
 def _rk4_arm(x, u_cmd, params, ext_force_ned_n, ext_torque_frd_nm, wind_ned_m_s, dt_s, work):
-    """:func:`rk4_step_ws` of an arm vehicle (simplant.physics.arm.deriv_arm)."""
+    """:func:`rk4_step_ws` of an arm vehicle (simplant.physics.arm.rk4_arm)."""
     nx = x.shape[0]
     n = int(params[P_N_ROTORS])
-    if work.shape[0] < 6 * nx + 15 + _arm.ARM_WORK_N:
-        work = np.empty(6 * nx + 15 + _arm.ARM_WORK_N)
-    k1 = work[0:nx]
-    k2 = work[nx : 2 * nx]
-    k3 = work[2 * nx : 3 * nx]
-    k4 = work[3 * nx : 4 * nx]
-    xt = work[4 * nx : 5 * nx]
+    if work.shape[0] < 6 * nx + 15 + _arm.ARM_RK4_N:
+        work = np.zeros(6 * nx + 15 + _arm.ARM_RK4_N)
     wc = work[5 * nx : 5 * nx + n]
-    wr = work[6 * nx : 6 * nx + 6]
-    R = work[6 * nx + 6 : 6 * nx + 15].reshape((3, 3))
-    S = work[6 * nx + 15 : 6 * nx + 15 + _arm.ARM_WORK_N]
     for i in range(n):
         wc[i] = rotor_speed_for_command(u_cmd[i], params)
-    _arm.deriv_arm(x, wc, params, ext_force_ned_n, ext_torque_frd_nm, wind_ned_m_s, k1, wr, R, S)
-    h = 0.5 * dt_s
-    for j in range(nx):
-        xt[j] = x[j] + h * k1[j]
-    _arm.deriv_arm(xt, wc, params, ext_force_ned_n, ext_torque_frd_nm, wind_ned_m_s, k2, wr, R, S)
-    for j in range(nx):
-        xt[j] = x[j] + h * k2[j]
-    _arm.deriv_arm(xt, wc, params, ext_force_ned_n, ext_torque_frd_nm, wind_ned_m_s, k3, wr, R, S)
-    for j in range(nx):
-        xt[j] = x[j] + dt_s * k3[j]
-    _arm.deriv_arm(xt, wc, params, ext_force_ned_n, ext_torque_frd_nm, wind_ned_m_s, k4, wr, R, S)
-    s = dt_s / 6.0
-    for j in range(nx):
-        x[j] += s * (k1[j] + 2.0 * k2[j] + 2.0 * k3[j] + k4[j])
+    _arm.rk4_arm(x, wc, params, ext_force_ned_n, ext_torque_frd_nm, wind_ned_m_s, dt_s, work)
     qn = math.sqrt(x[6] * x[6] + x[7] * x[7] + x[8] * x[8] + x[9] * x[9])
     for j in range(6, 10):
         x[j] /= qn
@@ -594,7 +573,7 @@ def specific_force_frd(x, params, ext_force_ned_n, wind_ned_m_s, landed, out):
 def advance(x, u_cmd, params, forces_ned_n, torques_frd_nm, winds_ned_m_s, dt_s, k):
     """Run ``k`` RK4 steps (each followed by ground contact) in place; row ``i`` of the (k, 3) input
     arrays is held during step ``i``.  Returns ``landed`` after the last step."""
-    work = np.empty(work_size(x.shape[0]))
+    work = np.zeros(work_size(x.shape[0]))
     landed = False
     for i in range(k):
         rk4_step_ws(x, u_cmd, params, forces_ned_n[i], torques_frd_nm[i], winds_ned_m_s[i], dt_s, work)
@@ -612,7 +591,7 @@ def advance_batch(X, U, P, forces_ned_n, torques_frd_nm, winds_ned_m_s, dt_s, k,
     (the machine's cores are shared); one Python call for the whole batch.
     """
     nv = X.shape[0]
-    work = np.empty(work_size(X.shape[1]))
+    work = np.zeros(work_size(X.shape[1]))
     for v in range(nv):
         x = X[v]
         landed = False
