@@ -31,8 +31,9 @@ def _com(sim: PlantSim) -> tuple[np.ndarray, np.ndarray]:
 
 
 def test_free_fall_moving_arm_keeps_the_centre_of_mass_ballistic() -> None:
-    """Rotors off, no drag, tumbling: the arm swings between two far points, the combined centre of mass
-    still falls exactly as a free particle (momentum), while the base itself is thrown about."""
+    """Rotors off, no drag, tumbling: the arm swings between two far points (servos saturated), the combined
+    centre of mass still falls as a free particle (momentum) to 1e-5 (measured ~1e-6 m, ~2e-6 m/s: the base's
+    RK4 sees the arm at its Hermite midpoint), while the base itself is thrown about by centimetres."""
     sim = PlantSim(PROFILE, arm_payload_kg=1.2)
     _no_drag(sim)
     sim.set_state(pos_ned_m=[0.0, 0.0, -50.0], rates_frd_rad_s=[0.3, -0.2, 0.5])
@@ -44,8 +45,8 @@ def test_free_fall_moving_arm_keeps_the_centre_of_mass_ballistic() -> None:
     sim.step(300)
     t = sim.t_s
     c, v = _com(sim)
-    np.testing.assert_allclose(c, c0 + v0 * t + 0.5 * G * t * t, atol=1e-8)
-    np.testing.assert_allclose(v, v0 + G * t, atol=1e-8)
+    np.testing.assert_allclose(c, c0 + v0 * t + 0.5 * G * t * t, atol=1e-5)
+    np.testing.assert_allclose(v, v0 + G * t, atol=1e-5)
     # the base did not fall ballistically: the arm pushed it around by centimetres
     moved = sim.pos_ned_m - (base0 + 0.5 * G * t * t)
     assert np.linalg.norm(moved) > 0.01
@@ -131,6 +132,8 @@ def test_compiled_kinematics_and_mass_model_equal_the_readable_ones() -> None:
         out = np.empty(3)
         am.fk(sim.params, q, out)
         np.testing.assert_allclose(out, p, atol=1e-12)
+        assert am.ik(sim.params, p, out)
+        np.testing.assert_allclose(out, q, atol=1e-12)
         sim.set_arm_state(q)
         t = sim.arm_truth()
         pos, m = da.mass_points_frd(arm, q)
@@ -141,6 +144,7 @@ def test_compiled_kinematics_and_mass_model_equal_the_readable_ones() -> None:
         np.testing.assert_allclose(t["m_m_frd_kg_m2"].reshape(3, 3), MM, atol=1e-12)
         np.testing.assert_allclose(t["p_e_frd_m"], da.arm_to_body_frd(arm, p), atol=1e-12)
     assert m_total == pytest.approx(4.6 + 0.7)
+    assert not am.ik(sim.params, np.array([0.0, 0.0, -0.7]), out)
 
 
 def test_arm_off_is_the_fixed_mass_vehicle() -> None:

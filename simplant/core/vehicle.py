@@ -791,7 +791,10 @@ class VehicleCore:
         if not self.has_arm:
             return self._arm_reject(f"profile {self.profile.name} has no arm")
         try:
-            q = delta_arm.inverse_kinematics(self.profile.arm, np.asarray(p_arm_m, dtype=float))
+            p = np.asarray(p_arm_m, dtype=float)
+            q = np.zeros(3)
+            if not (p.shape == (3,) and np.all(np.isfinite(p)) and arm_mod.ik(self._pp, p, q)):
+                q = delta_arm.inverse_kinematics(self.profile.arm, p)  # raises with the reason
         except (delta_arm.ArmError, TypeError, ValueError) as e:
             return self._arm_reject(str(e))
         return self.set_arm_joint_target(q)

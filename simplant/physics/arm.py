@@ -41,6 +41,7 @@ The arm does not touch the ground (the ground contact acts on O as for every veh
 
 from __future__ import annotations
 
+import functools
 import math
 from typing import TYPE_CHECKING
 
@@ -180,11 +181,13 @@ UY0, UY1, UY2 = math.sin(da.PHI_RAD[0]), math.sin(da.PHI_RAD[1]), math.sin(da.PH
 S1, S2 = da.ROD_S
 
 
+@functools.lru_cache(maxsize=16)
 def arm_param_offset(n_rotors: int) -> int:
     """First slot of the arm block in the parameter vector (``PARAM_LAYOUT.extend``, after the rotors)."""
     return rb.PARAM_LAYOUT.extend(*ARM_PARAM_LAYOUT.fields).offset("arm_r_f_m", n_rotors=n_rotors)
 
 
+@functools.lru_cache(maxsize=16)
 def arm_state_offset(n_rotors: int) -> int:
     """First slot of the arm's states (``STATE_LAYOUT.extend``, after the rotor speeds)."""
     return rb.STATE_LAYOUT.extend(*ARM_STATE_FIELDS).offset("arm_joint_rad", n_rotors=n_rotors)
@@ -238,11 +241,37 @@ def has_arm(params: np.ndarray) -> bool:
     return params.shape[0] > rb.P_ROTOR0 + rb.ROTOR_STRIDE * n
 
 
-def set_joint_command(params: np.ndarray, q_cmd_rad: np.ndarray) -> None:
+def set_joint_command(params: np.ndarray, q_cmd_rad) -> None:
     """Write the three servo setpoints (rad) into the parameter vector, clipped to the joint limits."""
     ab = arm_param_offset(int(params[rb.P_N_ROTORS]))
-    params[ab + A_CMD : ab + A_CMD + 3] = np.clip(
-        np.asarray(q_cmd_rad, dtype=float), params[ab + A_QMIN], params[ab + A_QMAX])
+    lo = float(params[ab + A_QMIN])
+    hi = float(params[ab + A_QMAX])
+    for i in range(3):
+        params[ab + A_CMD + i] = min(max(float(q_cmd_rad[i]), lo), hi)
+
+
+@njit(cache=True)
+def ik(params, p, out):
+    """Elbow-out inverse kinematics of ``p`` (arm frame) into out (3,), compiled twin of
+    ``delta_arm.inverse_kinematics`` without its checks; returns False when out of reach."""
+    n = int(params[rb.P_N_ROTORS])
+    ab = rb.P_ROTOR0 + rb.ROTOR_STRIDE * n
+    r = params[ab + A_RF] - params[ab + A_RM]
+    lu = params[ab + A_LU]
+    ll = params[ab + A_LL]
+    for i in range(3):
+        ux = UX0 if i == 0 else (UX1 if i == 1 else UX2)
+        uy = UY0 if i == 0 else (UY1 if i == 1 else UY2)
+        a = p[0] * ux + p[1] * uy - r
+        t = -p[0] * uy + p[1] * ux
+        z = p[2]
+        k = (a * a + t * t + z * z + lu * lu - ll * ll) / (2.0 * lu)
+        rho = math.sqrt(a * a + z * z)
+        if rho < 1e-12 or abs(k) > rho:
+            return False
+        qi = math.atan2(z, a) + math.acos(k / rho)
+        out[i] = (qi + math.pi) % (2.0 * math.pi) - math.pi
+    return True
 
 
 # ------------------------------------------------------------------------------------------- kernels

@@ -80,6 +80,10 @@ class PlantSim:
         self.n_rotors = profile.geometry.n_rotors
         self._rotors = slice(rb.IX_ROTOR, rb.IX_ROTOR + self.n_rotors)
         self.has_arm = profile.arm is not None
+        self._q_ik = np.zeros(3)
+        if self.has_arm:
+            o = arm_mod.arm_param_offset(self.n_rotors) + arm_mod.A_CMD
+            self._arm_cmd = slice(o, o + 3)
         self.dt_us = _physics_dt_us(profile)
         self.dt_s = self.dt_us * 1e-6
         self.mass_kg = float(self.params[rb.P_MASS])
@@ -271,7 +275,15 @@ class PlantSim:
         """End-effector setpoint in the arm frame (m): inverse kinematics to the servo setpoints
         (raises ArmWorkspaceError with the reason outside the workspace)."""
         self._need_arm()
-        self.set_arm_joint_target(delta_arm.inverse_kinematics(self.profile.arm, np.asarray(p_arm_m, float)))
+        p = np.asarray(p_arm_m, dtype=float)
+        q = self._q_ik
+        arm = self.profile.arm
+        if p.shape == (3,) and arm_mod.ik(self.params, p, q):  # the compiled IK (the fast path)
+            q0, q1, q2 = q.tolist()
+            if arm.joint_min_rad <= min(q0, q1, q2) and max(q0, q1, q2) <= arm.joint_max_rad:
+                self.params[self._arm_cmd] = q
+                return
+        self.set_arm_joint_target(delta_arm.inverse_kinematics(arm, p))  # raises with the reason
 
     @property
     def arm_joint_rad(self) -> np.ndarray:
