@@ -100,7 +100,7 @@ def test_arm_cmd_refused_on_a_vehicle_without_an_arm() -> None:
 def test_arm_over_udp_with_pymavlink() -> None:
     with SimplantProcess(profile="manipulator_base", clock="lockstep", extra_args=["--arm-payload-kg", "1.2"]) as sp:
         conn = pymavlink_connection(sp.client_url)
-        wait_heartbeat(conn)
+        wait_heartbeat(conn, timeout_s=60.0)  # a loaded machine may pause the fresh process for seconds
         drv = LockstepDriver(conn)
         q_target = (-0.2, -0.6, -0.4)
         seen = []
@@ -109,7 +109,7 @@ def test_arm_over_udp_with_pymavlink() -> None:
             conn.mav.debug_float_array_send(0, b"ARM_CMD", 1, [*q_target, *[0.0] * 55])
             conn.mav.system_time_send(0, t_us // 1000)
 
-        drv.step()
+        drv.step(timeout_s=60.0)
         drv.run(0.6, send, on_frame=lambda t, msgs: seen.extend(m for m in msgs if m.get_type() == "DEBUG_FLOAT_ARRAY"))
         arm = [m for m in seen if m.name == "ARM"]
         assert len(arm) >= 55
