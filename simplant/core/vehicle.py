@@ -260,7 +260,7 @@ class VehicleCore:
         self._u_direct = np.zeros(self.n_rotors)
         self._u_out = np.zeros(self.n_rotors)
         self._cf_s = np.zeros((6, 2))
-        self._work = np.empty(rb.work_size(self._x.shape[0]))
+        self._work = np.zeros(rb.work_size(self._x.shape[0]))
         self._pc = np.zeros(px4.PC_N)
         self._pc_base = np.zeros(px4.PC_N)
         self._ac = np.zeros(px4.AC_N)
@@ -791,9 +791,12 @@ class VehicleCore:
         if not self.has_arm:
             return self._arm_reject(f"profile {self.profile.name} has no arm")
         try:
-            q = delta_arm.inverse_kinematics(self.profile.arm, np.asarray(p_arm_m, dtype=float))
+            p = np.asarray(p_arm_m, dtype=float)
+            q = np.zeros(3)
+            if not (p.shape == (3,) and np.all(np.isfinite(p)) and arm_mod.ik(self._pp, p, q)):
+                q = delta_arm.inverse_kinematics(self.profile.arm, p)  # raises with the reason
         except (delta_arm.ArmError, TypeError, ValueError) as e:
-            return self._arm_reject(f"arm end-effector target: {e}")
+            return self._arm_reject(str(e))
         return self.set_arm_joint_target(q)
 
     def arm_joint_target_rad(self) -> np.ndarray:
