@@ -353,15 +353,14 @@ def test_udp_drain_handles_the_following_datagrams_in_the_same_callback() -> Non
             link.drain_max, link.drain_spin_s = 8, 0.002
             port = link.local_address[1]
             tx = MavCodec(1, 1)
-            with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as s:
+            with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as s:  # one sender: the link's peer
                 for k in range(5):
                     s.sendto(tx.encode(mavlink.MAVLink_system_time_message(0, k)), ("127.0.0.1", port))
                 await asyncio.wait_for(arrived.wait(), 2.0)
-            assert [t for t, _ in got] == [0, 1, 2, 3, 4]
-            assert link.drained == 4  # one wake-up of the loop, four read by the drain
-            link.drain_max = 0  # off: the next datagram is the loop's again
-            arrived.clear()
-            with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as s:
+                assert [t for t, _ in got] == [0, 1, 2, 3, 4]
+                assert link.drained == 4  # one wake-up of the loop, four read by the drain
+                link.drain_max = 0  # off: the next datagram is the loop's again
+                arrived.clear()
                 s.sendto(tx.encode(mavlink.MAVLink_system_time_message(0, 9)), ("127.0.0.1", port))
                 await asyncio.wait_for(arrived.wait(), 2.0)
             assert got[-1] == (9, 4)
