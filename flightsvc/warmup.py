@@ -63,6 +63,25 @@ def warm_up(verbose: bool = True) -> float:
             est.on_pose(k * 10_000, np.zeros(3), np.array([1.0, 0.0, 0.0, 0.0]))
         est.estimate(30_000)
     ThrustStand(load_profile("crazyflie21")).measure(0.5)
+    # the Delta arm's plant (manipulator_base), a safety filter near an obstacle, the HIL bridge's sensors
+    arm_core = VehicleCore(load_profile("manipulator_base"), seed=0)
+    arm_core.set_position_target([0.0, 0.0, -1.0], None, None, 0.0)
+    arm_core.advance(20_000)
+    from firmware_profiles.world import Sphere, World
+    from flightsvc.control import make_safety_filter
+    from flightsvc.control.safety import with_safety
+
+    q1 = load_profile("quad_1kg")
+    world = World((Sphere(0.6, 0.0, -1.0, 0.3), Sphere(0.0, 0.8, -1.0, 0.3)))
+    near = VehicleState.hover_at([0.0, 0.0, -1.0])
+    for c in ("smc_backstepping", "lqi"):
+        ctrl = with_safety(make_controller(c, q1), make_safety_filter("cbf", q1, world=world))
+        ctrl.reset(near, Reference.hold([1.0, 1.0, -1.0]))
+        ctrl.step(near, Reference.hold([1.0, 1.0, -1.0]), 0.01)
+    from simplant.hil.bridge import HilBridge, HilConfig
+
+    bridge = HilBridge(HilConfig(profile="px4_sih_quadx"))
+    bridge.sensor_frame()
     # the NMPC's RTI as C compiled by gcc into the user cache (a few s once, then loaded): hpipm (the
     # default, also prepared by the controller loop above) and qrqp (the tests' exact-QP oracle path)
     from flightsvc.control.nmpc import prepare_solver
