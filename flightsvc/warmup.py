@@ -10,13 +10,32 @@ calls this before the tests so that no test (and no flight's heartbeat watchdog)
 from __future__ import annotations
 
 import sys
+import threading
 import time
 
 import numpy as np
 
+_CASADI = ("nmpc", "nmpc_full")
+"""Controllers whose compiled solvers (CasADi C via gcc) build in a thread beside the numba compiles."""
+
+
+def _build_casadi_solvers() -> None:
+    # the NMPCs' RTIs as C compiled by gcc into the user cache (once, then loaded): nmpc with hpipm (what
+    # flies) and qrqp (the tests' exact-QP oracle path), nmpc_full with hpipm.  gcc runs as a subprocess, so
+    # on the CI's 2 cores this overlaps the numba compiles of the main thread.
+    from flightsvc.control.nmpc import prepare_solver
+    from flightsvc.control.nmpc_full import FULL_MODEL, NmpcFull
+
+    for qp in ("hpipm", "qrqp"):
+        prepare_solver(qp=qp)
+    c = NmpcFull()
+    prepare_solver(c.n, c.h_s, "hpipm", True, FULL_MODEL)
+
 
 def warm_up(verbose: bool = True) -> float:
     t0 = time.monotonic()
+    casadi = threading.Thread(target=_build_casadi_solvers, name="warmup-casadi", daemon=True)
+    casadi.start()
     # kernels with fixed signatures compile (or load from the cache) at import: the allocation, the lockstep
     # frame scanner
     import flightsvc.actuation
@@ -40,6 +59,8 @@ def warm_up(verbose: bool = True) -> float:
         state = VehicleState.hover_at([0.0, 0.0, -1.0])
         ref = Reference.hold([0.1, 0.0, -1.0])
         for c in CONTROLLERS:
+            if c in _CASADI:
+                continue  # below, once the thread has built them
             ctrl = make_controller(c, prof)
             ctrl.reset(state, ref)
             ctrl.step(state, ref, 0.01)
@@ -63,12 +84,15 @@ def warm_up(verbose: bool = True) -> float:
             est.on_pose(k * 10_000, np.zeros(3), np.array([1.0, 0.0, 0.0, 0.0]))
         est.estimate(30_000)
     ThrustStand(load_profile("crazyflie21")).measure(0.5)
-    # the NMPC's RTI as C compiled by gcc into the user cache (a few s once, then loaded): hpipm (the
-    # default, also prepared by the controller loop above) and qrqp (the tests' exact-QP oracle path)
-    from flightsvc.control.nmpc import prepare_solver
-
-    for qp in ("hpipm", "qrqp"):
-        prepare_solver(qp=qp)
+    casadi.join()
+    for name in ("crazyflie21", "px4_sih_quadx"):
+        prof = load_profile(name)
+        state = VehicleState.hover_at([0.0, 0.0, -1.0])
+        ref = Reference.hold([0.1, 0.0, -1.0])
+        for c in _CASADI:
+            ctrl = make_controller(c, prof)
+            ctrl.reset(state, ref)
+            ctrl.step(state, ref, 0.01)
     dt = time.monotonic() - t0
     if verbose:
         print(f"warm-up: compiled kernels ready in {dt:.1f} s")

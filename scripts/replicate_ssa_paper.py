@@ -8,10 +8,10 @@ time-varying disturbance F_d from 10 s to 60 s (``ssa_schedule``) and parameter 
 Iy, Iz scaled by 1 +- 10 % and 1 +- 20 % while the controllers keep the profile's: two of the 16 sign
 combinations per level, all + and all -).
 
-Flies SSA-MPC-SMC and SMC (and GA/PSO-MPC-SMC under F_d) and compares the rolling optimizers on MPC problems
+Flies SSA-MPC-SMC, SMC and the seed's NMPC baseline (``nmpc_full``) (and GA/PSO/QP-MPC-SMC under F_d) and compares the rolling optimizers on MPC problems
 recorded in the first case's SSA flight: compute time per solve relative to SSA, final cost relative to OSQP's exact QP
 optimum, best cost per iteration.  Writes a Markdown table, a JSON file and PNG plots into --out; prints one
-``name: value`` line per figure.  The seed's NMPC baseline is not built (see docs/replication_ssa_paper.md).
+``name: value`` line per figure.
 
     python scripts/replicate_ssa_paper.py [--duration 70] [--out DIR]
 """
@@ -55,7 +55,14 @@ CASES = {  # name -> (disturbance, uncertainty)
     "fd_t40": (DIST + ":torque_scale=0.4", None),
     "fd_t40_unc+20": (DIST + ":torque_scale=0.4", "mass=1.2,inertia=1.2/1.2/1.2"),
     "fd_t40_unc-20": (DIST + ":torque_scale=0.4", "mass=0.8,inertia=0.8/0.8/0.8"),
+    # a scenario this airframe can reject: the seed's forces, its torques at 20 % (yaw 0.1 N m, 43 % of the
+    # authority; roll/pitch 0.1 N m)
+    "fd_t20": (DIST + ":torque_scale=0.2", None),
+    "fd_t20_unc+20": (DIST + ":torque_scale=0.2", "mass=1.2,inertia=1.2/1.2/1.2"),
+    "fd_t20_unc-20": (DIST + ":torque_scale=0.2", "mass=0.8,inertia=0.8/0.8/0.8"),
 }
+CONTROLLERS = ("ssa_mpc_smc", "smc", "nmpc_full")
+"""The seed's comparison: the cascade, SMC alone, the full-model NMPC (control/nmpc_full.py)."""
 
 
 def paper_offset_ned() -> np.ndarray:
@@ -219,7 +226,7 @@ async def main_async(args: argparse.Namespace) -> int:
     if args.quick:
         rec.every = 20
     for case in cases:
-        for ctrl in ("ssa_mpc_smc", "smc"):
+        for ctrl in CONTROLLERS:
             c: Any = rec if (ctrl == "ssa_mpc_smc" and case == cases[0]) else ctrl
             rows.append(await fly(c, case, args.duration, out))
     if not args.quick and not args.no_variants:
@@ -235,7 +242,8 @@ async def main_async(args: argparse.Namespace) -> int:
     for ctrl in ("ssa_mpc_smc", "smc", "ga_mpc_smc", "pso_mpc_smc", "qp_mpc_smc"):
         if (ctrl, "fd") in by:
             print(f"{ctrl}_rmse_3d_m: {by[(ctrl, 'fd')]['rmse_3d_m']:.4f}")
-    print("nmpc_rmse_3d_m: nan (the NMPC baseline is not built)")
+    if ("nmpc_full", "fd") in by:
+        print(f"nmpc_rmse_3d_m: {by[('nmpc_full', 'fd')]['rmse_3d_m']:.4f}")
     for case in cases:
         if ("ssa_mpc_smc", case) in by and ("smc", case) in by:
             print(f"ssa_below_smc_{case}: {by[('ssa_mpc_smc', case)]['rmse_3d_m'] < by[('smc', case)]['rmse_3d_m']}")
@@ -254,7 +262,7 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--out", default=None, help="output directory (default: a temporary one)")
     ap.add_argument("--cases", default=None, help=f"comma-separated subset of {', '.join(CASES)}")
     ap.add_argument("--no-variants", action="store_true", help="skip the GA/PSO/QP-MPC-SMC flights under F_d")
-    ap.add_argument("--quick", action="store_true", help="F_d only, SSA-MPC-SMC and SMC (the tests)")
+    ap.add_argument("--quick", action="store_true", help="F_d only, SSA-MPC-SMC, SMC and NMPC (the tests)")
     return asyncio.run(main_async(ap.parse_args(argv)))
 
 

@@ -66,8 +66,10 @@ import os
 import shutil
 import subprocess
 import tempfile
+import threading
 import time
-from collections.abc import Mapping
+from collections.abc import Callable, Mapping
+from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
@@ -131,46 +133,67 @@ def rk4(x: Any, u: Any, h_s: float, mass_kg: Any, t_phi_s: Any, t_theta_s: Any, 
 
 # ------------------------------------------------------------------------------------------ the OCP in CasADi
 
-def _stage_slices(n: int) -> tuple[np.ndarray, np.ndarray]:
-    """Indices of the states (n + 1, 9) and inputs (n, 4) in ``w = [x0 u0 x1 u1 ... xN]``."""
-    ns = NX + NU
-    xi = np.array([[k * ns + i for i in range(NX)] for k in range(n + 1)])
-    ui = np.array([[k * ns + NX + i for i in range(NU)] for k in range(n)])
+@dataclass(frozen=True)
+class OcpModel:
+    """A discrete model for :class:`_Ocp`: ``step(x, u, h_s, p, lib)`` is one RK4 interval (numpy or casadi),
+    ``p`` the ``n_par`` physical parameters (sent at every call, so one compiled solver serves any vehicle)."""
+
+    name: str
+    nx: int
+    nu: int
+    n_par: int
+    step: Callable[..., Any]
+
+
+def _sgc_step(x: Any, u: Any, h_s: float, p: Any, lib: Any = np) -> Any:
+    return rk4(x, u, h_s, p[0], p[1], p[2], lib=lib)
+
+
+SGC_MODEL = OcpModel("sgc", NX, NU, 3, _sgc_step)
+"""The paper's 9-state model, p = [m, T_phi, T_theta]."""
+
+
+def _stage_slices(n: int, nx: int = NX, nu: int = NU) -> tuple[np.ndarray, np.ndarray]:
+    """Indices of the states (n + 1, nx) and inputs (n, nu) in ``w = [x0 u0 x1 u1 ... xN]``."""
+    ns = nx + nu
+    xi = np.array([[k * ns + i for i in range(nx)] for k in range(n + 1)])
+    ui = np.array([[k * ns + nx + i for i in range(nu)] for k in range(n)])
     return xi, ui
 
 
 class _Ocp:
-    """The symbolic problem (built once per process and shape, see :func:`_ocp`).  Inputs of every function:
-    ``w`` (the iterate), ``p = [m, T_phi, T_theta]``, ``wd`` (the cost's diagonal over ``w``), ``wref``, ``lbw``,
-    ``ubw`` (absolute bounds, ``x0`` as ``lbw = ubw``)."""
+    """The symbolic problem (built once per process, model and shape, see :func:`_ocp`).  Inputs of every
+    function: ``w`` (the iterate), ``p`` (the model's parameters), ``wd`` (the cost's diagonal over ``w``),
+    ``wref``, ``lbw``, ``ubw`` (absolute bounds, ``x0`` as ``lbw = ubw``)."""
 
-    def __init__(self, n: int, h_s: float, qp: str) -> None:
+    def __init__(self, n: int, h_s: float, qp: str, model: OcpModel = SGC_MODEL) -> None:
         import casadi as ca
 
-        self.n, self.h_s, self.qp_name = n, h_s, qp
-        ns = NX + NU
-        self.nw = NX * (n + 1) + NU * n
-        x, u, p = ca.SX.sym("x", NX), ca.SX.sym("u", NU), ca.SX.sym("p", 3)
-        xn = rk4(x, u, h_s, p[0], p[1], p[2], lib=ca)
+        self.n, self.h_s, self.qp_name, self.model = n, h_s, qp, model
+        nx, nu = model.nx, model.nu
+        ns = nx + nu
+        self.nw = nx * (n + 1) + nu * n
+        x, u, p = ca.SX.sym("x", nx), ca.SX.sym("u", nu), ca.SX.sym("p", model.n_par)
+        xn = model.step(x, u, h_s, p, lib=ca)
         self.F = ca.Function("F", [x, u, p], [xn])
         Fj = ca.Function("Fj", [x, u, p], [xn, ca.jacobian(xn, x), ca.jacobian(xn, u)]).map(n, "serial")
-        W, P = ca.MX.sym("w", self.nw), ca.MX.sym("p", 3)
+        W, P = ca.MX.sym("w", self.nw), ca.MX.sym("p", model.n_par)
         WD, WR = ca.MX.sym("wd", self.nw), ca.MX.sym("wref", self.nw)
         LB, UB = ca.MX.sym("lbw", self.nw), ca.MX.sym("ubw", self.nw)
         Wk = ca.reshape(W[: n * ns], ns, n)
-        Xn, Ak, Bk = Fj(Wk[:NX, :], Wk[NX:, :], ca.repmat(P, 1, n))
-        Xnext = ca.horzcat(*[W[(k + 1) * ns:(k + 1) * ns + NX] for k in range(n)])
+        Xn, Ak, Bk = Fj(Wk[:nx, :], Wk[nx:, :], ca.repmat(P, 1, n))
+        Xnext = ca.horzcat(*[W[(k + 1) * ns:(k + 1) * ns + nx] for k in range(n)])
         gap = ca.vec(Xn - Xnext)  # F(x_k, u_k) - x_{k+1}
         # the QP in hpipm's order: rows k = [0 .. A_k B_k -I .. 0]
-        eye = -ca.DM.eye(NX)
-        rows = [ca.horzcat(ca.MX(NX, k * ns), Ak[:, k * NX:(k + 1) * NX], Bk[:, k * NU:(k + 1) * NU], eye,
-                           ca.MX(NX, self.nw - k * ns - ns - NX)) for k in range(n)]
+        eye = -ca.DM.eye(nx)
+        rows = [ca.horzcat(ca.MX(nx, k * ns), Ak[:, k * nx:(k + 1) * nx], Bk[:, k * nu:(k + 1) * nu], eye,
+                           ca.MX(nx, self.nw - k * ns - ns - nx)) for k in range(n)]
         # x0 is the measured state (the guess is clipped to it), so its step is 0: the QP's variables are
         # [u0 x1 u1 ... xN] (hpipm with nx[0] = 0; an equality kept as lb = ub bounds slows an interior point)
-        A = ca.vertcat(*rows)[:, NX:]
-        H = ca.diag(WD[NX:])
+        A = ca.vertcat(*rows)[:, nx:]
+        H = ca.diag(WD[nx:])
         if qp == "hpipm":
-            opts: dict[str, Any] = {"N": n, "nx": [0] + [NX] * n, "nu": [NU] * n + [0], "ng": [0] * (n + 1),
+            opts: dict[str, Any] = {"N": n, "nx": [0] + [nx] * n, "nu": [nu] * n + [0], "ng": [0] * (n + 1),
                                     "hpipm": dict(HPIPM_OPTIONS)}
         elif qp == "qrqp":
             opts = {"print_iter": False, "print_header": False, "max_iter": 200}
@@ -179,13 +202,13 @@ class _Ocp:
         opts["error_on_fail"] = True
         solver = ca.conic("nmpc_qp", qp, {"h": H.sparsity(), "a": A.sparsity()}, opts)
         z = ca.DM.zeros
-        nq = self.nw - NX
-        Wq = W[NX:]
+        nq = self.nw - nx
+        Wq = W[nx:]
         # every output requested (casadi's hpipm writes them all)
-        sol = solver(h=H, g=(WD * (W - WR))[NX:], a=A, lba=-gap, uba=-gap, lbx=LB[NX:] - Wq, ubx=UB[NX:] - Wq,
-                     x0=z(nq), lam_x0=z(nq), lam_a0=z(n * NX))
+        sol = solver(h=H, g=(WD * (W - WR))[nx:], a=A, lba=-gap, uba=-gap, lbx=LB[nx:] - Wq, ubx=UB[nx:] - Wq,
+                     x0=z(nq), lam_x0=z(nq), lam_a0=z(n * nx))
         self.rti = ca.Function("nmpc_rti", [W, P, WD, WR, LB, UB],
-                               [W + ca.vertcat(ca.DM.zeros(NX), sol["x"]), sol["cost"], sol["lam_a"],
+                               [W + ca.vertcat(ca.DM.zeros(nx), sol["x"]), sol["cost"], sol["lam_a"],
                                 sol["lam_x"]])
         self._ca = ca
         self._nlp: Any = None
@@ -194,12 +217,13 @@ class _Ocp:
         """IPOPT on the same NLP (built on first use)."""
         if self._nlp is None:
             ca = self._ca
-            n, ns = self.n, NX + NU
-            W, P = ca.MX.sym("w", self.nw), ca.MX.sym("p", 3)
+            n, nx, nu = self.n, self.model.nx, self.model.nu
+            ns = nx + nu
+            W, P = ca.MX.sym("w", self.nw), ca.MX.sym("p", self.model.n_par)
             WD, WR = ca.MX.sym("wd", self.nw), ca.MX.sym("wref", self.nw)
             Wk = ca.reshape(W[: n * ns], ns, n)
-            Xn = self.F.map(n, "serial")(Wk[:NX, :], Wk[NX:, :], ca.repmat(P, 1, n))
-            Xnext = ca.horzcat(*[W[(k + 1) * ns:(k + 1) * ns + NX] for k in range(n)])
+            Xn = self.F.map(n, "serial")(Wk[:nx, :], Wk[nx:, :], ca.repmat(P, 1, n))
+            Xnext = ca.horzcat(*[W[(k + 1) * ns:(k + 1) * ns + nx] for k in range(n)])
             d = W - WR
             f = 0.5 * ca.dot(WD * d, d)
             prob = {"x": W, "p": ca.vertcat(P, WD, WR), "f": f, "g": ca.vec(Xn - Xnext)}
@@ -209,14 +233,15 @@ class _Ocp:
         return self._nlp
 
 
-_OCPS: dict[tuple[int, float, str], _Ocp] = {}
-_COMPILED: dict[tuple[int, float, str], Any] = {}
+_OCPS: dict[tuple[Any, ...], _Ocp] = {}
+_COMPILED: dict[tuple[Any, ...], Any] = {}
+_BUILD_LOCK = threading.RLock()
 
 
-def _ocp(n: int, h_s: float, qp: str) -> _Ocp:
-    key = (n, round(h_s, 9), qp)
+def _ocp(n: int, h_s: float, qp: str, model: OcpModel = SGC_MODEL) -> _Ocp:
+    key = (model.name, n, round(h_s, 9), qp)
     if key not in _OCPS:
-        _OCPS[key] = _Ocp(n, h_s, qp)
+        _OCPS[key] = _Ocp(n, h_s, qp, model)
     return _OCPS[key]
 
 
@@ -284,12 +309,19 @@ def _compile(fun: Any, qp: str) -> tuple[Any, str]:
     return ca.external("nmpc_rti", str(so)), str(so)
 
 
-def prepare_solver(n: int = 50, h_s: float = 0.03, qp: str = "hpipm", compiled: bool = True) -> tuple[Any, str]:
-    """The RTI function for this shape (compiled and cached when possible): (function, where).  ``where`` is
-    the shared library's path, or ``"interpreted"`` when compiling failed or was not asked for."""
-    key = (n, round(h_s, 9), qp + ("+cc" if compiled else ""))
+def prepare_solver(n: int = 50, h_s: float = 0.03, qp: str = "hpipm", compiled: bool = True,
+                   model: OcpModel = SGC_MODEL) -> tuple[Any, str]:
+    """The RTI function for this model and shape (compiled and cached when possible): (function, where).
+    ``where`` is the shared library's path, or ``"interpreted"`` when compiling failed or was not asked for."""
+    key = (model.name, n, round(h_s, 9), qp + ("+cc" if compiled else ""))
+    with _BUILD_LOCK:  # one build per key, also when the warm-up builds in a thread
+        return _prepare_locked(key, n, h_s, qp, compiled, model)
+
+
+def _prepare_locked(key: tuple[Any, ...], n: int, h_s: float, qp: str, compiled: bool,
+                    model: OcpModel) -> tuple[Any, str]:
     if key not in _COMPILED:
-        ocp = _ocp(n, h_s, qp)
+        ocp = _ocp(n, h_s, qp, model)
         where = "interpreted"
         fun = ocp.rti
         if compiled:
