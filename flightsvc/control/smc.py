@@ -34,8 +34,10 @@ leaves.
 Gains (the seed gives none; ``docs/ssa_mpc_smc.md`` derives them): Lambda_p = 1.5 rad/s, Lambda_a = 8 rad/s
 (below the 20 rad/s of the 0.05 s motor lag of quad_1p44kg); k_sw bounds the disturbance the model does not
 have: k_p = 1.5 m/s^2 (F_d's 0.5 N / 1.44 kg = 0.35 m/s^2 plus 20 % mass error on g), k_a = 25 rad/s^2
-(F_d's 0.5 N m / 0.03 kg m^2 = 17 rad/s^2); phi' = k_sw / (2 Lambda) puts the boundary-layer pole at
--2 Lambda (on the sliding surface's double pole, no faster than the loop it closes).
+(F_d's 0.5 N m / 0.03 kg m^2 = 17 rad/s^2).  phi' from the chattering measured in flight
+(``docs/ssa_mpc_smc.md``: RMS rate of the commanded torque and thrust over phi'): phi_a = 4.5 rad/s (the
+earlier k_sw / (2 Lambda) = 1.5 rad/s chattered at 28 N m/s RMS torque rate, 4.5 at 11 N m/s, and tracked
+better under the disturbance), phi_p = 1.5 m/s; the yaw layer stays 0.5 rad/s.
 """
 
 from __future__ import annotations
@@ -146,11 +148,11 @@ class Smc:
     PARAMS = (
         Param("lambda_pos_rad_s", float, 1.5, "rad/s", "position surface Lambda_p", low=0.0),
         Param("k_sw_pos_m_s2", float, 1.5, "m/s^2", "position switching gain k_p", low=0.0, low_inclusive=True),
-        Param("phi_pos_m_s", float, 0.5, "m/s", "position boundary layer phi_p", low=0.0),
+        Param("phi_pos_m_s", float, 1.5, "m/s", "position boundary layer phi_p", low=0.0),
         Param("lambda_att_rad_s", float, 8.0, "rad/s", "attitude surface Lambda_a", low=0.0),
         Param("k_sw_att_rad_s2", float, 25.0, "rad/s^2", "attitude switching gain k_a", low=0.0,
               low_inclusive=True),
-        Param("phi_att_rad_s", float, 1.5, "rad/s", "attitude boundary layer phi_a", low=0.0),
+        Param("phi_att_rad_s", float, 4.5, "rad/s", "attitude boundary layer phi_a", low=0.0),
         Param("lambda_yaw_rad_s", float, 2.0, "rad/s", "yaw surface Lambda (the yaw torque authority is small)",
               low=0.0),
         Param("k_sw_yaw_rad_s2", float, 2.0, "rad/s^2", "yaw switching gain", low=0.0, low_inclusive=True),
@@ -160,8 +162,8 @@ class Smc:
     )
 
     def __init__(self, profile: Any = None, *, lambda_pos_rad_s: float = 1.5, k_sw_pos_m_s2: float = 1.5,
-                 phi_pos_m_s: float = 0.5, lambda_att_rad_s: float = 8.0, k_sw_att_rad_s2: float = 25.0,
-                 phi_att_rad_s: float = 1.5, lambda_yaw_rad_s: float = 2.0,
+                 phi_pos_m_s: float = 1.5, lambda_att_rad_s: float = 8.0, k_sw_att_rad_s2: float = 25.0,
+                 phi_att_rad_s: float = 4.5, lambda_yaw_rad_s: float = 2.0,
                  k_sw_yaw_rad_s2: float = 2.0, phi_yaw_rad_s: float = 0.5, max_tilt_rad: float = 0.6, integral_limit: float = 5.0) -> None:
         self.vehicle = nominal_vehicle(profile)
         self.J = np.asarray(self.vehicle.inertia_diag_kg_m2, float)

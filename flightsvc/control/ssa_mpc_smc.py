@@ -51,7 +51,7 @@ attitude to the MPC's slow rotational rows and limit-cycled in our runs.)
 
 Q, R, Lambda, k_sw, phi' are not in the seed: chosen and derived in ``docs/ssa_mpc_smc.md`` (MPC bandwidths
 from the hover closed form, the inner loops faster than the outer ones, k_sw above the disturbance, phi' =
-k_sw / (2 Lambda)).
+k_sw / (2 Lambda); the attitude layer phi_a = 4.5 rad/s from the chattering measured in flight).
 
 This module is the readable reference (``impl="reference"``: the optimizers of :mod:`flightsvc.optimize`
 with the NumPy :func:`horizon_cost`); ``impl="compiled"`` (default) runs the same optimizer loops and
@@ -299,7 +299,7 @@ class MpcSmc:
         Param("phi_vel_m_s", float, 0.5, "m/s", "velocity boundary layer phi_v", low=0.0),
         Param("lambda_att_rad_s", float, 8.0, "rad/s", "inner attitude surface Lambda_a", low=0.0),
         Param("k_sw_att_rad_s2", float, 25.0, "rad/s^2", "attitude switching gain k_a", low=0.0, low_inclusive=True),
-        Param("phi_att_rad_s", float, 1.5, "rad/s", "attitude boundary layer phi_a", low=0.0),
+        Param("phi_att_rad_s", float, 4.5, "rad/s", "attitude boundary layer phi_a", low=0.0),
         Param("lambda_yaw_rad_s", float, 2.0, "rad/s", "yaw surface Lambda (the yaw torque authority is small)",
               low=0.0),
         Param("k_sw_yaw_rad_s2", float, 2.0, "rad/s^2", "yaw switching gain", low=0.0, low_inclusive=True),
@@ -315,7 +315,7 @@ class MpcSmc:
                  max_ang_acc_rad_s2: float = 40.0, max_tilt_rad: float = 0.6, w_pen: float = 1e4,
                  population: int = 20, iterations: int = 50, seed: int = 0, lambda_vel_rad_s: float = 1.5,
                  k_sw_vel_m_s2: float = 1.5, phi_vel_m_s: float = 0.5, lambda_att_rad_s: float = 8.0,
-                 k_sw_att_rad_s2: float = 25.0, phi_att_rad_s: float = 1.5, lambda_yaw_rad_s: float = 2.0,
+                 k_sw_att_rad_s2: float = 25.0, phi_att_rad_s: float = 4.5, lambda_yaw_rad_s: float = 2.0,
                  k_sw_yaw_rad_s2: float = 2.0, phi_yaw_rad_s: float = 0.5, integral_limit: float = 5.0,
                  impl: str = "compiled") -> None:
         if not 1 <= int(nc_steps) <= int(np_steps):
