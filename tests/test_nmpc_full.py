@@ -67,18 +67,19 @@ def test_reference_north_pitches_nose_down_east_rolls_right(ref_ned, axis, sign)
 
 
 def test_memory_link_flight_tracks_the_seed_spiral(tmp_path):
-    """6 s of the seed's spiral (ramped in over 4 s) after a 2 m takeoff, quad_1p44kg with the profile's
-    sensor noise, lockstep.  Bound 0.15 m (see docs/replication_ssa_paper.md for the measured figures)."""
+    """4 s of the seed's spiral (ramped in over 4 s) after a 2 m takeoff, quad_1p44kg with the profile's
+    sensor noise, lockstep.  Measured RMSE 0.023 m, max 0.063 m (seed 1); bounds 0.06 / 0.2 m (about 2.6x: noise
+    seeds, VM)."""
     log = tmp_path / "f.mcap"
 
     async def fly():
         async with FlightService.simulate(profile="quad_1p44kg", log=log, seed=1, link="memory") as svc:
             await svc.takeoff(2.0)
-            r = await svc.follow("ssa_spiral:ramp_s=4", controller="nmpc_full", duration_s=6.0)
+            r = await svc.follow("ssa_spiral:ramp_s=4", controller="nmpc_full", duration_s=4.0)
             await svc.land()
         return r
 
     r = asyncio.run(fly())
     m = analyze(log)
     assert m["completed"] and r.reason == "completed" and r.fallbacks == 0, r
-    assert m["rmse_3d_m"] < 0.15, m["rmse_3d_m"]
+    assert m["rmse_3d_m"] < 0.06 and m["max_err_m"] < 0.2, m
