@@ -23,12 +23,13 @@ def _build_casadi_solvers() -> None:
     # the NMPCs' RTIs as C compiled by gcc into the user cache (once, then loaded): nmpc with hpipm (what
     # flies) and qrqp (the tests' exact-QP oracle path), nmpc_full with hpipm.  gcc runs as a subprocess, so
     # on the CI's 2 cores this overlaps the numba compiles of the main thread.
+    from firmware_profiles import load_profile
     from flightsvc.control.nmpc import prepare_solver
     from flightsvc.control.nmpc_full import FULL_MODEL, NmpcFull
 
     for qp in ("hpipm", "qrqp"):
         prepare_solver(qp=qp)
-    c = NmpcFull()
+    c = NmpcFull(load_profile("quad_1p44kg"))
     prepare_solver(c.n, c.h_s, "hpipm", True, FULL_MODEL)
 
 
