@@ -41,8 +41,9 @@ SPIRAL_RMSE_BOUND_M = 0.11
 
 
 async def _mission(log: Path, controller: str, trajectory: str, duration_s: float | None = None,
-                   seed: int = 1, config: RunnerConfig | None = None, link: str = "udp") -> object:
-    async with FlightService.simulate(profile="crazyflie21", log=log, seed=seed, link=link) as svc:
+                   seed: int = 1, config: RunnerConfig | None = None, link: str = "udp",
+                   profile: str = "crazyflie21") -> object:
+    async with FlightService.simulate(profile=profile, log=log, seed=seed, link=link) as svc:
         await svc.takeoff(1.0)
         assert svc.vehicle is not None and svc.vehicle.is_simplant
         z = svc.vehicle.position().pos_ned_m[2]
@@ -66,6 +67,12 @@ wander more than SSA's or the exact QP's; measured on crazyflie21: hover 0.080 /
 0.057 m (GA / PSO)."""
 
 
+PROFILE_FOR = {"eso_so3": "manipulator_base"}
+"""Controllers flown on another profile than crazyflie21: eso_so3 with the ESO paper's gains and bandwidths is
+the 4.6 kg manipulator base's controller; on crazyflie21 it holds no altitude (0.74 m z RMSE in the hover,
+issue 15's note)."""
+
+
 @pytest.mark.parametrize("controller", CONTROLLER_REGISTRY.names())  # every listed controller
 def test_controller_hover_and_spiral(tmp_path: Path, controller: str) -> None:
     link = "udp" if controller in UDP_CONTROLLERS else "memory"
@@ -74,7 +81,8 @@ def test_controller_hover_and_spiral(tmp_path: Path, controller: str) -> None:
     async def main() -> None:
         for traj, dur, bound in (("hover:time_s=3", None, hover_bound), ("spiral", 8.0, spiral_bound)):
             log = tmp_path / f"{controller}_{traj[:5]}.mcap"
-            result = await _mission(log, controller, traj, dur, link=link)
+            result = await _mission(log, controller, traj, dur, link=link,
+                                    profile=PROFILE_FOR.get(controller, "crazyflie21"))
             assert result.completed, result
             assert result.fallbacks == 0
             assert result.steps == pytest.approx((dur or 3.0) * 100, abs=2)  # 100 Hz on vehicle time
