@@ -20,7 +20,6 @@ if _ROOT not in sys.path:
 # lock exclusively while every other test holds it shared.  The turnstile gives the exclusive side priority
 # (it is held while waiting for the room to empty, so no new test starts meanwhile).
 
-import contextlib  # noqa: E402
 import fcntl  # noqa: E402
 import tempfile  # noqa: E402
 
@@ -29,26 +28,46 @@ import pytest  # noqa: E402
 _WORKER = os.environ.get("PYTEST_XDIST_WORKER")
 
 
-@contextlib.contextmanager
-def _run_lock(exclusive: bool):
+_held: list = []  # the open lock files of this worker while it holds the room (a wallclock run)
+
+
+def _acquire(exclusive: bool) -> list:
     base = Path(tempfile.gettempdir()) / f"flightsvc-pytest-{os.environ.get('PYTEST_XDIST_TESTRUNUID', 'run')}"
     base.mkdir(exist_ok=True)
-    with open(base / "turnstile", "a") as turnstile, open(base / "room", "a") as room:
+    room = open(base / "room", "a")  # noqa: SIM115 (held across hook calls, closed by _release)
+    with open(base / "turnstile", "a") as turnstile:
         fcntl.flock(turnstile, fcntl.LOCK_EX)
         try:
             fcntl.flock(room, fcntl.LOCK_EX if exclusive else fcntl.LOCK_SH)
         finally:
             fcntl.flock(turnstile, fcntl.LOCK_UN)
-        try:
-            yield
-        finally:
-            fcntl.flock(room, fcntl.LOCK_UN)
+    return [room]
+
+
+def _release(files: list) -> None:
+    for f in files:
+        fcntl.flock(f, fcntl.LOCK_UN)
+        f.close()
+
+
+def _wallclock(item) -> bool:
+    return item is not None and item.get_closest_marker("wallclock") is not None
 
 
 @pytest.hookimpl(hookwrapper=True)
 def pytest_runtest_protocol(item, nextitem):
+    """Shared for ordinary tests; exclusive for wallclock ones, and kept across consecutive wallclock tests of
+    one module (their module fixtures, e.g. a realtime vehicle streaming into a socket nobody reads, would
+    otherwise wait out the other worker's tests)."""
     if _WORKER is None:
         yield
         return
-    with _run_lock(item.get_closest_marker("wallclock") is not None):
+    wall = _wallclock(item)
+    files = _held.pop() if _held else _acquire(wall)
+    try:
         yield
+    finally:
+        if wall and _wallclock(nextitem) and nextitem.module is item.module:
+            _held.append(files)
+        else:
+            _release(files)

@@ -30,11 +30,12 @@ from tests.sitl import SimplantProcess
 
 GOLDEN = {
     # (profile, seed): (datagrams, sha256 of the datagram digests in order), recorded on main 8305ecb;
-    # re-recorded on branch tools: SYS_STATUS health gained the geofence bit (nothing else changed)
-    ("crazyflie21", 0): (853, "9a64cb945b5be2fc4ce6f7ad4f3cf117c251d16c99d1101b3bef8c9410aa8288"),
-    ("crazyflie21", 7): (853, "5e42534138ed28859356911c48f2276cfb74a58df108bb133a8253f25784f1c0"),
-    ("px4_sih_quadx", 0): (853, "2b02bc3631d82695b2f48b3a3655868af8da8351b969848e287bffb1159d23a0"),
-    ("px4_sih_quadx", 7): (853, "5591f37bd5582f0c2866e0240ab6ade58b9d8f24e007912a793252264502f313"),
+    # re-recorded on branch tools: SYS_STATUS health gained the geofence bit (nothing else changed); re-recorded
+    # for GLOBAL_POSITION_INT at 5 Hz by default (MAVSDK's position telemetry, e.g. its do_orbit example)
+    ("crazyflie21", 0): (853, "17ff85df077af07264d29fda83a7de32ce503b84e66cc5735ac2296bbe2dd9ea"),
+    ("crazyflie21", 7): (853, "e5f3c294ee7e16350b59e4d99e2c77815dd9be8d1e65658db8979529b51adfb5"),
+    ("px4_sih_quadx", 0): (853, "0c79aa9835dd0ee4b9ffbfa8ea5fc5f60a711c0d104cda6819257662bcaedefb"),
+    ("px4_sih_quadx", 7): (853, "143555d310df7f7db513ed77086040bfea76a67ec066be85283e344910aae7ec"),
 }
 
 PROFILES = ("crazyflie21", "px4_sih_quadx")

@@ -67,7 +67,8 @@ def test_default_rates_within_10_percent(vehicle):
     assert hb.type == M.MAV_TYPE_QUADROTOR and hb.autopilot == M.MAV_AUTOPILOT_PX4
     assert hb.base_mode & M.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED
     assert got["EXTENDED_SYS_STATE"][-1][1].landed_state == M.MAV_LANDED_STATE_ON_GROUND
-    assert "GLOBAL_POSITION_INT" not in got  # available on request only
+    # GLOBAL_POSITION_INT at 5 Hz (MAVSDK's position telemetry needs it; PX4's onboard link sends 50 Hz)
+    assert 0.9 * 5.0 * 3 <= len(got["GLOBAL_POSITION_INT"]) <= 5.0 * 4 + 1
 
 
 def test_set_message_interval_changes_rates(vehicle):

@@ -114,7 +114,7 @@ DEFAULT_RATES_HZ: dict[str, float] = {
     "SYSTEM_TIME": 1.0,
     "BATTERY_STATUS": 0.5,
     "HOME_POSITION": 0.5,
-    "GLOBAL_POSITION_INT": 0.0,
+    "GLOBAL_POSITION_INT": 5.0,
 }
 """Stream name -> default rate (0 = available, off by default).  Order = send order within a frame."""
 
