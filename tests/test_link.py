@@ -97,8 +97,9 @@ def test_udp_listen_answers_the_sender_and_port_in_use_is_clear() -> None:
 
 def test_udp_listen_keeps_its_peer_against_junk_and_foreign_frames() -> None:
     """Unsigned listening link: the first sender of a valid frame is the peer; junk or non-heartbeat frames
-    from another socket are dropped (not delivered, replies still go to the peer); a HEARTBEAT from another
-    address (a restarted vehicle) takes the link over."""
+    from another socket are dropped (not delivered, replies still go to the peer), and so is a HEARTBEAT while
+    the peer is alive; after the peer fell silent a HEARTBEAT from another address (a restarted vehicle) takes
+    the link over."""
     import socket
 
     async def main() -> None:
@@ -132,7 +133,12 @@ def test_udp_listen_keeps_its_peer_against_junk_and_foreign_frames() -> None:
         assert a.rx_foreign == 3
         with pytest.raises(BlockingIOError):
             rogue.recvfrom(4096)  # the rogue got nothing back
-        rogue.sendto(enc.encode(_heartbeat()), addr)  # a vehicle restarted on another port
+        rogue.sendto(enc.encode(_heartbeat()), addr)  # a forged heartbeat while the vehicle is alive: dropped
+        await asyncio.sleep(0.1)
+        assert a.peer == vehicle.getsockname() and a.rx_foreign == 4
+        a.peer_takeover_s = 0.2
+        await asyncio.sleep(0.3)  # the vehicle fell silent: a vehicle restarted on another port takes over
+        rogue.sendto(enc.encode(_heartbeat()), addr)
         await settle(3)
         assert a.peer == rogue.getsockname() and a.peer_changes == 2
         await a.close()

@@ -119,7 +119,8 @@ class _UdpProtocol(asyncio.DatagramProtocol):
 
 class UdpLink(Link):
     """``udpin``: bind and answer the peer: the first sender of a CRC-valid frame, then another address only
-    when it sends a HEARTBEAT (a restarted vehicle); other addresses' datagrams are dropped (with signing: the
+    when it sends a HEARTBEAT after the peer fell silent (a restarted vehicle); other addresses' datagrams are
+    dropped (with signing: the
     last sender of a validly signed frame, so an intruder cannot turn our traffic to itself); ``udpout``: send
     to a fixed peer."""
 
@@ -130,6 +131,10 @@ class UdpLink(Link):
         self.peer: tuple[str, int] | None = None
         self.peer_changes = 0  # listening link: how often a sender became the peer
         self.rx_foreign = 0  # listening link, unsigned: datagrams from another address dropped
+        self.peer_takeover_s = 3.0
+        """Unsigned listening link: how long the peer must have been silent before another address's HEARTBEAT
+        takes the link over (longer than this VM's 1-2 s freezes)."""
+        self._peer_seen = 0.0
         self.tx_errors = 0
         self.rx_datagrams = 0
         self.drain_max = 0
@@ -223,16 +228,19 @@ class UdpLink(Link):
                 return
             if addr != self.peer:
                 # Unsigned: a new sender becomes the peer only with a CRC-valid frame, and once a peer is
-                # known only with a HEARTBEAT (a vehicle restarted on another port); anything else from
-                # another address is dropped, so junk or stray telemetry from another socket can neither
-                # take the link over nor reach the session (a sender that forges heartbeats still can: only
+                # known only with a HEARTBEAT after the peer has been silent for ``peer_takeover_s`` (a
+                # vehicle restarted on another port); anything else from another address is dropped, so junk,
+                # stray telemetry or forged heartbeats from another socket can neither take the link from a
+                # live vehicle nor reach the session (after the vehicle went silent a forger still can: only
                 # signing stops that).
                 ids = self.codec.frame_ids(data)
-                if not ids or (self.peer is not None and 0 not in ids):
+                if not ids or (self.peer is not None and (
+                        0 not in ids or time.monotonic() - self._peer_seen < self.peer_takeover_s)):
                     self.rx_foreign += 1
                     return
                 self.peer = addr
                 self.peer_changes += 1
+            self._peer_seen = time.monotonic()
         elif addr != self.peer:
             return
         self._decode_deliver(data)
