@@ -153,7 +153,7 @@ SGC_MODEL = OcpModel("sgc", NX, NU, 3, _sgc_step)
 """The paper's 9-state model, p = [m, T_phi, T_theta]."""
 
 
-def _stage_slices(n: int, nx: int = NX, nu: int = NU) -> tuple[np.ndarray, np.ndarray]:
+def stage_slices(n: int, nx: int = NX, nu: int = NU) -> tuple[np.ndarray, np.ndarray]:
     """Indices of the states (n + 1, nx) and inputs (n, nu) in ``w = [x0 u0 x1 u1 ... xN]``."""
     ns = nx + nu
     xi = np.array([[k * ns + i for i in range(nx)] for k in range(n + 1)])
@@ -162,7 +162,7 @@ def _stage_slices(n: int, nx: int = NX, nu: int = NU) -> tuple[np.ndarray, np.nd
 
 
 class _Ocp:
-    """The symbolic problem (built once per process, model and shape, see :func:`_ocp`).  Inputs of every
+    """The symbolic problem (built once per process, model and shape, see :func:`ocp_problem`).  Inputs of every
     function: ``w`` (the iterate), ``p`` (the model's parameters), ``wd`` (the cost's diagonal over ``w``),
     ``wref``, ``lbw``, ``ubw`` (absolute bounds, ``x0`` as ``lbw = ubw``)."""
 
@@ -238,7 +238,29 @@ _COMPILED: dict[tuple[Any, ...], Any] = {}
 _BUILD_LOCK = threading.RLock()
 
 
-def _ocp(n: int, h_s: float, qp: str, model: OcpModel = SGC_MODEL) -> _Ocp:
+def solve_once(ctrl: Any, w: np.ndarray, wref: np.ndarray, lbw: np.ndarray, ubw: np.ndarray,
+               qp: str) -> tuple[np.ndarray, str, int]:
+    """One solve of an NMPC controller's problem (``nmpc``, ``nmpc_full``): with ``ctrl.solver == "rti"`` the
+    compiled real-time iteration through its zero-copy buffers (``ctrl._args`` / ``_ev`` / ``_buf`` / ``_res``,
+    set up by :func:`prepare_solver`), else IPOPT (``ctrl._fun``) to convergence.  Returns the new primal
+    vector, a status and the iteration count; RuntimeError when the QP or IPOPT fails."""
+    if ctrl.solver == "rti":
+        for a, v in zip(ctrl._args, (w, ctrl.p, ctrl._wd, wref, lbw, ubw), strict=True):
+            a[:] = v  # in place: CasADi holds these buffers
+        ctrl._ev()
+        if ctrl._buf.ret() != 0:
+            raise RuntimeError(f"{qp} returned {ctrl._buf.ret()} (QP not solved)")
+        return ctrl._res[0].copy(), "ok", 1
+    r = ctrl._fun(x0=w, p=np.concatenate([ctrl.p, ctrl._wd, wref]), lbx=lbw, ubx=ubw, lbg=0.0, ubg=0.0)
+    w_new = np.asarray(r["x"], dtype=float).ravel()
+    st = ctrl._fun.stats()
+    status, iters = str(st.get("return_status", "")), int(st.get("iter_count", 0))
+    if not st.get("success", False):
+        raise RuntimeError(f"IPOPT: {status}")
+    return w_new, status, iters
+
+
+def ocp_problem(n: int, h_s: float, qp: str, model: OcpModel = SGC_MODEL) -> _Ocp:
     key = (model.name, n, round(h_s, 9), qp)
     if key not in _OCPS:
         _OCPS[key] = _Ocp(n, h_s, qp, model)
@@ -321,7 +343,7 @@ def prepare_solver(n: int = 50, h_s: float = 0.03, qp: str = "hpipm", compiled: 
 def _prepare_locked(key: tuple[Any, ...], n: int, h_s: float, qp: str, compiled: bool,
                     model: OcpModel) -> tuple[Any, str]:
     if key not in _COMPILED:
-        ocp = _ocp(n, h_s, qp, model)
+        ocp = ocp_problem(n, h_s, qp, model)
         where = "interpreted"
         fun = ocp.rti
         if compiled:
@@ -391,7 +413,7 @@ class Nmpc:
         self.preview = PreviewRequest(step_s=self.h_s, count=self.n + 1)
         m = self.vehicle.mass_kg
         self.p = np.array([m, self.t_phi_s, self.t_theta_s])
-        self._xi, self._ui = _stage_slices(self.n)
+        self._xi, self._ui = stage_slices(self.n)
         self._xi_tilt = self._xi[1:, IPHI:IPSI].ravel()
         self._box = np.array([_POS_BOX_M] * 3 + [_VEL_BOX_M_S] * 3 + [self.max_tilt_rad] * 2 + [_YAW_BOX_RAD])
         # the cost's diagonal over w: h (Q, R) per stage, Q on the last node
@@ -428,7 +450,7 @@ class Nmpc:
             for i, a in enumerate(self._res):
                 self._buf.set_res(i, memoryview(a))
         else:
-            self._fun, self._where = _ocp(self.n, self.h_s, self.qp).nlp(), "ipopt"
+            self._fun, self._where = ocp_problem(self.n, self.h_s, self.qp).nlp(), "ipopt"
 
     def reset(self, state: VehicleState, reference: Reference) -> None:
         self.prepare()
@@ -509,21 +531,7 @@ class Nmpc:
         w = np.minimum(np.maximum(w, lbw), ubw)
         t0 = time.perf_counter()
         try:
-            if self.solver == "rti":
-                for a, v in zip(self._args, (w, self.p, self._wd, wref, lbw, ubw), strict=True):
-                    a[:] = v  # in place: CasADi holds these buffers
-                self._ev()
-                if self._buf.ret() != 0:
-                    raise RuntimeError(f"{self.qp} returned {self._buf.ret()} (QP not solved)")
-                w_new = self._res[0].copy()
-                status, iters = "ok", 1
-            else:
-                r = self._fun(x0=w, p=np.concatenate([self.p, self._wd, wref]), lbx=lbw, ubx=ubw, lbg=0.0, ubg=0.0)
-                w_new = np.asarray(r["x"], dtype=float).ravel()
-                st = self._fun.stats()
-                status, iters = str(st.get("return_status", "")), int(st.get("iter_count", 0))
-                if not st.get("success", False):
-                    raise RuntimeError(f"IPOPT: {status}")
+            w_new, status, iters = solve_once(self, w, wref, lbw, ubw, self.qp)
         except RuntimeError as exc:
             self._w = None  # the next step starts cold
             raise RuntimeError(f"nmpc: {self.solver}/{self.qp} solver failed: "

@@ -50,7 +50,7 @@ from firmware_profiles.specs import Param, PluginInfo
 from ._util import jsonable
 from .base import PreviewRequest, Reference, ReferencePreview, ThrustTorques, VehicleState
 from .model import nominal_vehicle
-from .nmpc import OcpModel, _ocp, _stage_slices, prepare_solver
+from .nmpc import OcpModel, ocp_problem, prepare_solver, solve_once, stage_slices
 
 NX, NU = 12, 4
 IPHI, ITHETA, IPSI = 6, 7, 8
@@ -130,7 +130,7 @@ class NmpcFull:
         self.preview = PreviewRequest(step_s=self.h_s, count=self.n + 1)
         v = self.vehicle
         self.p = np.array([v.mass_kg, *v.inertia_diag_kg_m2], float)
-        self._xi, self._ui = _stage_slices(self.n, NX, NU)
+        self._xi, self._ui = stage_slices(self.n, NX, NU)
         self._xi_tilt = self._xi[1:, IPHI:IPSI].ravel()
         self._box = np.array([_POS_BOX_M] * 3 + [_VEL_BOX_M_S] * 3 + [math.pi / 2] * 2 + [_YAW_BOX_RAD]
                              + [_RATE_BOX_RAD_S] * 3)
@@ -165,7 +165,7 @@ class NmpcFull:
             for i, a in enumerate(self._res):
                 self._buf.set_res(i, memoryview(a))
         else:
-            self._fun, self._where = _ocp(self.n, self.h_s, "hpipm", FULL_MODEL).nlp(), "ipopt"
+            self._fun, self._where = ocp_problem(self.n, self.h_s, "hpipm", FULL_MODEL).nlp(), "ipopt"
 
     def reset(self, state: VehicleState, reference: Reference) -> None:
         self.prepare()
@@ -228,21 +228,7 @@ class NmpcFull:
         w = np.minimum(np.maximum(w, lbw), ubw)
         t0 = time.perf_counter()
         try:
-            if self.solver == "rti":
-                for a, val in zip(self._args, (w, self.p, self._wd, wref, lbw, ubw), strict=True):
-                    a[:] = val
-                self._ev()
-                if self._buf.ret() != 0:
-                    raise RuntimeError(f"hpipm returned {self._buf.ret()} (QP not solved)")
-                w_new = self._res[0].copy()
-                status, iters = "ok", 1
-            else:
-                r = self._fun(x0=w, p=np.concatenate([self.p, self._wd, wref]), lbx=lbw, ubx=ubw, lbg=0.0, ubg=0.0)
-                w_new = np.asarray(r["x"], dtype=float).ravel()
-                st = self._fun.stats()
-                status, iters = str(st.get("return_status", "")), int(st.get("iter_count", 0))
-                if not st.get("success", False):
-                    raise RuntimeError(f"IPOPT: {status}")
+            w_new, status, iters = solve_once(self, w, wref, lbw, ubw, "hpipm")
         except RuntimeError as exc:
             self._w = None
             raise RuntimeError(f"nmpc_full: {self.solver} solver failed: "
