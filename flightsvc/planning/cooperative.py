@@ -165,7 +165,7 @@ class CooperativePlanner:
             Acsc.data = self._vals(A)
             prob = osqp.OSQP()
             prob.setup(P=sp.csc_matrix(self.W), q=np.zeros(6), A=Acsc, l=l_, u=u_, verbose=False,
-                       eps_abs=1e-7, eps_rel=1e-7, polish=True, warm_start=True, max_iter=4000)
+                       eps_abs=1e-7, eps_rel=1e-7, polishing=True, warm_starting=True, max_iter=4000)
             self._qp = prob
         else:
             self._qp.update(Ax=self._vals(A), l=l_, u=u_)
