@@ -623,6 +623,12 @@ class VehicleSession(VehicleCommands):
         if name == "HEARTBEAT":
             if msg.get_srcComponent() != self.target_component:
                 return
+            if msg.type != self.vehicle_type or msg.autopilot != self.autopilot:
+                # a vehicle does not change its type or autopilot: on an unsigned link such a heartbeat
+                # is a forgery or line noise with a valid CRC (bench/fuzz_soak.py found one in 210,000
+                # spoofed packets disarming the service's view), so it must not set arming or mode
+                self.rx_implausible += 1
+                return
             self.last_heartbeat_s = now
             self._hb_vehicle_us = self.vehicle_t_us if self._vehicle_t_rx_s > 0 else None
             self.heartbeat_lost = False

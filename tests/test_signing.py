@@ -497,6 +497,31 @@ def test_session_drops_implausible_pose_telemetry() -> None:
     assert v.rx_implausible == 2 * len(bad)
 
 
+def test_session_ignores_heartbeats_of_another_vehicle_type() -> None:
+    """Found by the UDP fuzz soak (spoofed, unsigned: one CRC-valid HEARTBEAT in 210,000 forged packets said
+    "disarmed" in the vehicle's ids): a vehicle never changes its MAV_TYPE or autopilot, so a heartbeat in its
+    ids that does is dropped and counted, and arming and mode stay as the vehicle's own heartbeats said."""
+    from flightsvc.vehicle import VehicleSession
+
+    v = VehicleSession("udp://127.0.0.1:0")
+    codec = MavCodec()
+    m = _pm(sysid=1, compid=1)
+    armed = mavlink.MAV_MODE_FLAG_SAFETY_ARMED | mavlink.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED
+
+    def heartbeat(mav_type: int, autopilot: int, base_mode: int, custom_mode: int) -> None:
+        msg = mavlink.MAVLink_heartbeat_message(mav_type, autopilot, base_mode, custom_mode, 4, 3)
+        v._on_message(codec.decode_datagram(bytes(msg.pack(m)))[0])
+
+    quad, px4 = mavlink.MAV_TYPE_QUADROTOR, mavlink.MAV_AUTOPILOT_PX4
+    heartbeat(quad, px4, armed, 6 << 16)  # identifies the vehicle: armed, offboard
+    assert (v.vehicle_type, v.autopilot, v.armed, v.custom_mode) == (quad, px4, True, 6 << 16)
+    heartbeat(mavlink.MAV_TYPE_GENERIC, px4, 0, 0)  # forged: another type, disarmed
+    heartbeat(quad, mavlink.MAV_AUTOPILOT_ARDUPILOTMEGA, 0, 0)  # forged: another autopilot
+    assert (v.armed, v.custom_mode, v.heartbeats, v.rx_implausible) == (True, 6 << 16, 1, 2)
+    heartbeat(quad, px4, 0, 6 << 16)  # the vehicle itself disarms
+    assert (v.armed, v.heartbeats, v.rx_implausible) == (False, 2, 2)
+
+
 def test_setup_signing_as_px4() -> None:
     """SETUP_SIGNING (PX4's MavlinkSignControl): with no key the first one sets it (trust on first contact)
     and the vehicle signs with it from then on; then an unsigned SETUP_SIGNING (an intruder's) is refused
