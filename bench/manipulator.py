@@ -3,7 +3,9 @@ planner's E-P QP step, and the eso_so3 controller step.
 
 Run: ``python bench/manipulator.py [--seconds 10] [--steps 3000]``.  Prints ``name: value unit`` lines, the
 headline last: ``eso_so3_step_p99_us``.  Targets (issue 15): physics with the arm >= 50 % of arm-less, the
-E-P QP step p99 <= 200 us, the eso_so3 step p99 <= 50 us.  Timing uses ``time.perf_counter`` (benchmark
+E-P QP step p99 <= 200 us (``planner_ep_qp_p99_us``: the QP solve of eq. 70; the planner's whole step, with
+Lemma 2 and the inverse kinematics, is ``planner_ep_step_*``; OSQP beside it for comparison), the eso_so3
+step p99 <= 50 us.  The load average is printed first (every figure under load is an upper bound).  Timing uses ``time.perf_counter`` (benchmark
 only); on a loaded machine every figure is an upper bound.
 """
 
@@ -11,6 +13,7 @@ from __future__ import annotations
 
 import argparse
 import math
+import os
 import time
 
 import numpy as np
@@ -43,8 +46,20 @@ def physics_steps_per_s(profile, arm: bool, seconds: float) -> float:
     return frames * FRAME_STEPS / float(np.median(times))
 
 
-def planner_steps_us(profile, n: int) -> np.ndarray:
-    pl = CooperativePlanner(profile.arm, "ep", origin_ned_m=(0, 0, -1))
+def planner_steps_us(profile, n: int, solver: str = "compiled", qp_only: bool = False) -> np.ndarray:
+    """The E-P planner's whole step (qp_only: its QP solve, eq. 70, alone) along a moving target, us."""
+    pl = CooperativePlanner(profile.arm, "ep", origin_ned_m=(0, 0, -1), solver=solver)
+    if qp_only:
+        solve = pl._solve_qp
+
+        def timed(*a):
+            t0 = time.perf_counter_ns()
+            r = solve(*a)
+            qp_us.append((time.perf_counter_ns() - t0) / 1000.0)
+            return r
+
+        qp_us: list[float] = []
+        pl._solve_qp = timed
     p_ee = np.asarray(profile.arm.home_pos_arm_m, float)
     p = np.array([0.0, 0.0, -1.0])
     out = np.empty(n)
@@ -56,7 +71,7 @@ def planner_steps_us(profile, n: int) -> np.ndarray:
         st = pl.step(0.01, target, np.zeros(3), p, R, np.array([0.01, -0.02, 0.0]), p_ee)
         out[k] = (time.perf_counter_ns() - t0) / 1000.0
         p, p_ee = st.p_d_ned_m, st.p_ee_d_arm_m
-    return out
+    return np.asarray(qp_us) if qp_only else out
 
 
 def eso_so3_steps_us(profile, n: int) -> np.ndarray:
@@ -80,6 +95,7 @@ def main() -> None:
     ap.add_argument("--steps", type=int, default=3000, help="planner / controller steps")
     args = ap.parse_args()
     prof = load_profile("manipulator_base")
+    print(f"load_average_1min: {os.getloadavg()[0]:.1f}")
     with_arm = physics_steps_per_s(prof, True, args.seconds)
     without = physics_steps_per_s(prof, False, args.seconds)
     print(f"physics_steps_per_s_arm: {with_arm:.0f} steps/s")
@@ -88,6 +104,12 @@ def main() -> None:
     pl = planner_steps_us(prof, args.steps)[50:]
     print(f"planner_ep_step_p50_us: {np.percentile(pl, 50):.1f} us")
     print(f"planner_ep_step_p99_us: {np.percentile(pl, 99):.1f} us")
+    qo = planner_steps_us(prof, args.steps, "osqp", qp_only=True)[50:]
+    print(f"planner_ep_qp_osqp_p50_us: {np.percentile(qo, 50):.1f} us")
+    print(f"planner_ep_qp_osqp_p99_us: {np.percentile(qo, 99):.1f} us")
+    qp = planner_steps_us(prof, args.steps, qp_only=True)[50:]
+    print(f"planner_ep_qp_p50_us: {np.percentile(qp, 50):.1f} us")
+    print(f"planner_ep_qp_p99_us: {np.percentile(qp, 99):.1f} us")
     es = eso_so3_steps_us(prof, args.steps)[50:]
     print(f"eso_so3_step_p50_us: {np.percentile(es, 50):.1f} us")
     print(f"eso_so3_step_p99_us: {np.percentile(es, 99):.1f} us")

@@ -97,7 +97,8 @@ class ArmLink:
             d = [float(x) for x in msg.data[:33]]
             self.log.write("/arm_truth", int(msg.time_usec), {
                 "delta_v_ned_m_s2": d[0:3], "delta_omega_frd_rad_s2": d[3:6], "f_c_ned_n": d[6:9],
-                "tau_c_frd_nm": d[9:12], "p_c_frd_m": d[12:15], "p_ee_ned_m": d[24:27]})
+                "tau_c_frd_nm": d[9:12], "p_c_frd_m": d[12:15], "p_ee_ned_m": d[24:27],
+                "a_f_ned_m_s2": d[27:30], "tau_s_frd_nm": d[30:33]})
 
     def ee_world(self, state: VehicleState, p_ee_arm_m: np.ndarray) -> np.ndarray:
         return self.planner.p_ee_world(state.pos_ned_m, R_frd2ned(np.asarray(state.q_frd2ned, float)),

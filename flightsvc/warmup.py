@@ -89,6 +89,17 @@ def warm_up(verbose: bool = True) -> float:
     arm_core = VehicleCore(load_profile("manipulator_base"), seed=0)
     arm_core.set_position_target([0.0, 0.0, -1.0], None, None, 0.0)
     arm_core.advance(20_000)
+    # eso_so3's compiled step (the default impl) on the arm profile, and the E-P planner's compiled QP
+    from flightsvc.planning import CooperativePlanner
+
+    mb = load_profile("manipulator_base")
+    eso_c = make_controller("eso_so3", mb)
+    eso_c.set_arm_state(np.array([0.0, 0.0, 0.08]), np.eye(3) * 0.01)
+    eso_c.step(VehicleState.hover_at([0.0, 0.0, -1.0]), Reference.hold([0.0, 0.0, -1.0]), 0.01)
+    eso_c.internals()
+    planner = CooperativePlanner(mb.arm, "ep")
+    planner.step(0.01, np.array([0.0, 0.0, -0.8]), np.zeros(3), np.array([0.0, 0.0, -1.0]), np.eye(3), np.zeros(3),
+                 np.asarray(mb.arm.home_pos_arm_m, float))
     from firmware_profiles.world import Sphere, World
     from flightsvc.control import make_safety_filter
     from flightsvc.control.safety import with_safety

@@ -157,3 +157,48 @@ def test_arm_off_is_the_fixed_mass_vehicle() -> None:
         a.set_arm_joint_target([0.0, 0.0, 0.0])
     with pytest.raises(ValueError, match="cannot carry an arm payload"):
         PlantSim(load_profile("crazyflie21"), arm_payload_kg=1.0)
+
+
+def test_coupling_torque_is_the_reaction_of_a_point_mass_on_a_held_base() -> None:
+    """Closed form for the sign of tau_c: the arm reduced to its platform + payload (a point mass m_p at r
+    in FRD, every other arm mass zero), the base held fixed (w = 0, rotors stopped, an external wrench that
+    keeps w' = 0 and a_O = 0).  The mass pushes the base with m_p (g - r''), so the truth channel's tau_c
+    must be r x m_p (g - r''), with r'' from finite differences of the readable forward kinematics."""
+    sim = PlantSim(PROFILE, arm_payload_kg=1.2)
+    _no_drag(sim)
+    arm = sim.profile.arm
+    p = sim.params
+    ab = am.arm_param_offset(4)
+    m_p = p[ab + am.A_MP]
+    m_b = p[rb.P_MASS] - arm.mass_kg - arm.payload_kg
+    p[ab + am.A_MB] = p[ab + am.A_MU] = p[ab + am.A_ML] = 0.0
+    p[rb.P_MASS] = m_b + m_p
+    q0 = da.inverse_kinematics(arm, np.array([0.05, -0.03, -0.24]))
+    qd0 = np.array([1.5, -2.0, 0.7])
+    sim.set_state(pos_ned_m=[0.0, 0.0, -5.0], q_frd2ned=[np.cos(0.15), 0.0, np.sin(0.15), 0.0],
+                  rotor_speed_rad_s=np.zeros(4))
+    sim.set_arm_state(q0, qd0)
+    sim.set_arm_joint_target(q0 + np.array([0.4, 0.3, -0.5]))  # the servos accelerate the joints
+    x = sim.state.copy()
+    out = np.empty(am.TRUTH_N)
+    z = np.zeros(3)
+    am.truth_terms(x, p, z, z, z, out)
+    qdd = out[am.T_QDD : am.T_QDD + 3].copy()
+    assert np.abs(qdd).max() > 1.0
+    h = 1e-4
+
+    def r_frd(t: float) -> np.ndarray:
+        return da.arm_to_body_frd(arm, da.forward_kinematics(arm, q0 + qd0 * t + 0.5 * qdd * t * t))
+
+    r = r_frd(0.0)
+    r_dd = (r_frd(h) - 2.0 * r + r_frd(-h)) / (h * h)
+    R = R_frd2ned(x[rb.IX_Q : rb.IX_Q + 4])
+    g_b = R.T @ G
+    reaction_force = m_p * (g_b - r_dd)          # what the point mass does to the base (FRD)
+    reaction_torque = np.cross(r, reaction_force)
+    f_hold_ned = R @ (-m_b * g_b - reaction_force)
+    am.truth_terms(x, p, f_hold_ned, -reaction_torque, z, out)
+    np.testing.assert_allclose(out[am.T_WD : am.T_WD + 3], 0.0, atol=1e-5)   # the base is held
+    np.testing.assert_allclose(out[am.T_TC : am.T_TC + 3], reaction_torque, rtol=1e-5, atol=1e-6)
+    # the swing's reaction (-r x m_p r'') is of the size of the weight's moment: the test sees its sign
+    assert np.linalg.norm(np.cross(r, m_p * r_dd)) > 0.3 * np.linalg.norm(np.cross(r, m_p * g_b))

@@ -105,3 +105,33 @@ def test_hover_and_a_step_on_manipulator_base(tmp_path: Path) -> None:
     assert np.allclose(rp[-1], (0.3, 0.0, -1.2))
     assert p[:, 0].mean() > 0.25 and p[:, 2].mean() < -1.15, p.mean(axis=0)
     assert e.mean() < 0.03, e.mean()
+
+
+@pytest.mark.parametrize("opts", [{}, {"tau_s_form": "paper", "omega_d_dot": True}, {"known_terms": False}])
+def test_compiled_step_equals_the_readable_law(opts: dict) -> None:
+    """impl="compiled" (flightsvc/control/_kernels/eso_so3.py) gives the readable step's thrust, torques and
+    internals to 1e-9 over 300 noisy steps with a moving arm state (known terms, both tau_s forms)."""
+    prof = load_profile("manipulator_base")
+    ref_c, cmp_c = (EsoSo3(prof, payload_kg=1.2, impl=i, **opts) for i in ("reference", "compiled"))
+    rng = np.random.default_rng(5)
+    for k in range(300):
+        t = 0.01 * k
+        pc = np.array([0.01 * math.sin(4 * t), 0.002, 0.087])
+        MM = np.diag([0.05, 0.05, 0.01]) + 0.003 * math.sin(4 * t)
+        s = VehicleState(k * 10_000, np.array([0.0, 0.0, -1.0]) + 0.02 * rng.standard_normal(3),
+                         0.05 * rng.standard_normal(3), euler_to_quat(*(0.05 * rng.standard_normal(3))),
+                         0.1 * rng.standard_normal(3))
+        r = Reference(k * 10_000, np.array([0.1 * math.sin(t), 0.0, -1.0]), np.array([0.1 * math.cos(t), 0, 0]),
+                      np.array([-0.1 * math.sin(t), 0, 0]), 0.3, 0.0)
+        outs = []
+        for c in (ref_c, cmp_c):
+            c.set_arm_state(pc, MM)
+            outs.append((c.step(s, r, 0.01), c.internals()))
+        (a, ia), (b, ib) = outs
+        assert b.thrust_n == pytest.approx(a.thrust_n, rel=1e-9)
+        np.testing.assert_allclose(b.torque_frd_nm, a.torque_frd_nm, rtol=1e-9, atol=1e-9)
+        for key in ("delta_v_hat_ned_m_s2", "delta_omega_hat_frd_rad_s2", "beta_v", "tau_s_frd_nm", "a_f_ned_m_s2",
+                    "omega_d_frd_rad_s", "r_omega_frd_rad_s", "sat_torque"):
+            np.testing.assert_allclose(ib[key], ia[key], rtol=1e-9, atol=1e-9, err_msg=key)
+    bad = VehicleState(0, np.array([math.nan, 0.0, 0.0]), np.zeros(3), np.array([1.0, 0, 0, 0]), np.zeros(3))
+    assert math.isnan(cmp_c.step(bad, r, 0.01).thrust_n) and cmp_c.internals()["invalid_input"]

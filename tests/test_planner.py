@@ -101,3 +101,26 @@ def test_planner_refuses_an_arm_less_profile() -> None:
         CooperativePlanner(None)
     with pytest.raises(ValueError, match="mode"):
         CooperativePlanner(load_profile("manipulator_base").arm, "xx")
+
+
+def test_compiled_qp_equals_osqp(arm) -> None:
+    """The compiled E-P QP (dual active set on y = W^1/2 s') gives OSQP's solution (eps 1e-7) to 1e-5 over
+    random attitudes, targets and planned states, with bounds active in many of them."""
+    pc, po = CooperativePlanner(arm, "ep"), CooperativePlanner(arm, "ep", solver="osqp")
+    rng = np.random.default_rng(2)
+    active = 0
+    for _ in range(200):
+        R = quat_to_dcm(euler_to_quat(*(0.2 * rng.standard_normal(3))))
+        J = pc.jacobian(R)
+        s = np.array([0, 0, -1, *rng.uniform([-0.08, -0.08, -0.30], [0.08, 0.08, -0.15])])
+        lo, hi = velocity_bounds(s, 0.01)
+        s_c = 0.4 * rng.standard_normal(3)
+        xc, stc = pc._solve_qp(J, s_c, lo, hi)
+        xo, sto = po._solve_qp(J, s_c, lo, hi)
+        assert (stc == "solved") == sto.startswith("solved"), (stc, sto)
+        np.testing.assert_allclose(xc, xo, atol=1e-5)
+        if stc == "solved":
+            np.testing.assert_allclose(J @ xc, s_c, atol=1e-9)
+            assert np.all(xc >= lo - 1e-9) and np.all(xc <= hi + 1e-9)
+            active += int(np.any(np.isclose(xc, lo, atol=1e-9) | np.isclose(xc, hi, atol=1e-9)))
+    assert active > 20

@@ -23,6 +23,7 @@ Attitude loop (Sec. V)::
     beta_v' = 1/2 (beta0 I + [beta_v]x) (w - R~^T w_d),  R~' = R~ [w - R~^T w_d]x   (43, 37)
     tau = M (w_r' - D^_w) + w x (M w) - K_w r_w - k_q beta_v - tau_s            (45)
     tau_s = m p_C^B x R^T g - w x (M_M^B w)                                     (31)
+            (default: p_C^B x (f e3 - m R^T a_f) - w x (M_M^B w), see below)
     ESO   : w^' = u_w + D^_w + 2 w_w (w - w^),  D^_w' = w_w^2 (w - w^)          (33)
     u_w   = M^-1 (tau - w x (M w) + tau_s)                                      (30)
 
@@ -61,12 +62,25 @@ Where the paper is vague or wrong, what the field does (said here):
 * **Known terms a_f, tau_s**: from the arm state the service has (:meth:`EsoSo3.set_arm_state`, fed by
   :mod:`flightsvc.arm` from the arm's telemetry); without arm telemetry the arm is the profile's fixed mass:
   ``p_C^B = 0``, ``M_M^B = 0`` (the profile's inertia already holds it), a_f = 0, tau_s = 0.
-* **Known terms off by default** (``known_terms=False``): tau_s of (31) computed from the arm telemetry was
-  anti-correlated with the truth channel's tau_c (correlation -0.8 on roll and pitch, experiment 1) and with it
-  the base diverged in experiment 1 (0.65 m mean error over 20 s); with the ESOs taking the whole coupling it
-  held (4.1 cm mean over 12 s).  Which side's sign convention is off (eq. 8/31 here or the plant's f_c/tau_c)
-  is not resolved; ``known_terms=true`` restores the paper's a_f and tau_s.
+* **tau_s (31) with the thrust, not gravity** (``tau_s_form="thrust"``, the default): eq. (8) has the
+  moment ``(m_B + m_M) p_C^B x R^-1 (g - v')`` about the base's centre O; eq. (31) keeps only its gravity
+  half ``m p_C^B x R^-1 g`` as the known term and moves ``-m p_C^B x R^-1 v'`` into Delta_omega (32).  For
+  a base carried by its thrust the two halves nearly cancel: ``v' ~ g - f R e3 / m``, so
+  ``R^-1 (g - v') ~ f e3 / m``.  With the arm's centre of mass 8.7 cm below O (payload 1.2 kg), eq. (31)
+  as printed holds a pendulum torque ``m g p_C,z x tilt`` that the plant does not have: in experiment 1 it
+  was anti-correlated with the true coupling torque (-0.8, roll and pitch) and the base diverged
+  (0.69 m mean error).  Here v' in eq. (8)'s moment is replaced by its known part u_v of (13):
+  ``tau_s = p_C^B x (f e3 - m R^T a_f) - w x (M_M^B w)`` (f the applied thrust of the rotor-lag model),
+  the rest staying in Delta_omega as the paper intends.  simplant's true tau_c was checked against the
+  closed form of a point mass on a held base (tests/test_arm_physics.py), so the plant side is right;
+  ``tau_s_form=paper`` gives (31) as printed.  a_f (13) is the paper's.
+* **Known terms on** (``known_terms=True``, the paper's design): a_f and tau_s from the arm telemetry;
+  ``known_terms=false`` leaves the whole coupling to the ESOs.
 * ``m = m_B + m_M`` is the profile's mass plus ``payload_kg`` (the paper's 1.2 kg payload of experiment 1).
+
+Implementation: :meth:`EsoSo3.step` below is the readable law (``impl="reference"``); the default
+``impl="compiled"`` runs its numba twin (``_kernels/eso_so3.py``: one call per step, internals built only
+when asked), tested equal to 1e-9 in tests/test_eso_so3.py.
 
 Rate: 100 Hz (the paper's ground station commands the vehicle at 100 Hz; simplant's default lockstep frame).
 The fastest loop it closes is the rate loop ``M r_w' = -K_w r_w`` with K_w / M = 36 rad/s on the 0.095 kg m^2
@@ -96,6 +110,11 @@ DEFAULT_GAINS: dict[str, float] = {**PAPER_GAINS, "k_omega": 1.7, "k_q": 4.0}
 
 G_NED = np.array([0.0, 0.0, GRAVITY_M_S2])
 E3 = np.array([0.0, 0.0, 1.0])
+
+
+def _f64(a: Any) -> np.ndarray:
+    """A float64 array (no copy when it is one already)."""
+    return a if isinstance(a, np.ndarray) and a.dtype == np.float64 else np.asarray(a, dtype=np.float64)
 
 
 def hat(w: np.ndarray) -> np.ndarray:
@@ -146,8 +165,9 @@ class EsoSo3:
                  k_omega: float = DEFAULT_GAINS["k_omega"], k_q: float = DEFAULT_GAINS["k_q"],
                  w_p_rad_s: float = 15.0, w_omega_rad_s: float = 10.0, deriv_filter_rad_s: float = 5.0,
                  max_tilt_rad: float = 0.6, payload_kg: float = 0.0, actuator_lag_s: float | None = None,
-                 omega_d_dot: bool = False, known_terms: bool = False, rate_hz: float = 100.0,
-                 impl: str = "reference", **vehicle: Any) -> None:
+                 omega_d_dot: bool = False, known_terms: bool = True, tau_s_form: str = "thrust",
+                 rate_hz: float = 100.0,
+                 impl: str = "compiled", **vehicle: Any) -> None:
         from flightsvc.estimation.eso import LinearESO
 
         bad = set(vehicle) - {"mass_kg", "inertia_diag_kg_m2", "max_total_thrust_n", "max_torque_nm"}
@@ -166,6 +186,9 @@ class EsoSo3:
         if impl not in ("reference", "compiled"):
             raise ValueError(f"eso_so3: impl must be 'reference' or 'compiled', not {impl!r}")
         self.impl = impl
+        if tau_s_form not in ("thrust", "paper"):
+            raise ValueError(f"eso_so3: tau_s_form must be 'thrust' or 'paper', not {tau_s_form!r}")
+        self.tau_s_form = tau_s_form
         self.vehicle: NominalVehicle = nominal_vehicle(profile, **vehicle)
         self.payload_kg = float(payload_kg)
         if actuator_lag_s is None:  # the profile's rotor-speed time constant (the small-signal thrust lag)
@@ -195,10 +218,49 @@ class EsoSo3:
         # the arm state (set_arm_state); the fixed-mass arm until telemetry comes
         self.p_C_B = np.zeros(3)
         self.M_M_B = np.zeros((3, 3))
-        self._internals: dict[str, Any] = {}
+        self._internals: dict[str, Any] | None = {}
         self._started = False
         self._kernel: Any = None
+        self._P: np.ndarray | None = None
+        self._X: np.ndarray | None = None
+        self._dt_key: float | None = None
+        self._mats: Any = None
+        if impl == "compiled":
+            from ._kernels import eso_so3 as K
+
+            self._kernel = K
+            self._P = self._pack_params()
+            self._X = np.zeros(K.X_N)
+            self._out = np.zeros(K.O_N)
         self.reset(None, None)
+
+    def _pack_params(self) -> np.ndarray:
+        """The parameters in the compiled step's layout (_kernels/eso_so3.py ``P``)."""
+        from ._kernels import eso_so3 as K
+
+        P = np.zeros(K.P_N)
+        P[K.P_LP], P[K.P_KV], P[K.P_LQ] = self.Lambda_p[0, 0], self.K_v[0, 0], self.Lambda_q[0, 0]
+        P[K.P_KW], P[K.P_KQ], P[K.P_M] = self.K_omega[0, 0], self.k_q, self.m
+        P[K.P_J : K.P_J + 9] = self.M.ravel()
+        P[K.P_JINV : K.P_JINV + 9] = self.M_inv.ravel()
+        P[K.P_FMAX] = self.f_max
+        P[K.P_TMAX : K.P_TMAX + 3] = self.tau_max
+        P[K.P_TILT], P[K.P_DFILT], P[K.P_LAG] = self.max_tilt_rad, self.deriv_filter_rad_s, self.actuator_lag_s
+        P[K.P_WDD], P[K.P_KNOWN] = float(self.use_omega_d_dot), float(self.known_terms)
+        P[K.P_TSFORM], P[K.P_G] = float(self.tau_s_form == "thrust"), GRAVITY_M_S2
+        P[K.P_PC : K.P_PC + 3] = self.p_C_B
+        P[K.P_MM : K.P_MM + 9] = self.M_M_B.ravel()
+        return P
+
+    def _sync_state(self) -> None:
+        """The readable state (reset / _start) into the compiled step's ``X``."""
+        K, X = self._kernel, self._X
+        X[:] = 0.0
+        X[K.X_XP : K.X_XP + 9] = self.eso_p.x.ravel()
+        X[K.X_XW : K.X_XW + 6] = self.eso_w.x.ravel()
+        X[K.X_UV : K.X_UV + 3] = self.u_v
+        X[K.X_UW : K.X_UW + 3] = self.u_omega
+        X[K.X_FACT] = self.f_act
 
     # ------------------------------------------------------------------ the arm's known terms
     def set_arm_state(self, p_c_frd_m: Any, inertia_arm_frd_kg_m2: Any = None) -> None:
@@ -213,6 +275,11 @@ class EsoSo3:
             Mm = np.diag(Mm) if Mm.shape == (3,) else Mm.reshape(3, 3)
             if np.all(np.isfinite(Mm)):
                 self.M_M_B = Mm
+        if self._P is not None:
+            from ._kernels import eso_so3 as K
+
+            self._P[K.P_PC : K.P_PC + 3] = self.p_C_B
+            self._P[K.P_MM : K.P_MM + 9] = self.M_M_B.ravel()
 
     # ------------------------------------------------------------------ contract
     def reset(self, state: VehicleState | None, reference: Reference | None) -> None:
@@ -227,6 +294,8 @@ class EsoSo3:
         self.omega_d = np.zeros(3)
         self.omega_d_dot = np.zeros(3)
         self._started = False
+        if self._X is not None:
+            self._sync_state()
         if state is not None:
             self._start(state)
 
@@ -237,10 +306,14 @@ class EsoSo3:
         R = R_frd2ned(np.asarray(state.q_frd2ned, float))
         self.u_v = G_NED - self.m * GRAVITY_M_S2 * (R @ E3) / self.m  # hover thrust: u_v ~ 0
         self._started = True
+        if self._X is not None:
+            self._sync_state()
 
     def step(self, state: VehicleState, reference: Reference, dt_s: float) -> ThrustTorques:
         if not self._started:
             self._start(state)
+        if self._kernel is not None:
+            return self._step_compiled(state, reference, dt_s)
         m, M = self.m, self.M
         p = np.asarray(state.pos_ned_m, float)
         v = np.asarray(state.vel_ned_m_s, float)
@@ -300,7 +373,10 @@ class EsoSo3:
         r_omega = omega - omega_r                                                         # (41)
         beta_v_dot = 0.5 * (beta0 * np.eye(3) + hat(beta_v)) @ e_omega                    # (43)
         omega_r_dot = R_tilde_dot.T @ omega_d + R_tilde.T @ omega_d_dot - 2.0 * Lq @ beta_v_dot
-        tau_s = m * np.cross(self.p_C_B, R.T @ G_NED) - np.cross(omega, self.M_M_B @ omega)  # (31)
+        if self.tau_s_form == "paper":
+            tau_s = m * np.cross(self.p_C_B, R.T @ G_NED) - np.cross(omega, self.M_M_B @ omega)  # (31)
+        else:  # (31) with eq. 8's R^-1 (g - v'), v' its known part u_v (13): see the module
+            tau_s = np.cross(self.p_C_B, self.f_act * E3 - m * (R.T @ a_f)) - np.cross(omega, self.M_M_B @ omega)
         if not self.known_terms:
             tau_s = np.zeros(3)
         tau = (M @ (omega_r_dot - Delta_omega_hat) + np.cross(omega, M @ omega) - self.K_omega @ r_omega
@@ -324,6 +400,26 @@ class EsoSo3:
             "torque_frd_nm": tau_cmd, "sat_torque": [bool(x != y) for x, y in zip(tau, tau_cmd, strict=True)]})
         return ThrustTorques(f, tau_cmd)
 
+    def _step_compiled(self, state: VehicleState, reference: Reference, dt_s: float) -> ThrustTorques:
+        """:meth:`step` by its compiled twin (_kernels/eso_so3.py, tested equal); internals on demand."""
+        K = self._kernel
+        dt = float(dt_s)
+        if dt != self._dt_key and dt > 0.0:
+            Pp, Gp, Lp = self.eso_p._discrete(dt)
+            Pw, Gw, Lw = self.eso_w._discrete(dt)
+            self._mats = K.pack_eso_matrices(Pp, Gp, Lp, Pw, Gw, Lw)
+            self._dt_key = dt
+        mats = self._mats if self._mats is not None else np.zeros(K.E_N)  # dt <= 0: the ESOs not stepped
+        out = self._out
+        ok = K.eso_so3_step(_f64(state.pos_ned_m), _f64(state.vel_ned_m_s), _f64(state.q_frd2ned),
+                            _f64(state.rates_frd_rad_s), _f64(reference.pos_ned_m), _f64(reference.vel_ned_m_s),
+                            _f64(reference.acc_ned_m_s2), float(reference.yaw_rad), dt, self._P, self._X, mats, out)
+        if not ok:
+            self._internals = {"invalid_input": True}
+            return ThrustTorques(math.nan, np.full(3, math.nan))
+        self._internals = None  # built from out when asked (internals())
+        return ThrustTorques(float(out[K.O_F]), out[K.O_TAU : K.O_TAU + 3].copy())
+
     def _limit_force(self, f_vec: np.ndarray) -> np.ndarray:
         """The force's tilt limited to max_tilt_rad (its vertical part kept, at least 10 % of hover) and its
         norm to the thrust range (not in the paper)."""
@@ -339,6 +435,18 @@ class EsoSo3:
         return F
 
     def internals(self) -> Mapping[str, Any]:
+        if self._internals is None:  # the compiled step's, from its out vector
+            K, o = self._kernel, self._out
+
+            def v(i: int) -> list[float]:
+                return [float(x) for x in o[i : i + 3]]
+
+            self._internals = {
+                "p_tilde_ned_m": v(K.O_PT), "r_v_ned_m_s": v(K.O_RV), "delta_v_hat_ned_m_s2": v(K.O_DV),
+                "delta_omega_hat_frd_rad_s2": v(K.O_DW), "beta_v": v(K.O_BV), "r_omega_frd_rad_s": v(K.O_RW),
+                "omega_d_frd_rad_s": v(K.O_WD), "a_f_ned_m_s2": v(K.O_AF), "tau_s_frd_nm": v(K.O_TS),
+                "thrust_n": float(o[K.O_F]), "torque_frd_nm": v(K.O_TAU),
+                "sat_torque": [bool(x) for x in o[K.O_SAT : K.O_SAT + 3]]}
         return self._internals
 
     def config(self) -> Mapping[str, Any]:
@@ -347,7 +455,8 @@ class EsoSo3:
                 "w_p_rad_s": self.w_p, "w_omega_rad_s": self.w_omega,
                 "deriv_filter_rad_s": self.deriv_filter_rad_s, "max_tilt_rad": self.max_tilt_rad,
                 "payload_kg": self.payload_kg, "actuator_lag_s": self.actuator_lag_s,
-                "omega_d_dot": self.use_omega_d_dot, "known_terms": self.known_terms, "mass_kg": self.m, "rate_hz": self.rate_hz, "impl": self.impl,
+                "omega_d_dot": self.use_omega_d_dot, "known_terms": self.known_terms,
+                "tau_s_form": self.tau_s_form, "mass_kg": self.m, "rate_hz": self.rate_hz, "impl": self.impl,
                 "inertia_diag_kg_m2": list(self.vehicle.inertia_diag_kg_m2)}
 
 
@@ -370,10 +479,12 @@ PLUGINS = (
         Param("actuator_lag_s", float, None, "s", "rotor lag modelled in the ESOs' input (default: the profile's "
               "motor time constant)", low=0.0, low_inclusive=True),
         Param("omega_d_dot", bool, False, "", "use the differentiated w_d' in (43) (False: w_d' = 0)"),
-        Param("known_terms", bool, False, "", "use a_f (13) and tau_s (31) from the arm state (default off, see "
-              "the doc: the ESOs take all the coupling)"),
+        Param("known_terms", bool, True, "", "use a_f (13) and tau_s (31) from the arm state (False: the ESOs "
+              "take all the coupling)"),
+        Param("tau_s_form", str, "thrust", "", "tau_s: eq. 31 with R^-1 (g - u_v) (thrust, see the doc) or as "
+              "printed (paper)", choices=("thrust", "paper")),
         Param("rate_hz", float, 100.0, "Hz", "control rate (the vehicle's lockstep frame must keep it)", low=0.0),
-        Param("impl", str, "reference", "", "plain NumPy (reference) or the numba twin (compiled)",
+        Param("impl", str, "compiled", "", "the numba twin (compiled, tested equal) or plain NumPy (reference)",
               choices=("reference", "compiled")),
     ), "ESO aerial-manipulator paper's ESO-based SO(3) controller (Sec. VII gains), thrust + torques"),
 )

@@ -1,4 +1,4 @@
-"""The cooperative planner of the ESO aerial-manipulator paper (Sec. VI), pure NumPy + OSQP.
+"""The cooperative planner of the ESO aerial-manipulator paper (Sec. VI), NumPy + a compiled QP (or OSQP).
 
 The actuated state is ``s = [p; p_E^D]`` (eq. 5): the base position (world NED, m) and the end-effector in
 the arm frame Sigma_D (:mod:`firmware_profiles.delta_arm`, z up).  The end-effector in the world is
@@ -10,8 +10,10 @@ the arm frame Sigma_D (:mod:`firmware_profiles.delta_arm`, z up).  The end-effec
   linearized viability condition (66), intersected with the velocity box (58).
 * **E-P mode** (eq. 70-72): ``min 1/2 s'^T W s'`` s.t. ``J s' = s_c``, the Lemma 2 bounds, with
   ``s_c = p_E,d' - K_c (p_E - p_E,d) + [R p_E^B]x w`` (71) and
-  ``W = diag(w_u / s'_M,1..3^2, 1 / s'_M,4..6^2)`` (72), ``s'_M`` = Table II's speed limits; solved with OSQP
-  (warm-started, the same sparsity every step); ``s_d`` integrates ``s'*``.
+  ``W = diag(w_u / s'_M,1..3^2, 1 / s'_M,4..6^2)`` (72), ``s'_M`` = Table II's speed limits; solved by the
+  compiled dual active-set QP of ``flightsvc.control._kernels.qp`` (exact; ``solver="osqp"``: OSQP, set up
+  once, warm-started, the same sparsity every step, the oracle it is tested equal to); ``s_d`` integrates
+  ``s'*``.
 * **P-P mode** (eq. 67-69): the base follows its own reference; the arm's end-effector velocity is the CLIK
   law ``p_E,CLIK^D' = (R R_D^B)^T [p_E,d' - K_c (p_E - p_E,d) - p' + [R p_E^B]x w]`` (68), clipped to the
   Lemma 2 bounds of the arm's part (69), integrated to ``p_E,d^D``.
@@ -110,13 +112,17 @@ class CooperativePlanner:
     """P-P (``mode="pp"``) or E-P (``mode="ep"``) cooperative planner (Sec. VI); see the module."""
 
     def __init__(self, arm: Any, mode: str = "ep", *, k_c: float = K_C, w_u: float = W_U,
-                 limits: dict[str, np.ndarray] | None = None, origin_ned_m: Any = (0.0, 0.0, 0.0)) -> None:
+                 limits: dict[str, np.ndarray] | None = None, origin_ned_m: Any = (0.0, 0.0, 0.0),
+                 solver: str = "compiled") -> None:
         if arm is None:
             raise ValueError("cooperative planner: the profile has no arm ([arm] section)")
         if mode not in ("ep", "pp"):
             raise ValueError(f"cooperative planner: mode must be 'ep' or 'pp', not {mode!r}")
         if not (np.isfinite(k_c) and k_c > 0.0 and np.isfinite(w_u) and w_u > 0.0):
             raise ValueError(f"cooperative planner: K_c={k_c} and w_u={w_u} must be positive")
+        if solver not in ("compiled", "osqp"):
+            raise ValueError(f"cooperative planner: solver must be 'compiled' or 'osqp', not {solver!r}")
+        self.solver = solver
         self.arm = arm
         self.mode = mode
         self.K_c = float(k_c) * np.eye(3)
@@ -127,6 +133,12 @@ class CooperativePlanner:
         lim["s_max"][:3] += o
         self.limits = lim
         self.W = weight_matrix(self.w_u, lim)
+        self._D = np.sqrt(np.diag(self.W))  # the compiled QP's scaling y = W^1/2 s'
+        self._qa = np.zeros((18, 6))
+        self._qa[6:12, :] = np.diag(1.0 / self._D)
+        self._qa[12:18, :] = -np.diag(1.0 / self._D)
+        self._qb = np.zeros(18)
+        self._qwork = (np.zeros(6), np.zeros(6), np.zeros(18), np.zeros(6, dtype=np.int64))
         self.R_D_B = np.asarray(arm.R_arm2frd, dtype=float)
         self.p_F_B = np.asarray(arm.p_f_frd_m, dtype=float)
         self.s_d: np.ndarray | None = None
@@ -152,6 +164,34 @@ class CooperativePlanner:
         self._qp = None
 
     def _solve_qp(self, J: np.ndarray, s_c: np.ndarray, lo: np.ndarray, hi: np.ndarray) -> tuple[np.ndarray, str]:
+        """Eq. (70): OSQP (``solver="osqp"``, the readable / oracle path) or the compiled dual active set."""
+        if self.solver == "compiled":
+            return self._solve_qp_compiled(J, s_c, lo, hi)
+        return self._solve_qp_osqp(J, s_c, lo, hi)
+
+    def _solve_qp_compiled(self, J: np.ndarray, s_c: np.ndarray, lo: np.ndarray,
+                           hi: np.ndarray) -> tuple[np.ndarray, str]:
+        """Eq. (70) by ``_kernels.qp.dual_qp_identity`` (Goldfarb-Idnani, exact): with ``y = W^1/2 s'`` (W is
+        diagonal) it is ``min 1/2 |y|^2`` s.t. ``J W^-1/2 y = s_c`` (two opposite rows) and the bounds
+        ``lo <= W^-1/2 y <= hi``; tested equal to OSQP in tests/test_planner.py."""
+        from flightsvc.control._kernels.qp import dual_qp_identity
+
+        A, b = self._qa, self._qb
+        Jy = J / self._D
+        A[0:3] = Jy
+        A[3:6] = -Jy
+        b[0:3] = s_c
+        b[3:6] = -s_c
+        b[6:12] = hi
+        b[12:18] = -lo
+        x0, y, lam, work = self._qwork
+        it = dual_qp_identity(x0, A, b, 18, y, lam, work, 100)
+        if it < 0:
+            return np.clip(ep_closed_form(self.W, J, s_c), lo, hi), "infeasible" if it == -1 else "max_iter"
+        return y / self._D, "solved"
+
+    def _solve_qp_osqp(self, J: np.ndarray, s_c: np.ndarray, lo: np.ndarray,
+                       hi: np.ndarray) -> tuple[np.ndarray, str]:
         """Eq. (70) on OSQP: constraints [J; I] s' in [s_c; lo] .. [s_c; hi]."""
         import osqp
         import scipy.sparse as sp
