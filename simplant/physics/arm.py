@@ -649,7 +649,8 @@ def rk4_arm(x, w_cmd, params, f_ext_ned, tau_ext_frd, wind_ned, dt_s, work):
     The arm's own states (q, q') do not depend on the base (stiff servos), so they take their own RK4
     step first; the base's RK4 then sees the arm as a known motion evaluated at t, t + h/2 and t + h (the
     midpoint state by cubic Hermite interpolation from the ends, O(h^4)): two kinematic evaluations per
-    step (the one at t is the previous step's end, kept with its key) instead of four."""
+    step (the one at t is the previous step's end, kept with its key) instead of four, none for an arm at
+    rest on its setpoint."""
     nx = x.shape[0]
     n = int(params[rb.P_N_ROTORS])
     ab = rb.P_ROTOR0 + rb.ROTOR_STRIDE * n
@@ -680,30 +681,43 @@ def rk4_arm(x, w_cmd, params, f_ext_ned, tau_ext_frd, wind_ned, dt_s, work):
             B0[j] = B1[j]
     else:
         arm_kin(x[ia : ia + 3], x[ia + 3 : ia + 6], params, ab, B0, S)
-    # the arm's RK4 (servo only): y[0:6] start, y[6:12] .. y[24:30] stages, y[30:36] the end
     h = 0.5 * dt_s
+    # an arm at rest on its setpoint (q' = 0 and the servo's q'' = 0) stays exactly where it is over the
+    # step: its block is the same at t, t + h/2 and t + h (no kinematics to evaluate)
+    rest = True
     for i in range(3):
-        q = x[ia + i]
-        qd = x[ia + 3 + i]
-        a1 = B0[W_QDD + i]
-        q2 = q + h * qd
-        qd2 = qd + h * a1
-        a2 = _servo_qdd(params, ab, q2, qd2, i)
-        q3 = q + h * qd2
-        qd3 = qd + h * a2
-        a3 = _servo_qdd(params, ab, q3, qd3, i)
-        q4 = q + dt_s * qd3
-        qd4 = qd + dt_s * a3
-        a4 = _servo_qdd(params, ab, q4, qd4, i)
-        y[30 + i] = q + dt_s / 6.0 * (qd + 2.0 * qd2 + 2.0 * qd3 + qd4)
-        y[33 + i] = qd + dt_s / 6.0 * (a1 + 2.0 * a2 + 2.0 * a3 + a4)
-    arm_kin(y[30:33], y[33:36], params, ab, B1, S)
-    for i in range(3):  # the midpoint by cubic Hermite (q with q', q' with q'')
-        q0, q1 = x[ia + i], y[30 + i]
-        v0, v1 = x[ia + 3 + i], y[33 + i]
-        y[i] = 0.5 * (q0 + q1) + 0.125 * dt_s * (v0 - v1)
-        y[3 + i] = 0.5 * (v0 + v1) + 0.125 * dt_s * (B0[W_QDD + i] - B1[W_QDD + i])
-    arm_kin(y[0:3], y[3:6], params, ab, BM, S)
+        if x[ia + 3 + i] != 0.0 or B0[W_QDD + i] != 0.0:
+            rest = False
+    if rest:
+        for j in range(BLOCK_N):
+            BM[j] = B0[j]
+            B1[j] = B0[j]
+        for i in range(3):
+            y[30 + i] = x[ia + i]
+            y[33 + i] = 0.0
+    else:  # the arm's RK4 (servo only): y[0:6] start, y[6:12] .. y[24:30] stages, y[30:36] the end
+        for i in range(3):
+            q = x[ia + i]
+            qd = x[ia + 3 + i]
+            a1 = B0[W_QDD + i]
+            q2 = q + h * qd
+            qd2 = qd + h * a1
+            a2 = _servo_qdd(params, ab, q2, qd2, i)
+            q3 = q + h * qd2
+            qd3 = qd + h * a2
+            a3 = _servo_qdd(params, ab, q3, qd3, i)
+            q4 = q + dt_s * qd3
+            qd4 = qd + dt_s * a3
+            a4 = _servo_qdd(params, ab, q4, qd4, i)
+            y[30 + i] = q + dt_s / 6.0 * (qd + 2.0 * qd2 + 2.0 * qd3 + qd4)
+            y[33 + i] = qd + dt_s / 6.0 * (a1 + 2.0 * a2 + 2.0 * a3 + a4)
+        arm_kin(y[30:33], y[33:36], params, ab, B1, S)
+        for i in range(3):  # the midpoint by cubic Hermite (q with q', q' with q'')
+            q0, q1 = x[ia + i], y[30 + i]
+            v0, v1 = x[ia + 3 + i], y[33 + i]
+            y[i] = 0.5 * (q0 + q1) + 0.125 * dt_s * (v0 - v1)
+            y[3 + i] = 0.5 * (v0 + v1) + 0.125 * dt_s * (B0[W_QDD + i] - B1[W_QDD + i])
+        arm_kin(y[0:3], y[3:6], params, ab, BM, S)
     # the base's RK4 with the arm's blocks at t, t + h/2, t + h
     nb = ia
     _base_deriv(x, w_cmd, params, f_ext_ned, tau_ext_frd, wind_ned, k1, wr, R, B0, S, n)
