@@ -84,6 +84,9 @@ class ArmLink:
         self.telemetry: ArmTelemetry | None = None
         self._t_prev_us: int | None = None
         self.sent = 0
+        self._ff_arm: Any = None
+        self._ff_hist: list[tuple[int, np.ndarray, np.ndarray]] = []
+        self._ff_prev: tuple[np.ndarray, np.ndarray] | None = None
         vehicle.add_tap(self._on_message, names=("DEBUG_FLOAT_ARRAY",))
 
     def close(self) -> None:
@@ -135,6 +138,8 @@ class ArmLink:
         setter = getattr(self.controller, "set_arm_state", None)
         if setter is not None:
             setter(tel.p_c_frd_m, tel.inertia_arm_frd_kg_m2)
+        if getattr(self.controller, "arm_feedforward", False):
+            self._feedforward(tel, state)
         pe_d, ve_d = self.desired_ee(t_s)
         R = R_frd2ned(np.asarray(state.q_frd2ned, float))
         base_ref = (np.asarray(ref.pos_ned_m, float), np.asarray(ref.vel_ned_m_s, float))
@@ -160,6 +165,45 @@ class ArmLink:
             return Reference(ref.t_us, np.asarray(p_d, float), np.asarray(v_d, float), np.zeros(3), ref.yaw_rad,
                              0.0)
         return ref
+
+    def _feedforward(self, tel: ArmTelemetry, state: VehicleState) -> None:
+        """eso_so3's ``arm_feedforward``: the arm's point masses (encoders' q) at the last three telemetry
+        samples, differentiated twice (centred: one sample late) into the coupling acceleration
+        ``-R c'' / m`` (NED) and torque ``-sum m r x r'' + c x c'' / m`` (FRD) about the base's centre."""
+        import dataclasses
+
+        from firmware_profiles.delta_arm import mass_points_frd
+
+        if self._ff_arm is None or self._ff_arm.payload_kg != tel.payload_kg:
+            self._ff_arm = dataclasses.replace(self.arm, payload_kg=float(tel.payload_kg))
+        if self._ff_hist and self._ff_hist[-1][0] == tel.t_us:
+            return
+        pos, m = mass_points_frd(self._ff_arm, tel.q_rad)
+        self._ff_hist.append((tel.t_us, pos, m))
+        if len(self._ff_hist) > 3:
+            self._ff_hist.pop(0)
+        if len(self._ff_hist) < 3:
+            return
+        (t0, r0, _), (t1, r1, _), (t2, r2, _) = self._ff_hist
+        h0, h1 = (t1 - t0) * 1e-6, (t2 - t1) * 1e-6
+        if not (h0 > 0.0 and h1 > 0.0):
+            return
+        r_dd = 2.0 * ((r2 - r1) / h1 - (r1 - r0) / h0) / (h0 + h1)
+        c = m @ r1
+        c_dd = m @ r_dd
+        m_total = float(self.controller.m)
+        K = np.einsum("i,ij->j", m, np.cross(r1, r_dd))
+        R = R_frd2ned(np.asarray(state.q_frd2ned, float))
+        acc, tau = -R @ c_dd / m_total, -K + np.cross(c, c_dd) / m_total
+        # a first-order lead over the rotors' lag and the centred difference's one sample (the
+        # feed-forward reaches the base through both): x + (lag + h) x'
+        if self._ff_prev is not None:
+            lead = (float(getattr(self.controller, "actuator_lag_s", 0.0)) + h1) / h1
+            acc_l, tau_l = acc + lead * (acc - self._ff_prev[0]), tau + lead * (tau - self._ff_prev[1])
+        else:
+            acc_l, tau_l = acc, tau
+        self._ff_prev = (acc, tau)
+        self.controller.set_arm_feedforward(acc_l, tau_l)
 
     def _send_joints(self, q_d: np.ndarray) -> None:
         from flightsvc.link import mavlink

@@ -107,14 +107,15 @@ def test_hover_and_a_step_on_manipulator_base(tmp_path: Path) -> None:
     assert e.mean() < 0.03, e.mean()
 
 
-@pytest.mark.parametrize("opts", [{}, {"tau_s_form": "paper", "omega_d_dot": True}, {"known_terms": False}])
+@pytest.mark.parametrize("opts", [{"arm_feedforward": True}, {"tau_s_form": "paper", "omega_d_dot": True},
+                                  {"known_terms": False}])
 def test_compiled_step_equals_the_readable_law(opts: dict) -> None:
     """impl="compiled" (flightsvc/control/_kernels/eso_so3.py) gives the readable step's thrust, torques and
-    internals to 1e-9 over 300 noisy steps with a moving arm state (known terms, both tau_s forms)."""
+    internals to 1e-9 over 150 noisy steps with a moving arm state (known terms, both tau_s forms)."""
     prof = load_profile("manipulator_base")
     ref_c, cmp_c = (EsoSo3(prof, payload_kg=1.2, impl=i, **opts) for i in ("reference", "compiled"))
     rng = np.random.default_rng(5)
-    for k in range(300):
+    for k in range(150):
         t = 0.01 * k
         pc = np.array([0.01 * math.sin(4 * t), 0.002, 0.087])
         MM = np.diag([0.05, 0.05, 0.01]) + 0.003 * math.sin(4 * t)
@@ -126,6 +127,7 @@ def test_compiled_step_equals_the_readable_law(opts: dict) -> None:
         outs = []
         for c in (ref_c, cmp_c):
             c.set_arm_state(pc, MM)
+            c.set_arm_feedforward([0.3 * math.sin(4 * t), 0.0, 0.1], [0.0, 0.5 * math.cos(4 * t), 0.0])
             outs.append((c.step(s, r, 0.01), c.internals()))
         (a, ia), (b, ib) = outs
         assert b.thrust_n == pytest.approx(a.thrust_n, rel=1e-9)

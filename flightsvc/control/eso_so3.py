@@ -74,6 +74,13 @@ Where the paper is vague or wrong, what the field does (said here):
   the rest staying in Delta_omega as the paper intends.  simplant's true tau_c was checked against the
   closed form of a point mass on a held base (tests/test_arm_physics.py), so the plant side is right;
   ``tau_s_form=paper`` gives (31) as printed.  a_f (13) is the paper's.
+* **Arm feed-forward** (``arm_feedforward=True``, off by default; not in the paper, which treats Delta_v and
+  Delta_omega as unmeasurable): :mod:`flightsvc.arm` differentiates the arm's point masses
+  (``delta_arm.mass_points_frd`` of the encoders' q, noise-free) twice over the control ticks and passes
+  ``-R c'' / m`` (the main term of eq. 14) and ``-sum m r x r'' + c x c'' / m`` (the reaction torque of
+  the moving masses about O, the main part of Delta_omega) here; they are added to a_f and tau_s, so
+  the ESOs estimate only the rest; a first-order lead ``x + (lag + h) x'`` over the rotors' lag and the
+  centred difference's one-sample delay.
 * **Known terms on** (``known_terms=True``, the paper's design): a_f and tau_s from the arm telemetry;
   ``known_terms=false`` leaves the whole coupling to the ESOs.
 * ``m = m_B + m_M`` is the profile's mass plus ``payload_kg`` (the paper's 1.2 kg payload of experiment 1).
@@ -166,6 +173,7 @@ class EsoSo3:
                  w_p_rad_s: float = 15.0, w_omega_rad_s: float = 10.0, deriv_filter_rad_s: float = 5.0,
                  max_tilt_rad: float = 0.6, payload_kg: float = 0.0, actuator_lag_s: float | None = None,
                  omega_d_dot: bool = False, known_terms: bool = True, tau_s_form: str = "thrust",
+                 arm_feedforward: bool = False,
                  rate_hz: float = 100.0,
                  impl: str = "compiled", **vehicle: Any) -> None:
         from flightsvc.estimation.eso import LinearESO
@@ -218,6 +226,9 @@ class EsoSo3:
         # the arm state (set_arm_state); the fixed-mass arm until telemetry comes
         self.p_C_B = np.zeros(3)
         self.M_M_B = np.zeros((3, 3))
+        self.arm_feedforward = bool(arm_feedforward)
+        self.ff_acc_ned = np.zeros(3)
+        self.ff_torque_frd = np.zeros(3)
         self._internals: dict[str, Any] | None = {}
         self._started = False
         self._kernel: Any = None
@@ -263,6 +274,21 @@ class EsoSo3:
         X[K.X_FACT] = self.f_act
 
     # ------------------------------------------------------------------ the arm's known terms
+    def set_arm_feedforward(self, acc_ned_m_s2: Any, torque_frd_nm: Any) -> None:
+        """The arm's coupling measured from its telemetry (``arm_feedforward``, not in the paper; see the
+        module): added to a_f (13) and tau_s (31) as known terms, the ESOs estimate what is left."""
+        a = np.asarray(acc_ned_m_s2, dtype=float).reshape(3)
+        t = np.asarray(torque_frd_nm, dtype=float).reshape(3)
+        if not (self.arm_feedforward and np.all(np.isfinite(a)) and np.all(np.isfinite(t))):
+            return
+        self.ff_acc_ned = a
+        self.ff_torque_frd = t
+        if self._P is not None:
+            from ._kernels import eso_so3 as K
+
+            self._P[K.P_FFA : K.P_FFA + 3] = a
+            self._P[K.P_FFT : K.P_FFT + 3] = t
+
     def set_arm_state(self, p_c_frd_m: Any, inertia_arm_frd_kg_m2: Any = None) -> None:
         """The arm state the service has: ``p_C^B`` the centre of mass of the aerial manipulator in the body
         frame (FRD, m) and ``M_M^B`` the arm's inertia about the base's centre (FRD, kg m^2); they give a_f
@@ -344,7 +370,7 @@ class EsoSo3:
         v_r = p_d_dot - 2.0 * Lp @ p_tilde - Lp @ Lp @ self.int_p_tilde                  # (18)
         v_r_dot = p_d_ddot - 2.0 * Lp @ (v - p_d_dot) - Lp @ Lp @ p_tilde
         r_v = v - v_r                                                                     # (19)
-        a_f = -R @ np.cross(omega, np.cross(omega, self.p_C_B))                           # (13)
+        a_f = -R @ np.cross(omega, np.cross(omega, self.p_C_B)) + self.ff_acc_ned         # (13)
         if not self.known_terms:
             a_f = np.zeros(3)
         f_vec = m * (G_NED + a_f + self.K_v @ r_v - v_r_dot + Delta_v_hat)                # (24)
@@ -377,6 +403,7 @@ class EsoSo3:
             tau_s = m * np.cross(self.p_C_B, R.T @ G_NED) - np.cross(omega, self.M_M_B @ omega)  # (31)
         else:  # (31) with eq. 8's R^-1 (g - v'), v' its known part u_v (13): see the module
             tau_s = np.cross(self.p_C_B, self.f_act * E3 - m * (R.T @ a_f)) - np.cross(omega, self.M_M_B @ omega)
+        tau_s = tau_s + self.ff_torque_frd  # zero unless arm_feedforward
         if not self.known_terms:
             tau_s = np.zeros(3)
         tau = (M @ (omega_r_dot - Delta_omega_hat) + np.cross(omega, M @ omega) - self.K_omega @ r_omega
@@ -456,7 +483,7 @@ class EsoSo3:
                 "deriv_filter_rad_s": self.deriv_filter_rad_s, "max_tilt_rad": self.max_tilt_rad,
                 "payload_kg": self.payload_kg, "actuator_lag_s": self.actuator_lag_s,
                 "omega_d_dot": self.use_omega_d_dot, "known_terms": self.known_terms,
-                "tau_s_form": self.tau_s_form, "mass_kg": self.m, "rate_hz": self.rate_hz, "impl": self.impl,
+                "tau_s_form": self.tau_s_form, "arm_feedforward": self.arm_feedforward, "mass_kg": self.m, "rate_hz": self.rate_hz, "impl": self.impl,
                 "inertia_diag_kg_m2": list(self.vehicle.inertia_diag_kg_m2)}
 
 
@@ -483,6 +510,8 @@ PLUGINS = (
               "take all the coupling)"),
         Param("tau_s_form", str, "thrust", "", "tau_s: eq. 31 with R^-1 (g - u_v) (thrust, see the doc) or as "
               "printed (paper)", choices=("thrust", "paper")),
+        Param("arm_feedforward", bool, False, "", "add the arm's coupling measured from its telemetry (mass points "
+              "differentiated) to a_f and tau_s (not in the paper)"),
         Param("rate_hz", float, 100.0, "Hz", "control rate (the vehicle's lockstep frame must keep it)", low=0.0),
         Param("impl", str, "compiled", "", "the numba twin (compiled, tested equal) or plain NumPy (reference)",
               choices=("reference", "compiled")),

@@ -29,7 +29,9 @@ P_TMAX = 25        # (3)
 P_TILT, P_DFILT, P_LAG, P_WDD, P_KNOWN, P_TSFORM, P_G = 28, 29, 30, 31, 32, 33, 34
 P_PC = 35          # p_C^B (3)
 P_MM = 38          # M_M^B (9)
-P_N = 47
+P_FFA = 47         # the arm's measured coupling acceleration, NED (3; zero unless arm_feedforward)
+P_FFT = 50         # its coupling torque, FRD (3)
+P_N = 53
 # X: state
 X_XP = 0           # eso_p.x (3, 3)
 X_XW = 9           # eso_w.x (3, 2)
@@ -165,7 +167,7 @@ def eso_so3_step(p, v, q, w, p_d, p_d_dot, p_d_ddot, psi, dt, P, X, E, out):
     af = np.zeros(3)
     if known:
         for i in range(3):
-            af[i] = -(R[i, 0] * b0 + R[i, 1] * b1 + R[i, 2] * b2)
+            af[i] = -(R[i, 0] * b0 + R[i, 1] * b1 + R[i, 2] * b2) + P[P_FFA + i]
     for i in range(3):
         pt[i] = p[i] - p_d[i]
         X[X_INT + i] += pt[i] * dt
@@ -261,7 +263,7 @@ def eso_so3_step(p, v, q, w, p_d, p_d_dot, p_d_ddot, psi, dt, P, X, E, out):
             u1 = -m * (R[0, 1] * af[0] + R[1, 1] * af[1] + R[2, 1] * af[2])
             u2 = X[X_FACT] - m * (R[0, 2] * af[0] + R[1, 2] * af[1] + R[2, 2] * af[2])
             s0, s1, s2 = _cross(pc0, pc1, pc2, u0, u1, u2)
-        ts[0], ts[1], ts[2] = s0 - x0, s1 - x1, s2 - x2
+        ts[0], ts[1], ts[2] = s0 - x0 + P[P_FFT], s1 - x1 + P[P_FFT + 1], s2 - x2 + P[P_FFT + 2]
     Jw = np.empty(3)
     _mv(J, w, Jw)
     y0, y1, y2 = _cross(w0, w1, w2, Jw[0], Jw[1], Jw[2])
