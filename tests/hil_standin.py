@@ -23,10 +23,10 @@ import socket
 import struct
 import time
 from dataclasses import dataclass, field
-from types import SimpleNamespace
 
 import numpy as np
 from fastcrc import crc16
+from numba import njit
 
 from firmware_profiles import load_profile
 from firmware_profiles.frames import geodetic_to_ned
@@ -46,18 +46,110 @@ class Received:
     other: list = field(default_factory=list)
 
 
-def _quat_mul(a, b):
-    aw, ax, ay, az = a
-    bw, bx, by, bz = b
-    return (aw * bw - ax * bx - ay * by - az * bz, aw * bx + ax * bw + ay * bz - az * by,
-            aw * by - ax * bz + ay * bw + az * bx, aw * bz + ax * by - ay * bx + az * bw)
+# flight-code state vector of the kernel (float64): attitude, estimator and the last GPS fix
+_Q, _T_PREV, _INIT_ACC, _INIT_MAG, _INIT_N = 0, 4, 5, 8, 11
+_BARO_ALT0, _BARO_SUM, _BARO_N, _BARO_ALT, _H, _VH, _POS_NE, _VEL_NE = 12, 13, 14, 15, 16, 17, 18, 20
+_N_STATE = 22
+# constants: mass, inertia diagonal, thrust model factor, max rotor thrust, gains, declination
+_MASS, _J, _FAC, _TMAX, _KR, _KW, _KZ, _KVZ, _KXY, _KVXY, _DEC = 0, 1, 4, 5, 6, 7, 8, 9, 10, 11, 12
+_N_CONST = 13
+
+_isa_altitude_m = njit(cache=True)(isa_altitude_m)
 
 
-def _dcm(q):
-    w, x, y, z = q
-    return ((1 - 2 * (y * y + z * z), 2 * (x * y - w * z), 2 * (x * z + w * y)),
-            (2 * (x * y + w * z), 1 - 2 * (x * x + z * z), 2 * (y * z - w * x)),
-            (2 * (x * z - w * y), 2 * (y * z + w * x), 1 - 2 * (x * x + y * y)))
+@njit(cache=True)
+def flight_step(S, C, pinv, t_us, fields, xacc, yacc, zacc, xgyro, ygyro, zgyro, xmag, ymag, zmag,
+                abs_pressure_hpa, h_sp, u_out):
+    """One HIL_SENSOR of the stand-in's flight code: estimator and controller, motor outputs into ``u_out``.
+
+    ``S`` is the state (layout ``_Q`` .. ``_VEL_NE``), ``C`` the constants, ``pinv`` the pseudo-inverse of
+    the effectiveness (rotor x [thrust, roll, pitch, yaw]).  Plain scalar Python (``flight_step.py_func`` is
+    the readable version, tested equal); compiled so the bench measures the bridge rather than the stand-in."""
+    n = u_out.shape[0]
+    dt = 0.0 if S[_T_PREV] < 0.0 else (t_us - S[_T_PREV]) * 1e-6
+    S[_T_PREV] = t_us
+    baro = (fields & 0x1A00) == 0x1A00
+    alt = 0.0
+    if baro:
+        alt = _isa_altitude_m(abs_pressure_hpa * 100.0)
+        alt0 = S[_BARO_ALT0]
+        S[_BARO_ALT] = alt - (0.0 if math.isnan(alt0) else alt0)
+    if S[_INIT_N] < 50:  # 0.2 s at rest: level, heading and the baro's zero
+        S[_INIT_N] += 1
+        if baro:
+            S[_BARO_SUM] += alt
+            S[_BARO_N] += 1
+            S[_BARO_ALT0] = S[_BARO_SUM] / S[_BARO_N]
+        S[_INIT_ACC] += xacc
+        S[_INIT_ACC + 1] += yacc
+        S[_INIT_ACC + 2] += zacc
+        S[_INIT_MAG] += xmag
+        S[_INIT_MAG + 1] += ymag
+        S[_INIT_MAG + 2] += zmag
+        ax, ay, az = S[_INIT_ACC], S[_INIT_ACC + 1], S[_INIT_ACC + 2]
+        roll = math.atan2(-ay, -az)
+        pitch = math.atan2(ax, math.sqrt(ay * ay + az * az))
+        yaw = math.atan2(-S[_INIT_MAG + 1], S[_INIT_MAG]) + C[_DEC]
+        cr, sr = math.cos(roll / 2), math.sin(roll / 2)
+        cp, sp = math.cos(pitch / 2), math.sin(pitch / 2)
+        cy, sy = math.cos(yaw / 2), math.sin(yaw / 2)
+        S[_Q] = cr * cp * cy + sr * sp * sy
+        S[_Q + 1] = sr * cp * cy - cr * sp * sy
+        S[_Q + 2] = cr * sp * cy + sr * cp * sy
+        S[_Q + 3] = cr * cp * sy - sr * sp * cy
+        for i in range(n):
+            u_out[i] = 0.0
+        return
+    wx, wy, wz = xgyro, ygyro, zgyro
+    qw, qx, qy, qz = S[_Q], S[_Q + 1], S[_Q + 2], S[_Q + 3]
+    ang = math.sqrt(wx * wx + wy * wy + wz * wz) * dt
+    if ang > 0.0:  # q <- q * exp(w dt / 2)
+        k = math.sin(ang / 2) / (ang / dt)
+        bw, bx, by, bz = math.cos(ang / 2), wx * k, wy * k, wz * k
+        qw, qx, qy, qz = (qw * bw - qx * bx - qy * by - qz * bz, qw * bx + qx * bw + qy * bz - qz * by,
+                          qw * by - qx * bz + qy * bw + qz * bx, qw * bz + qx * by - qy * bx + qz * bw)
+    qn = math.sqrt(qw * qw + qx * qx + qy * qy + qz * qz)
+    qw, qx, qy, qz = qw / qn, qx / qn, qy / qn, qz / qn
+    S[_Q], S[_Q + 1], S[_Q + 2], S[_Q + 3] = qw, qx, qy, qz
+    # R = R_frd2ned(q)
+    r00, r01, r02 = 1 - 2 * (qy * qy + qz * qz), 2 * (qx * qy - qw * qz), 2 * (qx * qz + qw * qy)
+    r10, r11, r12 = 2 * (qx * qy + qw * qz), 1 - 2 * (qx * qx + qz * qz), 2 * (qy * qz - qw * qx)
+    r20, r21, r22 = 2 * (qx * qz - qw * qy), 2 * (qy * qz + qw * qx), 1 - 2 * (qx * qx + qy * qy)
+    a_up = -(r20 * xacc + r21 * yacc + r22 * zacc) - G
+    err = S[_BARO_ALT] - S[_H]
+    S[_VH] += (a_up + 1.0 * err) * dt
+    S[_H] += (S[_VH] + 2.0 * err) * dt
+    lim = 3.0
+    acc0 = max(-lim, min(lim, C[_KXY] * -S[_POS_NE] - C[_KVXY] * S[_VEL_NE]))
+    acc1 = max(-lim, min(lim, C[_KXY] * -S[_POS_NE + 1] - C[_KVXY] * S[_VEL_NE + 1]))
+    acc2 = max(-lim, min(lim, -(C[_KZ] * (h_sp - S[_H]) - C[_KVZ] * S[_VH])))
+    m = C[_MASS]
+    f0, f1, f2 = m * acc0, m * acc1, m * (acc2 - G)  # desired force, NED
+    fn = math.sqrt(f0 * f0 + f1 * f1 + f2 * f2)
+    b30, b31, b32 = -f0 / fn, -f1 / fn, -f2 / fn  # desired body z (down) axis in NED
+    # b2 = b3 x c1 with c1 = (1, 0, 0) (yaw 0), normalized; b1 = b2 x b3
+    b20, b21, b22 = 0.0, b32, -b31
+    n2 = math.sqrt(b20 * b20 + b21 * b21 + b22 * b22)
+    b20, b21, b22 = b20 / n2, b21 / n2, b22 / n2
+    b10, b11, b12 = b21 * b32 - b22 * b31, b22 * b30 - b20 * b32, b20 * b31 - b21 * b30
+    # Lee et al. (2010): e_R = 1/2 vee(Rd^T R - R^T Rd), Rd = [b1 b2 b3]; M_ij = (Rd^T R)_ij
+    m01 = b10 * r01 + b11 * r11 + b12 * r21
+    m02 = b10 * r02 + b11 * r12 + b12 * r22
+    m10 = b20 * r00 + b21 * r10 + b22 * r20
+    m12 = b20 * r02 + b21 * r12 + b22 * r22
+    m20 = b30 * r00 + b31 * r10 + b32 * r20
+    m21 = b30 * r01 + b31 * r11 + b32 * r21
+    e0, e1, e2 = 0.5 * (m21 - m12), 0.5 * (m02 - m20), 0.5 * (m10 - m01)
+    tau0 = C[_J] * (-C[_KR] * e0 - C[_KW] * wx)
+    tau1 = C[_J + 1] * (-C[_KR] * e1 - C[_KW] * wy)
+    tau2 = C[_J + 2] * (-C[_KR] * e2 - C[_KW] * wz)
+    thrust = -(f0 * r02 + f1 * r12 + f2 * r22)
+    fac, t_max = C[_FAC], C[_TMAX]
+    for i in range(n):  # allocation, then PX4's thrust model s = (1 - f) u + f u^2 inverted
+        f = pinv[i, 0] * thrust + pinv[i, 1] * tau0 + pinv[i, 2] * tau1 + pinv[i, 3] * tau2
+        sn = max(0.0, min(1.0, f / t_max))
+        ui = sn if fac <= 0.0 else (-(1 - fac) + math.sqrt((1 - fac) * (1 - fac) + 4 * fac * sn)) / (2 * fac)
+        u_out[i] = max(0.0, min(1.0, ui))
 
 
 class Px4StandIn:
@@ -70,17 +162,28 @@ class Px4StandIn:
         p = load_profile(profile)
         params = {pv.name: pv.value for pv in px4_params(p)}
         self.n = int(params["CA_ROTOR_COUNT"])
-        self.mass = p.vehicle.mass_kg
-        self.J = [float(p.vehicle.inertia[i, i]) for i in range(3)]
         hover = params["MPC_THR_HOVER"]
-        self.fac = params.get("THR_MDL_FAC", 0.0)
-        self.t_max_rotor = self.mass * G / (self.n * hover)
+        mass = p.vehicle.mass_kg
         B = np.zeros((4, self.n))
         for j in range(self.n):
             px, py, km = params[f"CA_ROTOR{j}_PX"], params[f"CA_ROTOR{j}_PY"], params[f"CA_ROTOR{j}_KM"]
             B[:, j] = (1.0, -py, px, km)
-        self.pinv = [tuple(float(v) for v in row) for row in np.linalg.pinv(B)]
+        self.pinv = np.ascontiguousarray(np.linalg.pinv(B))
         self.home = home or Home()
+        C = np.zeros(_N_CONST)
+        C[_MASS] = mass
+        C[_J:_J + 3] = [float(p.vehicle.inertia[i, i]) for i in range(3)]
+        C[_FAC] = params.get("THR_MDL_FAC", 0.0)
+        C[_TMAX] = mass * G / (self.n * hover)
+        C[_KR], C[_KW], C[_KZ], C[_KVZ], C[_KXY], C[_KVXY] = 36.0, 9.0, 4.0, 2.8, 1.5, 2.0
+        C[_DEC] = math.atan2(self.home.mag_ned_gauss[1], self.home.mag_ned_gauss[0])
+        self.C = C
+        self.S = np.zeros(_N_STATE)
+        self.S[_Q] = 1.0
+        self.S[_T_PREV] = -1.0
+        self.S[_BARO_ALT0] = math.nan
+        self.u = np.zeros(self.n)
+        self._controls = [0.0] * 16
         self.altitude_m = altitude_m
         self.stop_after_us = None if stop_answering_after_s is None else round(stop_answering_after_s * 1e6)
         self.answer_from_us = round(answer_from_s * 1e6)  # a PX4 still booting: no actuator messages before
@@ -90,21 +193,6 @@ class Px4StandIn:
         self.mav.robust_parsing = True
         self.sent_actuators = 0
         self.sock: socket.socket | None = None
-        # estimator / controller state
-        self.q = (1.0, 0.0, 0.0, 0.0)
-        self.t_prev_us = None
-        self.init_acc = [0.0, 0.0, 0.0]
-        self.init_mag = [0.0, 0.0, 0.0]
-        self.init_n = 0
-        self.baro_alt0: float | None = None
-        self.baro_sum = 0.0
-        self.baro_n = 0
-        self.baro_alt = 0.0
-        self.h = 0.0
-        self.vh = 0.0
-        self.pos_ne = (0.0, 0.0)
-        self.vel_ne = (0.0, 0.0)
-        self.gains = dict(kr=36.0, kw=9.0, kz=4.0, kvz=2.8, kxy=1.5, kvxy=2.0)
 
     # ---------------------------------------------------------------------------------------------- wire
     def connect(self, host: str, port: int, timeout_s: float = 30.0) -> None:
@@ -126,180 +214,140 @@ class Px4StandIn:
 
     def run(self, timeout_s: float = 120.0) -> None:
         """Answer until the simulator closes the connection.  With ``record`` every frame is decoded by
-        pymavlink's parser; without (the bench) a lean splitter checks the CRC and unpacks HIL_SENSOR and
-        HIL_GPS with pymavlink's generated formats (PX4's own C parser costs next to nothing either)."""
+        pymavlink's parser and the answer encoded by pymavlink; without (the bench) :func:`answer_frames`
+        checks the CRC, unpacks HIL_SENSOR and HIL_GPS with pymavlink's generated formats and packs the
+        answer with one precompiled struct (PX4's own C parser costs next to nothing either)."""
         assert self.sock is not None
         self.sock.settimeout(timeout_s)
+        recv, sendall = self.sock.recv, self.sock.sendall
         buf = bytearray()
         try:
             while True:
                 try:
-                    data = self.sock.recv(65536)
+                    data = recv(65536)
                 except (ConnectionResetError, TimeoutError):
                     break
                 if not data:
                     break
-                out = []
-                msgs = self.mav.parse_buffer(data) or () if self.record else _fast_frames(buf, data)
-                for m in msgs:
-                    reply = self.on_message(m)
-                    if reply is not None:
-                        out.append(reply)
-                if out:
+                if self.record:
+                    out = [r for m in self.mav.parse_buffer(data) or () if (r := self.on_message(m)) is not None]
+                    reply = b"".join(out)
+                else:
+                    if buf:
+                        buf += data
+                        data = bytes(buf)
+                        buf.clear()
+                    reply, used = self.answer_frames(data)
+                    if used < len(data):
+                        buf += data[used:]
+                if reply:
                     try:
-                        self.sock.sendall(b"".join(out))
+                        sendall(reply)
                     except OSError:
                         break
         finally:
             self.sock.close()
 
+    def answer_frames(self, data: bytes) -> tuple[bytes, int]:
+        """The lean wire path: the MAVLink 2 frames of ``data`` (HIL_SENSOR and HIL_GPS with a valid CRC used,
+        others skipped) -> (the encoded answers, the bytes consumed; an incomplete last frame is left)."""
+        out = b""
+        i, n = 0, len(data)
+        while i + 12 <= n:
+            if data[i] != 0xFD:
+                i += 1
+                continue
+            plen = data[i + 1]
+            end = i + 12 + plen
+            if end > n:
+                break
+            msgid = data[i + 7] | (data[i + 8] << 8) | (data[i + 9] << 16)
+            if msgid in (_ID_SENSOR, _ID_GPS):
+                st, extra, size = _SENSOR_ST if msgid == _ID_SENSOR else _GPS_ST
+                if crc16.mcrf4xx(extra, crc16.mcrf4xx(data[i + 1:end - 2], 0xFFFF)) == data[end - 2] | (
+                        data[end - 1] << 8):
+                    payload = data[i + 10:end - 2]
+                    if plen < size:  # MAVLink 2 trailing-zero truncation
+                        payload += _ZEROS[:size - plen]
+                    v = st.unpack(payload)
+                    if msgid == _ID_SENSOR:
+                        r = self.on_sensor(v[0], v[14], v[1], v[2], v[3], v[4], v[5], v[6], v[7], v[8], v[9], v[10])
+                        if r is not None:
+                            out += r
+                    else:
+                        self.on_gps(v[1], v[2], v[3], v[7], v[8])
+            i = end
+        return out, i
+
+    def on_sensor(self, t_us, fields, xacc, yacc, zacc, xgyro, ygyro, zgyro, xmag, ymag, zmag, abs_pressure_hpa):
+        """HIL_SENSOR: one step of the flight code; the encoded HIL_ACTUATOR_CONTROLS (None: not answering)."""
+        u = self.u
+        flight_step(self.S, self.C, self.pinv, t_us, fields, xacc, yacc, zacc, xgyro, ygyro, zgyro, xmag, ymag,
+                    zmag, abs_pressure_hpa, self.altitude_m(t_us * 1e-6), u)
+        if (self.stop_after_us is not None and t_us >= self.stop_after_us) or t_us < self.answer_from_us:
+            return None
+        self.sent_actuators += 1
+        c = self._controls
+        c[:self.n] = u.tolist()
+        if self.record:
+            return self.mav.hil_actuator_controls_encode(t_us, c, _MODE, _FLAGS).pack(self.mav)
+        return _fast_actuators(self.sent_actuators & 0xFF, t_us, c, _MODE, _FLAGS)
+
+    def on_gps(self, lat_e7, lon_e7, alt_mm, vn_cm_s, ve_cm_s) -> None:
+        n, e, _ = geodetic_to_ned(lat_e7 * 1e-7, lon_e7 * 1e-7, alt_mm * 1e-3, self.home.lat_deg, self.home.lon_deg,
+                                  self.home.alt_amsl_m)
+        S = self.S
+        S[_POS_NE], S[_POS_NE + 1] = n, e
+        S[_VEL_NE], S[_VEL_NE + 1] = vn_cm_s * 0.01, ve_cm_s * 0.01
+
     def on_message(self, m) -> bytes | None:
-        mid = m.get_msgId() if self.record else m.msgid
-        if mid == mavlink.MAVLINK_MSG_ID_HIL_SENSOR:
-            if self.record:
-                self.rx.sensors.append(m)
-            u = self.step(m)
-            if self.stop_after_us is not None and m.time_usec >= self.stop_after_us:
-                return None
-            if m.time_usec < self.answer_from_us:
-                return None
-            controls = list(u) + [0.0] * (16 - self.n)
-            self.sent_actuators += 1
-            mode = mavlink.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED | mavlink.MAV_MODE_FLAG_SAFETY_ARMED
-            flags = mavlink.HIL_ACTUATOR_CONTROLS_FLAGS_LOCKSTEP
-            if not self.record:
-                return _fast_actuators(self.sent_actuators & 0xFF, m.time_usec, controls, mode, flags)
-            msg = self.mav.hil_actuator_controls_encode(m.time_usec, controls, mode, flags)
-            return msg.pack(self.mav)
-        if mid == mavlink.MAVLINK_MSG_ID_HIL_GPS:
-            if self.record:
-                self.rx.gps.append(m)
-            n, e, _ = geodetic_to_ned(m.lat * 1e-7, m.lon * 1e-7, m.alt * 1e-3, self.home.lat_deg, self.home.lon_deg,
-                                      self.home.alt_amsl_m)
-            self.pos_ne = (n, e)
-            self.vel_ne = (m.vn * 0.01, m.ve * 0.01)
+        """A pymavlink message (the recording path)."""
+        mid = m.get_msgId()
+        if mid == _ID_SENSOR:
+            self.rx.sensors.append(m)
+            return self.on_sensor(m.time_usec, m.fields_updated, m.xacc, m.yacc, m.zacc, m.xgyro, m.ygyro, m.zgyro,
+                                  m.xmag, m.ymag, m.zmag, m.abs_pressure)
+        if mid == _ID_GPS:
+            self.rx.gps.append(m)
+            self.on_gps(m.lat, m.lon, m.alt, m.vn, m.ve)
         elif mid == mavlink.MAVLINK_MSG_ID_HIL_STATE_QUATERNION:
-            if self.record:
-                self.rx.states.append(m)
-        elif self.record:
+            self.rx.states.append(m)
+        else:
             self.rx.other.append(m)
         return None
 
-    # ---------------------------------------------------------------------------------------------- flight code
-    def step(self, s) -> tuple[float, ...]:
-        t = s.time_usec
-        dt = 0.0 if self.t_prev_us is None else (t - self.t_prev_us) * 1e-6
-        self.t_prev_us = t
-        baro = s.fields_updated & 0x1A00 == 0x1A00
-        if baro:
-            alt = isa_altitude_m(s.abs_pressure * 100.0)
-            self.baro_alt = alt - (self.baro_alt0 or 0.0)
-        if self.init_n < 50:  # 0.2 s at rest: level, heading and the baro's zero
-            self.init_n += 1
-            if baro:
-                self.baro_sum += alt
-                self.baro_n += 1
-                self.baro_alt0 = self.baro_sum / self.baro_n
-            for i, v in enumerate((s.xacc, s.yacc, s.zacc)):
-                self.init_acc[i] += v
-            for i, v in enumerate((s.xmag, s.ymag, s.zmag)):
-                self.init_mag[i] += v
-            ax, ay, az = self.init_acc
-            roll = math.atan2(-ay, -az)
-            pitch = math.atan2(ax, math.hypot(ay, az))
-            mx, my, _ = self.init_mag
-            dec = math.atan2(self.home.mag_ned_gauss[1], self.home.mag_ned_gauss[0])
-            yaw = math.atan2(-my, mx) + dec
-            cr, sr, cp, sp, cy, sy = (math.cos(roll / 2), math.sin(roll / 2), math.cos(pitch / 2),
-                                      math.sin(pitch / 2), math.cos(yaw / 2), math.sin(yaw / 2))
-            self.q = (cr * cp * cy + sr * sp * sy, sr * cp * cy - cr * sp * sy, cr * sp * cy + sr * cp * sy,
-                      cr * cp * sy - sr * sp * cy)
-            return (0.0,) * self.n
-        wx, wy, wz = s.xgyro, s.ygyro, s.zgyro
-        ang = math.sqrt(wx * wx + wy * wy + wz * wz) * dt
-        if ang > 0.0:
-            k = math.sin(ang / 2) / (ang / dt)
-            self.q = _quat_mul(self.q, (math.cos(ang / 2), wx * k, wy * k, wz * k))
-        qw, qx, qy, qz = self.q
-        qn = math.sqrt(qw * qw + qx * qx + qy * qy + qz * qz)
-        self.q = (qw / qn, qx / qn, qy / qn, qz / qn)
-        R = _dcm(self.q)
-        a_up = -(R[2][0] * s.xacc + R[2][1] * s.yacc + R[2][2] * s.zacc) - G
-        err = self.baro_alt - self.h
-        self.vh += (a_up + 1.0 * err) * dt
-        self.h += (self.vh + 2.0 * err) * dt
-        g = self.gains
-        t_s = t * 1e-6
-        h_sp = self.altitude_m(t_s)
-        acc = (g["kxy"] * -self.pos_ne[0] - g["kvxy"] * self.vel_ne[0],
-               g["kxy"] * -self.pos_ne[1] - g["kvxy"] * self.vel_ne[1],
-               -(g["kz"] * (h_sp - self.h) - g["kvz"] * self.vh))
-        lim = 3.0
-        acc = (max(-lim, min(lim, acc[0])), max(-lim, min(lim, acc[1])), max(-lim, min(lim, acc[2])))
-        F = (self.mass * acc[0], self.mass * acc[1], self.mass * (acc[2] - G))  # desired force, NED
-        fn = math.sqrt(F[0] ** 2 + F[1] ** 2 + F[2] ** 2)
-        b3 = (-F[0] / fn, -F[1] / fn, -F[2] / fn)  # desired body z (down) axis in NED
-        c1 = (1.0, 0.0, 0.0)  # yaw 0
-        b2 = (b3[1] * c1[2] - b3[2] * c1[1], b3[2] * c1[0] - b3[0] * c1[2], b3[0] * c1[1] - b3[1] * c1[0])
-        n2 = math.sqrt(sum(v * v for v in b2))
-        b2 = tuple(v / n2 for v in b2)
-        b1 = (b2[1] * b3[2] - b2[2] * b3[1], b2[2] * b3[0] - b2[0] * b3[2], b2[0] * b3[1] - b2[1] * b3[0])
-        Rd = ((b1[0], b2[0], b3[0]), (b1[1], b2[1], b3[1]), (b1[2], b2[2], b3[2]))
-        # e_R = 1/2 vee(Rd^T R - R^T Rd)
-        def m(i, j):  # (Rd^T R)[i][j]
-            return Rd[0][i] * R[0][j] + Rd[1][i] * R[1][j] + Rd[2][i] * R[2][j]
 
-        e = (0.5 * (m(2, 1) - m(1, 2)), 0.5 * (m(0, 2) - m(2, 0)), 0.5 * (m(1, 0) - m(0, 1)))
-        tau = tuple(self.J[i] * (-g["kr"] * e[i] - g["kw"] * w) for i, w in enumerate((wx, wy, wz)))
-        thrust = -(F[0] * R[0][2] + F[1] * R[1][2] + F[2] * R[2][2])
-        wrench = (thrust, tau[0], tau[1], tau[2])
-        u = []
-        fac = self.fac
-        w0, w1, w2, w3 = wrench
-        for r0, r1, r2, r3 in self.pinv:
-            f = r0 * w0 + r1 * w1 + r2 * w2 + r3 * w3
-            sn = max(0.0, min(1.0, f / self.t_max_rotor))
-            ui = sn if fac <= 0.0 else (-(1 - fac) + math.sqrt((1 - fac) ** 2 + 4 * fac * sn)) / (2 * fac)
-            u.append(max(0.0, min(1.0, ui)))
-        return tuple(u)
+_ID_SENSOR = mavlink.MAVLINK_MSG_ID_HIL_SENSOR
+_ID_GPS = mavlink.MAVLINK_MSG_ID_HIL_GPS
+_MODE = mavlink.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED | mavlink.MAV_MODE_FLAG_SAFETY_ARMED
+_FLAGS = mavlink.HIL_ACTUATOR_CONTROLS_FLAGS_LOCKSTEP
 
 
-_FAST = {c.id: (c, struct.Struct(c.unpacker.format)) for c in (mavlink.MAVLink_hil_sensor_message,
-                                                               mavlink.MAVLink_hil_gps_message)}
+def _layout(cls) -> tuple[struct.Struct, bytes, int]:
+    st = struct.Struct(cls.unpacker.format)
+    return st, bytes((cls.crc_extra,)), st.size
+
+
+_SENSOR_ST = _layout(mavlink.MAVLink_hil_sensor_message)
+_GPS_ST = _layout(mavlink.MAVLink_hil_gps_message)
+_ZEROS = bytes(255)
 _ACT = mavlink.MAVLink_hil_actuator_controls_message
 _ACT_ST = struct.Struct(_ACT.unpacker.format)
-
-
-def _fast_frames(buf: bytearray, data: bytes) -> list:
-    """MAVLink 2 frames of ``buf + data`` (the tail kept): HIL_SENSOR and HIL_GPS unpacked, others skipped."""
-    buf += data
-    out = []
-    i, n = 0, len(buf)
-    while i + 12 <= n:
-        if buf[i] != 0xFD:
-            i += 1
-            continue
-        plen = buf[i + 1]
-        end = i + 12 + plen
-        if end > n:
-            break
-        msgid = buf[i + 7] | (buf[i + 8] << 8) | (buf[i + 9] << 16)
-        cls = _FAST.get(msgid)
-        if cls is not None:
-            c, st = cls
-            crc = crc16.mcrf4xx(bytes(buf[i + 1:end - 2]) + bytes((c.crc_extra,)), 0xFFFF)
-            if crc == buf[end - 2] | (buf[end - 1] << 8):
-                payload = bytes(buf[i + 10:end - 2]).ljust(st.size, b"\0")
-                out.append(SimpleNamespace(msgid=msgid, **dict(zip(c.ordered_fieldnames, st.unpack(payload)))))
-        i = end
-    del buf[:i]
-    return out
+_ACT_FRAME = struct.Struct("<BBBBBBBHB" + _ACT.unpacker.format.lstrip("<"))
+"""Header (magic, len, incompat, compat, seq, sysid, compid, msgid) and the full payload in one pack."""
+_ACT_EXTRA = bytes((_ACT.crc_extra,))
+_CRC = struct.Struct("<H")
 
 
 def _fast_actuators(seq: int, time_usec: int, controls: list, mode: int, flags: int) -> bytes:
-    payload = _ACT_ST.pack(time_usec, flags, *controls, mode)
-    body = struct.pack("<BBBBBBBHB", 0xFD, len(payload), 0, 0, seq, 1, 1, _ACT.id & 0xFFFF, _ACT.id >> 16) + payload
-    return body + struct.pack("<H", crc16.mcrf4xx(body[1:] + bytes((_ACT.crc_extra,)), 0xFFFF))
+    """HIL_ACTUATOR_CONTROLS from (sysid 1, compid 1) as pymavlink packs it (tested byte-equal)."""
+    if mode == 0:  # the last payload byte is zero: MAVLink 2 truncates (never the stand-in's case)
+        payload = _ACT_ST.pack(time_usec, flags, *controls, mode).rstrip(b"\0") or b"\0"
+        body = struct.pack("<BBBBBBBHB", 0xFD, len(payload), 0, 0, seq, 1, 1, _ACT.id & 0xFFFF, _ACT.id >> 16) + payload
+    else:
+        body = _ACT_FRAME.pack(0xFD, _ACT_ST.size, 0, 0, seq, 1, 1, _ACT.id & 0xFFFF, _ACT.id >> 16, time_usec, flags,
+                               *controls, mode)
+    return body + _CRC.pack(crc16.mcrf4xx(_ACT_EXTRA, crc16.mcrf4xx(body[1:], 0xFFFF)))
 
 
 @dataclass
