@@ -43,6 +43,7 @@ import numpy as np
 
 from firmware_profiles import load_profile
 from firmware_profiles.frames import ned_to_geodetic
+from firmware_profiles.mavlink_wire import HEADER_V2
 from firmware_profiles.mavlink_wire import dialect as mavlink
 from firmware_profiles.schema import GRAVITY_M_S2, Profile, Px4Hil
 
@@ -50,8 +51,9 @@ from ..physics import rigid_body as rb
 from ..physics.disturbances import Uncertainty
 from ..physics.plant import PlantSim
 from ..server.codec import Encoder, spec
+from ._kernels import GPS_FIELDS, record_dtype, sensor_frame_kernel
 from .sensors import GpsSample, HilSensors, Home
-from .wire import StreamDecoder
+from .wire import FramePacker, StreamDecoder, actuator_controls_frame
 
 __all__ = [
     "FIELDS_ACCEL",
@@ -71,6 +73,8 @@ FIELDS_GYRO = M.HIL_SENSOR_UPDATED_XGYRO | M.HIL_SENSOR_UPDATED_YGYRO | M.HIL_SE
 FIELDS_MAG = M.HIL_SENSOR_UPDATED_XMAG | M.HIL_SENSOR_UPDATED_YMAG | M.HIL_SENSOR_UPDATED_ZMAG
 FIELDS_BARO = M.HIL_SENSOR_UPDATED_ABS_PRESSURE | M.HIL_SENSOR_UPDATED_PRESSURE_ALT | M.HIL_SENSOR_UPDATED_TEMPERATURE
 """PX4's ``SensorSource::BARO`` (0b1101000000000): all three bits, or PX4 ignores the baro fields."""
+_FIELDS_IMU = FIELDS_ACCEL | FIELDS_GYRO
+_MG_PER_M_S2 = 1000.0 / GRAVITY_M_S2
 
 _SP_SENSOR = spec("HIL_SENSOR")
 _SP_GPS = spec("HIL_GPS")
@@ -164,6 +168,20 @@ class HilBridge:
         """Normalized motor commands applied to the plant, profile rotor order."""
         self._outputs = tuple(int(o) for o in self.output_of_rotor)
         self.enc = Encoder(config.sysid, config.compid)
+        self._pack_sensor = FramePacker(_SP_SENSOR, self.enc).pack
+        self._pack_gps = FramePacker(_SP_GPS, self.enc).pack
+        self._pack_state = FramePacker(_SP_STATE, self.enc).pack
+        self._calm = self.plant.disturbance is None
+        """No disturbance: no wind, ever (the bridge's plant has no other source of it)."""
+        self._still_air = np.zeros(3)
+        self._held = np.zeros(6)
+        self._gps = np.zeros(len(GPS_FIELDS))
+        self._home_arr = np.array([self.home.lat_deg, self.home.lon_deg, self.home.alt_amsl_m])
+        recs = [np.zeros(1, dtype=record_dtype(sp)) for sp in (_SP_SENSOR, _SP_GPS, _SP_STATE)]
+        self._records = (recs[0], recs[0].view(np.uint8), recs[1], recs[1].view(np.uint8), recs[2],
+                         recs[2].view(np.uint8), np.array([sp.msgid for sp in (_SP_SENSOR, _SP_GPS, _SP_STATE)]),
+                         np.array([sp.extra[0] for sp in (_SP_SENSOR, _SP_GPS, _SP_STATE)]))
+        self._dst = np.zeros(3 * (HEADER_V2 + 2 + 255), dtype=np.uint8)
         self.decoder = StreamDecoder()
         self.counters = HilCounters()
         self.step_index = 0
@@ -178,8 +196,6 @@ class HilBridge:
         self.last_controls: tuple[float, ...] = (0.0,) * 16
         self.state_interval_us = DEFAULT_STATE_INTERVAL_US
         self._next_state_us = 0
-        self._mag = np.zeros(3)
-        self._baro = (0.0, 0.0, 0.0)
         self.last_gps: GpsSample | None = None
         self._zero_inputs = np.zeros((self.physics_steps, 3))
         self._no_hook = True
@@ -197,63 +213,99 @@ class HilBridge:
     # ------------------------------------------------------------------------------------------ output
     def sensor_frame(self) -> bytes:
         """The messages of the current step, encoded: HIL_SENSOR always, HIL_GPS and HIL_STATE_QUATERNION
-        when due.  Marks the step as waiting for PX4's answer."""
-        x = self.plant.state
+        when due.  Marks the step as waiting for PX4's answer.  Encoded by one compiled call
+        (:func:`._kernels.sensor_frame_kernel`); :meth:`sensor_frame_reference` is the same in Python."""
+        return self._sensor_frame(True)
+
+    def sensor_frame_reference(self) -> bytes:
+        """:meth:`sensor_frame` in plain Python (:class:`.wire.FramePacker`): the readable version, the same
+        bytes (tested)."""
+        return self._sensor_frame(False)
+
+    def _sensor_frame(self, compiled: bool) -> bytes:
+        plant = self.plant
+        x = plant.state
         k = self.step_index
-        t = self.plant.t_us
-        sf = self.plant.specific_force_frd_m_s2
-        a0, a1, a2, g0, g1, g2 = self.sensors.imu_list(x, sf)
-        fields = FIELDS_ACCEL | FIELDS_GYRO
+        t = plant.t_us
+        sf = plant.specific_force_frd_m_s2
+        sensors = self.sensors
+        held = self._held  # mag (gauss, FRD) and baro (hPa, m, degC): sent again, bits clear, between samples
+        fields = _FIELDS_IMU
         if k % self.mag_every == 0:
-            self._mag = self.sensors.mag(x).tolist()
+            held[0:3] = sensors.mag(x)
             fields |= FIELDS_MAG
         if k % self.baro_every == 0:
-            b = self.sensors.baro(x)
-            self._baro = (b.abs_pressure_hpa, b.pressure_alt_m, b.temperature_degc)
+            b = sensors.baro(x)
+            held[3:6] = (b.abs_pressure_hpa, b.pressure_alt_m, b.temperature_degc)
             fields |= FIELDS_BARO
-        m, (p_hpa, p_alt, temp) = self._mag, self._baro
-        out = [self.enc.encode(_SP_SENSOR, (t, a0, a1, a2, g0, g1, g2, m[0], m[1], m[2], p_hpa, 0.0, p_alt, temp,
-                                            fields, 0))]
+        gps_due = k % self.gps_every == 0
+        if gps_due:
+            g = sensors.gps(x)
+            self.last_gps = g
+            v = g.vel_ned_m_s
+            self._gps[:] = (g.lat_deg, g.lon_deg, g.alt_amsl_m, v[0], v[1], v[2], g.eph_m, g.epv_m, g.fix_type,
+                            g.satellites)
+        state_due = self.state_interval_us > 0 and t >= self._next_state_us
+        wind = self._still_air if self._calm else plant.last_wind_ned_m_s
+        if compiled:
+            enc = self.enc
+            ni = sensors.imu_noise_index()  # first: it may draw a new block
+            n = sensor_frame_kernel(x, sf, sensors.imu_noise_block, ni, held, fields, t,
+                                    self._gps, gps_due, state_due, self._home_arr, wind, *self._records, enc.seq,
+                                    enc.sysid, enc.compid, enc.iflags, self._dst)
+            enc.seq = (enc.seq + 1 + gps_due + state_due) & 0xFF
+            out = self._dst[:n].tobytes()
+        else:
+            a0, a1, a2, g0, g1, g2 = sensors.imu_list(x, sf)
+            m0, m1, m2, p_hpa, p_alt, temp = held.tolist()
+            out = self._pack_sensor(t, a0, a1, a2, g0, g1, g2, m0, m1, m2, p_hpa, 0.0, p_alt, temp, fields, 0)
+            if gps_due:
+                out += self._gps_msg(t)
+            if state_due:
+                out += self._state_msg(t, x, sf, wind)
         self.counters.sensor_msgs += 1
-        if k % self.gps_every == 0:
-            out.append(self._gps_msg(t, x))
-        if self.state_interval_us > 0 and t >= self._next_state_us:
-            out.append(self._state_msg(t, x, sf))
+        self.counters.gps_msgs += gps_due
+        if state_due:
+            self.counters.state_msgs += 1
             self._next_state_us = max(self._next_state_us + self.state_interval_us, t - self.imu_dt_us + 1)
         self.sensor_t_us = t
         self.granted = False
-        return b"".join(out)
+        return out
 
-    def _gps_msg(self, t: int, x: np.ndarray) -> bytes:
-        g = self.sensors.gps(x)
-        self.last_gps = g
-        vn, ve, vd = g.vel_ned_m_s.tolist()
+    def _gps_msg(self, t: int) -> bytes:
+        lat, lon, alt, vn, ve, vd, eph, epv, fix_type, sats = self._gps.tolist()
         gs = math.hypot(vn, ve)
         cog = _u16(math.degrees(math.atan2(ve, vn)) % 360.0 * 100.0) % 36000 if gs > 0.05 else 65535
-        self.counters.gps_msgs += 1
-        return self.enc.encode(_SP_GPS, (
-            t, round(g.lat_deg * 1e7), round(g.lon_deg * 1e7), round(g.alt_amsl_m * 1000.0), _u16(g.eph_m * 100.0),
-            _u16(g.epv_m * 100.0), _u16(gs * 100.0), _i16(vn * 100.0), _i16(ve * 100.0), _i16(vd * 100.0),
-            cog, g.fix_type, g.satellites, 0, 0))
+        return self._pack_gps(
+            t, round(lat * 1e7), round(lon * 1e7), round(alt * 1000.0), _u16(eph * 100.0), _u16(epv * 100.0),
+            _u16(gs * 100.0), _i16(vn * 100.0), _i16(ve * 100.0), _i16(vd * 100.0), cog, int(fix_type), int(sats), 0, 0)
 
-    def _state_msg(self, t: int, x: np.ndarray, sf_frd_m_s2: np.ndarray) -> bytes:
+    def _state_msg(self, t: int, x: np.ndarray, sf_frd_m_s2: np.ndarray, wind_ned_m_s: np.ndarray) -> bytes:
         pn, pe, pd, vn, ve, vd, qw, qx, qy, qz, wx, wy, wz = x[:13].tolist()
-        lat, lon, alt = ned_to_geodetic(pn, pe, pd, self.home.lat_deg, self.home.lon_deg, self.home.alt_amsl_m)
-        wn, we, wd = self.plant.last_wind_ned_m_s.tolist()
+        home = self.home
+        lat, lon, alt = ned_to_geodetic(pn, pe, pd, home.lat_deg, home.lon_deg, home.alt_amsl_m)
+        wn, we, wd = wind_ned_m_s.tolist()
         air = math.sqrt((vn - wn) ** 2 + (ve - we) ** 2 + (vd - wd) ** 2)
-        s0, s1, s2 = (sf_frd_m_s2 * (1000.0 / GRAVITY_M_S2)).tolist()
-        self.counters.state_msgs += 1
-        return self.enc.encode(_SP_STATE, (
+        s0, s1, s2 = sf_frd_m_s2.tolist()
+        return self._pack_state(
             t, qw, qx, qy, qz, wx, wy, wz, round(lat * 1e7), round(lon * 1e7), round(alt * 1000.0), _i16(vn * 100.0),
-            _i16(ve * 100.0), _i16(vd * 100.0), _u16(air * 100.0), _u16(air * 100.0), _i16(s0), _i16(s1), _i16(s2)))
+            _i16(ve * 100.0), _i16(vd * 100.0), _u16(air * 100.0), _u16(air * 100.0), _i16(s0 * _MG_PER_M_S2),
+            _i16(s1 * _MG_PER_M_S2), _i16(s2 * _MG_PER_M_S2))
 
     # ------------------------------------------------------------------------------------------ input
     def receive(self, data: bytes) -> None:
         """Bytes from PX4 (any split): every message is handled in order."""
+        if not self.decoder.pending:
+            f = actuator_controls_frame(data)  # the common read: exactly PX4's answer for the last step
+            if f is not None:
+                self.decoder.stats.frames_ok += 1
+                self._on_actuators(f[0], f[1], f[2:18], f[18])
+                return
         for rx in self.decoder.feed(data):
             mid = rx.msgid
             if mid == _ID_ACT:
-                self._on_actuators(rx.f)
+                f = rx.f
+                self._on_actuators(f.time_usec, f.flags, f.controls, f.mode)
             elif mid == _ID_CMD:
                 self._on_command(rx.f)
             elif mid == _ID_HB:
@@ -262,22 +314,21 @@ class HilBridge:
             else:
                 self.counters.other_msgs += 1
 
-    def _on_actuators(self, f: Any) -> None:
-        c = f.controls
-        vals = [c[o] for o in self._outputs]
-        if not all(math.isfinite(v) for v in vals):
-            self.counters.bad_actuator_msgs += 1
-            return
+    def _on_actuators(self, time_usec: int, flags: int, controls: tuple[float, ...], mode: int) -> None:
+        vals = [controls[o] for o in self._outputs]
+        for v in vals:
+            if not math.isfinite(v):
+                self.counters.bad_actuator_msgs += 1
+                return
         self.counters.actuator_msgs += 1
-        self.last_controls = c
-        u = self.u
-        for i, v in enumerate(vals):  # PX4's motor range is [0, 1]; clipped like PlantSim.set_motor_commands
-            u[i] = 0.0 if v < 0.0 else (1.0 if v > 1.0 else v)
-        self.peer_armed = bool(f.mode & M.MAV_MODE_FLAG_SAFETY_ARMED)
-        self.peer_lockstep_flag = bool(f.flags & M.HIL_ACTUATOR_CONTROLS_FLAGS_LOCKSTEP)
-        self.last_actuator_t_us = int(f.time_usec)
+        self.last_controls = controls
+        # PX4's motor range is [0, 1]; clipped like PlantSim.set_motor_commands
+        self.u[:] = [0.0 if v < 0.0 else (1.0 if v > 1.0 else v) for v in vals]
+        self.peer_armed = bool(mode & M.MAV_MODE_FLAG_SAFETY_ARMED)
+        self.peer_lockstep_flag = bool(flags & M.HIL_ACTUATOR_CONTROLS_FLAGS_LOCKSTEP)
+        self.last_actuator_t_us = int(time_usec)
         self.peer_answered = True
-        if self.sensor_t_us >= 0 and f.time_usec >= self.sensor_t_us:
+        if self.sensor_t_us >= 0 and time_usec >= self.sensor_t_us:
             self.granted = True
         else:
             self.counters.stale_actuator_msgs += 1

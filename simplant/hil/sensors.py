@@ -132,6 +132,7 @@ class HilSensors:
         self._gps_on = on
         self._mag_ned = np.asarray(home.mag_ned_gauss, dtype=float)
         self._imu_noise: list[list[float]] = []
+        self.imu_noise_block = np.zeros((0, 6))
         self._imu_i = 0
         self._gps_pos_err_ned_m = np.zeros(3)
         self._gps_vel_err_ned_m_s = np.zeros(3)
@@ -145,17 +146,24 @@ class HilSensors:
         generator) as six floats ``[ax, ay, az, gx, gy, gz]``, the noise drawn in blocks of
         :data:`IMU_BLOCK` samples (one numpy call per block instead of several per sample: the 250 Hz hot
         path).  Deterministic for a seed; not the same numbers as :meth:`imu`."""
-        i = self._imu_i
-        if i >= len(self._imu_noise):
-            na = self.accel.rng.standard_normal((IMU_BLOCK, 3)) * self.accel.noise_std + self.accel.bias
-            ng = self.gyro.rng.standard_normal((IMU_BLOCK, 3)) * self.gyro.noise_std + self.gyro.bias
-            self._imu_noise = np.hstack((na, ng)).tolist()
-            i = 0
-        self._imu_i = i + 1
+        i = self.imu_noise_index()
         n = self._imu_noise[i]
         a0, a1, a2 = specific_force_frd_m_s2.tolist()
         g0, g1, g2 = x[IX_RATES:IX_RATES + 3].tolist()
         return [a0 + n[0], a1 + n[1], a2 + n[2], g0 + n[3], g1 + n[4], g2 + n[5]]
+
+    def imu_noise_index(self) -> int:
+        """Advance the IMU noise by one sample: its row in :attr:`imu_noise_block` (``[accel xyz, gyro xyz]``,
+        noise_std x N(0, 1) + bias; a new block of :data:`IMU_BLOCK` rows is drawn when one is used up)."""
+        i = self._imu_i
+        if i >= len(self._imu_noise):
+            na = self.accel.rng.standard_normal((IMU_BLOCK, 3)) * self.accel.noise_std + self.accel.bias
+            ng = self.gyro.rng.standard_normal((IMU_BLOCK, 3)) * self.gyro.noise_std + self.gyro.bias
+            self.imu_noise_block = np.hstack((na, ng))
+            self._imu_noise = self.imu_noise_block.tolist()
+            i = 0
+        self._imu_i = i + 1
+        return i
 
     def mag(self, x: np.ndarray) -> np.ndarray:
         """Magnetic field in FRD (gauss)."""

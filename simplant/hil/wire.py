@@ -1,11 +1,16 @@
 """MAVLink over a byte stream (PX4's TCP 4560 link, a serial port) for the HIL bridge (pure, no I/O).
 
-Frames are encoded by simplant's codec (:class:`simplant.server.codec.Encoder`, the shared dialect and
-CRC tables); :class:`StreamDecoder` cuts a byte stream into frames by the shared resynchronization rules
-(:mod:`firmware_profiles.mavlink_wire.framing`, stream form: an incomplete frame waits for its bytes).
+Frames are encoded by :class:`FramePacker` (one precompiled struct per message: header and payload in one
+``pack``, the shared dialect's layouts and CRC extras; byte-equal to pymavlink's and to simplant's codec
+:class:`simplant.server.codec.Encoder`, tested); :class:`StreamDecoder` cuts a byte stream into frames by the
+shared resynchronization rules (:mod:`firmware_profiles.mavlink_wire.framing`, stream form: an incomplete
+frame waits for its bytes); :func:`actuator_controls_frame` is the bridge's lean decoder of the one message
+PX4 sends per lockstep step.
 """
 
 from __future__ import annotations
+
+import struct
 
 from firmware_profiles.mavlink_wire import (
     HEADER_V1,
@@ -19,11 +24,60 @@ from firmware_profiles.mavlink_wire import (
     valid_frame_length,
 )
 
-from ..server.codec import SPECS, Rx, RxStats
+from ..server.codec import SPECS, Encoder, MessageSpec, Rx, RxStats, spec
 
-__all__ = ["StreamDecoder"]
+__all__ = ["FramePacker", "StreamDecoder", "actuator_controls_frame"]
 
 _MAX_FRAME = HEADER_V2 + 255 + 2 + 13
+_CRC_LE = struct.Struct("<H")
+
+
+class FramePacker:
+    """MAVLink 2 frames of one message from one (sysid, compid): the header and the full payload packed by
+    one precompiled ``struct`` (the message's wire layout behind the 10 header bytes), then MAVLink 2's
+    trailing-zero truncation (one payload byte kept) and the CRC-16/MCRF4XX with the message's CRC extra.
+    The sequence number is ``encoder.seq`` (shared by every packer of that encoder, as one MAVLink channel)."""
+
+    __slots__ = ("_extra", "_hdr", "_st", "encoder", "size")
+
+    def __init__(self, sp: MessageSpec, encoder: Encoder) -> None:
+        self._st = struct.Struct("<BBBBBBBHB" + sp.st.format.lstrip("<"))
+        self.size = sp.size
+        self._extra = sp.extra
+        self._hdr = (encoder.sysid, encoder.compid, sp.msgid & 0xFFFF, sp.msgid >> 16)
+        self.encoder = encoder
+
+    def pack(self, *values: object) -> bytes:
+        """One frame; ``values`` are the flat wire-order fields (arrays expanded), as ``MessageSpec.st``."""
+        enc = self.encoder
+        seq = enc.seq
+        enc.seq = (seq + 1) & 0xFF
+        sysid, compid, lo, hi = self._hdr
+        raw = self._st.pack(MAGIC_V2, self.size, enc.iflags, 0, seq, sysid, compid, lo, hi, *values)
+        if raw[-1] == 0:  # MAVLink 2 truncation of the payload's trailing zeros (at least one byte stays)
+            plen = max(1, len(raw.rstrip(b"\x00")) - HEADER_V2)
+            raw = b"%c%c" % (MAGIC_V2, plen) + raw[2:HEADER_V2 + plen]
+        return raw + _CRC_LE.pack(crc_raw(self._extra, crc_raw(raw[1:], 0xFFFF)))
+
+
+_SP_ACT = spec("HIL_ACTUATOR_CONTROLS")
+_ACT_ID = _SP_ACT.msgid
+_ACT_SIZE = _SP_ACT.size
+_ACT_FRAME = HEADER_V2 + _ACT_SIZE + 2
+_ACT_UNPACK_AT = _SP_ACT.st.unpack_from
+_ACT_EXTRA = _SP_ACT.extra
+
+
+def actuator_controls_frame(data: bytes) -> tuple | None:
+    """``data`` is exactly one unsigned, full-length MAVLink 2 HIL_ACTUATOR_CONTROLS frame with a valid CRC
+    (what PX4 sends per lockstep step, one TCP read): its flat fields ``(time_usec, flags, controls[0..15],
+    mode)``; else None (the caller then uses :class:`StreamDecoder`, which handles every other case)."""
+    if (len(data) != _ACT_FRAME or data[0] != MAGIC_V2 or data[1] != _ACT_SIZE or data[2]
+            or data[7] != _ACT_ID or data[8] or data[9]):
+        return None
+    if crc_raw(_ACT_EXTRA, crc_raw(data[1:_ACT_FRAME - 2], 0xFFFF)) != data[-2] | (data[-1] << 8):
+        return None
+    return _ACT_UNPACK_AT(data, HEADER_V2)
 
 
 class StreamDecoder:
@@ -32,6 +86,11 @@ class StreamDecoder:
     def __init__(self) -> None:
         self._buf = bytearray()
         self.stats = RxStats()
+
+    @property
+    def pending(self) -> int:
+        """Bytes held back (an incomplete frame waiting for the rest)."""
+        return len(self._buf)
 
     def feed(self, data: bytes) -> list[Rx]:
         n = len(data)
