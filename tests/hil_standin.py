@@ -218,14 +218,15 @@ class Px4StandIn:
         checks the CRC, unpacks HIL_SENSOR and HIL_GPS with pymavlink's generated formats and packs the
         answer with one precompiled struct (PX4's own C parser costs next to nothing either)."""
         assert self.sock is not None
-        self.sock.settimeout(timeout_s)
+        us = round(timeout_s * 1e6)  # the kernel's receive timeout: a blocking socket, one system call per read
+        self.sock.setsockopt(socket.SOL_SOCKET, socket.SO_RCVTIMEO, struct.pack("@ll", us // 1_000_000, us % 1_000_000))
         recv, sendall = self.sock.recv, self.sock.sendall
         buf = bytearray()
         try:
             while True:
                 try:
                     data = recv(65536)
-                except (ConnectionResetError, TimeoutError):
+                except (ConnectionResetError, TimeoutError, BlockingIOError):  # BlockingIOError: timed out
                     break
                 if not data:
                     break

@@ -42,7 +42,7 @@ from typing import Any
 import numpy as np
 
 from firmware_profiles import load_profile
-from firmware_profiles.frames import ned_to_geodetic
+from firmware_profiles.frames import ned_to_geodetic, rotate_ned2frd
 from firmware_profiles.mavlink_wire import HEADER_V2
 from firmware_profiles.mavlink_wire import dialect as mavlink
 from firmware_profiles.schema import GRAVITY_M_S2, Profile, Px4Hil
@@ -202,6 +202,17 @@ class HilBridge:
         """No external wrench set on the plant (the bridge sets none; its disturbance comes by spec)."""
         # the first sensors are those of t = one IMU period (motors off, at rest): PX4 reads a zero clock as unset
         self.plant.step(self.physics_steps)
+        self._warm_up()
+
+    def _warm_up(self) -> None:
+        """Load (or compile) the compiled functions of the step now, not in the first lockstep step (where
+        it would count as simulation time not advancing): called on scratch data, no state changes."""
+        x = self.plant.state
+        sf = self.plant.specific_force_frd_m_s2
+        rotate_ned2frd(np.ascontiguousarray(x[rb.IX_Q:rb.IX_Q + 4]), np.zeros(3))
+        sensor_frame_kernel(x, sf, np.zeros((1, 6)), 0, self._held.copy(), 0, 1, self._gps.copy(), True, True,
+                            self._home_arr, self._still_air, *(a.copy() for a in self._records), 0, 0, 0, 0,
+                            np.zeros_like(self._dst))
 
     # ------------------------------------------------------------------------------------------ time
     @property

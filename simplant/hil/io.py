@@ -11,6 +11,7 @@ from __future__ import annotations
 
 import select
 import socket
+import struct
 import sys
 import time
 from collections.abc import Callable
@@ -69,13 +70,15 @@ def parse_link(listen: str | None = None, connect: str | None = None, serial: st
 
 
 class HilLink:
-    """A byte stream to PX4 (a connected TCP socket or a serial port)."""
+    """A byte stream to PX4 (a connected TCP socket or a serial port).  A socket stays in blocking mode and
+    its receive timeout is the kernel's (``SO_RCVTIMEO``): one system call per receive, none to poll first."""
 
     def __init__(self, spec: LinkSpec, sock: socket.socket | None = None, port: Any = None) -> None:
         self.spec = spec
         self.sock = sock
         self.port = port
         self.fd = sock.fileno() if sock is not None else port.fileno()
+        self._rcvtimeo_s = -1.0
 
     def send(self, data: bytes) -> None:
         if self.sock is not None:
@@ -88,24 +91,49 @@ class HilLink:
 
     def recv(self, timeout_s: float) -> bytes:
         """What arrived within ``timeout_s`` (b"" if nothing); :class:`PeerClosed` at end of stream."""
-        r, _, _ = select.select([self.fd], [], [], max(0.0, timeout_s))
-        if not r:
+        if self.sock is None:
+            r, _, _ = select.select([self.fd], [], [], max(0.0, timeout_s))
+            return self.port.read(self.port.in_waiting or 1) if r else b""
+        if timeout_s <= 0.0:
+            return self.recv_nowait()
+        if timeout_s != self._rcvtimeo_s:
+            us = max(1, round(timeout_s * 1e6))
+            self.sock.setsockopt(socket.SOL_SOCKET, socket.SO_RCVTIMEO, _TIMEVAL.pack(us // 1_000_000, us % 1_000_000))
+            self._rcvtimeo_s = timeout_s
+        try:
+            data = self.sock.recv(65536)
+        except BlockingIOError:  # the receive timeout expired
             return b""
-        if self.sock is not None:
-            try:
-                data = self.sock.recv(65536)
-            except OSError as e:
-                raise PeerClosed(f"PX4 link failed: {e}") from None
-            if not data:
-                raise PeerClosed("PX4 closed the connection")
-            return data
-        return self.port.read(self.port.in_waiting or 1)
+        except OSError as e:
+            raise PeerClosed(f"PX4 link failed: {e}") from None
+        if not data:
+            raise PeerClosed("PX4 closed the connection")
+        return data
+
+    def recv_nowait(self) -> bytes:
+        """What has arrived (b"" if nothing), without waiting."""
+        if self.sock is None:
+            n = self.port.in_waiting
+            return self.port.read(n) if n else b""
+        try:
+            data = self.sock.recv(65536, socket.MSG_DONTWAIT)
+        except BlockingIOError:
+            return b""
+        except OSError as e:
+            raise PeerClosed(f"PX4 link failed: {e}") from None
+        if not data:
+            raise PeerClosed("PX4 closed the connection")
+        return data
 
     def close(self) -> None:
         if self.sock is not None:
             self.sock.close()
         if self.port is not None:
             self.port.close()
+
+
+_TIMEVAL = struct.Struct("@ll")
+"""``struct timeval`` (seconds, microseconds) for ``SO_RCVTIMEO``."""
 
 
 def open_link(spec: LinkSpec, *, on_listening: Callable[[str, int], None] | None = None,
@@ -214,7 +242,9 @@ def run(bridge: HilBridge, link: HilLink, *, duration_s: float | None = None, sp
                 if spin_s > 0.0 and backoff == 0 and not bridge.granted:
                     spin_end = time.perf_counter() + spin_s
                     while not bridge.granted and time.perf_counter() < spin_end:
-                        bridge.receive(link.recv(0.0))
+                        data = link.recv_nowait()
+                        if data:
+                            bridge.receive(data)
                     if not bridge.granted:
                         backoff = SPIN_BACKOFF_FRAMES
                 elif backoff:
