@@ -3,9 +3,8 @@
 :func:`sensor_frame_kernel` does in one compiled call what :meth:`HilBridge.sensor_frame_reference` (the
 readable Python path) does per IMU step: the HIL_SENSOR values (true specific force and body rates plus the
 drawn IMU noise, the held mag and baro samples), HIL_GPS's integer fields from a GPS sample and the
-HIL_STATE_QUATERNION truth, each payload written into a packed numpy record of the message's wire layout
-(``record_dtype``: the dialect's own layout, float64 -> float32 rounded to nearest as ``struct``), then
-MAVLink 2 framing (trailing-zero truncation, header, CRC-16/MCRF4XX with the CRC extra).  Byte-equal to the
+HIL_STATE_QUATERNION truth, each payload written field by field in the message's wire order (float64 ->
+float32 rounded to nearest, as ``struct``; integers little endian), then MAVLink 2 framing (trailing-zero truncation, header, CRC-16/MCRF4XX with the CRC extra).  Byte-equal to the
 reference path and to pymavlink (tests/test_hil_wire.py).  Rounding: Python's ``round`` (half to even) is
 ``np.rint`` (the same in the default floating-point mode).
 """
@@ -13,7 +12,6 @@ reference path and to pymavlink (tests/test_hil_wire.py).  Rounding: Python's ``
 from __future__ import annotations
 
 import math
-import re
 
 import numpy as np
 from numba import njit
@@ -22,37 +20,23 @@ from firmware_profiles.frames import ned_to_geodetic
 from firmware_profiles.schema import GRAVITY_M_S2
 
 from ..physics.rigid_body import IX_RATES
-from ..server.codec import MessageSpec
+from ..server.codec import spec
 
-__all__ = ["GPS_FIELDS", "record_dtype", "sensor_frame_kernel"]
+__all__ = ["AUX_LAYOUT", "FRAMES_MAX", "sensor_frame_kernel"]
 
-_NP = {"Q": "<u8", "q": "<i8", "I": "<u4", "i": "<i4", "H": "<u2", "h": "<i2", "B": "u1", "b": "i1", "f": "<f4",
-       "d": "<f8", "s": "S"}
 _MG_PER_M_S2 = 1000.0 / GRAVITY_M_S2
 
 
-GPS_FIELDS = ("lat_deg", "lon_deg", "alt_amsl_m", "vn_m_s", "ve_m_s", "vd_m_s", "eph_m", "epv_m", "fix_type",
-              "satellites")
-"""Layout of the GPS sample array :func:`sensor_frame_kernel` reads."""
-
-
-def record_dtype(sp: MessageSpec) -> np.dtype:
-    """A packed numpy record of ``sp``'s payload (wire order, little endian): its bytes are the payload."""
-    tokens = re.findall(r"(\d*)([a-zA-Z])", sp.st.format)
-    if len(tokens) != len(sp.fields):
-        raise ValueError(f"{sp.name}: cannot map the layout {sp.st.format!r} onto its fields")
-    out = []
-    for name, (count, code) in zip(sp.fields, tokens):
-        if code == "s":
-            out.append((name, f"S{count or 1}"))
-        elif count:
-            out.append((name, _NP[code], (int(count),)))
-        else:
-            out.append((name, _NP[code]))
-    dt = np.dtype(out, align=False)
-    if dt.itemsize != sp.size:
-        raise ValueError(f"{sp.name}: record of {dt.itemsize} bytes for a {sp.size}-byte payload")
-    return dt
+AUX_LAYOUT = ("mag_x_gauss", "mag_y_gauss", "mag_z_gauss", "abs_pressure_hpa", "pressure_alt_m", "temperature_degc",
+              "gps_lat_deg", "gps_lon_deg", "gps_alt_amsl_m", "gps_vn_m_s", "gps_ve_m_s", "gps_vd_m_s", "gps_eph_m",
+              "gps_epv_m", "gps_fix_type", "gps_satellites", "home_lat_deg", "home_lon_deg", "home_alt_amsl_m",
+              "wind_n_m_s", "wind_e_m_s", "wind_d_m_s")
+"""The float64 input array of :func:`sensor_frame_kernel`: held mag (FRD) and baro samples, the last GPS
+sample, home, the wind (NED)."""
+_A_MAG, _A_BARO, _A_GPS, _A_HOME, _A_WIND = 0, 3, 6, 16, 19
+_ID_SENSOR, _ID_GPS, _ID_STATE = (spec(n).msgid for n in ("HIL_SENSOR", "HIL_GPS", "HIL_STATE_QUATERNION"))
+_X_SENSOR, _X_GPS, _X_STATE = (spec(n).extra[0] for n in ("HIL_SENSOR", "HIL_GPS", "HIL_STATE_QUATERNION"))
+FRAMES_MAX = 3 * (10 + 255 + 2)
 
 
 @njit(cache=True)
@@ -73,106 +57,117 @@ def _u16(v):
 
 
 @njit(cache=True)
-def put_frame(payload, msgid, extra, seq, sysid, compid, iflags, dst, o):
-    """One MAVLink 2 frame of ``payload`` (uint8, full length) at ``dst[o:]``; returns its end."""
-    plen = payload.shape[0]
-    while plen > 1 and payload[plen - 1] == 0:
+def _u(buf, o, v, n):
+    """``v`` as an ``n``-byte little-endian integer at ``buf[o:]`` (two's complement); returns the end."""
+    for j in range(n):
+        buf[o + j] = (v >> (8 * j)) & 0xFF
+    return o + n
+
+
+@njit(cache=True)
+def _f(buf, o, v, f32, u32):
+    """``v`` as a float32 (rounded to nearest, as ``struct``'s ``f``) at ``buf[o:]``; returns the end."""
+    f32[0] = v
+    return _u(buf, o, np.int64(u32[0]), 4)
+
+
+@njit(cache=True)
+def _finish(buf, o, end, msgid, extra, seq, sysid, compid, iflags):
+    """The payload is at ``buf[o + 10:end]``: truncate its trailing zeros (one byte kept), write the MAVLink 2
+    header at ``buf[o:]`` and the CRC-16/MCRF4XX (with the CRC extra) after it; returns the frame's end."""
+    plen = end - (o + 10)
+    while plen > 1 and buf[o + 10 + plen - 1] == 0:
         plen -= 1
-    dst[o] = 0xFD
-    dst[o + 1] = plen
-    dst[o + 2] = iflags
-    dst[o + 3] = 0
-    dst[o + 4] = seq & 0xFF
-    dst[o + 5] = sysid
-    dst[o + 6] = compid
-    dst[o + 7] = msgid & 0xFF
-    dst[o + 8] = (msgid >> 8) & 0xFF
-    dst[o + 9] = (msgid >> 16) & 0xFF
-    for j in range(plen):
-        dst[o + 10 + j] = payload[j]
+    buf[o] = 0xFD
+    buf[o + 1] = plen
+    buf[o + 2] = iflags
+    buf[o + 3] = 0
+    buf[o + 4] = seq & 0xFF
+    buf[o + 5] = sysid
+    buf[o + 6] = compid
+    buf[o + 7] = msgid & 0xFF
+    buf[o + 8] = (msgid >> 8) & 0xFF
+    buf[o + 9] = (msgid >> 16) & 0xFF
     end = o + 10 + plen
     crc = 0xFFFF
     for j in range(o + 1, end + 1):
-        b = extra if j == end else dst[j]
+        b = extra if j == end else buf[j]
         t = (b ^ crc) & 0xFF
         t = (t ^ (t << 4)) & 0xFF
         crc = ((crc >> 8) ^ (t << 8) ^ (t << 3) ^ (t >> 4)) & 0xFFFF
-    dst[end] = crc & 0xFF
-    dst[end + 1] = crc >> 8
+    buf[end] = crc & 0xFF
+    buf[end + 1] = crc >> 8
     return end + 2
 
 
 @njit(cache=True)
-def sensor_frame_kernel(x, sf, noise, ni, held, fields, t_us, gps, gps_due, state_due, home, wind,
-                        rec_sensor, u8_sensor, rec_gps, u8_gps, rec_state, u8_state, ids, extras, seq, sysid, compid,
-                        iflags, dst):
+def sensor_frame_kernel(x, sf, noise, ni, aux, fields, t_us, gps_due, state_due, seq, sysid, compid, iflags, dst):
     """The frames of one step into ``dst``; returns their length.  ``x`` the plant state, ``sf`` the true
-    specific force (FRD, m/s^2), ``noise[ni]`` the IMU noise row, ``held`` = [mag FRD gauss x3, abs pressure
-    hPa, pressure altitude m, temperature degC], ``gps`` a sample (layout :data:`GPS_FIELDS`), ``home`` =
-    [lat deg, lon deg, alt m AMSL], ``wind`` NED m/s; ``rec_*`` / ``u8_*`` the record and its bytes per
-    message, ``ids`` / ``extras`` their message ids and CRC extras (sensor, gps, state)."""
-    r = rec_sensor[0]
-    r.time_usec = t_us
-    r.xacc = sf[0] + noise[ni, 0]
-    r.yacc = sf[1] + noise[ni, 1]
-    r.zacc = sf[2] + noise[ni, 2]
-    r.xgyro = x[IX_RATES] + noise[ni, 3]
-    r.ygyro = x[IX_RATES + 1] + noise[ni, 4]
-    r.zgyro = x[IX_RATES + 2] + noise[ni, 5]
-    r.xmag = held[0]
-    r.ymag = held[1]
-    r.zmag = held[2]
-    r.abs_pressure = held[3]
-    r.diff_pressure = 0.0
-    r.pressure_alt = held[4]
-    r.temperature = held[5]
-    r.fields_updated = fields
-    r.id = 0
-    o = put_frame(u8_sensor, ids[0], extras[0], seq, sysid, compid, iflags, dst, 0)
+    specific force (FRD, m/s^2), ``noise[ni]`` the IMU noise row, ``aux`` = :data:`AUX_LAYOUT` (held mag and
+    baro, the GPS sample, home, wind).  Each payload is written field by field in the message's wire order
+    (the dialect's sorted layout), as ``struct`` packs it."""
+    f32 = np.empty(1, np.float32)
+    u32 = f32.view(np.uint32)
+    # HIL_SENSOR: time_usec u64, 13 x float, fields_updated u32, id u8
+    o = 10
+    o = _u(dst, o, t_us, 8)
+    for i in range(3):
+        o = _f(dst, o, sf[i] + noise[ni, i], f32, u32)
+    for i in range(3):
+        o = _f(dst, o, x[IX_RATES + i] + noise[ni, 3 + i], f32, u32)
+    for i in range(3):
+        o = _f(dst, o, aux[_A_MAG + i], f32, u32)
+    o = _f(dst, o, aux[_A_BARO], f32, u32)  # abs_pressure hPa
+    o = _f(dst, o, 0.0, f32, u32)  # diff_pressure
+    o = _f(dst, o, aux[_A_BARO + 1], f32, u32)  # pressure_alt m
+    o = _f(dst, o, aux[_A_BARO + 2], f32, u32)  # temperature degC
+    o = _u(dst, o, fields, 4)
+    o = _u(dst, o, 0, 1)  # id
+    end = _finish(dst, 0, o, _ID_SENSOR, _X_SENSOR, seq, sysid, compid, iflags)
     seq += 1
     if gps_due:
-        g = rec_gps[0]
-        vn, ve, vd = gps[3], gps[4], gps[5]
+        # HIL_GPS: time_usec u64, lat i32, lon i32, alt i32, eph u16, epv u16, vel u16, vn ve vd i16, cog u16,
+        # fix_type u8, satellites_visible u8, id u8, yaw u16
+        vn, ve, vd = aux[_A_GPS + 3], aux[_A_GPS + 4], aux[_A_GPS + 5]
         gs = math.hypot(vn, ve)
-        g.time_usec = t_us
-        g.lat = _rint(gps[0] * 1e7)
-        g.lon = _rint(gps[1] * 1e7)
-        g.alt = _rint(gps[2] * 1000.0)
-        g.eph = _u16(gps[6] * 100.0)
-        g.epv = _u16(gps[7] * 100.0)
-        g.vel = _u16(gs * 100.0)
-        g.vn = _i16(vn * 100.0)
-        g.ve = _i16(ve * 100.0)
-        g.vd = _i16(vd * 100.0)
-        g.cog = (_u16(math.degrees(math.atan2(ve, vn)) % 360.0 * 100.0) % 36000) if gs > 0.05 else 65535
-        g.fix_type = np.int64(gps[8])
-        g.satellites_visible = np.int64(gps[9])
-        g.id = 0
-        g.yaw = 0
-        o = put_frame(u8_gps, ids[1], extras[1], seq, sysid, compid, iflags, dst, o)
+        cog = (np.int64(_u16(math.degrees(math.atan2(ve, vn)) % 360.0 * 100.0)) % 36000) if gs > 0.05 else 65535
+        start = end
+        o = _u(dst, start + 10, t_us, 8)
+        o = _u(dst, o, _rint(aux[_A_GPS] * 1e7), 4)
+        o = _u(dst, o, _rint(aux[_A_GPS + 1] * 1e7), 4)
+        o = _u(dst, o, _rint(aux[_A_GPS + 2] * 1000.0), 4)
+        o = _u(dst, o, np.int64(_u16(aux[_A_GPS + 6] * 100.0)), 2)
+        o = _u(dst, o, np.int64(_u16(aux[_A_GPS + 7] * 100.0)), 2)
+        o = _u(dst, o, np.int64(_u16(gs * 100.0)), 2)
+        o = _u(dst, o, np.int64(_i16(vn * 100.0)), 2)
+        o = _u(dst, o, np.int64(_i16(ve * 100.0)), 2)
+        o = _u(dst, o, np.int64(_i16(vd * 100.0)), 2)
+        o = _u(dst, o, cog, 2)
+        o = _u(dst, o, np.int64(aux[_A_GPS + 8]), 1)
+        o = _u(dst, o, np.int64(aux[_A_GPS + 9]), 1)
+        o = _u(dst, o, 0, 1)  # id
+        o = _u(dst, o, 0, 2)  # yaw (0: unknown)
+        end = _finish(dst, start, o, _ID_GPS, _X_GPS, seq, sysid, compid, iflags)
         seq += 1
     if state_due:
-        s = rec_state[0]
-        lat, lon, alt = ned_to_geodetic(x[0], x[1], x[2], home[0], home[1], home[2])
+        # HIL_STATE_QUATERNION: time_usec u64, attitude_quaternion 4 x float, rollspeed pitchspeed yawspeed
+        # float, lat lon alt i32, vx vy vz i16, ind_airspeed true_airspeed u16, xacc yacc zacc i16
+        lat, lon, alt = ned_to_geodetic(x[0], x[1], x[2], aux[_A_HOME], aux[_A_HOME + 1], aux[_A_HOME + 2])
         vn, ve, vd = x[3], x[4], x[5]
-        air = math.sqrt((vn - wind[0]) ** 2 + (ve - wind[1]) ** 2 + (vd - wind[2]) ** 2)
-        s.time_usec = t_us
-        q = s.attitude_quaternion
-        for i in range(4):
-            q[i] = x[6 + i]
-        s.rollspeed = x[10]
-        s.pitchspeed = x[11]
-        s.yawspeed = x[12]
-        s.lat = _rint(lat * 1e7)
-        s.lon = _rint(lon * 1e7)
-        s.alt = _rint(alt * 1000.0)
-        s.vx = _i16(vn * 100.0)
-        s.vy = _i16(ve * 100.0)
-        s.vz = _i16(vd * 100.0)
-        s.ind_airspeed = _u16(air * 100.0)
-        s.true_airspeed = _u16(air * 100.0)
-        s.xacc = _i16(sf[0] * _MG_PER_M_S2)
-        s.yacc = _i16(sf[1] * _MG_PER_M_S2)
-        s.zacc = _i16(sf[2] * _MG_PER_M_S2)
-        o = put_frame(u8_state, ids[2], extras[2], seq, sysid, compid, iflags, dst, o)
-    return o
+        air = math.sqrt((vn - aux[_A_WIND]) ** 2 + (ve - aux[_A_WIND + 1]) ** 2 + (vd - aux[_A_WIND + 2]) ** 2)
+        start = end
+        o = _u(dst, start + 10, t_us, 8)
+        for i in range(7):  # q_frd2ned [w, x, y, z], body rates FRD
+            o = _f(dst, o, x[6 + i], f32, u32)
+        o = _u(dst, o, _rint(lat * 1e7), 4)
+        o = _u(dst, o, _rint(lon * 1e7), 4)
+        o = _u(dst, o, _rint(alt * 1000.0), 4)
+        o = _u(dst, o, np.int64(_i16(vn * 100.0)), 2)
+        o = _u(dst, o, np.int64(_i16(ve * 100.0)), 2)
+        o = _u(dst, o, np.int64(_i16(vd * 100.0)), 2)
+        o = _u(dst, o, np.int64(_u16(air * 100.0)), 2)
+        o = _u(dst, o, np.int64(_u16(air * 100.0)), 2)
+        for i in range(3):
+            o = _u(dst, o, np.int64(_i16(sf[i] * _MG_PER_M_S2)), 2)
+        end = _finish(dst, start, o, _ID_STATE, _X_STATE, seq, sysid, compid, iflags)
+    return end

@@ -43,7 +43,6 @@ import numpy as np
 
 from firmware_profiles import load_profile
 from firmware_profiles.frames import ned_to_geodetic, rotate_ned2frd
-from firmware_profiles.mavlink_wire import HEADER_V2
 from firmware_profiles.mavlink_wire import dialect as mavlink
 from firmware_profiles.schema import GRAVITY_M_S2, Profile, Px4Hil
 
@@ -51,7 +50,7 @@ from ..physics import rigid_body as rb
 from ..physics.disturbances import Uncertainty
 from ..physics.plant import PlantSim
 from ..server.codec import Encoder, spec
-from ._kernels import GPS_FIELDS, record_dtype, sensor_frame_kernel
+from ._kernels import _A_GPS, _A_HOME, _A_MAG, _A_WIND, AUX_LAYOUT, FRAMES_MAX, sensor_frame_kernel
 from .sensors import GpsSample, HilSensors, Home
 from .wire import FramePacker, StreamDecoder, actuator_controls_frame
 
@@ -173,15 +172,13 @@ class HilBridge:
         self._pack_state = FramePacker(_SP_STATE, self.enc).pack
         self._calm = self.plant.disturbance is None
         """No disturbance: no wind, ever (the bridge's plant has no other source of it)."""
-        self._still_air = np.zeros(3)
-        self._held = np.zeros(6)
-        self._gps = np.zeros(len(GPS_FIELDS))
-        self._home_arr = np.array([self.home.lat_deg, self.home.lon_deg, self.home.alt_amsl_m])
-        recs = [np.zeros(1, dtype=record_dtype(sp)) for sp in (_SP_SENSOR, _SP_GPS, _SP_STATE)]
-        self._records = (recs[0], recs[0].view(np.uint8), recs[1], recs[1].view(np.uint8), recs[2],
-                         recs[2].view(np.uint8), np.array([sp.msgid for sp in (_SP_SENSOR, _SP_GPS, _SP_STATE)]),
-                         np.array([sp.extra[0] for sp in (_SP_SENSOR, _SP_GPS, _SP_STATE)]))
-        self._dst = np.zeros(3 * (HEADER_V2 + 2 + 255), dtype=np.uint8)
+        self._aux = np.zeros(len(AUX_LAYOUT))
+        """Held mag and baro samples, the last GPS sample, home, wind: :data:`._kernels.AUX_LAYOUT`."""
+        self._held = self._aux[_A_MAG:_A_GPS]
+        self._gps = self._aux[_A_GPS:_A_HOME]
+        self._aux[_A_HOME:_A_WIND] = (self.home.lat_deg, self.home.lon_deg, self.home.alt_amsl_m)
+        self._wind = self._aux[_A_WIND:]
+        self._dst = np.zeros(FRAMES_MAX, dtype=np.uint8)
         self.decoder = StreamDecoder()
         self.counters = HilCounters()
         self.step_index = 0
@@ -210,8 +207,7 @@ class HilBridge:
         x = self.plant.state
         sf = self.plant.specific_force_frd_m_s2
         rotate_ned2frd(np.ascontiguousarray(x[rb.IX_Q:rb.IX_Q + 4]), np.zeros(3))
-        sensor_frame_kernel(x, sf, np.zeros((1, 6)), 0, self._held.copy(), 0, 1, self._gps.copy(), True, True,
-                            self._home_arr, self._still_air, *(a.copy() for a in self._records), 0, 0, 0, 0,
+        sensor_frame_kernel(x, sf, np.zeros((1, 6)), 0, self._aux.copy(), 0, 1, True, True, 0, 0, 0, 0,
                             np.zeros_like(self._dst))
 
     # ------------------------------------------------------------------------------------------ time
@@ -257,13 +253,13 @@ class HilBridge:
             self._gps[:] = (g.lat_deg, g.lon_deg, g.alt_amsl_m, v[0], v[1], v[2], g.eph_m, g.epv_m, g.fix_type,
                             g.satellites)
         state_due = self.state_interval_us > 0 and t >= self._next_state_us
-        wind = self._still_air if self._calm else plant.last_wind_ned_m_s
+        if not self._calm:
+            self._wind[:] = plant.last_wind_ned_m_s
         if compiled:
             enc = self.enc
             ni = sensors.imu_noise_index()  # first: it may draw a new block
-            n = sensor_frame_kernel(x, sf, sensors.imu_noise_block, ni, held, fields, t,
-                                    self._gps, gps_due, state_due, self._home_arr, wind, *self._records, enc.seq,
-                                    enc.sysid, enc.compid, enc.iflags, self._dst)
+            n = sensor_frame_kernel(x, sf, sensors.imu_noise_block, ni, self._aux, fields, t, gps_due, state_due,
+                                    enc.seq, enc.sysid, enc.compid, enc.iflags, self._dst)
             enc.seq = (enc.seq + 1 + gps_due + state_due) & 0xFF
             out = self._dst[:n].tobytes()
         else:
@@ -273,7 +269,7 @@ class HilBridge:
             if gps_due:
                 out += self._gps_msg(t)
             if state_due:
-                out += self._state_msg(t, x, sf, wind)
+                out += self._state_msg(t, x, sf, self._wind)
         self.counters.sensor_msgs += 1
         self.counters.gps_msgs += gps_due
         if state_due:
