@@ -22,7 +22,7 @@ from firmware_profiles.schema import GRAVITY_M_S2
 from ..physics.rigid_body import IX_RATES
 from ..server.codec import spec
 
-__all__ = ["AUX_LAYOUT", "FRAMES_MAX", "sensor_frame_kernel"]
+__all__ = ["AUX_LAYOUT", "FRAMES_MAX", "actuator_kernel", "sensor_frame_kernel"]
 
 _MG_PER_M_S2 = 1000.0 / GRAVITY_M_S2
 
@@ -171,3 +171,55 @@ def sensor_frame_kernel(x, sf, noise, ni, aux, fields, t_us, gps_due, state_due,
             o = _u(dst, o, np.int64(_i16(sf[i] * _MG_PER_M_S2)), 2)
         end = _finish(dst, start, o, _ID_STATE, _X_STATE, seq, sysid, compid, iflags)
     return end
+
+
+_ID_ACT = spec("HIL_ACTUATOR_CONTROLS").msgid
+_X_ACT = spec("HIL_ACTUATOR_CONTROLS").extra[0]
+_ACT_PLEN = spec("HIL_ACTUATOR_CONTROLS").size
+_ACT_LEN = 10 + _ACT_PLEN + 2
+
+
+@njit(cache=True)
+def _le(data, o, n):
+    v = 0
+    for j in range(n - 1, -1, -1):
+        v = (v << 8) | data[o + j]
+    return v
+
+
+@njit(cache=True)
+def actuator_kernel(data, outputs, u, controls):
+    """``data`` exactly one unsigned, full-length MAVLink 2 HIL_ACTUATOR_CONTROLS frame with a valid CRC (PX4's
+    answer for a lockstep step, one read): its ``controls[0..15]`` into ``controls``, the outputs
+    ``outputs[i]`` (0-based) clipped to [0, 1] into ``u[i]`` when all are finite; returns ``(status,
+    time_usec, flags, mode)``, status 1 applied, 0 a non-finite motor output (nothing applied), -1 not such a
+    frame (nothing read: the caller's stream decoder handles it)."""
+    n = len(data)
+    if (n != _ACT_LEN or data[0] != 0xFD or data[1] != _ACT_PLEN or data[2] != 0 or data[7] != (_ID_ACT & 0xFF)
+            or data[8] != 0 or data[9] != 0):
+        return -1, 0, 0, 0
+    crc = 0xFFFF
+    for j in range(1, n - 1):
+        b = _X_ACT if j == n - 2 else data[j]
+        t = (b ^ crc) & 0xFF
+        t = (t ^ (t << 4)) & 0xFF
+        crc = ((crc >> 8) ^ (t << 8) ^ (t << 3) ^ (t >> 4)) & 0xFFFF
+    if crc != (data[n - 2] | (data[n - 1] << 8)):
+        return -1, 0, 0, 0
+    # payload: time_usec u64, flags u64, controls 16 x float, mode u8
+    u32 = np.empty(16, np.uint32)
+    f32 = u32.view(np.float32)
+    for i in range(16):
+        u32[i] = _le(data, 26 + 4 * i, 4)
+    time_usec = _le(data, 10, 8)
+    flags = _le(data, 18, 8)
+    mode = data[90]
+    for i in range(outputs.shape[0]):
+        if not math.isfinite(f32[outputs[i]]):
+            return 0, time_usec, flags, mode
+    for i in range(16):
+        controls[i] = f32[i]
+    for i in range(outputs.shape[0]):  # PX4's motor range is [0, 1]; clipped like PlantSim.set_motor_commands
+        v = controls[outputs[i]]
+        u[i] = 0.0 if v < 0.0 else (1.0 if v > 1.0 else v)
+    return 1, time_usec, flags, mode

@@ -50,9 +50,18 @@ from ..physics import rigid_body as rb
 from ..physics.disturbances import Uncertainty
 from ..physics.plant import PlantSim
 from ..server.codec import Encoder, spec
-from ._kernels import _A_GPS, _A_HOME, _A_MAG, _A_WIND, AUX_LAYOUT, FRAMES_MAX, sensor_frame_kernel
+from ._kernels import (
+    _A_GPS,
+    _A_HOME,
+    _A_MAG,
+    _A_WIND,
+    AUX_LAYOUT,
+    FRAMES_MAX,
+    actuator_kernel,
+    sensor_frame_kernel,
+)
 from .sensors import GpsSample, HilSensors, Home
-from .wire import FramePacker, StreamDecoder, actuator_controls_frame
+from .wire import FramePacker, StreamDecoder
 
 __all__ = [
     "FIELDS_ACCEL",
@@ -190,7 +199,8 @@ class HilBridge:
         self.peer_armed = False
         self.peer_lockstep_flag = False
         self.last_actuator_t_us = -1
-        self.last_controls: tuple[float, ...] = (0.0,) * 16
+        self._controls = np.zeros(16)
+        self._outputs_arr = np.array(self._outputs, dtype=np.int64)
         self.state_interval_us = DEFAULT_STATE_INTERVAL_US
         self._next_state_us = 0
         self.last_gps: GpsSample | None = None
@@ -209,6 +219,7 @@ class HilBridge:
         rotate_ned2frd(np.ascontiguousarray(x[rb.IX_Q:rb.IX_Q + 4]), np.zeros(3))
         sensor_frame_kernel(x, sf, np.zeros((1, 6)), 0, self._aux.copy(), 0, 1, True, True, 0, 0, 0, 0,
                             np.zeros_like(self._dst))
+        actuator_kernel(b"", self._outputs_arr, self.u.copy(), self._controls.copy())
 
     # ------------------------------------------------------------------------------------------ time
     @property
@@ -302,11 +313,16 @@ class HilBridge:
     # ------------------------------------------------------------------------------------------ input
     def receive(self, data: bytes) -> None:
         """Bytes from PX4 (any split): every message is handled in order."""
-        if not self.decoder.pending:
-            f = actuator_controls_frame(data)  # the common read: exactly PX4's answer for the last step
-            if f is not None:
+        if not data:
+            return
+        if not self.decoder.pending:  # the common read: exactly PX4's answer for the last step, one compiled call
+            status, time_usec, flags, mode = actuator_kernel(data, self._outputs_arr, self.u, self._controls)
+            if status >= 0:
                 self.decoder.stats.frames_ok += 1
-                self._on_actuators(f[0], f[1], f[2:18], f[18])
+                if status == 0:
+                    self.counters.bad_actuator_msgs += 1
+                else:
+                    self._granted_by(time_usec, flags, mode)
                 return
         for rx in self.decoder.feed(data):
             mid = rx.msgid
@@ -321,16 +337,25 @@ class HilBridge:
             else:
                 self.counters.other_msgs += 1
 
+    @property
+    def last_controls(self) -> tuple[float, ...]:
+        """PX4's 16 actuator outputs of the last applied HIL_ACTUATOR_CONTROLS."""
+        return tuple(self._controls.tolist())
+
     def _on_actuators(self, time_usec: int, flags: int, controls: tuple[float, ...], mode: int) -> None:
+        """A decoded HIL_ACTUATOR_CONTROLS (the readable version of :func:`._kernels.actuator_kernel`)."""
         vals = [controls[o] for o in self._outputs]
         for v in vals:
             if not math.isfinite(v):
                 self.counters.bad_actuator_msgs += 1
                 return
-        self.counters.actuator_msgs += 1
-        self.last_controls = controls
+        self._controls[:] = controls
         # PX4's motor range is [0, 1]; clipped like PlantSim.set_motor_commands
         self.u[:] = [0.0 if v < 0.0 else (1.0 if v > 1.0 else v) for v in vals]
+        self._granted_by(time_usec, flags, mode)
+
+    def _granted_by(self, time_usec: int, flags: int, mode: int) -> None:
+        self.counters.actuator_msgs += 1
         self.peer_armed = bool(mode & M.MAV_MODE_FLAG_SAFETY_ARMED)
         self.peer_lockstep_flag = bool(flags & M.HIL_ACTUATOR_CONTROLS_FLAGS_LOCKSTEP)
         self.last_actuator_t_us = int(time_usec)

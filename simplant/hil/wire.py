@@ -4,8 +4,7 @@ Frames are encoded by :class:`FramePacker` (one precompiled struct per message: 
 ``pack``, the shared dialect's layouts and CRC extras; byte-equal to pymavlink's and to simplant's codec
 :class:`simplant.server.codec.Encoder`, tested); :class:`StreamDecoder` cuts a byte stream into frames by the
 shared resynchronization rules (:mod:`firmware_profiles.mavlink_wire.framing`, stream form: an incomplete
-frame waits for its bytes); :func:`actuator_controls_frame` is the bridge's lean decoder of the one message
-PX4 sends per lockstep step.
+frame waits for its bytes).  The bridge's hot path has compiled versions of both (:mod:`._kernels`).
 """
 
 from __future__ import annotations
@@ -24,9 +23,9 @@ from firmware_profiles.mavlink_wire import (
     valid_frame_length,
 )
 
-from ..server.codec import SPECS, Encoder, MessageSpec, Rx, RxStats, spec
+from ..server.codec import SPECS, Encoder, MessageSpec, Rx, RxStats
 
-__all__ = ["FramePacker", "StreamDecoder", "actuator_controls_frame"]
+__all__ = ["FramePacker", "StreamDecoder"]
 
 _MAX_FRAME = HEADER_V2 + 255 + 2 + 13
 _CRC_LE = struct.Struct("<H")
@@ -58,26 +57,6 @@ class FramePacker:
             plen = max(1, len(raw.rstrip(b"\x00")) - HEADER_V2)
             raw = b"%c%c" % (MAGIC_V2, plen) + raw[2:HEADER_V2 + plen]
         return raw + _CRC_LE.pack(crc_raw(self._extra, crc_raw(raw[1:], 0xFFFF)))
-
-
-_SP_ACT = spec("HIL_ACTUATOR_CONTROLS")
-_ACT_ID = _SP_ACT.msgid
-_ACT_SIZE = _SP_ACT.size
-_ACT_FRAME = HEADER_V2 + _ACT_SIZE + 2
-_ACT_UNPACK_AT = _SP_ACT.st.unpack_from
-_ACT_EXTRA = _SP_ACT.extra
-
-
-def actuator_controls_frame(data: bytes) -> tuple | None:
-    """``data`` is exactly one unsigned, full-length MAVLink 2 HIL_ACTUATOR_CONTROLS frame with a valid CRC
-    (what PX4 sends per lockstep step, one TCP read): its flat fields ``(time_usec, flags, controls[0..15],
-    mode)``; else None (the caller then uses :class:`StreamDecoder`, which handles every other case)."""
-    if (len(data) != _ACT_FRAME or data[0] != MAGIC_V2 or data[1] != _ACT_SIZE or data[2]
-            or data[7] != _ACT_ID or data[8] or data[9]):
-        return None
-    if crc_raw(_ACT_EXTRA, crc_raw(data[1:_ACT_FRAME - 2], 0xFFFF)) != data[-2] | (data[-1] << 8):
-        return None
-    return _ACT_UNPACK_AT(data, HEADER_V2)
 
 
 class StreamDecoder:
