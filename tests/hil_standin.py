@@ -152,6 +152,47 @@ def flight_step(S, C, pinv, t_us, fields, xacc, yacc, zacc, xgyro, ygyro, zgyro,
         u_out[i] = max(0.0, min(1.0, ui))
 
 
+_ACT_ID = mavlink.MAVLINK_MSG_ID_HIL_ACTUATOR_CONTROLS
+_ACT_EXTRA_B = mavlink.MAVLink_hil_actuator_controls_message.crc_extra
+
+
+@njit(cache=True)
+def answer_frame(u, n_out, time_usec, flags, mode, seq, out):
+    """HIL_ACTUATOR_CONTROLS from (sysid 1, compid 1): ``controls[i] = u[i]`` for the first outputs, 0 after,
+    into ``out``; returns its length (the bytes pymavlink packs, tested)."""
+    u32 = np.empty(16, np.uint32)
+    f32 = u32.view(np.float32)
+    for i in range(16):
+        f32[i] = u[i] if i < n_out else 0.0
+    o = 10
+    for j in range(8):
+        out[o + j] = (time_usec >> (8 * j)) & 0xFF
+    o += 8
+    for j in range(8):
+        out[o + j] = (flags >> (8 * j)) & 0xFF
+    o += 8
+    for i in range(16):
+        for j in range(4):
+            out[o + j] = (u32[i] >> (8 * j)) & 0xFF
+        o += 4
+    out[o] = mode
+    plen = o + 1 - 10
+    while plen > 1 and out[10 + plen - 1] == 0:  # MAVLink 2 truncation
+        plen -= 1
+    out[0], out[1], out[2], out[3], out[4], out[5], out[6] = 0xFD, plen, 0, 0, seq & 0xFF, 1, 1
+    out[7], out[8], out[9] = _ACT_ID & 0xFF, (_ACT_ID >> 8) & 0xFF, _ACT_ID >> 16
+    end = 10 + plen
+    crc = 0xFFFF
+    for j in range(1, end + 1):
+        b = _ACT_EXTRA_B if j == end else out[j]
+        t = (b ^ crc) & 0xFF
+        t = (t ^ (t << 4)) & 0xFF
+        crc = ((crc >> 8) ^ (t << 8) ^ (t << 3) ^ (t >> 4)) & 0xFFFF
+    out[end] = crc & 0xFF
+    out[end + 1] = crc >> 8
+    return end + 2
+
+
 class Px4StandIn:
     """``altitude_m(t_s)`` is the altitude setpoint (m above the start); ``stop_answering_after_s``: stop
     sending actuator messages from that sensor time on (the connection stays open); ``answer_from_s``: send
@@ -184,6 +225,7 @@ class Px4StandIn:
         self.S[_BARO_ALT0] = math.nan
         self.u = np.zeros(self.n)
         self._controls = [0.0] * 16
+        self._out = np.zeros(10 + 81 + 2, dtype=np.uint8)
         self.altitude_m = altitude_m
         self.stop_after_us = None if stop_answering_after_s is None else round(stop_answering_after_s * 1e6)
         self.answer_from_us = round(answer_from_s * 1e6)  # a PX4 still booting: no actuator messages before
@@ -288,11 +330,12 @@ class Px4StandIn:
         if (self.stop_after_us is not None and t_us >= self.stop_after_us) or t_us < self.answer_from_us:
             return None
         self.sent_actuators += 1
-        c = self._controls
-        c[:self.n] = u.tolist()
         if self.record:
+            c = self._controls
+            c[:self.n] = u.tolist()
             return self.mav.hil_actuator_controls_encode(t_us, c, _MODE, _FLAGS).pack(self.mav)
-        return _fast_actuators(self.sent_actuators & 0xFF, t_us, c, _MODE, _FLAGS)
+        out = self._out
+        return out[:answer_frame(u, self.n, t_us, _FLAGS, _MODE, self.sent_actuators, out)].tobytes()
 
     def on_gps(self, lat_e7, lon_e7, alt_mm, vn_cm_s, ve_cm_s) -> None:
         n, e, _ = geodetic_to_ned(lat_e7 * 1e-7, lon_e7 * 1e-7, alt_mm * 1e-3, self.home.lat_deg, self.home.lon_deg,
