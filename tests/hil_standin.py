@@ -235,6 +235,10 @@ class Px4StandIn:
         self.mav.robust_parsing = True
         self.sent_actuators = 0
         self.sock: socket.socket | None = None
+        # load (or compile) the compiled flight code now, not in the first lockstep step: scratch state
+        flight_step(self.S.copy(), C, self.pinv, 1, 0, 0.0, 0.0, -G, 0.0, 0.0, 0.0, 0.2, 0.0, 0.4, 1000.0, 0.0,
+                    self.u.copy())
+        answer_frame(self.u, self.n, 1, _FLAGS, _MODE, 0, self._out.copy())
 
     # ---------------------------------------------------------------------------------------------- wire
     def connect(self, host: str, port: int, timeout_s: float = 30.0) -> None:
