@@ -47,13 +47,13 @@ def _rint(v):
 @njit(cache=True)
 def _i16(v):
     r = np.rint(v)
-    return np.int16(-32768 if r < -32768.0 else (32767 if r > 32767.0 else np.int64(r)))
+    return -32768 if r < -32768.0 else (32767 if r > 32767.0 else np.int64(r))
 
 
 @njit(cache=True)
 def _u16(v):
     r = np.rint(v)
-    return np.uint16(0 if r < 0.0 else (65535 if r > 65535.0 else np.int64(r)))
+    return 0 if r < 0.0 else (65535 if r > 65535.0 else np.int64(r))
 
 
 @njit(cache=True)
@@ -62,13 +62,6 @@ def _u(buf, o, v, n):
     for j in range(n):
         buf[o + j] = (v >> (8 * j)) & 0xFF
     return o + n
-
-
-@njit(cache=True)
-def _f(buf, o, v, f32, u32):
-    """``v`` as a float32 (rounded to nearest, as ``struct``'s ``f``) at ``buf[o:]``; returns the end."""
-    f32[0] = v
-    return _u(buf, o, np.int64(u32[0]), 4)
 
 
 @njit(cache=True)
@@ -101,74 +94,90 @@ def _finish(buf, o, end, msgid, extra, seq, sysid, compid, iflags):
 
 
 @njit(cache=True)
+def _put(dst, o, floats, nf, ints, sizes, ni):
+    """``floats[:nf]`` as float32 then ``ints[:ni]`` as ``sizes[i]``-byte little-endian integers, from
+    ``dst[o]``; returns the end."""
+    f32 = np.empty(nf, np.float32)
+    u32 = f32.view(np.uint32)
+    for i in range(nf):
+        f32[i] = floats[i]
+    for i in range(nf):
+        o = _u(dst, o, np.int64(u32[i]), 4)
+    for i in range(ni):
+        o = _u(dst, o, ints[i], sizes[i])
+    return o
+
+
+_SZ_GPS = (4, 4, 4, 2, 2, 2, 2, 2, 2, 2, 1, 1, 1, 2)
+_SZ_STATE = (4, 4, 4, 2, 2, 2, 2, 2, 2, 2, 2)
+
+
+@njit(cache=True)
 def sensor_frame_kernel(x, sf, noise, ni, aux, fields, t_us, gps_due, state_due, seq, sysid, compid, iflags, dst):
     """The frames of one step into ``dst``; returns their length.  ``x`` the plant state, ``sf`` the true
     specific force (FRD, m/s^2), ``noise[ni]`` the IMU noise row, ``aux`` = :data:`AUX_LAYOUT` (held mag and
-    baro, the GPS sample, home, wind).  Each payload is written field by field in the message's wire order
-    (the dialect's sorted layout), as ``struct`` packs it."""
-    f32 = np.empty(1, np.float32)
-    u32 = f32.view(np.uint32)
-    # HIL_SENSOR: time_usec u64, 13 x float, fields_updated u32, id u8
-    o = 10
-    o = _u(dst, o, t_us, 8)
+    baro, the GPS sample, home, wind).  Each payload is written in the message's wire order (the dialect's
+    sorted layout: time_usec, then the fields as listed), as ``struct`` packs it."""
+    fl = np.empty(13)
+    iv = np.empty(14, np.int64)
+    # HIL_SENSOR: time_usec u64; xacc yacc zacc xgyro ygyro zgyro xmag ymag zmag abs_pressure diff_pressure
+    # pressure_alt temperature float; fields_updated u32; id u8
     for i in range(3):
-        o = _f(dst, o, sf[i] + noise[ni, i], f32, u32)
-    for i in range(3):
-        o = _f(dst, o, x[IX_RATES + i] + noise[ni, 3 + i], f32, u32)
-    for i in range(3):
-        o = _f(dst, o, aux[_A_MAG + i], f32, u32)
-    o = _f(dst, o, aux[_A_BARO], f32, u32)  # abs_pressure hPa
-    o = _f(dst, o, 0.0, f32, u32)  # diff_pressure
-    o = _f(dst, o, aux[_A_BARO + 1], f32, u32)  # pressure_alt m
-    o = _f(dst, o, aux[_A_BARO + 2], f32, u32)  # temperature degC
-    o = _u(dst, o, fields, 4)
-    o = _u(dst, o, 0, 1)  # id
+        fl[i] = sf[i] + noise[ni, i]
+        fl[3 + i] = x[IX_RATES + i] + noise[ni, 3 + i]
+        fl[6 + i] = aux[_A_MAG + i]
+    fl[9] = aux[_A_BARO]  # abs_pressure hPa
+    fl[10] = 0.0  # diff_pressure
+    fl[11] = aux[_A_BARO + 1]  # pressure_alt m
+    fl[12] = aux[_A_BARO + 2]  # temperature degC
+    iv[0] = fields
+    iv[1] = 0  # id
+    o = _put(dst, _u(dst, 10, t_us, 8), fl, 13, iv, (4, 1), 2)
     end = _finish(dst, 0, o, _ID_SENSOR, _X_SENSOR, seq, sysid, compid, iflags)
     seq += 1
     if gps_due:
-        # HIL_GPS: time_usec u64, lat i32, lon i32, alt i32, eph u16, epv u16, vel u16, vn ve vd i16, cog u16,
-        # fix_type u8, satellites_visible u8, id u8, yaw u16
+        # HIL_GPS: time_usec u64; lat lon alt i32; eph epv vel u16; vn ve vd i16; cog u16; fix_type
+        # satellites_visible id u8; yaw u16
         vn, ve, vd = aux[_A_GPS + 3], aux[_A_GPS + 4], aux[_A_GPS + 5]
         gs = math.hypot(vn, ve)
-        cog = (np.int64(_u16(math.degrees(math.atan2(ve, vn)) % 360.0 * 100.0)) % 36000) if gs > 0.05 else 65535
+        iv[0] = _rint(aux[_A_GPS] * 1e7)
+        iv[1] = _rint(aux[_A_GPS + 1] * 1e7)
+        iv[2] = _rint(aux[_A_GPS + 2] * 1000.0)
+        iv[3] = _u16(aux[_A_GPS + 6] * 100.0)
+        iv[4] = _u16(aux[_A_GPS + 7] * 100.0)
+        iv[5] = _u16(gs * 100.0)
+        iv[6] = _i16(vn * 100.0)
+        iv[7] = _i16(ve * 100.0)
+        iv[8] = _i16(vd * 100.0)
+        iv[9] = (_u16(math.degrees(math.atan2(ve, vn)) % 360.0 * 100.0) % 36000) if gs > 0.05 else 65535
+        iv[10] = np.int64(aux[_A_GPS + 8])
+        iv[11] = np.int64(aux[_A_GPS + 9])
+        iv[12] = 0  # id
+        iv[13] = 0  # yaw (0: unknown)
         start = end
-        o = _u(dst, start + 10, t_us, 8)
-        o = _u(dst, o, _rint(aux[_A_GPS] * 1e7), 4)
-        o = _u(dst, o, _rint(aux[_A_GPS + 1] * 1e7), 4)
-        o = _u(dst, o, _rint(aux[_A_GPS + 2] * 1000.0), 4)
-        o = _u(dst, o, np.int64(_u16(aux[_A_GPS + 6] * 100.0)), 2)
-        o = _u(dst, o, np.int64(_u16(aux[_A_GPS + 7] * 100.0)), 2)
-        o = _u(dst, o, np.int64(_u16(gs * 100.0)), 2)
-        o = _u(dst, o, np.int64(_i16(vn * 100.0)), 2)
-        o = _u(dst, o, np.int64(_i16(ve * 100.0)), 2)
-        o = _u(dst, o, np.int64(_i16(vd * 100.0)), 2)
-        o = _u(dst, o, cog, 2)
-        o = _u(dst, o, np.int64(aux[_A_GPS + 8]), 1)
-        o = _u(dst, o, np.int64(aux[_A_GPS + 9]), 1)
-        o = _u(dst, o, 0, 1)  # id
-        o = _u(dst, o, 0, 2)  # yaw (0: unknown)
+        o = _put(dst, _u(dst, start + 10, t_us, 8), fl, 0, iv, _SZ_GPS, 14)
         end = _finish(dst, start, o, _ID_GPS, _X_GPS, seq, sysid, compid, iflags)
         seq += 1
     if state_due:
-        # HIL_STATE_QUATERNION: time_usec u64, attitude_quaternion 4 x float, rollspeed pitchspeed yawspeed
-        # float, lat lon alt i32, vx vy vz i16, ind_airspeed true_airspeed u16, xacc yacc zacc i16
+        # HIL_STATE_QUATERNION: time_usec u64; attitude_quaternion 4 x float; rollspeed pitchspeed yawspeed
+        # float; lat lon alt i32; vx vy vz i16; ind_airspeed true_airspeed u16; xacc yacc zacc i16
         lat, lon, alt = ned_to_geodetic(x[0], x[1], x[2], aux[_A_HOME], aux[_A_HOME + 1], aux[_A_HOME + 2])
         vn, ve, vd = x[3], x[4], x[5]
         air = math.sqrt((vn - aux[_A_WIND]) ** 2 + (ve - aux[_A_WIND + 1]) ** 2 + (vd - aux[_A_WIND + 2]) ** 2)
-        start = end
-        o = _u(dst, start + 10, t_us, 8)
         for i in range(7):  # q_frd2ned [w, x, y, z], body rates FRD
-            o = _f(dst, o, x[6 + i], f32, u32)
-        o = _u(dst, o, _rint(lat * 1e7), 4)
-        o = _u(dst, o, _rint(lon * 1e7), 4)
-        o = _u(dst, o, _rint(alt * 1000.0), 4)
-        o = _u(dst, o, np.int64(_i16(vn * 100.0)), 2)
-        o = _u(dst, o, np.int64(_i16(ve * 100.0)), 2)
-        o = _u(dst, o, np.int64(_i16(vd * 100.0)), 2)
-        o = _u(dst, o, np.int64(_u16(air * 100.0)), 2)
-        o = _u(dst, o, np.int64(_u16(air * 100.0)), 2)
+            fl[i] = x[6 + i]
+        iv[0] = _rint(lat * 1e7)
+        iv[1] = _rint(lon * 1e7)
+        iv[2] = _rint(alt * 1000.0)
+        iv[3] = _i16(vn * 100.0)
+        iv[4] = _i16(ve * 100.0)
+        iv[5] = _i16(vd * 100.0)
+        iv[6] = _u16(air * 100.0)
+        iv[7] = iv[6]
         for i in range(3):
-            o = _u(dst, o, np.int64(_i16(sf[i] * _MG_PER_M_S2)), 2)
+            iv[8 + i] = _i16(sf[i] * _MG_PER_M_S2)
+        start = end
+        o = _put(dst, _u(dst, start + 10, t_us, 8), fl, 7, iv, _SZ_STATE, 11)
         end = _finish(dst, start, o, _ID_STATE, _X_STATE, seq, sysid, compid, iflags)
     return end
 
