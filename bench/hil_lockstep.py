@@ -5,9 +5,11 @@ Two processes, as with a real PX4 SITL: ``simplant hil --listen tcp://127.0.0.1:
 stand-in of ``tests/hil_standin.py`` (this process) connected over TCP, hover at 1 m then a climb, 250 Hz
 HIL_SENSOR steps, ``--duration`` s of simulation time per run (default 20), ``--runs`` runs (default 3).
 Per run: the RTF and the CPU each side spent per step in the flight loop.  Headline, last:
-``hil_lockstep_rtf``, the median.  Before it, ``hil_bridge_only_step`` / ``_rtf``: the bridge's own cost per
-step in one process (no socket, no stand-in; includes the encoding of the actuator answer).  ``python_loop_1k_us`` (a 1000-iteration Python loop, median of 200) says
-how fast this machine's Python was during the run, to compare figures taken under different loads.
+``hil_lockstep_rtf``, the median.  Before it, ``hil_part_*_p50``: per part of a step in one process (no
+socket), the median wall time of the bridge's ``sensor_frame`` / ``receive`` / ``advance`` and of the
+stand-in's answer; ``hil_bridge_only_step`` / ``_rtf``: the bridge's own mean cost per step so.
+``python_loop_1k_us`` (a 1000-iteration Python loop, median of 200) and ``load_average_1min`` say how busy
+this machine was during the run, to compare figures taken under different loads.
 """
 
 from __future__ import annotations
@@ -24,7 +26,7 @@ ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 sys.path.insert(0, ROOT)
 
 from simplant.hil import HilBridge, HilConfig  # noqa: E402
-from tests.hil_standin import Px4StandIn, _fast_actuators  # noqa: E402
+from tests.hil_standin import Px4StandIn  # noqa: E402
 
 
 def python_loop_us() -> float:
@@ -64,19 +66,30 @@ def one_run(profile: str, duration_s: float) -> tuple[float, float, float]:
     return float(done.group(1)), bridge_cpu / steps * 1e6, standin_cpu / steps * 1e6
 
 
-def bridge_only_us(profile: str, steps: int = 2500) -> float:
-    """The bridge's own cost per step in this process, no socket and no stand-in: sensor frame, one
-    actuator message (pre-encoded per step, hover command), receive, advance."""
+def bridge_only_us(profile: str, steps: int = 2500) -> tuple[float, dict[str, float]]:
+    """The bridge's own cost per step in this process, no socket: sensor frame, the stand-in's answer to it
+    (its lean wire path and flight code), receive, advance.  Returns the bridge's wall time per step (the
+    stand-in's part excluded) and the median wall time of each part."""
     b = HilBridge(HilConfig(profile=profile))
-    mav = Px4StandIn(profile, record=False).mav
+    s = Px4StandIn(profile, record=False)
+    mav = s.mav
     b.receive(mav.command_long_encode(0, 0, 511, 0, 115, 5000, 0, 0, 0, 0, 0).pack(mav))  # 200 Hz truth, as PX4
-    u = [b.plant.hover_command()] * 4 + [0.0] * 12
-    t0 = time.perf_counter()
-    for i in range(steps):
-        b.sensor_frame()
-        b.receive(_fast_actuators(i & 0xFF, b.sensor_t_us, u, 129, 1))
+    parts: dict[str, list[int]] = {"sensor_frame": [], "standin_answer": [], "receive": [], "advance": []}
+    pc = time.perf_counter_ns
+    for _ in range(steps):
+        t0 = pc()
+        frame = b.sensor_frame()
+        t1 = pc()
+        reply, _ = s.answer_frames(frame)
+        t2 = pc()
+        b.receive(reply)
+        t3 = pc()
         b.advance()
-    return (time.perf_counter() - t0) / steps * 1e6
+        t4 = pc()
+        for k, dt in zip(parts, (t1 - t0, t2 - t1, t3 - t2, t4 - t3)):
+            parts[k].append(dt)
+    bridge_ns = sum(sum(parts[k]) for k in ("sensor_frame", "receive", "advance"))
+    return bridge_ns / steps / 1e3, {k: statistics.median(v) / 1e3 for k, v in parts.items()}
 
 
 def main() -> None:
@@ -85,6 +98,7 @@ def main() -> None:
     ap.add_argument("--duration", type=float, default=20.0, help="simulation seconds per run (default 20)")
     ap.add_argument("--runs", type=int, default=3)
     args = ap.parse_args()
+    print(f"load_average_1min_before: {os.getloadavg()[0]:.1f}", flush=True)
     print(f"python_loop_1k_us: {python_loop_us():.1f} us", flush=True)
     rtfs, bridge, standin = [], [], []
     for i in range(args.runs):
@@ -95,12 +109,16 @@ def main() -> None:
         print(f"run{i}_rtf: {rtf:.2f}x", flush=True)
         print(f"run{i}_bridge_cpu_per_step: {b_us:.0f} us", flush=True)
         print(f"run{i}_standin_cpu_per_step: {s_us:.0f} us", flush=True)
-    only = statistics.median(bridge_only_us(args.profile) for _ in range(3))
-    print(f"hil_bridge_only_step: {only:.0f} us (in process, no socket, no stand-in)")
+    res = sorted((bridge_only_us(args.profile) for _ in range(3)), key=lambda r: r[0])
+    only, parts = res[1]
+    for k, v in parts.items():
+        print(f"hil_part_{k}_p50: {v:.1f} us")
+    print(f"hil_bridge_only_step: {only:.0f} us (in process, no socket; mean of sensor_frame + receive + advance)")
     print(f"hil_bridge_only_rtf: {HilBridge(HilConfig(profile=args.profile)).imu_dt_us / only:.1f}x")
     print(f"hil_bridge_cpu_per_step: {statistics.median(bridge):.0f} us")
     print(f"hil_standin_cpu_per_step: {statistics.median(standin):.0f} us")
     print(f"python_loop_1k_us_after: {python_loop_us():.1f} us")
+    print(f"load_average_1min: {os.getloadavg()[0]:.1f}")
     print(f"hil_lockstep_rtf: {statistics.median(rtfs):.2f}x")
 
 
