@@ -4,8 +4,9 @@
 readable Python path) does per IMU step: the HIL_SENSOR values (true specific force and body rates plus the
 drawn IMU noise, the held mag and baro samples), HIL_GPS's integer fields from a GPS sample and the
 HIL_STATE_QUATERNION truth, each payload written field by field in the message's wire order (float64 ->
-float32 rounded to nearest, as ``struct``; integers little endian), then MAVLink 2 framing (trailing-zero truncation, header, CRC-16/MCRF4XX with the CRC extra).  Byte-equal to the
-reference path and to pymavlink (tests/test_hil_wire.py).  Rounding: Python's ``round`` (half to even) is
+float32 rounded to nearest, as ``struct``; integers little endian), then MAVLink 2 framing (trailing-zero
+truncation, header, CRC-16/MCRF4XX with the CRC extra).  Byte-equal to the reference path and to pymavlink
+(tests/test_hil_wire.py).  Rounding: Python's ``round`` (half to even) is
 ``np.rint`` (the same in the default floating-point mode).
 """
 
