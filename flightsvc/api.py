@@ -34,7 +34,8 @@ from typing import Any
 
 from flightsvc.errors import ConfigError, ConnectionTimeout, FlightServiceError, HeartbeatLost
 from flightsvc.link import MavCodec, UdpLink, make_link, parse_url
-from flightsvc.offboard import ControlRunner, FollowResult, OffboardSession, RunnerConfig
+from flightsvc.offboard import FollowResult, OffboardSession, RunnerConfig
+from flightsvc.runner import ControlRunner
 from flightsvc.telemetry.recorder import TelemetryRecorder
 from flightsvc.vehicle import VehicleSession
 

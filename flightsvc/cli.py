@@ -79,7 +79,7 @@ def _validate_fly(args: argparse.Namespace) -> Any:
         make_trajectory_or_error,
     )
     from flightsvc.link import parse_url
-    from flightsvc.offboard import check_rate_hz
+    from flightsvc.runner import check_rate_hz
 
     if args.signing_key:
         from firmware_profiles.mavlink_wire.signing import SigningKey, SigningKeyError
