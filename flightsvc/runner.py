@@ -36,7 +36,8 @@ from flightsvc.errors import UnsupportedCommandKind
 from flightsvc.link import mavlink
 from flightsvc.link.codec import LEAN, LazyMessage
 from flightsvc.telemetry.mcap_log import prediction_record
-from flightsvc.vehicle import VehicleSession, odometry_to_position
+from flightsvc.vehicle import VehicleSession
+from flightsvc.vehicle_messages import odometry_to_position
 
 
 def _getter(msg_id: int, *names: str) -> Any:

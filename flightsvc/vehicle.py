@@ -12,12 +12,10 @@
   :class:`~flightsvc.errors.CommandDenied` (carrying the MAV_RESULT) or
   :class:`~flightsvc.errors.CommandTimeout` (:mod:`flightsvc.vehicle_commands`, a part of the class).
 * Telemetry as async generators (:meth:`messages`, :meth:`positions`), cleaned up in ``finally``.
-* Lockstep (``clock="lockstep"``, simplant's deterministic clock, docs/architecture.md): the vehicle sends
-  ``SYSTEM_TIME`` as the end-of-frame marker of ``t_k`` and waits for a grant.  The session keeps time
-  *paused* unless something waits on it: a frame handler (the control runner, which grants with its
-  setpoint) or a pending condition (an ack, a vehicle-time sleep, takeoff/landing), which grants with
-  ``SYSTEM_TIME``.  Conditions are evaluated synchronously as messages arrive, so which frame a command
-  lands in never depends on the event loop's timing: a lockstep run repeats bit-identically.
+* Lockstep (``clock="lockstep"``, simplant's deterministic clock): time stays paused unless something waits
+  on it; the grant rule and every wait are :mod:`flightsvc.lockstep` (a part of the class).  What the
+  messages mean (stamps, plausible poses, :class:`~flightsvc.vehicle_messages.Position`) is
+  :mod:`flightsvc.vehicle_messages`.
 
 Lifecycle is explicit: ``async with VehicleSession(url) as v: ...``; the constructor does no I/O.
 """
@@ -27,12 +25,10 @@ from __future__ import annotations
 import asyncio
 import contextlib
 import math
-import os
 import time
 from collections import deque
 from collections.abc import AsyncIterator, Callable, Iterable
-from dataclasses import dataclass
-from typing import Any, NamedTuple
+from typing import Any
 
 import numpy as np
 
@@ -46,8 +42,8 @@ from flightsvc.errors import (
 )
 from flightsvc.link import Link, LinkSpec, MAVLinkMessage, make_link, mavlink
 from flightsvc.link.codec import LazyMessage
-from flightsvc.link.transport import UdpLink
 from flightsvc.liveness import AwakeClock, heartbeat_lost
+from flightsvc.lockstep import FrameHandler, LockstepClock, WaitCondition
 from flightsvc.px4_events import VehicleEvent, decode_event
 
 # the commands' constants (PX4 modes, landed states, results), importable from here as before
@@ -74,15 +70,18 @@ from flightsvc.vehicle_commands import (  # noqa: F401
     VehicleCommands,
     _same_mode,
 )
+from flightsvc.vehicle_messages import (
+    POSE_FIELDS,
+    Position,
+    Sample,
+    fast_message_time_us,
+    message_time_us,
+    odometry_to_position,
+    plausible_pose,
+)
 
 _monotonic = time.monotonic
 _tuple_new = tuple.__new__
-
-DRAIN_SPIN_S = 600e-6
-"""Lockstep: how long the service polls for the vehicle's next frame before it blocks in the event loop (a
-few times what the vehicle needs for a 10 ms frame; a larger profile or a slower machine simply falls back to
-the loop's wake-up).  Figures: docs/architecture.md, "Service lockstep rule"."""
-
 
 WATCHDOG_PERIOD_S = 0.25
 """How often the watchdog ticks the awake clock and checks the heartbeat (the GCS heartbeat goes out every
@@ -93,149 +92,11 @@ DEFAULT_HEARTBEAT_TIMEOUT_S = 5.0
 MAVSDK uses 3 s, QGroundControl about 3.5 s, PX4's own GCS-loss failsafe COM_DL_LOSS_T 10 s)."""
 
 
-def default_drain_spin_s() -> float:
-    """:data:`DRAIN_SPIN_S` when this process may use two CPUs or more (the vehicle runs on another one),
-    else 0 (polling would only keep the vehicle off the CPU)."""
-    try:
-        n_cpu = len(os.sched_getaffinity(0))
-    except (AttributeError, OSError):  # pragma: no cover - platforms without sched_getaffinity
-        n_cpu = os.cpu_count() or 1
-    return DRAIN_SPIN_S if n_cpu >= 2 else 0.0
-
-
-class Sample(NamedTuple):
-    """A cached telemetry message with its times (immutable; a tuple: one is made per message)."""
-
-    msg: MAVLinkMessage
-    t_us: int | None
-    """Vehicle time (microseconds since boot) of the message, if it carries one."""
-    rx_monotonic_s: float
-    """``time.monotonic()`` when it arrived."""
-
-
-@dataclass(frozen=True)
-class Position:
-    """Pose from ODOMETRY / LOCAL_POSITION_NED (+ ATTITUDE_QUATERNION)."""
-
-    t_us: int
-    pos_ned_m: np.ndarray
-    vel_ned_m_s: np.ndarray
-    q_frd2ned: np.ndarray | None
-    rates_frd_rad_s: np.ndarray | None
-
-
-def message_time_us(msg: MAVLinkMessage) -> int | None:
-    """Boot-time stamp of a message in microseconds, if it has one."""
-    ms = getattr(msg, "time_boot_ms", None)
-    if ms is not None:
-        return int(ms) * 1000
-    us = getattr(msg, "time_usec", None)
-    if us is not None and 0 < us < 10**15:  # larger: a UNIX time, not time since boot
-        return int(us)
-    return None
-
-
-def _stamp_field(cls: type) -> str | None:
-    names = getattr(cls, "fieldnames", None)
-    if names is None:
-        return "?"  # not a generated message class: look at the instance
-    if "time_boot_ms" in names:
-        return "time_boot_ms"
-    if "time_usec" in names:
-        return "time_usec"
-    return None
-
-
-_STAMP: dict[type, str | None] = {}
-
-
-def _message_time_us(msg: MAVLinkMessage) -> int | None:
-    """:func:`message_time_us` with the stamp field looked up once per message class."""
-    cls = type(msg)
-    if cls is LazyMessage:
-        return msg.stamp_us()
-    try:
-        field = _STAMP[cls]
-    except KeyError:
-        field = _STAMP[cls] = _stamp_field(cls)
-    if field is None:
-        return None
-    if field == "time_boot_ms":
-        return int(msg.time_boot_ms) * 1000
-    if field == "time_usec":
-        us = msg.time_usec
-        return int(us) if 0 < us < 10**15 else None  # larger: a UNIX time, not time since boot
-    return message_time_us(msg)
-
-
-POSE_LIMIT = 1e5
-"""|position| (m), |velocity| (m/s) and |rates| (rad/s) above this are not a vehicle's telemetry."""
-_POSE_FIELDS: dict[str, tuple[tuple[str, ...], tuple[str, ...]]] = {
-    "LOCAL_POSITION_NED": (("x", "y", "z", "vx", "vy", "vz"), ()),
-    "ATTITUDE_QUATERNION": (("rollspeed", "pitchspeed", "yawspeed"), ("q1", "q2", "q3", "q4")),
-}
-
-
-def _plausible_pose(msg: Any, name: str) -> bool:
-    """Finite values within :data:`POSE_LIMIT` and, for a quaternion, a norm within 10 % of 1 (the
-    vehicle's own setpoint check)."""
-    fields, quat = _POSE_FIELDS[name]
-    if type(msg) is LazyMessage:  # the unpacked wire values (no message object built)
-        vals, idx = msg._values, msg._lean.index
-        v = [vals[idx[f]] for f in fields]
-        q = [vals[idx[f]] for f in quat]
-    else:
-        v = [getattr(msg, f) for f in fields]
-        q = [getattr(msg, f) for f in quat]
-    for x in v:
-        if not (-POSE_LIMIT <= x <= POSE_LIMIT):  # NaN fails too
-            return False
-    if q:
-        n = q[0] * q[0] + q[1] * q[1] + q[2] * q[2] + q[3] * q[3]
-        if not (0.81 <= n <= 1.21):
-            return False
-    return True
-
-
-def odometry_to_position(msg: MAVLinkMessage) -> Position | None:
-    """ODOMETRY (frame LOCAL_NED / child BODY_FRD as PX4 sends it) -> NED pose and velocity."""
-    from firmware_profiles.frames import rotate_frd2ned
-
-    q = np.array(msg.q, dtype=float)
-    pos = np.array((msg.x, msg.y, msg.z), dtype=float)
-    vel = np.array((msg.vx, msg.vy, msg.vz), dtype=float)
-    rates = np.array((msg.rollspeed, msg.pitchspeed, msg.yawspeed), dtype=float)
-    if not np.all(np.isfinite(pos)):
-        return None
-    q_ok = bool(np.all(np.isfinite(q))) and abs(float(q @ q) - 1.0) < 0.1
-    if msg.child_frame_id == mavlink.MAV_FRAME_BODY_FRD and q_ok and np.all(np.isfinite(vel)):
-        # PX4 sends the twist in the child frame (body FRD)
-        vel = rotate_frd2ned(q, vel)
-    return Position(message_time_us(msg) or 0, pos, vel, q if q_ok else None,
-                    rates if np.all(np.isfinite(rates)) else None)
-
-
-class _Condition:
-    __slots__ = ("check", "future")
-
-    def __init__(self, check: Callable[[MAVLinkMessage | None], bool], future: asyncio.Future[Any]) -> None:
-        self.check = check
-        self.future = future
-
-
-_SESSION_MSG_IDS = frozenset((
-    mavlink.MAVLINK_MSG_ID_HEARTBEAT, mavlink.MAVLINK_MSG_ID_SYSTEM_TIME, mavlink.MAVLINK_MSG_ID_COMMAND_ACK,
-    mavlink.MAVLINK_MSG_ID_STATUSTEXT, mavlink.MAVLINK_MSG_ID_PARAM_VALUE,
-    mavlink.MAVLINK_MSG_ID_AUTOPILOT_VERSION, mavlink.MAVLINK_MSG_ID_EXTENDED_SYS_STATE,
-    mavlink.MAVLINK_MSG_ID_EVENT, mavlink.MAVLINK_MSG_ID_CURRENT_MODE))
-"""What the session itself reads (state, lockstep marker, requests): never deferred by ``set_priority``."""
-
-FrameHandler = Callable[[int], None]
 MessageTap = Callable[[MAVLinkMessage, "int | None"], None]
 BatchTap = Callable[[list[tuple[MAVLinkMessage, "int | None"]]], None]
 
 
-class VehicleSession(VehicleCommands):
+class VehicleSession(LockstepClock, VehicleCommands):
     """One vehicle over one MAVLink link.  ``async with VehicleSession("udp://:14540") as v: ...``"""
 
     def __init__(self, url: str | LinkSpec | Link, *, clock: str = "realtime",
@@ -307,7 +168,7 @@ class VehicleSession(VehicleCommands):
         self.frames = 0
         self._time_users = 0
         # waiting
-        self._conditions: list[_Condition] = []
+        self._conditions: list[WaitCondition] = []
         self._subscribers: list[asyncio.Queue[Sample]] = []
         self._taps: list[MessageTap] = []
         self._tap_names: list[frozenset[str] | None] = []  # per early tap: the message types it wants (None: all)
@@ -490,59 +351,7 @@ class VehicleSession(VehicleCommands):
         if link is not None:
             link.send_bytes(link.codec.encode_args(cls, *args))
 
-    def grant(self, t_k_us: int) -> None:
-        """Lockstep: let the vehicle advance past frame ``t_k_us`` (SYSTEM_TIME with its stamp)."""
-        self._pending_marker = None
-        self._last_granted = t_k_us
-        self.send_args(mavlink.MAVLink_system_time_message, 0, t_k_us // 1000)
-
-    def granted_setpoint(self, t_k_us: int) -> None:
-        """The control runner sent a setpoint stamped ``t_k_us`` (which grants that frame)."""
-        if self._pending_marker is not None and t_k_us >= self._pending_marker:
-            self._pending_marker = None
-        self._last_granted = max(self._last_granted, t_k_us)
-
-    @property
-    def pending_marker(self) -> int | None:
-        """Lockstep: the frame the vehicle waits on (not granted yet), if its marker has arrived."""
-        return self._pending_marker
-
-    def _grant_if_idle(self) -> None:
-        if self.clock == "lockstep" and self.frame_handler is None and self._pending_marker is not None:
-            self.grant(self._pending_marker)
-
-    def grant_pending(self) -> None:
-        """Grant the frame the vehicle waits on, if any (lockstep)."""
-        if self._pending_marker is not None:
-            self.grant(self._pending_marker)
-
     # ------------------------------------------------------------------ receiving
-    def set_priority(self, msg_ids: Iterable[int] | None) -> None:
-        """Lockstep fast path: decode and handle these message ids (plus the session's own: heartbeat,
-        frame marker, acks, status text, parameters, landed state) first in each datagram, the rest after
-        them -- so the frame handler (the control step, at the frame's marker) runs before the messages it
-        does not need are decoded; those are still delivered, in order, before the late taps, as
-        :class:`~flightsvc.link.codec.LazyMessage` (checked and unpacked; the pymavlink object is built when
-        something reads an attribute -- during a flight only the log reads them, from the values).  ``None``
-        turns it off (UDP links only; a serial link delivers in arrival order)."""
-        if self.link is None:
-            return
-        self.link.priority = None if msg_ids is None else frozenset(msg_ids) | _SESSION_MSG_IDS
-        self.link.full = _SESSION_MSG_IDS - {mavlink.MAVLINK_MSG_ID_SYSTEM_TIME}
-
-    def set_drain(self, on: bool, *, frames: int = 16, spin_s: float | None = None) -> None:
-        """Lockstep fast path (UDP): after a frame, wait for the next one by polling the socket for up to
-        ``spin_s`` (default :func:`default_drain_spin_s`) inside the same callback and handle it there, up
-        to ``frames`` frames in a row before the event loop runs again -- instead of a poll and a scheduler
-        wake-up per frame.  The event loop's other work (tasks, timers) waits at most that many frames
-        (a few milliseconds), and never a frame longer than the spin: when nothing comes the loop resumes."""
-        link = self.link
-        if not isinstance(link, UdpLink):
-            return
-        spin = default_drain_spin_s() if spin_s is None else max(0.0, float(spin_s))
-        link.drain_spin_s = spin
-        link.drain_max = int(frames) if on else 0
-
     def add_tap(self, tap: MessageTap, *, after_frame: bool = False, names: Iterable[str] | None = None) -> None:
         """Call ``tap(msg, t_us)`` synchronously for every message from the vehicle (estimators, logging),
         or only for the message types in ``names`` (the control runner's estimator feed: the lockstep path
@@ -614,7 +423,7 @@ class VehicleSession(VehicleCommands):
         elif src != self.target_system:
             return
         now = self._last_rx_s = time.monotonic()
-        t_us = _message_time_us(msg)  # SYSTEM_TIME: its time_boot_ms (the field looked at first)
+        t_us = fast_message_time_us(msg)  # SYSTEM_TIME: its time_boot_ms (the field looked at first)
         if t_us is not None and t_us >= self.vehicle_t_us:
             self.vehicle_t_us = t_us
             self._vehicle_t_rx_s = now
@@ -652,10 +461,11 @@ class VehicleSession(VehicleCommands):
 
     def _publish(self, msg: MAVLinkMessage, name: str, t_us: int | None, now: float) -> None:
         """Cache, taps, subscribers, conditions, then the lockstep marker.  A pose message with values no
-        vehicle sends (non-finite, beyond :data:`POSE_LIMIT`, a quaternion far from unit norm) is dropped
-        here, counted in ``rx_implausible``: one such frame must not reach the controller (found by
-        bench/fuzz_soak.py: a NaN or 1e30 LOCAL_POSITION_NED stalled a lockstep flight)."""
-        if name in _POSE_FIELDS and not _plausible_pose(msg, name):
+        vehicle sends (non-finite, beyond :data:`~flightsvc.vehicle_messages.POSE_LIMIT`, a quaternion far
+        from unit norm) is dropped here, counted in ``rx_implausible``: one such frame must not reach the
+        controller (found by bench/fuzz_soak.py: a NaN or 1e30 LOCAL_POSITION_NED stalled a lockstep
+        flight)."""
+        if name in POSE_FIELDS and not plausible_pose(msg, name):
             self.rx_implausible += 1
             return
         sample = _tuple_new(Sample, (msg, t_us, now))  # Sample(msg, t_us, now) without its Python __new__
@@ -674,104 +484,7 @@ class VehicleSession(VehicleCommands):
         if name == "SYSTEM_TIME" and self.clock == "lockstep" and t_us is not None:
             self._on_marker(t_us)
 
-    def _on_marker(self, t_k_us: int) -> None:
-        if t_k_us <= self._last_granted:
-            return  # a repeated marker (e.g. answer to REQUEST_MESSAGE) for a frame already granted
-        self.frames += 1
-        self._pending_marker = t_k_us
-        if self.frame_handler is not None:
-            self.frame_handler(t_k_us)
-        elif self._time_users:
-            self.grant(t_k_us)
-        elif self._conditions:
-            self._conditions = [c for c in self._conditions if not c.future.done()]
-            if self._conditions:  # somebody waits on the vehicle: let time run
-                self.grant(t_k_us)
-
-    def _check_conditions(self, msg: MAVLinkMessage | None) -> None:
-        keep: list[_Condition] = []
-        for c in self._conditions:
-            if c.future.done():
-                continue
-            try:
-                ok = c.check(msg)
-            except Exception as e:  # a broken predicate must not break the receive path
-                c.future.set_exception(e)
-                continue
-            if ok:
-                c.future.set_result(msg)
-            else:
-                keep.append(c)
-        self._conditions = keep
-
     # ------------------------------------------------------------------ waiting
-    def vehicle_now_us(self) -> int:
-        """Best estimate of the vehicle's current time: newest stamp, plus wall time since (realtime)."""
-        if self.clock == "lockstep":
-            # the last frame we granted: deterministic, unlike the newest stamp (which depends on whether
-            # the next frame's messages have already been read when a coroutine resumes)
-            return max(self._last_granted, 0)
-        return self.vehicle_t_us + int((time.monotonic() - self._vehicle_t_rx_s) * 1e6)
-
-    def condition(self, check: Callable[[MAVLinkMessage | None], bool], *, grant: bool = True
-                  ) -> asyncio.Future[Any]:
-        """Register a predicate checked on every arriving message; the future resolves with the message
-        that satisfied it.  In lockstep, a pending condition lets time advance (unless ``grant`` is off)."""
-        assert self._loop is not None, "session is not open"
-        fut: asyncio.Future[Any] = self._loop.create_future()
-        try:
-            if check(None):
-                fut.set_result(None)
-                return fut
-        except Exception as e:
-            fut.set_exception(e)
-            return fut
-        self._conditions.append(_Condition(check, fut))
-        if grant and self.clock == "lockstep" and self.frame_handler is None and \
-                self._pending_marker is not None:
-            self.grant(self._pending_marker)
-        return fut
-
-    def awake_now(self) -> float:
-        """The session's awake time (s): ``time.monotonic()`` less the pauses this process noticed."""
-        now = time.monotonic()
-        return self.awake.awake(now) if self.awake is not None else now
-
-    async def wait_awake(self, aws: set[asyncio.Future[Any]], timeout_s: float) -> set[asyncio.Future[Any]]:
-        """``asyncio.wait(aws, FIRST_COMPLETED)`` whose timeout runs on awake time (:meth:`awake_now`);
-        returns the done set (empty on timeout; nothing is cancelled)."""
-        start = self.awake_now()
-        remaining = timeout_s
-        while True:
-            done, _ = await asyncio.wait(aws, timeout=max(remaining, 0.0), return_when=asyncio.FIRST_COMPLETED)
-            if done:
-                return done
-            remaining = timeout_s - (self.awake_now() - start)
-            if remaining <= 1e-3:
-                return done
-
-    async def wait_for(self, check: Callable[[MAVLinkMessage | None], bool], timeout_s: float,
-                       what: str = "condition", *, grant: bool = True) -> Any:
-        """Wait until ``check`` holds (checked on each message); raises FlightError after ``timeout_s``
-        of awake time (this process's own pauses do not count), HeartbeatLost if the vehicle goes silent."""
-        fut = self.condition(check, grant=grant)
-        try:
-            if not await self.wait_awake({fut}, timeout_s):
-                raise FlightError(f"timed out after {timeout_s:.1f} s waiting for {what}")
-            return fut.result()
-        finally:
-            if not fut.done():
-                fut.cancel()
-
-    async def sleep_vehicle(self, duration_s: float, timeout_s: float | None = None) -> None:
-        """Sleep ``duration_s`` of vehicle time (lockstep: grants frames; realtime: wall time)."""
-        if self.clock != "lockstep":
-            await asyncio.sleep(duration_s)
-            return
-        end = self.vehicle_now_us() + int(duration_s * 1e6)
-        await self.wait_for(lambda m: self._last_granted >= end, timeout_s or max(10.0, duration_s * 5),
-                            what=f"{duration_s:.2f} s of vehicle time")
-
     async def messages(self, *names: str) -> AsyncIterator[Sample]:
         """Async generator of telemetry samples (all, or only the given message types)."""
         q: asyncio.Queue[Sample] = asyncio.Queue()

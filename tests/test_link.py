@@ -296,7 +296,7 @@ def test_lazy_messages_read_like_the_decoded_ones_and_log_the_same_record() -> N
     import orjson
 
     from flightsvc.link.codec import LEAN, LazyMessage, lazy_record, message_record
-    from flightsvc.vehicle import message_time_us
+    from flightsvc.vehicle_messages import message_time_us
 
     rng = np.random.default_rng(7)
     tx = MavCodec(3, 1)

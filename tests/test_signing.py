@@ -475,7 +475,8 @@ def test_session_drops_implausible_pose_telemetry() -> None:
     norm never reach the session's cache (plain and lockstep-lazy decoding alike) and are counted."""
     import math
 
-    from flightsvc.vehicle import POSE_LIMIT, VehicleSession
+    from flightsvc.vehicle import VehicleSession
+    from flightsvc.vehicle_messages import POSE_LIMIT
 
     v = VehicleSession("udp://127.0.0.1:0")
     m = _pm(sysid=1, compid=1)

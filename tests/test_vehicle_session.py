@@ -190,7 +190,8 @@ def test_after_frame_taps_see_every_message_in_order_after_the_grant() -> None:
 
 def test_fast_sample_construction_is_a_sample() -> None:
     """_publish builds the cache's Sample with tuple.__new__: the same NamedTuple, fields in place."""
-    from flightsvc.vehicle import Sample, _tuple_new
+    from flightsvc.vehicle import _tuple_new
+    from flightsvc.vehicle_messages import Sample
 
     s = _tuple_new(Sample, ("m", 5, 1.5))
     assert type(s) is Sample and s == Sample("m", 5, 1.5) and (s.msg, s.t_us, s.rx_monotonic_s) == ("m", 5, 1.5)

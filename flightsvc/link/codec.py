@@ -183,7 +183,7 @@ class LazyMessage:
         return self._msgbuf
 
     def stamp_us(self) -> int | None:
-        """Boot-time stamp in microseconds, as :func:`flightsvc.vehicle.message_time_us` reads it."""
+        """Boot-time stamp in microseconds, as :func:`flightsvc.vehicle_messages.message_time_us` reads it."""
         st = self._lean.stamp
         if st is None:
             return None
