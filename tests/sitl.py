@@ -6,7 +6,7 @@ Usage::
 
     with SimplantProcess(profile="crazyflie21", clock="lockstep", extra_args=["--seed", "3"]) as sp:
         sp.client_url        # "udpin:127.0.0.1:<port>"   for pymavlink (the vehicle sends there)
-        sp.mavsdk_url        # "udpin://127.0.0.1:<port>" for MAVSDK 4.x
+        sp.mavsdk_url        # "udpin://127.0.0.1:<port>" for MAVSDK 4.x (see mavsdk_autopilot)
         sp.service_url       # "udp://127.0.0.1:<port>"   the same port, as a listen URL for flightsvc
         sp.client_port       # the port the vehicle sends telemetry to (our side listens on it)
         sp.vehicle_port      # the vehicle's own bound port (from its ready line)
@@ -26,6 +26,8 @@ Usage::
 
 from __future__ import annotations
 
+import asyncio
+import contextlib
 import os
 import random
 import signal
@@ -34,7 +36,7 @@ import subprocess
 import sys
 import tempfile
 import time
-from collections.abc import Callable, Sequence
+from collections.abc import AsyncIterator, Callable, Sequence
 from pathlib import Path
 from typing import Any
 
@@ -375,3 +377,36 @@ def lockstep_takeoff_offboard(conn: Any, drv: LockstepDriver, z_m: float = -1.0,
     assert acks[0].result == 0, acks
     drv.run(settle_s, send)
     return send
+
+
+# ---------------------------------------------------------------- the real MAVSDK as the client
+
+
+@contextlib.asynccontextmanager
+async def mavsdk_autopilot(sp: SimplantProcess, timeout_s: float = 20.0) -> AsyncIterator[Any]:
+    """The real MAVSDK (4.x) as a ground station on ``sp.mavsdk_url``: yields the first autopilot it finds
+    (a ``mavsdk.asyncio`` System; AssertionError when none answers within ``timeout_s``)."""
+    from mavsdk.asyncio import ComponentType, Configuration, Mavsdk
+
+    config = Configuration.create_with_component_type(ComponentType.GROUND_STATION)
+    async with Mavsdk(config) as sdk:
+        await sdk.add_any_connection(sp.mavsdk_url)
+        system = await sdk.first_autopilot(timeout_s=timeout_s)
+        assert system is not None, "MAVSDK found no autopilot"
+        yield system
+
+
+async def first(gen: AsyncIterator[Any], pred: Callable[[Any], bool] = lambda x: True,
+                timeout_s: float = 10.0) -> Any:
+    """The first item of a MAVSDK subscription that satisfies ``pred`` (None if it ends first);
+    asyncio.TimeoutError after ``timeout_s``; the subscription is closed either way."""
+    async def run() -> Any:
+        async for x in gen:
+            if pred(x):
+                return x
+        return None
+
+    try:
+        return await asyncio.wait_for(run(), timeout_s)
+    finally:
+        await gen.aclose()  # type: ignore[attr-defined]

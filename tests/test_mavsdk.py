@@ -11,10 +11,9 @@ import time
 
 import pytest
 
-from tests.sitl import SimplantProcess
+from tests.sitl import SimplantProcess, first, mavsdk_autopilot
 
 mavsdk = pytest.importorskip("mavsdk")
-from mavsdk.asyncio import ComponentType, Configuration, Mavsdk  # noqa: E402
 from mavsdk.asyncio.plugins.action import ActionAsync  # noqa: E402
 from mavsdk.asyncio.plugins.offboard import OffboardAsync, PositionNedYaw  # noqa: E402
 from mavsdk.asyncio.plugins.telemetry import FlightMode, TelemetryAsync  # noqa: E402
@@ -24,34 +23,17 @@ pytestmark = [pytest.mark.sitl, pytest.mark.slow, pytest.mark.wallclock]
 SPEED = 2.0
 
 
-async def _first(gen, pred=lambda x: True, timeout_s: float = 10.0):
-    async def run():
-        async for x in gen:
-            if pred(x):
-                return x
-        return None
-
-    try:
-        return await asyncio.wait_for(run(), timeout_s)
-    finally:
-        await gen.aclose()
-
-
 async def _fly(sp: SimplantProcess) -> dict:
     out: dict = {}
-    config = Configuration.create_with_component_type(ComponentType.GROUND_STATION)
-    async with Mavsdk(config) as drone_sdk:
-        await drone_sdk.add_any_connection(sp.mavsdk_url)
-        system = await drone_sdk.first_autopilot(timeout_s=15.0)
-        assert system is not None, "MAVSDK found no autopilot"
+    async with mavsdk_autopilot(sp, timeout_s=15.0) as system:
         tel, action, offboard = TelemetryAsync(system), ActionAsync(system), OffboardAsync(system)
 
-        pv = await _first(tel.subscribe_position_velocity_ned())
+        pv = await first(tel.subscribe_position_velocity_ned())
         out["pos0"] = (pv.position.north_m, pv.position.east_m, pv.position.down_m)
-        att = await _first(tel.subscribe_attitude_euler())
+        att = await first(tel.subscribe_attitude_euler())
         out["att0"] = (att.roll_deg, att.pitch_deg, att.yaw_deg)
-        out["armed0"] = await _first(tel.subscribe_armed())
-        out["mode0"] = await _first(tel.subscribe_flight_mode())
+        out["armed0"] = await first(tel.subscribe_armed())
+        out["mode0"] = await first(tel.subscribe_flight_mode())
 
         # arming is refused for the first 2 s of vehicle time (preflight), as PX4 SITL
         deadline = time.monotonic() + 20.0
@@ -63,34 +45,34 @@ async def _fly(sp: SimplantProcess) -> dict:
                 if time.monotonic() > deadline:
                     raise
                 await asyncio.sleep(0.5)
-        out["armed1"] = await _first(tel.subscribe_armed(), lambda a: a)
+        out["armed1"] = await first(tel.subscribe_armed(), lambda a: a)
 
         target = (0.4, -0.3, -1.0)
         await offboard.set_position_ned(PositionNedYaw(0.0, 0.0, -1.0, 0.0))
         await offboard.start()
-        out["mode_offboard"] = await _first(tel.subscribe_flight_mode(), lambda m: m == FlightMode.OFFBOARD)
+        out["mode_offboard"] = await first(tel.subscribe_flight_mode(), lambda m: m == FlightMode.OFFBOARD)
         await offboard.set_position_ned(PositionNedYaw(*target, 0.0))
 
         def near(p) -> bool:
             q = p.position
             return math.dist((q.north_m, q.east_m, q.down_m), target) < 0.1
 
-        reached = await _first(tel.subscribe_position_velocity_ned(), near, timeout_s=60.0)
+        reached = await first(tel.subscribe_position_velocity_ned(), near, timeout_s=60.0)
         out["reached"] = (reached.position.north_m, reached.position.east_m, reached.position.down_m)
 
         await offboard.stop()
-        out["mode_hold"] = await _first(tel.subscribe_flight_mode(), lambda m: m == FlightMode.HOLD)
+        out["mode_hold"] = await first(tel.subscribe_flight_mode(), lambda m: m == FlightMode.HOLD)
         await action.land()
-        out["mode_land"] = await _first(tel.subscribe_flight_mode(), lambda m: m == FlightMode.LAND)
+        out["mode_land"] = await first(tel.subscribe_flight_mode(), lambda m: m == FlightMode.LAND)
 
         def on_ground(p) -> bool:
             return p.position.down_m > -0.05
 
-        await _first(tel.subscribe_position_velocity_ned(), on_ground, timeout_s=60.0)
+        await first(tel.subscribe_position_velocity_ned(), on_ground, timeout_s=60.0)
         # PX4 auto-disarms COM_DISARM_LAND after touchdown; disarm explicitly if it has not yet
         with contextlib.suppress(Exception):
             await action.disarm()
-        out["armed_end"] = await _first(tel.subscribe_armed(), lambda a: not a, timeout_s=20.0)
+        out["armed_end"] = await first(tel.subscribe_armed(), lambda a: not a, timeout_s=20.0)
     return out
 
 

@@ -20,7 +20,7 @@ from simplant.autopilot.mission import MissionError, MissionItem, check_item
 from simplant.server import ServeConfig, build
 from simplant.server.memory import PEER, MemoryEndpoint
 from simplant.server.streams import HOME_ALT_AMSL_M, HOME_LAT_DEG, HOME_LON_DEG
-from tests.sitl import SimplantProcess
+from tests.sitl import SimplantProcess, first, mavsdk_autopilot
 
 REF = (HOME_LAT_DEG, HOME_LON_DEG, HOME_ALT_AMSL_M)
 WAYPOINTS_NE_M = ((3.0, 0.0), (3.0, 3.0), (0.0, 3.0))
@@ -33,21 +33,7 @@ def _latlon(n: float, e: float) -> tuple[float, float]:
     return lat, lon
 
 
-async def _first(gen, pred=lambda x: True, timeout_s: float = 30.0):
-    async def run():
-        async for x in gen:
-            if pred(x):
-                return x
-        return None
-
-    try:
-        return await asyncio.wait_for(run(), timeout_s)
-    finally:
-        await gen.aclose()
-
-
 async def _fly(sp: SimplantProcess) -> dict:
-    from mavsdk.asyncio import ComponentType, Configuration, Mavsdk
     from mavsdk.asyncio.plugins.action import ActionAsync, OrbitYawBehavior
     from mavsdk.asyncio.plugins.mavlink_direct import MavlinkDirectAsync
     from mavsdk.asyncio.plugins.mission import MissionAsync, MissionPlan
@@ -55,11 +41,7 @@ async def _fly(sp: SimplantProcess) -> dict:
     from mavsdk.asyncio.plugins.telemetry import TelemetryAsync
 
     out: dict = {"track": [], "progress": [], "orbit_status": []}
-    config = Configuration.create_with_component_type(ComponentType.GROUND_STATION)
-    async with Mavsdk(config) as sdk:
-        await sdk.add_any_connection(sp.mavsdk_url)
-        system = await sdk.first_autopilot(timeout_s=20.0)
-        assert system is not None
+    async with mavsdk_autopilot(sp, timeout_s=20.0) as system:
         tel, action, mission = TelemetryAsync(system), ActionAsync(system), MissionAsync(system)
         direct = MavlinkDirectAsync(system)
 
@@ -104,8 +86,8 @@ async def _fly(sp: SimplantProcess) -> dict:
                 await asyncio.sleep(0.3)
         out["t_start"] = time.monotonic()
         await mission.start_mission()
-        await _first(tel.subscribe_in_air(), lambda a: a)
-        await _first(tel.subscribe_armed(), lambda a: not a, timeout_s=60.0)  # landed at home, auto-disarmed
+        await first(tel.subscribe_in_air(), lambda a: a, timeout_s=30.0)
+        await first(tel.subscribe_armed(), lambda a: not a, timeout_s=60.0)  # landed at home, auto-disarmed
         out["t_mission_end"] = time.monotonic()
         out["finished"] = await mission.is_mission_finished()
 
@@ -125,9 +107,9 @@ async def _fly(sp: SimplantProcess) -> dict:
         goto = (2.0, -2.0, -3.0)
         lat, lon = _latlon(goto[0], goto[1])
         await action.goto_location(lat, lon, HOME_ALT_AMSL_M - goto[2], 0.0)
-        pv = await _first(tel.subscribe_position_velocity_ned(),
-                          lambda pv: math.dist((pv.position.north_m, pv.position.east_m, pv.position.down_m), goto)
-                          < 0.15, timeout_s=30.0)
+        pv = await first(tel.subscribe_position_velocity_ned(),
+                         lambda pv: math.dist((pv.position.north_m, pv.position.east_m, pv.position.down_m), goto)
+                         < 0.15, timeout_s=30.0)
         out["goto_reached"] = pv is not None
 
         # orbit: 2 m radius at 1.5 m/s about a centre 2 m north of the goto point (the vehicle is on the circle)
@@ -145,7 +127,7 @@ async def _fly(sp: SimplantProcess) -> dict:
             state["last"] = a
             return state["turned"] > 2.5 * math.pi
 
-        out["orbit_done"] = await _first(tel.subscribe_position_velocity_ned(), one_turn, timeout_s=40.0) is not None
+        out["orbit_done"] = await first(tel.subscribe_position_velocity_ned(), one_turn, timeout_s=40.0) is not None
         out["t_orbit_end"] = time.monotonic()
         out["orbit_center"] = center
         out["t_connect"] = t_connect
