@@ -29,9 +29,9 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 from tests.sitl import SimplantProcess
 
 GOLDEN = {
-    # (profile, seed): (datagrams, sha256 of the datagram digests in order), recorded on main 8305ecb;
-    # re-recorded on branch tools: SYS_STATUS health gained the geofence bit (nothing else changed); re-recorded
-    # for GLOBAL_POSITION_INT at 5 Hz by default (MAVSDK's position telemetry, e.g. its do_orbit example)
+    # (profile, seed): (datagrams, sha256 over each datagram's sha256 in order) of fly(): every datagram simplant
+    # sends in the scripted 8.5 s lockstep flight (paper wind, truth channel; presence re-sends skipped and
+    # sequence bytes zeroed, see the module doc)
     ("crazyflie21", 0): (853, "17ff85df077af07264d29fda83a7de32ce503b84e66cc5735ac2296bbe2dd9ea"),
     ("crazyflie21", 7): (853, "e5f3c294ee7e16350b59e4d99e2c77815dd9be8d1e65658db8979529b51adfb5"),
     ("px4_sih_quadx", 0): (853, "0c79aa9835dd0ee4b9ffbfa8ea5fc5f60a711c0d104cda6819257662bcaedefb"),
