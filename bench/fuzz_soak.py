@@ -38,6 +38,7 @@ import os
 import random
 import sys
 import time
+from collections.abc import Awaitable, Callable
 from typing import Any
 
 sys.path.insert(0, os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
@@ -148,6 +149,43 @@ class TelemetryFuzzer:
         return out
 
 
+def record_asked_modes(v: Any, asked: set[int]) -> None:
+    """Add to ``asked`` the PX4 mode of every DO_SET_MODE the session ``v`` sends from now on."""
+    start_command = v.start_command
+
+    def recording_start_command(command: int, params: Any, *a: Any, **k: Any) -> Any:
+        params = tuple(params)
+        if command == mavlink.MAV_CMD_DO_SET_MODE:
+            asked.add(px4_custom_mode(int(params[1]), int(params[2])))
+        return start_command(command, params, *a, **k)
+
+    v.start_command = recording_start_command
+
+
+async def fly_legs(svc: Any, st: dict[str, float], packets: int, inject: Callable[[], Awaitable[None]],
+                   done: list[bool], start_leg: Callable[[], None], judge: Callable[[Any], bool]) -> None:
+    """Hover legs until ``packets`` are sent: per leg ``start_leg()``, then a 5 s LQI hover under ``wait_for``
+    beside the ``inject()`` task (a leg that raises, or does not end within LEG_WALL_S wall seconds, has
+    hung: a crash, result None), then the injector stopped (``done``) and ``judge(result)`` counts what the
+    mode counts as wrong; it returns False to stop the soak."""
+    while st["packets"] < packets:
+        st["legs"] += 1
+        start_leg()
+        task = asyncio.create_task(inject())
+        try:
+            result = await asyncio.wait_for(svc.follow("hover", "lqi", duration_s=5.0), LEG_WALL_S)
+        except Exception as e:  # (TimeoutError included)
+            st["crashes"] += 1
+            if os.environ.get("FUZZ_DEBUG"):
+                print(f"# leg {st['legs']}: {type(e).__name__}: {e}", file=sys.stderr)
+            result = None
+        done[0] = True
+        await task
+        done[0] = False
+        if not judge(result):
+            break
+
+
 async def soak(packets: int, per_frame: int, *, signed: bool, seed: int,
                sides: tuple[str, ...] = ("vehicle", "service")) -> dict[str, float]:
     """One mode's soak (see the module doc); its figures."""
@@ -167,15 +205,7 @@ async def soak(packets: int, per_frame: int, *, signed: bool, seed: int,
         state = {"veh": None, "svc": None}
         # the modes somebody asked for: the boot mode and every DO_SET_MODE the service sends
         asked = {core.custom_mode}
-        start_command = v.start_command
-
-        def recording_start_command(command: int, params: Any, *a: Any, **k: Any) -> Any:
-            params = tuple(params)
-            if command == mavlink.MAV_CMD_DO_SET_MODE:
-                asked.add(px4_custom_mode(int(params[1]), int(params[2])))
-            return start_command(command, params, *a, **k)
-
-        v.start_command = recording_start_command
+        record_asked_modes(v, asked)
         hold: list[Any] = [None]
         done = [False]
 
@@ -222,20 +252,10 @@ async def soak(packets: int, per_frame: int, *, signed: bool, seed: int,
                 st["packets"] += 2 * n_half + per_frame
                 observe()
 
-        while st["packets"] < packets:
-            st["legs"] += 1
+        def start_leg() -> None:
             hold[0] = core.truth()["pos_ned_m"]
-            task = asyncio.create_task(inject())
-            try:  # a leg that does not end within LEG_WALL_S wall seconds has hung: a crash
-                result = await asyncio.wait_for(svc.follow("hover", "lqi", duration_s=5.0), LEG_WALL_S)
-            except Exception as e:  # (TimeoutError included)
-                st["crashes"] += 1
-                if os.environ.get("FUZZ_DEBUG"):
-                    print(f"# leg {st['legs']}: {type(e).__name__}: {e}", file=sys.stderr)
-                result = None
-            done[0] = True
-            await task
-            done[0] = False
+
+        def judge(result: Any) -> bool:
             end_dev = math.dist(core.truth()["pos_ned_m"], hold[0])
             if result is None or result.reason != "completed" or end_dev > 0.1:
                 st["wrong_results"] += 1
@@ -243,8 +263,9 @@ async def soak(packets: int, per_frame: int, *, signed: bool, seed: int,
                 st["crashes"] += 1
                 if os.environ.get("FUZZ_DEBUG"):
                     print(f"# leg {st['legs']}: {result.reason}: {result.text}", file=sys.stderr)
-            if result is None or result.reason != "completed":
-                break
+            return result is not None and result.reason == "completed"
+
+        await fly_legs(svc, st, packets, inject, done, start_leg, judge)
     return st
 
 
@@ -300,15 +321,7 @@ async def soak_udp(packets: int, per_frame: int, *, signed: bool, seed: int, sou
         if not signed:
             to_vehicle.enc = Encoder(254, 190)
         asked = {v.custom_mode}
-        start_command = v.start_command
-
-        def recording_start_command(command: int, params: Any, *a: Any, **k: Any) -> Any:
-            params = tuple(params)
-            if command == mavlink.MAV_CMD_DO_SET_MODE:
-                asked.add(px4_custom_mode(int(params[1]), int(params[2])))
-            return start_command(command, params, *a, **k)
-
-        v.start_command = recording_start_command
+        record_asked_modes(v, asked)
         state: list[Any] = [None]
         hold: list[Any] = [None]
         done = [False]
@@ -348,28 +361,21 @@ async def soak_udp(packets: int, per_frame: int, *, signed: bool, seed: int, sou
                 if p is not None and hold[0] is not None:
                     st["max_deviation_m"] = max(st["max_deviation_m"], math.dist(p, hold[0]))
 
-        while st["packets"] < packets:
-            st["legs"] += 1
+        def start_leg() -> None:
             hold[0] = truth_pos()
-            task = asyncio.create_task(inject())
-            try:
-                result = await asyncio.wait_for(svc.follow("hover", "lqi", duration_s=5.0), LEG_WALL_S)
-            except Exception as e:
-                st["crashes"] += 1
-                if os.environ.get("FUZZ_DEBUG"):
-                    print(f"# leg {st['legs']}: {type(e).__name__}: {e}", file=sys.stderr)
-                result = None
-            done[0] = True
-            await task
-            done[0] = False
+
+        def judge(result: Any) -> bool:
             if svc.companion is not None and svc.companion.failure() is not None:
-                st["crashes"] += 1
-                break
+                st["crashes"] += 1  # the vehicle process died
+                return False
             if result is None or result.reason != "completed":
                 st["wrong_results"] += 1
                 if os.environ.get("FUZZ_DEBUG") and result is not None:
                     print(f"# leg {st['legs']}: {result.reason}: {result.text}", file=sys.stderr)
-                break
+                return False
+            return True
+
+        await fly_legs(svc, st, packets, inject, done, start_leg, judge)
         if signed:  # what the service's signature check refused (the fuzz frames that had a valid CRC)
             st["service_refused"] = v.rx_unsigned + v.rx_bad_signature + v.rx_replayed
     rogue.close()
