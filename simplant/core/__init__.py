@@ -1,5 +1,6 @@
 """simplant's vehicle core: :class:`VehicleCore` (physics + PX4-like autopilot + sensors, pure), split by
-concern into ``layouts``, ``arena``, ``kernels``, ``px4_params`` and ``vehicle`` (see ``vehicle``'s
+concern into ``layouts``, ``arena``, ``kernels``, ``px4_params``, ``vehicle`` and its parts ``setpoint_input``,
+``readouts``, ``arm_io`` (see ``vehicle``'s
 docstring and docs/architecture.md "simplant autopilot + VehicleCore")."""
 
 from simplant.autopilot.setpoints import SetpointError

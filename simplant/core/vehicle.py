@@ -30,23 +30,21 @@ command / 65535 directly (issue 3), fed to the Crazyflie PID and power distribut
 
 Modules: ``layouts`` (every packed vector, declared once), ``arena`` (the period's fixed arrays in one
 buffer), ``kernels`` (the compiled period, estimator, telemetry), ``px4_params`` (PX4 parameters -> gains),
-``vehicle`` (this class); the setpoint checks are :mod:`simplant.autopilot.setpoints`.
+``vehicle`` (this class: set-up, scenario, commander, ``advance``) and the parts of the class by concern:
+``setpoint_input`` (the offboard setpoints; their checks are :mod:`simplant.autopilot.setpoints`),
+``readouts`` (telemetry estimate, IMU, truth, tracked setpoints) and ``arm_io`` (the Delta arm).
 """
 
 from __future__ import annotations
 
 import math
-import struct
 from typing import TYPE_CHECKING
 
 import numpy as np
 
-from firmware_profiles import delta_arm
 from firmware_profiles.allocation import effectiveness_matrix
-from firmware_profiles.frames import euler_to_quat, rotate_frd2ned, rotate_ned2frd, yaw_from_quat
 from simplant.autopilot import crazyflie_pid as cf
 from simplant.autopilot import px4_control as px4
-from simplant.autopilot import setpoints as spv
 from simplant.autopilot.commander import AUTO_LOITER, Commander, Directive, OffboardSetpoint
 from simplant.autopilot.params import ParamStore
 from simplant.autopilot.setpoints import SetpointError
@@ -56,7 +54,8 @@ from simplant.physics.disturbances import Disturbance, Uncertainty, make_disturb
 from simplant.physics.plant import arm_variant
 
 from .arena import ARENA_SLOTS, pack_arena
-from .kernels import control_period, tel_all
+from .arm_io import ArmIO
+from .kernels import control_period
 from .layouts import (
     DV_ACC,
     DV_KIND,
@@ -78,7 +77,6 @@ from .layouts import (
     IZ_N,
     KIND_CRAZYFLIE,
     KIND_PX4,
-    OB_ACC_SP,
     OB_ALPHA_VELD,
     OB_N,
     OB_PC_FAIL,
@@ -88,8 +86,6 @@ from .layouts import (
     OB_RATES,
     OB_THRUST,
     OB_VEL,
-    OB_VEL_SP,
-    OB_YAW_SP,
     OZ_N,
     SC_ATT_GAIN,
     SC_DT,
@@ -106,18 +102,10 @@ from .layouts import (
     SG_VEL,
     SP_N,
     SP_Q,
-    SP_THRUST,
     SP_YAW_RATE_FF,
     ST_LANDED,
     ST_N,
-    ST_RATES_SP,
-    TEL_ACC,
-    TEL_GYRO,
     TEL_N,
-    TEL_POS,
-    TEL_Q,
-    TEL_RATES,
-    TEL_VEL,
     TP_ACC_BIAS,
     TP_GYRO_BIAS,
     TP_MAG,
@@ -130,10 +118,12 @@ from .layouts import (
     TZ_N,
 )
 from .px4_params import load_gains
+from .readouts import Readouts
+from .setpoint_input import SetpointInput
 
 if TYPE_CHECKING:
     from firmware_profiles.scenario import InitialState
-    from firmware_profiles.schema import ParamValue, Profile
+    from firmware_profiles.schema import Profile
 
 __all__ = ["ATT_ESTIMATOR_GAIN_1_S", "MAG_NED_GAUSS", "SetpointError", "VehicleCore"]
 
@@ -147,12 +137,9 @@ MAG_NED_GAUSS = (0.21, 0.015, 0.43)
 
 _NAN3 = np.full(3, np.nan)
 _NAN3.setflags(write=False)
-_NAN3L = [math.nan, math.nan, math.nan]
-_POS_SP_KEY = struct.Struct("<11d")
-"""Exact identity of a LOCAL_NED position setpoint (pos, vel, acc, yaw, yaw rate; NaN = not given)."""
 
 
-class VehicleCore:
+class VehicleCore(SetpointInput, ArmIO, Readouts):
     """Physics + PX4-like autopilot + sensors of one vehicle (see the module docstring and
     docs/architecture.md "simplant autopilot + VehicleCore")."""
 
@@ -409,125 +396,6 @@ class VehicleCore:
     def land(self) -> int:
         return self.commander.land(self.t_us)
 
-    # ---------------------------------------------------------------------------------------- setpoints
-
-    def _reject(self, e: SetpointError) -> bool:
-        self.rejected_setpoints += 1
-        self.last_setpoint_error = str(e)
-        return False
-
-    def set_position_target(
-        self,
-        pos_ned_m: object = None,
-        vel_ned_m_s: object = None,
-        acc_ned_m_s2: object = None,
-        yaw_rad: float | None = None,
-        yaw_rate_rad_s: float | None = None,
-        frame: str = "local_ned",
-    ) -> bool:
-        """Offboard position / velocity / acceleration setpoint (each None = not given, the others are
-        feed-forward as PX4).  ``frame="body_ned"``: vectors rotated by the current yaw and the position
-        taken relative to the current position.  Returns False (and counts) for NaN/Inf/out-of-range input
-        (:mod:`simplant.autopilot.setpoints`; the reason in ``last_setpoint_error``)."""
-        try:
-            pos, vel, acc, yaw, yr = spv.check_position(pos_ned_m, vel_ned_m_s, acc_ned_m_s2, yaw_rad, yaw_rate_rad_s)
-            if frame not in ("local_ned", "body_ned"):
-                raise SetpointError(f"frame {frame!r}: expected 'local_ned' or 'body_ned'")
-        except SetpointError as e:
-            return self._reject(e)
-        if frame == "body_ned":
-            # MAV_FRAME_BODY_NED: the heading-aligned frame (yaw only) -> NED
-            psi = yaw_from_quat(self._est_q)
-            q_yaw = euler_to_quat(0.0, 0.0, psi)
-            if pos is not None:
-                pos = self._est_pos + rotate_frd2ned(q_yaw, pos)
-            if vel is not None:
-                vel = rotate_frd2ned(q_yaw, vel)
-            if acc is not None:
-                acc = rotate_frd2ned(q_yaw, acc)
-            if math.isfinite(yaw):
-                yaw = psi + yaw
-        self.commander.set_offboard_setpoint(
-            OffboardSetpoint(
-                kind="position", t_us=self.t_us, pos_ned_m=pos, vel_ned_m_s=vel, acc_ned_m_s2=acc, yaw_rad=yaw, yaw_rate_rad_s=yr
-            )
-        )
-        return True
-
-    def set_position_target_local(
-        self,
-        pos_ned_m: tuple[float, float, float] | None,
-        vel_ned_m_s: tuple[float, float, float] | None,
-        acc_ned_m_s2: tuple[float, float, float] | None,
-        yaw_rad: float | None,
-        yaw_rate_rad_s: float | None,
-    ) -> bool:
-        """:meth:`set_position_target` with ``frame="local_ned"`` for 3-tuples of Python floats (or None)
-        and float (or None) yaw / yaw rate, as the MAVLink server passes them: the same checks and the
-        same resulting setpoint, without the generic conversions."""
-        try:
-            yaw, yr = spv.check_position_local(pos_ned_m, vel_ned_m_s, acc_ned_m_s2, yaw_rad, yaw_rate_rad_s)
-        except SetpointError as e:
-            return self._reject(e)
-        # the same setpoint again (bit for bit, so -0.0 differs from 0.0): only its stamp moves on
-        key = _POS_SP_KEY.pack(
-            *(_NAN3L if pos_ned_m is None else pos_ned_m), *(_NAN3L if vel_ned_m_s is None else vel_ned_m_s),
-            *(_NAN3L if acc_ned_m_s2 is None else acc_ned_m_s2), yaw, yr,
-        )
-        com = self.commander
-        if key == self._pos_sp_key and com.offboard is self._pos_sp and self._pos_sp is not None:
-            com.restamp_offboard_setpoint(self.t_us)
-            return True
-        sp = OffboardSetpoint(
-            kind="position", t_us=self.t_us,
-            pos_ned_m=None if pos_ned_m is None else np.array(pos_ned_m),
-            vel_ned_m_s=None if vel_ned_m_s is None else np.array(vel_ned_m_s),
-            acc_ned_m_s2=None if acc_ned_m_s2 is None else np.array(acc_ned_m_s2),
-            yaw_rad=yaw, yaw_rate_rad_s=yr,
-        )
-        self._pos_sp_key, self._pos_sp = key, sp
-        com.set_offboard_setpoint(sp)
-        return True
-
-    def restamp_position_target(self) -> bool:
-        """A repeat of the last LOCAL_NED position target accepted by :meth:`set_position_target_local`:
-        if it is still the commander's offboard setpoint, stamp it now (what that call would do for the same
-        values) and return True; otherwise False (the caller then passes the values)."""
-        com = self.commander
-        if self._pos_sp is not None and com.offboard is self._pos_sp:
-            com.restamp_offboard_setpoint(self.t_us)
-            return True
-        return False
-
-    def set_attitude_target(self, q_frd2ned: object, thrust_norm: float, body_rates: object = None) -> bool:
-        """Attitude quaternion + collective thrust in [0, 1] (PX4: thrust_body z = -thrust; Crazyflie:
-        16-bit thrust = thrust x 65535).  ``body_rates[2]``, if given, is fed forward as the yaw rate."""
-        try:
-            q, t, yr = spv.check_attitude(q_frd2ned, thrust_norm, body_rates)
-        except SetpointError as e:
-            return self._reject(e)
-        self.commander.set_offboard_setpoint(
-            OffboardSetpoint(kind="attitude", t_us=self.t_us, q_frd2ned=q, thrust_norm=t, yaw_rate_rad_s=yr)
-        )
-        return True
-
-    def set_rates_target(self, rates_frd_rad_s: object, thrust_norm: float) -> bool:
-        try:
-            r, t = spv.check_rates(rates_frd_rad_s, thrust_norm)
-        except SetpointError as e:
-            return self._reject(e)
-        self.commander.set_offboard_setpoint(OffboardSetpoint(kind="rates", t_us=self.t_us, rates_frd_rad_s=r, thrust_norm=t))
-        return True
-
-    def set_actuator_target(self, u_norm: object) -> bool:
-        """simplant extension: direct normalized motor commands (n,), each in [0, 1], bypassing the cascade."""
-        try:
-            u = spv.check_actuator(u_norm, self.n_rotors)
-        except SetpointError as e:
-            return self._reject(e)
-        self.commander.set_offboard_setpoint(OffboardSetpoint(kind="actuator", t_us=self.t_us, u_norm=u))
-        return True
-
     # ------------------------------------------------------------------------------------------- advance
 
     def _ob_estimate_from_truth(self) -> None:
@@ -667,181 +535,4 @@ class VehicleCore:
     def _est_q(self) -> np.ndarray:
         return self._ob[OB_Q : OB_Q + 4].copy()
 
-    # ----------------------------------------------------------------------------------------- telemetry
-
-    def _next_tel_row(self) -> None:
-        """One telemetry noise row per advance (always consumed, so the streams are independent of how
-        often estimate()/imu() are called); the samples themselves are computed lazily."""
-        if self._nz_tel_i >= self._nz_tel.shape[0]:
-            self._nz_tel = self._rng_tel.standard_normal((self._blk, TZ_N))
-            self._nz_tel_i = 0
-        self._tel_row = self._nz_tel[self._nz_tel_i]
-        self._nz_tel_i += 1
-        self._tel_cache = None
-        self._tel_fresh = False
-
-    def estimate(self) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
-        """(pos_ned_m, vel_ned_m_s, q_frd2ned, rates_frd_rad_s) at ``t_us``: truth + the profile's white
-        noise (one seeded sample per advance, deterministic)."""
-        if self._tel_cache is None:
-            self.telemetry_flat()
-        b = self._tel_buf
-        return (b[TEL_POS : TEL_POS + 3].copy(), b[TEL_VEL : TEL_VEL + 3].copy(), b[TEL_Q : TEL_Q + 4].copy(),
-                b[TEL_RATES : TEL_RATES + 3].copy())
-
-    def imu(self) -> tuple[np.ndarray, np.ndarray]:
-        """Raw IMU at ``t_us``: (accel_frd_m_s2 specific force, gyro_frd_rad_s) with noise and biases."""
-        if self._tel_cache is None:
-            self.telemetry_flat()
-        b = self._tel_buf
-        return b[TEL_ACC : TEL_ACC + 3].copy(), b[TEL_GYRO : TEL_GYRO + 3].copy()
-
-    def telemetry_flat(self) -> list[float]:
-        """The frame's estimate, its derived values and the raw IMU as one list of :data:`TEL_N` Python
-        floats (one compiled call per advance, cached; the caller must not modify it): the telemetry's fast
-        path.  The same values as :meth:`estimate` and :meth:`imu`."""
-        c = self._tel_cache
-        if c is None:
-            if not self._tel_fresh:  # computed by the advance's last compiled call unless no step ran
-                tel_all(self._x, self._tel_row, self._tel_par, self._pp, self._last_force, self._last_wind,
-                         self._phys_landed, self._tel_buf)
-            c = self._tel_cache = self._tel_buf.tolist()
-        return c
-
-    def truth(self) -> dict[str, object]:
-        x = self._x
-        return {
-            "t_us": self.t_us,
-            "pos_ned_m": x[rb.STATE["pos_ned_m"]].copy(),
-            "vel_ned_m_s": x[rb.STATE["vel_ned_m_s"]].copy(),
-            "q_frd2ned": x[rb.STATE["q_frd2ned"]].copy(),
-            "rates_frd_rad_s": x[rb.STATE["rates_frd_rad_s"]].copy(),
-            "rotor_speed_rad_s": x[self._rotors].copy(),
-            "on_ground": bool(self._phys_landed),
-        }
-
-    def truth_flat(self) -> list[float]:
-        """The exact pos_ned_m (3), vel_ned_m_s (3), q_frd2ned (4), rates_frd_rad_s (3) as one list (the
-        values of :meth:`truth`, for the server's truth channel)."""
-        return self._x[0 : rb.N_BASE].tolist()
-
-    def attitude_target_flat(self) -> list[float]:
-        """:meth:`attitude_target` as one list: q_sp (4), thrust_norm, body rates sp (3)."""
-        sp = self._sp
-        return [*sp[SP_Q : SP_Q + 4].tolist(), float(sp[SP_THRUST]), *self._st[ST_RATES_SP : ST_RATES_SP + 3].tolist()]
-
-    def position_target_flat(self) -> list[float]:
-        """:meth:`position_target` as one list: pos (3), vel (3), acc (3), yaw (NaN where not set)."""
-        if self._directive.kind != "position":
-            return [math.nan] * 10
-        ob = self._ob
-        return [*self._dv[DV_POS : DV_POS + 3].tolist(), *ob[OB_VEL_SP : OB_VEL_SP + 3].tolist(),
-                *ob[OB_ACC_SP : OB_ACC_SP + 3].tolist(), float(ob[OB_YAW_SP])]
-
-    def attitude_target(self) -> tuple[np.ndarray, float, np.ndarray]:
-        """(q_sp_frd2ned, thrust_norm, body_rates_sp_frd_rad_s) the inner loops are tracking."""
-        return (
-            self._sp[SP_Q : SP_Q + 4].copy(),
-            float(self._sp[SP_THRUST]),
-            self._st[ST_RATES_SP : ST_RATES_SP + 3].copy(),
-        )
-
-    def position_target(self) -> tuple[np.ndarray, np.ndarray, np.ndarray, float]:
-        """(pos_sp_ned_m, vel_sp_ned_m_s, acc_sp_ned_m_s2, yaw_sp_rad) of the position controller (NaN
-        where not position controlled)."""
-        if self._directive.kind != "position":
-            nan3 = np.full(3, np.nan)
-            return nan3, nan3.copy(), nan3.copy(), math.nan
-        ob = self._ob
-        return (
-            self._dv[DV_POS : DV_POS + 3].copy(),
-            ob[OB_VEL_SP : OB_VEL_SP + 3].copy(),
-            ob[OB_ACC_SP : OB_ACC_SP + 3].copy(),
-            float(ob[OB_YAW_SP]),
-        )
-
     # ----------------------------------------------------------------------------------------- the arm
-    def _arm_reject(self, why: str) -> bool:
-        self.rejected_setpoints += 1
-        self.last_setpoint_error = why
-        return False
-
-    def set_arm_joint_target(self, q_rad: object) -> bool:
-        """The Delta arm's three servo setpoints (rad), held until changed; False (reason in
-        ``last_setpoint_error``) when there is no arm, a value is not finite or outside the joint limits."""
-        if not self.has_arm:
-            return self._arm_reject(f"profile {self.profile.name} has no arm")
-        try:
-            q = np.asarray(q_rad, dtype=float).reshape(3)
-        except (TypeError, ValueError):
-            return self._arm_reject(f"arm joint target must be 3 angles in rad, got {q_rad!r}")
-        arm = self.profile.arm
-        if not np.all(np.isfinite(q)):
-            return self._arm_reject(f"arm joint target not finite: {q.tolist()}")
-        if np.any(q < arm.joint_min_rad) or np.any(q > arm.joint_max_rad):
-            return self._arm_reject(f"arm joint target {np.round(q, 4).tolist()} rad outside the joint limits "
-                                    f"[{arm.joint_min_rad:g}, {arm.joint_max_rad:g}]")
-        arm_mod.set_joint_command(self._pp, q)
-        self._arm_t_us = -1
-        return True
-
-    def set_arm_ee_target(self, p_arm_m: object) -> bool:
-        """End-effector setpoint in the arm frame (m), through the arm's inverse kinematics; False (reason
-        in ``last_setpoint_error``) outside the workspace."""
-        if not self.has_arm:
-            return self._arm_reject(f"profile {self.profile.name} has no arm")
-        try:
-            p = np.asarray(p_arm_m, dtype=float)
-            q = np.zeros(3)
-            if not (p.shape == (3,) and np.all(np.isfinite(p)) and arm_mod.ik(self._pp, p, q)):
-                q = delta_arm.inverse_kinematics(self.profile.arm, p)  # raises with the reason
-        except (delta_arm.ArmError, TypeError, ValueError) as e:
-            return self._arm_reject(str(e))
-        return self.set_arm_joint_target(q)
-
-    def arm_joint_target_rad(self) -> np.ndarray:
-        ab = arm_mod.arm_param_offset(self.n_rotors)
-        return self._pp[ab + arm_mod.A_CMD : ab + arm_mod.A_CMD + 3].copy()
-
-    def _arm_terms(self) -> np.ndarray:
-        """The arm's TRUTH_LAYOUT vector at ``t_us`` (one compiled call per frame, cached)."""
-        out = self._arm_out
-        if out is None:
-            raise ValueError(f"profile {self.profile.name} has no arm")
-        if self._arm_t_us != self.t_us:
-            arm_mod.truth_terms(self._x, self._pp, self._last_force, self._last_torque, self._last_wind, out)
-            self._arm_t_us = self.t_us
-        return out
-
-    def arm_flat(self) -> list[float]:
-        """The ARM telemetry (docs/architecture.md "Delta arm"): q (3), q' (3), p_E^D (3), p_E^D' (3), the
-        servo setpoints (3), payload_kg, p_C^B (3), M_M^B (9, row-major) -- what the arm's encoders and
-        its kinematics give (no sensor noise)."""
-        o = self._arm_terms()
-        return [*o[arm_mod.T_Q : arm_mod.T_QD + 3].tolist(), *o[arm_mod.T_PE : arm_mod.T_VE + 3].tolist(),
-                *self.arm_joint_target_rad().tolist(), float(self.profile.arm.payload_kg),
-                *o[arm_mod.T_PC : arm_mod.T_PC + 3].tolist(), *o[arm_mod.T_MM : arm_mod.T_MM + 9].tolist()]
-
-    def arm_truth(self) -> dict[str, np.ndarray]:
-        """The arm's true state and coupling terms (simplant.physics.arm.TRUTH_LAYOUT)."""
-        o = self._arm_terms()
-        return {name: o[sl].copy() for name, sl in arm_mod.TRUTH_LAYOUT.slices().items()}
-
-    def arm_truth_flat(self) -> list[float]:
-        """ARM_TRUTH (truth channel): Delta_v NED (3, eq. 14), Delta_omega FRD (3, eq. 29), f_c NED (3),
-        tau_c FRD (3), p_C^B (3), p_C^B' (3), p_C^B'' (3), omega' (3), p_E NED (3), a_f NED (3), tau_s FRD (3)."""
-        o = self._arm_terms()
-        out: list[float] = []
-        for off in (arm_mod.T_DV, arm_mod.T_DW, arm_mod.T_FC, arm_mod.T_TC, arm_mod.T_PC, arm_mod.T_PCD,
-                    arm_mod.T_PCDD, arm_mod.T_WD, arm_mod.T_PEN, arm_mod.T_AF, arm_mod.T_TS):
-            out += o[off : off + 3].tolist()
-        return out
-
-    def motor_outputs_norm(self) -> np.ndarray:
-        return self._u_out.copy()
-
-    def param_value(self, name: str) -> ParamValue:
-        return self.params.get(name)
-
-    def body_velocity_frd_m_s(self) -> np.ndarray:
-        return rotate_ned2frd(self._x[rb.STATE["q_frd2ned"]].copy(), self._x[rb.STATE["vel_ned_m_s"]].copy())
