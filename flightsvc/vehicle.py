@@ -484,7 +484,7 @@ class VehicleSession(LockstepClock, VehicleCommands):
         if name == "SYSTEM_TIME" and self.clock == "lockstep" and t_us is not None:
             self._on_marker(t_us)
 
-    # ------------------------------------------------------------------ waiting
+    # ------------------------------------------------------------------ telemetry
     async def messages(self, *names: str) -> AsyncIterator[Sample]:
         """Async generator of telemetry samples (all, or only the given message types)."""
         q: asyncio.Queue[Sample] = asyncio.Queue()
