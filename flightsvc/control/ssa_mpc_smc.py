@@ -330,7 +330,9 @@ class MpcSmc:
         self.r = np.array([r_vel] * 3 + [r_rate] * 3, float)
         self.u_hi = np.array([max_vel_m_s] * 3 + [max_rate_rad_s] * 3, float)
         self.du_hi = self.ts_s * np.array([max_acc_m_s2] * 3 + [max_ang_acc_rad_s2] * 3, float)
+        self._box = (np.tile(-self.du_hi, self.n_c), np.tile(self.du_hi, self.n_c))  # MpcProblem.box(), fixed
         self.max_tilt_rad = float(max_tilt_rad)
+        self._max_torque = np.asarray(self.vehicle.max_torque_nm, dtype=np.float64)
         self.w_pen = float(w_pen)
         self.population, self.iterations, self.seed = int(population), int(iterations), int(seed)
         self.impl = str(impl)
@@ -397,8 +399,12 @@ class MpcSmc:
         if self.solver == "qp":
             x, status, it = self._qp.solve(p)  # type: ignore[union-attr]
             self.last_history = None
-            return x, float(horizon_cost(x[None, :], p)[0]), status, it
-        lo, hi = p.box()
+            if self.impl == "reference":
+                return x, float(horizon_cost(x[None, :], p)[0]), status, it
+            from ._kernels.ssa_mpc import horizon_cost_compiled
+
+            return x, float(horizon_cost_compiled(x[None, :], p, check=False)[0]), status, it
+        lo, hi = p.box() if self.impl == "reference" else self._box
         x0 = np.clip(self.du_prev, lo, hi)
         if self.impl == "reference":
             res = minimize(self.solver, lambda X: horizon_cost(X, p), lo, hi, population=self.population,
@@ -408,7 +414,7 @@ class MpcSmc:
         from ._kernels.ssa_mpc import solve_compiled
 
         x, f, hist = solve_compiled(self.solver, p, lo, hi, x0, self.population, self.iterations,
-                                    int(self.rng.integers(2 ** 31)))
+                                    int(self.rng.integers(2 ** 31)), check=False)
         self.last_history = hist
         return x, f, "ok", self.iterations
 
@@ -421,6 +427,8 @@ class MpcSmc:
         if preview is None or len(preview) < self.n_p + 1:
             preview = ReferencePreview.stack([reference] * (self.n_p + 1))  # no preview: hold the reference
         t0 = time.perf_counter()
+        if self.impl != "reference":
+            return self._step_compiled(state, dt_s, preview, t0)
         q = np.asarray(state.q_frd2ned, float)
         euler = quat_to_euler(q)
         eta0 = np.concatenate((np.asarray(state.pos_ned_m, float), euler))
@@ -459,6 +467,41 @@ class MpcSmc:
                       "vel_ref_ned_m_s": v_ref, "rate_ref_frd_rad_s": self.rate_ref_frd_rad_s,
                       "att_ref_rad": delta_d, "vel_err_ned_m_s": e_v, "s_vel": self.vel.s, "s_att": self.att.s, "att_err_rad": e_att,
                       "integ_vel_err_ned_m": self.vel.integ1, "integ_att_err_rad_s": self.att.integ,
+                      "thrust_n": thrust_n, "predicted_pos_ned_m": pred}
+        return ThrustTorques(thrust_n, M)
+
+    def _step_compiled(self, state: VehicleState, dt_s: float, preview: ReferencePreview,
+                       t0: float) -> ThrustTorques:
+        """:meth:`step` with the problem set-up and the inner loop as the kernels ``outer_problem`` and
+        ``cascade_inner`` (``_kernels/ssa_mpc.py``, tested equal to the readable step above)."""
+        from ._kernels import ssa_mpc as K
+
+        f = np.ascontiguousarray
+        q = f(state.q_frd2ned, dtype=np.float64)
+        theta_prev = np.concatenate((self.vel_ref_ned_m_s, self.rate_ref_frd_rad_s))
+        eta0, A, B, ref, y_lo, y_hi = K.outer_problem(
+            f(state.pos_ned_m, dtype=np.float64), q, theta_prev, self.ts_s, f(preview.pos_ned_m, dtype=np.float64),
+            f(preview.yaw_rad, dtype=np.float64), self.tilt_ref, self.max_tilt_rad, self.n_p, BIG)
+        p = MpcProblem(A, B, theta_prev, ref, self.q, self.r, -self.u_hi, self.u_hi, -self.du_hi, self.du_hi,
+                       y_lo, y_hi, self.n_c, self.w_pen)
+        du, cost, status, iters = self.solve(p)
+        self.last_problem = p
+        self.du_prev = du
+        solve_us = (time.perf_counter() - t0) * 1e6
+        v, a, veh = self.vel, self.att, self.vehicle
+        (thrust_n, M, self.vel_ref_ned_m_s, self.rate_ref_frd_rad_s, delta_d, e_v, e_att, v.s, a.s, v.integ1,
+         v.integ, a.integ) = K.cascade_inner(
+            du[:NX], self.ts_s, float(dt_s), self.vel_ref_ned_m_s, self.rate_ref_frd_rad_s, self.u_hi,
+            f(state.vel_ned_m_s, dtype=np.float64), f(state.rates_frd_rad_s, dtype=np.float64), q, eta0[3:],
+            float(preview.yaw_rad[0]), v.lam, v.k_sw, v.phi, v.integ1, v.integ, a.lam, a.k_sw, a.phi, a.integ,
+            v.integral_limit, float(veh.mass_kg), self.max_tilt_rad, float(veh.max_total_thrust_n), self.J,
+            self._max_torque)
+        self.tilt_ref = delta_d[:2]
+        pred = K.predicted_positions(eta0, A, B, theta_prev, du, self.n_c, self.n_p).tolist()
+        self._last = {"solver_status": status, "solver_iterations": iters, "solve_us": solve_us, "cost": cost,
+                      "vel_ref_ned_m_s": self.vel_ref_ned_m_s, "rate_ref_frd_rad_s": self.rate_ref_frd_rad_s,
+                      "att_ref_rad": delta_d, "vel_err_ned_m_s": e_v, "s_vel": v.s, "s_att": a.s,
+                      "att_err_rad": e_att, "integ_vel_err_ned_m": v.integ1, "integ_att_err_rad_s": a.integ,
                       "thrust_n": thrust_n, "predicted_pos_ned_m": pred}
         return ThrustTorques(thrust_n, M)
 

@@ -51,14 +51,22 @@ def counts(n: int, pd: float, sd: float) -> tuple[int, int]:
     return n_pd, n_sd
 
 
-def draws(rng: np.random.Generator, n: int, d: int, iterations: int, n_pd: int, n_sd: int) -> dict[str, np.ndarray]:
-    """Every random number the run uses, drawn up front (the compiled twin takes them): one block of uniforms
-    of normals and one of random bytes (A's signs): three generator calls, as the draws are a large share of
-    a 50-iteration run's time."""
+def raw_draws(rng: np.random.Generator, n: int, d: int, iterations: int, n_pd: int, n_sd: int
+              ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """The three generator calls of a run: (uniforms, A's sign bits (uint8, 0 / 1), normals)."""
     g, nf = iterations, n - n_pd
     u = rng.random(n * d + g + g * n_pd + g * n + g * n_sd)
     bits = np.frombuffer(rng.bytes(g * nf * d), dtype=np.uint8) & 1     # A's signs: one random bit each
     z = rng.standard_normal(g * n_pd + g * nf + g * n_sd * d)
+    return u, bits, z
+
+
+def draws(rng: np.random.Generator, n: int, d: int, iterations: int, n_pd: int, n_sd: int) -> dict[str, np.ndarray]:
+    """Every random number the run uses, drawn up front (the compiled twin takes them): one block of uniforms
+    of normals and one of random bytes (A's signs): three generator calls (:func:`raw_draws`), as the draws
+    are a large share of a 50-iteration run's time; split here into the named arrays."""
+    g, nf = iterations, n - n_pd
+    u, bits, z = raw_draws(rng, n, d, iterations, n_pd, n_sd)
     cut = np.cumsum([n * d, g, g * n_pd, g * n])
     uu = np.split(u, cut)
     zz = np.split(z, np.cumsum([g * n_pd, g * nf]))

@@ -12,63 +12,71 @@ from typing import Any
 import numpy as np
 from numba import njit
 
+from firmware_profiles.frames import GRAVITY_M_S2, R_frd2ned, dcm_to_quat, quat_to_euler, wrap_pi
+
 from flightsvc.optimize import ga as ga_mod
 from flightsvc.optimize import pso as pso_mod
 from flightsvc.optimize import ssa as ssa_mod
 
 NX = 6
+E3 = np.array([0.0, 0.0, 1.0])
+
+
+@njit(cache=True)
+def _row_cost(X, k, A, B, theta_prev, ref, q, r, u_lo, u_hi, y_lo, y_hi, n_c, w_pen):
+    """J of row k of X: the rollout of ``ssa_mpc_smc.horizon_cost``; NaN -> inf.  Uses the model's structure
+    (``ssa_mpc_smc.linearize``; checked by :func:`cost_args`): the position rows are ``x += B_pp v`` (A_pp =
+    I, no angle terms), the angle rows ``delta = A_aa delta + B_aa omega``."""
+    n_p = ref.shape[0]
+    c = 0.0
+    for i in range(n_c):
+        for j in range(NX):
+            d = X[k, i * NX + j]
+            c += r[j] * d * d
+    t0, t1, t2, t3, t4, t5 = theta_prev[0], theta_prev[1], theta_prev[2], theta_prev[3], theta_prev[4], \
+        theta_prev[5]
+    e0 = e1 = e2 = e3 = e4 = e5 = 0.0
+    for i in range(n_p):
+        if i < n_c:
+            o = i * NX
+            t0 += X[k, o]
+            t1 += X[k, o + 1]
+            t2 += X[k, o + 2]
+            t3 += X[k, o + 3]
+            t4 += X[k, o + 4]
+            t5 += X[k, o + 5]
+            c += w_pen * (_excess(t0, u_lo[0], u_hi[0]) + _excess(t1, u_lo[1], u_hi[1])
+                          + _excess(t2, u_lo[2], u_hi[2]) + _excess(t3, u_lo[3], u_hi[3])
+                          + _excess(t4, u_lo[4], u_hi[4]) + _excess(t5, u_lo[5], u_hi[5]))
+        e0 = e0 + B[0, 0] * t0 + B[0, 1] * t1 + B[0, 2] * t2
+        e1 = e1 + B[1, 0] * t0 + B[1, 1] * t1 + B[1, 2] * t2
+        e2 = e2 + B[2, 0] * t0 + B[2, 1] * t1 + B[2, 2] * t2
+        n3 = A[3, 3] * e3 + A[3, 4] * e4 + A[3, 5] * e5 + B[3, 3] * t3 + B[3, 4] * t4 + B[3, 5] * t5
+        n4 = A[4, 3] * e3 + A[4, 4] * e4 + A[4, 5] * e5 + B[4, 3] * t3 + B[4, 4] * t4 + B[4, 5] * t5
+        n5 = A[5, 3] * e3 + A[5, 4] * e4 + A[5, 5] * e5 + B[5, 3] * t3 + B[5, 4] * t4 + B[5, 5] * t5
+        e3, e4, e5 = n3, n4, n5
+        d0, d1, d2 = e0 - ref[i, 0], e1 - ref[i, 1], e2 - ref[i, 2]
+        d3, d4, d5 = e3 - ref[i, 3], e4 - ref[i, 4], e5 - ref[i, 5]
+        c += q[0] * d0 * d0 + q[1] * d1 * d1 + q[2] * d2 * d2 + q[3] * d3 * d3 + q[4] * d4 * d4 + q[5] * d5 * d5
+        c += w_pen * (_excess(e0, y_lo[0], y_hi[0]) + _excess(e1, y_lo[1], y_hi[1])
+                      + _excess(e2, y_lo[2], y_hi[2]) + _excess(e3, y_lo[3], y_hi[3])
+                      + _excess(e4, y_lo[4], y_hi[4]) + _excess(e5, y_lo[5], y_hi[5]))
+    return math.inf if math.isnan(c) else c
+
+
+@njit(cache=True, inline="always")
+def _excess(v, lo, hi):
+    """max(v - hi, 0)^2 + max(lo - v, 0)^2."""
+    a = max(v - hi, 0.0)
+    b = max(lo - v, 0.0)
+    return a * a + b * b
 
 
 @njit(cache=True)
 def horizon_cost_batch(X, A, B, theta_prev, ref, q, r, u_lo, u_hi, y_lo, y_hi, n_c, w_pen, out):
-    """``out[k]`` = J of row k of X (P, Nc * 6): the rollout of ``ssa_mpc_smc.horizon_cost``; NaN -> inf.
-    Uses the model's structure (``ssa_mpc_smc.linearize``; checked by :func:`cost_args`): the position rows
-    are ``x += B_pp v`` (A_pp = I, no angle terms), the angle rows ``delta = A_aa delta + B_aa omega``."""
-    P = X.shape[0]
-    n_p = ref.shape[0]
-    th = np.empty(NX)
-    eta = np.empty(NX)
-    na = np.empty(3)
-    for k in range(P):
-        c = 0.0
-        for i in range(n_c):
-            for j in range(NX):
-                d = X[k, i * NX + j]
-                c += r[j] * d * d
-        for j in range(NX):
-            th[j] = theta_prev[j]
-            eta[j] = 0.0
-        for i in range(n_p):
-            if i < n_c:
-                for j in range(NX):
-                    th[j] += X[k, i * NX + j]
-                    hi = th[j] - u_hi[j]
-                    lo = u_lo[j] - th[j]
-                    if hi > 0.0:
-                        c += w_pen * hi * hi
-                    if lo > 0.0:
-                        c += w_pen * lo * lo
-            for j in range(3):
-                s = eta[j]
-                for m in range(3):
-                    s += B[j, m] * th[m]
-                eta[j] = s
-                s = 0.0
-                for m in range(3, NX):
-                    s += A[j + 3, m] * eta[m] + B[j + 3, m] * th[m]
-                na[j] = s
-            for j in range(3):
-                eta[j + 3] = na[j]
-            for j in range(NX):
-                e = eta[j] - ref[i, j]
-                c += q[j] * e * e
-                hi = eta[j] - y_hi[j]
-                lo = y_lo[j] - eta[j]
-                if hi > 0.0:
-                    c += w_pen * hi * hi
-                if lo > 0.0:
-                    c += w_pen * lo * lo
-        out[k] = math.inf if math.isnan(c) else c
+    """``out[k]`` = J of row k of X (P, Nc * 6) (:func:`_row_cost`)."""
+    for k in range(X.shape[0]):
+        out[k] = _row_cost(X, k, A, B, theta_prev, ref, q, r, u_lo, u_hi, y_lo, y_hi, n_c, w_pen)
 
 
 @njit(cache=True)
@@ -95,19 +103,15 @@ def _init(u0, lo, hi, x0, has_x0):
 @njit(cache=True)
 def _eval_rows(X, idx, cost_args, fit):
     A, B, theta_prev, ref, q, r, u_lo, u_hi, y_lo, y_hi, n_c, w_pen = cost_args
-    sub = np.empty((idx.shape[0], X.shape[1]))
     for a in range(idx.shape[0]):
-        sub[a] = X[idx[a]]
-    out = np.empty(idx.shape[0])
-    horizon_cost_batch(sub, A, B, theta_prev, ref, q, r, u_lo, u_hi, y_lo, y_hi, n_c, w_pen, out)
-    for a in range(idx.shape[0]):
-        fit[idx[a]] = out[a]
+        fit[idx[a]] = _row_cost(X, idx[a], A, B, theta_prev, ref, q, r, u_lo, u_hi, y_lo, y_hi, n_c, w_pen)
 
 
 @njit(cache=True)
-def ssa_kernel(lo, hi, x0, has_x0, u0, r2, alpha, d_disc, d_foll, a_sign, danger, beta, kk, n_pd, st, eps,
+def ssa_kernel(lo, hi, x0, has_x0, u0, r2, alpha_u, d_disc, d_foll, bits, danger, beta, k_u, n_pd, st, eps,
                cost_args):
-    """``optimize.ssa.ssa_loop`` compiled: (x_best, f_best, history)."""
+    """``optimize.ssa.ssa_loop`` compiled: (x_best, f_best, history).  Takes ``optimize.ssa.draws`` as views of
+    the raw draws: alpha = 1 - alpha_u, A = 2 bits - 1, K = 2 k_u - 1 formed here (the same operations)."""
     n, d = u0.shape
     r_max = r2.shape[0]
     everyone = np.arange(n)
@@ -126,7 +130,7 @@ def ssa_kernel(lo, hi, x0, has_x0, u0, r2, alpha, d_disc, d_foll, a_sign, danger
         for a in range(n_pd):
             i = order[a]
             if r2[g] < st:
-                fac = math.exp(-(a + 1.0) / (alpha[g, a] * r_max))
+                fac = math.exp(-(a + 1.0) / ((1.0 - alpha_u[g, a]) * r_max))
                 for j in range(d):
                     x[i, j] = pX[i, j] * fac
             else:
@@ -148,7 +152,7 @@ def ssa_kernel(lo, hi, x0, has_x0, u0, r2, alpha, d_disc, d_foll, a_sign, danger
             else:
                 s = 0.0
                 for j in range(d):
-                    s += abs(pX[i, j] - x_P[j]) * a_sign[g, a - n_pd, j]
+                    s += abs(pX[i, j] - x_P[j]) * (2.0 * bits[g, a - n_pd, j] - 1.0)
                 s /= d
                 for j in range(d):
                     x[i, j] = x_P[j] + s
@@ -165,7 +169,7 @@ def ssa_kernel(lo, hi, x0, has_x0, u0, r2, alpha, d_disc, d_foll, a_sign, danger
                 for j in range(d):
                     x[i, j] = x_best[j] + beta[g, m, j] * abs(pX[i, j] - x_best[j])
             else:
-                f = kk[g, m] * (1.0 / ((pF[i] - f_worst) + eps))
+                f = (2.0 * k_u[g, m] - 1.0) * (1.0 / ((pF[i] - f_worst) + eps))
                 for j in range(d):
                     x[i, j] = pX[i, j] + f * abs(pX[i, j] - x_worst[j])
             _clip_row(x[i], lo, hi)
@@ -263,10 +267,206 @@ def ga_kernel(lo, hi, x0, has_x0, u0, tour, cx, wd, mut, noise, pc, pm, mutation
     return X[i_best].copy(), F[i_best], hist
 
 
-def cost_args(p: Any) -> tuple:
-    """The kernels' cost arguments; checks the structure :func:`horizon_cost_batch` relies on."""
+@njit(cache=True)
+def ssa_solve(lo, hi, x0, has_x0, u, bits, z, n, g, n_pd, n_sd, st, eps, cost_args):
+    """``optimize.ssa.draws`` from its three generator calls (``optimize.ssa.raw_draws``) as views, and the SSA
+    loop, one call: (x_best, f_best, history)."""
+    d = lo.shape[0]
+    nf = n - n_pd
+    o = n * d
+    u0 = u[:o].reshape(n, d)
+    r2 = u[o:o + g]
+    o += g
+    alpha_u = u[o:o + g * n_pd].reshape(g, n_pd)
+    o += g * n_pd
+    danger = np.empty((g, n_sd), dtype=np.int64)
+    for a in range(g):
+        srt = np.argsort(u[o + a * n:o + (a + 1) * n])   # ranks, no repeats (optimize.ssa.draws)
+        for b in range(n_sd):
+            danger[a, b] = srt[b]
+    o += g * n
+    k_u = u[o:o + g * n_sd].reshape(g, n_sd)
+    d_disc = z[:g * n_pd].reshape(g, n_pd)
+    o = g * n_pd
+    d_foll = z[o:o + g * nf].reshape(g, nf)
+    o += g * nf
+    beta = z[o:o + g * n_sd * d].reshape(g, n_sd, d)
+    return ssa_kernel(lo, hi, x0, has_x0, u0, r2, alpha_u, d_disc, d_foll, bits.reshape(g, nf, d), danger, beta,
+                      k_u, n_pd, st, eps, cost_args)
+
+
+# ---------------------------------------------------------------- the rest of a step (ssa_mpc_smc.MpcSmc)
+@njit(cache=True)
+def _euler_rate_matrix(roll, pitch, out):
+    """``smc.euler_rate_matrix`` into out (3, 3)."""
+    sp, cp = math.sin(roll), math.cos(roll)
+    ct = math.cos(pitch)
+    ct = math.copysign(max(abs(ct), 1e-3), ct)
+    tt = math.sin(pitch) / ct
+    out[0, 0], out[0, 1], out[0, 2] = 1.0, sp * tt, cp * tt
+    out[1, 0], out[1, 1], out[1, 2] = 0.0, cp, -sp
+    out[2, 0], out[2, 1], out[2, 2] = 0.0, sp / ct, cp / ct
+
+
+@njit(cache=True)
+def _jacobian_times(eta, theta, out):
+    """out = J(eta) theta (``ssa_mpc_smc.kinematic_jacobian``): the position rows theta[:3], the angle rows
+    R(delta) theta[3:] (the zero blocks' products kept, so a NaN spreads as in the 6 x 6 product)."""
+    R = np.empty((3, 3))
+    _euler_rate_matrix(eta[3], eta[4], R)
+    for i in range(3):
+        out[i] = theta[i] + 0.0 * (theta[3] + theta[4] + theta[5])
+        out[i + 3] = 0.0 * (theta[0] + theta[1] + theta[2]) + R[i, 0] * theta[3] + R[i, 1] * theta[4] \
+            + R[i, 2] * theta[5]
+
+
+@njit(cache=True)
+def outer_problem(pos_ned_m, q_frd2ned, theta_prev, ts_s, pv_pos_ned_m, pv_yaw_rad, tilt_ref, max_tilt_rad,
+                  n_p, big):
+    """``MpcSmc.problem`` at the measured state, compiled: (eta0, A, B, ref, y_lo, y_hi) --
+    ``ssa_mpc_smc.linearize`` (the same central differences) and the preview's references and the tilt
+    bounds in deviations from eta_0."""
+    eta0 = np.empty(NX)
+    eta0[:3] = pos_ned_m
+    eta0[3:] = quat_to_euler(q_frd2ned)
+    A = np.eye(NX)
+    h = 1e-6
+    fp = np.empty(NX)
+    fm = np.empty(NX)
+    for j in range(3, 6):
+        ep = eta0.copy()
+        em = eta0.copy()
+        ep[j] += h
+        em[j] -= h
+        _jacobian_times(ep, theta_prev, fp)
+        _jacobian_times(em, theta_prev, fm)
+        for i in range(NX):
+            A[i, j] += ts_s * (fp[i] - fm[i]) / (2.0 * h)
+    R = np.empty((3, 3))
+    _euler_rate_matrix(eta0[3], eta0[4], R)
+    B = np.zeros((NX, NX))
+    for i in range(3):
+        B[i, i] = ts_s
+        for m in range(3):
+            B[i + 3, m + 3] = ts_s * R[i, m]
+    ref = np.empty((n_p, NX))
+    for i in range(n_p):
+        for j in range(3):
+            ref[i, j] = pv_pos_ned_m[i + 1, j] - eta0[j]
+        ref[i, 3] = tilt_ref[0] - eta0[3]
+        ref[i, 4] = tilt_ref[1] - eta0[4]
+        ref[i, 5] = wrap_pi(pv_yaw_rad[i + 1] - eta0[5])
+    y_hi = np.full(NX, big)
+    y_lo = np.full(NX, -big)
+    for j in range(3, 5):
+        y_hi[j] = max_tilt_rad - eta0[j]
+        y_lo[j] = -max_tilt_rad - eta0[j]
+    return eta0, A, B, ref, y_lo, y_hi
+
+
+@njit(cache=True)
+def predicted_positions(eta0, A, B, theta_prev, du, n_c, n_p):
+    """eta_0[:3] + ``ssa_mpc_smc.rollout``'s positions (Np, 3)."""
+    th = theta_prev.copy()
+    eta = np.zeros(NX)
+    nxt = np.empty(NX)
+    out = np.empty((n_p, 3))
+    for i in range(n_p):
+        if i < n_c:
+            for j in range(NX):
+                th[j] += du[i * NX + j]
+        for j in range(NX):
+            s = 0.0
+            for m in range(NX):
+                s += A[j, m] * eta[m]
+            t = 0.0
+            for m in range(NX):
+                t += B[j, m] * th[m]
+            nxt[j] = s + t
+        eta[:] = nxt
+        for j in range(3):
+            out[i, j] = eta0[j] + eta[j]
+    return out
+
+
+@njit(cache=True)
+def _surface_law(lam, k_sw, phi, integ, limit, e, e_dot, dt_s):
+    """``smc.SlidingSurface.law``: (feedback, new integral, s)."""
+    integ = integ.copy()
+    if math.isfinite(dt_s) and dt_s > 0.0 and np.all(np.isfinite(e)):
+        for j in range(3):
+            integ[j] = min(max(integ[j] + e[j] * dt_s, -limit), limit)
+    s = e_dot + 2.0 * lam * e + lam ** 2 * integ
+    fb = -2.0 * lam * e_dot - lam ** 2 * e - k_sw * np.minimum(np.maximum(s / phi, -1.0), 1.0)
+    return fb, integ, s
+
+
+@njit(cache=True)
+def cascade_inner(d0, ts_s, dt_s, vel_ref, rate_ref, u_hi, vel_ned_m_s, rates_frd_rad_s, q_frd2ned, euler,
+                  yaw_d_rad, lam_v, k_v, phi_v, integ1_v, integ_v, lam_a, k_a, phi_a, integ_a, integral_limit,
+                  mass_kg, max_tilt_rad, max_thrust_n, J, max_torque_nm):
+    """The inner sliding-mode loop of ``MpcSmc.step`` after the solve, compiled (the readable law:
+    ``MpcSmc._inner_reference``, ``smc.thrust_and_tilt``, ``smc.SlidingSurface``).  Returns (thrust_n,
+    M (3,), vel_ref', rate_ref', delta_d, e_v, e_att, s_vel, s_att, integ1_v', integ_v', integ_a')."""
+    tick = dt_s if (math.isfinite(dt_s) and dt_s > 0.0) else 0.0
+    acc_ref = d0[:3] / ts_s
+    vel_ref = np.minimum(np.maximum(vel_ref + tick * acc_ref, -u_hi[:3]), u_hi[:3])
+    rate_ref = np.minimum(np.maximum(rate_ref + (tick / ts_s) * d0[3:], -u_hi[3:]), u_hi[3:])
+    theta_dot_w = d0[3:] / ts_s
+    # translation: the velocity surface on the integral of the seed's s (VelocitySurface.feedback)
+    e_v = vel_ned_m_s - vel_ref
+    integ1_v = integ1_v.copy()
+    if math.isfinite(dt_s) and dt_s > 0.0 and np.all(np.isfinite(e_v)):
+        for j in range(3):
+            integ1_v[j] = min(max(integ1_v[j] + e_v[j] * dt_s, -integral_limit), integral_limit)
+    fb, integ_v, s_vel = _surface_law(lam_v, k_v, phi_v, integ_v, integral_limit, integ1_v, e_v, dt_s)
+    a_cmd = acc_ref + fb
+    R = R_frd2ned(q_frd2ned)
+    # smc.thrust_and_tilt
+    w = GRAVITY_M_S2 * E3 - a_cmd
+    if w[2] < 1e-3:
+        w[2] = 1e-3
+    horiz = math.hypot(w[0], w[1])
+    lim = math.tan(max_tilt_rad) * w[2]
+    if horiz > lim:
+        w[0] = w[0] * lim / horiz
+        w[1] = w[1] * lim / horiz
+    b3d = w / np.linalg.norm(w)
+    thrust_n = 0.0
+    for i in range(3):
+        thrust_n += (mass_kg * w[i]) * R[i, 2]
+    b1c = np.array([math.cos(yaw_d_rad), math.sin(yaw_d_rad), 0.0])
+    b2d = _cross(b3d, b1c)
+    b2d = b2d / np.linalg.norm(b2d)
+    Rd = np.empty((3, 3))
+    Rd[:, 0] = _cross(b2d, b3d)
+    Rd[:, 1] = b2d
+    Rd[:, 2] = b3d
+    eul_d = quat_to_euler(dcm_to_quat(Rd))
+    delta_d = np.array([eul_d[0], eul_d[1], yaw_d_rad])
+    thrust_n = min(max(thrust_n, 0.0), max_thrust_n)
+    # rotation: the attitude surface, rate error against the MPC's omega_d, omega_d_dot feed-forward
+    Rm = np.empty((3, 3))
+    _euler_rate_matrix(euler[0], euler[1], Rm)
+    e_att = np.array([euler[0] - delta_d[0], euler[1] - delta_d[1], wrap_pi(euler[2] - delta_d[2])])
+    e_w = rates_frd_rad_s - rate_ref
+    fa, integ_a, s_att = _surface_law(lam_a, k_a, phi_a, integ_a, integral_limit, e_att, Rm @ e_w, dt_s)
+    w_dot = theta_dot_w + np.linalg.solve(Rm, fa)
+    M = J * w_dot + _cross(rates_frd_rad_s, J * rates_frd_rad_s)
+    M = np.minimum(np.maximum(M, -max_torque_nm), max_torque_nm)
+    return thrust_n, M, vel_ref, rate_ref, delta_d, e_v, e_att, s_vel, s_att, integ1_v, integ_v, integ_a
+
+
+@njit(cache=True)
+def _cross(a, b):
+    return np.array([a[1] * b[2] - a[2] * b[1], a[2] * b[0] - a[0] * b[2], a[0] * b[1] - a[1] * b[0]])
+
+
+def cost_args(p: Any, check: bool = True) -> tuple:
+    """The kernels' cost arguments; checks the structure :func:`horizon_cost_batch` relies on (``check=False``:
+    the problem came from :func:`outer_problem`, which builds it so)."""
     A, B = np.asarray(p.A), np.asarray(p.B)
-    if not (np.array_equal(A[:3, :3], np.eye(3)) and not A[:3, 3:].any() and not A[3:, :3].any()
+    if check and not (np.array_equal(A[:3, :3], np.eye(3)) and not A[:3, 3:].any() and not A[3:, :3].any()
             and not B[:3, 3:].any() and not B[3:, :3].any()):
         raise ValueError("horizon_cost_batch: the model has not the kinematic block structure it assumes")
     f = np.ascontiguousarray
@@ -276,28 +476,27 @@ def cost_args(p: Any) -> tuple:
             f(p.y_hi, dtype=np.float64), int(p.n_c), float(p.w_pen))
 
 
-def horizon_cost_compiled(X: np.ndarray, p: Any) -> np.ndarray:
+def horizon_cost_compiled(X: np.ndarray, p: Any, check: bool = True) -> np.ndarray:
     out = np.empty(X.shape[0])
-    args = cost_args(p)
+    args = cost_args(p, check)
     horizon_cost_batch(np.ascontiguousarray(X, dtype=np.float64), *args, out)
     return out
 
 
 def solve_compiled(method: str, p: Any, lo: np.ndarray, hi: np.ndarray, x0: np.ndarray | None, population: int,
-                   iterations: int, seed: int) -> tuple[np.ndarray, float, np.ndarray]:
+                   iterations: int, seed: int, check: bool = True) -> tuple[np.ndarray, float, np.ndarray]:
     """``optimize.minimize(method, horizon_cost, lo, hi, population=, iterations=, seed=, x0=)`` compiled,
     default options: (x, f, history)."""
     rng = np.random.default_rng(seed)
     n, d = population, lo.shape[0]
-    args = cost_args(p)
+    args = cost_args(p, check)
     has_x0 = x0 is not None
     x0a = np.ascontiguousarray(x0 if has_x0 else np.zeros(d), dtype=np.float64)
     if method == "ssa":
         o = ssa_mod.DEFAULTS
         n_pd, n_sd = ssa_mod.counts(n, o["pd"], o["sd"])
-        dr = ssa_mod.draws(rng, n, d, iterations, n_pd, n_sd)
-        return ssa_kernel(lo, hi, x0a, has_x0, dr["u0"], dr["r2"], dr["alpha"], dr["d_disc"], dr["d_foll"],
-                          dr["a_sign"], dr["danger"], dr["beta"], dr["k"], n_pd, o["st"], o["epsilon"], args)
+        u, bits, z = ssa_mod.raw_draws(rng, n, d, iterations, n_pd, n_sd)
+        return ssa_solve(lo, hi, x0a, has_x0, u, bits, z, n, iterations, n_pd, n_sd, o["st"], o["epsilon"], args)
     if method == "pso":
         o = pso_mod.DEFAULTS
         dr = pso_mod.draws(rng, n, d, iterations)
