@@ -65,6 +65,70 @@ def test_compiled_optimizers_equal_readable(method):
         np.testing.assert_allclose(hist, r.history_best_f, rtol=1e-12)
 
 
+def test_outer_problem_kernel_equals_readable_problem():
+    """The compiled set-up (``outer_problem``: linearization, references, tilt bounds) is ``MpcSmc.problem``."""
+    from firmware_profiles.frames import euler_to_quat
+    from flightsvc.control._kernels.ssa_mpc import outer_problem
+    from flightsvc.control.ssa_mpc_smc import BIG
+
+    rng = np.random.default_rng(5)
+    tr = make_trajectory("ssa_spiral:ramp_s=0", np.zeros(3), 0.0, None)
+    c = make_controller("ssa_mpc_smc", PROFILE)
+    for _ in range(5):
+        t = float(rng.uniform(0.0, 60.0))
+        pv = sample_preview(tr, t, c.preview)
+        c.vel_ref_ned_m_s, c.rate_ref_frd_rad_s = rng.normal(0.0, 1.0, 3), rng.normal(0.0, 0.3, 3)
+        c.tilt_ref = rng.normal(0.0, 0.1, 2)
+        pos, q = pv.pos_ned_m[0] + rng.normal(0.0, 0.5, 3), euler_to_quat(*rng.normal(0.0, 0.3, 3))
+        theta_prev = np.concatenate((c.vel_ref_ned_m_s, c.rate_ref_frd_rad_s))
+        eta0, A, B, ref, y_lo, y_hi = outer_problem(pos, q, theta_prev, c.ts_s, pv.pos_ned_m, pv.yaw_rad,
+                                                    c.tilt_ref, c.max_tilt_rad, c.n_p, BIG)
+        p = c.problem(eta0, pv)
+        # A by central differences (h = 1e-6): the products' rounding is amplified by Ts / 2h = 1e5
+        np.testing.assert_allclose(A, p.A, rtol=0, atol=1e-9)
+        for got, want in ((B, p.B), (ref, p.ref), (y_lo, p.y_lo), (y_hi, p.y_hi)):
+            np.testing.assert_allclose(got, want, rtol=1e-12, atol=1e-12)
+
+
+def test_qp_data_kernel_equals_readable_build():
+    """``qp_data`` gives OSQP the matrices and bounds the readable build (Theta, H, G, dense_csc) gives."""
+    for p in problems(3, seed=6):
+        ref, comp = QpSolver(p.n_p, p.n_c).data(p), QpSolver(p.n_p, p.n_c, compiled=True).data(p)
+        for a, b in zip(ref[:2], comp[:2]):
+            np.testing.assert_array_equal(a.indices, b.indices)
+            np.testing.assert_allclose(b.toarray(), a.toarray(), rtol=1e-12, atol=1e-12)
+        for a, b in zip(ref[2:], comp[2:]):
+            np.testing.assert_allclose(b, a, rtol=1e-12, atol=1e-9)
+
+
+@pytest.mark.parametrize("name", ["ssa_mpc_smc", "ga_mpc_smc", "pso_mpc_smc", "qp_mpc_smc"])
+def test_compiled_step_equals_readable_step(name):
+    """impl="compiled" (the set-up, solver and inner sliding-mode loop as kernels) flies the same commands and
+    internals as impl="reference" (NumPy optimizers and laws) over 12 steps of noisy states on the spiral."""
+    from firmware_profiles.frames import euler_to_quat
+
+    rng = np.random.default_rng(7)
+    tr = make_trajectory("ssa_spiral:ramp_s=6", np.array([0.0, 0.0, -2.0]))
+    cs = [make_controller(name, PROFILE, impl=i) for i in ("reference", "compiled")]
+    ref0 = tr.sample(0.0)
+    for c in cs:
+        c.reset(VehicleState.hover_at(ref0.pos_ned_m), ref0)
+    for k in range(12):
+        t = 0.5 + 0.01 * k
+        r = tr.sample(t)
+        st = VehicleState(r.t_us, r.pos_ned_m + rng.normal(0.0, 0.05, 3), r.vel_ned_m_s + rng.normal(0.0, 0.05, 3),
+                          euler_to_quat(*rng.normal(0.0, 0.05, 2), r.yaw_rad + rng.normal(0.0, 0.05)),
+                          rng.normal(0.0, 0.1, 3))
+        pv = sample_preview(tr, t, cs[0].preview)
+        a, b = (c.step(st, r, 0.01, preview=pv) for c in cs)
+        assert b.thrust_n == pytest.approx(a.thrust_n, abs=1e-9)
+        np.testing.assert_allclose(b.torque_frd_nm, a.torque_frd_nm, atol=1e-9)
+        ia, ib = cs[0].internals(), cs[1].internals()
+        for key, v in ia.items():
+            if key != "solve_us" and not isinstance(v, str):
+                np.testing.assert_allclose(ib[key], v, rtol=1e-9, atol=1e-9, err_msg=f"{name} {key} step {k}")
+
+
 def test_qp_is_the_unconstrained_closed_form_when_no_bound_is_active():
     for p in problems(4, seed=3, scale=0.2):
         H, G, c0 = quadratic_form(p)

@@ -213,8 +213,9 @@ def rollout(p: MpcProblem, du: np.ndarray) -> np.ndarray:
 class QpSolver:
     """The MPC as the seed's QP with hard bounds, solved by OSQP (set up once, matrices updated per step)."""
 
-    def __init__(self, n_p: int, n_c: int) -> None:
+    def __init__(self, n_p: int, n_c: int, compiled: bool = False) -> None:
         self.n_p, self.n_c = n_p, n_c
+        self.compiled = compiled  # the matrices from the kernel ``qp_data`` (tested equal to the build below)
         self._osqp: Any = None
         self._shape: tuple[int, int] | None = None
 
@@ -223,9 +224,16 @@ class QpSolver:
         S = np.kron(np.tril(np.ones((p.n_c, p.n_c))), np.eye(NX))    # vartheta(k+l) - vartheta(k-1)
         return np.vstack((np.eye(nu), S, Theta))
 
-    def solve(self, p: MpcProblem) -> tuple[np.ndarray, str, int]:
-        import osqp
+    def data(self, p: MpcProblem) -> tuple[Any, Any, np.ndarray, np.ndarray, np.ndarray]:
+        """(P upper CSC, A CSC, G, l, u): OSQP's form of the QP."""
+        if self.compiled:
+            import scipy.sparse as sp
 
+            P_data, A_data, G, lo, hi = self._compiled_data(p)
+            nu = p.n_c * NX
+            Pz, Az = dense_csc(np.zeros((nu, nu)), upper=True), dense_csc(np.zeros((lo.shape[0], nu)))
+            return (sp.csc_matrix((P_data, Pz.indices, Pz.indptr), shape=Pz.shape),
+                    sp.csc_matrix((A_data, Az.indices, Az.indptr), shape=Az.shape), G, lo, hi)
         y_free, Theta = prediction_matrices(p)
         H, G, _ = quadratic_form(p)
         Am = self.constraint_matrix(p, Theta)
@@ -233,15 +241,32 @@ class QpSolver:
                              np.tile(p.y_lo, p.n_p) - y_free))
         hi = np.concatenate((np.tile(p.du_hi, p.n_c), np.tile(p.u_hi - p.theta_prev, p.n_c),
                              np.tile(p.y_hi, p.n_p) - y_free))
-        Pm = dense_csc(np.triu(2.0 * H), upper=True)
-        Ad = dense_csc(Am)
-        if self._osqp is None or self._shape != Am.shape:
+        return dense_csc(np.triu(2.0 * H), upper=True), dense_csc(Am), G, lo, hi
+
+    @staticmethod
+    def _compiled_data(p: MpcProblem) -> tuple[np.ndarray, ...]:
+        from ._kernels.ssa_mpc import qp_data
+
+        return qp_data(p.A, p.B, p.theta_prev, p.ref, p.q, p.r, p.u_lo, p.u_hi, p.du_lo, p.du_hi, p.y_lo, p.y_hi,
+                       p.n_c)
+
+    def solve(self, p: MpcProblem) -> tuple[np.ndarray, str, int]:
+        import osqp
+
+        shape = (2 * p.n_c * NX + p.n_p * NX, p.n_c * NX)
+        if self._osqp is None or self._shape != shape:
+            Pm, Ad, G, lo, hi = self.data(p)
             self._osqp = osqp.OSQP()
             self._osqp.setup(P=Pm, q=G, A=Ad, l=lo, u=hi, verbose=False, eps_abs=1e-8, eps_rel=1e-8,
                              polishing=False, max_iter=20000)
-            self._shape = Am.shape
+            self._shape = shape
         else:
-            self._osqp.update(Px=Pm.data, Ax=Ad.data, q=G, l=lo, u=hi)
+            if self.compiled:   # the values only (the pattern is fixed): no sparse matrix built per step
+                P_data, A_data, G, lo, hi = self._compiled_data(p)
+            else:
+                Pm, Ad, G, lo, hi = self.data(p)
+                P_data, A_data = Pm.data, Ad.data
+            self._osqp.update(Px=P_data, Ax=A_data, q=G, l=lo, u=hi)
         res = self._osqp.solve(raise_error=False)
         status = str(res.info.status)
         if res.x is None or not np.all(np.isfinite(res.x)):
@@ -358,7 +383,7 @@ class MpcSmc:
     # ------------------------------------------------------------------ state
     def _state_reset(self) -> None:
         self.rng = np.random.default_rng(self.seed)
-        self._qp = QpSolver(self.n_p, self.n_c) if self.solver == "qp" else None  # no warm start across resets
+        self._qp = QpSolver(self.n_p, self.n_c, self.impl != "reference") if self.solver == "qp" else None  # no warm start across resets
         self.vel_ref_ned_m_s = np.zeros(3)    # vartheta_d(t-1): the velocity reference, kept in the world frame
         self.rate_ref_frd_rad_s = np.zeros(3)  # and the body-rate reference
         self.tilt_ref = np.zeros(2)          # phi_d, theta_d from the last translational step

@@ -13,7 +13,6 @@ import numpy as np
 from numba import njit
 
 from firmware_profiles.frames import GRAVITY_M_S2, R_frd2ned, dcm_to_quat, quat_to_euler, wrap_pi
-
 from flightsvc.optimize import ga as ga_mod
 from flightsvc.optimize import pso as pso_mod
 from flightsvc.optimize import ssa as ssa_mod
@@ -460,6 +459,76 @@ def cascade_inner(d0, ts_s, dt_s, vel_ref, rate_ref, u_hi, vel_ned_m_s, rates_fr
 @njit(cache=True)
 def _cross(a, b):
     return np.array([a[1] * b[2] - a[2] * b[1], a[2] * b[0] - a[0] * b[2], a[0] * b[1] - a[1] * b[0]])
+
+
+@njit(cache=True)
+def qp_data(A, B, theta_prev, ref, q, r, u_lo, u_hi, du_lo, du_hi, y_lo, y_hi, n_c):
+    """``ssa_mpc_smc.QpSolver.solve``'s OSQP data, compiled: (P_data, A_data, G, l, u) -- the values of
+    ``dense_csc(triu(2 H), upper=True)`` and ``dense_csc(constraint_matrix)`` in CSC order, H and G of
+    ``quadratic_form`` (Theta of ``prediction_matrices``), the bound vectors."""
+    n_p = ref.shape[0]
+    ny, nu = n_p * NX, n_c * NX
+    y_free = np.zeros(ny)
+    eta = np.zeros(NX)
+    for i in range(n_p):
+        eta = A @ eta + B @ theta_prev
+        y_free[i * NX:(i + 1) * NX] = eta
+    powers = np.empty((n_p + 1, NX, NX))
+    powers[0] = np.eye(NX)
+    for k in range(n_p):
+        powers[k + 1] = A @ powers[k]
+    Theta = np.zeros((ny, nu))
+    for i in range(n_p):
+        for j in range(min(i + 1, n_c)):
+            blk = np.zeros((NX, NX))
+            for m in range(j, i + 1):
+                blk += powers[i - m] @ B
+            Theta[i * NX:(i + 1) * NX, j * NX:(j + 1) * NX] = blk
+    Qd = np.empty(ny)
+    e0 = np.empty(ny)
+    for i in range(n_p):
+        for j in range(NX):
+            Qd[i * NX + j] = q[j]
+            e0[i * NX + j] = y_free[i * NX + j] - ref[i, j]
+    QT = np.empty((ny, nu))
+    for a in range(ny):
+        for b in range(nu):
+            QT[a, b] = Qd[a] * Theta[a, b]
+    H = Theta.T @ QT
+    for i in range(n_c):
+        for j in range(NX):
+            H[i * NX + j, i * NX + j] += r[j]
+    G = 2.0 * (Theta.T @ (Qd * e0))
+    P_data = np.empty(nu * (nu + 1) // 2)
+    o = 0
+    for j in range(nu):
+        for a in range(j + 1):
+            P_data[o] = 2.0 * H[a, j]
+            o += 1
+    n_rows = 2 * nu + ny
+    A_data = np.empty(n_rows * nu)
+    o = 0
+    for j in range(nu):
+        for a in range(nu):
+            A_data[o + a] = 1.0 if a == j else 0.0
+        for a in range(nu):   # S: vartheta(k+l) - vartheta(k-1) = sum_{m <= l} Delta(k+m)
+            A_data[o + nu + a] = 1.0 if (a % NX == j % NX and a // NX >= j // NX) else 0.0
+        for a in range(ny):
+            A_data[o + 2 * nu + a] = Theta[a, j]
+        o += n_rows
+    lo = np.empty(n_rows)
+    hi = np.empty(n_rows)
+    for i in range(n_c):
+        for j in range(NX):
+            lo[i * NX + j] = du_lo[j]
+            hi[i * NX + j] = du_hi[j]
+            lo[nu + i * NX + j] = u_lo[j] - theta_prev[j]
+            hi[nu + i * NX + j] = u_hi[j] - theta_prev[j]
+    for i in range(n_p):
+        for j in range(NX):
+            lo[2 * nu + i * NX + j] = y_lo[j] - y_free[i * NX + j]
+            hi[2 * nu + i * NX + j] = y_hi[j] - y_free[i * NX + j]
+    return P_data, A_data, G, lo, hi
 
 
 def cost_args(p: Any, check: bool = True) -> tuple:
