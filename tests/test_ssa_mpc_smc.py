@@ -65,6 +65,16 @@ def test_compiled_optimizers_equal_readable(method):
         np.testing.assert_allclose(hist, r.history_best_f, rtol=1e-12)
 
 
+def test_small_argsort_is_numpys_stable_argsort():
+    from flightsvc.control._kernels.ssa_mpc import _argsort
+
+    rng = np.random.default_rng(8)
+    for n in (1, 2, 20, 33):
+        a = rng.integers(0, 5, n).astype(float)   # many ties
+        a[rng.random(n) < 0.2] = np.inf            # NaN costs count as inf
+        np.testing.assert_array_equal(_argsort(a), np.argsort(a, kind="stable"))
+
+
 def test_outer_problem_kernel_equals_readable_problem():
     """The compiled set-up (``outer_problem``: linearization, references, tilt bounds) is ``MpcSmc.problem``."""
     from firmware_profiles.frames import euler_to_quat

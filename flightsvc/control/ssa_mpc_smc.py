@@ -293,6 +293,7 @@ class VelocitySurface(SlidingSurface):
 
 
 SOLVERS = ("ssa", "ga", "pso", "qp")
+_NO_PV_POS, _NO_PV_YAW = np.zeros((0, 3)), np.zeros(0)
 
 
 class MpcSmc:
@@ -429,16 +430,17 @@ class MpcSmc:
             from ._kernels.ssa_mpc import horizon_cost_compiled
 
             return x, float(horizon_cost_compiled(x[None, :], p, check=False)[0]), status, it
-        lo, hi = p.box() if self.impl == "reference" else self._box
-        x0 = np.clip(self.du_prev, lo, hi)
         if self.impl == "reference":
+            lo, hi = p.box()
+            x0 = np.clip(self.du_prev, lo, hi)
             res = minimize(self.solver, lambda X: horizon_cost(X, p), lo, hi, population=self.population,
                            iterations=self.iterations, seed=int(self.rng.integers(2 ** 31)), x0=x0)
             self.last_history = res.history_best_f
             return res.x, res.f, "ok", self.iterations
         from ._kernels.ssa_mpc import solve_compiled
 
-        x, f, hist = solve_compiled(self.solver, p, lo, hi, x0, self.population, self.iterations,
+        lo, hi = self._box
+        x, f, hist = solve_compiled(self.solver, p, lo, hi, self.du_prev, self.population, self.iterations,
                                     int(self.rng.integers(2 ** 31)), check=False)
         self.last_history = hist
         return x, f, "ok", self.iterations
@@ -446,14 +448,14 @@ class MpcSmc:
     # ------------------------------------------------------------------ step
     def step(self, state: VehicleState, reference: Reference, dt_s: float,
              preview: ReferencePreview | None = None) -> ThrustTorques:
+        if self.impl != "reference":
+            return self._step_compiled(state, reference, dt_s, preview)
         if not finite_inputs(state, reference) or (preview is not None and not (
                 np.all(np.isfinite(preview.pos_ned_m)) and np.all(np.isfinite(preview.yaw_rad)))):
             return NAN_COMMAND
         if preview is None or len(preview) < self.n_p + 1:
             preview = ReferencePreview.stack([reference] * (self.n_p + 1))  # no preview: hold the reference
         t0 = time.perf_counter()
-        if self.impl != "reference":
-            return self._step_compiled(state, dt_s, preview, t0)
         q = np.asarray(state.q_frd2ned, float)
         euler = quat_to_euler(q)
         eta0 = np.concatenate((np.asarray(state.pos_ned_m, float), euler))
@@ -495,14 +497,27 @@ class MpcSmc:
                       "thrust_n": thrust_n, "predicted_pos_ned_m": pred}
         return ThrustTorques(thrust_n, M)
 
-    def _step_compiled(self, state: VehicleState, dt_s: float, preview: ReferencePreview,
-                       t0: float) -> ThrustTorques:
-        """:meth:`step` with the problem set-up and the inner loop as the kernels ``outer_problem`` and
-        ``cascade_inner`` (``_kernels/ssa_mpc.py``, tested equal to the readable step above)."""
+    def _step_compiled(self, state: VehicleState, reference: Reference, dt_s: float,
+                       preview: ReferencePreview | None) -> ThrustTorques:
+        """:meth:`step` with the input checks, the problem set-up and the inner loop as the kernels
+        ``inputs_finite``, ``outer_problem`` and ``cascade_inner`` (``_kernels/ssa_mpc.py``, tested equal to
+        the readable step above)."""
         from ._kernels import ssa_mpc as K
 
         f = np.ascontiguousarray
         q = f(state.q_frd2ned, dtype=np.float64)
+        have = preview is not None
+        if not K.inputs_finite(f(state.pos_ned_m, dtype=np.float64), f(state.vel_ned_m_s, dtype=np.float64), q,
+                               f(state.rates_frd_rad_s, dtype=np.float64), f(reference.pos_ned_m, dtype=np.float64),
+                               f(reference.vel_ned_m_s, dtype=np.float64),
+                               f(reference.acc_ned_m_s2, dtype=np.float64), float(reference.yaw_rad),
+                               float(reference.yaw_rate_rad_s),
+                               f(preview.pos_ned_m, dtype=np.float64) if have else _NO_PV_POS,
+                               f(preview.yaw_rad, dtype=np.float64) if have else _NO_PV_YAW):
+            return NAN_COMMAND
+        if preview is None or len(preview) < self.n_p + 1:
+            preview = ReferencePreview.stack([reference] * (self.n_p + 1))  # no preview: hold the reference
+        t0 = time.perf_counter()
         theta_prev = np.concatenate((self.vel_ref_ned_m_s, self.rate_ref_frd_rad_s))
         eta0, A, B, ref, y_lo, y_hi = K.outer_problem(
             f(state.pos_ned_m, dtype=np.float64), q, theta_prev, self.ts_s, f(preview.pos_ned_m, dtype=np.float64),

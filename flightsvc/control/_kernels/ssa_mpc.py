@@ -79,6 +79,21 @@ def horizon_cost_batch(X, A, B, theta_prev, ref, q, r, u_lo, u_hi, y_lo, y_hi, n
 
 
 @njit(cache=True)
+def _argsort(a):
+    """np.argsort(a, kind="stable") by insertion sort: the populations are ~20 long, where numba's argsort
+    costs microseconds a call (measured: 100 of them were a quarter of a solve)."""
+    n = a.shape[0]
+    out = np.empty(n, dtype=np.int64)
+    for i in range(n):
+        j = i - 1
+        while j >= 0 and a[out[j]] > a[i]:
+            out[j + 1] = out[j]
+            j -= 1
+        out[j + 1] = i
+    return out
+
+
+@njit(cache=True)
 def _clip_row(x, lo, hi):
     for j in range(x.shape[0]):
         if x[j] < lo[j]:
@@ -124,7 +139,7 @@ def ssa_kernel(lo, hi, x0, has_x0, u0, r2, alpha_u, d_disc, d_foll, bits, danger
     f_best = pF[i_best]
     hist = np.empty(r_max)
     for g in range(r_max):
-        order = np.argsort(pF, kind="mergesort")
+        order = _argsort(pF)
         x_worst = x[np.argmax(fit)].copy()
         for a in range(n_pd):
             i = order[a]
@@ -280,7 +295,7 @@ def ssa_solve(lo, hi, x0, has_x0, u, bits, z, n, g, n_pd, n_sd, st, eps, cost_ar
     o += g * n_pd
     danger = np.empty((g, n_sd), dtype=np.int64)
     for a in range(g):
-        srt = np.argsort(u[o + a * n:o + (a + 1) * n])   # ranks, no repeats (optimize.ssa.draws)
+        srt = _argsort(u[o + a * n:o + (a + 1) * n])   # ranks, no repeats (distinct uniforms: any sort)
         for b in range(n_sd):
             danger[a, b] = srt[b]
     o += g * n
@@ -295,6 +310,21 @@ def ssa_solve(lo, hi, x0, has_x0, u, bits, z, n, g, n_pd, n_sd, st, eps, cost_ar
 
 
 # ---------------------------------------------------------------- the rest of a step (ssa_mpc_smc.MpcSmc)
+@njit(cache=True)
+def inputs_finite(pos, vel, q, rates, ref_pos, ref_vel, ref_acc, ref_yaw, ref_yaw_rate, pv_pos, pv_yaw):
+    """``smc.finite_inputs`` and the preview's finiteness check of ``MpcSmc.step``, one call."""
+    for a in (pos, vel, q, rates, ref_pos, ref_vel, ref_acc):
+        for v in a:
+            if not math.isfinite(v):
+                return False
+    if not (math.isfinite(ref_yaw) and math.isfinite(ref_yaw_rate)):
+        return False
+    for v in pv_pos.ravel():
+        if not math.isfinite(v):
+            return False
+    return np.all(np.isfinite(pv_yaw))
+
+
 @njit(cache=True)
 def _euler_rate_matrix(roll, pitch, out):
     """``smc.euler_rate_matrix`` into out (3, 3)."""
