@@ -1,8 +1,9 @@
-"""The compiled twin of the SSA-MPC-SMC outer loop (``control/ssa_mpc_smc.py``): the horizon cost of a whole
+"""The compiled twin of the SSA-MPC-SMC cascade (``control/ssa_mpc_smc.py``): the horizon cost of a whole
 population in one call, and the SSA / GA / PSO loops of :mod:`flightsvc.optimize` around it, as numba
-kernels fed the same pre-drawn random numbers (the draws of ``optimize.<method>.draws``).  Tested equal to
-the readable NumPy versions in ``tests/test_ssa_mpc_smc.py``.
-"""
+kernels fed the same pre-drawn random numbers (the draws of ``optimize.<method>.draws``; the SSA takes them as
+views of ``optimize.ssa.raw_draws``' three generator calls); and the rest of ``MpcSmc.step`` (input checks,
+the MPC set-up, the OSQP data of ``qp_mpc_smc``, the inner sliding-mode loop, the predicted path).  Tested
+equal to the readable NumPy versions in ``tests/test_ssa_mpc_smc.py``."""
 
 from __future__ import annotations
 
