@@ -213,8 +213,9 @@ def rollout(p: MpcProblem, du: np.ndarray) -> np.ndarray:
 class QpSolver:
     """The MPC as the seed's QP with hard bounds, solved by OSQP (set up once, matrices updated per step)."""
 
-    def __init__(self, n_p: int, n_c: int) -> None:
+    def __init__(self, n_p: int, n_c: int, compiled: bool = False) -> None:
         self.n_p, self.n_c = n_p, n_c
+        self.compiled = compiled  # the matrices from the kernel ``qp_data`` (tested equal to the build below)
         self._osqp: Any = None
         self._shape: tuple[int, int] | None = None
 
@@ -223,9 +224,16 @@ class QpSolver:
         S = np.kron(np.tril(np.ones((p.n_c, p.n_c))), np.eye(NX))    # vartheta(k+l) - vartheta(k-1)
         return np.vstack((np.eye(nu), S, Theta))
 
-    def solve(self, p: MpcProblem) -> tuple[np.ndarray, str, int]:
-        import osqp
+    def data(self, p: MpcProblem) -> tuple[Any, Any, np.ndarray, np.ndarray, np.ndarray]:
+        """(P upper CSC, A CSC, G, l, u): OSQP's form of the QP."""
+        if self.compiled:
+            import scipy.sparse as sp
 
+            P_data, A_data, G, lo, hi = self._compiled_data(p)
+            nu = p.n_c * NX
+            Pz, Az = dense_csc(np.zeros((nu, nu)), upper=True), dense_csc(np.zeros((lo.shape[0], nu)))
+            return (sp.csc_matrix((P_data, Pz.indices, Pz.indptr), shape=Pz.shape),
+                    sp.csc_matrix((A_data, Az.indices, Az.indptr), shape=Az.shape), G, lo, hi)
         y_free, Theta = prediction_matrices(p)
         H, G, _ = quadratic_form(p)
         Am = self.constraint_matrix(p, Theta)
@@ -233,15 +241,32 @@ class QpSolver:
                              np.tile(p.y_lo, p.n_p) - y_free))
         hi = np.concatenate((np.tile(p.du_hi, p.n_c), np.tile(p.u_hi - p.theta_prev, p.n_c),
                              np.tile(p.y_hi, p.n_p) - y_free))
-        Pm = dense_csc(np.triu(2.0 * H), upper=True)
-        Ad = dense_csc(Am)
-        if self._osqp is None or self._shape != Am.shape:
+        return dense_csc(np.triu(2.0 * H), upper=True), dense_csc(Am), G, lo, hi
+
+    @staticmethod
+    def _compiled_data(p: MpcProblem) -> tuple[np.ndarray, ...]:
+        from ._kernels.ssa_mpc import qp_data
+
+        return qp_data(p.A, p.B, p.theta_prev, p.ref, p.q, p.r, p.u_lo, p.u_hi, p.du_lo, p.du_hi, p.y_lo, p.y_hi,
+                       p.n_c)
+
+    def solve(self, p: MpcProblem) -> tuple[np.ndarray, str, int]:
+        import osqp
+
+        shape = (2 * p.n_c * NX + p.n_p * NX, p.n_c * NX)
+        if self._osqp is None or self._shape != shape:
+            Pm, Ad, G, lo, hi = self.data(p)
             self._osqp = osqp.OSQP()
             self._osqp.setup(P=Pm, q=G, A=Ad, l=lo, u=hi, verbose=False, eps_abs=1e-8, eps_rel=1e-8,
                              polishing=False, max_iter=20000)
-            self._shape = Am.shape
+            self._shape = shape
         else:
-            self._osqp.update(Px=Pm.data, Ax=Ad.data, q=G, l=lo, u=hi)
+            if self.compiled:   # the values only (the pattern is fixed): no sparse matrix built per step
+                P_data, A_data, G, lo, hi = self._compiled_data(p)
+            else:
+                Pm, Ad, G, lo, hi = self.data(p)
+                P_data, A_data = Pm.data, Ad.data
+            self._osqp.update(Px=P_data, Ax=A_data, q=G, l=lo, u=hi)
         res = self._osqp.solve(raise_error=False)
         status = str(res.info.status)
         if res.x is None or not np.all(np.isfinite(res.x)):
@@ -268,6 +293,7 @@ class VelocitySurface(SlidingSurface):
 
 
 SOLVERS = ("ssa", "ga", "pso", "qp")
+_NO_PV_POS, _NO_PV_YAW = np.zeros((0, 3)), np.zeros(0)
 
 
 class MpcSmc:
@@ -330,7 +356,9 @@ class MpcSmc:
         self.r = np.array([r_vel] * 3 + [r_rate] * 3, float)
         self.u_hi = np.array([max_vel_m_s] * 3 + [max_rate_rad_s] * 3, float)
         self.du_hi = self.ts_s * np.array([max_acc_m_s2] * 3 + [max_ang_acc_rad_s2] * 3, float)
+        self._box = (np.tile(-self.du_hi, self.n_c), np.tile(self.du_hi, self.n_c))  # MpcProblem.box(), fixed
         self.max_tilt_rad = float(max_tilt_rad)
+        self._max_torque = np.asarray(self.vehicle.max_torque_nm, dtype=np.float64)
         self.w_pen = float(w_pen)
         self.population, self.iterations, self.seed = int(population), int(iterations), int(seed)
         self.impl = str(impl)
@@ -356,7 +384,7 @@ class MpcSmc:
     # ------------------------------------------------------------------ state
     def _state_reset(self) -> None:
         self.rng = np.random.default_rng(self.seed)
-        self._qp = QpSolver(self.n_p, self.n_c) if self.solver == "qp" else None  # no warm start across resets
+        self._qp = QpSolver(self.n_p, self.n_c, self.impl != "reference") if self.solver == "qp" else None  # no warm start across resets
         self.vel_ref_ned_m_s = np.zeros(3)    # vartheta_d(t-1): the velocity reference, kept in the world frame
         self.rate_ref_frd_rad_s = np.zeros(3)  # and the body-rate reference
         self.tilt_ref = np.zeros(2)          # phi_d, theta_d from the last translational step
@@ -397,24 +425,31 @@ class MpcSmc:
         if self.solver == "qp":
             x, status, it = self._qp.solve(p)  # type: ignore[union-attr]
             self.last_history = None
-            return x, float(horizon_cost(x[None, :], p)[0]), status, it
-        lo, hi = p.box()
-        x0 = np.clip(self.du_prev, lo, hi)
+            if self.impl == "reference":
+                return x, float(horizon_cost(x[None, :], p)[0]), status, it
+            from ._kernels.ssa_mpc import horizon_cost_compiled
+
+            return x, float(horizon_cost_compiled(x[None, :], p, check=False)[0]), status, it
         if self.impl == "reference":
+            lo, hi = p.box()
+            x0 = np.clip(self.du_prev, lo, hi)
             res = minimize(self.solver, lambda X: horizon_cost(X, p), lo, hi, population=self.population,
                            iterations=self.iterations, seed=int(self.rng.integers(2 ** 31)), x0=x0)
             self.last_history = res.history_best_f
             return res.x, res.f, "ok", self.iterations
         from ._kernels.ssa_mpc import solve_compiled
 
-        x, f, hist = solve_compiled(self.solver, p, lo, hi, x0, self.population, self.iterations,
-                                    int(self.rng.integers(2 ** 31)))
+        lo, hi = self._box
+        x, f, hist = solve_compiled(self.solver, p, lo, hi, self.du_prev, self.population, self.iterations,
+                                    int(self.rng.integers(2 ** 31)), check=False)
         self.last_history = hist
         return x, f, "ok", self.iterations
 
     # ------------------------------------------------------------------ step
     def step(self, state: VehicleState, reference: Reference, dt_s: float,
              preview: ReferencePreview | None = None) -> ThrustTorques:
+        if self.impl != "reference":
+            return self._step_compiled(state, reference, dt_s, preview)
         if not finite_inputs(state, reference) or (preview is not None and not (
                 np.all(np.isfinite(preview.pos_ned_m)) and np.all(np.isfinite(preview.yaw_rad)))):
             return NAN_COMMAND
@@ -459,6 +494,54 @@ class MpcSmc:
                       "vel_ref_ned_m_s": v_ref, "rate_ref_frd_rad_s": self.rate_ref_frd_rad_s,
                       "att_ref_rad": delta_d, "vel_err_ned_m_s": e_v, "s_vel": self.vel.s, "s_att": self.att.s, "att_err_rad": e_att,
                       "integ_vel_err_ned_m": self.vel.integ1, "integ_att_err_rad_s": self.att.integ,
+                      "thrust_n": thrust_n, "predicted_pos_ned_m": pred}
+        return ThrustTorques(thrust_n, M)
+
+    def _step_compiled(self, state: VehicleState, reference: Reference, dt_s: float,
+                       preview: ReferencePreview | None) -> ThrustTorques:
+        """:meth:`step` with the input checks, the problem set-up and the inner loop as the kernels
+        ``inputs_finite``, ``outer_problem`` and ``cascade_inner`` (``_kernels/ssa_mpc.py``, tested equal to
+        the readable step above)."""
+        from ._kernels import ssa_mpc as K
+
+        f = np.ascontiguousarray
+        q = f(state.q_frd2ned, dtype=np.float64)
+        have = preview is not None
+        if not K.inputs_finite(f(state.pos_ned_m, dtype=np.float64), f(state.vel_ned_m_s, dtype=np.float64), q,
+                               f(state.rates_frd_rad_s, dtype=np.float64), f(reference.pos_ned_m, dtype=np.float64),
+                               f(reference.vel_ned_m_s, dtype=np.float64),
+                               f(reference.acc_ned_m_s2, dtype=np.float64), float(reference.yaw_rad),
+                               float(reference.yaw_rate_rad_s),
+                               f(preview.pos_ned_m, dtype=np.float64) if have else _NO_PV_POS,
+                               f(preview.yaw_rad, dtype=np.float64) if have else _NO_PV_YAW):
+            return NAN_COMMAND
+        if preview is None or len(preview) < self.n_p + 1:
+            preview = ReferencePreview.stack([reference] * (self.n_p + 1))  # no preview: hold the reference
+        t0 = time.perf_counter()
+        theta_prev = np.concatenate((self.vel_ref_ned_m_s, self.rate_ref_frd_rad_s))
+        eta0, A, B, ref, y_lo, y_hi = K.outer_problem(
+            f(state.pos_ned_m, dtype=np.float64), q, theta_prev, self.ts_s, f(preview.pos_ned_m, dtype=np.float64),
+            f(preview.yaw_rad, dtype=np.float64), self.tilt_ref, self.max_tilt_rad, self.n_p, BIG)
+        p = MpcProblem(A, B, theta_prev, ref, self.q, self.r, -self.u_hi, self.u_hi, -self.du_hi, self.du_hi,
+                       y_lo, y_hi, self.n_c, self.w_pen)
+        du, cost, status, iters = self.solve(p)
+        self.last_problem = p
+        self.du_prev = du
+        solve_us = (time.perf_counter() - t0) * 1e6
+        v, a, veh = self.vel, self.att, self.vehicle
+        (thrust_n, M, self.vel_ref_ned_m_s, self.rate_ref_frd_rad_s, delta_d, e_v, e_att, v.s, a.s, v.integ1,
+         v.integ, a.integ) = K.cascade_inner(
+            du[:NX], self.ts_s, float(dt_s), self.vel_ref_ned_m_s, self.rate_ref_frd_rad_s, self.u_hi,
+            f(state.vel_ned_m_s, dtype=np.float64), f(state.rates_frd_rad_s, dtype=np.float64), q, eta0[3:],
+            float(preview.yaw_rad[0]), v.lam, v.k_sw, v.phi, v.integ1, v.integ, a.lam, a.k_sw, a.phi, a.integ,
+            v.integral_limit, float(veh.mass_kg), self.max_tilt_rad, float(veh.max_total_thrust_n), self.J,
+            self._max_torque)
+        self.tilt_ref = delta_d[:2]
+        pred = K.predicted_positions(eta0, A, B, theta_prev, du, self.n_c, self.n_p).tolist()
+        self._last = {"solver_status": status, "solver_iterations": iters, "solve_us": solve_us, "cost": cost,
+                      "vel_ref_ned_m_s": self.vel_ref_ned_m_s, "rate_ref_frd_rad_s": self.rate_ref_frd_rad_s,
+                      "att_ref_rad": delta_d, "vel_err_ned_m_s": e_v, "s_vel": v.s, "s_att": a.s,
+                      "att_err_rad": e_att, "integ_vel_err_ned_m": v.integ1, "integ_att_err_rad_s": a.integ,
                       "thrust_n": thrust_n, "predicted_pos_ned_m": pred}
         return ThrustTorques(thrust_n, M)
 
