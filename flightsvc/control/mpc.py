@@ -44,18 +44,18 @@ Weights.  ``weights="paper"``: the paper's GA weights (its printed Q has a spuri
 entries in order are kept, as for the LQI) and no terminal cost.  They do not fly our plant: see
 :data:`RETUNED_MPC_R_FACTOR` for the measurement and the retune (``weights="retuned"``, the default).
 
-Solver: the condensed QP (the 4 Nc = 16 moves, box bounds only; the Hessian and the map ``q = G w`` are built
-once, each step only the linear term ``q`` changes).  ``solver="active_set"`` (default): an exact primal
-active-set method on the bounds (``_kernels/qp.py``), warm-started from the previous step's working set and
-fused with the parameter vector and the first move into one compiled call (``_kernels/mpc.py``
+Solver: the condensed QP (the 4 Nc = 16 moves, box bounds only; built once by :mod:`.mpc_qp`: the Hessian and
+the map ``q = G w``; each step only the linear term ``q`` changes). ``solver="active_set"`` (default): an
+exact primal active-set method on the bounds (``_kernels/qp.py``), warm-started from the previous step's
+working set and fused with the parameter vector and the first move into one compiled call (``_kernels/mpc.py``
 ``mpc_step_box``); ``solver="osqp"``: OSQP (``update(q=)``, warm-started), the readable / oracle path, tested
-equal.  ``form="sparse"`` solves the same QP with OSQP in the sparse (states as variables) form, where ``q``,
+equal. ``form="sparse"`` solves the same QP with OSQP in the sparse (states as variables) form, where ``q``,
 ``l`` and ``u`` change per step; the condensed form was chosen by measurement (docs/mpc.md:
-``bench/mpc_step.py``).  A solver failure, a status other than solved (OSQP; the active set at
-``max_iter``), or a solve over ``time_budget_us`` raises from ``step`` (the runner logs the fallback and
-holds position).  Internals: ``solver_status``, ``solver_iterations``,
-``solve_us``, ``predicted_pos_ned_m`` (the Np + 1 predicted positions, NED; the runner logs them as the
-Foxglove path ``/prediction``), plus ``u_paper``, ``sat_thrust``, ``sat_torque`` (and ``integral_enu_m_s``).
+``bench/mpc_step.py``). A solver failure, a status other than solved (OSQP; the active set at ``max_iter``),
+or a solve over ``time_budget_us`` raises from ``step`` (the runner logs the fallback and holds position).
+Internals: ``solver_status``, ``solver_iterations``, ``solve_us``, ``predicted_pos_ned_m`` (the Np + 1
+predicted positions, NED; the runner logs them as the Foxglove path ``/prediction``), plus ``u_paper``,
+``sat_thrust``, ``sat_torque`` (and ``integral_enu_m_s``).
 """
 
 from __future__ import annotations
@@ -68,7 +68,6 @@ from typing import Any
 
 import numpy as np
 import scipy.linalg
-import scipy.sparse as sp
 
 from firmware_profiles.frames import GRAVITY_M_S2, enu_rows_to_ned, flu_to_frd, ned_rows_to_enu
 from firmware_profiles.specs import Param, PluginInfo
@@ -101,6 +100,16 @@ from .model import (
     nominal_vehicle,
     paper_state,
     wrap_pi,
+)
+from .mpc_qp import (
+    IPOS,
+    OsqpQp,
+    augment_integral_discrete,
+    build_condensed,
+    condensed_osqp_matrices,
+    first_move_gain,
+    sparse_qp,
+    zoh,
 )
 
 PAPER_MPC_Q_DIAG: tuple[float, ...] = (42.15, 200.0, 147.0, 115.0, 200.0, 22.0, 0.5, 8.1, 0.2, 5.125, 149.0,
@@ -152,7 +161,6 @@ the thrust's RMS rate was 70 N/s (lqi 41) for a 0.005 m better RMSE; now 8 N/s. 
 0.5/0.5/0.3 m/s^2 push the offset goes to zero on all three axes."""
 
 _VEH_KEYS = {"mass_kg", "inertia_diag_kg_m2", "max_total_thrust_n", "max_torque_nm"}
-_IPOS = (0, 2, 4)  # x, y, z in the paper state
 OK_STATUSES = ("solved",)
 QP_SOLVERS = ("active_set", "osqp")
 
@@ -163,104 +171,6 @@ def _diag(values: Sequence[float], n: int, what: str, positive: bool = False) ->
         raise ValueError(f"{what}: need {n} finite {'positive' if positive else 'non-negative'} diagonal "
                          f"entries, got {list(v)}")
     return np.diag(v)
-
-
-def zoh(A: np.ndarray, B: np.ndarray, Ts: float) -> tuple[np.ndarray, np.ndarray]:
-    """Zero-order-hold discretization: ``expm([[A, B], [0, 0]] Ts) = [[Ad, Bd], [0, I]]``."""
-    n, m = B.shape
-    M = np.zeros((n + m, n + m))
-    M[:n, :n], M[:n, n:] = A, B
-    E = scipy.linalg.expm(M * Ts)
-    return E[:n, :n], E[:n, n:]
-
-
-def augment_integral_discrete(Ad: np.ndarray, Bd: np.ndarray, Ts: float) -> tuple[np.ndarray, np.ndarray,
-                                                                                  np.ndarray]:
-    """``X_I(i+1) = X_I(i) - Ts (C X(i) - r(i))`` with C picking x, y, z: (A_aug, B_aug, E) with
-    ``X_aug(i+1) = A_aug X_aug(i) + B_aug U(i) + E r(i)`` (r = the reference position, 3)."""
-    n, m = Bd.shape
-    C = np.zeros((3, n))
-    for k, i in enumerate(_IPOS):
-        C[k, i] = 1.0
-    Aa = np.eye(n + 3)
-    Aa[:n, :n] = Ad
-    Aa[n:, :n] = -Ts * C
-    Ba = np.zeros((n + 3, m))
-    Ba[:n] = Bd
-    E = np.zeros((n + 3, 3))
-    E[n:] = Ts * np.eye(3)
-    return Aa, Ba, E
-
-
-@dataclasses.dataclass
-class CondensedQp:
-    """The condensed QP of the cost in the module doc: ``min 1/2 z' H z + q' z``, ``lb <= z <= ub`` with
-    ``q = G w``, ``w = [X0; r (3 Np, integral only); X_ref (n Np); U_ref (4 Np); U_prev (4)]``, and the
-    predicted states ``X = Sx X0 + Su z + Sr r``.  Built once."""
-
-    H: np.ndarray
-    G: np.ndarray
-    Sx: np.ndarray
-    Su: np.ndarray
-    Sr: np.ndarray
-    Mu: np.ndarray
-    D: np.ndarray
-    Qbar: np.ndarray
-    Rbar: np.ndarray
-    Rdbar: np.ndarray
-
-
-def build_condensed(Ad: np.ndarray, Bd: np.ndarray, E: np.ndarray | None, Q: np.ndarray, R_U: np.ndarray,
-                    R_dU: np.ndarray, Np: int, Nc: int, P_f: np.ndarray | None = None) -> CondensedQp:
-    """Prediction matrices and the QP's Hessian / linear-term map (module doc's cost; ``P_f``, the
-    cost-to-go of the remaining infinite horizon, replaces the last stage's Q)."""
-    n, m = Bd.shape
-    nr = 0 if E is None else E.shape[1]
-    Apow = [np.eye(n)]
-    for _ in range(Np):
-        Apow.append(Ad @ Apow[-1])
-    Sx = np.vstack([Apow[i] for i in range(1, Np + 1)])
-    AB = np.array([Apow[j] @ Bd for j in range(Np)])  # A^j B
-    cum = np.cumsum(AB, axis=0)  # sum_{j<=k} A^j B
-    Su = np.zeros((n * Np, m * Nc))
-    Sr = np.zeros((n * Np, nr * Np))
-    for i in range(1, Np + 1):  # X_i = A^i X0 + sum_{j<i} A^(i-1-j) (B U_j + E r_j), U_j = z_min(j, Nc-1)
-        rows = slice(n * (i - 1), n * i)
-        for k in range(min(i, Nc - 1)):  # the free moves before the last one act once
-            Su[rows, m * k:m * (k + 1)] = AB[i - 1 - k]
-        if i >= Nc:  # the last move is held from Nc-1 to i-1: sum_{j=Nc-1}^{i-1} A^(i-1-j) B
-            Su[rows, m * (Nc - 1):] = cum[i - Nc]
-        if E is not None:
-            for j in range(i):
-                Sr[rows, nr * j:nr * (j + 1)] = Apow[i - 1 - j] @ E
-    Mu = np.zeros((m * Np, m * Nc))  # the held inputs U_0..U_{Np-1} from the moves
-    for j in range(Np):
-        k = min(j, Nc - 1)
-        Mu[m * j:m * (j + 1), m * k:m * (k + 1)] = np.eye(m)
-    D = np.eye(m * Nc)  # dU_0 = z_0 - U_prev, dU_k = z_k - z_{k-1}
-    for k in range(1, Nc):
-        D[m * k:m * (k + 1), m * (k - 1):m * k] = -np.eye(m)
-    Qs = np.array([Q] * Np)
-    if P_f is not None:  # the cost-to-go from stage Np on (it includes that stage's Q)
-        Qs[-1] = P_f
-    Qbar = scipy.linalg.block_diag(*Qs)
-    Rbar = scipy.linalg.block_diag(*([R_U] * Np))
-    Rdbar = scipy.linalg.block_diag(*([R_dU] * Nc))
-    QSu = np.einsum("iab,ibk->iak", Qs, Su.reshape(Np, n, -1)).reshape(n * Np, -1)  # Qbar Su (block diagonal)
-    H = Su.T @ QSu + Mu.T @ Rbar @ Mu + D.T @ Rdbar @ D
-    H = 0.5 * (H + H.T)
-    E0 = np.zeros((m * Nc, m))
-    E0[:m] = np.eye(m)
-    SQ = QSu.T  # Su' Qbar
-    # q = Su' Qbar (Sx X0 + Sr r - X_ref) - Mu' Rbar U_ref - D' Rdbar E0 U_prev
-    G = np.hstack([SQ @ Sx, SQ @ Sr, -SQ, -Mu.T @ Rbar, -D.T @ Rdbar @ E0])
-    return CondensedQp(H, G, Sx, Su, Sr, Mu, D, Qbar, Rbar, Rdbar)
-
-
-def first_move_gain(qp: CondensedQp, m: int = 4) -> np.ndarray:
-    """The unconstrained first move's linear map: ``U_0 = -K w`` (``K`` = the first ``m`` rows of
-    ``H^-1 G``); its first ``n`` columns are the state feedback gain."""
-    return np.linalg.solve(qp.H, qp.G)[:m]
 
 
 class ReferenceMpc:
@@ -314,7 +224,7 @@ class ReferenceMpc:
         self.lb = np.tile(self.U_min - hover, self.Nc)
         self.ub = np.tile(self.U_max - hover, self.Nc)
         # the predicted positions (rows x, y, z of each stage): X_pos = Px X0 + Pu z + Pr r
-        pos_rows = np.array([self.n * i + j for i in range(self.Np) for j in _IPOS])
+        pos_rows = np.array([self.n * i + j for i in range(self.Np) for j in IPOS])
         self._Px, self._Pu, self._Pr = self.qp.Sx[pos_rows], self.qp.Su[pos_rows], self.qp.Sr[pos_rows]
         self._sat_tol = 1e-3 * np.maximum(1.0, np.abs(self.U_max))  # "at the bound" (OSQP's eps is 1e-4)
         nw, nz = self.qp.G.shape[1], 4 * self.Nc
@@ -360,30 +270,16 @@ class ReferenceMpc:
                         adaptive_rho_interval=25)  # fixed, not OSQP's setup-time-based default: deterministic
         if self.time_budget_us is not None:
             settings["time_limit"] = self.time_budget_us * 1e-6
-        nz = 4 * self.Nc
         if self.form == "condensed":
-            self.solver = OsqpQp(self._osqp, sp.csc_matrix(np.triu(self.qp.H)), np.zeros(nz),
-                                 sp.identity(nz, format="csc"), self.lb, self.ub, self.direct, **settings)
+            self.solver = OsqpQp(self._osqp, *condensed_osqp_matrices(self.qp), self.lb, self.ub,
+                                 self.direct, **settings)
             return
-        # sparse: v = [X_1..X_Np, z]; X_{i+1} - A X_i - B U_m(i) = E r_i (X_0 given)
-        n, Np = self.n, self.Np
-        qp = self.qp
-        Ab = sp.kron(sp.eye(Np), sp.eye(n)) - sp.kron(sp.eye(Np, k=-1), sp.csc_matrix(self.Ad))
-        Bb = -sp.kron(sp.eye(Np), sp.csc_matrix(self.Bd)) @ sp.csc_matrix(qp.Mu)
-        Acon = sp.vstack([sp.hstack([Ab, Bb]), sp.hstack([sp.csc_matrix((nz, n * Np)), sp.eye(nz)])],
-                         format="csc")
-        Pz = qp.Mu.T @ qp.Rbar @ qp.Mu + qp.D.T @ qp.Rdbar @ qp.D
-        P = sp.block_diag([sp.csc_matrix(qp.Qbar), sp.csc_matrix(Pz)], format="csc")
-        self._eq_n = n * Np
-        leq = np.zeros(n * Np)
-        self._l = np.concatenate([leq, self.lb])
-        self._u = np.concatenate([leq, self.ub])
-        self.solver = OsqpQp(self._osqp, sp.triu(P, format="csc"), np.zeros(n * Np + nz), Acon, self._l.copy(),
-                             self._u.copy(), self.direct, **settings)
-        E0 = np.zeros((nz, 4))
-        E0[:4] = np.eye(4)
-        self._qz_up = -qp.D.T @ qp.Rdbar @ E0
-        self._qz_ur = -qp.Mu.T @ qp.Rbar
+        # sparse: the states as variables (mpc_qp.sparse_qp)
+        sq = sparse_qp(self.Ad, self.Bd, self.qp, self.lb, self.ub)
+        self._eq_n, self._l, self._u = sq.n_eq, sq.lo, sq.hi
+        self._qz_ur, self._qz_up = sq.qz_ur, sq.qz_up
+        self.solver = OsqpQp(self._osqp, sq.P, np.zeros(sq.P.shape[0]), sq.A, self._l.copy(), self._u.copy(),
+                             self.direct, **settings)
 
     def reset(self) -> None:
         self.mem[:] = 0.0
@@ -445,7 +341,7 @@ class ReferenceMpc:
         if self.integral:
             X0 = np.concatenate([X0, Rh @ self.X_I_enu_m_s[:2], self.X_I_enu_m_s[2:]])
             Xr_stages = np.hstack([Xr[1:], np.zeros((Np, 3))])  # the integrals' reference is 0
-            r = Xr[:Np][:, list(_IPOS)].ravel()  # the reference positions the integrals see, stages 0..Np-1
+            r = Xr[:Np][:, list(IPOS)].ravel()  # the reference positions the integrals see, stages 0..Np-1
         else:
             Xr_stages, r = Xr[1:], np.zeros(0)
         u_prev = self.u_prev if self.mem[MEM_HAVE_U_PREV] else Ur[0]
@@ -599,46 +495,6 @@ class ReferenceMpc:
         if self.integral:
             d["integral_enu_m_s"] = self.X_I_enu_m_s.tolist()
         return jsonable(d)
-
-
-class OsqpQp:
-    """OSQP with the per-step calls only: ``update(q=[, l=, u=])`` then ``solve``.  With ``direct=True``
-    (default) the extension's solver object is called without the Python wrapper's per-call namespace of
-    results (the wrapper builds ~20 attributes per solve: ~half the cost of a warm-started solve of this
-    size); ``direct=False`` uses the public API only (tested to give the same solution)."""
-
-    def __init__(self, osqp_module: Any, P: Any, q: np.ndarray, A: Any, lo: np.ndarray, hi: np.ndarray,
-                 direct: bool = True, **settings: Any) -> None:
-        self.s = osqp_module.OSQP()
-        self.s.setup(P=P, q=q, A=A, l=lo, u=hi, **settings)
-        self.n, self.m = int(q.shape[0]), int(lo.shape[0])
-        self._ext = getattr(self.s, "_solver", None) if direct else None
-
-    def _result(self) -> tuple[np.ndarray, str, int]:
-        ext = self._ext
-        info = ext.info
-        return ext.solution.x, str(info.status), int(info.iter)
-
-    def solve_q(self, q: np.ndarray) -> tuple[np.ndarray, str, int]:
-        if self._ext is None:
-            self.s.update(q=q)
-            res = self.s.solve(raise_error=False)
-            return res.x, str(res.info.status), int(res.info.iter)
-        self._ext.update_data_vec(q=q, l=None, u=None)
-        self._ext.solve()
-        return self._result()
-
-    def solve_qlu(self, q: np.ndarray, lo: np.ndarray, hi: np.ndarray) -> tuple[np.ndarray, str, int]:
-        if self._ext is None:
-            self.s.update(q=q, l=lo, u=hi)
-            res = self.s.solve(raise_error=False)
-            return res.x, str(res.info.status), int(res.info.iter)
-        self._ext.update_data_vec(q=q, l=lo, u=hi)
-        self._ext.solve()
-        return self._result()
-
-    def reset_warm_start(self) -> None:
-        self.s.warm_start(x=np.zeros(self.n), y=np.zeros(self.m))
 
 
 WEIGHT_SETS = ("retuned", "paper")
