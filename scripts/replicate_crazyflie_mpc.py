@@ -80,6 +80,9 @@ async def fly(profile: Path, name: str, duration_s: float | None, log: Path, clo
         await svc.takeoff(1.0)
         result = await svc.follow(TRAJECTORIES[name], controller=CONTROLLER, estimator=ESTIMATOR,
                                   duration_s=duration_s)
+        # printed before the landing, which can time out on a starved machine
+        print(f"# {name}: flown, {result.steps} steps, {result.missed_deadlines} missed deadlines, "
+              f"{result.fallbacks} fallbacks", flush=True)
         await svc.land()
     m = analyze(log)
     lg = load(log)

@@ -414,7 +414,6 @@ class Nmpc:
         m = self.vehicle.mass_kg
         self.p = np.array([m, self.t_phi_s, self.t_theta_s])
         self._xi, self._ui = stage_slices(self.n)
-        self._xi_tilt = self._xi[1:, IPHI:IPSI].ravel()
         self._box = np.array([_POS_BOX_M] * 3 + [_VEL_BOX_M_S] * 3 + [self.max_tilt_rad] * 2 + [_YAW_BOX_RAD])
         # the cost's diagonal over w: h (Q, R) per stage, Q on the last node
         self._wd = np.concatenate([np.tile(np.concatenate([q * self.h_s, r * self.h_s]), self.n), q])
@@ -423,6 +422,19 @@ class Nmpc:
                         MAX_YAW_RATE_RAD_S])
         self._lbw, self._ubw = np.zeros(len(self._wd)), np.zeros(len(self._wd))
         self._lbw[self._ui], self._ubw[self._ui] = lbu, ubu
+        # The iterate, reference, bounds and solution as (n + 1, 13) stage rows [x_k u_k] (the last row's
+        # inputs are padding): w = the first nw entries of each, read and written in place by the compiled
+        # RTI (zero-copy buffers, see prepare) and sliced per node without gathering.
+        self._nw = len(self._wd)
+        rows = (self.n + 1, NX + NU)
+        self._W, self._WR, self._LB, self._UB, self._WS, self._WD = (np.zeros(rows) for _ in range(6))
+        self._wd_flat = self._WD.reshape(-1)[:self._nw]
+        self._wd_flat[:] = self._wd
+        self._LB.reshape(-1)[:self._nw] = self._lbw
+        self._UB.reshape(-1)[:self._nw] = self._ubw
+        self._LB[1:, IPHI:IPSI] = -self.max_tilt_rad
+        self._UB[1:, IPHI:IPSI] = self.max_tilt_rad
+        self._pred_nwu: np.ndarray | None = None
         self._fun: Any = None
         self._buf: Any = None
         self._ev: Any = None
@@ -443,8 +455,11 @@ class Nmpc:
             # zero-copy calls: CasADi reads and writes these arrays in place (converting numpy arguments
             # costs several times the solve)
             self._buf, self._ev = self._fun.buffer()
-            self._args = [np.zeros(self._fun.nnz_in(i)) for i in range(self._fun.n_in())]
-            self._res = [np.zeros(self._fun.nnz_out(i)) for i in range(self._fun.n_out())]
+            nw = self._nw
+            self._args = [self._W.reshape(-1)[:nw], self.p, self._wd_flat, self._WR.reshape(-1)[:nw],
+                          self._LB.reshape(-1)[:nw], self._UB.reshape(-1)[:nw]]
+            self._res = [self._WS.reshape(-1)[:nw]] + [np.zeros(self._fun.nnz_out(i))
+                                                       for i in range(1, self._fun.n_out())]
             for i, a in enumerate(self._args):
                 self._buf.set_arg(i, memoryview(a))
             for i, a in enumerate(self._res):
@@ -455,6 +470,7 @@ class Nmpc:
     def reset(self, state: VehicleState, reference: Reference) -> None:
         self.prepare()
         self._w = None
+        self._pred_nwu = None
         yaw = float(quat_to_euler(np.asarray(state.q_frd2ned, float))[2])
         self._yaw_sp = -yaw if math.isfinite(yaw) else 0.0  # NWU yaw
         self._last = {}
@@ -488,21 +504,20 @@ class Nmpc:
         ref[:, IPSI] = psi0 + np.remainder(psi - psi0 + math.pi, 2.0 * math.pi) - math.pi
         return ref
 
-    def _warm_start(self, x0: np.ndarray, dt_s: float) -> np.ndarray:
-        """The previous solution shifted by ``dt_s`` (linear interpolation between nodes, the end held); the
-        measured state on every node and zero inputs when there is none."""
-        w = np.zeros(len(self._wd))
+    def _warm_start(self, x0: np.ndarray, dt_s: float) -> None:
+        """The previous solution shifted by ``dt_s`` (linear interpolation between nodes, the end held) into
+        the iterate ``_W``; the measured state on every node and zero inputs when there is none."""
+        W, n = self._W, self.n
         if self._w is None:
-            w[self._xi] = x0
-            return w
-        X, U = self._w[self._xi], self._w[self._ui]
+            W[:] = 0.0
+            W[:, :NX] = x0
+            return
+        X, U = self._WS[:, :NX], self._WS[:n, NX:]
         s = min(max(dt_s / self.h_s, 0.0), 1.0) if math.isfinite(dt_s) else 0.0
-        Xs = X.copy()
-        Xs[:-1] = (1.0 - s) * X[:-1] + s * X[1:]
-        Us = U.copy()
-        Us[:-1] = (1.0 - s) * U[:-1] + s * U[1:]
-        w[self._xi], w[self._ui] = Xs, Us
-        return w
+        W[:n, :NX] = (1.0 - s) * X[:-1] + s * X[1:]
+        W[n, :NX] = X[n]
+        W[:n - 1, NX:] = (1.0 - s) * U[:-1] + s * U[1:]
+        W[n - 1, NX:] = U[n - 1]
 
     def step(self, state: VehicleState, reference: Reference, dt_s: float,
              preview: ReferencePreview | None = None) -> AttitudeThrust:
@@ -514,34 +529,34 @@ class Nmpc:
             self._last = {"solver_status": "bad_input", "solver_iterations": 0, "solve_us": 0.0}
             nan = float("nan")
             return AttitudeThrust(np.full(4, nan), nan, nan)
-        w = self._warm_start(x0, dt_s)
+        self._warm_start(x0, dt_s)
+        W, LB, UB = self._W, self._LB, self._UB
         if self.attitude_state == "predicted" and self._w is not None:
-            x0[IPHI:IPSI] = w[self._xi[0, IPHI:IPSI]]  # roll/pitch from the model's own response
-        wref = np.zeros(len(self._wd))
-        wref[self._xi] = ref
-        # boxes: the free states within a far box around x0, roll/pitch within the bound, x0 fixed
-        lbw, ubw = self._lbw.copy(), self._ubw.copy()
-        lbw[self._xi] = x0 - self._box
-        ubw[self._xi] = x0 + self._box
-        lbw[self._xi_tilt] = -self.max_tilt_rad
-        ubw[self._xi_tilt] = self.max_tilt_rad
-        lbw[0:NX] = x0  # node 0 comes first in w
-        ubw[0:NX] = x0
+            x0[IPHI:IPSI] = W[0, IPHI:IPSI]  # roll/pitch from the model's own response
+        self._WR[:, :NX] = ref
+        # boxes: the free states within a far box around x0, roll/pitch within the bound (set once), x0 fixed
+        LB[:, 0:IPHI] = x0[0:IPHI] - self._box[0:IPHI]
+        UB[:, 0:IPHI] = x0[0:IPHI] + self._box[0:IPHI]
+        LB[:, IPSI] = x0[IPSI] - self._box[IPSI]
+        UB[:, IPSI] = x0[IPSI] + self._box[IPSI]
+        LB[0, :NX] = x0  # node 0 comes first in w
+        UB[0, :NX] = x0
         # the guess inside the box (a measured tilt above the bound stays only on node 0)
-        w = np.minimum(np.maximum(w, lbw), ubw)
+        np.minimum(np.maximum(W, LB, out=W), UB, out=W)
         t0 = time.perf_counter()
         try:
-            w_new, status, iters = solve_once(self, w, wref, lbw, ubw, self.qp)
+            status, iters = self._solve()
         except RuntimeError as exc:
             self._w = None  # the next step starts cold
             raise RuntimeError(f"nmpc: {self.solver}/{self.qp} solver failed: "
                                f"{str(exc).strip().splitlines()[-1][:200]}") from None
         solve_us = (time.perf_counter() - t0) * 1e6
+        w_new = self._WS.reshape(-1)[:self._nw]
         if not math.isfinite(float(w_new.sum())):
             self._w = None
             raise RuntimeError(f"nmpc: {self.solver}/{self.qp} solver returned a non-finite solution")
         self._w = w_new
-        u0 = w_new[self._ui[0]]
+        u0 = self._WS[0, NX:]
         m = self.vehicle.mass_kg
         thrust_n = float(u0[0] + m * GRAVITY_M_S2)
         psi_rate = float(u0[3])
@@ -551,17 +566,32 @@ class Nmpc:
         self._yaw_sp = x0[IPSI] + min(max(lead, -YAW_SP_LEAD_RAD), YAW_SP_LEAD_RAD)
         roll, pitch, yaw = euler_flu_nwu_to_frd_ned(float(u0[1]), float(u0[2]), self._yaw_sp)
         q = euler_to_quat(roll, pitch, yaw)
-        X = w_new[self._xi]
+        # the log's entries are built when asked (internals: the runner calls it after the setpoint is out)
+        self._pred_nwu = self._WS[:, 0:3].copy()
         self._last = {
             "solver_status": status, "solver_iterations": iters, "solve_us": solve_us,
-            "predicted_pos_ned_m": nwu_rows_to_ned(X[:, 0:3]).tolist(),
-            "u_paper": u0.tolist(), "thrust_n": thrust_n, "pos_err_ned_m": (
-                np.asarray(reference.pos_ned_m, float) - np.asarray(state.pos_ned_m, float)).tolist(),
+            "u_paper": u0.copy(), "thrust_n": thrust_n, "pos_err_ned_m": (
+                np.asarray(reference.pos_ned_m, float) - np.asarray(state.pos_ned_m, float)),
         }
         if self.time_budget_ms > 0.0 and solve_us > 1000.0 * self.time_budget_ms:
             raise RuntimeError(f"nmpc: step took {solve_us / 1000.0:.1f} ms, over its {self.time_budget_ms:g} ms "
                                "budget")
         return AttitudeThrust(q, thrust_n, -psi_rate)
+
+    def _solve(self) -> tuple[str, int]:
+        """One solve on ``_W`` / ``_WR`` / ``_LB`` / ``_UB`` into ``_WS``: the compiled RTI through its
+        zero-copy buffers, or IPOPT to convergence; (status, iterations), RuntimeError on a failure."""
+        if self.solver == "rti":
+            self._ev()
+            if self._buf.ret() != 0:
+                raise RuntimeError(f"{self.qp} returned {self._buf.ret()} (QP not solved)")
+            return "ok", 1
+        nw = self._nw
+        w_new, status, iters = solve_once(self, self._W.reshape(-1)[:nw].copy(), self._WR.reshape(-1)[:nw].copy(),
+                                          self._LB.reshape(-1)[:nw].copy(), self._UB.reshape(-1)[:nw].copy(),
+                                          self.qp)
+        self._WS.reshape(-1)[:nw] = w_new
+        return status, iters
 
     def solution(self) -> tuple[np.ndarray, np.ndarray] | None:
         """The last solution in the paper's frames: states (n + 1, 9) and inputs (n, 4)."""
@@ -570,7 +600,10 @@ class Nmpc:
         return self._w[self._xi].copy(), self._w[self._ui].copy()
 
     def internals(self) -> Mapping[str, Any]:
-        return jsonable(self._last)
+        d = {k: v.tolist() if isinstance(v, np.ndarray) else v for k, v in self._last.items()}
+        if self._pred_nwu is not None and "u_paper" in d:
+            d["predicted_pos_ned_m"] = nwu_rows_to_ned(self._pred_nwu).tolist()
+        return jsonable(d)
 
     def config(self) -> Mapping[str, Any]:
         return {"controller": self.name, "solver": self.solver, "qp": self.qp, "compile": self.compiled,
