@@ -142,7 +142,7 @@ def test_compiled_active_set_qp_equals_osqp(ecbf: bool) -> None:
 def test_modes_and_refusal() -> None:
     world = World((Sphere(5.0, 0.0, -2.0, 0.5),))
     smc = with_safety(make_controller("smc_backstepping", PROF), make_safety_filter("cbf", PROF, world=world))
-    assert smc.safety.mode == "force" and smc.safety.margin_m == 0.1
+    assert smc.safety.mode == "force" and smc.safety.margin_m == 0.2
     lqi = with_safety(make_controller("lqi", PROF), make_safety_filter("cbf", PROF, world=world))
     px4 = with_safety(make_controller("px4", PROF), make_safety_filter("cbf", PROF, world=world))
     assert lqi.safety.mode == px4.safety.mode == "acceleration" and lqi.safety.margin_m == 0.15

@@ -57,9 +57,11 @@ Choices where the paper is silent (said here):
   within ``d_bar^2 / (c3 gamma)`` of the surface).  An infeasible QP (the box and a row disagree) keeps the
   force of the tightest row alone, clipped to the box, and says so in the internals (``status``).
 * Boxes and cylinders enter as their bounding spheres (the paper's barrier is a sphere's); ``margin_m``
-  inflates every radius: by default 0.1 m in force mode (the paper's F acts at once; the vehicle's force
-  follows the attitude loop and the rotors, and the state is an estimate: with 0 the random scenes, sensor
-  noise on, came within -0.045 m, one collision in 4; measured) and 0.15 m in acceleration mode.
+  inflates every radius: by default 0.2 m in force mode (the paper's F acts at once; the vehicle's force
+  follows the attitude loop and the rotors, and the state is an estimate that reaches the service over
+  MAVLink: with 0 the random scenes, sensor noise on, came within -0.045 m, one collision in 4; with 0.1 m
+  one scene of 200 over the memory link came 9 mm in; docs/replication_cbf_paper.md) and 0.15 m in
+  acceleration mode.
   ``margin_m=0`` is the paper's filter as written (the replication uses it, with the exact state).
 
 Which controllers (``Filtered`` calls :meth:`CbfFilter.bind`):
@@ -312,7 +314,7 @@ class CbfFilter:
         has_force = callable(getattr(controller, "nominal_force_ned_n", None)) and \
             callable(getattr(controller, "command_for_force", None))
         self.mode = "force" if has_force else "acceleration"
-        self.margin_m = (0.1 if has_force else 0.15) if self.margin_arg is None else float(self.margin_arg)
+        self.margin_m = (0.2 if has_force else 0.15) if self.margin_arg is None else float(self.margin_arg)
         self._set_ecbf_gains(has_force)
         self._set_world()
 
@@ -522,7 +524,7 @@ PLUGINS = (PluginInfo("safety filter", CbfFilter.name, CbfFilter, (
     Param("delta_0", float, TABLE1_CBF["delta_0"], "m", "barrier offset delta_0 (Table 1)"),
     Param("d_bar", float, D_BAR_M_S2, "m/s^2", "disturbance bound (not in Table 1)", low=0.0, low_inclusive=True),
     Param("solver", str, "auto", "", "closed form (one obstacle), OSQP QP, or auto", choices=("auto", "closed_form", "qp")),
-    Param("margin_m", float, None, "m", "added to every radius (none: 0.1 m in force, 0.15 m in acceleration mode)",
+    Param("margin_m", float, None, "m", "added to every radius (none: 0.2 m in force, 0.15 m in acceleration mode)",
           optional=True, low=0.0, low_inclusive=True),
     Param("max_force_n", float, None, "N", "QP input bound on the thrust (none: 0.8 x the vehicle's maximum)",
           optional=True, low=0.0),
