@@ -100,23 +100,21 @@ class HilLink:
             us = max(1, round(timeout_s * 1e6))
             self.sock.setsockopt(socket.SOL_SOCKET, socket.SO_RCVTIMEO, _TIMEVAL.pack(us // 1_000_000, us % 1_000_000))
             self._rcvtimeo_s = timeout_s
-        try:
-            data = self.sock.recv(65536)
-        except BlockingIOError:  # the receive timeout expired
-            return b""
-        except OSError as e:
-            raise PeerClosed(f"PX4 link failed: {e}") from None
-        if not data:
-            raise PeerClosed("PX4 closed the connection")
-        return data
+        return self._recv(0)  # b"" when the receive timeout expired
 
     def recv_nowait(self) -> bytes:
         """What has arrived (b"" if nothing), without waiting."""
         if self.sock is None:
             n = self.port.in_waiting
             return self.port.read(n) if n else b""
+        return self._recv(socket.MSG_DONTWAIT)
+
+    def _recv(self, flags: int) -> bytes:
+        """One recv on the socket: b"" if nothing came (timeout or would block); PeerClosed when PX4 closed the
+        connection or the socket failed."""
+        assert self.sock is not None
         try:
-            data = self.sock.recv(65536, socket.MSG_DONTWAIT)
+            data = self.sock.recv(65536, flags)
         except BlockingIOError:
             return b""
         except OSError as e:

@@ -19,6 +19,7 @@ import numpy as np
 from numba import njit
 
 from firmware_profiles.frames import quat_to_dcm_into
+from flightsvc.estimation._kernels.eso import eso_update
 
 # P: parameters
 P_LP, P_KV, P_LQ, P_KW, P_KQ, P_M = 0, 1, 2, 3, 4, 5
@@ -89,21 +90,6 @@ def _mtm(A, B, out):
 
 
 @njit(cache=True)
-def _eso(x, n1, Phi, Gam, L, y, u):
-    """eso_update of flightsvc.estimation.eso on the (3, n1) state x in place."""
-    xb = np.empty(n1)
-    for c in range(3):
-        for i in range(n1):
-            s = Gam[i] * u[c]
-            for j in range(n1):
-                s += Phi[i, j] * x[c, j]
-            xb[i] = s
-        e = y[c] - xb[0]
-        for i in range(n1):
-            x[c, i] = xb[i] + L[c, i] * e
-
-
-@njit(cache=True)
 def _so3_log(R, out):
     c = 0.5 * (R[0, 0] + R[1, 1] + R[2, 2] - 1.0)
     c = max(-1.0, min(1.0, c))
@@ -147,8 +133,8 @@ def eso_so3_step(p, v, q, w, p_d, p_d_dot, p_d_ddot, psi, dt, P, X, E, out):
     xp = X[X_XP : X_XP + 9].reshape((3, 3))
     xw = X[X_XW : X_XW + 6].reshape((3, 2))
     if dt > 0.0:
-        _eso(xp, 3, Phi_p, Gam_p, L_p, p, X[X_UV : X_UV + 3])
-        _eso(xw, 2, Phi_w, Gam_w, L_w, w, X[X_UW : X_UW + 3])
+        eso_update(xp, Phi_p, Gam_p, L_p, p, X[X_UV : X_UV + 3])  # the ESOs' own compiled update
+        eso_update(xw, Phi_w, Gam_w, L_w, w, X[X_UW : X_UW + 3])
     Dv = np.empty(3)
     Dw = np.empty(3)
     for i in range(3):

@@ -37,6 +37,9 @@ def _eso_update_kernel(x: np.ndarray, Phi: np.ndarray, Gamma: np.ndarray, L: np.
             x[k, i] = xbar[i] + L[k, i] * e
 
 
+eso_update = _eso_update_kernel  # public: eso_so3's compiled step calls it
+
+
 @njit(cache=True)
 def _eso_predict_kernel(x: np.ndarray, u: np.ndarray, dt: float) -> np.ndarray:
     """The chain of integrators y_i' = y_{i+1}, y_n' = Delta + u advanced exactly by dt (Delta held)."""
