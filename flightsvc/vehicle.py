@@ -433,9 +433,8 @@ class VehicleSession(LockstepClock, VehicleCommands):
             if msg.get_srcComponent() != self.target_component:
                 return
             if msg.type != self.vehicle_type or msg.autopilot != self.autopilot:
-                # a vehicle does not change its type or autopilot: on an unsigned link such a heartbeat
-                # is a forgery or line noise with a valid CRC (bench/fuzz_soak.py found one in 210,000
-                # spoofed packets disarming the service's view), so it must not set arming or mode
+                # a vehicle does not change its type or autopilot: on an unsigned link such a heartbeat is
+                # a forgery or noise that passed the CRC, and must not set arming or mode (ground_tools.md)
                 self.rx_implausible += 1
                 return
             self.last_heartbeat_s = now

@@ -59,9 +59,8 @@ Choices where the paper is silent (said here):
 * Boxes and cylinders enter as their bounding spheres (the paper's barrier is a sphere's); ``margin_m``
   inflates every radius: by default 0.2 m in force mode (the paper's F acts at once; the vehicle's force
   follows the attitude loop and the rotors, and the state is an estimate that reaches the service over
-  MAVLink: with 0 the random scenes, sensor noise on, came within -0.045 m, one collision in 4; with 0.1 m
-  one scene of 200 over the memory link came 9 mm in; docs/replication_cbf_paper.md) and 0.15 m in
-  acceleration mode.
+  MAVLink: smaller margins let random scenes with sensor noise on come into spheres, see
+  docs/replication_cbf_paper.md) and 0.15 m in acceleration mode.
   ``margin_m=0`` is the paper's filter as written (the replication uses it, with the exact state).
 
 Which controllers (``Filtered`` calls :meth:`CbfFilter.bind`):
